@@ -1,26 +1,50 @@
 #!/usr/bin/env bash
-# Every GPU check and benchmark of the package, in two device calls of under 10 minutes each
+# Every GPU check and benchmark of the package, in device calls of under 10 minutes each
 # (device time is scarce; the first Triton compiles of a fresh machine take minutes):
 #   bash benchmarks/gpu_session.sh check    # GPU tests (every paper shape, fp32 + bf16) + whole-model checks
 #   bash benchmarks/gpu_session.sh bench    # kernel benchmarks -> $OUT/*.json (copy into benchmarks/results/)
-# Each step has its own time limit, so one slow step cannot take the others' time.
+#   bash benchmarks/gpu_session.sh first    # check (shards in parallel: they warm Triton's cache) then bench
+#   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
+# Each step has its own time limit, so one slow step cannot take the others' time. Logs and
+# JSON land in $OUT (at most 8 files come back from the device machine).
 set -u
 part=${1:-check}
 OUT=${OUT:-gpu-out}
+export PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.used,memory.total,clocks.sm --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__, torch.cuda.get_device_name(0))"
 pip install --no-deps --no-build-isolation -q -e . > "$OUT/pip.log" 2>&1 || echo "pip install -e . failed (see pip.log)"
 step() { local limit=$1; shift; echo "=== $* (limit ${limit}s)"; local t0=$SECONDS; timeout "$limit" "$@"; echo "=== rc=$? in $((SECONDS - t0))s"; }
+check_parallel() {  # GPU tests in three processes at once (compiles are CPU-bound; 16 cores)
+  local limit=$1
+  ( step "$limit" python -m pytest -q -m gpu tests/test_window_attention_triton.py > "$OUT/check_wa.log" 2>&1 ) &
+  ( step "$limit" python -m pytest -q -m gpu tests/test_correlation_fused.py tests/test_cascade_models.py > "$OUT/check_corr.log" 2>&1 ) &
+  ( { step "$limit" python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320
+      step "$limit" python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320 --bf16
+    } > "$OUT/check_model.log" 2>&1 ) &
+  wait
+  cat "$OUT/check_wa.log" "$OUT/check_corr.log" "$OUT/check_model.log" > "$OUT/check.log"
+  rm -f "$OUT/check_wa.log" "$OUT/check_corr.log" "$OUT/check_model.log"
+  grep -E "passed|failed|error|rc=|depth" "$OUT/check.log" | tail -30
+}
 case "$part" in
   check)
-    step 330 python -m pytest -q -m gpu tests/ 2>&1 | tail -25
-    step 90 python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320 2>&1 | tail -3
-    step 90 python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320 --bf16 2>&1 | tail -3
+    check_parallel 330
     ;;
   bench)
-    step 300 python benchmarks/bench_window_attention.py --quick --budget-s 200 --out "$OUT/window_attention.json" 2>&1 | tail -45
+    step 300 python benchmarks/bench_window_attention.py --quick --sweep --budget-s 200 --out "$OUT/window_attention.json" 2>&1 | tail -45
     step 220 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" 2>&1 | tail -30
     ;;
-  *) echo "usage: $0 check|bench"; exit 2 ;;
+  first)
+    check_parallel 200
+    step 200 python benchmarks/bench_window_attention.py --quick --budget-s 120 --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
+    tail -40 "$OUT/bench.log"
+    step 150 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" >> "$OUT/bench.log" 2>&1
+    tail -22 "$OUT/bench.log"
+    ;;
+  e2e)
+    step 540 python benchmarks/bench_e2e.py --out "$OUT/e2e.json" 2>&1 | tee "$OUT/e2e.log" | tail -60
+    ;;
+  *) echo "usage: $0 check|bench|first|e2e"; exit 2 ;;
 esac
