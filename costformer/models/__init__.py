@@ -3,6 +3,7 @@ from .attention import WindowAttention3D
 from .cascade import CascadeMVSNet
 from .casmvsnet import CasMVSNet
 from .costformer import RDACT, RRT, CostFormer, CostTransformerLayer
+from .inference import fold_batchnorm, folded_pairs
 from .loss import patchmatchnet_loss
 from .patchmatchnet import PatchmatchNet
 from .registry import MODEL_NAMES, build_model
@@ -19,6 +20,8 @@ __all__ = [
     "CasMVSNet",
     "UniMVSNet",
     "patchmatchnet_loss",
+    "fold_batchnorm",
+    "folded_pairs",
     "build_model",
     "MODEL_NAMES",
 ]
