@@ -381,6 +381,10 @@ def photometric_confidence(score: torch.Tensor) -> torch.Tensor:
     return torch.gather(window4, 1, index)
 
 
+def _capturing(t: torch.Tensor) -> bool:
+    return t.is_cuda and torch.cuda.is_current_stream_capturing()
+
+
 def check_inputs(images, intrinsics, extrinsics, depth_min, depth_max) -> None:
     """Shape and value checks shared by every model's forward."""
     if images.dim() != 5 or images.shape[2] != 3:
@@ -394,6 +398,8 @@ def check_inputs(images, intrinsics, extrinsics, depth_min, depth_max) -> None:
         raise ValueError(f"extrinsics must be [B, N, 4, 4] = [{b}, {n}, 4, 4], got {tuple(extrinsics.shape)}")
     if depth_min.shape != (b,) or depth_max.shape != (b,):
         raise ValueError(f"depth_min / depth_max must be [B] = [{b}], got {tuple(depth_min.shape)}, {tuple(depth_max.shape)}")
+    if _capturing(depth_min):  # a value check reads the GPU (a host sync): not allowed inside a CUDA graph
+        return
     if not torch.all(depth_min > 0) or not torch.all(depth_max > depth_min):
         raise ValueError("depth ranges must satisfy 0 < depth_min < depth_max")
 

@@ -151,7 +151,7 @@ _REPO_ROOT = Path(__file__).resolve().parents[2]
 def _projections(src_projs: torch.Tensor, ref_proj: torch.Tensor) -> torch.Tensor:
     """``(src_proj @ inv(ref_proj))[:, :, :3, :4]`` in float32, ``[B, V, 12]``, no gradient."""
     with torch.no_grad():
-        proj = src_projs.detach().float() @ torch.linalg.inv(ref_proj.detach().float()).unsqueeze(1)
+        proj = src_projs.detach().float() @ torch.linalg.inv_ex(ref_proj.detach().float()).inverse.unsqueeze(1)
         return proj[:, :, :3, :].reshape(proj.shape[0], proj.shape[1], 12).contiguous()
 
 

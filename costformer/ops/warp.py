@@ -58,7 +58,7 @@ def source_pixel_coords(
 def _source_pixel_coords(src_proj, ref_proj, depth):
     dtype = projection_dtype(src_proj, ref_proj, depth)
     b, d, h, w = depth.shape
-    proj = src_proj.to(dtype) @ torch.linalg.inv(ref_proj.to(dtype))
+    proj = src_proj.to(dtype) @ torch.linalg.inv_ex(ref_proj.to(dtype)).inverse  # inv_ex: no host sync
     rot, trans = proj[:, :3, :3], proj[:, :3, 3]
     ys, xs = torch.meshgrid(
         torch.arange(h, device=depth.device, dtype=dtype),

@@ -1,0 +1,338 @@
+"""End-to-end benchmark: whole-model inference and a training step, eager reference vs fused.
+
+Inference (``--height 864 --width 1152 --views 5``, batch 1, eval mode, as the paper's
+complexity analysis), for every model of ``--models``:
+
+* ``eager``        — every op on its PyTorch reference (``COSTFORMER_BACKEND=reference``);
+* ``fused``        — ``auto`` backend (the fused window-attention and correlation kernels);
+* ``fused+fold``   — ``fused`` with batch norm folded into the convolutions
+  (:func:`costformer.models.inference.fold_batchnorm`);
+* ``fused+fold+graph`` — the same, replayed from one CUDA graph (no launch gaps).
+
+Per variant: median / p10 / p90 time (CUDA events around the whole forward, so launch gaps
+count), peak memory allocated during the forward (``torch.cuda.max_memory_allocated``, weights
+and inputs included) and peak above the inputs, and the relative L2 error of the depth against
+the eager run on the same weights and inputs. Also bf16 autocast for the fused variants
+(``--bf16``). Beside them the paper's V100 figures (PatchmatchNet 2323 MB / 0.169 s, CostFormer
+2693 MB / 0.231 s; CasMVSNet 262 % memory / 221 % time and UCSNet 195 % / 203 % of
+CostFormer-PatchmatchNet) and our ratios.
+
+Training step (``--train-height 512 --train-width 640 --train-batch 4``, 5 views): forward in
+training mode, the model's own loss, backward, Adam step — eager vs fused, fp32 and bf16
+autocast; median time and peak memory.
+
+The plug-in weights REC/RER start at zero (the plug-in is the identity at initialisation);
+they are moved off zero here so the attention's numerics show in the error. Images are random
+(never zeros), cameras a short-baseline rig (:func:`costformer.testing.toy_batch`).
+
+    python benchmarks/bench_e2e.py --out benchmarks/results/e2e_<card>.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from costformer import build_model, use_backend  # noqa: E402
+from costformer.testing import toy_batch  # noqa: E402
+
+MODELS = ["patchmatchnet", "costformer-patchmatchnet", "casmvsnet", "costformer-casmvsnet",
+          "unimvsnet", "costformer-unimvsnet"]
+PAPER_V100 = {"patchmatchnet": {"memory_MB": 2323, "time_s": 0.169},
+              "costformer-patchmatchnet": {"memory_MB": 2693, "time_s": 0.231}}
+PAPER_PERCENT_OF_COSTFORMER_PMN = {"casmvsnet": {"memory": 262, "time": 221}, "ucsnet": {"memory": 195, "time": 203}}
+MIB = 1 << 20
+DEVICE = "cuda"
+
+
+def perturb_plugins(model) -> None:
+    """Move the zero-initialised REC / RER projections off zero (deterministically)."""
+    backbone = getattr(model, "backbone", model)
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for m in getattr(backbone, "cost_transformers", {}).values():
+            m.rec.weight.copy_(torch.randn(m.rec.weight.shape, generator=g) * 0.2)
+        for m in getattr(backbone, "regression_transformers", {}).values():
+            m.rer.weight.copy_(torch.randn(m.rer.weight.shape, generator=g) * 0.2)
+
+
+def time_cuda(fn, reps: int, warmup: int) -> dict:
+    for _ in range(warmup):
+        fn()
+    times = []
+    if DEVICE == "cpu":  # --device cpu: a smoke run of this script, not a measurement
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            times.append((time.perf_counter() - t0) * 1e3)
+    _sync()
+    for _ in range(reps if DEVICE == "cuda" else 0):
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        fn()
+        end.record()
+        end.synchronize()
+        times.append(start.elapsed_time(end))
+    times.sort()
+    q = lambda f: times[min(len(times) - 1, int(f * len(times)))]  # noqa: E731
+    return {"median_ms": q(0.5), "p10_ms": q(0.1), "p90_ms": q(0.9), "reps": reps}
+
+
+def peak_memory(fn) -> dict:
+    if DEVICE == "cpu":
+        fn()
+        return {"peak_MiB": float("nan"), "peak_above_inputs_MiB": float("nan")}
+    torch.cuda.synchronize()
+    _empty_cache()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    fn()
+    torch.cuda.synchronize()
+    peak = torch.cuda.max_memory_allocated()
+    return {"peak_MiB": peak / MIB, "peak_above_inputs_MiB": (peak - base) / MIB}
+
+
+def _sync():
+    if DEVICE == "cuda":
+        torch.cuda.synchronize()
+
+
+def _empty_cache():
+    if DEVICE == "cuda":
+        torch.cuda.empty_cache()
+
+
+def rel(a, b) -> float:
+    return float((a.double() - b.double()).norm() / b.double().norm().clamp_min(1e-30))
+
+
+def graphed(fn):
+    """Capture ``fn`` in a CUDA graph (after warm-up on a side stream); returns (replay, outputs)."""
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        for _ in range(2):
+            fn()
+    torch.cuda.current_stream().wait_stream(s)
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        out = fn()
+    return g.replay, out
+
+
+def bench_inference(name, args, log) -> dict:
+    from costformer.models.inference import fold_batchnorm
+
+    torch.manual_seed(0)
+    model = build_model(name).to(DEVICE).eval()
+    perturb_plugins(model)
+    inputs = toy_batch(1, args.views, args.height, args.width, DEVICE, seed=0)
+    row = {"model": name, "params": sum(p.numel() for p in model.parameters()), "variants": {}}
+
+    def forward(m, backend, bf16=False):
+        def f():
+            with torch.no_grad(), use_backend(backend), torch.autocast(DEVICE, torch.bfloat16, enabled=bf16):
+                return m(*inputs)["depth"]
+        return f
+
+    ref_depth = None
+    folded = fold_batchnorm(model)
+    variants = [("eager", model, "reference", False), ("fused", model, "auto", False),
+                ("fused+fold", folded, "auto", False)]
+    if args.bf16:
+        variants += [("eager/bf16", model, "reference", True), ("fused+fold/bf16", folded, "auto", True)]
+    for label, m, backend, bf16 in variants:
+        rec = {}
+        try:
+            f = forward(m, backend, bf16)
+            t0 = time.time()
+            depth = f().float()
+            _sync()
+            rec["first_call_s"] = time.time() - t0
+            if ref_depth is None:
+                ref_depth = depth
+            rec["err_depth_vs_eager"] = rel(depth, ref_depth)
+            rec["finite"] = bool(torch.isfinite(depth).all())
+            del depth
+            rec.update(peak_memory(f))
+            rec.update(time_cuda(f, args.reps, args.warmup))
+        except Exception as e:  # report and go on
+            rec["error"] = f"{type(e).__name__}: {str(e)[:300]}"
+        row["variants"][label] = rec
+        log(f"  {name:26s} {label:18s} " + (f"{rec['median_ms']:8.2f} ms  {rec['peak_MiB']:8.0f} MiB  err {rec['err_depth_vs_eager']:.1e}"
+                                             if "median_ms" in rec else rec.get("error", "")))
+        _empty_cache()
+    if not args.no_graphs:
+        for label, bf16 in [("fused+fold+graph", False)] + ([("fused+fold+graph/bf16", True)] if args.bf16 else []):
+            rec = {}
+            try:
+                replay, out = graphed(forward(folded, "auto", bf16))
+                replay()
+                torch.cuda.synchronize()
+                rec["err_depth_vs_eager"] = rel(out.float(), ref_depth)
+                rec.update(time_cuda(replay, args.reps, args.warmup))
+                del replay, out
+            except Exception as e:
+                rec["error"] = f"{type(e).__name__}: {str(e)[:300]}"
+            row["variants"][label] = rec
+            log(f"  {name:26s} {label:18s} " + (f"{rec['median_ms']:8.2f} ms  (graph pool)    err {rec['err_depth_vs_eager']:.1e}"
+                                                 if "median_ms" in rec else rec.get("error", "")))
+            _empty_cache()
+    del model, folded
+    _empty_cache()
+    return row
+
+
+def bench_train_step(name, args, log) -> dict:
+    torch.manual_seed(0)
+    model = build_model(name).to(DEVICE).train()
+    perturb_plugins(model)
+    b, n, h, w = args.train_batch, args.views, args.train_height, args.train_width
+    images, intr, extr, dmin, dmax = toy_batch(b, n, h, w, DEVICE, seed=1)
+    yy, xx = torch.meshgrid(torch.linspace(0, 1, h, device=DEVICE), torch.linspace(0, 1, w, device=DEVICE), indexing="ij")
+    depth_gt = (3.0 + 1.5 * torch.sin(3 * xx) * torch.cos(2 * yy)).expand(b, 1, h, w).contiguous()
+    mask = torch.ones(b, 1, h, w, dtype=torch.bool, device=DEVICE)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    row = {"model": name, "batch": b, "views": n, "height": h, "width": w, "variants": {}}
+    for label, backend, bf16 in [("eager", "reference", False), ("fused", "auto", False),
+                                 ("eager/bf16", "reference", True), ("fused/bf16", "auto", True)]:
+        if bf16 and not args.bf16:
+            continue
+
+        def step():
+            with use_backend(backend):
+                with torch.autocast(DEVICE, torch.bfloat16, enabled=bf16):
+                    out = model(images, intr, extr, dmin, dmax)
+                out = {**out, "depth": out["depth"].float(),
+                       "stage_depths": {s: [x.float() for x in v] for s, v in out["stage_depths"].items()}}
+                loss, _ = model.loss(out, depth_gt, mask)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+            return loss
+
+        rec = {}
+        try:
+            t0 = time.time()
+            loss = step()
+            _sync()
+            rec["first_call_s"] = time.time() - t0
+            rec["loss_finite"] = bool(torch.isfinite(loss))
+            rec.update(peak_memory(step))
+            rec.update(time_cuda(step, args.train_reps, 2))
+        except Exception as e:
+            rec["error"] = f"{type(e).__name__}: {str(e)[:300]}"
+        row["variants"][label] = rec
+        log(f"  train {name:20s} {label:12s} " + (f"{rec['median_ms']:8.2f} ms  {rec['peak_MiB']:8.0f} MiB"
+                                                  if "median_ms" in rec else rec.get("error", "")))
+        _empty_cache()
+    del model, opt
+    _empty_cache()
+    return row
+
+
+def summarise(doc) -> dict:
+    """Ratios the issues ask for, from the measured rows."""
+    inf = {r["model"]: r["variants"] for r in doc["inference"]}
+    s = {}
+
+    def get(model, variant, key="median_ms"):
+        return inf.get(model, {}).get(variant, {}).get(key)
+
+    best = "fused+fold+graph"
+    for v in ("eager", "fused", "fused+fold", best):
+        a, b = get("patchmatchnet", v), get("costformer-patchmatchnet", v)
+        if a and b:
+            s[f"costformer_over_pmn_time/{v}"] = b / a
+        ma, mb = get("patchmatchnet", v, "peak_MiB"), get("costformer-patchmatchnet", v, "peak_MiB")
+        if ma and mb:
+            s[f"costformer_over_pmn_memory/{v}"] = mb / ma
+    for m in inf:
+        e = get(m, "eager")
+        for v in ("fused", "fused+fold", best):
+            if e and get(m, v):
+                s[f"speedup_vs_eager/{m}/{v}"] = e / get(m, v)
+    cf = "costformer-patchmatchnet"
+    for m in ("casmvsnet", "costformer-casmvsnet", "unimvsnet", "costformer-unimvsnet"):
+        for v in ("eager", "fused+fold"):
+            if get(m, v) and get(cf, v):
+                s[f"percent_of_costformer_pmn_time/{m}/{v}"] = 100 * get(m, v) / get(cf, v)
+            if get(m, v, "peak_MiB") and get(cf, v, "peak_MiB"):
+                s[f"percent_of_costformer_pmn_memory/{m}/{v}"] = 100 * get(m, v, "peak_MiB") / get(cf, v, "peak_MiB")
+    return s
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--train-models", default="patchmatchnet,costformer-patchmatchnet")
+    ap.add_argument("--height", type=int, default=864)
+    ap.add_argument("--width", type=int, default=1152)
+    ap.add_argument("--views", type=int, default=5)
+    ap.add_argument("--train-height", type=int, default=512)
+    ap.add_argument("--train-width", type=int, default=640)
+    ap.add_argument("--train-batch", type=int, default=4)
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--train-reps", type=int, default=8)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--bf16", action="store_true", help="also bf16 autocast variants")
+    ap.add_argument("--no-graphs", action="store_true")
+    ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
+    ap.add_argument("--out", default="")
+    args = ap.parse_args()
+    global DEVICE
+    DEVICE = args.device
+    if DEVICE == "cuda" and not torch.cuda.is_available():
+        print("bench_e2e needs a CUDA GPU (or --device cpu for a smoke run at a small size)", file=sys.stderr)
+        return 2
+    torch.backends.cudnn.benchmark = True
+    card = torch.cuda.get_device_name() if DEVICE == "cuda" else "cpu"
+    if DEVICE == "cpu":
+        args.no_graphs = True
+    out_path = Path(args.out) if args.out else ROOT / "benchmarks" / "results" / (
+        "e2e_" + card.replace(" ", "_").replace("/", "_") + ".json")
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    t_start = time.time()
+    doc = {"card": card, "torch": torch.__version__, "command": " ".join(["python"] + sys.argv),
+           "settings": {k: getattr(args, k) for k in ("height", "width", "views", "train_height", "train_width",
+                                                         "train_batch", "reps", "train_reps", "bf16")},
+           "cudnn_benchmark": True, "paper_v100": PAPER_V100,
+           "paper_percent_of_costformer_pmn": PAPER_PERCENT_OF_COSTFORMER_PMN,
+           "notes": "median of CUDA-event times around the whole call; peak_MiB = max_memory_allocated during one "
+                    "call incl. weights and inputs; err = relative L2 of depth vs the eager fp32 run",
+           "inference": [], "train_step": []}
+
+    def log(msg):
+        print(msg, flush=True)
+
+    def save():
+        doc["summary"] = summarise(doc)
+        doc["wall_s"] = time.time() - t_start
+        out_path.write_text(json.dumps(doc, indent=1))
+
+    log(f"{card}: inference {args.width}x{args.height}, {args.views} views")
+    for name in filter(None, args.models.split(",")):
+        doc["inference"].append(bench_inference(name, args, log))
+        save()
+    log(f"training step {args.train_width}x{args.train_height}, batch {args.train_batch}, {args.views} views")
+    for name in filter(None, args.train_models.split(",")):
+        doc["train_step"].append(bench_train_step(name, args, log))
+        save()
+    save()
+    log("\nsummary:")
+    for k, v in doc["summary"].items():
+        log(f"  {k:60s} {v:8.3f}")
+    log(f"wrote {out_path} in {time.time() - t_start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
