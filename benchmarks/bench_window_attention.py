@@ -185,6 +185,7 @@ def main():
     ap.add_argument("--budget-s", type=float, default=400, help="skip compile/flex once this much time has passed")
     ap.add_argument("--out", default=None)
     ap.add_argument("--sweep", action="store_true", help="time kernel variants (query chunk, warps) first")
+    ap.add_argument("--sweep-only", action="store_true", help="only the variant sweep")
     args = ap.parse_args()
 
     import triton
@@ -219,12 +220,14 @@ def main():
             fn()
         return g.replay
 
-    if args.sweep:
+    if args.sweep or args.sweep_only:
         try:
             result["sweep"] = sweep(bench)
         except Exception as e:
             print("sweep FAILED", repr(e)[:300], flush=True)
         out_path.write_text(json.dumps(result, indent=1))
+        if args.sweep_only:
+            return
 
     cases = paper_cases()
     if args.quick:

@@ -44,7 +44,10 @@ case "$part" in
     tail -22 "$OUT/bench.log"
     ;;
   e2e)
-    step 540 python benchmarks/bench_e2e.py --out "$OUT/e2e.json" 2>&1 | tee "$OUT/e2e.log" | tail -60
+    step 420 python benchmarks/bench_e2e.py --bf16 --reps 15 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    tail -75 "$OUT/e2e.log"
+    step 120 python benchmarks/bench_window_attention.py --sweep-only --out "$OUT/window_attention_sweep.json" > "$OUT/sweep.log" 2>&1
+    grep -E "sweep|FAILED" "$OUT/sweep.log" | cut -c1-200 | tail -40
     ;;
   *) echo "usage: $0 check|bench|first|e2e"; exit 2 ;;
 esac
