@@ -4,6 +4,7 @@
 #   bash benchmarks/gpu_session.sh check    # GPU tests (every paper shape, fp32 + bf16) + whole-model checks
 #   bash benchmarks/gpu_session.sh bench    # kernel benchmarks -> $OUT/*.json (copy into benchmarks/results/)
 #   bash benchmarks/gpu_session.sh first    # check (shards in parallel: they warm Triton's cache) then bench
+#   bash benchmarks/gpu_session.sh all      # check + kernel benchmarks + e2e of PatchmatchNet / CostFormer, shortened
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
 # Each step has its own time limit, so one slow step cannot take the others' time. Logs and
 # JSON land in $OUT (at most 8 files come back from the device machine).
@@ -43,11 +44,20 @@ case "$part" in
     step 150 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" >> "$OUT/bench.log" 2>&1
     tail -22 "$OUT/bench.log"
     ;;
+  all)  # everything that matters in one call of under 10 minutes, when only one call may come
+    check_parallel 170
+    step 150 python benchmarks/bench_window_attention.py --quick --budget-s 90 --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
+    step 110 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" >> "$OUT/bench.log" 2>&1
+    step 140 python benchmarks/bench_e2e.py --models patchmatchnet,costformer-patchmatchnet --bf16 --reps 10 --train-reps 5 \
+      --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    grep -E "^(infer|train|large)|FAILED|rc=" "$OUT/bench.log" | cut -c1-230 | tail -60
+    grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -24
+    ;;
   e2e)
     step 420 python benchmarks/bench_e2e.py --bf16 --reps 15 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
     tail -75 "$OUT/e2e.log"
     step 120 python benchmarks/bench_window_attention.py --sweep-only --out "$OUT/window_attention_sweep.json" > "$OUT/sweep.log" 2>&1
     grep -E "sweep|FAILED" "$OUT/sweep.log" | cut -c1-200 | tail -40
     ;;
-  *) echo "usage: $0 check|bench|first|e2e"; exit 2 ;;
+  *) echo "usage: $0 check|bench|first|all|e2e"; exit 2 ;;
 esac
