@@ -1,0 +1,96 @@
+"""Markdown tables from the benchmark JSON files (for the README and the issues' notes).
+
+    python benchmarks/tables.py benchmarks/results/window_attention_*.json benchmarks/results/correlation_*.json \
+        benchmarks/results/e2e_*.json
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+
+def _f(x, fmt="{:.3f}"):
+    return "–" if x is None else fmt.format(x)
+
+
+def window_attention(doc) -> str:
+    lines = [f"Window attention on {doc['card']} (copy {doc['copy_bandwidth_GBps']:.0f} GB/s); ms, median",
+             "", "| case | dtype | windows | eager fwd | fused fwd | graph fwd | speed-up fwd | eager f+b | fused f+b | "
+             "graph f+b | speed-up f+b | floor fwd | graph/floor | err out / dqkv / dtable |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in doc["cases"]:
+        if "error" in r:
+            lines.append(f"| {r['name']} | {r['dtype']} | error: {r['error'][:80]} |")
+            continue
+        lines.append(
+            f"| {r['name']} | {r['dtype']} | {r['windows']} | {_f(r['eager_fwd_ms'])} | {_f(r['fused_fwd_ms'])} | "
+            f"{_f(r.get('fused_graph_fwd_ms'), '{:.4f}')} | {r.get('speedup_graph_fwd', r['speedup_fwd']):.1f}x | "
+            f"{_f(r['eager_fwdbwd_ms'])} | {_f(r['fused_fwdbwd_ms'])} | {_f(r.get('fused_graph_fwdbwd_ms'), '{:.4f}')} | "
+            f"{r.get('speedup_graph_fwdbwd', r['speedup_fwdbwd']):.1f}x | {r['floor_fwd_ms']:.4f} | "
+            f"{_f(r.get('graph_fwd_over_floor'), '{:.1f}')} | {r['err_out']:.1e} / {r['err_dqkv']:.1e} / {r['err_dtable']:.1e} |"
+            + (f" compile {r['compile_fwd_ms']:.3f}/{r['compile_fwdbwd_ms']:.3f}" if "compile_fwd_ms" in r else "")
+            + (f" flex {r['flex_fwd_ms']:.3f}/{r['flex_fwdbwd_ms']:.3f}" if "flex_fwd_ms" in r else ""))
+    lines += ["", "| model totals | eager fwd | fused fwd | graph fwd | eager f+b | fused f+b | graph f+b |", "|---|---|---|---|---|---|---|"]
+    for k, t in doc.get("model_totals", {}).items():
+        lines.append(f"| {k} | {_f(t.get('eager_fwd_ms'))} | {_f(t.get('fused_fwd_ms'))} | {_f(t.get('fused_graph_fwd_ms'))} | "
+                     f"{_f(t.get('eager_fwdbwd_ms'))} | {_f(t.get('fused_fwdbwd_ms'))} | {_f(t.get('fused_graph_fwdbwd_ms'))} |")
+    return "\n".join(lines)
+
+
+def correlation(doc) -> str:
+    lines = [f"Warp + correlation on {doc['card']} (copy {doc['copy_bandwidth_Bps'] / 1e12:.2f} TB/s); ms, median",
+             "", "| case | dtype | floor fwd | eager fwd / f+b | compile | triton | cuda | best/floor | peak/out (best) | err (best) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for e in doc["results"]:
+        im = e["impls"]
+
+        def cell(name):
+            r = im.get(name, {})
+            return f"{r['fwd_ms']:.3f} / {r['fwdbwd_ms']:.3f}" if "fwd_ms" in r else ("err" if r else "–")
+
+        fused = [(n, im[n]) for n in ("triton", "cuda") if "fwd_ms" in im.get(n, {})]
+        best = min(fused, key=lambda x: x[1]["fwd_ms"]) if fused else None
+        lines.append(f"| {e['case']} | {e['dtype']} | {e['floor_fwd_ms']:.3f} | {cell('eager')} | {cell('compile')} | "
+                     f"{cell('triton')} | {cell('cuda')} | "
+                     + (f"{best[0]} {best[1]['fwd_over_floor']:.1f}x | {best[1]['peak_fwd_over_out']:.2f} | "
+                        f"{best[1]['err_fwd']:.1e} |" if best else "– | – | – |"))
+    return "\n".join(lines)
+
+
+def e2e(doc) -> str:
+    s = doc["settings"]
+    lines = [f"End to end on {doc['card']}: inference {s['width']}x{s['height']}, {s['views']} views; ms (median) / peak MiB",
+             "", "| model | " + " | ".join(doc["inference"][0]["variants"]) + " |",
+             "|---|" + "---|" * len(doc["inference"][0]["variants"])]
+    for r in doc["inference"]:
+        cells = []
+        for v in doc["inference"][0]["variants"]:
+            x = r["variants"].get(v, {})
+            cells.append(f"{x['median_ms']:.1f} / {x.get('peak_MiB', float('nan')):.0f}" if "median_ms" in x else "err")
+        lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
+    if doc.get("train_step"):
+        lines += ["", f"Training step {s['train_width']}x{s['train_height']}, batch {s['train_batch']}: ms / peak MiB", "",
+                  "| model | " + " | ".join(doc["train_step"][0]["variants"]) + " |",
+                  "|---|" + "---|" * len(doc["train_step"][0]["variants"])]
+        for r in doc["train_step"]:
+            cells = [f"{x['median_ms']:.1f} / {x['peak_MiB']:.0f}" if "median_ms" in x else "err" for x in r["variants"].values()]
+            lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
+    lines += ["", "| ratio | value |", "|---|---|"] + [f"| {k} | {v:.3f} |" for k, v in doc.get("summary", {}).items()]
+    return "\n".join(lines)
+
+
+def main(paths) -> int:
+    for p in paths:
+        doc = json.load(open(p))
+        if "cases" in doc:
+            print(window_attention(doc))
+        elif "results" in doc:
+            print(correlation(doc))
+        elif "inference" in doc:
+            print(e2e(doc))
+        print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
