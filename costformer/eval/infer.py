@@ -48,9 +48,16 @@ def _crop_valid(t: torch.Tensor, valid_hw, in_hw) -> torch.Tensor:
 
 
 @torch.no_grad()
-def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png: bool = True) -> list[int]:
-    """Run ``model`` over every sample of ``dataset`` (batch 1) and write the maps; returns the view ids."""
+def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png: bool = True,
+                fold_bn: bool = True) -> list[int]:
+    """Run ``model`` over every sample of ``dataset`` (batch 1) and write the maps; returns the view ids.
+
+    ``fold_bn``: fold batch norm into the convolutions first (a copy; same outputs to rounding, faster)."""
+    from ..models.inference import fold_batchnorm
+
     model = model.to(device).eval()
+    if fold_bn:
+        model = fold_batchnorm(model)
     done = []
     indices = range(len(dataset))
     for i in (progress(indices) if progress else indices):

@@ -4,7 +4,7 @@ In eval mode a BatchNorm is a fixed per-channel affine map, ``y = s * (x - mean)
 ``s = gamma / sqrt(running_var + eps)``, so when it is applied directly to a convolution's
 output it can be merged into that convolution: the weight is scaled per *output* channel and the
 bias becomes ``s * (b - mean) + beta``. This removes one memory-bound pass per block (on an H100
-folding PatchmatchNet's 33 pairs took 1152x864 inference from 69 ms to 44 ms).
+folding the official PatchmatchNet's 33 pairs — ours has 30 — took 1152x864 inference from 69 ms to 44 ms).
 
 Shapes: ``Conv{2,3}d`` weights are ``[Cout, Cin/g, k...]`` (scaled along dim 0);
 ``ConvTranspose{2,3}d`` weights are ``[Cin, Cout/g, k...]`` (scaled along dim 1, group by
