@@ -45,10 +45,11 @@ case "$part" in
     tail -22 "$OUT/bench.log"
     ;;
   all)  # everything that matters in one call of under 10 minutes, when only one call may come
-    check_parallel 170
-    step 150 python benchmarks/bench_window_attention.py --quick --budget-s 90 --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
-    step 110 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" >> "$OUT/bench.log" 2>&1
-    step 140 python benchmarks/bench_e2e.py --models patchmatchnet,costformer-patchmatchnet --bf16 --reps 10 --train-reps 5 \
+    # time limits of the four parts: bash gpu_session.sh all [check wa corr e2e] (default 170 150 110 140)
+    check_parallel "${2:-170}"
+    step "${3:-150}" python benchmarks/bench_window_attention.py --quick --budget-s $(( ${3:-150} * 3 / 5 )) --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
+    step "${4:-110}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" >> "$OUT/bench.log" 2>&1
+    step "${5:-140}" python benchmarks/bench_e2e.py --models patchmatchnet,costformer-patchmatchnet --bf16 --reps 10 --train-reps 5 \
       --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
     grep -E "^(infer|train|large)|FAILED|rc=" "$OUT/bench.log" | cut -c1-230 | tail -60
     grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -24
