@@ -8,6 +8,9 @@ are exported, optimiser stripped, to ``--export`` (the package ships them).
 
     python benchmarks/compare_models.py --out runs/compare --steps 3000 --seeds 0 1
 
+Runs are trained with ``--resume``: the same command again continues killed runs and reuses
+finished ones, so a seed can be added to an earlier comparison without retraining the others.
+
 Depth metrics (:class:`costformer.eval.metrics.DepthMetrics`) pooled over the ground-truth-valid
 pixels of every reference view: mean absolute error (mm), RMSE, % within 1 / 2 / 4 mm, and EPE /
 e1 / e3 in depth-interval units (the interval of the scenes' cam files), as BlendedMVS tables report.
@@ -69,7 +72,7 @@ def _train_cmd(args, model, seed, out, cache, steps):
             "--cache", cache, "--scenes", str(args.train_scenes), "--steps", str(steps),
             "--batch-size", str(args.batch_size), "--width", str(args.width), "--height", str(args.height),
             "--views", str(args.views), "--workers", str(args.workers), "--checkpoint-every", str(max(steps // 4, 1)),
-            "--log-every", str(min(50, steps)), "--no-progress"] + (["--bf16"] if args.bf16 else [])
+            "--log-every", str(min(50, steps)), "--no-progress", "--resume"] + (["--bf16"] if args.bf16 else [])
 
 
 def probe_steps(args, cache) -> int:
