@@ -185,6 +185,7 @@ def main():
     ap.add_argument("--budget-s", type=float, default=400, help="skip compile/flex once this much time has passed")
     ap.add_argument("--out", default=None)
     ap.add_argument("--sweep", action="store_true", help="time kernel variants (query chunk, warps) first")
+    ap.add_argument("--only", default="", help="comma-separated case names, run in this order (default: all)")
     ap.add_argument("--sweep-only", action="store_true", help="only the variant sweep")
     args = ap.parse_args()
 
@@ -232,6 +233,12 @@ def main():
     cases = paper_cases()
     if args.quick:
         cases = [c for c in cases if c["setting"] != "train640x512b4"]
+    if args.only:
+        by_name = {c["name"]: c for c in paper_cases()}
+        unknown = [n for n in args.only.split(",") if n not in by_name]
+        if unknown:
+            raise SystemExit(f"--only: unknown cases {unknown}; known: {sorted(by_name)}")
+        cases = [by_name[n] for n in args.only.split(",")]
     compile_cases = set(filter(None, args.compile_cases.split(",")))
     flex_cases = set(filter(None, args.flex_cases.split(",")))
     dtypes = [getattr(torch, d) for d in args.dtypes.split(",")]

@@ -54,11 +54,19 @@ case "$part" in
     grep -E "^(infer|train|large)|FAILED|rc=" "$OUT/bench.log" | cut -c1-230 | tail -60
     grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -24
     ;;
+  last)  # the headline numbers only, for a call of about 4 minutes
+    step "${2:-140}" python benchmarks/bench_window_attention.py --budget-s 70 --out "$OUT/window_attention.json" \
+      --only infer1152x864/rdact_s1_D8/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift,large/20000win_2x7x7_2x32,infer1152x864/rdact_s3_D48/damsa1,train640x512b4/rdact_s1_D8/damsa1_shift \
+      > "$OUT/bench.log" 2>&1
+    step "${3:-70}" python benchmarks/bench_correlation.py --quick --compile none --cases pmn_stage3_D32,pmn_stage1,cas_stage1 \
+      --out "$OUT/correlation.json" >> "$OUT/bench.log" 2>&1
+    grep -E "^(infer|train|large|pmn|cas)|FAILED|rc=|card" "$OUT/bench.log" | cut -c1-260 | tail -40
+    ;;
   e2e)
     step 420 python benchmarks/bench_e2e.py --bf16 --reps 15 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
     tail -75 "$OUT/e2e.log"
     step 120 python benchmarks/bench_window_attention.py --sweep-only --out "$OUT/window_attention_sweep.json" > "$OUT/sweep.log" 2>&1
     grep -E "sweep|FAILED" "$OUT/sweep.log" | cut -c1-200 | tail -40
     ;;
-  *) echo "usage: $0 check|bench|first|all|e2e"; exit 2 ;;
+  *) echo "usage: $0 check|bench|first|all|last|e2e"; exit 2 ;;
 esac
