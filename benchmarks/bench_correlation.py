@@ -130,6 +130,25 @@ def grad_inputs(op, t):
     return xs
 
 
+OP_NAMES = {"view_weighted": "view_weighted_correlation", "group": "group_correlation", "variance": "variance_cost"}
+
+
+def auto_entries(results) -> list:
+    """:mod:`costformer.ops.auto_table` entries (fused backends' times per shape) from ``results``."""
+    entries = []
+    for e in results:
+        size = {"C": e["shape"]["C"], "D": e["shape"]["D"], "H": e["hw"][0], "W": e["hw"][1],
+                "V": 1 if e["op"] == "group" else e["views"] - 1}
+        if e["shape"].get("G"):
+            size["G"] = e["shape"]["G"]
+        fused = {b: r for b, r in e["impls"].items() if b in ("triton", "cuda") and "fwd_ms" in r}
+        if fused:
+            entries.append({"op": OP_NAMES[e["op"]], "dtype": e["dtype"], "size": size, "case": e["case"],
+                            "fwd_ms": {b: r["fwd_ms"] for b, r in fused.items()},
+                            "fwdbwd_ms": {b: r["fwdbwd_ms"] for b, r in fused.items()}})
+    return entries
+
+
 def nbytes(x):
     return x.numel() * x.element_size()
 
@@ -156,6 +175,8 @@ def main():
                     help="which dtypes get a torch.compile baseline (compiles are slow)")
     ap.add_argument("--cases", default="", help="comma-separated case names (default all)")
     ap.add_argument("--out", default="")
+    ap.add_argument("--write-auto", default="", metavar="TABLE",
+                    help="write this card's measured backend order into TABLE (costformer/ops/auto_table.json)")
     args = ap.parse_args()
     import triton.testing as tt
 
@@ -183,6 +204,10 @@ def main():
         out_path.write_text(json.dumps(doc, indent=1))
         if os.environ.get("OUT"):
             Path(os.environ["OUT"], out_path.name).write_text(json.dumps(doc, indent=1))
+        if args.write_auto:  # after every case, so a run stopped early keeps what it measured
+            from costformer.ops import auto_table
+
+            auto_table.write_card(args.write_auto, card, auto_entries(results), " ".join(["python"] + sys.argv))
     for case in cases:
         name, op = case[0], case[1]
         ref64 = make_inputs(case, torch.float64, device, seed=1)
@@ -311,6 +336,8 @@ def main():
                   f"mem {rec['peak_fwd_over_out']:.2f} err {rec['err_fwd']:.1e} "
                   f"g {max(rec['err_grads']):.1e}")
     print(f"wrote {out_path}")
+    if args.write_auto:
+        print(f"wrote the measured backend order for {card} into {args.write_auto}")
 
 
 if __name__ == "__main__":

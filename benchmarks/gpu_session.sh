@@ -7,7 +7,8 @@
 #   bash benchmarks/gpu_session.sh all      # check + kernel benchmarks + e2e of PatchmatchNet / CostFormer, shortened
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
 # Each step has its own time limit, so one slow step cannot take the others' time. Logs and
-# JSON land in $OUT (at most 8 files come back from the device machine).
+# JSON land in $OUT (at most 8 files come back from the device machine). The correlation benchmark
+# also writes the measured backend order (auto_table.json: copy it to costformer/ops/).
 set -u
 part=${1:-check}
 OUT=${OUT:-gpu-out}
@@ -35,20 +36,24 @@ case "$part" in
     ;;
   bench)
     step 300 python benchmarks/bench_window_attention.py --quick --sweep --budget-s 200 --out "$OUT/window_attention.json" 2>&1 | tail -45
-    step 220 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" 2>&1 | tail -30
+    step 220 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
+      --write-auto costformer/ops/auto_table.json 2>&1 | tail -30
+    cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
     ;;
   first)
     check_parallel 200
     step 200 python benchmarks/bench_window_attention.py --quick --budget-s 120 --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
     tail -40 "$OUT/bench.log"
-    step 150 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" >> "$OUT/bench.log" 2>&1
+    step 150 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
+      --write-auto costformer/ops/auto_table.json >> "$OUT/bench.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
     tail -22 "$OUT/bench.log"
     ;;
   all)  # everything that matters in one call of under 10 minutes, when only one call may come
     # time limits of the four parts: bash gpu_session.sh all [check wa corr e2e] (default 170 150 110 140)
     check_parallel "${2:-170}"
     step "${3:-150}" python benchmarks/bench_window_attention.py --quick --budget-s $(( ${3:-150} * 3 / 5 )) --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
-    step "${4:-110}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" >> "$OUT/bench.log" 2>&1
+    step "${4:-110}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
+      --write-auto costformer/ops/auto_table.json >> "$OUT/bench.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
     step "${5:-140}" python benchmarks/bench_e2e.py --models patchmatchnet,costformer-patchmatchnet --bf16 --reps 10 --train-reps 5 \
       --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
     grep -E "^(infer|train|large)|FAILED|rc=" "$OUT/bench.log" | cut -c1-230 | tail -60
@@ -59,7 +64,8 @@ case "$part" in
       --only infer1152x864/rdact_s1_D8/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift,large/20000win_2x7x7_2x32,infer1152x864/rdact_s3_D48/damsa1,train640x512b4/rdact_s1_D8/damsa1_shift \
       > "$OUT/bench.log" 2>&1
     step "${3:-70}" python benchmarks/bench_correlation.py --quick --compile none --cases pmn_stage3_D32,pmn_stage1,cas_stage1 \
-      --out "$OUT/correlation.json" >> "$OUT/bench.log" 2>&1
+      --out "$OUT/correlation.json" \
+      --write-auto costformer/ops/auto_table.json >> "$OUT/bench.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
     grep -E "^(infer|train|large|pmn|cas)|FAILED|rc=|card" "$OUT/bench.log" | cut -c1-260 | tail -40
     ;;
   e2e)

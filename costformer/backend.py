@@ -47,6 +47,8 @@ _REGISTRY: dict[str, dict[str, Implementation]] = {}
 _WARNED: set[str] = set()
 # op name -> order in which `auto` tries fused backends on a GPU
 _AUTO_ORDER: dict[str, tuple[str, ...]] = {}
+# op name -> fn(*args, **kwargs) giving the order for these inputs (measured), or None
+_AUTO_CHOOSER: dict[str, Callable[..., Optional[tuple[str, ...]]]] = {}
 
 
 def _check(name: str) -> str:
@@ -93,6 +95,19 @@ def set_auto_order(op: str, order: tuple[str, ...]) -> None:
     _AUTO_ORDER[op] = tuple(_check(b) for b in order)
 
 
+def set_auto_chooser(op: str, chooser: Callable[..., Optional[tuple[str, ...]]]) -> None:
+    """``chooser(*args, **kwargs)`` returns the order ``auto`` tries for these inputs (e.g. from
+    measurements, :mod:`costformer.ops.auto_table`), or ``None`` for the :func:`set_auto_order` one."""
+    _AUTO_CHOOSER[op] = chooser
+
+
+def auto_order(op: str, *args, **kwargs) -> tuple[str, ...]:
+    """The fused backends ``auto`` tries for ``op`` on these (GPU) inputs, in order."""
+    chooser = _AUTO_CHOOSER.get(op)
+    order = chooser(*args, **kwargs) if chooser is not None else None
+    return tuple(order) if order else _AUTO_ORDER.get(op, ("cuda", "triton"))
+
+
 def available(op: str) -> tuple[str, ...]:
     """Backends registered for ``op``."""
     return tuple(_REGISTRY.get(op, {}))
@@ -107,7 +122,7 @@ def resolve(op: str, *args, backend: Optional[str] = None, **kwargs) -> tuple[st
     if requested == "auto":
         on_gpu = any(getattr(a, "is_cuda", False) for a in args)
         if on_gpu:
-            for name in _AUTO_ORDER.get(op, ("cuda", "triton")):
+            for name in auto_order(op, *args, **kwargs):
                 impl = impls.get(name)
                 if impl is not None and impl.can_run(*args, **kwargs) is None:
                     return name, impl.fn

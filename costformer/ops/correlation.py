@@ -38,7 +38,8 @@ from typing import Optional
 
 import torch
 
-from ..backend import always, register, resolve, set_auto_order
+from ..backend import always, register, resolve, set_auto_chooser, set_auto_order
+from . import auto_table
 from .warp import _check_warp_inputs, homography_warp_reference
 
 VIEW_WEIGHT_EPS = 1e-5
@@ -488,11 +489,25 @@ for _backend in ("triton", "cuda"):
     register("variance_cost", _backend, _fused_variance_cost(_backend),
              _can_run_triton if _backend == "triton" else _can_run_cuda)
 
-# Fastest first on a GPU, from benchmarks/bench_correlation.py (results in benchmarks/results/).
+# `auto` on a GPU: the order measured for this card at the nearest shape
+# (costformer/ops/auto_table.json, written by `benchmarks/bench_correlation.py --write-auto`);
+# for a card that was never measured, this static order (CUDA first: it needs no JIT compile).
 AUTO_ORDER = {
     "group_correlation": ("cuda", "triton"),
     "view_weighted_correlation": ("cuda", "triton"),
     "variance_cost": ("cuda", "triton"),
 }
+
+
+def correlation_size(ref_feat, src, src_proj, ref_proj, depth, groups=None, *rest) -> dict:
+    """The shape keys of :mod:`auto_table` entries: C, G, D, H, W and V (source views)."""
+    size = {"C": ref_feat.shape[1], "D": depth.shape[1], "H": ref_feat.shape[-2], "W": ref_feat.shape[-1],
+            "V": src.shape[1] if src.dim() == 5 else 1}
+    if groups is not None:
+        size["G"] = groups
+    return size
+
+
 for _op, _order in AUTO_ORDER.items():
     set_auto_order(_op, _order)
+    set_auto_chooser(_op, auto_table.chooser(_op, correlation_size, _order))
