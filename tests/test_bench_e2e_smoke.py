@@ -1,0 +1,35 @@
+"""The end-to-end benchmark script runs (``--device cpu`` smoke mode, tiny sizes) and its tables render.
+
+Not a measurement: this keeps ``benchmarks/bench_e2e.py`` and ``benchmarks/tables.py`` from rotting
+between GPU sessions (a broken script would waste a device call)."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_bench_e2e_cpu_smoke_and_tables(tmp_path):
+    out = tmp_path / "e2e.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_e2e.py"), "--device", "cpu",
+           "--models", "patchmatchnet,costformer-patchmatchnet", "--train-models", "costformer-patchmatchnet",
+           "--height", "32", "--width", "40", "--views", "3", "--train-height", "32", "--train-width", "40",
+           "--train-batch", "1", "--reps", "1", "--train-reps", "1", "--warmup", "0", "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads(out.read_text())
+    assert doc["card"] == "cpu"
+    for row in doc["inference"]:
+        for label in ("eager", "fused", "fused+fold"):
+            v = row["variants"][label]
+            assert "error" not in v, v
+            assert v["finite"] and v["median_ms"] > 0
+        assert row["variants"]["fused+fold"]["err_depth_vs_eager"] < 1e-4  # folding is exact to rounding
+    step = doc["train_step"][0]["variants"]
+    assert step["eager"]["loss_finite"] and step["fused"]["loss_finite"]
+    assert "costformer_over_pmn_time/eager" in doc["summary"]
+    t = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tables.py"), str(out)], capture_output=True,
+                       text=True, timeout=60, cwd=ROOT)
+    assert t.returncode == 0, t.stderr
+    assert "| costformer-patchmatchnet |" in t.stdout and "Training step" in t.stdout
