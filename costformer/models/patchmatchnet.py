@@ -32,6 +32,8 @@ Decisions where PatchmatchNet's code and this implementation differ, and why:
 """
 from __future__ import annotations
 
+import functools
+
 from typing import Optional, Sequence
 
 import torch
@@ -143,6 +145,13 @@ def neighbour_offsets(kind: str, count: int, spacing: int) -> list[tuple[int, in
     return [(y * spacing, x * spacing) for y, x in table[count]]
 
 
+@functools.lru_cache(maxsize=64)
+def _base_offsets(base: tuple, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """``base`` as a ``[K, 2]`` tensor on ``device``, made once: a host-to-device copy every forward
+    would be a sync (and is not allowed inside a CUDA graph)."""
+    return torch.tensor(base, device=device, dtype=dtype)
+
+
 def neighbour_grid(base: list[tuple[int, int]], learned: torch.Tensor) -> torch.Tensor:
     """Sampling grid of adaptive propagation / evaluation.
 
@@ -156,7 +165,7 @@ def neighbour_grid(base: list[tuple[int, int]], learned: torch.Tensor) -> torch.
         torch.arange(w, device=learned.device, dtype=learned.dtype),
         indexing="ij",
     )
-    base_t = torch.tensor(base, device=learned.device, dtype=learned.dtype)  # [K, 2] as (dy, dx)
+    base_t = _base_offsets(tuple(map(tuple, base)), learned.device, learned.dtype)  # [K, 2] as (dy, dx)
     off = learned.view(b, k, 2, h, w)
     x = xs + base_t[:, 1].view(1, k, 1, 1) + off[:, :, 0]
     y = ys + base_t[:, 0].view(1, k, 1, 1) + off[:, :, 1]
