@@ -146,13 +146,19 @@ def main() -> int:
             cmd = _train_cmd(args, m, s, out, cache, args.steps)
             log = open(out + ".log", "w")
             procs[(m, s)] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT), time.time(), log)
-        for key, (proc, start, log) in procs.items():
-            rc = proc.wait()
-            log.close()
-            timings[f"{key[0]}_seed{key[1]}"] = time.time() - start
-            if rc != 0:
-                print(open(runs[key] + ".log").read()[-3000:])
-                raise SystemExit(f"training {key} failed with exit code {rc}")
+        pending = dict(procs)
+        while pending:  # poll, so each run's wall time ends when it ends (a finished run reused: seconds)
+            for key, (proc, start, log) in list(pending.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                del pending[key]
+                log.close()
+                timings[f"{key[0]}_seed{key[1]}"] = time.time() - start
+                if rc != 0:
+                    print(open(runs[key] + ".log").read()[-3000:])
+                    raise SystemExit(f"training {key} failed with exit code {rc}")
+            time.sleep(1)
         print("training wall times (s):", json.dumps(timings), flush=True)
 
     scenes = held_out_scenes(os.path.join(args.out, "heldout"), args.eval_scenes, 10, args.width, args.height)
