@@ -43,6 +43,7 @@ sys.path.insert(0, str(ROOT))
 
 from costformer import build_model, use_backend  # noqa: E402
 from costformer.testing import toy_batch  # noqa: E402
+from costformer.train import float_outputs  # noqa: E402
 
 MODELS = ["patchmatchnet", "costformer-patchmatchnet", "casmvsnet", "costformer-casmvsnet",
           "unimvsnet", "costformer-unimvsnet"]
@@ -211,9 +212,7 @@ def bench_train_step(name, args, log) -> dict:
             with use_backend(backend):
                 with torch.autocast(DEVICE, torch.bfloat16, enabled=bf16):
                     out = model(images, intr, extr, dmin, dmax)
-                out = {**out, "depth": out["depth"].float(),
-                       "stage_depths": {s: [x.float() for x in v] for s, v in out["stage_depths"].items()}}
-                loss, _ = model.loss(out, depth_gt, mask)
+                loss, _ = model.loss(float_outputs(out), depth_gt, mask)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()

@@ -3,8 +3,8 @@
 # (device time is scarce; the first Triton compiles of a fresh machine take minutes):
 #   bash benchmarks/gpu_session.sh check    # GPU tests (every paper shape, fp32 + bf16) + whole-model checks
 #   bash benchmarks/gpu_session.sh bench    # kernel benchmarks -> $OUT/*.json (copy into benchmarks/results/)
-#   bash benchmarks/gpu_session.sh first    # check (shards in parallel: they warm Triton's cache) then bench
-#   bash benchmarks/gpu_session.sh all      # check + kernel benchmarks + e2e of PatchmatchNet / CostFormer, shortened
+#   bash benchmarks/gpu_session.sh all      # check (shards in parallel: they warm Triton's cache) + kernel
+#                                           # benchmarks + e2e of PatchmatchNet / CostFormer, in one call
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
 # Each step has its own time limit, so one slow step cannot take the others' time. Logs and
 # JSON land in $OUT (at most 8 files come back from the device machine). The correlation benchmark
@@ -40,14 +40,6 @@ case "$part" in
       --write-auto costformer/ops/auto_table.json 2>&1 | tail -30
     cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
     ;;
-  first)
-    check_parallel 200
-    step 200 python benchmarks/bench_window_attention.py --quick --budget-s 120 --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
-    tail -40 "$OUT/bench.log"
-    step 150 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
-      --write-auto costformer/ops/auto_table.json >> "$OUT/bench.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
-    tail -22 "$OUT/bench.log"
-    ;;
   all)  # everything that matters in one call of under 10 minutes, when only one call may come
     # time limits of the four parts: bash gpu_session.sh all [check wa corr e2e] (default 170 150 110 140)
     check_parallel "${2:-170}"
@@ -74,5 +66,5 @@ case "$part" in
     step 120 python benchmarks/bench_window_attention.py --sweep-only --out "$OUT/window_attention_sweep.json" > "$OUT/sweep.log" 2>&1
     grep -E "sweep|FAILED" "$OUT/sweep.log" | cut -c1-200 | tail -40
     ;;
-  *) echo "usage: $0 check|bench|first|all|last|e2e"; exit 2 ;;
+  *) echo "usage: $0 check|bench|all|last|e2e"; exit 2 ;;
 esac

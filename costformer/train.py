@@ -221,6 +221,12 @@ def seed_everything(seed: int) -> None:
 
 
 # ---------------------------------------------------------------- the loop
+def float_outputs(outputs: dict) -> dict:
+    """``outputs`` with the depth and stage depths in float32, as the losses expect under bf16 autocast."""
+    return {**outputs, "depth": outputs["depth"].float(),
+            "stage_depths": {s: [x.float() for x in v] for s, v in outputs["stage_depths"].items()}}
+
+
 def make_optimizer(model, cfg: TrainConfig):
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     milestones = sorted({max(1, int(round(f * cfg.steps))) for f in LR_MILESTONES})
@@ -350,8 +356,7 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
         batch = _to(batch, d.device)
         with autocast:
             outputs = net(batch["images"], batch["intrinsics"], batch["extrinsics"], batch["depth_min"], batch["depth_max"])
-        outputs = {**outputs, "depth": outputs["depth"].float(),
-                   "stage_depths": {s: [x.float() for x in v] for s, v in outputs["stage_depths"].items()}}
+        outputs = float_outputs(outputs)
         loss, terms = model.loss(outputs, batch["depth"], batch["mask"] > 0.5)
         opt.zero_grad(set_to_none=True)
         loss.backward()
