@@ -5,6 +5,7 @@
 #   bash benchmarks/gpu_session.sh bench    # kernel benchmarks -> $OUT/*.json (copy into benchmarks/results/)
 #   bash benchmarks/gpu_session.sh all      # check (shards in parallel: they warm Triton's cache) + kernel
 #                                           # benchmarks + e2e of PatchmatchNet / CostFormer, in one call
+#   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
 # Each step has its own time limit, so one slow step cannot take the others' time. Logs and
 # JSON land in $OUT (at most 8 files come back from the device machine). The correlation benchmark
