@@ -286,9 +286,11 @@ def main():
         for label, fn in [("eager", window_attention_reference), ("fused", window_attention_triton)]:
             times[f"{label}_fwd_ms"] = bench(fwd(fn))
             times[f"{label}_fwdbwd_ms"] = bench(fwdbwd(fn))
+        # Forward only: inference is where a CUDA graph is used (the model's forward is captured
+        # whole in bench_e2e.py). A failed capture of autograd's backward left the CUDA RNG in
+        # capture state on an H100 and broke every later case, so backward is not captured.
         try:
             times["fused_graph_fwd_ms"] = bench(graphed(fwd(window_attention_triton)))
-            times["fused_graph_fwdbwd_ms"] = bench(graphed(fwdbwd(window_attention_triton)))
         except Exception as e:  # pragma: no cover
             row["graph_error"] = repr(e)[:300]
         over = time.time() - t_start > args.budget_s
@@ -317,13 +319,12 @@ def main():
         row["speedup_fwdbwd"] = times["eager_fwdbwd_ms"] / times["fused_fwdbwd_ms"]
         if "fused_graph_fwd_ms" in times:
             row["speedup_graph_fwd"] = times["eager_fwd_ms"] / times["fused_graph_fwd_ms"]
-            row["speedup_graph_fwdbwd"] = times["eager_fwdbwd_ms"] / times["fused_graph_fwdbwd_ms"]
             row["graph_fwd_over_floor"] = times["fused_graph_fwd_ms"] / row["floor_fwd_ms"]
         result["cases"].append(row)
         print(f"{case['name']:<48} {row['dtype']:<8} win {row['windows']:>6} "
               f"eager {times['eager_fwd_ms']:.3f}/{times['eager_fwdbwd_ms']:.3f} "
               f"fused {times['fused_fwd_ms']:.3f}/{times['fused_fwdbwd_ms']:.3f} "
-              f"graph {times.get('fused_graph_fwd_ms', float('nan')):.4f}/{times.get('fused_graph_fwdbwd_ms', float('nan')):.4f} "
+              f"graph {times.get('fused_graph_fwd_ms', float('nan')):.4f} "
               f"floor {row['floor_fwd_ms']:.4f} err {row['err_out']:.1e}/{row['err_dqkv']:.1e}/{row['err_dtable']:.1e}"
               + (f" compile {times['compile_fwd_ms']:.3f}/{times['compile_fwdbwd_ms']:.3f}" if "compile_fwd_ms" in times else "")
               + (f" flex {times['flex_fwd_ms']:.3f}/{times['flex_fwdbwd_ms']:.3f}" if "flex_fwd_ms" in times else ""),

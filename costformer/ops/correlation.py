@@ -150,8 +150,9 @@ _REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def _projections(src_projs: torch.Tensor, ref_proj: torch.Tensor) -> torch.Tensor:
-    """``(src_proj @ inv(ref_proj))[:, :, :3, :4]`` in float32, ``[B, V, 12]``, no gradient."""
-    with torch.no_grad():
+    """``(src_proj @ inv(ref_proj))[:, :, :3, :4]`` in float32, ``[B, V, 12]``, no gradient.
+    Always float32: autocast (which would run the matmul in bf16) is switched off here."""
+    with torch.no_grad(), torch.autocast(device_type=src_projs.device.type, enabled=False):
         proj = src_projs.detach().float() @ torch.linalg.inv_ex(ref_proj.detach().float()).inverse.unsqueeze(1)
         return proj[:, :, :3, :].reshape(proj.shape[0], proj.shape[1], 12).contiguous()
 
@@ -248,6 +249,11 @@ def _stream(t: torch.Tensor) -> int:
     return torch.cuda.current_stream(t.device).cuda_stream
 
 
+def _contiguous(*tensors):
+    """The CUDA kernels index dense tensors: views (e.g. ``srcs[:, :1]``) are copied first."""
+    return tuple(t.contiguous() if t is not None else None for t in tensors)
+
+
 def _kernel_impls(backend: str):
     """Launchers ``(corr_fwd, corr_bwd, var_fwd, var_bwd)`` of one backend, tensors in/out."""
     if backend == "triton":
@@ -259,6 +265,7 @@ def _kernel_impls(backend: str):
         raise RuntimeError(f"costformer cuda backend unavailable: {_CUDA['error']}")
 
     def corr_fwd(ref, srcs, proj, depth, weights, groups):
+        ref, srcs, proj, depth, weights = _contiguous(ref, srcs, proj, depth, weights)
         b, c, h, w = ref.shape
         out = ref.new_empty((b, groups, depth.shape[1], h, w))
         with torch.cuda.device(ref.device):
@@ -266,6 +273,7 @@ def _kernel_impls(backend: str):
         return out
 
     def corr_bwd(gout, out, ref, srcs, proj, depth, weights, groups):
+        gout, out, ref, srcs, proj, depth, weights = _contiguous(gout, out, ref, srcs, proj, depth, weights)
         gref = torch.empty_like(ref)
         gsrc = torch.zeros(srcs.shape, device=ref.device, dtype=torch.float32)
         gw = None
@@ -276,6 +284,7 @@ def _kernel_impls(backend: str):
         return gref, gsrc, (gw.sum(0) if gw is not None else None)
 
     def var_fwd(ref, srcs, proj, depth):
+        ref, srcs, proj, depth = _contiguous(ref, srcs, proj, depth)
         b, c, h, w = ref.shape
         out = ref.new_empty((b, c, depth.shape[1], h, w))
         with torch.cuda.device(ref.device):
@@ -283,6 +292,7 @@ def _kernel_impls(backend: str):
         return out
 
     def var_bwd(gout, ref, srcs, proj, depth):
+        gout, ref, srcs, proj, depth = _contiguous(gout, ref, srcs, proj, depth)
         gref = torch.empty_like(ref)
         gsrc = torch.zeros(srcs.shape, device=ref.device, dtype=torch.float32)
         with torch.cuda.device(ref.device):
