@@ -233,6 +233,7 @@ def main():
     cases = paper_cases()
     if args.quick:
         cases = [c for c in cases if c["setting"] != "train640x512b4"]
+        cases.sort(key=lambda c: not c["name"].startswith("large"))  # the floor cases first: a cut run keeps them
     if args.only:
         by_name = {c["name"]: c for c in paper_cases()}
         unknown = [n for n in args.only.split(",") if n not in by_name]
