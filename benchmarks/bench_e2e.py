@@ -33,6 +33,7 @@ they are moved off zero here so the attention's numerics show in the error. Imag
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import sys
@@ -110,6 +111,10 @@ def _sync():
 
 
 def _empty_cache():
+    """Free what earlier variants / models left: a CUDA graph's private pool only goes with the
+    graph object, which a reference cycle can keep alive until a collection (run 1 on the H100
+    counted ~100 MiB of PatchmatchNet's leftovers in CostFormer's peak)."""
+    gc.collect()
     if DEVICE == "cuda":
         torch.cuda.empty_cache()
 
@@ -135,11 +140,14 @@ def graphed(fn):
 def bench_inference(name, args, log) -> dict:
     from costformer.models.inference import fold_batchnorm
 
+    _empty_cache()
+    before = torch.cuda.memory_allocated() / MIB if DEVICE == "cuda" else 0.0  # leftovers of earlier models
     torch.manual_seed(0)
     model = build_model(name).to(DEVICE).eval()
     perturb_plugins(model)
     inputs = toy_batch(1, args.views, args.height, args.width, DEVICE, seed=0)
-    row = {"model": name, "params": sum(p.numel() for p in model.parameters()), "variants": {}}
+    row = {"model": name, "params": sum(p.numel() for p in model.parameters()), "allocated_before_MiB": before,
+           "variants": {}}
 
     def forward(m, backend, bf16=False):
         def f():
