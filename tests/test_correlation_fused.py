@@ -205,6 +205,16 @@ def test_no_gradient_to_depth_and_projections():
     assert t["depth"].grad is None and t["src_projs"].grad is None and t["ref_proj"].grad is None
 
 
+def test_projections_stay_float32_under_autocast():
+    """bf16 autocast would run the projection matmul in bf16 (found on the H100: the CUDA kernel
+    refused the bf16 projections); the fused ops' geometry is computed in fp32 whatever autocast says."""
+    t = make_case(2, 3, 8, 4, 5, 5, 6, 3)
+    plain = corr._projections(t["src_projs"], t["ref_proj"])
+    with torch.autocast("cpu", torch.bfloat16):
+        auto = corr._projections(t["src_projs"], t["ref_proj"])
+    assert auto.dtype == torch.float32 and torch.equal(auto, plain)
+
+
 def test_backend_switch_reasons():
     t = make_case(1, 2, 8, 4, 5, 5, 6, 3)
     args = (t["ref"], t["srcs"], t["src_projs"], t["ref_proj"], t["depth"], 4, t["weights"])
