@@ -316,6 +316,14 @@ def _shrunk(shape, window_size, shift_size):
     return list(win), list(shift)
 
 
+def _upcast_for_interpreter(kernels, q: torch.Tensor) -> bool:
+    """Triton's interpreter has no bfloat16 arithmetic: it stores bf16 as uint16 and its ``tl.dot``
+    multiplies the bit patterns (triton-lang/triton#11584; the kernels returned values ~1e9 on
+    the CPU). Interpreted, bf16 inputs therefore run the kernels in fp32 and the results are cast
+    back; compiled kernels take bf16 as they are."""
+    return q.dtype == torch.bfloat16 and kernels.is_interpreted()
+
+
 @torch.library.custom_op("costformer::window_attention", mutates_args=())
 def _window_attention_op(
     q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias_table: torch.Tensor,
@@ -323,7 +331,11 @@ def _window_attention_op(
 ) -> torch.Tensor:
     """Fused forward (eqs. 9, 11): ``[B, D, H, W, C]`` q, k, v (any strides) → contiguous out."""
     win, shift = _shrunk(q.shape, window_size, shift_size)
-    return _triton_kernels(q.device.type).forward(q, k, v, bias_table, num_heads, win, shift, list(window_size), scale)
+    kernels = _triton_kernels(q.device.type)
+    if _upcast_for_interpreter(kernels, q):
+        out = kernels.forward(q.float(), k.float(), v.float(), bias_table, num_heads, win, shift, list(window_size), scale)
+        return out.to(q.dtype)
+    return kernels.forward(q, k, v, bias_table, num_heads, win, shift, list(window_size), scale)
 
 
 @_window_attention_op.register_fake
@@ -338,9 +350,12 @@ def _window_attention_backward_op(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Fused backward: ``(dq, dk, dv, dbias_table)``; the table gradient is deterministic (no atomics)."""
     win, shift = _shrunk(q.shape, window_size, shift_size)
-    return _triton_kernels(q.device.type).backward(
-        grad_out, q, k, v, bias_table, num_heads, win, shift, list(window_size), scale, need_bias_grad
-    )
+    kernels = _triton_kernels(q.device.type)
+    if _upcast_for_interpreter(kernels, q):
+        dq, dk, dv, dtable = kernels.backward(grad_out.float(), q.float(), k.float(), v.float(), bias_table, num_heads,
+                                              win, shift, list(window_size), scale, need_bias_grad)
+        return dq.to(q.dtype), dk.to(q.dtype), dv.to(q.dtype), dtable.to(bias_table.dtype)
+    return kernels.backward(grad_out, q, k, v, bias_table, num_heads, win, shift, list(window_size), scale, need_bias_grad)
 
 
 @_window_attention_backward_op.register_fake
