@@ -88,6 +88,15 @@ def test_interpreter_contiguous_inputs_custom_scale(interpret_triton):
     assert max(errs.values()) < FP32_TOL, errs
 
 
+@pytest.mark.parametrize("case", [0, 3, 5], ids=lambda i: CPU_CASES[i].id)
+def test_interpreter_bf16_matches_reference(interpret_triton, case):
+    """bf16 (as autocast hands the attention): the interpreter has no bf16 arithmetic, so the op
+    runs its kernels in fp32 there; before that it returned ~1e9 (whole-model bf16 check on CPU)."""
+    shape, heads, head_dim, window, shift = CPU_CASES[case].values
+    errs = fused_vs_reference(shape, heads, head_dim, window, shift, dtype=torch.bfloat16)
+    assert max(errs.values()) < 2e-2, errs
+
+
 def test_no_nan_with_heavy_padding(interpret_triton):
     # H = 8 with window 7: the second window row holds one real row and six padded ones;
     # large logits stress the softmax.
