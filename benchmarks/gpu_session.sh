@@ -3,8 +3,9 @@
 # (device time is scarce; the first Triton compiles of a fresh machine take minutes):
 #   bash benchmarks/gpu_session.sh check    # GPU tests (every paper shape, fp32 + bf16) + whole-model checks
 #   bash benchmarks/gpu_session.sh bench    # kernel benchmarks -> $OUT/*.json (copy into benchmarks/results/)
-#   bash benchmarks/gpu_session.sh all      # check (shards in parallel: they warm Triton's cache) + kernel
-#                                           # benchmarks + e2e of PatchmatchNet / CostFormer, in one call
+#   bash benchmarks/gpu_session.sh all      # check (shards in parallel: they warm Triton's cache) + the
+#                                           # window-attention benchmark + e2e of all six models + a profile
+#   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
 #   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
 #   bash benchmarks/gpu_session.sh train [MIN]  # PatchmatchNet + CostFormer-PatchmatchNet trained at 640x512,
@@ -20,7 +21,7 @@ export PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.used,memory.total,clocks.sm --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__, torch.cuda.get_device_name(0))"
-pip install --no-deps --no-build-isolation -q -e . > "$OUT/pip.log" 2>&1 || echo "pip install -e . failed (see pip.log)"
+pip install --no-deps --no-build-isolation -q -e . > "$OUT/setup.log" 2>&1 || { echo "pip install -e . failed:"; tail -20 "$OUT/setup.log"; }
 step() { local limit=$1; shift; echo "=== $* (limit ${limit}s)"; local t0=$SECONDS; timeout "$limit" "$@"; echo "=== rc=$? in $((SECONDS - t0))s"; }
 check_parallel() {  # GPU tests in three processes at once (compiles are CPU-bound; 16 cores)
   local limit=$1
@@ -44,16 +45,19 @@ case "$part" in
       --write-auto costformer/ops/auto_table.json 2>&1 | tail -30
     cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
     ;;
-  all)  # everything that matters in one call of under 10 minutes, when only one call may come
-    # time limits of the four parts: bash gpu_session.sh all [check wa corr e2e] (default 170 150 110 140)
-    check_parallel "${2:-170}"
-    step "${3:-150}" python benchmarks/bench_window_attention.py --quick --budget-s $(( ${3:-150} * 3 / 5 )) --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
-    step "${4:-110}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
-      --write-auto costformer/ops/auto_table.json >> "$OUT/bench.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
-    step "${5:-140}" python benchmarks/bench_e2e.py --models patchmatchnet,costformer-patchmatchnet --bf16 --reps 10 --train-reps 5 \
-      --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
-    grep -E "^(infer|train|large)|FAILED|rc=" "$OUT/bench.log" | cut -c1-230 | tail -60
-    grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -24
+  all)  # everything still unmeasured, in one call of under 10 minutes
+    # time limits of the four parts: bash gpu_session.sh all [check wa e2e profile] (default 150 160 180 40)
+    check_parallel "${2:-150}"
+    step "${3:-160}" python benchmarks/bench_window_attention.py --quick --budget-s $(( ${3:-160} * 3 / 5 )) --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
+    step "${4:-180}" python benchmarks/bench_e2e.py --bf16 --reps 10 --train-reps 5 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    step "${5:-40}" python benchmarks/profile_model.py --model costformer-patchmatchnet --rows 40 --out "$OUT/prof.txt" > /dev/null 2>&1
+    grep -E "^(infer|train|large)|FAILED|rc=|totals|  infer|  train" "$OUT/bench.log" | cut -c1-230 | tail -60
+    grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -40
+    ;;
+  corr)  # the correlation benchmark and the measured auto table
+    step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
+      --write-auto costformer/ops/auto_table.json > "$OUT/corr.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
+    grep -E "^(pmn|cas)|FAILED|rc=|card" "$OUT/corr.log" | cut -c1-230 | tail -40
     ;;
   last)  # the headline numbers only, for a call of about 4 minutes
     step "${2:-140}" python benchmarks/bench_window_attention.py --budget-s 70 --out "$OUT/window_attention.json" \
@@ -76,5 +80,5 @@ case "$part" in
       --export "$OUT/weights" --results "$OUT" > "$OUT/train.log" 2>&1
     grep -vE "^\s*$" "$OUT/train.log" | tail -30
     ;;
-  *) echo "usage: $0 check|bench|all|last|e2e|train"; exit 2 ;;
+  *) echo "usage: $0 check|bench|all|corr|last|e2e|train"; exit 2 ;;
 esac
