@@ -151,6 +151,31 @@ def test_rdact_and_rrt_keep_shapes_on_odd_sizes():
         RDACT(groups=4, patch_size=(2, 4, 4))
 
 
+@pytest.mark.parametrize("h,w", [(12, 16), (13, 18)], ids=["whole-patches", "padded"])
+def test_rdact_patch_matmul_is_the_convolutions(h, w):
+    """RDACT computes its embedding / REC as matmuls over patches: the same map as its ``embed``
+    Conv3d and ``rec`` ConvTranspose3d (kernel = stride), outputs and every gradient, float64."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(5)
+    m = RDACT(groups=8, embed_dim=8, num_layers=2).double()
+    torch.nn.init.normal_(m.rec.weight, std=0.5)
+    torch.nn.init.normal_(m.rec.bias, std=0.5)
+    cost = torch.randn(2, 8, 5, h, w, dtype=torch.float64, requires_grad=True)
+    out = m(cost)
+    x = F.pad(cost, (0, (-w) % 4, 0, (-h) % 4))
+    x = m.embed_norm(m.embed(x).permute(0, 2, 3, 4, 1))
+    for layer in m.layers:
+        x = layer(x)
+    ref = m.rec(m.norm(x).permute(0, 4, 1, 2, 3).contiguous())[..., :h, :w] + cost
+    assert out.shape == cost.shape and out.is_contiguous()
+    assert torch.allclose(out, ref, rtol=0, atol=1e-12)
+    g = torch.randn_like(ref)
+    leaves = [cost] + list(m.parameters())
+    for a, b in zip(torch.autograd.grad(out, leaves, g), torch.autograd.grad(ref, leaves, g)):
+        assert torch.allclose(a, b, rtol=0, atol=1e-10)
+
+
 def test_rdact_mixes_across_windows_and_depth():
     """One changed voxel reaches other patches and, through the shifted depth windows, the next
     depth window — but never a depth the masks of two layers keep apart."""

@@ -123,15 +123,26 @@ class RDACT(nn.Module):
         nn.init.zeros_(self.rec.bias)
 
     def forward(self, cost: torch.Tensor) -> torch.Tensor:
+        """The embedding and REC are the ``embed`` / ``rec`` convolutions, computed as one matmul
+        over each patch's ``G·ph·pw`` values (kernel = stride, so the two are the same map):
+        the tokens come out channels-last for the layers, with no conv-layout round trip."""
         b, g, d, h, w = cost.shape
-        ph, pw = (-h) % self.patch_size[1], (-w) % self.patch_size[2]
-        x = F.pad(cost, (0, pw, 0, ph)) if (ph or pw) else cost
-        x = self.embed(x).permute(0, 2, 3, 4, 1)  # [B, D, h', w', E], a view
-        x = self.embed_norm(x)
+        _, ph, pw = self.patch_size
+        pad_h, pad_w = (-h) % ph, (-w) % pw
+        x = F.pad(cost, (0, pad_w, 0, pad_h)) if (pad_h or pad_w) else cost
+        hq, wq = x.shape[3] // ph, x.shape[4] // pw
+        e = self.embed.out_channels
+        x = x.reshape(b, g, d, hq, ph, wq, pw).permute(0, 2, 3, 5, 1, 4, 6).reshape(b, d, hq, wq, g * ph * pw)
+        x = self.embed_norm(F.linear(x, self.embed.weight.reshape(e, g * ph * pw), self.embed.bias))  # [B, D, h', w', E]
         for layer in self.layers:
             x = layer(x)
-        x = self.norm(x).permute(0, 4, 1, 2, 3).contiguous()  # [B, E, D, h', w']
-        return self.rec(x)[..., :h, :w] + cost
+        rec_bias = self.rec.bias.repeat_interleave(ph * pw)  # per output column (g, a, c): the bias of g
+        y = F.linear(self.norm(x), self.rec.weight.reshape(e, g * ph * pw).t(), rec_bias)  # [B, D, h', w', G·ph·pw]
+        y = y.view(b, d, hq, wq, g, ph, pw).permute(0, 4, 1, 2, 5, 3, 6)  # [B, G, D, h', ph, w', pw], a view
+        if pad_h or pad_w:
+            return y.reshape(b, g, d, hq * ph, wq * pw)[..., :h, :w] + cost
+        # cost first: the sum takes its (contiguous) layout, so the 5-D reshape is a view
+        return (cost.reshape(b, g, d, hq, ph, wq, pw) + y).reshape(b, g, d, h, w)
 
 
 class RRT(nn.Module):
