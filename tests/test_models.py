@@ -176,6 +176,25 @@ def test_rdact_patch_matmul_is_the_convolutions(h, w):
         assert torch.allclose(a, b, rtol=0, atol=1e-10)
 
 
+def test_rrt_matmul_is_the_convolutions():
+    """RRT's 1x1 ``embed`` / ``rer`` convolutions computed as matmuls: same outputs and gradients."""
+    torch.manual_seed(6)
+    m = RRT(depth=8, embed_dim=16).double()
+    torch.nn.init.normal_(m.rer.weight, std=0.5)
+    torch.nn.init.normal_(m.rer.bias, std=0.5)
+    cost = torch.randn(2, 8, 11, 13, dtype=torch.float64, requires_grad=True)
+    out = m(cost)
+    x = m.embed_norm(m.embed(cost).permute(0, 2, 3, 1)).unsqueeze(1)
+    for layer in m.layers:
+        x = layer(x)
+    ref = m.rer(m.norm(x.squeeze(1)).permute(0, 3, 1, 2).contiguous()) + cost
+    assert out.is_contiguous() and torch.allclose(out, ref, rtol=0, atol=1e-12)
+    g = torch.randn_like(ref)
+    leaves = [cost] + list(m.parameters())
+    for a, b in zip(torch.autograd.grad(out, leaves, g), torch.autograd.grad(ref, leaves, g)):
+        assert torch.allclose(a, b, rtol=0, atol=1e-10)
+
+
 def test_rdact_mixes_across_windows_and_depth():
     """One changed voxel reaches other patches and, through the shifted depth windows, the next
     depth window — but never a depth the masks of two layers keep apart."""

@@ -174,11 +174,14 @@ class RRT(nn.Module):
     def forward(self, cost: torch.Tensor) -> torch.Tensor:
         if cost.shape[1] != self.depth:
             raise ValueError(f"this RRT serves D={self.depth} hypotheses, got a cost with D={cost.shape[1]}")
-        x = self.embed_norm(self.embed(cost).permute(0, 2, 3, 1)).unsqueeze(1)  # [B, 1, H, W, E]
+        # the 1x1 convolutions ``embed`` / ``rer`` as matmuls on channels-last tokens (as in RDACT)
+        e, d = self.embed.out_channels, self.depth
+        x = F.linear(cost.permute(0, 2, 3, 1), self.embed.weight.reshape(e, d), self.embed.bias)
+        x = self.embed_norm(x).unsqueeze(1)  # [B, 1, H, W, E]
         for layer in self.layers:
             x = layer(x)
-        x = self.norm(x.squeeze(1)).permute(0, 3, 1, 2).contiguous()  # [B, E, H, W]
-        return self.rer(x) + cost
+        y = F.linear(self.norm(x.squeeze(1)), self.rer.weight.reshape(d, e), self.rer.bias)  # [B, H, W, D]
+        return cost + y.permute(0, 3, 1, 2)  # cost first: the sum keeps its layout
 
 
 def _stage_map(values, stages: Sequence[int], name: str) -> dict[int, object]:
