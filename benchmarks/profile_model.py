@@ -72,7 +72,7 @@ def main() -> int:
             forward()
         if args.device == "cuda":
             torch.cuda.synchronize()
-    key = "self_cuda_time_total" if args.device == "cuda" else "self_cpu_time_total"
+    key = "self_device_time_total" if args.device == "cuda" else "self_cpu_time_total"
     card = torch.cuda.get_device_name() if args.device == "cuda" else "cpu"
     text = [f"{args.model} {args.width}x{args.height}, {args.views} views, backend {args.backend}, "
             f"bf16 {args.bf16}, {card}; totals over {args.reps} forwards", "",
@@ -80,7 +80,7 @@ def main() -> int:
             prof.key_averages().table(sort_by=key, row_limit=args.rows, max_name_column_width=70)]
     if args.device == "cuda":
         text += ["", "model parts (module:...) and ops by total GPU time:",
-                 prof.key_averages().table(sort_by="cuda_time_total", row_limit=2 * args.rows, max_name_column_width=70)]
+                 prof.key_averages().table(sort_by="device_time_total", row_limit=2 * args.rows, max_name_column_width=70)]
     report = "\n".join(text)
     print(report)
     if args.out:
