@@ -38,7 +38,7 @@ def test_bench_e2e_cpu_smoke_and_tables(tmp_path):
 def test_profile_model_cpu_smoke(tmp_path):
     out = tmp_path / "prof.txt"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "profile_model.py"), "--device", "cpu", "--height", "32",
-           "--width", "40", "--views", "3", "--reps", "1", "--rows", "5", "--out", str(out)]
+           "--width", "40", "--views", "3", "--reps", "1", "--rows", "200", "--out", str(out)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
     text = out.read_text()
