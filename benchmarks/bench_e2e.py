@@ -10,7 +10,10 @@ complexity analysis), for every model of ``--models``:
 * ``fused+fold+graph`` — the same, replayed from one CUDA graph (no launch gaps);
 * ``eager+compile`` (``--compile``, opt-in: it compiles each model for minutes) — ``torch.compile``
   of the eager model (reference ops, batch norm folded, default mode), the peer a user would
-  otherwise write; its ``first_call_s`` is the compile time.
+  otherwise write; its ``first_call_s`` is the compile time;
+* ``fused+fold+compiled`` (``--compile`` or ``--compile-layers``) — ``fused+fold`` with the transformer layers compiled
+  (:func:`costformer.models.compiled.compile_transformer_layers`: Inductor fuses the glue around
+  the attention kernel).
 
 Per variant: median / p10 / p90 time (CUDA events around the whole forward, so launch gaps
 count), peak memory allocated during the forward (``torch.cuda.max_memory_allocated``, weights
@@ -161,6 +164,10 @@ def bench_inference(name, args, log) -> dict:
                 ("fused+fold", folded, "auto", False)]
     if args.compile:
         variants.append(("eager+compile", torch.compile(folded), "reference", False))
+    if args.compile or args.compile_layers:
+        from costformer.models.compiled import compile_transformer_layers
+
+        variants.append(("fused+fold+compiled", compile_transformer_layers(folded), "auto", False))
     if args.bf16:
         variants += [("eager/bf16", model, "reference", True), ("fused+fold/bf16", folded, "auto", True)]
     for label, m, backend, bf16 in variants:
@@ -260,7 +267,7 @@ def summarise(doc) -> dict:
         return inf.get(model, {}).get(variant, {}).get(key)
 
     best = "fused+fold+graph"
-    for v in ("eager", "eager+compile", "fused", "fused+fold", best):
+    for v in ("eager", "eager+compile", "fused", "fused+fold", "fused+fold+compiled", best):
         a, b = get("patchmatchnet", v), get("costformer-patchmatchnet", v)
         if a and b:
             s[f"costformer_over_pmn_time/{v}"] = b / a
@@ -269,7 +276,7 @@ def summarise(doc) -> dict:
             s[f"costformer_over_pmn_memory/{v}"] = mb / ma
     for m in inf:
         e = get(m, "eager")
-        for v in ("eager+compile", "fused", "fused+fold", best):
+        for v in ("eager+compile", "fused", "fused+fold", "fused+fold+compiled", best):
             if e and get(m, v):
                 s[f"speedup_vs_eager/{m}/{v}"] = e / get(m, v)
     cf = "costformer-patchmatchnet"
@@ -297,7 +304,9 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--bf16", action="store_true", help="also bf16 autocast variants")
     ap.add_argument("--no-graphs", action="store_true")
-    ap.add_argument("--compile", action="store_true", help="also torch.compile of the eager model (slow to compile)")
+    ap.add_argument("--compile", action="store_true", help="also torch.compile of the eager model (slow to compile) "
+                    "and the fused model with compiled transformer layers")
+    ap.add_argument("--compile-layers", action="store_true", help="also the fused model with compiled transformer layers")
     ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
     ap.add_argument("--out", default="")
     args = ap.parse_args()
@@ -316,7 +325,7 @@ def main() -> int:
     t_start = time.time()
     doc = {"card": card, "torch": torch.__version__, "command": " ".join(["python"] + sys.argv),
            "settings": {k: getattr(args, k) for k in ("height", "width", "views", "train_height", "train_width",
-                                                         "train_batch", "reps", "train_reps", "bf16", "compile")},
+                                                         "train_batch", "reps", "train_reps", "bf16", "compile", "compile_layers")},
            "cudnn_benchmark": True, "paper_v100": PAPER_V100,
            "paper_percent_of_costformer_pmn": PAPER_PERCENT_OF_COSTFORMER_PMN,
            "notes": "median of CUDA-event times around the whole call; peak_MiB = max_memory_allocated during one "

@@ -69,7 +69,7 @@ case "$part" in
     grep -E "^(infer|train|large|pmn|cas)|FAILED|rc=|card" "$OUT/bench.log" | cut -c1-260 | tail -40
     ;;
   e2e)
-    step 420 python benchmarks/bench_e2e.py --bf16 --reps 15 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    step 420 python benchmarks/bench_e2e.py --bf16 --compile-layers --reps 15 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
     tail -75 "$OUT/e2e.log"
     step 120 python benchmarks/bench_window_attention.py --sweep-only --out "$OUT/window_attention_sweep.json" > "$OUT/sweep.log" 2>&1
     grep -E "sweep|FAILED" "$OUT/sweep.log" | cut -c1-200 | tail -40

@@ -2,6 +2,7 @@
 from .attention import WindowAttention3D
 from .cascade import CascadeMVSNet
 from .casmvsnet import CasMVSNet
+from .compiled import compile_transformer_layers
 from .costformer import RDACT, RRT, CostFormer, CostTransformerLayer
 from .inference import fold_batchnorm, folded_pairs
 from .loss import patchmatchnet_loss
@@ -22,6 +23,7 @@ __all__ = [
     "patchmatchnet_loss",
     "fold_batchnorm",
     "folded_pairs",
+    "compile_transformer_layers",
     "build_model",
     "MODEL_NAMES",
 ]
