@@ -67,31 +67,37 @@ def evaluate(ckpt: str, scenes, views: int, device) -> dict:
     return {k: m.result() for k, m in acc.items()}
 
 
-def _train_cmd(args, model, seed, out, cache, steps):
+def _train_cmd(args, model, seed, out, cache, steps, log_every=None):
     return [sys.executable, "-m", "costformer.cli", "train", "--model", model, "--seed", str(seed), "--out", out,
             "--cache", cache, "--scenes", str(args.train_scenes), "--steps", str(steps),
             "--batch-size", str(args.batch_size), "--width", str(args.width), "--height", str(args.height),
             "--views", str(args.views), "--workers", str(args.workers), "--checkpoint-every", str(max(steps // 4, 1)),
-            "--log-every", str(min(50, steps)), "--no-progress", "--resume"] + (["--bf16"] if args.bf16 else [])
+            "--log-every", str(log_every or min(50, steps)), "--no-progress", "--resume"] + (["--bf16"] if args.bf16 else [])
 
 
 def probe_steps(args, cache) -> int:
-    """Steps that fit ``--time-budget`` minutes: time a short run of every (model, seed) side by side."""
-    probe = 20
-    procs = [subprocess.Popen(_train_cmd(args, m, s, os.path.join(args.out, f"probe_{m}_{s}"), cache, probe),
+    """Steps that fit ``--time-budget`` minutes: time a short run of every (model, seed) side by side.
+
+    The rate is taken between steps 20 and 40, so the first steps' one-off costs (Triton
+    compiles, cuDNN autotuning, data warm-up) do not shrink the budgeted run."""
+    half = 20
+    procs = [subprocess.Popen(_train_cmd(args, m, s, os.path.join(args.out, f"probe_{m}_{s}"), cache, 2 * half, half),
                               cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
              for m in args.models for s in args.seeds]
     if any(p.wait() for p in procs):
         raise SystemExit("probe runs failed")
-    rates = []
+    seconds_per_step = 0.0
     for m in args.models:
         for s in args.seeds:
             with open(os.path.join(args.out, f"probe_{m}_{s}", "metrics.jsonl")) as f:
-                rates.append(json.loads(f.readlines()[-1])["samples_per_s"])
-    seconds_per_step = args.batch_size / min(rates)  # the slowest run sets the pace (its rate includes warm-up)
-    steps = max(int(args.time_budget * 60 / seconds_per_step), probe)
-    print(f"probe: slowest run {seconds_per_step * 1000:.0f} ms/step side by side -> {steps} steps "
-          f"for {args.time_budget} min", flush=True)
+                rows = [r for r in map(json.loads, f) if "samples_per_s" in r]
+            by_step = {r["step"]: r["samples_per_s"] for r in rows}
+            # the logged rate is cumulative: elapsed(step) = step * batch / rate(step)
+            elapsed = {k: k * args.batch_size / by_step[k] for k in (half, 2 * half)}
+            seconds_per_step = max(seconds_per_step, (elapsed[2 * half] - elapsed[half]) / half)  # slowest run
+    steps = max(int(args.time_budget * 60 / seconds_per_step), 2 * half)
+    print(f"probe: slowest run {seconds_per_step * 1000:.0f} ms/step (steps {half}-{2 * half}) side by side -> "
+          f"{steps} steps for {args.time_budget} min", flush=True)
     return steps
 
 
