@@ -9,7 +9,7 @@
 #   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
 #   bash benchmarks/gpu_session.sh train [MIN]  # PatchmatchNet + CostFormer-PatchmatchNet trained at 640x512,
-#                                           # batch 4, seeds 0 and 1 side by side for MIN minutes (default 5);
+#                                           # batch 4, seeds 0 and 1 side by side for MIN minutes (default 4);
 #                                           # results JSON and seed 0's weights to $OUT
 # Each step has its own time limit, so one slow step cannot take the others' time. Logs and
 # JSON land in $OUT (at most 8 files come back from the device machine). The correlation benchmark
@@ -75,7 +75,7 @@ case "$part" in
     grep -E "sweep|FAILED" "$OUT/sweep.log" | cut -c1-200 | tail -40
     ;;
   train)  # the shipped-weights command of the README, at the paper's training size, on this GPU
-    step $(( ${2:-5} * 60 + 240 )) python benchmarks/compare_models.py --out runs/compare-gpu --steps 0 --time-budget "${2:-5}" \
+    step $(( ${2:-4} * 60 + 240 )) python benchmarks/compare_models.py --out runs/compare-gpu --steps 0 --time-budget "${2:-4}" \
       --seeds 0 1 --width 640 --height 512 --batch-size 4 --views 5 --train-scenes 48 --eval-scenes 6 --workers 2 \
       --export "$OUT/weights" --results "$OUT" > "$OUT/train.log" 2>&1
     grep -vE "^\s*$" "$OUT/train.log" | tail -30
