@@ -97,15 +97,16 @@ def test_interpreter_bf16_matches_reference(interpret_triton, case):
     assert max(errs.values()) < 2e-2, errs
 
 
-def test_no_nan_with_heavy_padding(interpret_triton):
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_no_nan_with_heavy_padding(interpret_triton, dtype):
     # H = 8 with window 7: the second window row holds one real row and six padded ones;
     # large logits stress the softmax.
-    q, k, v, table, leaves = make_inputs((1, 2, 8, 8), 1, 4, (2, 7, 7))
+    q, k, v, table, leaves = make_inputs((1, 2, 8, 8), 1, 4, (2, 7, 7), dtype=dtype)
     qs = q * 30
     out = wa_mod.window_attention_triton(qs, k, v, table, 1, (2, 7, 7), (1, 3, 3))
     ref = window_attention_reference(qs, k, v, table, 1, (2, 7, 7), (1, 3, 3))
     assert torch.isfinite(out).all()
-    assert rel(out, ref) < FP32_TOL
+    assert rel(out, ref) < (FP32_TOL if dtype == torch.float32 else 2e-2)
     grads = torch.autograd.grad(out.square().sum(), leaves + [table])
     assert all(torch.isfinite(g).all() for g in grads)
 
