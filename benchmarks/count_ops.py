@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -67,7 +68,10 @@ def main() -> int:
     ap.add_argument("--top", type=int, default=12)
     ap.add_argument("--out", default="", help="also write the counts as JSON")
     args = ap.parse_args()
-    result = {"backend": args.backend, "size": [args.height, args.width], "views": args.views, "models": {}}
+    command = " ".join(["python", os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
+    if os.environ.get("TRITON_INTERPRET"):
+        command = f"TRITON_INTERPRET={os.environ['TRITON_INTERPRET']} " + command
+    result = {"command": command, "backend": args.backend, "size": [args.height, args.width], "views": args.views, "models": {}}
     for name in filter(None, args.models.split(",")):
         counts = count(name, args.backend, args.height, args.width, args.views)
         result["models"][name] = {"total": sum(counts.values()), "by_op": dict(sorted(counts.items(), key=lambda x: -x[1]))}
