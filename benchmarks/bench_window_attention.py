@@ -351,8 +351,7 @@ def main():
             continue
         key = f"{r['name'].split('/')[0]}/{r['dtype']}"
         t = totals.setdefault(key, {})
-        for m in ("eager_fwd_ms", "eager_fwdbwd_ms", "fused_fwd_ms", "fused_fwdbwd_ms",
-                  "fused_graph_fwd_ms", "fused_graph_fwdbwd_ms"):
+        for m in ("eager_fwd_ms", "eager_fwdbwd_ms", "fused_fwd_ms", "fused_fwdbwd_ms", "fused_graph_fwd_ms"):
             if m in r:
                 t[m] = t.get(m, 0.0) + r[m] * r["calls_per_forward"]
     result["model_totals"] = totals
@@ -361,7 +360,7 @@ def main():
     for key, t in totals.items():
         print(f"  {key:<28} eager {t.get('eager_fwd_ms', 0):.2f}/{t.get('eager_fwdbwd_ms', 0):.2f} "
               f"fused {t.get('fused_fwd_ms', 0):.2f}/{t.get('fused_fwdbwd_ms', 0):.2f} "
-              f"graph {t.get('fused_graph_fwd_ms', 0):.3f}/{t.get('fused_graph_fwdbwd_ms', 0):.3f}")
+              f"graph fwd {t.get('fused_graph_fwd_ms', 0):.3f}")
     print(f"wrote {out_path} in {time.time() - t_start:.0f} s")
 
 

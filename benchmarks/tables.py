@@ -16,8 +16,8 @@ def _f(x, fmt="{:.3f}"):
 def window_attention(doc) -> str:
     lines = [f"Window attention on {doc['card']} (copy {doc['copy_bandwidth_GBps']:.0f} GB/s); ms, median",
              "", "| case | dtype | windows | eager fwd | fused fwd | graph fwd | speed-up fwd | eager f+b | fused f+b | "
-             "graph f+b | speed-up f+b | floor fwd | graph/floor | err out / dqkv / dtable |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "speed-up f+b | floor fwd | graph/floor | err out / dqkv / dtable |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in doc["cases"]:
         if "error" in r:
             lines.append(f"| {r['name']} | {r['dtype']} | error: {r['error'][:80]} |")
@@ -25,15 +25,15 @@ def window_attention(doc) -> str:
         lines.append(
             f"| {r['name']} | {r['dtype']} | {r['windows']} | {_f(r['eager_fwd_ms'])} | {_f(r['fused_fwd_ms'])} | "
             f"{_f(r.get('fused_graph_fwd_ms'), '{:.4f}')} | {r.get('speedup_graph_fwd', r['speedup_fwd']):.1f}x | "
-            f"{_f(r['eager_fwdbwd_ms'])} | {_f(r['fused_fwdbwd_ms'])} | {_f(r.get('fused_graph_fwdbwd_ms'), '{:.4f}')} | "
-            f"{r.get('speedup_graph_fwdbwd', r['speedup_fwdbwd']):.1f}x | {r['floor_fwd_ms']:.4f} | "
+            f"{_f(r['eager_fwdbwd_ms'])} | {_f(r['fused_fwdbwd_ms'])} | "
+            f"{r['speedup_fwdbwd']:.1f}x | {r['floor_fwd_ms']:.4f} | "
             f"{_f(r.get('graph_fwd_over_floor'), '{:.1f}')} | {r['err_out']:.1e} / {r['err_dqkv']:.1e} / {r['err_dtable']:.1e} |"
             + (f" compile {r['compile_fwd_ms']:.3f}/{r['compile_fwdbwd_ms']:.3f}" if "compile_fwd_ms" in r else "")
             + (f" flex {r['flex_fwd_ms']:.3f}/{r['flex_fwdbwd_ms']:.3f}" if "flex_fwd_ms" in r else ""))
-    lines += ["", "| model totals | eager fwd | fused fwd | graph fwd | eager f+b | fused f+b | graph f+b |", "|---|---|---|---|---|---|---|"]
+    lines += ["", "| model totals | eager fwd | fused fwd | graph fwd | eager f+b | fused f+b |", "|---|---|---|---|---|---|"]
     for k, t in doc.get("model_totals", {}).items():
         lines.append(f"| {k} | {_f(t.get('eager_fwd_ms'))} | {_f(t.get('fused_fwd_ms'))} | {_f(t.get('fused_graph_fwd_ms'))} | "
-                     f"{_f(t.get('eager_fwdbwd_ms'))} | {_f(t.get('fused_fwdbwd_ms'))} | {_f(t.get('fused_graph_fwdbwd_ms'))} |")
+                     f"{_f(t.get('eager_fwdbwd_ms'))} | {_f(t.get('fused_fwdbwd_ms'))} |")
     return "\n".join(lines)
 
 

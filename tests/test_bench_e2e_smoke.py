@@ -43,3 +43,25 @@ def test_profile_model_cpu_smoke(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     text = out.read_text()
     assert "module:backbone.cost_transformers" in text or "module:backbone.patchmatch" in text
+
+
+def test_window_attention_table_renders(tmp_path):
+    """tables.py on a window-attention result: every row has as many cells as the header."""
+    case = {"name": "infer/x", "dtype": "float32", "windows": 5, "eager_fwd_ms": 1.0, "fused_fwd_ms": 0.1,
+            "fused_graph_fwd_ms": 0.05, "speedup_fwd": 10.0, "speedup_graph_fwd": 20.0, "eager_fwdbwd_ms": 3.0,
+            "fused_fwdbwd_ms": 0.3, "speedup_fwdbwd": 10.0, "floor_fwd_ms": 0.01, "graph_fwd_over_floor": 5.0,
+            "err_out": 1e-6, "err_dqkv": 2e-6, "err_dtable": 3e-6}
+    doc = {"card": "card", "copy_bandwidth_GBps": 3000.0, "cases": [case],
+           "model_totals": {"infer/float32": {k: case[k] for k in ("eager_fwd_ms", "fused_fwd_ms", "fused_graph_fwd_ms",
+                                                                    "eager_fwdbwd_ms", "fused_fwdbwd_ms")}}}
+    path = tmp_path / "window_attention.json"
+    path.write_text(json.dumps(doc))
+    t = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tables.py"), str(path)], capture_output=True,
+                       text=True, timeout=60, cwd=ROOT)
+    assert t.returncode == 0, t.stderr
+    tables = [[line for line in block.splitlines() if line.startswith("|")] for block in t.stdout.split("\n\n")]
+    tables = [rows for rows in tables if rows]
+    assert len(tables) == 2
+    for rows in tables:
+        assert len({row.count("|") for row in rows}) == 1, rows
+    assert "| infer/x | float32 | 5 |" in t.stdout
