@@ -380,3 +380,162 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
             num_warps=4 if block >= 64 else 1,
         )
     return dq, dk, dv, dtable
+
+
+# ----------------------------------------------------------------------------------------------
+# Fused inference blocks: the layer around the attention (issue 5, "go further where it pays").
+# At E = 4..64 a token's channels fit in registers, so a whole sub-layer is one pass over memory:
+#   attention block  out = [res +] proj(window_attention(qkv(LN(x))))   (DA-MSA2, DA-MSA1, RRT MSA)
+#   MLP block        out = x + fc2(gelu(fc1(LN(x))))
+# Forward only (no autograd): the op layer uses them when no gradient is needed.
+
+
+@triton.jit
+def _layer_norm_rows(x, lnw_ptr, lnb_ptr, eps, C: tl.constexpr, CP: tl.constexpr):
+    """LayerNorm over the first C of CP columns of ``x`` (fp32); columns past C come out zero."""
+    c = tl.arange(0, CP)
+    cm = (c < C)[None, :]
+    mean = tl.sum(x, 1) / C
+    xc = tl.where(cm, x - mean[:, None], 0.0)
+    rstd = 1.0 / tl.sqrt(tl.sum(xc * xc, 1) / C + eps)
+    w = tl.load(lnw_ptr + c, mask=c < C, other=0.0).to(tl.float32)
+    b = tl.load(lnb_ptr + c, mask=c < C, other=0.0).to(tl.float32)
+    return xc * rstd[:, None] * w[None, :] + b[None, :]
+
+
+@triton.jit
+def _load_rows(ptr, off, sc, valid, C: tl.constexpr, CP: tl.constexpr):
+    c = tl.arange(0, CP)
+    return tl.load(ptr + off[:, None] + c[None, :] * sc, mask=valid[:, None] & (c < C)[None, :], other=0.0).to(tl.float32)
+
+
+@triton.jit
+def _weight_t(w_ptr, row0, R: tl.constexpr, RP: tl.constexpr, K: tl.constexpr, KP: tl.constexpr):
+    """``[KP, RP]`` = rows ``row0 … row0+R-1`` of a row-major ``[*, K]`` weight, transposed, zero-padded."""
+    kk = tl.arange(0, KP)
+    rr = tl.arange(0, RP)
+    return tl.load(w_ptr + (row0 + rr)[None, :] * K + kk[:, None], mask=(kk < K)[:, None] & (rr < R)[None, :], other=0.0)
+
+
+@triton.jit
+def _weight_cols_t(w_ptr, col0, ROWS: tl.constexpr, ROWSP: tl.constexpr, K: tl.constexpr, KW: tl.constexpr,
+                   KWP: tl.constexpr):
+    """``[KWP, ROWSP]`` = columns ``col0 … col0+KW-1`` of a row-major ``[ROWS, K]`` weight, transposed."""
+    kk = tl.arange(0, KWP)
+    rr = tl.arange(0, ROWSP)
+    return tl.load(w_ptr + rr[None, :] * K + (col0 + kk)[:, None], mask=(kk < KW)[:, None] & (rr < ROWS)[None, :],
+                   other=0.0)
+
+
+@triton.jit
+def _vec(ptr, off0, R: tl.constexpr, RP: tl.constexpr):
+    r = tl.arange(0, RP)
+    return tl.load(ptr + off0 + r, mask=r < R, other=0.0).to(tl.float32)
+
+
+@triton.jit(do_not_specialize=_GEOM + ["sxb", "sxd", "sxh", "sxw", "srb", "srd", "srh", "srw", "eps"])
+def _attn_block_kernel(
+    x_ptr, res_ptr, o_ptr, lnw_ptr, lnb_ptr, wqkv_ptr, bqkv_ptr, wp_ptr, bp_ptr, bias_ptr,
+    sxb, sxd, sxh, sxw, srb, srd, srh, srw, sbt, sbh,
+    n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW,
+    D, H, W, DP, HP, WP, TSD, TSH, T0, scale, eps,
+    NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
+    N_PAD: tl.constexpr, G: tl.constexpr, BM: tl.constexpr, PREC: tl.constexpr, HAS_RES: tl.constexpr,
+):
+    """One program = G windows: ``LN`` → ``qkv`` → window attention (all heads) → ``proj`` [→ + res],
+    x / res with channel stride 1, out contiguous ``[B, D, H, W, C]``. Keys and values of the
+    tile are projected per query chunk (a few tiny tensor-core products) rather than kept per head."""
+    BLOCK: tl.constexpr = G * N_PAD
+    tile = tl.program_id(0)
+    rk = tl.arange(0, BLOCK)
+    kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
+        rk, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD, TSH, G, N_PAD)
+    kkey = tl.where(kvalid, kkey, -1)
+    xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C, CP),
+                          lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
+    cc = tl.arange(0, CP)
+    for mc in range(BLOCK // BM):
+        rq = mc * BM + tl.arange(0, BM)
+        qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
+            rq, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD, TSH,
+            G, N_PAD)
+        xq = _layer_norm_rows(_load_rows(x_ptr, qb * sxb + qd * sxd + qh * sxh + qw * sxw, 1, qvalid, C, CP),
+                              lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
+        acc = tl.zeros([BM, CP], dtype=tl.float32)
+        for h in range(NH):
+            qt = _mm(xq, _weight_t(wqkv_ptr, h * HD, HD, HDP, C, CP), PREC) + _vec(bqkv_ptr, h * HD, HD, HDP)[None, :]
+            kt = _mm(xk, _weight_t(wqkv_ptr, C + h * HD, HD, HDP, C, CP), PREC) \
+                + _vec(bqkv_ptr, C + h * HD, HD, HDP)[None, :]
+            vt = _mm(xk, _weight_t(wqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP), PREC) \
+                + _vec(bqkv_ptr, 2 * C + h * HD, HD, HDP)[None, :]
+            qt = qt.to(xq.dtype)
+            kt = kt.to(xq.dtype)
+            vt = vt.to(xq.dtype)
+            p = _probs(qt, kt, bias_ptr, sbt, sbh, h, qkey, qlin, qvalid, kkey, klin, T0, scale, PREC)
+            o = _mm(p.to(vt.dtype), vt, PREC).to(xq.dtype)
+            acc += _mm(o, _weight_cols_t(wp_ptr, h * HD, C, CP, C, HD, HDP), PREC)
+        acc += _vec(bp_ptr, 0, C, CP)[None, :]
+        if HAS_RES:
+            acc += _load_rows(res_ptr, qb * srb + qd * srd + qh * srh + qw * srw, 1, qvalid, C, CP)
+        ooff = (((qb * D + qd) * H + qh) * W + qw) * C
+        tl.store(o_ptr + ooff[:, None] + cc[None, :], acc.to(o_ptr.dtype.element_ty),
+                 mask=qvalid[:, None] & (cc < C)[None, :])
+
+
+@triton.jit(do_not_specialize=["M", "eps"])
+def _mlp_block_kernel(x_ptr, o_ptr, lnw_ptr, lnb_ptr, w1_ptr, b1_ptr, w2_ptr, b2_ptr, M, eps,
+                      C: tl.constexpr, CP: tl.constexpr, HID: tl.constexpr, HIDP: tl.constexpr, BM: tl.constexpr,
+                      PREC: tl.constexpr):
+    """``out = x + fc2(gelu(fc1(LN(x))))`` on BM rows of a contiguous ``[M, C]`` token matrix (exact GELU)."""
+    rows = tl.program_id(0) * BM + tl.arange(0, BM)
+    valid = rows < M
+    off = rows.to(tl.int64) * C
+    x = _load_rows(x_ptr, off, 1, valid, C, CP)
+    xn = _layer_norm_rows(x, lnw_ptr, lnb_ptr, eps, C, CP).to(w1_ptr.dtype.element_ty)
+    hid = _mm(xn, _weight_t(w1_ptr, 0, HID, HIDP, C, CP), PREC) + _vec(b1_ptr, 0, HID, HIDP)[None, :]
+    hid = 0.5 * hid * (1.0 + tl.erf(hid * 0.7071067811865476))
+    y = _mm(hid.to(w2_ptr.dtype.element_ty), _weight_t(w2_ptr, 0, C, CP, HID, HIDP), PREC)
+    y += _vec(b2_ptr, 0, C, CP)[None, :] + x
+    cc = tl.arange(0, CP)
+    tl.store(o_ptr + off[:, None] + cc[None, :], y.to(o_ptr.dtype.element_ty), mask=valid[:, None] & (cc < C)[None, :])
+
+
+def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias,
+                            bias_table, num_heads, window, shift, table_window, scale, out_dtype):
+    """``[B, D, H, W, C]`` x (channel stride 1) → contiguous ``[B, D, H, W, C]`` of ``out_dtype``;
+    the weights' dtype is the products' dtype; ``window``/``shift`` already shrunk."""
+    b, d, h, w, c = x.shape
+    hd = c // num_heads
+    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, qkv_weight.dtype)
+    out = torch.empty((b, d, h, w, c), dtype=out_dtype, device=x.device)
+    if out.numel() == 0:
+        return out
+    n_windows, args = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale)
+    n_tiles = -(-n_windows // pl["g"])
+    res = residual if residual is not None else x
+    _attn_block_kernel[(n_tiles,)](
+        x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table,
+        *x.stride()[:4], *res.stride()[:4], *bias_table.stride(),
+        *args, float(eps),
+        NH=num_heads, HD=hd, HDP=pl["hdp"], C=c, CP=max(16, _next_pow2(c)), N_PAD=pl["n_pad"], G=pl["g"],
+        BM=pl["bm"], PREC=pl["prec"], HAS_RES=residual is not None, num_warps=pl["num_warps"],
+    )
+    return out
+
+
+def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype):
+    """Contiguous ``[..., C]`` x → ``x + fc2(gelu(fc1(LN(x))))`` of ``out_dtype``."""
+    c = x.shape[-1]
+    hid = fc1_weight.shape[0]
+    out = torch.empty(x.shape, dtype=out_dtype, device=x.device)
+    m = x.numel() // c if c else 0
+    if m == 0:
+        return out
+    hidp = max(16, _next_pow2(hid))
+    bm = 32 if hidp <= 128 else 16
+    prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if fc1_weight.dtype == torch.float32 else "tf32"
+    _mlp_block_kernel[(-(-m // bm),)](
+        x, out, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, m, float(eps),
+        C=c, CP=max(16, _next_pow2(c)), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=4,
+    )
+    return out

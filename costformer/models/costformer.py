@@ -39,6 +39,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..ops.transformer_block import attention_block, mlp_block
 from .attention import WindowAttention3D
 
 
@@ -76,11 +77,22 @@ class CostTransformerLayer(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Three sub-layers, each one op (:mod:`costformer.ops.transformer_block`): fused into one
+        kernel each where no gradient is needed and the Triton attention runs, else the modules'
+        composition ``attn(norm(x))`` exactly."""
         y = x
         if self.depth_attention:
-            y = self.depth_attn(self.norm_depth(y), (self.shift_size[0], 0, 0))
-        x = x + self.attn(self.norm1(y), self.shift_size)
-        return x + self.mlp(self.norm2(x))
+            y = _attention_block(y, self.norm_depth, self.depth_attn, (self.shift_size[0], 0, 0))
+        x = _attention_block(y, self.norm1, self.attn, self.shift_size, residual=x)
+        mlp, norm = self.mlp, self.norm2
+        return mlp_block(x, norm.weight, norm.bias, norm.eps, mlp.fc1.weight, mlp.fc1.bias, mlp.fc2.weight, mlp.fc2.bias)
+
+
+def _attention_block(x: torch.Tensor, norm: nn.LayerNorm, attn: WindowAttention3D, shift, residual=None) -> torch.Tensor:
+    """``[residual +] attn(norm(x), shift)`` as one :func:`~costformer.ops.attention_block`."""
+    return attention_block(
+        x, residual, norm.weight, norm.bias, norm.eps, attn.qkv.weight, attn.qkv.bias, attn.proj.weight,
+        attn.proj.bias, attn.relative_position_bias_table, attn.num_heads, attn.window_size, shift, attn.scale)
 
 
 class RDACT(nn.Module):

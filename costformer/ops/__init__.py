@@ -6,6 +6,8 @@
 * :func:`view_weighted_correlation` — eq. (2) aggregated over source views with pixel-wise weights
 * :func:`variance_cost` — CasMVSNet's variance cost volume over the reference and warped sources
 * :func:`window_attention` — (shifted) 3D window attention with relative-position bias, eqs. (9), (11)
+* :func:`attention_block`, :func:`mlp_block` — a transformer layer's sub-layers around it (LayerNorm,
+  projections, residual; eqs. 12–17), one fused kernel each at inference
 """
 from .correlation import (
     group_correlation,
@@ -15,6 +17,7 @@ from .correlation import (
     view_weighted_correlation,
     view_weighted_correlation_reference,
 )
+from .transformer_block import attention_block, attention_block_reference, mlp_block, mlp_block_reference
 from .warp import homography_warp, homography_warp_reference, source_pixel_coords
 from .window_attention import (
     bias_table_size,
@@ -45,4 +48,8 @@ __all__ = [
     "window_masks",
     "window_partition",
     "window_reverse",
+    "attention_block",
+    "attention_block_reference",
+    "mlp_block",
+    "mlp_block_reference",
 ]

@@ -1,0 +1,187 @@
+"""The sub-layers of CostFormer's transformer layers as single ops (inference).
+
+``attention_block`` — ``out = [residual +] proj(window_attention(qkv(LN(x))))``: DA-MSA2 (no
+residual, eq. 12's inner term), DA-MSA1 and the RRT's MSA (with the residual, eqs. 13 and 17).
+``mlp_block`` — ``out = x + fc2(gelu(fc1(LN(x))))`` (eqs. 14 and 17).
+
+The reference is the composition the modules always computed (``F.layer_norm``, ``F.linear``,
+:func:`~costformer.ops.window_attention` through its own backend switch, ``F.linear``, ``+``),
+so it serves training and every backend. The fused path (``kernels/window_attention.py``,
+``_attn_block_kernel`` / ``_mlp_block_kernel``) makes each sub-layer one pass over memory: at
+E = 4..64 a token's channels sit in registers and LayerNorm, the projections, the attention,
+the bias and the residual never leave the chip. Decided here:
+
+  * **Forward only.** The fused blocks have no backward; they run where no gradient is needed
+    (``torch.no_grad()``, ``inference_mode``, or no input requiring grad) and the Triton
+    attention would run (backend ``triton``, or ``auto`` on a GPU), with E <= 64. Elsewhere the
+    reference composition runs, so training and ``COSTFORMER_BACKEND=triton`` training are
+    unchanged. ``COSTFORMER_FUSED_BLOCKS=0`` turns the fused blocks off (benchmarks compare).
+  * **Autocast.** Under CUDA/CPU autocast the projections run in the autocast dtype as
+    ``F.linear`` would (weights cast once per call, LayerNorm and softmax in fp32); the result
+    has the dtype the composition gives (the residual's promoted with the autocast dtype).
+  * Registered as ``torch.library`` custom ops with fake implementations (``torch.compile``
+    and ``opcheck`` accept them); no autograd formula is registered (forward only, above).
+"""
+from __future__ import annotations
+
+import os
+from typing import Optional, Sequence
+
+import torch
+import torch.nn.functional as F
+
+from ..backend import get_backend
+from .window_attention import (
+    _triple,
+    _triton_can_run,
+    _triton_kernels,
+    _upcast_for_interpreter,
+    effective_window,
+    window_attention,
+)
+
+MAX_FUSED_CHANNELS = 64
+MAX_FUSED_HIDDEN = 256
+
+
+def attention_block_reference(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias,
+                              bias_table, num_heads, window_size, shift_size=(0, 0, 0), scale=None):
+    """``[B, D, H, W, C]`` → ``[B, D, H, W, C]``: ``[residual +] proj(WA(qkv(LN(x))))`` (eqs. 9–13, 17)."""
+    c = x.shape[-1]
+    q, k, v = F.linear(F.layer_norm(x, (c,), ln_weight, ln_bias, eps), qkv_weight, qkv_bias).split(c, dim=-1)
+    out = F.linear(window_attention(q, k, v, bias_table, num_heads, window_size, shift_size, scale), proj_weight, proj_bias)
+    return out if residual is None else residual + out
+
+
+def mlp_block_reference(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
+    """``[..., C]`` → ``x + fc2(gelu(fc1(LN(x))))`` (exact GELU; eqs. 14, 17)."""
+    c = x.shape[-1]
+    return x + F.linear(F.gelu(F.linear(F.layer_norm(x, (c,), ln_weight, ln_bias, eps), fc1_weight, fc1_bias)),
+                        fc2_weight, fc2_bias)
+
+
+def _needs_grad(*tensors) -> bool:
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
+
+
+def _fused_blocks_reason(x: torch.Tensor, *tensors) -> Optional[str]:
+    """``None`` when the fused blocks may run for these inputs, else why not (shared by both blocks)."""
+    if os.environ.get("COSTFORMER_FUSED_BLOCKS", "1") == "0":
+        return "COSTFORMER_FUSED_BLOCKS=0"
+    if _needs_grad(x, *tensors):
+        return "a gradient is needed (the fused blocks are forward-only)"
+    backend = get_backend()
+    if backend not in ("triton", "auto") or (backend == "auto" and not x.is_cuda):
+        return f"backend {backend!r} on {x.device.type}"
+    if x.shape[-1] > MAX_FUSED_CHANNELS:
+        return f"{x.shape[-1]} channels (> {MAX_FUSED_CHANNELS})"
+    if any(t is not None and t.device != x.device for t in tensors):
+        return "tensors on different devices"
+    return None
+
+
+def _compute_dtype(x: torch.Tensor) -> torch.dtype:
+    """The dtype ``F.linear`` would compute in here (autocast's, else x's)."""
+    dev = x.device.type
+    if torch.is_autocast_enabled(dev):
+        return torch.get_autocast_dtype(dev)
+    return x.dtype
+
+
+@torch.library.custom_op("costformer::attention_block", mutates_args=())
+def _attention_block_op(
+    x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float,
+    qkv_weight: torch.Tensor, qkv_bias: torch.Tensor, proj_weight: torch.Tensor, proj_bias: torch.Tensor,
+    bias_table: torch.Tensor, num_heads: int, window_size: list[int], shift_size: list[int], scale: float,
+    out_dtype: torch.dtype,
+) -> torch.Tensor:
+    """Fused ``[residual +] proj(WA(qkv(LN(x))))``; weights in the products' dtype, x channel-contiguous."""
+    win, shift = effective_window(tuple(x.shape[1:4]), window_size, shift_size)
+    kernels = _triton_kernels(x.device.type)
+    if _upcast_for_interpreter(kernels, qkv_weight) or _upcast_for_interpreter(kernels, x):
+        f = (lambda t: None if t is None else t.float())
+        out = kernels.attention_block_forward(
+            f(x), f(residual), f(ln_weight), f(ln_bias), eps, f(qkv_weight), f(qkv_bias), f(proj_weight), f(proj_bias),
+            bias_table, num_heads, list(win), list(shift), list(window_size), scale, torch.float32)
+        return out.to(out_dtype)
+    return kernels.attention_block_forward(
+        x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table,
+        num_heads, list(win), list(shift), list(window_size), scale, out_dtype)
+
+
+@_attention_block_op.register_fake
+def _(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table, num_heads,
+      window_size, shift_size, scale, out_dtype):
+    return x.new_empty(x.shape, dtype=out_dtype)
+
+
+@torch.library.custom_op("costformer::mlp_block", mutates_args=())
+def _mlp_block_op(
+    x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float, fc1_weight: torch.Tensor,
+    fc1_bias: torch.Tensor, fc2_weight: torch.Tensor, fc2_bias: torch.Tensor, out_dtype: torch.dtype,
+) -> torch.Tensor:
+    """Fused ``x + fc2(gelu(fc1(LN(x))))``; x contiguous, weights in the products' dtype."""
+    kernels = _triton_kernels(x.device.type)
+    if _upcast_for_interpreter(kernels, fc1_weight) or _upcast_for_interpreter(kernels, x):
+        out = kernels.mlp_block_forward(x.float(), ln_weight.float(), ln_bias.float(), eps, fc1_weight.float(),
+                                        fc1_bias.float(), fc2_weight.float(), fc2_bias.float(), torch.float32)
+        return out.to(out_dtype)
+    return kernels.mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype)
+
+
+@_mlp_block_op.register_fake
+def _(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype):
+    return x.new_empty(x.shape, dtype=out_dtype)
+
+
+def attention_block(x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight, ln_bias, eps: float,
+                    qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table, num_heads: int,
+                    window_size: Sequence[int], shift_size: Sequence[int] = (0, 0, 0),
+                    scale: Optional[float] = None) -> torch.Tensor:
+    """``[B, D, H, W, C]`` → ``[residual +] proj(window_attention(qkv(LN(x))))``; fused where it can
+    be (module docstring), else the reference composition. ``qkv_bias`` may be None."""
+    window_size = _triple(window_size, "window_size")
+    shift_size = _triple(shift_size, "shift_size")
+    c = x.shape[-1]
+    tensors = (residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table)
+    reason = _fused_blocks_reason(x, *tensors)
+    if reason is None and (ln_weight is None or ln_bias is None):
+        reason = "LayerNorm without affine parameters"
+    if reason is None:
+        reason = _triton_can_run(x, x, x, bias_table, num_heads, window_size, shift_size)
+    if reason is not None:
+        return attention_block_reference(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight,
+                                         proj_bias, bias_table, num_heads, window_size, shift_size, scale)
+    if residual is not None and residual.shape != x.shape:
+        raise ValueError(f"residual {tuple(residual.shape)} and x {tuple(x.shape)} differ")
+    dt = _compute_dtype(x)
+    out_dtype = dt if residual is None else torch.promote_types(residual.dtype, dt)
+    scale = (c // num_heads) ** -0.5 if scale is None else float(scale)
+    qkv_bias = qkv_bias if qkv_bias is not None else qkv_weight.new_zeros(3 * c)
+    x = x if x.stride(-1) == 1 else x.contiguous()
+    if residual is not None and residual.stride(-1) != 1:
+        residual = residual.contiguous()
+    return torch.ops.costformer.attention_block(
+        x, residual, ln_weight, ln_bias, float(eps), qkv_weight.to(dt).contiguous(), qkv_bias.to(dt).contiguous(),
+        proj_weight.to(dt).contiguous(), proj_bias.to(dt).contiguous(), bias_table, int(num_heads),
+        list(window_size), list(shift_size), scale, out_dtype)
+
+
+def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_bias, fc2_weight, fc2_bias) -> torch.Tensor:
+    """``[..., C]`` → ``x + fc2(gelu(fc1(LN(x))))``; fused where it can be, else the reference."""
+    tensors = (ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+    reason = _fused_blocks_reason(x, *tensors)
+    if reason is None and any(t is None for t in tensors):
+        reason = "missing LayerNorm affine parameters or linear biases"
+    if reason is None and fc1_weight.shape[0] > MAX_FUSED_HIDDEN:
+        reason = f"hidden size {fc1_weight.shape[0]} (> {MAX_FUSED_HIDDEN})"
+    if reason is None and (x.dtype not in (torch.float32, torch.bfloat16, torch.float16)):
+        reason = f"dtype {x.dtype}"
+    if reason is None and not x.is_cuda and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
+        reason = "not CUDA and TRITON_INTERPRET is not set"
+    if reason is not None:
+        return mlp_block_reference(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+    dt = _compute_dtype(x)
+    return torch.ops.costformer.mlp_block(
+        x.contiguous(), ln_weight, ln_bias, float(eps), fc1_weight.to(dt).contiguous(), fc1_bias.to(dt).contiguous(),
+        fc2_weight.to(dt).contiguous(), fc2_bias.to(dt).contiguous(), torch.promote_types(x.dtype, dt))
