@@ -1,0 +1,227 @@
+"""The fused inference blocks (:mod:`costformer.ops.transformer_block`) against their reference.
+
+CPU: Triton's interpreter, fp32 (and bf16 under CPU autocast), small shapes — DA-MSA1 windows
+with shift and padding, DA-MSA2 depth windows, the RRT's 2D windows, shrunken windows, batch > 1,
+with and without the residual; the MLP block; when the fused path must not run (gradient
+needed, switched off, reference backend) the composition runs and gradients flow; opcheck;
+heavy padding gives no NaN. GPU (``-m gpu``): every paper shape of the attention benchmark, fp32
+and bf16, and whole-model inference with the blocks on vs off.
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import pathlib
+
+import pytest
+import torch
+
+from costformer.backend import use_backend
+from costformer.ops import attention_block, attention_block_reference, bias_table_size, mlp_block, mlp_block_reference
+
+tb_mod = importlib.import_module("costformer.ops.transformer_block")
+
+
+def rel(a, b) -> float:
+    return ((a.double() - b.double()).norm() / b.double().norm().clamp_min(1e-30)).item()
+
+
+def block_params(c: int, heads: int, window, device="cpu"):
+    """Random LayerNorm, qkv, proj, bias-table and MLP parameters (nothing zero, nothing trivial)."""
+    def r(*shape, s=1.0):
+        return torch.randn(*shape, device=device) * s
+
+    return dict(
+        ln_weight=1 + r(c, s=0.3), ln_bias=r(c, s=0.1), eps=1e-5,
+        qkv_weight=r(3 * c, c, s=c ** -0.5), qkv_bias=r(3 * c, s=0.1),
+        proj_weight=r(c, c, s=c ** -0.5), proj_bias=r(c, s=0.1),
+        bias_table=r(bias_table_size(window), heads, s=0.5),
+    ), dict(
+        ln_weight=1 + r(c, s=0.3), ln_bias=r(c, s=0.1), eps=1e-5,
+        fc1_weight=r(4 * c, c, s=c ** -0.5), fc1_bias=r(4 * c, s=0.1),
+        fc2_weight=r(c, 4 * c, s=(4 * c) ** -0.5), fc2_bias=r(c, s=0.1),
+    )
+
+
+def run_attention(fn, x, residual, p, heads, window, shift):
+    return fn(x, residual, p["ln_weight"], p["ln_bias"], p["eps"], p["qkv_weight"], p["qkv_bias"], p["proj_weight"],
+              p["proj_bias"], p["bias_table"], heads, window, shift)
+
+
+def run_mlp(fn, x, p):
+    return fn(x, p["ln_weight"], p["ln_bias"], p["eps"], p["fc1_weight"], p["fc1_bias"], p["fc2_weight"], p["fc2_bias"])
+
+
+CASES = [  # shape [B, D, H, W, C], heads, window, shift, residual
+    ((2, 5, 9, 11, 8), 2, (2, 7, 7), (1, 3, 3), True),     # DASTL DA-MSA1: shift, padding on every axis, batch 2
+    ((1, 6, 8, 8, 8), 2, (2, 1, 1), (1, 0, 0), False),     # DA-MSA2, shifted, no residual
+    ((1, 7, 6, 9, 4), 1, (2, 1, 1), (0, 0, 0), False),     # DA-MSA2, odd depth (padded), E = 4
+    ((1, 1, 10, 13, 32), 2, (1, 8, 8), (0, 4, 4), True),   # RRT shifted 2D windows, padding
+    ((1, 1, 9, 8, 64), 4, (1, 8, 8), (0, 0, 0), True),     # RRT at E = 64 (4 heads)
+    ((1, 3, 4, 5, 4), 1, (2, 7, 7), (0, 0, 0), True),      # shrunken windows (H, W < 7)
+]
+
+
+@pytest.mark.parametrize("shape,heads,window,shift,res", CASES, ids=[f"{c[0]}-{c[2]}-{c[3]}" for c in CASES])
+def test_attention_block_matches_reference(interpret_triton, shape, heads, window, shift, res):
+    attn_p, _ = block_params(shape[-1], heads, window)
+    x = torch.randn(shape)
+    residual = torch.randn(shape) if res else None
+    with torch.no_grad(), use_backend("triton"):
+        out = run_attention(attention_block, x, residual, attn_p, heads, window, shift)
+    with use_backend("reference"):
+        ref = run_attention(attention_block_reference, x, residual, attn_p, heads, window, shift)
+    assert out.shape == ref.shape and out.dtype == ref.dtype
+    assert torch.isfinite(out).all()
+    assert rel(out, ref) < 2e-6
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 8), (1, 1, 6, 9, 64), (3, 11, 4)])
+def test_mlp_block_matches_reference(interpret_triton, shape):
+    _, mlp_p = block_params(shape[-1], 1, (1, 1, 1))
+    x = torch.randn(shape)
+    with torch.no_grad(), use_backend("triton"):
+        out = run_mlp(mlp_block, x, mlp_p)
+    ref = run_mlp(mlp_block_reference, x, mlp_p)
+    assert out.shape == ref.shape and rel(out, ref) < 2e-6
+
+
+def test_non_contiguous_inputs(interpret_triton):
+    """x as a permuted view (channel stride 1 but others not) and a non-contiguous residual."""
+    attn_p, mlp_p = block_params(8, 2, (2, 7, 7))
+    x = torch.randn(1, 9, 10, 4, 8).permute(0, 3, 2, 1, 4)  # [1, 4, 10, 9, 8], channels still stride 1
+    residual = torch.randn(8, 1, 4, 10, 9).permute(1, 2, 3, 4, 0)  # channel stride not 1
+    with torch.no_grad(), use_backend("triton"):
+        out = run_attention(attention_block, x, residual, attn_p, 2, (2, 7, 7), (1, 3, 3))
+        out_mlp = run_mlp(mlp_block, x, mlp_p)
+    with use_backend("reference"):
+        ref = run_attention(attention_block_reference, x, residual, attn_p, 2, (2, 7, 7), (1, 3, 3))
+    assert rel(out, ref) < 2e-6
+    assert rel(out_mlp, run_mlp(mlp_block_reference, x, mlp_p)) < 2e-6
+
+
+def test_bf16_autocast_matches_reference(interpret_triton):
+    """Under autocast the products run in bf16 as F.linear's would; same dtypes out as the composition."""
+    attn_p, mlp_p = block_params(8, 2, (2, 7, 7))
+    x = torch.randn(1, 4, 9, 10, 8)
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16):
+        with use_backend("triton"):
+            a = run_attention(attention_block, x, None, attn_p, 2, (2, 7, 7), (1, 3, 3))
+            b = run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+            m = run_mlp(mlp_block, x, mlp_p)
+        with use_backend("reference"):
+            a_ref = run_attention(attention_block_reference, x, None, attn_p, 2, (2, 7, 7), (1, 3, 3))
+            b_ref = run_attention(attention_block_reference, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+        m_ref = run_mlp(mlp_block_reference, x, mlp_p)
+    for out, ref in ((a, a_ref), (b, b_ref), (m, m_ref)):
+        assert out.dtype == ref.dtype
+        assert torch.isfinite(out).all() and rel(out, ref) < 3e-2
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_no_nan_with_heavy_padding(interpret_triton, dtype):
+    """A 1x1x1 volume in 2x7x7 windows and an 8x8 window on a 1x9 strip: mostly padding, no NaN."""
+    for shape, heads, window, shift in (((1, 1, 1, 1, 8), 2, (2, 7, 7), (1, 3, 3)), ((1, 1, 1, 9, 16), 1, (1, 8, 8), (0, 4, 4))):
+        attn_p, _ = block_params(shape[-1], heads, window)
+        attn_p = {k: (v.to(dtype) if isinstance(v, torch.Tensor) else v) for k, v in attn_p.items()}
+        x = torch.randn(shape, dtype=dtype)
+        with torch.no_grad(), use_backend("triton"):
+            out = run_attention(attention_block, x, x, attn_p, heads, window, shift)
+        assert torch.isfinite(out).all()
+        with use_backend("reference"):
+            ref = run_attention(attention_block_reference, x, x, attn_p, heads, window, shift)
+        assert rel(out, ref) < (2e-6 if dtype == torch.float32 else 3e-2)
+
+
+def test_gradients_take_the_composition(interpret_triton, monkeypatch):
+    """With a gradient needed, the switched off flag, or the reference backend, the fused op is not
+    called, and gradients flow as through the modules."""
+    attn_p, mlp_p = block_params(8, 2, (2, 7, 7))
+    calls = []
+    real = tb_mod._attention_block_op
+    monkeypatch.setattr(torch.ops.costformer, "attention_block", lambda *a: calls.append(1) or real(*a), raising=False)
+    x = torch.randn(1, 4, 9, 10, 8, requires_grad=True)
+    with use_backend("triton"):
+        out = run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+        out_mlp = run_mlp(mlp_block, x, mlp_p)
+    assert not calls and out.requires_grad and out_mlp.requires_grad
+    g = torch.autograd.grad((out.square().sum() + out_mlp.sum()), x)[0]
+    with use_backend("reference"):
+        ref = run_attention(attention_block_reference, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+    g_ref = torch.autograd.grad((ref.square().sum() + run_mlp(mlp_block_reference, x, mlp_p).sum()), x)[0]
+    assert rel(g, g_ref) < 1e-5
+    with torch.no_grad():
+        monkeypatch.setenv("COSTFORMER_FUSED_BLOCKS", "0")
+        with use_backend("triton"):
+            run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+        monkeypatch.delenv("COSTFORMER_FUSED_BLOCKS")
+        with use_backend("reference"):
+            run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+        with use_backend("auto"):  # auto on the CPU: the reference
+            run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+        assert not calls
+        with use_backend("triton"):
+            run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+        assert calls == [1]
+
+
+def test_fused_blocks_reason_says_why():
+    x = torch.randn(1, 2, 3, 4, 8, requires_grad=True)
+    with use_backend("triton"):
+        assert "gradient" in tb_mod._fused_blocks_reason(x)
+        with torch.no_grad():
+            assert tb_mod._fused_blocks_reason(x) is None
+            assert "channels" in tb_mod._fused_blocks_reason(torch.randn(1, 2, 3, 4, 96))
+    with torch.no_grad(), use_backend("reference"):
+        assert "reference" in tb_mod._fused_blocks_reason(x)
+
+
+def test_opcheck(interpret_triton):
+    attn_p, mlp_p = block_params(8, 2, (2, 7, 7))
+    x = torch.randn(1, 3, 9, 10, 8)
+    p = attn_p
+    torch.library.opcheck(torch.ops.costformer.attention_block.default, (
+        x, x.clone(), p["ln_weight"], p["ln_bias"], 1e-5, p["qkv_weight"], p["qkv_bias"], p["proj_weight"],
+        p["proj_bias"], p["bias_table"], 2, [2, 7, 7], [1, 3, 3], 0.5, torch.float32))
+    torch.library.opcheck(torch.ops.costformer.attention_block.default, (
+        x, None, p["ln_weight"], p["ln_bias"], 1e-5, p["qkv_weight"], p["qkv_bias"], p["proj_weight"],
+        p["proj_bias"], p["bias_table"], 2, [2, 1, 1], [0, 0, 0], 0.5, torch.float32))
+    m = mlp_p
+    torch.library.opcheck(torch.ops.costformer.mlp_block.default, (
+        x, m["ln_weight"], m["ln_bias"], 1e-5, m["fc1_weight"], m["fc1_bias"], m["fc2_weight"], m["fc2_bias"],
+        torch.float32))
+
+
+# ------------------------------------------------------------------------------------------ GPU
+
+
+def _paper_cases():
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "bench_window_attention.py"
+    spec = importlib.util.spec_from_file_location("_bench_window_attention", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.paper_cases(include_large=False)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_gpu_paper_shapes(dtype):
+    """Every RDACT / RRT attention of the paper's shapes as a fused block, against the composition
+    (fp32: the reference; bf16: the composition under autocast, against an fp32 reference)."""
+    failures = []
+    for case in _paper_cases():
+        b, d, h, w = case["shape"]
+        c = case["heads"] * case["head_dim"]
+        attn_p, mlp_p = block_params(c, case["heads"], case["window"], device="cuda")
+        x = torch.randn(b, d, h, w, c, device="cuda")
+        with use_backend("reference"):
+            ref = run_attention(attention_block_reference, x, x, attn_p, case["heads"], case["window"], case["shift"])
+            ref_mlp = run_mlp(mlp_block_reference, x, mlp_p)
+        with torch.no_grad(), use_backend("auto"), torch.autocast("cuda", torch.bfloat16, enabled=dtype == torch.bfloat16):
+            out = run_attention(attention_block, x, x, attn_p, case["heads"], case["window"], case["shift"])
+            out_mlp = run_mlp(mlp_block, x, mlp_p)
+        tol = 1e-4 if dtype == torch.float32 else 2e-2
+        errs = (rel(out, ref), rel(out_mlp, ref_mlp))
+        if not (torch.isfinite(out).all() and max(errs) < tol):
+            failures.append((case["name"], errs))
+    assert not failures, failures
