@@ -7,6 +7,9 @@ complexity analysis), for every model of ``--models``:
 * ``fused``        — ``auto`` backend (the fused window-attention and correlation kernels);
 * ``fused+fold``   — ``fused`` with batch norm folded into the convolutions
   (:func:`costformer.models.inference.fold_batchnorm`);
+* ``fused+fold/no-blocks`` (CostFormer models) — ``fused+fold`` with the fused transformer
+  blocks off (``COSTFORMER_FUSED_BLOCKS=0``): the attention kernel alone, LayerNorm, projections,
+  MLP and residuals in PyTorch, as before the blocks;
 * ``fused+fold+graph`` — the same, replayed from one CUDA graph (no launch gaps);
 * ``eager+compile`` (``--compile``, opt-in: it compiles each model for minutes) — ``torch.compile``
   of the eager model (reference ops, batch norm folded, default mode), the peer a user would
@@ -36,6 +39,7 @@ they are moved off zero here so the attention's numerics show in the error. Imag
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import os
@@ -122,6 +126,21 @@ def _empty_cache():
         torch.cuda.empty_cache()
 
 
+@contextlib.contextmanager
+def _fused_blocks(on: bool):
+    """``COSTFORMER_FUSED_BLOCKS=0`` inside when ``on`` is False (the variant without the blocks)."""
+    old = os.environ.get("COSTFORMER_FUSED_BLOCKS")
+    if not on:
+        os.environ["COSTFORMER_FUSED_BLOCKS"] = "0"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("COSTFORMER_FUSED_BLOCKS", None)
+        else:
+            os.environ["COSTFORMER_FUSED_BLOCKS"] = old
+
+
 def rel(a, b) -> float:
     return float((a.double() - b.double()).norm() / b.double().norm().clamp_min(1e-30))
 
@@ -152,9 +171,10 @@ def bench_inference(name, args, log) -> dict:
     row = {"model": name, "params": sum(p.numel() for p in model.parameters()), "allocated_before_MiB": before,
            "variants": {}}
 
-    def forward(m, backend, bf16=False):
+    def forward(m, backend, bf16=False, blocks=True):
         def f():
-            with torch.no_grad(), use_backend(backend), torch.autocast(DEVICE, torch.bfloat16, enabled=bf16):
+            with torch.no_grad(), use_backend(backend), torch.autocast(DEVICE, torch.bfloat16, enabled=bf16), \
+                    _fused_blocks(blocks):
                 return m(*inputs)["depth"]
         return f
 
@@ -162,6 +182,8 @@ def bench_inference(name, args, log) -> dict:
     folded = fold_batchnorm(model)
     variants = [("eager", model, "reference", False), ("fused", model, "auto", False),
                 ("fused+fold", folded, "auto", False)]
+    if name.startswith("costformer"):  # the build before the fused blocks: attention kernel, glue in PyTorch
+        variants.append(("fused+fold/no-blocks", folded, "auto", False))
     if args.compile:
         variants.append(("eager+compile", torch.compile(folded), "reference", False))
     if args.compile or args.compile_layers:
@@ -173,7 +195,7 @@ def bench_inference(name, args, log) -> dict:
     for label, m, backend, bf16 in variants:
         rec = {}
         try:
-            f = forward(m, backend, bf16)
+            f = forward(m, backend, bf16, blocks=not label.endswith("no-blocks"))
             t0 = time.time()
             depth = f().float()
             _sync()
@@ -275,6 +297,8 @@ def summarise(doc) -> dict:
         if ma and mb:
             s[f"costformer_over_pmn_memory/{v}"] = mb / ma
     for m in inf:
+        if get(m, "fused+fold/no-blocks") and get(m, "fused+fold"):
+            s[f"blocks_speedup/{m}"] = get(m, "fused+fold/no-blocks") / get(m, "fused+fold")
         e = get(m, "eager")
         for v in ("eager+compile", "fused", "fused+fold", "fused+fold+compiled", best):
             if e and get(m, v):

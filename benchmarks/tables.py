@@ -59,14 +59,15 @@ def correlation(doc) -> str:
 
 def e2e(doc) -> str:
     s = doc["settings"]
+    columns = list(dict.fromkeys(v for r in doc["inference"] for v in r["variants"]))  # every model's, in order
     lines = [f"End to end on {doc['card']}: inference {s['width']}x{s['height']}, {s['views']} views; ms (median) / peak MiB",
-             "", "| model | " + " | ".join(doc["inference"][0]["variants"]) + " |",
-             "|---|" + "---|" * len(doc["inference"][0]["variants"])]
+             "", "| model | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
     for r in doc["inference"]:
         cells = []
-        for v in doc["inference"][0]["variants"]:
-            x = r["variants"].get(v, {})
-            cells.append(f"{x['median_ms']:.1f} / {x.get('peak_MiB', float('nan')):.0f}" if "median_ms" in x else "err")
+        for v in columns:
+            x = r["variants"].get(v)
+            cells.append("–" if x is None else f"{x['median_ms']:.1f} / {x.get('peak_MiB', float('nan')):.0f}"
+                         if "median_ms" in x else "err")
         lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
     if doc.get("train_step"):
         lines += ["", f"Training step {s['train_width']}x{s['train_height']}, batch {s['train_batch']}: ms / peak MiB", "",

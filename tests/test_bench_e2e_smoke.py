@@ -26,6 +26,8 @@ def test_bench_e2e_cpu_smoke_and_tables(tmp_path):
             assert "error" not in v, v
             assert v["finite"] and v["median_ms"] > 0
         assert row["variants"]["fused+fold"]["err_depth_vs_eager"] < 1e-4  # folding is exact to rounding
+        if row["model"].startswith("costformer"):
+            assert row["variants"]["fused+fold/no-blocks"]["err_depth_vs_eager"] < 1e-4
     step = doc["train_step"][0]["variants"]
     assert step["eager"]["loss_finite"] and step["fused"]["loss_finite"]
     assert "costformer_over_pmn_time/eager" in doc["summary"]
@@ -33,6 +35,7 @@ def test_bench_e2e_cpu_smoke_and_tables(tmp_path):
                        text=True, timeout=60, cwd=ROOT)
     assert t.returncode == 0, t.stderr
     assert "| costformer-patchmatchnet |" in t.stdout and "Training step" in t.stdout
+    assert "fused+fold/no-blocks" in t.stdout
 
 
 def test_profile_model_cpu_smoke(tmp_path):
