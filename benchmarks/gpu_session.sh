@@ -25,8 +25,8 @@ pip install --no-deps --no-build-isolation -q -e . > "$OUT/setup.log" 2>&1 || { 
 step() { local limit=$1; shift; echo "=== $* (limit ${limit}s)"; local t0=$SECONDS; timeout "$limit" "$@"; echo "=== rc=$? in $((SECONDS - t0))s"; }
 check_parallel() {  # GPU tests in three processes at once (compiles are CPU-bound; 16 cores)
   local limit=$1
-  ( step "$limit" python -m pytest -q -m gpu tests/test_window_attention_triton.py tests/test_transformer_block.py > "$OUT/check_wa.log" 2>&1 ) &
-  ( step "$limit" python -m pytest -q -m gpu tests/test_correlation_fused.py tests/test_cascade_models.py > "$OUT/check_corr.log" 2>&1 ) &
+  ( step "$limit" python -m pytest -q -m gpu tests/test_window_attention_triton.py > "$OUT/check_wa.log" 2>&1 ) &
+  ( step "$limit" python -m pytest -q -m gpu tests/test_correlation_fused.py tests/test_cascade_models.py tests/test_transformer_block.py > "$OUT/check_corr.log" 2>&1 ) &
   ( { step "$limit" python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320
       step "$limit" python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320 --bf16
     } > "$OUT/check_model.log" 2>&1 ) &
