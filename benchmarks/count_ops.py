@@ -32,7 +32,7 @@ NOT_LAUNCHES = {
     "view", "_unsafe_view", "reshape", "_reshape_alias", "permute", "transpose", "transpose_", "t", "t_", "expand",
     "squeeze", "unsqueeze", "select", "slice", "split", "split_with_sizes", "unbind", "alias", "as_strided", "detach",
     "lift_fresh", "unflatten", "flatten", "narrow", "chunk", "view_as", "empty", "empty_like", "empty_strided",
-    "new_empty", "new_empty_strided", "sym_size", "is_nonzero", "_local_scalar_dense",
+    "new_empty", "new_empty_strided", "sym_size", "is_nonzero", "_local_scalar_dense", "promote_types", "result_type",
 }
 
 

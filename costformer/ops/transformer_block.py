@@ -155,7 +155,7 @@ def attention_block(x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight
     if residual is not None and residual.shape != x.shape:
         raise ValueError(f"residual {tuple(residual.shape)} and x {tuple(x.shape)} differ")
     dt = _compute_dtype(x)
-    out_dtype = dt if residual is None else torch.promote_types(residual.dtype, dt)
+    out_dtype = dt if residual is None or residual.dtype == dt else torch.promote_types(residual.dtype, dt)
     scale = (c // num_heads) ** -0.5 if scale is None else float(scale)
     qkv_bias = qkv_bias if qkv_bias is not None else qkv_weight.new_zeros(3 * c)
     x = x if x.stride(-1) == 1 else x.contiguous()
@@ -184,4 +184,5 @@ def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_b
     dt = _compute_dtype(x)
     return torch.ops.costformer.mlp_block(
         x.contiguous(), ln_weight, ln_bias, float(eps), fc1_weight.to(dt).contiguous(), fc1_bias.to(dt).contiguous(),
-        fc2_weight.to(dt).contiguous(), fc2_bias.to(dt).contiguous(), torch.promote_types(x.dtype, dt))
+        fc2_weight.to(dt).contiguous(), fc2_bias.to(dt).contiguous(),
+        x.dtype if x.dtype == dt else torch.promote_types(x.dtype, dt))
