@@ -13,7 +13,13 @@ copy) and writing ``out`` ``[B, D, H, W, C]`` (contiguous):
   other shift regions and of the padding are hard-masked; softmax in float32 (``exp2``), a
   row without admissible key gives zeros, never NaN;
 * ``G = max(1, 32 // N_PAD)`` windows per program (DA-MSA2's 2-token windows: 16 per tile);
-  a program holds its tile's keys and values and walks the queries in chunks of ``BM`` rows;
+  the forward walks the queries in chunks of ``BM`` rows and, for each, the keys in chunks of
+  ``BN`` with FlashAttention's online softmax, so only a ``[BM, BN]`` score tile is live, and it
+  runs unpipelined (one stage). The first version held a ``[BM, BLOCK]`` tile and the tile's
+  keys; at 2x7x7 windows it used 255 registers, 556 bytes of spills and 70 KB of shared memory
+  (ptxas -v, sm_90a) and ran 200-400x above the memory floor on the H100 (run 2). The
+  online-softmax forward uses 172 registers, no spills and 12 KB (same check). Its timing is
+  pending (``bench_window_attention.py``);
 * every product is a ``tl.dot`` with the head dim zero-padded to ``HDP >= 16`` (the GPU needs
   K >= 16): fp32 inputs use ``tf32x3`` (three tf32 products, fp32-level accuracy) by default,
   16-bit inputs the tensor cores directly with fp32 accumulation, P and dS rounded to the input
@@ -22,9 +28,12 @@ copy) and writing ``out`` ``[B, D, H, W, C]`` (contiguous):
 Backward (one persistent kernel; every window lies in one tile, so q, k, v need no atomics):
 ``dV = Pᵀ dO``, ``dS = P ∘ (dO Vᵀ − rowsum(P ∘ dO Vᵀ))``, ``dQ = s·dS K``, ``dK = s·dSᵀ Q``.
 The bias-table gradient is **deterministic**: each program adds ``dS`` of its tiles into its
-own ``[BLOCK, BLOCK]`` partial per head (program-private memory, no atomics); a second kernel,
-one program per (table row, head), sums every program's partial along that row's offset in a
-fixed order. No atomics anywhere.
+own ``[BLOCK, BLOCK]`` partial per head (program-private memory, no atomics); the partials are
+summed over the programs (``torch.sum``: coalesced, no atomics), then a second kernel, one program
+per (table row, head), sums the summed partial along that row's offset in a fixed order. The
+table kernel used to gather every program's partial for every table row (n_prog·BLOCK loads per
+row), which is the likely cause of the ~1 ms that every fused backward cost in run 2.
+No atomics anywhere.
 
 Padded queries (and tile rows past ``N``) attend to nothing and are never written.
 Shapes: ``N = wd·wh·ww ≤ 128`` tokens per (shrunken) window, padded to ``N_PAD`` (power of 2).
@@ -120,6 +129,33 @@ def _probs(qt, kt, bias_ptr, sbt, sbh, h, qkey, qlin, qvalid, kkey, klin, T0, sc
     return p * inv[:, None]
 
 
+@triton.jit
+def _online_step(qt, kt, vt, bias_ptr, sbt, sbh, h, qkey, qlin, qvalid, kkey, klin, T0, scale, m, l, acc,
+                 PREC: tl.constexpr):
+    """One key chunk of the forward's online softmax (FlashAttention's recurrence, base 2):
+    running row max ``m``, row sum ``l`` and unnormalised output ``acc`` ``[BM, HDP]`` (fp32).
+    A row whose keys so far are all masked keeps ``m = -inf``, ``l = 0``, ``acc = 0``."""
+    allowed = (qkey[:, None] == kkey[None, :]) & qvalid[:, None]
+    s = _mm(qt, tl.trans(kt), PREC)
+    bias = tl.load(bias_ptr + (qlin[:, None] - klin[None, :] + T0) * sbt + h * sbh, mask=allowed, other=0.0)
+    s = (s * scale + bias.to(tl.float32)) * 1.4426950408889634
+    s = tl.where(allowed, s, float("-inf"))
+    m_new = tl.maximum(m, tl.max(s, 1))
+    m_use = tl.where(m_new == float("-inf"), 0.0, m_new)
+    alpha = tl.exp2(m - m_use)
+    p = tl.exp2(s - m_use[:, None])
+    l = l * alpha + tl.sum(p, 1)
+    acc = acc * alpha[:, None] + _mm(p.to(vt.dtype), vt, PREC)
+    return m_new, l, acc
+
+
+@triton.jit
+def _finish(acc, l):
+    """``acc / l`` per row; rows without an admissible key give zeros."""
+    inv = tl.where(l > 0.0, 1.0 / tl.where(l > 0.0, l, 1.0), 0.0)
+    return acc * inv[:, None]
+
+
 _GEOM = ["n_windows", "nw_batch", "nw_hw", "nw_w", "N", "WD", "WH", "WW", "SD", "SH", "SW",
          "D", "H", "W", "DP", "HP", "WP", "TSD", "TSH", "T0", "scale"]
 _NOSPEC_FWD = _GEOM + [f"s{t}{a}" for t in "qkvo" for a in "bdhw"]
@@ -137,30 +173,34 @@ def _fwd_kernel(
     n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW,
     D, H, W, DP, HP, WP, TSD, TSH, T0, scale,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, N_PAD: tl.constexpr, G: tl.constexpr,
-    BM: tl.constexpr, PREC: tl.constexpr,
+    BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr,
 ):
-    """One program = G windows × all heads, queries in chunks of BM rows:
-    ``out = softmax(scale·q kᵀ + B) v`` (eqs. 9 / 11)."""
+    """One program = G windows × all heads, queries in chunks of BM rows, keys in chunks of BN
+    (online softmax, so no ``[BM, BLOCK]`` tile is ever live): ``out = softmax(scale·q kᵀ + B) v``
+    (eqs. 9 / 11)."""
     BLOCK: tl.constexpr = G * N_PAD
     tile = tl.program_id(0)
-    rk = tl.arange(0, BLOCK)
-    kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-        rk, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD, TSH, G, N_PAD)
-    kkey = tl.where(kvalid, kkey, -1)
-    koff = kb * skb + kd * skd + kh * skh + kw * skw
-    voff = kb * svb + kd * svd + kh * svh + kw * svw
     for h in range(NH):
-        kt = _load_heads(k_ptr, koff, skc, h, kvalid, HD, HDP)
-        vt = _load_heads(v_ptr, voff, svc, h, kvalid, HD, HDP)
         for mc in range(BLOCK // BM):
             rq = mc * BM + tl.arange(0, BM)
             qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
                 rq, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD, TSH,
                 G, N_PAD)
             qt = _load_heads(q_ptr, qb * sqb + qd * sqd + qh * sqh + qw * sqw, sqc, h, qvalid, HD, HDP)
-            p = _probs(qt, kt, bias_ptr, sbt, sbh, h, qkey, qlin, qvalid, kkey, klin, T0, scale, PREC)
-            o = _mm(p.to(vt.dtype), vt, PREC)
-            _store_heads(o_ptr, qb * sob + qd * sod + qh * soh + qw * sow, soc, h, qvalid, o, HD, HDP)
+            m = tl.full([BM], float("-inf"), dtype=tl.float32)
+            l = tl.zeros([BM], dtype=tl.float32)
+            acc = tl.zeros([BM, HDP], dtype=tl.float32)
+            for kc in range(BLOCK // BN):
+                rk = kc * BN + tl.arange(0, BN)
+                kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
+                    rk, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD,
+                    TSH, G, N_PAD)
+                kkey = tl.where(kvalid, kkey, -1)
+                kt = _load_heads(k_ptr, kb * skb + kd * skd + kh * skh + kw * skw, skc, h, kvalid, HD, HDP)
+                vt = _load_heads(v_ptr, kb * svb + kd * svd + kh * svh + kw * svw, svc, h, kvalid, HD, HDP)
+                m, l, acc = _online_step(qt, kt, vt, bias_ptr, sbt, sbh, h, qkey, qlin, qvalid, kkey, klin, T0,
+                                         scale, m, l, acc, PREC)
+            _store_heads(o_ptr, qb * sob + qd * sod + qh * soh + qw * sow, soc, h, qvalid, _finish(acc, l), HD, HDP)
 
 
 @triton.jit(do_not_specialize=_NOSPEC_BWD)
@@ -280,13 +320,22 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     hdp = max(16, _next_pow2(head_dim))  # tl.dot needs K >= 16 on the GPU
     block = g * n_pad
     bm = min(block, variant.get("bm") or int(os.environ.get("COSTFORMER_WA_BM", 0)) or 32)
+    # forward: query chunk and key chunk of the online softmax (registers: a [fwd_bm, bn] score tile)
+    fwd_bm = min(block, variant.get("fwd_bm") or int(os.environ.get("COSTFORMER_WA_FWD_BM", 0)) or 64)
+    # the fused attention block holds LayerNorm'd rows and projections too: smaller query chunks
+    # (ptxas, sm_90a, 2x7x7 windows, E = 8: 40 bytes of spills at 32 rows, 296 at 64)
+    block_bm = min(block, variant.get("block_bm") or int(os.environ.get("COSTFORMER_WA_BLOCK_BM", 0)) or 32)
+    bn = min(block, variant.get("bn") or int(os.environ.get("COSTFORMER_WA_BN", 0)) or 32)
+    # one stage: Triton's default software pipelining of the key loop (3 stages) doubled the live
+    # registers (ptxas, sm_90a: 255 and spills at 3 stages, 172 and none at 1, for 2x7x7 windows)
+    fwd_stages = variant.get("fwd_stages") or int(os.environ.get("COSTFORMER_WA_FWD_STAGES", 0)) or 1
     num_warps = 4 if block >= 64 else 2
     bwd_warps = variant.get("bwd_warps") or int(os.environ.get("COSTFORMER_WA_BWD_WARPS", 0)) or num_warps
     num_warps = variant.get("fwd_warps") or int(os.environ.get("COSTFORMER_WA_FWD_WARPS", 0)) or num_warps
     fp32 = variant.get("fp32") or os.environ.get("COSTFORMER_WA_FP32", "tf32x3")
     return dict(
         n=n, n_pad=n_pad, g=g, padded=(dp, hp, wp), nw=(nwd, nwh, nww), tsd=tsd, tsh=tsh, t0=t0,
-        bm=bm, hdp=hdp, block=block, num_warps=num_warps, bwd_warps=bwd_warps, prec=fp32 if dtype == torch.float32 else "tf32",
+        bm=bm, fwd_bm=fwd_bm, block_bm=block_bm, bn=bn, fwd_stages=fwd_stages, hdp=hdp, block=block, num_warps=num_warps, bwd_warps=bwd_warps, prec=fp32 if dtype == torch.float32 else "tf32",
     )
 
 
@@ -330,8 +379,8 @@ def forward(q, k, v, bias_table, num_heads, window, shift, table_window, scale, 
         q, k, v, out, bias_table,
         *q.stride(), *k.stride(), *v.stride(), *out.stride(), *bias_table.stride(),
         *args,
-        NH=num_heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], BM=pl["bm"], PREC=pl["prec"],
-        num_warps=pl["num_warps"],
+        NH=num_heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], BM=pl["fwd_bm"], BN=pl["bn"],
+        PREC=pl["prec"], num_warps=pl["num_warps"], num_stages=pl["fwd_stages"],
     )
     return out
 
@@ -371,10 +420,15 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
     )
     if need_dbias:
         td, th, tw = table_window
-        pc = min(16, _next_pow2(n_prog))
-        piters = _next_pow2(-(-n_prog // pc))
+        # Sum the programs' partials first: one coalesced, deterministic reduction over the
+        # programs (torch.sum uses no atomics), so the table kernel gathers from one [BLOCK, BLOCK]
+        # per head instead of n_prog of them (it read every partial once per table row).
+        part = part.sum(0, keepdim=True)
+        n_sum = 1
+        pc = 1
+        piters = 1
         _dbias_kernel[(bias_table.shape[0], num_heads)](
-            part, dtable, *dtable.stride(), n_prog, pl["n"], *window,
+            part, dtable, *dtable.stride(), n_sum, pl["n"], *window,
             pl["tsd"], pl["tsh"], td - 1, th - 1, tw - 1,
             NH=num_heads, G=pl["g"], N_PAD=pl["n_pad"], PC=pc, PITERS=piters,
             num_warps=4 if block >= 64 else 1,
@@ -440,19 +494,15 @@ def _attn_block_kernel(
     n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW,
     D, H, W, DP, HP, WP, TSD, TSH, T0, scale, eps,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
-    N_PAD: tl.constexpr, G: tl.constexpr, BM: tl.constexpr, PREC: tl.constexpr, HAS_RES: tl.constexpr,
+    N_PAD: tl.constexpr, G: tl.constexpr, BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr,
+    HAS_RES: tl.constexpr,
 ):
     """One program = G windows: ``LN`` → ``qkv`` → window attention (all heads) → ``proj`` [→ + res],
-    x / res with channel stride 1, out contiguous ``[B, D, H, W, C]``. Keys and values of the
-    tile are projected per query chunk (a few tiny tensor-core products) rather than kept per head."""
+    x / res with channel stride 1, out contiguous ``[B, D, H, W, C]``. Queries in chunks of BM,
+    keys in chunks of BN with the online softmax (as ``_fwd_kernel``); each key chunk's rows are
+    normalised and projected where they are used (tiny tensor-core products) rather than kept."""
     BLOCK: tl.constexpr = G * N_PAD
     tile = tl.program_id(0)
-    rk = tl.arange(0, BLOCK)
-    kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-        rk, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD, TSH, G, N_PAD)
-    kkey = tl.where(kvalid, kkey, -1)
-    xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C, CP),
-                          lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
     cc = tl.arange(0, CP)
     for mc in range(BLOCK // BM):
         rq = mc * BM + tl.arange(0, BM)
@@ -461,24 +511,34 @@ def _attn_block_kernel(
             G, N_PAD)
         xq = _layer_norm_rows(_load_rows(x_ptr, qb * sxb + qd * sxd + qh * sxh + qw * sxw, 1, qvalid, C, CP),
                               lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
-        acc = tl.zeros([BM, CP], dtype=tl.float32)
+        out = tl.zeros([BM, CP], dtype=tl.float32)
         for h in range(NH):
             qt = _mm(xq, _weight_t(wqkv_ptr, h * HD, HD, HDP, C, CP), PREC) + _vec(bqkv_ptr, h * HD, HD, HDP)[None, :]
-            kt = _mm(xk, _weight_t(wqkv_ptr, C + h * HD, HD, HDP, C, CP), PREC) \
-                + _vec(bqkv_ptr, C + h * HD, HD, HDP)[None, :]
-            vt = _mm(xk, _weight_t(wqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP), PREC) \
-                + _vec(bqkv_ptr, 2 * C + h * HD, HD, HDP)[None, :]
             qt = qt.to(xq.dtype)
-            kt = kt.to(xq.dtype)
-            vt = vt.to(xq.dtype)
-            p = _probs(qt, kt, bias_ptr, sbt, sbh, h, qkey, qlin, qvalid, kkey, klin, T0, scale, PREC)
-            o = _mm(p.to(vt.dtype), vt, PREC).to(xq.dtype)
-            acc += _mm(o, _weight_cols_t(wp_ptr, h * HD, C, CP, C, HD, HDP), PREC)
-        acc += _vec(bp_ptr, 0, C, CP)[None, :]
+            m = tl.full([BM], float("-inf"), dtype=tl.float32)
+            l = tl.zeros([BM], dtype=tl.float32)
+            acc = tl.zeros([BM, HDP], dtype=tl.float32)
+            for kc in range(BLOCK // BN):
+                rk = kc * BN + tl.arange(0, BN)
+                kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
+                    rk, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD,
+                    TSH, G, N_PAD)
+                kkey = tl.where(kvalid, kkey, -1)
+                xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C, CP),
+                                      lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
+                kt = _mm(xk, _weight_t(wqkv_ptr, C + h * HD, HD, HDP, C, CP), PREC) \
+                    + _vec(bqkv_ptr, C + h * HD, HD, HDP)[None, :]
+                vt = _mm(xk, _weight_t(wqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP), PREC) \
+                    + _vec(bqkv_ptr, 2 * C + h * HD, HD, HDP)[None, :]
+                m, l, acc = _online_step(qt, kt.to(xq.dtype), vt.to(xq.dtype), bias_ptr, sbt, sbh, h, qkey, qlin,
+                                         qvalid, kkey, klin, T0, scale, m, l, acc, PREC)
+            o = _finish(acc, l).to(xq.dtype)
+            out += _mm(o, _weight_cols_t(wp_ptr, h * HD, C, CP, C, HD, HDP), PREC)
+        out += _vec(bp_ptr, 0, C, CP)[None, :]
         if HAS_RES:
-            acc += _load_rows(res_ptr, qb * srb + qd * srd + qh * srh + qw * srw, 1, qvalid, C, CP)
+            out += _load_rows(res_ptr, qb * srb + qd * srd + qh * srh + qw * srw, 1, qvalid, C, CP)
         ooff = (((qb * D + qd) * H + qh) * W + qw) * C
-        tl.store(o_ptr + ooff[:, None] + cc[None, :], acc.to(o_ptr.dtype.element_ty),
+        tl.store(o_ptr + ooff[:, None] + cc[None, :], out.to(o_ptr.dtype.element_ty),
                  mask=qvalid[:, None] & (cc < C)[None, :])
 
 
@@ -518,7 +578,8 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
         *x.stride()[:4], *res.stride()[:4], *bias_table.stride(),
         *args, float(eps),
         NH=num_heads, HD=hd, HDP=pl["hdp"], C=c, CP=max(16, _next_pow2(c)), N_PAD=pl["n_pad"], G=pl["g"],
-        BM=pl["bm"], PREC=pl["prec"], HAS_RES=residual is not None, num_warps=pl["num_warps"],
+        BM=pl["block_bm"], BN=pl["bn"], PREC=pl["prec"], HAS_RES=residual is not None, num_warps=pl["num_warps"],
+        num_stages=pl["fwd_stages"],
     )
     return out
 
