@@ -154,10 +154,12 @@ def sweep(bench):
             win, shift = effective_window((d, h, w), case["window"], case["shift"])
             hd = case["head_dim"]
             g = torch.randn(q.shape, dtype=dtype, device="cuda")
-            fwd_variants = [dict(bm=32, fwd_warps=4), dict(bm=16, fwd_warps=4), dict(bm=64, fwd_warps=4),
-                            dict(bm=32, fwd_warps=8)]
+            # the online-softmax forward: query chunk fwd_bm, key chunk bn, warps, pipeline stages
+            fwd_variants = [dict(fwd_bm=64, bn=32), dict(fwd_bm=32, bn=32), dict(fwd_bm=128, bn=32, fwd_warps=8),
+                            dict(fwd_bm=64, bn=64), dict(fwd_bm=64, bn=32, fwd_stages=2),
+                            dict(fwd_bm=64, bn=32, fwd_warps=8)]
             if dtype == torch.float32:
-                fwd_variants.append(dict(bm=32, fwd_warps=4, fp32="tf32"))
+                fwd_variants.append(dict(fwd_bm=64, bn=32, fp32="tf32"))
             for var in fwd_variants:
                 try:
                     t = bench(lambda: kern.forward(q, k, v, table, case["heads"], win, shift, case["window"], hd**-0.5, var))
