@@ -339,8 +339,14 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     )
 
 
-def _freeze(variant):
-    return tuple(sorted(dict(variant).items()))
+def _freeze(variant, device=None):
+    """Hashable variant; on the CPU (the interpreter, which pays per op, not per element) the
+    default chunks are whole tiles unless the variant says otherwise."""
+    v = dict(variant)
+    if device is not None and device.type != "cuda":
+        for key in ("fwd_bm", "block_bm", "bn"):
+            v.setdefault(key, MAX_TOKENS)
+    return tuple(sorted(v.items()))
 
 
 def _num_sms(device: torch.device) -> int:
@@ -369,7 +375,8 @@ def forward(q, k, v, bias_table, num_heads, window, shift, table_window, scale, 
     """``[B, D, H, W, C]`` q, k, v (any strides) → contiguous ``out``; ``window``/``shift`` already shrunk."""
     b, d, h, w, c = q.shape
     hd = c // num_heads
-    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, q.dtype, _freeze(variant))
+    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, q.dtype,
+               _freeze(variant, q.device))
     out = torch.empty((b, d, h, w, c), dtype=q.dtype, device=q.device)
     if out.numel() == 0:
         return out
@@ -561,12 +568,13 @@ def _mlp_block_kernel(x_ptr, o_ptr, lnw_ptr, lnb_ptr, w1_ptr, b1_ptr, w2_ptr, b2
 
 
 def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias,
-                            bias_table, num_heads, window, shift, table_window, scale, out_dtype):
+                            bias_table, num_heads, window, shift, table_window, scale, out_dtype, variant=()):
     """``[B, D, H, W, C]`` x (channel stride 1) → contiguous ``[B, D, H, W, C]`` of ``out_dtype``;
     the weights' dtype is the products' dtype; ``window``/``shift`` already shrunk."""
     b, d, h, w, c = x.shape
     hd = c // num_heads
-    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, qkv_weight.dtype)
+    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, qkv_weight.dtype,
+               _freeze(variant, x.device))
     out = torch.empty((b, d, h, w, c), dtype=out_dtype, device=x.device)
     if out.numel() == 0:
         return out
@@ -594,9 +602,61 @@ def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weig
         return out
     hidp = max(16, _next_pow2(hid))
     bm = 32 if hidp <= 128 else 16
+    if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
+        bm = 256
     prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if fc1_weight.dtype == torch.float32 else "tf32"
     _mlp_block_kernel[(-(-m // bm),)](
         x, out, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, m, float(eps),
         C=c, CP=max(16, _next_pow2(c)), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=4,
+    )
+    return out
+
+
+@triton.jit(do_not_specialize=["M", "P", "sxb", "sxp", "sxk", "sob", "sop", "son", "eps"])
+def _linear_norm_kernel(x_ptr, o_ptr, res_ptr, w_ptr, b_ptr, lnw_ptr, lnb_ptr, M, P, sxb, sxp, sxk, sob, sop, son, eps,
+                        K: tl.constexpr, KP: tl.constexpr, N: tl.constexpr, NP: tl.constexpr, BM: tl.constexpr,
+                        NORM_IN: tl.constexpr, HAS_RES: tl.constexpr, PREC: tl.constexpr):
+    """A plug-in's embedding or re-embedding on BM token rows: ``LN(x Wᵀ + b)`` (NORM_IN False) or
+    ``[res +] LN(x) Wᵀ + b`` (NORM_IN True). Row ``m`` is (``m // P``, ``m % P``) with strides
+    (``sxb``, ``sxp``) and channel stride ``sxk`` (so a ``[B, D, H, W]`` cost read as ``[B·H·W, D]``
+    needs no copy); the output (and residual) use (``sob``, ``sop``, ``son``)."""
+    rows = tl.program_id(0) * BM + tl.arange(0, BM)
+    valid = rows < M
+    rb = (rows // P).to(tl.int64)
+    rp = (rows % P).to(tl.int64)
+    kk = tl.arange(0, KP)
+    x = tl.load(x_ptr + (rb * sxb + rp * sxp)[:, None] + kk[None, :].to(tl.int64) * sxk,
+                mask=valid[:, None] & (kk < K)[None, :], other=0.0).to(tl.float32)
+    if NORM_IN:
+        x = _layer_norm_rows(x, lnw_ptr, lnb_ptr, eps, K, KP)
+    y = _mm(x.to(w_ptr.dtype.element_ty), _weight_t(w_ptr, 0, N, NP, K, KP), PREC) + _vec(b_ptr, 0, N, NP)[None, :]
+    if not NORM_IN:
+        y = _layer_norm_rows(y, lnw_ptr, lnb_ptr, eps, N, NP)
+    nn_ = tl.arange(0, NP)
+    ooff = (rb * sob + rp * sop)[:, None] + nn_[None, :].to(tl.int64) * son
+    omask = valid[:, None] & (nn_ < N)[None, :]
+    if HAS_RES:
+        y += tl.load(res_ptr + ooff, mask=omask, other=0.0).to(tl.float32)
+    tl.store(o_ptr + ooff, y.to(o_ptr.dtype.element_ty), mask=omask)
+
+
+def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, bias, ln_weight, ln_bias, eps,
+                        norm_input, residual=None):
+    """Launch :func:`_linear_norm_kernel` over ``M = out rows``; ``x_strides`` / ``out_strides`` are
+    ``(batch, pixel, channel)`` element strides, ``rows_per_batch`` the pixels per batch entry."""
+    n, k = weight.shape
+    m = x.numel() // k if k else 0
+    if m == 0:
+        return out
+    kp, np_ = max(16, _next_pow2(k)), max(16, _next_pow2(n))
+    bm = 32 if kp * np_ <= 64 * 64 else 16
+    if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
+        bm = 256
+    prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if weight.dtype == torch.float32 else "tf32"
+    _linear_norm_kernel[(-(-m // bm),)](
+        x, out, residual if residual is not None else out, weight, bias, ln_weight, ln_bias, m, rows_per_batch,
+        *x_strides, *out_strides, float(eps),
+        K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), HAS_RES=residual is not None, PREC=prec,
+        num_warps=4,
     )
     return out

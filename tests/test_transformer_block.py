@@ -18,6 +18,7 @@ import torch
 
 from costformer.backend import use_backend
 from costformer.ops import attention_block, attention_block_reference, bias_table_size, mlp_block, mlp_block_reference
+from costformer.ops.transformer_block import embed_norm, embed_norm_reference, norm_head, norm_head_reference
 
 tb_mod = importlib.import_module("costformer.ops.transformer_block")
 
@@ -74,6 +75,50 @@ def test_attention_block_matches_reference(interpret_triton, shape, heads, windo
     assert out.shape == ref.shape and out.dtype == ref.dtype
     assert torch.isfinite(out).all()
     assert rel(out, ref) < 2e-6
+
+
+@pytest.mark.parametrize("block_bm,bn", [(32, 32), (16, 64), (128, 16)])
+def test_attention_block_chunking_variants(interpret_triton, block_bm, bn):
+    """The GPU's default chunks (the CPU runs whole tiles): several query and key chunks per tile."""
+    kernels = tb_mod._triton_kernels("cpu")
+    for shape, heads, window, shift in (((1, 4, 9, 10, 8), 2, (2, 7, 7), (1, 3, 3)), ((1, 1, 10, 13, 32), 2, (1, 8, 8), (0, 4, 4))):
+        p, _ = block_params(shape[-1], heads, window)
+        x, r = torch.randn(shape), torch.randn(shape)
+        win, sh = tb_mod.effective_window(shape[1:4], window, shift)
+        out = kernels.attention_block_forward(
+            x, r, p["ln_weight"], p["ln_bias"], p["eps"], p["qkv_weight"], p["qkv_bias"], p["proj_weight"],
+            p["proj_bias"], p["bias_table"], heads, list(win), list(sh), list(window), (shape[-1] // heads) ** -0.5,
+            torch.float32, variant=(("block_bm", block_bm), ("bn", bn)))
+        with use_backend("reference"):
+            ref = run_attention(attention_block_reference, x, r, p, heads, window, shift)
+        assert rel(out, ref) < 2e-6, shape
+
+
+def test_embed_norm_and_norm_head(interpret_triton):
+    """RDACT's and RRT's (re-)embeddings with their LayerNorms: strided input (the cost read as
+    [B, H·W, D]), K up to 128, and the residual written in the cost's layout."""
+    torch.manual_seed(3)
+    cost = torch.randn(2, 48, 5, 7)  # [B, D, H, W]
+    tokens = cost.flatten(2).transpose(1, 2)  # [B, H·W, D], strided
+    for k_in, n_out, x in ((48, 32, tokens), (128, 8, torch.randn(1, 37, 128))):
+        w, b = torch.randn(n_out, k_in) / k_in ** 0.5, torch.randn(n_out) * 0.1
+        lw, lb = 1 + torch.randn(n_out) * 0.3, torch.randn(n_out) * 0.1
+        with torch.no_grad(), use_backend("triton"):
+            out = embed_norm(x, w, b, lw, lb, 1e-5)
+        assert out.shape == (x.shape[0], x.shape[1], n_out)
+        assert rel(out, embed_norm_reference(x, w, b, lw, lb, 1e-5)) < 2e-6
+    x = torch.randn(2, 35, 32)
+    w, b = torch.randn(48, 32) / 32 ** 0.5, torch.randn(48) * 0.1
+    lw, lb = 1 + torch.randn(32) * 0.3, torch.randn(32) * 0.1
+    with torch.no_grad(), use_backend("triton"):
+        out = norm_head(x, lw, lb, 1e-5, w, b, residual=tokens)
+        out_plain = norm_head(x, lw, lb, 1e-5, w, b)
+    assert out.stride() == tokens.stride()  # in the cost's layout: transposing back is a view
+    assert rel(out, norm_head_reference(x, lw, lb, 1e-5, w, b, tokens)) < 2e-6
+    assert rel(out_plain, norm_head_reference(x, lw, lb, 1e-5, w, b)) < 2e-6
+    torch.library.opcheck(torch.ops.costformer.embed_norm.default, (tokens, torch.randn(32, 48), torch.randn(32),
+                                                                    lw, lb, 1e-5, torch.float32))
+    torch.library.opcheck(torch.ops.costformer.norm_head.default, (x, lw, lb, 1e-5, w, b, tokens.clone().transpose(1, 2).contiguous().transpose(1, 2), torch.float32))
 
 
 @pytest.mark.parametrize("shape", [(2, 3, 5, 7, 8), (1, 1, 6, 9, 64), (3, 11, 4)])

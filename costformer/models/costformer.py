@@ -39,7 +39,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..ops.transformer_block import attention_block, mlp_block
+from ..ops.transformer_block import attention_block, embed_norm, mlp_block, norm_head
 from .attention import WindowAttention3D
 
 
@@ -145,11 +145,15 @@ class RDACT(nn.Module):
         hq, wq = x.shape[3] // ph, x.shape[4] // pw
         e = self.embed.out_channels
         x = x.reshape(b, g, d, hq, ph, wq, pw).permute(0, 2, 3, 5, 1, 4, 6).reshape(b, d, hq, wq, g * ph * pw)
-        x = self.embed_norm(F.linear(x, self.embed.weight.reshape(e, g * ph * pw), self.embed.bias))  # [B, D, h', w', E]
+        k = g * ph * pw
+        en = self.embed_norm
+        x = embed_norm(x.reshape(1, -1, k), self.embed.weight.reshape(e, k), self.embed.bias, en.weight, en.bias,
+                       en.eps).view(b, d, hq, wq, e)  # [B, D, h', w', E]
         for layer in self.layers:
             x = layer(x)
         rec_bias = self.rec.bias.repeat_interleave(ph * pw)  # per output column (g, a, c): the bias of g
-        y = F.linear(self.norm(x), self.rec.weight.reshape(e, g * ph * pw).t(), rec_bias)  # [B, D, h', w', G·ph·pw]
+        y = norm_head(x.reshape(1, -1, e), self.norm.weight, self.norm.bias, self.norm.eps,
+                      self.rec.weight.reshape(e, k).t(), rec_bias)  # [1, B·D·h'·w', G·ph·pw]
         y = y.view(b, d, hq, wq, g, ph, pw).permute(0, 4, 1, 2, 5, 3, 6)  # [B, G, D, h', ph, w', pw], a view
         if pad_h or pad_w:
             return y.reshape(b, g, d, hq * ph, wq * pw)[..., :h, :w] + cost
@@ -188,12 +192,17 @@ class RRT(nn.Module):
             raise ValueError(f"this RRT serves D={self.depth} hypotheses, got a cost with D={cost.shape[1]}")
         # the 1x1 convolutions ``embed`` / ``rer`` as matmuls on channels-last tokens (as in RDACT)
         e, d = self.embed.out_channels, self.depth
-        x = F.linear(cost.permute(0, 2, 3, 1), self.embed.weight.reshape(e, d), self.embed.bias)
-        x = self.embed_norm(x).unsqueeze(1)  # [B, 1, H, W, E]
+        b, _, h, w = cost.shape
+        tokens = cost.flatten(2).transpose(1, 2)  # [B, H·W, D], a view
+        en = self.embed_norm
+        x = embed_norm(tokens, self.embed.weight.reshape(e, d), self.embed.bias, en.weight, en.bias, en.eps)
+        x = x.view(b, 1, h, w, e)  # [B, 1, H, W, E]
         for layer in self.layers:
             x = layer(x)
-        y = F.linear(self.norm(x.squeeze(1)), self.rer.weight.reshape(d, e), self.rer.bias)  # [B, H, W, D]
-        return cost + y.permute(0, 3, 1, 2)  # cost first: the sum keeps its layout
+        # eq. 18 with the residual inside the op; the fused op writes in the cost's layout
+        y = norm_head(x.reshape(b, h * w, e), self.norm.weight, self.norm.bias, self.norm.eps,
+                      self.rer.weight.reshape(d, e), self.rer.bias, residual=tokens)  # [B, H·W, D]
+        return y.transpose(1, 2).reshape(b, d, h, w)
 
 
 def _stage_map(values, stages: Sequence[int], name: str) -> dict[int, object]:

@@ -3,6 +3,9 @@
 ``attention_block`` — ``out = [residual +] proj(window_attention(qkv(LN(x))))``: DA-MSA2 (no
 residual, eq. 12's inner term), DA-MSA1 and the RRT's MSA (with the residual, eqs. 13 and 17).
 ``mlp_block`` — ``out = x + fc2(gelu(fc1(LN(x))))`` (eqs. 14 and 17).
+``embed_norm`` — ``LN(x Wᵀ + b)``: RDACT's patch embedding (eq. 5) and RRT's 1x1 embedding with
+their LayerNorms; ``norm_head`` — ``[residual +] LN(x) Wᵀ + b``: the final LayerNorm with REC / RER
+(eqs. 6, 18), RRT's residual included, written straight into the cost's layout.
 
 The reference is the composition the modules always computed (``F.layer_norm``, ``F.linear``,
 :func:`~costformer.ops.window_attention` through its own backend switch, ``F.linear``, ``+``),
@@ -64,7 +67,7 @@ def _needs_grad(*tensors) -> bool:
     return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
 
 
-def _fused_blocks_reason(x: torch.Tensor, *tensors) -> Optional[str]:
+def _fused_blocks_reason(x: torch.Tensor, *tensors, max_channels: int = MAX_FUSED_CHANNELS) -> Optional[str]:
     """``None`` when the fused blocks may run for these inputs, else why not (shared by both blocks)."""
     if os.environ.get("COSTFORMER_FUSED_BLOCKS", "1") == "0":
         return "COSTFORMER_FUSED_BLOCKS=0"
@@ -73,8 +76,8 @@ def _fused_blocks_reason(x: torch.Tensor, *tensors) -> Optional[str]:
     backend = get_backend()
     if backend not in ("triton", "auto") or (backend == "auto" and not x.is_cuda):
         return f"backend {backend!r} on {x.device.type}"
-    if x.shape[-1] > MAX_FUSED_CHANNELS:
-        return f"{x.shape[-1]} channels (> {MAX_FUSED_CHANNELS})"
+    if x.shape[-1] > max_channels:
+        return f"{x.shape[-1]} channels (> {max_channels})"
     if any(t is not None and t.device != x.device for t in tensors):
         return "tensors on different devices"
     return None
@@ -186,3 +189,105 @@ def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_b
         x.contiguous(), ln_weight, ln_bias, float(eps), fc1_weight.to(dt).contiguous(), fc1_bias.to(dt).contiguous(),
         fc2_weight.to(dt).contiguous(), fc2_bias.to(dt).contiguous(),
         x.dtype if x.dtype == dt else torch.promote_types(x.dtype, dt))
+
+
+# ----------------------------------------------------------------------------------------------
+# The plug-ins' embeddings and re-embeddings with their LayerNorms (RDACT: eq. 5 patch embedding +
+# LN, LN + REC; RRT: 1x1 embedding + LN, LN + RER, eq. 18's residual): one kernel each at inference.
+
+
+def embed_norm_reference(x, weight, bias, ln_weight, ln_bias, eps):
+    """``[B, P, K]`` → ``LN(x Wᵀ + b)`` ``[B, P, N]``."""
+    return F.layer_norm(F.linear(x, weight, bias), (weight.shape[0],), ln_weight, ln_bias, eps)
+
+
+def norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, residual=None):
+    """``[B, P, K]`` → ``[residual +] LN(x) Wᵀ + b`` ``[B, P, N]``."""
+    y = F.linear(F.layer_norm(x, (x.shape[-1],), ln_weight, ln_bias, eps), weight, bias)
+    return y if residual is None else residual + y
+
+
+@torch.library.custom_op("costformer::embed_norm", mutates_args=())
+def _embed_norm_op(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, ln_weight: torch.Tensor,
+                   ln_bias: torch.Tensor, eps: float, out_dtype: torch.dtype) -> torch.Tensor:
+    """Fused ``LN(x Wᵀ + b)``: ``[B, P, K]`` (any strides) → contiguous ``[B, P, N]``."""
+    kernels = _triton_kernels(x.device.type)
+    up = _upcast_for_interpreter(kernels, weight) or _upcast_for_interpreter(kernels, x)
+    f = (lambda t: t.float()) if up else (lambda t: t)
+    b, p, _ = x.shape
+    out = torch.empty((b, p, weight.shape[0]), dtype=torch.float32 if up else out_dtype, device=x.device)
+    kernels.linear_norm_forward(f(x), p, x.stride(), out, out.stride(), f(weight), f(bias), f(ln_weight), f(ln_bias),
+                                eps, norm_input=False)
+    return out.to(out_dtype) if up else out
+
+
+@_embed_norm_op.register_fake
+def _(x, weight, bias, ln_weight, ln_bias, eps, out_dtype):
+    return x.new_empty((x.shape[0], x.shape[1], weight.shape[0]), dtype=out_dtype)
+
+
+def _like_residual(residual: torch.Tensor, dtype) -> torch.Tensor:
+    return torch.empty_strided(residual.shape, residual.stride(), dtype=dtype, device=residual.device)
+
+
+@torch.library.custom_op("costformer::norm_head", mutates_args=())
+def _norm_head_op(x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float, weight: torch.Tensor,
+                  bias: torch.Tensor, residual: Optional[torch.Tensor], out_dtype: torch.dtype) -> torch.Tensor:
+    """Fused ``[residual +] LN(x) Wᵀ + b``: ``[B, P, K]`` → ``[B, P, N]`` (the residual's strides, else contiguous)."""
+    kernels = _triton_kernels(x.device.type)
+    up = _upcast_for_interpreter(kernels, weight) or _upcast_for_interpreter(kernels, x)
+    f = (lambda t: None if t is None else t.float()) if up else (lambda t: t)
+    b, p, _ = x.shape
+    dt = torch.float32 if up else out_dtype
+    out = _like_residual(residual, dt) if residual is not None else torch.empty((b, p, weight.shape[0]), dtype=dt,
+                                                                                 device=x.device)
+    kernels.linear_norm_forward(f(x), p, x.stride(), out, out.stride(), f(weight), f(bias), f(ln_weight), f(ln_bias),
+                                eps, norm_input=True, residual=f(residual))
+    return out.to(out_dtype) if up else out
+
+
+@_norm_head_op.register_fake
+def _(x, ln_weight, ln_bias, eps, weight, bias, residual, out_dtype):
+    if residual is not None:
+        return torch.empty_strided(residual.shape, residual.stride(), dtype=out_dtype, device=residual.device)
+    return x.new_empty((x.shape[0], x.shape[1], weight.shape[0]), dtype=out_dtype)
+
+
+MAX_FUSED_LINEAR = 128  # K and N of the embeddings (RDACT: G·ph·pw = 128 at G = 8)
+
+
+def _linear_reason(x, weight, *tensors) -> Optional[str]:
+    reason = _fused_blocks_reason(x, weight, *tensors, max_channels=MAX_FUSED_LINEAR)
+    if reason is None and any(t is None for t in tensors):
+        reason = "missing LayerNorm affine parameters or bias"
+    if reason is None and x.dim() != 3:
+        reason = f"x must be [B, P, K], got {tuple(x.shape)}"
+    if reason is None and max(weight.shape) > MAX_FUSED_LINEAR:
+        reason = f"weight {tuple(weight.shape)} (> {MAX_FUSED_LINEAR})"
+    if reason is None and x.dtype not in (torch.float32, torch.bfloat16, torch.float16):
+        reason = f"dtype {x.dtype}"
+    if reason is None and not x.is_cuda and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
+        reason = "not CUDA and TRITON_INTERPRET is not set"
+    return reason
+
+
+def embed_norm(x: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float) -> torch.Tensor:
+    """``[B, P, K]`` → ``LN(x Wᵀ + b)`` ``[B, P, N]``; one fused kernel where it can be, else the reference."""
+    if _linear_reason(x, weight, bias, ln_weight, ln_bias) is not None:
+        return embed_norm_reference(x, weight, bias, ln_weight, ln_bias, eps)
+    dt = _compute_dtype(x)
+    out_dtype = torch.float32 if torch.is_autocast_enabled(x.device.type) else x.dtype  # layer_norm autocasts to fp32
+    return torch.ops.costformer.embed_norm(x, weight.to(dt).contiguous(), bias.to(dt).contiguous(), ln_weight,
+                                           ln_bias, float(eps), out_dtype)
+
+
+def norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, residual=None) -> torch.Tensor:
+    """``[B, P, K]`` → ``[residual +] LN(x) Wᵀ + b`` ``[B, P, N]``; fused where it can be, else the reference."""
+    if _linear_reason(x, weight, bias, ln_weight, ln_bias, *(() if residual is None else (residual,))) is not None:
+        return norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, residual)
+    if residual is not None and residual.shape != (x.shape[0], x.shape[1], weight.shape[0]):
+        raise ValueError(f"residual {tuple(residual.shape)} does not match the output {(x.shape[0], x.shape[1], weight.shape[0])}")
+    dt = _compute_dtype(x)
+    out_dtype = dt if residual is None or residual.dtype == dt else torch.promote_types(residual.dtype, dt)
+    return torch.ops.costformer.norm_head(x, ln_weight, ln_bias, float(eps), weight.to(dt).contiguous(),
+                                          bias.to(dt).contiguous(), residual, out_dtype)
