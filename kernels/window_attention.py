@@ -601,13 +601,15 @@ def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weig
     if m == 0:
         return out
     hidp = max(16, _next_pow2(hid))
-    bm = 32 if hidp <= 128 else 16
+    # no spills (ptxas -v, sm_90a): 32 rows up to a hidden size of 64, 16 rows above, 8 warps at 256
+    bm = 32 if hidp <= 64 else 16
+    warps = 8 if hidp >= 256 else 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
     prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if fc1_weight.dtype == torch.float32 else "tf32"
     _mlp_block_kernel[(-(-m // bm),)](
         x, out, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, m, float(eps),
-        C=c, CP=max(16, _next_pow2(c)), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=4,
+        C=c, CP=max(16, _next_pow2(c)), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=warps,
     )
     return out
 
