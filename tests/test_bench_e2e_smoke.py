@@ -68,3 +68,19 @@ def test_window_attention_table_renders(tmp_path):
     for rows in tables:
         assert len({row.count("|") for row in rows}) == 1, rows
     assert "| infer/x | float32 | 5 |" in t.stdout
+
+
+def test_compile_check_for_sm90a():
+    """The GPU compiler accepts what the interpreter ran: the MLP block configurations of the
+    paper's shapes compile for sm_90a offline (Triton's front end + its bundled ptxas, no GPU)."""
+    import os
+
+    import pytest
+    import triton
+
+    if not os.path.exists(os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")):
+        pytest.skip("this Triton has no bundled ptxas")
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "compile_check.py"), "--only", "_mlp_block_kernel"],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "0 failed to compile" in r.stdout

@@ -1,0 +1,139 @@
+"""Compile every Triton kernel configuration the paper's shapes use for an sm_90a target, without a GPU.
+
+Triton's interpreter accepts what the GPU compiler rejects (dot sizes, layouts), so a kernel can pass
+every CPU test and fail to compile on the first device call. This script runs Triton's front end
+and ``ptxas -v`` on this machine for each distinct configuration of CostFormer-PatchmatchNet at
+1152x864 inference and 640x512 batch-4 training, in fp32 and bf16, and reports registers, spill
+bytes and shared memory per configuration. It also shows whether a change moved register pressure.
+This is not a timing: only ``bench_window_attention.py`` on a GPU says what is fast.
+
+    python benchmarks/compile_check.py                 # every configuration, table to stdout
+    python benchmarks/compile_check.py --out benchmarks/results/compile_check_sm90a.json
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import inspect
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(path: Path, name: str):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_stages: int, arch: int) -> dict:
+    """Front end + ptxas for one configuration: registers, spill bytes, shared memory (or the error)."""
+    import triton
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource
+
+    fn = getattr(kern, kname)
+    params = list(inspect.signature(fn.fn).parameters)
+    sig = {}
+    for p in params:
+        if p in consts:
+            sig[p] = "constexpr"
+        elif p.endswith("_ptr"):
+            sig[p] = "*fp32" if p in ("bias_ptr", "part_ptr", "lnw_ptr", "lnb_ptr") else ptr
+        elif p in ("scale", "eps"):
+            sig[p] = "fp32"
+        else:
+            sig[p] = "i32"
+    row = dict(kernel=kname, consts=consts, ptr=ptr, num_warps=num_warps, num_stages=num_stages)
+    try:
+        src = ASTSource(fn=fn, signature=sig, constexprs={(params.index(n),): v for n, v in consts.items()})
+        cc = triton.compile(src, target=GPUTarget("cuda", arch, 32), options={"num_warps": num_warps, "num_stages": num_stages})
+    except Exception as e:  # a GPU-compile error the interpreter never shows
+        row["error"] = f"{type(e).__name__}: {str(e)[:300]}"
+        return row
+    ptxas = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
+    with tempfile.TemporaryDirectory() as tmp:
+        ptx = Path(tmp) / "k.ptx"
+        ptx.write_text(cc.asm["ptx"])
+        out = subprocess.run([ptxas, "-v", f"--gpu-name=sm_{arch}a", str(ptx), "-o", str(Path(tmp) / "k.cubin")],
+                             capture_output=True, text=True).stderr
+    regs = re.search(r"Used (\d+) registers", out)
+    spill = re.search(r"(\d+) bytes spill stores", out)
+    row.update(registers=int(regs.group(1)) if regs else None, spill_bytes=int(spill.group(1)) if spill else None,
+               shared_bytes=int(cc.metadata.shared))
+    return row
+
+
+def configurations(kern, bench) -> list[tuple]:
+    """Distinct (kernel, constexprs, pointer dtype, warps, stages) of every paper case."""
+    seen, out = set(), []
+    for case in bench.paper_cases(include_large=True):
+        b, d, h, w = case["shape"]
+        heads, hd = case["heads"], case["head_dim"]
+        c = heads * hd
+        from costformer.ops.window_attention import effective_window
+
+        win, shift = effective_window((d, h, w), case["window"], case["shift"])
+        for dtype, ptr in ((torch.float32, "*fp32"), (torch.bfloat16, "*bf16")):
+            pl = kern._plan((d, h, w), tuple(win), tuple(shift), tuple(case["window"]), heads, hd, dtype)
+            common = dict(NH=heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], PREC=pl["prec"])
+            cfgs = [
+                ("_fwd_kernel", dict(common, BM=pl["fwd_bm"], BN=pl["bn"]), pl["num_warps"], pl["fwd_stages"]),
+                ("_bwd_kernel", dict(common, BM=pl["bm"], DBIAS=True, ITERS=1), pl["bwd_warps"], 3),
+            ]
+            if c <= 64:
+                cp = max(16, kern._next_pow2(c))
+                for has_res in (True, False):
+                    cfgs.append(("_attn_block_kernel", dict(common, C=c, CP=cp, BM=pl["block_bm"], BN=pl["bn"],
+                                                            HAS_RES=has_res), pl["num_warps"], pl["fwd_stages"]))
+                hid = 4 * c
+                hidp = max(16, kern._next_pow2(hid))
+                cfgs.append(("_mlp_block_kernel", dict(C=c, CP=cp, HID=hid, HIDP=hidp, BM=32 if hidp <= 64 else 16,
+                                                       PREC=pl["prec"]), 8 if hidp >= 256 else 4, 3))
+            for kname, consts, warps, stages in cfgs:
+                key = (kname, tuple(sorted(consts.items())), ptr, warps, stages)
+                if key not in seen:
+                    seen.add(key)
+                    out.append((kname, consts, ptr, warps, stages))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--arch", type=int, default=90)
+    ap.add_argument("--only", default="", help="comma-separated kernel names")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args()
+    sys.path.insert(0, str(ROOT))
+    kern = _load(ROOT / "kernels" / "window_attention.py", "_compile_check_kernels")
+    bench = _load(ROOT / "benchmarks" / "bench_window_attention.py", "_compile_check_bench")
+    only = set(filter(None, args.only.split(",")))
+    rows = []
+    for kname, consts, ptr, warps, stages in configurations(kern, bench):
+        if only and kname not in only:
+            continue
+        row = compile_one(kern, kname, consts, ptr, warps, stages, args.arch)
+        rows.append(row)
+        shown = {k: v for k, v in consts.items() if k not in ("PREC",)}
+        result = row.get("error") or f"regs {row['registers']:3d}  spill {row['spill_bytes']:5d} B  shared {row['shared_bytes'] // 1024:4d} KB"
+        print(f"{kname:20s} {ptr:6s} w{warps} s{stages} {json.dumps(shown):90s} {result}", flush=True)
+    errors = [r for r in rows if "error" in r]
+    spilling = [r for r in rows if (r.get("spill_bytes") or 0) > 0]
+    print(f"{len(rows)} configurations for sm_{args.arch}a: {len(errors)} failed to compile, {len(spilling)} spill")
+    if args.out:
+        command = " ".join(["python", os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
+        Path(args.out).write_text(json.dumps({"command": command, "arch": f"sm_{args.arch}a", "rows": rows}, indent=1))
+    return 1 if errors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
