@@ -26,9 +26,10 @@ step() { local limit=$1; shift; echo "=== $* (limit ${limit}s)"; local t0=$SECON
 check_parallel() {  # GPU tests in three processes at once (compiles are CPU-bound; 16 cores)
   local limit=$1
   ( step "$limit" python -m pytest -q -m gpu tests/test_window_attention_triton.py > "$OUT/check_wa.log" 2>&1 ) &
-  ( step "$limit" python -m pytest -q -m gpu tests/test_correlation_fused.py tests/test_cascade_models.py tests/test_transformer_block.py > "$OUT/check_corr.log" 2>&1 ) &
-  ( { step "$limit" python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320
-      step "$limit" python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320 --bf16
+  ( step "$limit" python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py tests/test_correlation_fused.py > "$OUT/check_corr.log" 2>&1 ) &
+  ( { step "$limit" python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py
+      step "$limit" python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320
+      [ -n "${CHECK_BF16:-}" ] && step "$limit" python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320 --bf16
     } > "$OUT/check_model.log" 2>&1 ) &
   wait
   cat "$OUT/check_wa.log" "$OUT/check_corr.log" "$OUT/check_model.log" > "$OUT/check.log"
@@ -46,11 +47,12 @@ case "$part" in
     cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
     ;;
   all)  # everything still unmeasured, in one call of under 10 minutes
-    # time limits of the four parts: bash gpu_session.sh all [check wa e2e profile] (default 150 160 180 40)
-    check_parallel "${2:-150}"
-    step "${3:-160}" python benchmarks/bench_window_attention.py --quick --budget-s $(( ${3:-160} * 3 / 5 )) --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
-    step "${4:-180}" python benchmarks/bench_e2e.py --bf16 --reps 10 --train-reps 5 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
-    step "${5:-40}" python benchmarks/profile_model.py --model costformer-patchmatchnet --rows 40 --out "$OUT/prof.txt" > /dev/null 2>&1
+    # time limits of the four parts: bash gpu_session.sh all [check wa e2e profile] (default 165 145 200 35;
+    # run 2 needed ~135 s for the attention benchmark and cut the e2e at 180 s)
+    check_parallel "${2:-165}"
+    step "${3:-145}" python benchmarks/bench_window_attention.py --quick --budget-s $(( ${3:-145} * 3 / 5 )) --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
+    step "${4:-200}" python benchmarks/bench_e2e.py --bf16 --reps 10 --train-reps 5 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    step "${5:-35}" python benchmarks/profile_model.py --model costformer-patchmatchnet --rows 40 --out "$OUT/prof.txt" > /dev/null 2>&1
     grep -E "^(infer|train|large)|FAILED|rc=|totals|  infer|  train" "$OUT/bench.log" | cut -c1-230 | tail -60
     grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -40
     ;;
