@@ -114,6 +114,8 @@ def main() -> int:
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT))
+    # Triton decides at definition time: interpreted kernels (TRITON_INTERPRET=1, as CI sets) cannot compile
+    os.environ.pop("TRITON_INTERPRET", None)
     kern = _load(ROOT / "kernels" / "window_attention.py", "_compile_check_kernels")
     bench = _load(ROOT / "benchmarks" / "bench_window_attention.py", "_compile_check_bench")
     only = set(filter(None, args.only.split(",")))
