@@ -70,7 +70,18 @@ def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_st
     spill = re.search(r"(\d+) bytes spill stores", out)
     row.update(registers=int(regs.group(1)) if regs else None, spill_bytes=int(spill.group(1)) if spill else None,
                shared_bytes=int(cc.metadata.shared))
+    if regs is None:  # the front end compiled; this ptxas said nothing usable (e.g. an older one than the PTX)
+        row["ptxas"] = out.strip()[-300:]
     return row
+
+
+def _describe(row: dict) -> str:
+    if "error" in row:
+        return row["error"]
+    shared = f"shared {row['shared_bytes'] // 1024:4d} KB"
+    if row.get("registers") is None:
+        return f"compiled; ptxas gave no register count ({row.get('ptxas', '')[:120]}); {shared}"
+    return f"regs {row['registers']:3d}  spill {row['spill_bytes']:5d} B  {shared}"
 
 
 def configurations(kern, bench) -> list[tuple]:
@@ -126,7 +137,7 @@ def main() -> int:
         row = compile_one(kern, kname, consts, ptr, warps, stages, args.arch)
         rows.append(row)
         shown = {k: v for k, v in consts.items() if k not in ("PREC",)}
-        result = row.get("error") or f"regs {row['registers']:3d}  spill {row['spill_bytes']:5d} B  shared {row['shared_bytes'] // 1024:4d} KB"
+        result = _describe(row)
         print(f"{kname:20s} {ptr:6s} w{warps} s{stages} {json.dumps(shown):90s} {result}", flush=True)
     errors = [r for r in rows if "error" in r]
     spilling = [r for r in rows if (r.get("spill_bytes") or 0) > 0]
