@@ -13,6 +13,7 @@ This is not a timing: only ``bench_window_attention.py`` on a GPU says what is f
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import inspect
 import json
@@ -43,6 +44,7 @@ def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_st
 
     fn = getattr(kern, kname)
     params = list(inspect.signature(fn.fn).parameters)
+    consts = {k: v for k, v in consts.items() if k in params}  # an older kernel file may lack a knob
     sig = {}
     for p in params:
         if p in consts:
@@ -98,19 +100,21 @@ def configurations(kern, bench) -> list[tuple]:
             pl = kern._plan((d, h, w), tuple(win), tuple(shift), tuple(case["window"]), heads, hd, dtype)
             common = dict(NH=heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], PREC=pl["prec"])
             cfgs = [
-                ("_fwd_kernel", dict(common, BM=pl["fwd_bm"], BN=pl["bn"]), pl["num_warps"], pl["fwd_stages"]),
+                ("_fwd_kernel", dict(common, BM=pl.get("fwd_bm", pl["bm"]), BN=pl.get("bn")), pl["num_warps"],
+                 pl.get("fwd_stages", 3)),
                 ("_bwd_kernel", dict(common, BM=pl["bm"], DBIAS=True, ITERS=1), pl["bwd_warps"], 3),
             ]
-            if c <= 64:
+            if c <= 64 and hasattr(kern, "_attn_block_kernel"):
                 cp = max(16, kern._next_pow2(c))
                 for has_res in (True, False):
-                    cfgs.append(("_attn_block_kernel", dict(common, C=c, CP=cp, BM=pl["block_bm"], BN=pl["bn"],
-                                                            HAS_RES=has_res), pl["num_warps"], pl["fwd_stages"]))
+                    cfgs.append(("_attn_block_kernel", dict(common, C=c, CP=cp, BM=pl.get("block_bm", pl["bm"]),
+                                                            BN=pl.get("bn"), HAS_RES=has_res), pl["num_warps"],
+                                 pl.get("fwd_stages", 3)))
                 hid = 4 * c
                 hidp = max(16, kern._next_pow2(hid))
                 cfgs.append(("_mlp_block_kernel", dict(C=c, CP=cp, HID=hid, HIDP=hidp, BM=32 if hidp <= 64 else 16,
                                                        PREC=pl["prec"]), 8 if hidp >= 256 else 4, 3))
-            for kname, consts, warps, stages in cfgs:
+            for kname, consts, warps, stages in cfgs + _embedding_cfgs(kern, pl["prec"]):
                 key = (kname, tuple(sorted(consts.items())), ptr, warps, stages)
                 if key not in seen:
                     seen.add(key)
@@ -118,16 +122,46 @@ def configurations(kern, bench) -> list[tuple]:
     return out
 
 
+@functools.lru_cache(maxsize=1)
+def _embedding_shapes() -> tuple:
+    """(K, N, NORM_IN, HAS_RES) of every (re-)embedding of CostFormer-PatchmatchNet, from its weights."""
+    from costformer import build_model
+
+    model = build_model("costformer-patchmatchnet").backbone
+    shapes = []
+    for m in model.cost_transformers.values():
+        e, k = m.embed.out_channels, m.embed.weight[0].numel()
+        shapes += [(k, e, False, False), (e, k, True, False)]
+    for m in model.regression_transformers.values():
+        e, d = m.embed.out_channels, m.depth
+        shapes += [(d, e, False, False), (e, d, True, True)]
+    return tuple(dict.fromkeys(shapes))
+
+
+def _embedding_cfgs(kern, prec: str) -> list[tuple]:
+    """``_linear_norm_kernel`` at every (re-)embedding of CostFormer-PatchmatchNet (from the model's weights)."""
+    if not hasattr(kern, "_linear_norm_kernel"):
+        return []
+    out = []
+    for k, n, norm_in, has_res in _embedding_shapes():
+        kp, np_ = max(16, kern._next_pow2(k)), max(16, kern._next_pow2(n))
+        out.append(("_linear_norm_kernel", dict(K=k, KP=kp, N=n, NP=np_, BM=32 if kp * np_ <= 64 * 64 else 16,
+                                                     NORM_IN=norm_in, HAS_RES=has_res, PREC=prec), 4, 3))
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--only", default="", help="comma-separated kernel names")
+    ap.add_argument("--kernels", default=str(ROOT / "kernels" / "window_attention.py"),
+                    help="the kernel file (e.g. an older one from `git show REV:kernels/window_attention.py`)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     sys.path.insert(0, str(ROOT))
     # Triton decides at definition time: interpreted kernels (TRITON_INTERPRET=1, as CI sets) cannot compile
     os.environ.pop("TRITON_INTERPRET", None)
-    kern = _load(ROOT / "kernels" / "window_attention.py", "_compile_check_kernels")
+    kern = _load(Path(args.kernels), "_compile_check_kernels")
     bench = _load(ROOT / "benchmarks" / "bench_window_attention.py", "_compile_check_bench")
     only = set(filter(None, args.only.split(",")))
     rows = []

@@ -17,9 +17,9 @@ copy) and writing ``out`` ``[B, D, H, W, C]`` (contiguous):
   ``BN`` with FlashAttention's online softmax, so only a ``[BM, BN]`` score tile is live, and it
   runs unpipelined (one stage). The first version held a ``[BM, BLOCK]`` tile and the tile's
   keys; at 2x7x7 windows it used 255 registers, 556 bytes of spills and 70 KB of shared memory
-  (ptxas -v, sm_90a) and ran 200-400x above the memory floor on the H100 (run 2). The
-  online-softmax forward uses 172 registers, no spills and 12 KB (same check). Its timing is
-  pending (``bench_window_attention.py``);
+  (``benchmarks/compile_check.py``, sm_90a) and ran 200-400x above the memory floor on the H100
+  (run 2). The online-softmax forward uses 172 registers, no spills and 12 KB (same check). Its
+  timing is pending (``bench_window_attention.py``);
 * every product is a ``tl.dot`` with the head dim zero-padded to ``HDP >= 16`` (the GPU needs
   K >= 16): fp32 inputs use ``tf32x3`` (three tf32 products, fp32-level accuracy) by default,
   16-bit inputs the tensor cores directly with fp32 accumulation, P and dS rounded to the input
@@ -323,11 +323,11 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     # forward: query chunk and key chunk of the online softmax (registers: a [fwd_bm, bn] score tile)
     fwd_bm = min(block, variant.get("fwd_bm") or int(os.environ.get("COSTFORMER_WA_FWD_BM", 0)) or 64)
     # the fused attention block holds LayerNorm'd rows and projections too: smaller query chunks
-    # (ptxas, sm_90a, 2x7x7 windows, E = 8: 40 bytes of spills at 32 rows, 296 at 64)
+    # (compile_check.py, 2x7x7 windows, E = 8: 40 bytes of spills at 32 rows; a one-off check gave ~300 at 64)
     block_bm = min(block, variant.get("block_bm") or int(os.environ.get("COSTFORMER_WA_BLOCK_BM", 0)) or 32)
     bn = min(block, variant.get("bn") or int(os.environ.get("COSTFORMER_WA_BN", 0)) or 32)
     # one stage: Triton's default software pipelining of the key loop (3 stages) doubled the live
-    # registers (ptxas, sm_90a: 255 and spills at 3 stages, 172 and none at 1, for 2x7x7 windows)
+    # registers (a one-off ptxas check, sm_90a, 2x7x7 windows: 255 and spills at 3 stages, 172 and none at 1)
     fwd_stages = variant.get("fwd_stages") or int(os.environ.get("COSTFORMER_WA_FWD_STAGES", 0)) or 1
     num_warps = 4 if block >= 64 else 2
     bwd_warps = variant.get("bwd_warps") or int(os.environ.get("COSTFORMER_WA_BWD_WARPS", 0)) or num_warps
