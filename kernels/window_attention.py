@@ -57,38 +57,60 @@ def is_interpreted() -> bool:
 
 
 @triton.jit
-def _tokens(r, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW,
-            D, H, W, DP, HP, WP, TSD, TSH, G: tl.constexpr, N_PAD: tl.constexpr):
+def _tokens(r, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP,
+            N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, TSD: tl.constexpr,
+            TSH: tl.constexpr, SHIFTED: tl.constexpr, I64: tl.constexpr, G: tl.constexpr, N_PAD: tl.constexpr):
     """Per tile row: ``key`` (window slot and shift region: equal keys may attend), ``lin`` (the
     token's table position: a pair's table row is ``lin_q - lin_k + T0``), original b, d, h, w
-    coordinates and validity (a real token of a real window)."""
-    g = r // N_PAD
+    coordinates (int64 only with I64) and validity (a real token of a real window).
+
+    The window shape is constexpr, so the in-window split of ``t`` is shifts and multiplies; with
+    one window per program (G = 1) the window's coordinates are per-program scalars. Run 2's
+    version took every size at run time: ~80 integer divisions per thread, 3,800 SASS
+    instructions of which ~95 % integer (nvdisasm, sm_90a, RRT stage 1 bf16)."""
     t = r % N_PAD
-    win = tile * G + g
-    t_ok = (t < N) & (win < n_windows)
     iw = t % WW
     ih = (t // WW) % WH
     idd = t // (WW * WH)
+    if G == 1:
+        g = 0
+        win = tile
+    else:
+        g = r // N_PAD
+        win = tile * G + g
+    t_ok = (t < N) & (win < n_windows)
     b = win // nw_batch
     rem = win % nw_batch
     ad = rem // nw_hw
-    ah = (rem // nw_w) % (nw_hw // nw_w)
+    rem = rem % nw_hw
+    ah = rem // nw_w
     aw = rem % nw_w
     pd = ad * WD + idd
     ph = ah * WH + ih
     pw = aw * WW + iw
-    # region of the rolled position (0 inside, 1 / 2 in the wrapped last window), eq. of Swin's mask
-    reg = ((pd >= DP - WD).to(tl.int32) + (pd >= DP - SD).to(tl.int32)) * 9
-    reg += ((ph >= HP - WH).to(tl.int32) + (ph >= HP - SH).to(tl.int32)) * 3
-    reg += (pw >= WP - WW).to(tl.int32) + (pw >= WP - SW).to(tl.int32)
-    od = pd + SD
-    od = tl.where(od >= DP, od - DP, od)
-    oh = ph + SH
-    oh = tl.where(oh >= HP, oh - HP, oh)
-    ow = pw + SW
-    ow = tl.where(ow >= WP, ow - WP, ow)
+    if SHIFTED:
+        # region of the rolled position (0 inside, 1 / 2 in the wrapped last window), eq. of Swin's mask
+        reg = ((pd >= DP - WD).to(tl.int32) + (pd >= DP - SD).to(tl.int32)) * 9
+        reg += ((ph >= HP - WH).to(tl.int32) + (ph >= HP - SH).to(tl.int32)) * 3
+        reg += (pw >= WP - WW).to(tl.int32) + (pw >= WP - SW).to(tl.int32)
+        od = pd + SD
+        od = tl.where(od >= DP, od - DP, od)
+        oh = ph + SH
+        oh = tl.where(oh >= HP, oh - HP, oh)
+        ow = pw + SW
+        ow = tl.where(ow >= WP, ow - WP, ow)
+        key = g * 27 + reg
+    else:
+        od = pd
+        oh = ph
+        ow = pw
+        key = g + t * 0
     valid = t_ok & (od < D) & (oh < H) & (ow < W)
-    return g * 27 + reg, idd * TSD + ih * TSH + iw, b.to(tl.int64), od.to(tl.int64), oh.to(tl.int64), ow.to(tl.int64), valid
+    lin = idd * TSD + ih * TSH + iw
+    if I64:
+        return key, lin, b.to(tl.int64), od.to(tl.int64), oh.to(tl.int64), ow.to(tl.int64), valid
+    else:
+        return key, lin, b, od, oh, ow, valid
 
 
 @triton.jit
@@ -156,8 +178,8 @@ def _finish(acc, l):
     return acc * inv[:, None]
 
 
-_GEOM = ["n_windows", "nw_batch", "nw_hw", "nw_w", "N", "WD", "WH", "WW", "SD", "SH", "SW",
-         "D", "H", "W", "DP", "HP", "WP", "TSD", "TSH", "T0", "scale"]
+# run-time geometry (the window shape, table strides, shift flag and index width are constexpr)
+_GEOM = ["n_windows", "nw_batch", "nw_hw", "nw_w", "SD", "SH", "SW", "D", "H", "W", "DP", "HP", "WP", "scale"]
 _NOSPEC_FWD = _GEOM + [f"s{t}{a}" for t in "qkvo" for a in "bdhw"]
 _NOSPEC_BWD = _GEOM + [f"s{t}{a}" for t in "qkvgx" for a in "bdhw"]
 
@@ -170,8 +192,9 @@ def _fwd_kernel(
     svb, svd, svh, svw, svc,
     sob, sod, soh, sow, soc,
     sbt, sbh,
-    n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW,
-    D, H, W, DP, HP, WP, TSD, TSH, T0, scale,
+    n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, scale,
+    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, TSD: tl.constexpr, TSH: tl.constexpr,
+    T0: tl.constexpr, SHIFTED: tl.constexpr, I64: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, N_PAD: tl.constexpr, G: tl.constexpr,
     BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr,
 ):
@@ -184,8 +207,8 @@ def _fwd_kernel(
         for mc in range(BLOCK // BM):
             rq = mc * BM + tl.arange(0, BM)
             qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
-                rq, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD, TSH,
-                G, N_PAD)
+                rq, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
+                SHIFTED, I64, G, N_PAD)
             qt = _load_heads(q_ptr, qb * sqb + qd * sqd + qh * sqh + qw * sqw, sqc, h, qvalid, HD, HDP)
             m = tl.full([BM], float("-inf"), dtype=tl.float32)
             l = tl.zeros([BM], dtype=tl.float32)
@@ -193,8 +216,8 @@ def _fwd_kernel(
             for kc in range(BLOCK // BN):
                 rk = kc * BN + tl.arange(0, BN)
                 kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                    rk, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD,
-                    TSH, G, N_PAD)
+                rk, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
+                SHIFTED, I64, G, N_PAD)
                 kkey = tl.where(kvalid, kkey, -1)
                 kt = _load_heads(k_ptr, kb * skb + kd * skd + kh * skh + kw * skw, skc, h, kvalid, HD, HDP)
                 vt = _load_heads(v_ptr, kb * svb + kd * svd + kh * svh + kw * svw, svc, h, kvalid, HD, HDP)
@@ -212,8 +235,9 @@ def _bwd_kernel(
     sgb, sgd, sgh, sgw, sgc,
     sxb, sxd, sxh, sxw, sxc,
     sbt, sbh,
-    n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW,
-    D, H, W, DP, HP, WP, TSD, TSH, T0, scale,
+    n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, scale,
+    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, TSD: tl.constexpr, TSH: tl.constexpr,
+    T0: tl.constexpr, SHIFTED: tl.constexpr, I64: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, N_PAD: tl.constexpr, G: tl.constexpr,
     BM: tl.constexpr, PREC: tl.constexpr, DBIAS: tl.constexpr, ITERS: tl.constexpr,
 ):
@@ -229,8 +253,8 @@ def _bwd_kernel(
         for it in range(ITERS):
             tile = pid + it * nprog
             kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                rk, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD, TSH,
-                G, N_PAD)
+                rk, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
+                SHIFTED, I64, G, N_PAD)
             kkey = tl.where(kvalid, kkey, -1)
             kt = _load_heads(k_ptr, kb * skb + kd * skd + kh * skh + kw * skw, skc, h, kvalid, HD, HDP)
             vt = _load_heads(v_ptr, kb * svb + kd * svd + kh * svh + kw * svw, svc, h, kvalid, HD, HDP)
@@ -239,8 +263,8 @@ def _bwd_kernel(
             for mc in range(BLOCK // BM):
                 rq = mc * BM + tl.arange(0, BM)
                 qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
-                    rq, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP,
-                    TSD, TSH, G, N_PAD)
+                rq, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
+                SHIFTED, I64, G, N_PAD)
                 qt = _load_heads(q_ptr, qb * sqb + qd * sqd + qh * sqh + qw * sqw, sqc, h, qvalid, HD, HDP)
                 gt = _load_heads(do_ptr, qb * sgb + qd * sgd + qh * sgh + qw * sgw, sgc, h, qvalid, HD, HDP)
                 gt = gt.to(vt.dtype)
@@ -360,15 +384,17 @@ def _sm_count(index: int) -> int:
     return torch.cuda.get_device_properties(index).multi_processor_count
 
 
-def _common_args(pl, b, size, window, shift, num_heads, scale):
+def _common_args(pl, b, size, window, shift, num_heads, scale, tensors=()):
+    """``(n_windows, run-time geometry args, constexpr geometry)`` of one launch; ``I64`` when an
+    element offset of one of ``tensors`` may pass 2**31 - 1."""
     d, h, w = size
     nwd, nwh, nww = pl["nw"]
     n_windows = b * nwd * nwh * nww
     dp, hp, wp = pl["padded"]
-    return n_windows, [
-        n_windows, nwd * nwh * nww, nwh * nww, nww, pl["n"], *window, *shift,
-        d, h, w, dp, hp, wp, pl["tsd"], pl["tsh"], pl["t0"], float(scale),
-    ]
+    reach = max([sum((n - 1) * st for n, st in zip(t.shape, t.stride())) + 1 for t in tensors if t.numel()] or [0])
+    consts = dict(N=pl["n"], WD=window[0], WH=window[1], WW=window[2], TSD=pl["tsd"], TSH=pl["tsh"], T0=pl["t0"],
+                  SHIFTED=any(int(s) > 0 for s in shift), I64=reach >= 2 ** 31 - 1)
+    return n_windows, [n_windows, nwd * nwh * nww, nwh * nww, nww, *shift, d, h, w, dp, hp, wp, float(scale)], consts
 
 
 def forward(q, k, v, bias_table, num_heads, window, shift, table_window, scale, variant=()):
@@ -380,12 +406,12 @@ def forward(q, k, v, bias_table, num_heads, window, shift, table_window, scale, 
     out = torch.empty((b, d, h, w, c), dtype=q.dtype, device=q.device)
     if out.numel() == 0:
         return out
-    n_windows, args = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale)
+    n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (q, k, v, out))
     n_tiles = -(-n_windows // pl["g"])
     _fwd_kernel[(n_tiles,)](
         q, k, v, out, bias_table,
         *q.stride(), *k.stride(), *v.stride(), *out.stride(), *bias_table.stride(),
-        *args,
+        *args, **geom,
         NH=num_heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], BM=pl["fwd_bm"], BN=pl["bn"],
         PREC=pl["prec"], num_warps=pl["num_warps"], num_stages=pl["fwd_stages"],
     )
@@ -404,7 +430,8 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
     dtable = torch.zeros(bias_table.shape, dtype=bias_table.dtype, device=bias_table.device)
     if dq.numel() == 0:
         return dq, dk, dv, dtable
-    n_windows, args = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale)
+    n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale,
+                                         (q, k, v, grad_out, dq))
     n_tiles = -(-n_windows // pl["g"])
     block = pl["block"]
     sms = _num_sms(q.device)
@@ -421,7 +448,7 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
     _bwd_kernel[(n_prog,)](
         q, k, v, grad_out, bias_table, dq, dk, dv, part,
         *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dx, *bias_table.stride(),
-        *args,
+        *args, **geom,
         NH=num_heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], BM=pl["bm"], PREC=pl["prec"],
         DBIAS=bool(need_dbias), ITERS=iters, num_warps=pl["bwd_warps"],
     )
@@ -498,8 +525,9 @@ def _vec(ptr, off0, R: tl.constexpr, RP: tl.constexpr):
 def _attn_block_kernel(
     x_ptr, res_ptr, o_ptr, lnw_ptr, lnb_ptr, wqkv_ptr, bqkv_ptr, wp_ptr, bp_ptr, bias_ptr,
     sxb, sxd, sxh, sxw, srb, srd, srh, srw, sbt, sbh,
-    n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW,
-    D, H, W, DP, HP, WP, TSD, TSH, T0, scale, eps,
+    n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, scale, eps,
+    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, TSD: tl.constexpr, TSH: tl.constexpr,
+    T0: tl.constexpr, SHIFTED: tl.constexpr, I64: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
     N_PAD: tl.constexpr, G: tl.constexpr, BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr,
     HAS_RES: tl.constexpr,
@@ -514,8 +542,8 @@ def _attn_block_kernel(
     for mc in range(BLOCK // BM):
         rq = mc * BM + tl.arange(0, BM)
         qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
-            rq, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD, TSH,
-            G, N_PAD)
+                rq, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
+                SHIFTED, I64, G, N_PAD)
         xq = _layer_norm_rows(_load_rows(x_ptr, qb * sxb + qd * sxd + qh * sxh + qw * sxw, 1, qvalid, C, CP),
                               lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
         out = tl.zeros([BM, CP], dtype=tl.float32)
@@ -528,8 +556,8 @@ def _attn_block_kernel(
             for kc in range(BLOCK // BN):
                 rk = kc * BN + tl.arange(0, BN)
                 kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                    rk, tile, n_windows, nw_batch, nw_hw, nw_w, N, WD, WH, WW, SD, SH, SW, D, H, W, DP, HP, WP, TSD,
-                    TSH, G, N_PAD)
+                rk, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
+                SHIFTED, I64, G, N_PAD)
                 kkey = tl.where(kvalid, kkey, -1)
                 xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C, CP),
                                       lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
@@ -578,13 +606,13 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
     out = torch.empty((b, d, h, w, c), dtype=out_dtype, device=x.device)
     if out.numel() == 0:
         return out
-    n_windows, args = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale)
-    n_tiles = -(-n_windows // pl["g"])
     res = residual if residual is not None else x
+    n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (x, res, out))
+    n_tiles = -(-n_windows // pl["g"])
     _attn_block_kernel[(n_tiles,)](
         x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table,
         *x.stride()[:4], *res.stride()[:4], *bias_table.stride(),
-        *args, float(eps),
+        *args, float(eps), **geom,
         NH=num_heads, HD=hd, HDP=pl["hdp"], C=c, CP=max(16, _next_pow2(c)), N_PAD=pl["n_pad"], G=pl["g"],
         BM=pl["block_bm"], BN=pl["bn"], PREC=pl["prec"], HAS_RES=residual is not None, num_warps=pl["num_warps"],
         num_stages=pl["fwd_stages"],
