@@ -123,6 +123,9 @@ def _empty_cache():
     counted ~100 MiB of PatchmatchNet's leftovers in CostFormer's peak)."""
     gc.collect()
     if DEVICE == "cuda":
+        clear = getattr(torch._C, "_cuda_clearCublasWorkspaces", None)
+        if clear is not None:  # cuBLAS keeps a workspace per stream it has run on
+            clear()
         torch.cuda.empty_cache()
 
 
@@ -145,9 +148,17 @@ def rel(a, b) -> float:
     return float((a.double() - b.double()).norm() / b.double().norm().clamp_min(1e-30))
 
 
+_CAPTURE_STREAM = None
+
+
 def graphed(fn):
-    """Capture ``fn`` in a CUDA graph (after warm-up on a side stream); returns (replay, outputs)."""
-    s = torch.cuda.Stream()
+    """Capture ``fn`` in a CUDA graph (after warm-up on a side stream); returns (replay, outputs).
+    One side stream for every capture: cuBLAS allocates a workspace for each new stream and keeps
+    it, which run 2 (H100) saw as ~65 MiB more ``allocated_before_MiB`` per model."""
+    global _CAPTURE_STREAM
+    if _CAPTURE_STREAM is None:
+        _CAPTURE_STREAM = torch.cuda.Stream()
+    s = _CAPTURE_STREAM
     s.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(s):
         for _ in range(2):
