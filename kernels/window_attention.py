@@ -57,17 +57,30 @@ def is_interpreted() -> bool:
 
 
 @triton.jit
-def _tokens(r, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP,
-            N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, TSD: tl.constexpr,
-            TSH: tl.constexpr, SHIFTED: tl.constexpr, I64: tl.constexpr, G: tl.constexpr, N_PAD: tl.constexpr):
-    """Per tile row: ``key`` (window slot and shift region: equal keys may attend), ``lin`` (the
-    token's table position: a pair's table row is ``lin_q - lin_k + T0``), original b, d, h, w
+def _roll_axis(a, i, P, WN: tl.constexpr, S: tl.constexpr):
+    """One axis of the cyclic shift for window ``a`` (maybe a per-program scalar) and in-window
+    index ``i``: (wrapped, original coordinate). With ``0 <= S < WN`` only the last window along
+    the axis holds wrapped tokens, those with ``i >= WN - S`` (Swin's mask regions)."""
+    p = a * WN + i
+    if S == 0:
+        return p < 0, p
+    else:
+        wrapped = (a * WN >= P - WN) & (i >= WN - S)
+        return wrapped, p + S - tl.where(wrapped, P, 0)
+
+
+@triton.jit
+def _tokens(r, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP,
+            N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, SD: tl.constexpr,
+            SH: tl.constexpr, SW: tl.constexpr, I64: tl.constexpr, G: tl.constexpr, N_PAD: tl.constexpr):
+    """Per tile row: ``key`` (window slot and shift region: equal keys may attend), ``t`` (the
+    token's index in its window: the dense bias is ``[h, t_q, t_k]``), original b, d, h, w
     coordinates (int64 only with I64) and validity (a real token of a real window).
 
-    The window shape is constexpr, so the in-window split of ``t`` is shifts and multiplies; with
-    one window per program (G = 1) the window's coordinates are per-program scalars. Run 2's
-    version took every size at run time: ~80 integer divisions per thread, 3,800 SASS
-    instructions of which ~95 % integer (nvdisasm, sm_90a, RRT stage 1 bf16)."""
+    The window shape and shift are constexpr, so the in-window split of ``t`` is shifts and
+    multiplies; with one window per program (G = 1) the window's coordinates are per-program
+    scalars. Run 2's version took every size at run time: ~80 integer divisions per thread,
+    3,800 SASS instructions of which ~95 % integer (nvdisasm, sm_90a, RRT stage 1 bf16)."""
     t = r % N_PAD
     iw = t % WW
     ih = (t // WW) % WH
@@ -85,32 +98,15 @@ def _tokens(r, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, 
     rem = rem % nw_hw
     ah = rem // nw_w
     aw = rem % nw_w
-    pd = ad * WD + idd
-    ph = ah * WH + ih
-    pw = aw * WW + iw
-    if SHIFTED:
-        # region of the rolled position (0 inside, 1 / 2 in the wrapped last window), eq. of Swin's mask
-        reg = ((pd >= DP - WD).to(tl.int32) + (pd >= DP - SD).to(tl.int32)) * 9
-        reg += ((ph >= HP - WH).to(tl.int32) + (ph >= HP - SH).to(tl.int32)) * 3
-        reg += (pw >= WP - WW).to(tl.int32) + (pw >= WP - SW).to(tl.int32)
-        od = pd + SD
-        od = tl.where(od >= DP, od - DP, od)
-        oh = ph + SH
-        oh = tl.where(oh >= HP, oh - HP, oh)
-        ow = pw + SW
-        ow = tl.where(ow >= WP, ow - WP, ow)
-        key = g * 27 + reg
-    else:
-        od = pd
-        oh = ph
-        ow = pw
-        key = g + t * 0
+    rd, od = _roll_axis(ad, idd, DP, WD, SD)
+    rh, oh = _roll_axis(ah, ih, HP, WH, SH)
+    rw, ow = _roll_axis(aw, iw, WP, WW, SW)
+    key = g * 8 + rd.to(tl.int32) * 4 + rh.to(tl.int32) * 2 + rw.to(tl.int32) + t * 0
     valid = t_ok & (od < D) & (oh < H) & (ow < W)
-    lin = idd * TSD + ih * TSH + iw
     if I64:
-        return key, lin, b.to(tl.int64), od.to(tl.int64), oh.to(tl.int64), ow.to(tl.int64), valid
+        return key, t, b.to(tl.int64), od.to(tl.int64), oh.to(tl.int64), ow.to(tl.int64), valid
     else:
-        return key, lin, b, od, oh, ow, valid
+        return key, t, b, od, oh, ow, valid
 
 
 @triton.jit
@@ -135,12 +131,27 @@ def _store_heads(ptr, off, sc, h, valid, x, HD: tl.constexpr, HDP: tl.constexpr)
 
 
 @triton.jit
-def _probs(qt, kt, bias_ptr, sbt, sbh, h, qkey, qlin, qvalid, kkey, klin, T0, scale, PREC: tl.constexpr):
+def _bias(bias_ptr, h, tq, tk, mask, N_PAD: tl.constexpr, BIAS: tl.constexpr):
+    """``[rows, cols]`` bias of the pairs (tq, tk) of head ``h``. ``BIAS = (0,)``: ``bias_ptr`` is the
+    dense ``[NH, N_PAD, N_PAD]`` tile of :func:`dense_bias` (an affine read). ``BIAS = (1, NH, WH, WW,
+    TSD, TSH, T0)``: ``bias_ptr`` is the contiguous ``[T, NH]`` table itself, gathered per pair
+    (row ``lin_q - lin_k + T0``, ``lin = d·TSD + h·TSH + w``)."""
+    if BIAS[0] == 0:
+        return tl.load(bias_ptr + (h * N_PAD + tq[:, None]) * N_PAD + tk[None, :], mask=mask, other=0.0)
+    else:
+        lq = (tq // (BIAS[2] * BIAS[3])) * BIAS[4] + ((tq // BIAS[3]) % BIAS[2]) * BIAS[5] + tq % BIAS[3]
+        lk = (tk // (BIAS[2] * BIAS[3])) * BIAS[4] + ((tk // BIAS[3]) % BIAS[2]) * BIAS[5] + tk % BIAS[3]
+        return tl.load(bias_ptr + (lq[:, None] - lk[None, :] + BIAS[6]) * BIAS[1] + h, mask=mask, other=0.0)
+
+
+@triton.jit
+def _probs(qt, kt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD: tl.constexpr, BIAS: tl.constexpr,
+           PREC: tl.constexpr):
     """Softmax rows ``P`` ``[BM, BLOCK]`` (fp32) of ``scale·q kᵀ + B`` with the hard masks; a row
     with no admissible key is all zeros."""
     allowed = (qkey[:, None] == kkey[None, :]) & qvalid[:, None]
     s = _mm(qt, tl.trans(kt), PREC)
-    bias = tl.load(bias_ptr + (qlin[:, None] - klin[None, :] + T0) * sbt + h * sbh, mask=allowed, other=0.0)
+    bias = _bias(bias_ptr, h, qlin, klin, allowed, N_PAD, BIAS)
     s = (s * scale + bias.to(tl.float32)) * 1.4426950408889634
     s = tl.where(allowed, s, float("-inf"))
     m = tl.max(s, 1)
@@ -152,14 +163,14 @@ def _probs(qt, kt, bias_ptr, sbt, sbh, h, qkey, qlin, qvalid, kkey, klin, T0, sc
 
 
 @triton.jit
-def _online_step(qt, kt, vt, bias_ptr, sbt, sbh, h, qkey, qlin, qvalid, kkey, klin, T0, scale, m, l, acc,
-                 PREC: tl.constexpr):
+def _online_step(qt, kt, vt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, m, l, acc,
+                 N_PAD: tl.constexpr, BIAS: tl.constexpr, PREC: tl.constexpr):
     """One key chunk of the forward's online softmax (FlashAttention's recurrence, base 2):
     running row max ``m``, row sum ``l`` and unnormalised output ``acc`` ``[BM, HDP]`` (fp32).
     A row whose keys so far are all masked keeps ``m = -inf``, ``l = 0``, ``acc = 0``."""
-    allowed = (qkey[:, None] == kkey[None, :]) & qvalid[:, None]
+    allowed = qkey[:, None] == kkey[None, :]  # invalid keys carry key -1; invalid query rows are never stored
     s = _mm(qt, tl.trans(kt), PREC)
-    bias = tl.load(bias_ptr + (qlin[:, None] - klin[None, :] + T0) * sbt + h * sbh, mask=allowed, other=0.0)
+    bias = _bias(bias_ptr, h, qlin, klin, allowed, N_PAD, BIAS)
     s = (s * scale + bias.to(tl.float32)) * 1.4426950408889634
     s = tl.where(allowed, s, float("-inf"))
     m_new = tl.maximum(m, tl.max(s, 1))
@@ -179,7 +190,7 @@ def _finish(acc, l):
 
 
 # run-time geometry (the window shape, table strides, shift flag and index width are constexpr)
-_GEOM = ["n_windows", "nw_batch", "nw_hw", "nw_w", "SD", "SH", "SW", "D", "H", "W", "DP", "HP", "WP", "scale"]
+_GEOM = ["n_windows", "nw_batch", "nw_hw", "nw_w", "D", "H", "W", "DP", "HP", "WP", "scale"]
 _NOSPEC_FWD = _GEOM + [f"s{t}{a}" for t in "qkvo" for a in "bdhw"]
 _NOSPEC_BWD = _GEOM + [f"s{t}{a}" for t in "qkvgx" for a in "bdhw"]
 
@@ -191,10 +202,9 @@ def _fwd_kernel(
     skb, skd, skh, skw, skc,
     svb, svd, svh, svw, svc,
     sob, sod, soh, sow, soc,
-    sbt, sbh,
-    n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, scale,
-    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, TSD: tl.constexpr, TSH: tl.constexpr,
-    T0: tl.constexpr, SHIFTED: tl.constexpr, I64: tl.constexpr,
+    n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale,
+    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, SD: tl.constexpr, SH: tl.constexpr,
+    SW: tl.constexpr, I64: tl.constexpr, BIAS: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, N_PAD: tl.constexpr, G: tl.constexpr,
     BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr,
 ):
@@ -207,8 +217,8 @@ def _fwd_kernel(
         for mc in range(BLOCK // BM):
             rq = mc * BM + tl.arange(0, BM)
             qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
-                rq, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
-                SHIFTED, I64, G, N_PAD)
+                rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
+                G, N_PAD)
             qt = _load_heads(q_ptr, qb * sqb + qd * sqd + qh * sqh + qw * sqw, sqc, h, qvalid, HD, HDP)
             m = tl.full([BM], float("-inf"), dtype=tl.float32)
             l = tl.zeros([BM], dtype=tl.float32)
@@ -216,13 +226,13 @@ def _fwd_kernel(
             for kc in range(BLOCK // BN):
                 rk = kc * BN + tl.arange(0, BN)
                 kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                rk, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
-                SHIFTED, I64, G, N_PAD)
+                rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
+                G, N_PAD)
                 kkey = tl.where(kvalid, kkey, -1)
                 kt = _load_heads(k_ptr, kb * skb + kd * skd + kh * skh + kw * skw, skc, h, kvalid, HD, HDP)
                 vt = _load_heads(v_ptr, kb * svb + kd * svd + kh * svh + kw * svw, svc, h, kvalid, HD, HDP)
-                m, l, acc = _online_step(qt, kt, vt, bias_ptr, sbt, sbh, h, qkey, qlin, qvalid, kkey, klin, T0,
-                                         scale, m, l, acc, PREC)
+                m, l, acc = _online_step(qt, kt, vt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, m, l,
+                                         acc, N_PAD, BIAS, PREC)
             _store_heads(o_ptr, qb * sob + qd * sod + qh * soh + qw * sow, soc, h, qvalid, _finish(acc, l), HD, HDP)
 
 
@@ -234,10 +244,9 @@ def _bwd_kernel(
     svb, svd, svh, svw, svc,
     sgb, sgd, sgh, sgw, sgc,
     sxb, sxd, sxh, sxw, sxc,
-    sbt, sbh,
-    n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, scale,
-    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, TSD: tl.constexpr, TSH: tl.constexpr,
-    T0: tl.constexpr, SHIFTED: tl.constexpr, I64: tl.constexpr,
+    n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale,
+    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, SD: tl.constexpr, SH: tl.constexpr,
+    SW: tl.constexpr, I64: tl.constexpr, BIAS: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, N_PAD: tl.constexpr, G: tl.constexpr,
     BM: tl.constexpr, PREC: tl.constexpr, DBIAS: tl.constexpr, ITERS: tl.constexpr,
 ):
@@ -253,8 +262,8 @@ def _bwd_kernel(
         for it in range(ITERS):
             tile = pid + it * nprog
             kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                rk, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
-                SHIFTED, I64, G, N_PAD)
+                rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
+                G, N_PAD)
             kkey = tl.where(kvalid, kkey, -1)
             kt = _load_heads(k_ptr, kb * skb + kd * skd + kh * skh + kw * skw, skc, h, kvalid, HD, HDP)
             vt = _load_heads(v_ptr, kb * svb + kd * svd + kh * svh + kw * svw, svc, h, kvalid, HD, HDP)
@@ -263,12 +272,12 @@ def _bwd_kernel(
             for mc in range(BLOCK // BM):
                 rq = mc * BM + tl.arange(0, BM)
                 qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
-                rq, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
-                SHIFTED, I64, G, N_PAD)
+                rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
+                G, N_PAD)
                 qt = _load_heads(q_ptr, qb * sqb + qd * sqd + qh * sqh + qw * sqw, sqc, h, qvalid, HD, HDP)
                 gt = _load_heads(do_ptr, qb * sgb + qd * sgd + qh * sgh + qw * sgw, sgc, h, qvalid, HD, HDP)
                 gt = gt.to(vt.dtype)
-                p = _probs(qt, kt, bias_ptr, sbt, sbh, h, qkey, qlin, qvalid, kkey, klin, T0, scale, PREC)
+                p = _probs(qt, kt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD, BIAS, PREC)
                 dp = _mm(gt, tl.trans(vt), PREC)
                 delta = tl.sum(p * dp, 1)
                 ds = p * (dp - delta[:, None])
@@ -357,9 +366,21 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     bwd_warps = variant.get("bwd_warps") or int(os.environ.get("COSTFORMER_WA_BWD_WARPS", 0)) or num_warps
     num_warps = variant.get("fwd_warps") or int(os.environ.get("COSTFORMER_WA_FWD_WARPS", 0)) or num_warps
     fp32 = variant.get("fp32") or os.environ.get("COSTFORMER_WA_FP32", "tf32x3")
+    # the bias read: "dense" (a [NH, N_PAD, N_PAD] tile gathered once per call, read affinely) or
+    # "table" (gathered per pair inside the kernel, as in run 2)
+    bias = variant.get("bias") or os.environ.get("COSTFORMER_WA_BIAS", "dense")
+    if bias not in ("dense", "table"):
+        raise ValueError(f"COSTFORMER_WA_BIAS must be 'dense' or 'table', got {bias!r}")
+    # register caps (ptxas --maxrregcount through Triton's maxnreg): occupancy against spills;
+    # none by default until a GPU sweep says otherwise (compile_check: the 2x7x7 bf16 forward at
+    # 193 registers fits 128 with 36 bytes of spills, or 120 and none at 8 warps)
+    fwd_maxnreg = variant.get("fwd_maxnreg") or int(os.environ.get("COSTFORMER_WA_FWD_MAXNREG", 0)) or None
+    bwd_maxnreg = variant.get("bwd_maxnreg") or int(os.environ.get("COSTFORMER_WA_BWD_MAXNREG", 0)) or None
     return dict(
         n=n, n_pad=n_pad, g=g, padded=(dp, hp, wp), nw=(nwd, nwh, nww), tsd=tsd, tsh=tsh, t0=t0,
-        bm=bm, fwd_bm=fwd_bm, block_bm=block_bm, bn=bn, fwd_stages=fwd_stages, hdp=hdp, block=block, num_warps=num_warps, bwd_warps=bwd_warps, prec=fp32 if dtype == torch.float32 else "tf32",
+        bm=bm, fwd_bm=fwd_bm, block_bm=block_bm, bn=bn, fwd_stages=fwd_stages, hdp=hdp, block=block,
+        num_warps=num_warps, bwd_warps=bwd_warps, fwd_maxnreg=fwd_maxnreg, bwd_maxnreg=bwd_maxnreg, bias=bias,
+        prec=fp32 if dtype == torch.float32 else "tf32",
     )
 
 
@@ -391,10 +412,49 @@ def _common_args(pl, b, size, window, shift, num_heads, scale, tensors=()):
     nwd, nwh, nww = pl["nw"]
     n_windows = b * nwd * nwh * nww
     dp, hp, wp = pl["padded"]
+    if any(not 0 <= int(s) < int(k) for s, k in zip(shift, window)):
+        raise ValueError(f"shift {tuple(shift)} must lie in [0, window) per axis, window {tuple(window)}")
     reach = max([sum((n - 1) * st for n, st in zip(t.shape, t.stride())) + 1 for t in tensors if t.numel()] or [0])
-    consts = dict(N=pl["n"], WD=window[0], WH=window[1], WW=window[2], TSD=pl["tsd"], TSH=pl["tsh"], T0=pl["t0"],
-                  SHIFTED=any(int(s) > 0 for s in shift), I64=reach >= 2 ** 31 - 1)
-    return n_windows, [n_windows, nwd * nwh * nww, nwh * nww, nww, *shift, d, h, w, dp, hp, wp, float(scale)], consts
+    consts = dict(N=pl["n"], WD=int(window[0]), WH=int(window[1]), WW=int(window[2]), SD=int(shift[0]),
+                  SH=int(shift[1]), SW=int(shift[2]), I64=reach >= 2 ** 31 - 1)
+    return n_windows, [n_windows, nwd * nwh * nww, nwh * nww, nww, d, h, w, dp, hp, wp, float(scale)], consts
+
+
+@functools.lru_cache(maxsize=256)
+def _bias_index(window, table_window, n_pad, device) -> torch.Tensor:
+    """``[n_pad, n_pad]`` table rows of every (query, key) pair of a (shrunken) window: the
+    relative position ``p_q - p_k`` in the full window's table (eq. 9's B1 / eq. 11's B2); pairs
+    with a padding token point at row 0 (their keys are masked in the kernels)."""
+    wd, wh, ww = window
+    td, th, tw = table_window
+    n = wd * wh * ww
+    t = torch.arange(n_pad)
+    tt = t.clamp(max=n - 1)
+    pos = torch.stack([tt // (wh * ww), (tt // ww) % wh, tt % ww], 1)
+    rel = pos[:, None, :] - pos[None, :, :] + torch.tensor([td - 1, th - 1, tw - 1])
+    idx = (rel[..., 0] * (2 * th - 1) + rel[..., 1]) * (2 * tw - 1) + rel[..., 2]
+    idx = torch.where((t[:, None] < n) & (t[None, :] < n), idx, 0)
+    return idx.to(device)
+
+
+def _bias_operand(pl, bias_table, window, table_window):
+    """(pointer operand, BIAS constexpr) of the kernels' bias read: the dense tile by default,
+    the table itself (gathered per pair in the kernel) with the variant ``bias="table"``."""
+    if pl["bias"] == "table":
+        nh = bias_table.shape[1]
+        return bias_table.contiguous(), (1, nh, int(window[1]), int(window[2]), pl["tsd"], pl["tsh"], pl["t0"])
+    return dense_bias(bias_table, window, table_window, pl["n_pad"]), (0,)
+
+
+def dense_bias(bias_table, window, table_window, n_pad) -> torch.Tensor:
+    """``[NH, n_pad, n_pad]`` bias of every pair of a window, gathered from ``bias_table``
+    ``[T, NH]`` once per call (one small gather) so that the kernels' bias read is affine in
+    (query, key): the per-pair table arithmetic was half the forward's integer instructions
+    (nvdisasm, sm_90a). The index is cached per geometry (built on the first call: warm up
+    before a CUDA-graph capture)."""
+    idx = _bias_index(tuple(int(x) for x in window), tuple(int(x) for x in table_window), int(n_pad),
+                      bias_table.device)
+    return bias_table.t()[:, idx]
 
 
 def forward(q, k, v, bias_table, num_heads, window, shift, table_window, scale, variant=()):
@@ -407,13 +467,14 @@ def forward(q, k, v, bias_table, num_heads, window, shift, table_window, scale, 
     if out.numel() == 0:
         return out
     n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (q, k, v, out))
+    bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
     n_tiles = -(-n_windows // pl["g"])
     _fwd_kernel[(n_tiles,)](
-        q, k, v, out, bias_table,
-        *q.stride(), *k.stride(), *v.stride(), *out.stride(), *bias_table.stride(),
-        *args, **geom,
+        q, k, v, out, bias_arg,
+        *q.stride(), *k.stride(), *v.stride(), *out.stride(),
+        *args, **geom, BIAS=bias_kind,
         NH=num_heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], BM=pl["fwd_bm"], BN=pl["bn"],
-        PREC=pl["prec"], num_warps=pl["num_warps"], num_stages=pl["fwd_stages"],
+        PREC=pl["prec"], num_warps=pl["num_warps"], num_stages=pl["fwd_stages"], maxnreg=pl["fwd_maxnreg"],
     )
     return out
 
@@ -432,6 +493,7 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
         return dq, dk, dv, dtable
     n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale,
                                          (q, k, v, grad_out, dq))
+    bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
     n_tiles = -(-n_windows // pl["g"])
     block = pl["block"]
     sms = _num_sms(q.device)
@@ -446,11 +508,11 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
     part = torch.empty((n_prog, num_heads, block, block) if need_dbias else (1,), dtype=torch.float32, device=q.device)
     dx = dq.stride()
     _bwd_kernel[(n_prog,)](
-        q, k, v, grad_out, bias_table, dq, dk, dv, part,
-        *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dx, *bias_table.stride(),
-        *args, **geom,
+        q, k, v, grad_out, bias_arg, dq, dk, dv, part,
+        *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dx,
+        *args, **geom, BIAS=bias_kind,
         NH=num_heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], BM=pl["bm"], PREC=pl["prec"],
-        DBIAS=bool(need_dbias), ITERS=iters, num_warps=pl["bwd_warps"],
+        DBIAS=bool(need_dbias), ITERS=iters, num_warps=pl["bwd_warps"], maxnreg=pl["bwd_maxnreg"],
     )
     if need_dbias:
         td, th, tw = table_window
@@ -524,10 +586,10 @@ def _vec(ptr, off0, R: tl.constexpr, RP: tl.constexpr):
 @triton.jit(do_not_specialize=_GEOM + ["sxb", "sxd", "sxh", "sxw", "srb", "srd", "srh", "srw", "eps"])
 def _attn_block_kernel(
     x_ptr, res_ptr, o_ptr, lnw_ptr, lnb_ptr, wqkv_ptr, bqkv_ptr, wp_ptr, bp_ptr, bias_ptr,
-    sxb, sxd, sxh, sxw, srb, srd, srh, srw, sbt, sbh,
-    n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, scale, eps,
-    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, TSD: tl.constexpr, TSH: tl.constexpr,
-    T0: tl.constexpr, SHIFTED: tl.constexpr, I64: tl.constexpr,
+    sxb, sxd, sxh, sxw, srb, srd, srh, srw,
+    n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, eps,
+    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, SD: tl.constexpr, SH: tl.constexpr,
+    SW: tl.constexpr, I64: tl.constexpr, BIAS: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
     N_PAD: tl.constexpr, G: tl.constexpr, BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr,
     HAS_RES: tl.constexpr,
@@ -542,8 +604,8 @@ def _attn_block_kernel(
     for mc in range(BLOCK // BM):
         rq = mc * BM + tl.arange(0, BM)
         qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
-                rq, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
-                SHIFTED, I64, G, N_PAD)
+                rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
+                G, N_PAD)
         xq = _layer_norm_rows(_load_rows(x_ptr, qb * sxb + qd * sxd + qh * sxh + qw * sxw, 1, qvalid, C, CP),
                               lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
         out = tl.zeros([BM, CP], dtype=tl.float32)
@@ -556,8 +618,8 @@ def _attn_block_kernel(
             for kc in range(BLOCK // BN):
                 rk = kc * BN + tl.arange(0, BN)
                 kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                rk, tile, n_windows, nw_batch, nw_hw, nw_w, SD, SH, SW, D, H, W, DP, HP, WP, N, WD, WH, WW, TSD, TSH,
-                SHIFTED, I64, G, N_PAD)
+                rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
+                G, N_PAD)
                 kkey = tl.where(kvalid, kkey, -1)
                 xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C, CP),
                                       lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
@@ -565,8 +627,8 @@ def _attn_block_kernel(
                     + _vec(bqkv_ptr, C + h * HD, HD, HDP)[None, :]
                 vt = _mm(xk, _weight_t(wqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP), PREC) \
                     + _vec(bqkv_ptr, 2 * C + h * HD, HD, HDP)[None, :]
-                m, l, acc = _online_step(qt, kt.to(xq.dtype), vt.to(xq.dtype), bias_ptr, sbt, sbh, h, qkey, qlin,
-                                         qvalid, kkey, klin, T0, scale, m, l, acc, PREC)
+                m, l, acc = _online_step(qt, kt.to(xq.dtype), vt.to(xq.dtype), bias_ptr, h, qkey, qlin,
+                                         qvalid, kkey, klin, scale, m, l, acc, N_PAD, BIAS, PREC)
             o = _finish(acc, l).to(xq.dtype)
             out += _mm(o, _weight_cols_t(wp_ptr, h * HD, C, CP, C, HD, HDP), PREC)
         out += _vec(bp_ptr, 0, C, CP)[None, :]
@@ -608,14 +670,16 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
         return out
     res = residual if residual is not None else x
     n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (x, res, out))
+    bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
     n_tiles = -(-n_windows // pl["g"])
     _attn_block_kernel[(n_tiles,)](
-        x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table,
-        *x.stride()[:4], *res.stride()[:4], *bias_table.stride(),
-        *args, float(eps), **geom,
+        x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias,
+        bias_arg,
+        *x.stride()[:4], *res.stride()[:4],
+        *args, float(eps), **geom, BIAS=bias_kind,
         NH=num_heads, HD=hd, HDP=pl["hdp"], C=c, CP=max(16, _next_pow2(c)), N_PAD=pl["n_pad"], G=pl["g"],
         BM=pl["block_bm"], BN=pl["bn"], PREC=pl["prec"], HAS_RES=residual is not None, num_warps=pl["num_warps"],
-        num_stages=pl["fwd_stages"],
+        num_stages=pl["fwd_stages"], maxnreg=pl["fwd_maxnreg"],
     )
     return out
 
