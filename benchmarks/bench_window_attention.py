@@ -139,14 +139,16 @@ def flex_attention_fn(case, dtype):
     return fn
 
 
-def sweep(bench):
+SWEEP_CASES = "infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s3_D32_E64_shift"
+
+
+def sweep(bench, cases=SWEEP_CASES):
     """Kernel variants at RDACT stage 1 (1152x864, DA-MSA1 shifted) and the RRT E=64 layer."""
     from costformer.ops.window_attention import _triton_kernels, effective_window
 
     kern = _triton_kernels("cuda")
     rows = []
-    picks = [c for c in paper_cases(False) if c["name"] in (
-        "infer1152x864/rdact_s1_D8/damsa1_shift", "infer1152x864/rrt_s3_D32_E64_shift")]
+    picks = [c for c in paper_cases(False) if c["name"] in cases.split(",")]
     for case in picks:
         for dtype in (torch.float32, torch.bfloat16):
             base, q, k, v, table = make_inputs(case, dtype)
@@ -158,7 +160,8 @@ def sweep(bench):
             fwd_variants = [dict(fwd_bm=64, bn=32), dict(fwd_bm=32, bn=32), dict(fwd_bm=128, bn=32, fwd_warps=8),
                             dict(fwd_bm=64, bn=64), dict(fwd_bm=64, bn=32, fwd_stages=2),
                             dict(fwd_bm=64, bn=32, fwd_warps=8), dict(fwd_bm=64, bn=32, fwd_maxnreg=128),
-                            dict(fwd_bm=128, bn=32, fwd_warps=8, fwd_maxnreg=128), dict(fwd_bm=128, bn=64, fwd_warps=8)]
+                            dict(fwd_bm=128, bn=32, fwd_warps=8, fwd_maxnreg=128), dict(fwd_bm=128, bn=64, fwd_warps=8),
+                            dict(fwd_bm=64, bn=32, bias="table")]
             if dtype == torch.float32:
                 fwd_variants.append(dict(fwd_bm=64, bn=32, fp32="tf32"))
             for var in fwd_variants:
@@ -169,7 +172,7 @@ def sweep(bench):
                 rows.append(dict(case=case["name"], dtype=str(dtype), dir="fwd", variant=var, ms=t))
                 print("sweep", rows[-1], flush=True)
             for var in [dict(bm=32, bwd_warps=4), dict(bm=32, bwd_warps=8), dict(bm=16, bwd_warps=4),
-                        dict(bm=16, bwd_warps=8), dict(bm=32, bwd_warps=8, bwd_maxnreg=255)]:
+                        dict(bm=16, bwd_warps=8), dict(bm=32, bwd_warps=8, bwd_maxnreg=255), dict(bm=32, bias="table")]:
                 try:
                     t = bench(lambda: kern.backward(g, q, k, v, table, case["heads"], win, shift, case["window"],
                                                     hd**-0.5, True, var))
@@ -191,6 +194,7 @@ def main():
     ap.add_argument("--sweep", action="store_true", help="time kernel variants (query chunk, warps) first")
     ap.add_argument("--only", default="", help="comma-separated case names, run in this order (default: all)")
     ap.add_argument("--sweep-only", action="store_true", help="only the variant sweep")
+    ap.add_argument("--sweep-cases", default=SWEEP_CASES, help="comma-separated case names of the sweep")
     args = ap.parse_args()
 
     import triton
@@ -227,7 +231,7 @@ def main():
 
     if args.sweep or args.sweep_only:
         try:
-            result["sweep"] = sweep(bench)
+            result["sweep"] = sweep(bench, args.sweep_cases)
         except Exception as e:
             print("sweep FAILED", repr(e)[:300], flush=True)
         out_path.write_text(json.dumps(result, indent=1))

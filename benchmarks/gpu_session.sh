@@ -5,6 +5,7 @@
 #   bash benchmarks/gpu_session.sh bench    # kernel benchmarks -> $OUT/*.json (copy into benchmarks/results/)
 #   bash benchmarks/gpu_session.sh all      # check (shards in parallel: they warm Triton's cache) + the
 #                                           # window-attention benchmark + e2e of all six models + a profile
+#   bash benchmarks/gpu_session.sh run3     # e2e, window-attention benchmark, cascade GPU tests, a short sweep, profile
 #   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
 #   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
@@ -56,6 +57,21 @@ case "$part" in
     grep -E "^(infer|train|large)|FAILED|rc=|totals|  infer|  train" "$OUT/bench.log" | cut -c1-230 | tail -60
     grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -40
     ;;
+  run3)  # after the constexpr-geometry / dense-bias kernels: the headline numbers first, in one call
+    # limits: bash gpu_session.sh run3 [e2e wa check sweep profile] (default 200 140 110 75 30)
+    step "${2:-200}" python benchmarks/bench_e2e.py --bf16 --reps 10 --train-reps 5 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -40
+    step "${3:-140}" python benchmarks/bench_window_attention.py --quick --budget-s $(( ${3:-140} * 3 / 5 )) --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
+    grep -E "^(infer|train|large)|FAILED|rc=|totals|  infer|  train" "$OUT/bench.log" | cut -c1-230 | tail -60
+    { step "${4:-110}" python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py tests/test_correlation_fused.py
+      step 60 python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320
+    } > "$OUT/check.log" 2>&1
+    grep -E "passed|failed|Error|error|rc=|depth|assert" "$OUT/check.log" | tail -30
+    step "${5:-75}" python benchmarks/bench_window_attention.py --sweep-only --sweep-cases infer1152x864/rdact_s1_D8/damsa1_shift \
+      --out "$OUT/window_attention_sweep.json" > "$OUT/sweep.log" 2>&1
+    grep -E "^sweep" "$OUT/sweep.log" | cut -c1-200 | tail -40
+    step "${6:-30}" python benchmarks/profile_model.py --model costformer-patchmatchnet --rows 40 --out "$OUT/prof.txt" > /dev/null 2>&1
+    ;;
   corr)  # the correlation benchmark and the measured auto table
     step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
       --write-auto costformer/ops/auto_table.json > "$OUT/corr.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
@@ -82,5 +98,5 @@ case "$part" in
       --export "$OUT/weights" --results "$OUT" > "$OUT/train.log" 2>&1
     grep -vE "^\s*$" "$OUT/train.log" | tail -30
     ;;
-  *) echo "usage: $0 check|bench|all|corr|last|e2e|train"; exit 2 ;;
+  *) echo "usage: $0 check|bench|all|run3|corr|last|e2e|train"; exit 2 ;;
 esac
