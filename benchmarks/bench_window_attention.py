@@ -161,7 +161,7 @@ def sweep(bench, cases=SWEEP_CASES):
                             dict(fwd_bm=64, bn=64), dict(fwd_bm=64, bn=32, fwd_stages=2),
                             dict(fwd_bm=64, bn=32, fwd_warps=8), dict(fwd_bm=64, bn=32, fwd_maxnreg=128),
                             dict(fwd_bm=128, bn=32, fwd_warps=8, fwd_maxnreg=128), dict(fwd_bm=128, bn=64, fwd_warps=8),
-                            dict(fwd_bm=64, bn=32, bias="table")]
+                            dict(fwd_bm=64, bn=32, bias="dense")]
             if dtype == torch.float32:
                 fwd_variants.append(dict(fwd_bm=64, bn=32, fp32="tf32"))
             for var in fwd_variants:
@@ -172,7 +172,7 @@ def sweep(bench, cases=SWEEP_CASES):
                 rows.append(dict(case=case["name"], dtype=str(dtype), dir="fwd", variant=var, ms=t))
                 print("sweep", rows[-1], flush=True)
             for var in [dict(bm=32, bwd_warps=4), dict(bm=32, bwd_warps=8), dict(bm=16, bwd_warps=4),
-                        dict(bm=16, bwd_warps=8), dict(bm=32, bwd_warps=8, bwd_maxnreg=255), dict(bm=32, bias="table")]:
+                        dict(bm=16, bwd_warps=8), dict(bm=32, bwd_warps=8, bwd_maxnreg=255), dict(bm=32, bias="dense")]:
                 try:
                     t = bench(lambda: kern.backward(g, q, k, v, table, case["heads"], win, shift, case["window"],
                                                     hd**-0.5, True, var))

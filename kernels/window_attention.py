@@ -7,19 +7,24 @@ copy) and writing ``out`` ``[B, D, H, W, C]`` (contiguous):
 
 * the cyclic shift by ``-s``, the window partition, the end padding and their inverse are
   index arithmetic: row ``r`` of a program's tile is token ``r % N_PAD`` of window
-  ``tile·G + r // N_PAD``, whose rolled coordinate ``p`` maps to the original ``(p + s) mod P``;
-* the bias is gathered from the table inside the kernel (full table strides, shrunken-window
-  offsets); keys of other windows (several windows share a tile when they are small), of
-  other shift regions and of the padding are hard-masked; softmax in float32 (``exp2``), a
-  row without admissible key gives zeros, never NaN;
+  ``tile·G + r // N_PAD``, whose rolled coordinate ``p`` maps to the original ``(p + s) mod P``.
+  The window shape and shift are constexpr (a few compiled variants per model) and one window
+  per program has scalar coordinates: run 2's kernels took them at run time and spent ~95 % of
+  their SASS instructions on integer division (nvdisasm, sm_90a; 3,784 → 872 instructions at
+  RRT stage 1 bf16, 216 → 84 registers);
+* the bias is gathered from the ``[T, NH]`` table inside the kernel (full table strides,
+  shrunken-window offsets); the variant ``bias="dense"`` reads a ``[NH, N_PAD, N_PAD]`` tile
+  gathered once per call instead (:func:`dense_bias`). Keys of other windows (several windows
+  share a tile when they are small), of other shift regions and of the padding are hard-masked;
+  softmax in float32 (``exp2``), a row without admissible key gives zeros, never NaN;
 * ``G = max(1, 32 // N_PAD)`` windows per program (DA-MSA2's 2-token windows: 16 per tile);
   the forward walks the queries in chunks of ``BM`` rows and, for each, the keys in chunks of
   ``BN`` with FlashAttention's online softmax, so only a ``[BM, BN]`` score tile is live, and it
   runs unpipelined (one stage). The first version held a ``[BM, BLOCK]`` tile and the tile's
   keys; at 2x7x7 windows it used 255 registers, 556 bytes of spills and 70 KB of shared memory
   (``benchmarks/compile_check.py``, sm_90a) and ran 200-400x above the memory floor on the H100
-  (run 2). The online-softmax forward uses 172 registers, no spills and 12 KB (same check). Its
-  timing is pending (``bench_window_attention.py``);
+  (run 2). The present forward uses 115-193 registers there, no spills. Its timing is pending
+  (``bench_window_attention.py``; ``gpu_session.sh run3``);
 * every product is a ``tl.dot`` with the head dim zero-padded to ``HDP >= 16`` (the GPU needs
   K >= 16): fp32 inputs use ``tf32x3`` (three tf32 products, fp32-level accuracy) by default,
   16-bit inputs the tensor cores directly with fp32 accumulation, P and dS rounded to the input
@@ -133,12 +138,15 @@ def _store_heads(ptr, off, sc, h, valid, x, HD: tl.constexpr, HDP: tl.constexpr)
 @triton.jit
 def _bias(bias_ptr, h, tq, tk, mask, N_PAD: tl.constexpr, BIAS: tl.constexpr):
     """``[rows, cols]`` bias of the pairs (tq, tk) of head ``h``. ``BIAS = (0,)``: ``bias_ptr`` is the
-    dense ``[NH, N_PAD, N_PAD]`` tile of :func:`dense_bias` (an affine read). ``BIAS = (1, NH, WH, WW,
-    TSD, TSH, T0)``: ``bias_ptr`` is the contiguous ``[T, NH]`` table itself, gathered per pair
-    (row ``lin_q - lin_k + T0``, ``lin = d·TSD + h·TSH + w``)."""
+    dense ``[NH, N_PAD, N_PAD]`` tile of :func:`dense_bias` (an affine read; padded rows and
+    columns hold row 0 of the table). ``BIAS = (1, NH, WH, WW,
+    TSD, TSH, T0, N)``: ``bias_ptr`` is the contiguous ``[T, NH]`` table itself, gathered per pair
+    (row ``lin_q - lin_k + T0``, ``lin = d·TSD + h·TSH + w``). ``mask`` covers the keys only:
+    padded query rows (``tq >= N``, never stored) read row 0's pairs, never past the table."""
     if BIAS[0] == 0:
         return tl.load(bias_ptr + (h * N_PAD + tq[:, None]) * N_PAD + tk[None, :], mask=mask, other=0.0)
     else:
+        tq = tl.where(tq < BIAS[7], tq, 0)
         lq = (tq // (BIAS[2] * BIAS[3])) * BIAS[4] + ((tq // BIAS[3]) % BIAS[2]) * BIAS[5] + tq % BIAS[3]
         lk = (tk // (BIAS[2] * BIAS[3])) * BIAS[4] + ((tk // BIAS[3]) % BIAS[2]) * BIAS[5] + tk % BIAS[3]
         return tl.load(bias_ptr + (lq[:, None] - lk[None, :] + BIAS[6]) * BIAS[1] + h, mask=mask, other=0.0)
@@ -366,9 +374,11 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     bwd_warps = variant.get("bwd_warps") or int(os.environ.get("COSTFORMER_WA_BWD_WARPS", 0)) or num_warps
     num_warps = variant.get("fwd_warps") or int(os.environ.get("COSTFORMER_WA_FWD_WARPS", 0)) or num_warps
     fp32 = variant.get("fp32") or os.environ.get("COSTFORMER_WA_FP32", "tf32x3")
-    # the bias read: "dense" (a [NH, N_PAD, N_PAD] tile gathered once per call, read affinely) or
-    # "table" (gathered per pair inside the kernel, as in run 2)
-    bias = variant.get("bias") or os.environ.get("COSTFORMER_WA_BIAS", "dense")
+    # the bias read: "table" (gathered per pair inside the kernel from the L1-resident table) or
+    # "dense" (a [NH, N_PAD, N_PAD] tile gathered once per call, read affinely). Offline (sm_90a,
+    # 2x7x7 bf16 forward, shifted): table 128 registers / 5296 instructions per thread unrolled,
+    # dense 193 / 4456; the GPU sweep decides, until then the table (the issue's design)
+    bias = variant.get("bias") or os.environ.get("COSTFORMER_WA_BIAS", "table")
     if bias not in ("dense", "table"):
         raise ValueError(f"COSTFORMER_WA_BIAS must be 'dense' or 'table', got {bias!r}")
     # register caps (ptxas --maxrregcount through Triton's maxnreg): occupancy against spills;
@@ -438,11 +448,11 @@ def _bias_index(window, table_window, n_pad, device) -> torch.Tensor:
 
 
 def _bias_operand(pl, bias_table, window, table_window):
-    """(pointer operand, BIAS constexpr) of the kernels' bias read: the dense tile by default,
-    the table itself (gathered per pair in the kernel) with the variant ``bias="table"``."""
+    """(pointer operand, BIAS constexpr) of the kernels' bias read: the table itself (gathered
+    per pair in the kernel) by default, the dense tile with the variant ``bias="dense"``."""
     if pl["bias"] == "table":
         nh = bias_table.shape[1]
-        return bias_table.contiguous(), (1, nh, int(window[1]), int(window[2]), pl["tsd"], pl["tsh"], pl["t0"])
+        return bias_table.contiguous(), (1, nh, int(window[1]), int(window[2]), pl["tsd"], pl["tsh"], pl["t0"], pl["n"])
     return dense_bias(bias_table, window, table_window, pl["n_pad"]), (0,)
 
 

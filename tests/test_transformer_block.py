@@ -23,6 +23,10 @@ from costformer.ops.transformer_block import embed_norm, embed_norm_reference, n
 tb_mod = importlib.import_module("costformer.ops.transformer_block")
 
 
+# an interpreter overflow / NaN warning is a kernel reading past a buffer or forming inf - inf
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
+
 def rel(a, b) -> float:
     return ((a.double() - b.double()).norm() / b.double().norm().clamp_min(1e-30)).item()
 

@@ -23,6 +23,10 @@ wa_mod = importlib.import_module("costformer.ops.window_attention")
 
 FP32_TOL = 2e-5
 
+# The interpreter computes on NumPy: an overflow or NaN there means a kernel read memory it
+# should not (a masked-off lane past a buffer) or formed inf - inf; fail instead of warning.
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
+
 
 def rel(a: torch.Tensor, b: torch.Tensor) -> float:
     return ((a.double() - b.double()).norm() / b.double().norm().clamp_min(1e-30)).item()
