@@ -304,10 +304,11 @@ def _bwd_kernel(
             _store_heads(dv_ptr, xoff, sxc, h, kvalid, dv, HD, HDP)
 
 
-@triton.jit(do_not_specialize=["sdt", "sdh", "n_part", "N", "WD", "WH", "WW", "TSD", "TSH", "TD1", "TH1", "TW1"])
-def _dbias_kernel(part_ptr, dt_ptr, sdt, sdh, n_part, N, WD, WH, WW, TSD, TSH, TD1, TH1, TW1,
-                  NH: tl.constexpr, G: tl.constexpr, N_PAD: tl.constexpr, PC: tl.constexpr, PITERS: tl.constexpr):
-    """``dtable[t, h] = Σ_programs Σ_pairs at offset t of part`` — fixed order, deterministic."""
+@triton.jit(do_not_specialize=["sdt", "sdh", "N", "WD", "WH", "WW", "TSD", "TSH", "TD1", "TH1", "TW1"])
+def _dbias_kernel(part_ptr, dt_ptr, sdt, sdh, N, WD, WH, WW, TSD, TSH, TD1, TH1, TW1,
+                  NH: tl.constexpr, G: tl.constexpr, N_PAD: tl.constexpr):
+    """``dtable[t, h] = Σ`` over the pairs at offset ``t`` of the summed partial ``part``
+    ``[1, NH, BLOCK, BLOCK]`` — a fixed order, deterministic."""
     BLOCK: tl.constexpr = G * N_PAD
     t = tl.program_id(0)
     h = tl.program_id(1)
@@ -326,13 +327,8 @@ def _dbias_kernel(part_ptr, dt_ptr, sdt, sdh, n_part, N, WD, WH, WW, TSD, TSH, T
     ok = (i < N) & (jd >= 0) & (jd < WD) & (jh >= 0) & (jh < WH) & (jw >= 0) & (jw < WW)
     col = g * N_PAD + (jd * WH + jh) * WW + jw
     col = tl.where(ok, col, 0)
-    acc = tl.zeros([PC, BLOCK], dtype=tl.float32)
-    pc = tl.arange(0, PC)
-    for it in range(PITERS):
-        p = it * PC + pc
-        acc += tl.load(part_ptr + ((p[:, None] * NH + h) * BLOCK + r[None, :]) * BLOCK + col[None, :],
-                       mask=(p[:, None] < n_part) & ok[None, :], other=0.0)
-    tl.store(dt_ptr + t * sdt + h * sdh, tl.sum(tl.sum(acc, 1), 0).to(dt_ptr.dtype.element_ty))
+    vals = tl.load(part_ptr + (h * BLOCK + r) * BLOCK + col, mask=ok, other=0.0)
+    tl.store(dt_ptr + t * sdt + h * sdh, tl.sum(vals, 0).to(dt_ptr.dtype.element_ty))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -530,13 +526,10 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
         # programs (torch.sum uses no atomics), so the table kernel gathers from one [BLOCK, BLOCK]
         # per head instead of n_prog of them (it read every partial once per table row).
         part = part.sum(0, keepdim=True)
-        n_sum = 1
-        pc = 1
-        piters = 1
         _dbias_kernel[(bias_table.shape[0], num_heads)](
-            part, dtable, *dtable.stride(), n_sum, pl["n"], *window,
+            part, dtable, *dtable.stride(), pl["n"], *window,
             pl["tsd"], pl["tsh"], td - 1, th - 1, tw - 1,
-            NH=num_heads, G=pl["g"], N_PAD=pl["n_pad"], PC=pc, PITERS=piters,
+            NH=num_heads, G=pl["g"], N_PAD=pl["n_pad"],
             num_warps=4 if block >= 64 else 1,
         )
     return dq, dk, dv, dtable
