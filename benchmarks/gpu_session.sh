@@ -6,6 +6,7 @@
 #   bash benchmarks/gpu_session.sh all      # check (shards in parallel: they warm Triton's cache) + the
 #                                           # window-attention benchmark + e2e of all six models + a profile
 #   bash benchmarks/gpu_session.sh run3     # e2e, window-attention benchmark, cascade GPU tests, a short sweep, profile
+#   bash benchmarks/gpu_session.sh short    # run3's kernels + the PatchmatchNet builds, for a call of ~7 minutes
 #   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
 #   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
@@ -72,6 +73,18 @@ case "$part" in
     grep -E "^sweep" "$OUT/sweep.log" | cut -c1-200 | tail -40
     step "${6:-30}" python benchmarks/profile_model.py --model costformer-patchmatchnet --rows 40 --out "$OUT/prof.txt" > /dev/null 2>&1
     ;;
+  short)  # run3 for a call of about 7 minutes: the kernels first, then the two PatchmatchNet builds
+    step 120 python benchmarks/bench_window_attention.py --quick --budget-s 60 --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
+    grep -E "^(infer|large)|FAILED|rc=|totals|  infer" "$OUT/bench.log" | cut -c1-230 | tail -60
+    step 130 python benchmarks/bench_e2e.py --bf16 --reps 10 --train-reps 5 --models patchmatchnet,costformer-patchmatchnet \
+      --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -30
+    step 60 python benchmarks/bench_window_attention.py --sweep-only --sweep-cases infer1152x864/rdact_s1_D8/damsa1_shift \
+      --out "$OUT/window_attention_sweep.json" > "$OUT/sweep.log" 2>&1
+    grep -E "^sweep" "$OUT/sweep.log" | cut -c1-200 | tail -40
+    step 90 python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py > "$OUT/check.log" 2>&1
+    grep -E "passed|failed|Error|rc=|assert" "$OUT/check.log" | tail -20
+    ;;
   corr)  # the correlation benchmark and the measured auto table
     step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
       --write-auto costformer/ops/auto_table.json > "$OUT/corr.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
@@ -98,5 +111,5 @@ case "$part" in
       --export "$OUT/weights" --results "$OUT" > "$OUT/train.log" 2>&1
     grep -vE "^\s*$" "$OUT/train.log" | tail -30
     ;;
-  *) echo "usage: $0 check|bench|all|run3|corr|last|e2e|train"; exit 2 ;;
+  *) echo "usage: $0 check|bench|all|run3|short|corr|last|e2e|train"; exit 2 ;;
 esac
