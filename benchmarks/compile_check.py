@@ -101,7 +101,11 @@ def configurations(kern, bench) -> list[tuple]:
             common = dict(NH=heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], PREC=pl["prec"])
             if hasattr(kern, "_common_args") and len(inspect.signature(kern._common_args).parameters) > 7:
                 # the window shape, table strides and shift flag are constexpr (kernels after run 2)
-                common.update(kern._common_args(pl, b, (d, h, w), win, shift, heads, 1.0)[2], BIAS=(0,))
+                common.update(kern._common_args(pl, b, (d, h, w), win, shift, heads, 1.0)[2])
+                if pl.get("bias", "dense") == "table":  # the per-pair table gather (the default)
+                    common["BIAS"] = (1, heads, int(win[1]), int(win[2]), pl["tsd"], pl["tsh"], pl["t0"], pl["n"])
+                else:
+                    common["BIAS"] = (0,)
             cfgs = [
                 ("_fwd_kernel", dict(common, BM=pl.get("fwd_bm", pl["bm"]), BN=pl.get("bn")), pl["num_warps"],
                  pl.get("fwd_stages", 3)),

@@ -70,7 +70,8 @@ def _roll_axis(a, i, P, WN: tl.constexpr, S: tl.constexpr):
     if S == 0:
         return p < 0, p
     else:
-        wrapped = (a * WN >= P - WN) & (i >= WN - S)
+        # (i * 0: a vector compare; Triton 3.9's interpreter gives an int32 "bool" for vector & scalar)
+        wrapped = (a * WN + i * 0 >= P - WN) & (i >= WN - S)
         return wrapped, p + S - tl.where(wrapped, P, 0)
 
 
@@ -96,7 +97,7 @@ def _tokens(r, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP,
     else:
         g = r // N_PAD
         win = tile * G + g
-    t_ok = (t < N) & (win < n_windows)
+    t_ok = (t < N) & (win + t * 0 < n_windows)  # a vector compare: see _roll_axis
     b = win // nw_batch
     rem = win % nw_batch
     ad = rem // nw_hw
