@@ -198,7 +198,7 @@ def _finish(acc, l):
     return acc * inv[:, None]
 
 
-# run-time geometry (the window shape, table strides, shift flag and index width are constexpr)
+# run-time geometry (the window shape, the shift, the index width and the bias layout are constexpr)
 _GEOM = ["n_windows", "nw_batch", "nw_hw", "nw_w", "D", "H", "W", "DP", "HP", "WP", "scale"]
 _NOSPEC_FWD = _GEOM + [f"s{t}{a}" for t in "qkvo" for a in "bdhw"]
 _NOSPEC_BWD = _GEOM + [f"s{t}{a}" for t in "qkvgx" for a in "bdhw"]
@@ -235,8 +235,8 @@ def _fwd_kernel(
             for kc in range(BLOCK // BN):
                 rk = kc * BN + tl.arange(0, BN)
                 kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
-                G, N_PAD)
+                    rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
+                    G, N_PAD)
                 kkey = tl.where(kvalid, kkey, -1)
                 kt = _load_heads(k_ptr, kb * skb + kd * skd + kh * skh + kw * skw, skc, h, kvalid, HD, HDP)
                 vt = _load_heads(v_ptr, kb * svb + kd * svd + kh * svh + kw * svw, svc, h, kvalid, HD, HDP)
@@ -281,8 +281,8 @@ def _bwd_kernel(
             for mc in range(BLOCK // BM):
                 rq = mc * BM + tl.arange(0, BM)
                 qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
-                rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
-                G, N_PAD)
+                    rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
+                    G, N_PAD)
                 qt = _load_heads(q_ptr, qb * sqb + qd * sqd + qh * sqh + qw * sqw, sqc, h, qvalid, HD, HDP)
                 gt = _load_heads(do_ptr, qb * sgb + qd * sgd + qh * sgh + qw * sgw, sgc, h, qvalid, HD, HDP)
                 gt = gt.to(vt.dtype)
@@ -456,9 +456,10 @@ def _bias_operand(pl, bias_table, window, table_window):
 def dense_bias(bias_table, window, table_window, n_pad) -> torch.Tensor:
     """``[NH, n_pad, n_pad]`` bias of every pair of a window, gathered from ``bias_table``
     ``[T, NH]`` once per call (one small gather) so that the kernels' bias read is affine in
-    (query, key): the per-pair table arithmetic was half the forward's integer instructions
-    (nvdisasm, sm_90a). The index is cached per geometry (built on the first call: warm up
-    before a CUDA-graph capture)."""
+    (query, key): fewer integer instructions than the per-pair gather, more registers (nvdisasm,
+    sm_90a, shifted 2x7x7 bf16 forward: 1151 vs 1537 integer instructions per thread, 193 vs 128
+    registers). The index is cached per geometry (built on the first call: warm up before a
+    CUDA-graph capture)."""
     idx = _bias_index(tuple(int(x) for x in window), tuple(int(x) for x in table_window), int(n_pad),
                       bias_table.device)
     return bias_table.t()[:, idx]
@@ -608,8 +609,8 @@ def _attn_block_kernel(
     for mc in range(BLOCK // BM):
         rq = mc * BM + tl.arange(0, BM)
         qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
-                rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
-                G, N_PAD)
+            rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
+            G, N_PAD)
         xq = _layer_norm_rows(_load_rows(x_ptr, qb * sxb + qd * sxd + qh * sxh + qw * sxw, 1, qvalid, C, CP),
                               lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
         out = tl.zeros([BM, CP], dtype=tl.float32)
@@ -622,8 +623,8 @@ def _attn_block_kernel(
             for kc in range(BLOCK // BN):
                 rk = kc * BN + tl.arange(0, BN)
                 kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
-                G, N_PAD)
+                    rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
+                    G, N_PAD)
                 kkey = tl.where(kvalid, kkey, -1)
                 xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C, CP),
                                       lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
