@@ -10,8 +10,8 @@ copy) and writing ``out`` ``[B, D, H, W, C]`` (contiguous):
   ``tile·G + r // N_PAD``, whose rolled coordinate ``p`` maps to the original ``(p + s) mod P``.
   The window shape and shift are constexpr (a few compiled variants per model) and one window
   per program has scalar coordinates: run 2's kernels took them at run time and spent ~95 % of
-  their SASS instructions on integer division (nvdisasm, sm_90a; 3,784 → 872 instructions at
-  RRT stage 1 bf16, 216 → 84 registers);
+  their SASS instructions on integer division (nvdisasm, sm_90a; 3,784 → 744 instructions at
+  RRT stage 1 bf16, 216 → 92 registers);
 * the bias is gathered from the ``[T, NH]`` table inside the kernel (full table strides,
   shrunken-window offsets); the variant ``bias="dense"`` reads a ``[NH, N_PAD, N_PAD]`` tile
   gathered once per call instead (:func:`dense_bias`). Keys of other windows (several windows
