@@ -19,6 +19,7 @@ import inspect
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -36,8 +37,10 @@ def _load(path: Path, name: str):
     return mod
 
 
-def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_stages: int, arch: int) -> dict:
-    """Front end + ptxas for one configuration: registers, spill bytes, shared memory (or the error)."""
+def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_stages: int, arch: int,
+                nvdisasm: str = "") -> dict:
+    """Front end + ptxas for one configuration: registers, spill bytes, shared memory (or the error);
+    with ``nvdisasm``, also the SASS instruction count per thread and how many are integer ones."""
     import triton
     from triton.backends.compiler import GPUTarget
     from triton.compiler import ASTSource
@@ -68,6 +71,9 @@ def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_st
         ptx.write_text(cc.asm["ptx"])
         out = subprocess.run([ptxas, "-v", f"--gpu-name=sm_{arch}a", str(ptx), "-o", str(Path(tmp) / "k.cubin")],
                              capture_output=True, text=True).stderr
+        if nvdisasm and (Path(tmp) / "k.cubin").exists():
+            row.update(_sass_counts(subprocess.run([nvdisasm, "-c", str(Path(tmp) / "k.cubin")], capture_output=True,
+                                                   text=True).stdout))
     regs = re.search(r"Used (\d+) registers", out)
     spill = re.search(r"(\d+) bytes spill stores", out)
     row.update(registers=int(regs.group(1)) if regs else None, spill_bytes=int(spill.group(1)) if spill else None,
@@ -77,13 +83,36 @@ def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_st
     return row
 
 
+# SASS opcodes of integer / address / predicate arithmetic (the rest: floating point, memory, MMA, control)
+_INTEGER_OPS = {"IMAD", "ISETP", "SEL", "VIADD", "LOP3", "PRMT", "LEA", "IABS", "IADD3", "SHF", "PLOP3", "P2R", "R2P",
+                "MOV", "IMNMX", "I2F", "F2I", "POPC", "FLO", "BREV", "SGXT", "BMSK", "IDP", "IMUL"}
+
+
+def _sass_counts(sass: str) -> dict:
+    """Instruction count of a disassembly and its integer share (uniform-datapath ``U*`` ops included)."""
+    ops = re.findall(r"^\s*/\*[0-9a-f]+\*/\s+(?:@!?U?P[0-9T]+\s+)?([A-Z][A-Z0-9_]*)", sass, flags=re.M)
+    integer = sum(1 for op in ops if op in _INTEGER_OPS or (op.startswith("U") and op[1:] in _INTEGER_OPS | {"LDC"}))
+    return {"sass_instructions": len(ops), "sass_integer": integer}
+
+
+def _unrolled_source(path: Path) -> Path:
+    """A copy of the kernel file with every ``for x in range(...)`` loop as ``tl.static_range``: all
+    loops of these kernels have compile-time bounds, so the static SASS count of the copy is the
+    instructions one thread executes (the looped kernel's count is per loop body)."""
+    text = re.sub(r"for (\w+) in range\(", r"for \1 in tl.static_range(", path.read_text())
+    out = Path(tempfile.mkdtemp()) / "window_attention_unrolled.py"
+    out.write_text(text)
+    return out
+
+
 def _describe(row: dict) -> str:
     if "error" in row:
         return row["error"]
     shared = f"shared {row['shared_bytes'] // 1024:4d} KB"
     if row.get("registers") is None:
         return f"compiled; ptxas gave no register count ({row.get('ptxas', '')[:120]}); {shared}"
-    return f"regs {row['registers']:3d}  spill {row['spill_bytes']:5d} B  {shared}"
+    sass = f"  sass {row['sass_instructions']:5d} ({row['sass_integer']} integer)" if "sass_instructions" in row else ""
+    return f"regs {row['registers']:3d}  spill {row['spill_bytes']:5d} B  {shared}{sass}"
 
 
 def configurations(kern, bench) -> list[tuple]:
@@ -100,12 +129,10 @@ def configurations(kern, bench) -> list[tuple]:
             pl = kern._plan((d, h, w), tuple(win), tuple(shift), tuple(case["window"]), heads, hd, dtype)
             common = dict(NH=heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], PREC=pl["prec"])
             if hasattr(kern, "_common_args") and len(inspect.signature(kern._common_args).parameters) > 7:
-                # the window shape, table strides and shift flag are constexpr (kernels after run 2)
+                # the window geometry and the bias layout are constexpr (the fifth session's kernels)
                 common.update(kern._common_args(pl, b, (d, h, w), win, shift, heads, 1.0)[2])
-                if pl.get("bias", "dense") == "table":  # the per-pair table gather (the default)
-                    common["BIAS"] = (1, heads, int(win[1]), int(win[2]), pl["tsd"], pl["tsh"], pl["t0"], pl["n"])
-                else:
-                    common["BIAS"] = (0,)
+                if hasattr(kern, "_bias_constexpr"):
+                    common["BIAS"] = kern._bias_constexpr(pl, heads, win)
             cfgs = [
                 ("_fwd_kernel", dict(common, BM=pl.get("fwd_bm", pl["bm"]), BN=pl.get("bn")), pl["num_warps"],
                  pl.get("fwd_stages", 3)),
@@ -163,19 +190,36 @@ def main() -> int:
     ap.add_argument("--only", default="", help="comma-separated kernel names")
     ap.add_argument("--kernels", default=str(ROOT / "kernels" / "window_attention.py"),
                     help="the kernel file (e.g. an older one from `git show REV:kernels/window_attention.py`)")
+    ap.add_argument("--sass", action="store_true", help="also count SASS instructions (needs nvdisasm: "
+                    "`pip install nvidia-cuda-nvdisasm`, or --nvdisasm PATH)")
+    ap.add_argument("--nvdisasm", default="", help="the nvdisasm binary (default: PATH, then the pip package)")
+    ap.add_argument("--unroll", action="store_true", help="compile the kernels with their loops unrolled, so that "
+                    "--sass counts the instructions a thread executes")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
+    nvdisasm = ""
+    if args.sass:
+        nvdisasm = args.nvdisasm or shutil.which("nvdisasm") or ""
+        if not nvdisasm:
+            try:
+                import nvidia  # the nvidia-cuda-nvdisasm wheel installs nvidia/cu*/bin/nvdisasm
+                found = sorted(Path(list(nvidia.__path__)[0]).glob("cu*/bin/nvdisasm"))
+                nvdisasm = str(found[-1]) if found else ""
+            except ImportError:
+                pass
+        if not nvdisasm:
+            raise SystemExit("--sass needs nvdisasm: pip install nvidia-cuda-nvdisasm, or pass --nvdisasm PATH")
     sys.path.insert(0, str(ROOT))
     # Triton decides at definition time: interpreted kernels (TRITON_INTERPRET=1, as CI sets) cannot compile
     os.environ.pop("TRITON_INTERPRET", None)
-    kern = _load(Path(args.kernels), "_compile_check_kernels")
+    kern = _load(_unrolled_source(Path(args.kernels)) if args.unroll else Path(args.kernels), "_compile_check_kernels")
     bench = _load(ROOT / "benchmarks" / "bench_window_attention.py", "_compile_check_bench")
     only = set(filter(None, args.only.split(",")))
     rows = []
     for kname, consts, ptr, warps, stages in configurations(kern, bench):
         if only and kname not in only:
             continue
-        row = compile_one(kern, kname, consts, ptr, warps, stages, args.arch)
+        row = compile_one(kern, kname, consts, ptr, warps, stages, args.arch, nvdisasm)
         rows.append(row)
         shown = {k: v for k, v in consts.items() if k not in ("PREC",)}
         result = _describe(row)

@@ -9,9 +9,10 @@ copy) and writing ``out`` ``[B, D, H, W, C]`` (contiguous):
   index arithmetic: row ``r`` of a program's tile is token ``r % N_PAD`` of window
   ``tile·G + r // N_PAD``, whose rolled coordinate ``p`` maps to the original ``(p + s) mod P``.
   The window shape and shift are constexpr (a few compiled variants per model) and one window
-  per program has scalar coordinates: run 2's kernels took them at run time and spent ~95 % of
-  their SASS instructions on integer division (nvdisasm, sm_90a; 3,784 → 744 instructions at
-  RRT stage 1 bf16, 216 → 92 registers);
+  per program has scalar coordinates: run 2's kernels took them at run time and ~90 % of their
+  SASS instructions were integer arithmetic, mostly divisions (``compile_check.py --sass
+  --unroll``, bf16 forward, instructions a thread executes: RRT stage 1 5312 → 920, shifted
+  2x7x7 14088 → 5296; registers 201 → 92 and 255 with spills → 128);
 * the bias is gathered from the ``[T, NH]`` table inside the kernel (full table strides,
   shrunken-window offsets); the variant ``bias="dense"`` reads a ``[NH, N_PAD, N_PAD]`` tile
   gathered once per call instead (:func:`dense_bias`). Keys of other windows (several windows
@@ -85,8 +86,8 @@ def _tokens(r, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP,
 
     The window shape and shift are constexpr, so the in-window split of ``t`` is shifts and
     multiplies; with one window per program (G = 1) the window's coordinates are per-program
-    scalars. Run 2's version took every size at run time: ~80 integer divisions per thread,
-    3,800 SASS instructions of which ~95 % integer (nvdisasm, sm_90a, RRT stage 1 bf16)."""
+    scalars. Run 2's version took every size at run time (RRT stage 1 bf16: 5032 SASS
+    instructions, 89 % of them integer; ``compile_check.py --sass``)."""
     t = r % N_PAD
     iw = t % WW
     ih = (t // WW) % WH
@@ -372,9 +373,10 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     num_warps = variant.get("fwd_warps") or int(os.environ.get("COSTFORMER_WA_FWD_WARPS", 0)) or num_warps
     fp32 = variant.get("fp32") or os.environ.get("COSTFORMER_WA_FP32", "tf32x3")
     # the bias read: "table" (gathered per pair inside the kernel from the L1-resident table) or
-    # "dense" (a [NH, N_PAD, N_PAD] tile gathered once per call, read affinely). Offline (sm_90a,
-    # 2x7x7 bf16 forward, shifted): table 128 registers / 5296 instructions per thread unrolled,
-    # dense 193 / 4456; the GPU sweep decides, until then the table (the issue's design)
+    # "dense" (a [NH, N_PAD, N_PAD] tile gathered once per call, read affinely). Offline
+    # (compile_check.py --sass [--unroll], shifted 2x7x7 bf16 forward): table 128 registers and
+    # 5296 instructions executed per thread, dense 193 and 4456; the GPU sweep decides, until then
+    # the table (the issue's design)
     bias = variant.get("bias") or os.environ.get("COSTFORMER_WA_BIAS", "table")
     if bias not in ("dense", "table"):
         raise ValueError(f"COSTFORMER_WA_BIAS must be 'dense' or 'table', got {bias!r}")
@@ -444,21 +446,28 @@ def _bias_index(window, table_window, n_pad, device) -> torch.Tensor:
     return idx.to(device)
 
 
+def _bias_constexpr(pl, num_heads, window) -> tuple:
+    """The kernels' ``BIAS`` constexpr (see :func:`_bias`) for a plan and a (shrunken) window."""
+    if pl["bias"] == "table":
+        return (1, int(num_heads), int(window[1]), int(window[2]), pl["tsd"], pl["tsh"], pl["t0"], pl["n"])
+    return (0,)
+
+
 def _bias_operand(pl, bias_table, window, table_window):
     """(pointer operand, BIAS constexpr) of the kernels' bias read: the table itself (gathered
     per pair in the kernel) by default, the dense tile with the variant ``bias="dense"``."""
-    if pl["bias"] == "table":
-        nh = bias_table.shape[1]
-        return bias_table.contiguous(), (1, nh, int(window[1]), int(window[2]), pl["tsd"], pl["tsh"], pl["t0"], pl["n"])
-    return dense_bias(bias_table, window, table_window, pl["n_pad"]), (0,)
+    kind = _bias_constexpr(pl, bias_table.shape[1], window)
+    if kind[0] == 1:
+        return bias_table.contiguous(), kind
+    return dense_bias(bias_table, window, table_window, pl["n_pad"]), kind
 
 
 def dense_bias(bias_table, window, table_window, n_pad) -> torch.Tensor:
     """``[NH, n_pad, n_pad]`` bias of every pair of a window, gathered from ``bias_table``
     ``[T, NH]`` once per call (one small gather) so that the kernels' bias read is affine in
-    (query, key): fewer integer instructions than the per-pair gather, more registers (nvdisasm,
-    sm_90a, shifted 2x7x7 bf16 forward: 1151 vs 1537 integer instructions per thread, 193 vs 128
-    registers). The index is cached per geometry (built on the first call: warm up before a
+    (query, key): fewer integer instructions than the per-pair gather, more registers
+    (``compile_check.py --sass --unroll``, shifted 2x7x7 bf16 forward: 2280 vs 3527 integer
+    instructions executed per thread, 193 vs 128 registers). The index is cached per geometry (built on the first call: warm up before a
     CUDA-graph capture)."""
     idx = _bias_index(tuple(int(x) for x in window), tuple(int(x) for x in table_window), int(n_pad),
                       bias_table.device)

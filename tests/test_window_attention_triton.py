@@ -102,6 +102,25 @@ def test_forward_chunking_variants(interpret_triton, fwd_bm, bn):
         assert rel(out, ref) < FP32_TOL, (shape, window)
 
 
+def test_dense_bias_variant(interpret_triton):
+    """The sweep's ``bias="dense"`` variant (a [heads, N_PAD, N_PAD] tile instead of the per-pair
+    table gather): forward and backward, shifted and padded 3D windows and G > 1 small windows."""
+    for shape, heads, hd, window, shift in (((1, 4, 9, 10), 2, 4, (2, 7, 7), (1, 3, 3)),
+                                            ((2, 5, 3, 4), 2, 4, (2, 1, 1), (1, 0, 0))):
+        q, k, v, table, _ = make_inputs(shape, heads, hd, window)
+        q, k, v, table = (t.detach() for t in (q, k, v, table))
+        win, sh = wa_mod._shrunk(q.shape, window, shift)
+        kernels = wa_mod._triton_kernels("cpu")
+        args = (q, k, v, table, heads, win, sh, list(window), hd ** -0.5)
+        out = kernels.forward(*args, variant=(("bias", "dense"),))
+        assert rel(out, kernels.forward(*args)) < FP32_TOL
+        assert rel(out, window_attention_reference(q, k, v, table, heads, window, shift)) < FP32_TOL
+        g = torch.randn_like(out)
+        dense = kernels.backward(g, *args, True, variant=(("bias", "dense"),))
+        for a, b in zip(dense, kernels.backward(g, *args, True)):
+            assert rel(a, b) < FP32_TOL, shape
+
+
 def test_interpreter_contiguous_inputs_custom_scale(interpret_triton):
     errs = fused_vs_reference((1, 2, 5, 6), 2, 4, (2, 3, 3), (1, 1, 1), scale=0.37, noncontig=False,
                               grad_noncontig=False)
