@@ -33,3 +33,17 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session")
+def paper_attention_cases():
+    """Every window-attention call of CostFormer-PatchmatchNet at the paper's sizes, as
+    ``benchmarks/bench_window_attention.py`` lists them (the large problem left out)."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "bench_window_attention.py"
+    spec = importlib.util.spec_from_file_location("_bench_window_attention", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.paper_cases(include_large=False)

@@ -407,6 +407,12 @@ def test_checkpoint_round_trip_with_cascade_overrides(tmp_path):
 # the fused variance cost serves the cascade (whole model, outputs and every gradient)
 # ----------------------------------------------------------------------------------------------
 def _fused_vs_reference(name, backend, device, h, w):
+    """The fused build against the reference, both in fp32, anchored on the reference in fp64.
+
+    Comparing two fp32 runs with a fixed tolerance is fragile: on a GPU cuDNN's convolutions run in
+    TF32 by default, which rounds two inputs that differ by 1e-6 to values 1e-3 apart now and then,
+    and three cascade stages compound it. So the float64 reference is the truth and the fused build
+    must be about as close to it as the fp32 reference is (errors are relative L2)."""
     from costformer import use_backend
 
     torch.manual_seed(0)
@@ -418,20 +424,29 @@ def _fused_vs_reference(name, backend, device, h, w):
     gt = torch.full((1, 1, h, w), 4.0, device=device)
     mask = torch.ones_like(gt, dtype=torch.bool)
     got = {}
-    for be in ("reference", backend):
-        model.zero_grad(set_to_none=True)
+    for be, dtype in (("reference", torch.float64), ("reference", torch.float32), (backend, torch.float32)):
+        model.to(dtype).zero_grad(set_to_none=True)
         with use_backend(be):
-            out = model(images, k, e, dmin, dmax)
+            out = model(images.to(dtype), k, e, dmin, dmax)
             loss = model.loss(out, gt, mask)[0]
         loss.backward()
-        got[be] = (out["depth"].detach(), torch.cat([p.grad.flatten() for p in model.parameters()]))
-    (d_ref, g_ref), (d, g) = got["reference"], got[backend]
-    # relative L2 (fp32 reductions in another order compound over the three stages; on a GPU the
-    # fused kernels differ from the reference by ~1e-5 relative per cost volume)
-    d_err, g_err = float((d - d_ref).norm() / d_ref.norm()), float((g - g_ref).norm() / g_ref.norm())
-    msg = f"depth rel {d_err:.2e} (max abs {float((d - d_ref).abs().max()):.2e}), grads rel {g_err:.2e}"
-    assert d_err < 1e-4, msg
-    assert g_err < 1e-3, msg
+        assert torch.isfinite(out["depth"]).all()
+        got[be, dtype] = (out["depth"].detach().double(),
+                          torch.cat([p.grad.flatten() for p in model.parameters()]).double())
+    d64, g64 = got["reference", torch.float64]
+
+    def rel(a, b):
+        return float((a - b).norm() / b.norm())
+
+    (d_ref, g_ref), (d, g) = got["reference", torch.float32], got[backend, torch.float32]
+    d_ref_err, g_ref_err = rel(d_ref, d64), rel(g_ref, g64)
+    d_err, g_err = rel(d, d64), rel(g, g64)
+    msg = (f"vs fp64: depth rel {d_err:.2e} (fp32 reference {d_ref_err:.2e}), grads rel {g_err:.2e} "
+           f"(fp32 reference {g_ref_err:.2e}); fused vs fp32 reference: depth {rel(d, d_ref):.2e}, "
+           f"grads {rel(g, g_ref):.2e}")
+    print(msg)
+    assert d_err <= 3 * d_ref_err + 1e-5, msg
+    assert g_err <= 3 * g_ref_err + 1e-4, msg
 
 
 @pytest.mark.gpu

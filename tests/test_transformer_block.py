@@ -10,8 +10,6 @@ and bf16, and whole-model inference with the blocks on vs off.
 from __future__ import annotations
 
 import importlib
-import importlib.util
-import pathlib
 
 import pytest
 import torch
@@ -244,21 +242,13 @@ def test_opcheck(interpret_triton):
 # ------------------------------------------------------------------------------------------ GPU
 
 
-def _paper_cases():
-    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "bench_window_attention.py"
-    spec = importlib.util.spec_from_file_location("_bench_window_attention", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.paper_cases(include_large=False)
-
-
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
-def test_gpu_paper_shapes(dtype):
+def test_gpu_paper_shapes(dtype, paper_attention_cases):
     """Every RDACT / RRT attention of the paper's shapes as a fused block, against the composition
     (fp32: the reference; bf16: the composition under autocast, against an fp32 reference)."""
     failures = []
-    for case in _paper_cases():
+    for case in paper_attention_cases:
         b, d, h, w = case["shape"]
         c = case["heads"] * case["head_dim"]
         attn_p, mlp_p = block_params(c, case["heads"], case["window"], device="cuda")

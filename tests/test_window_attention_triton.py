@@ -10,8 +10,6 @@ GPU (``-m gpu``): every paper shape (benchmarks/bench_window_attention.py) in fp
 from __future__ import annotations
 
 import importlib
-import importlib.util
-import pathlib
 
 import pytest
 import torch
@@ -199,22 +197,14 @@ def test_compile_fullgraph(interpret_triton):
 # ------------------------------------------------------------------------------------------ GPU
 
 
-def _paper_cases():
-    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "bench_window_attention.py"
-    spec = importlib.util.spec_from_file_location("_bench_window_attention", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.paper_cases(include_large=False)
-
-
 GPU_TOL = {torch.float32: 2e-5, torch.bfloat16: 2e-2}
 
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
-def test_gpu_paper_shapes(dtype):
+def test_gpu_paper_shapes(dtype, paper_attention_cases):
     failures = []
-    for case in _paper_cases():
+    for case in paper_attention_cases:
         errs = fused_vs_reference(case["shape"], case["heads"], case["head_dim"], case["window"], case["shift"],
                                   dtype=dtype, device="cuda")
         if not max(errs.values()) < GPU_TOL[dtype]:
