@@ -24,7 +24,13 @@ export PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.used,memory.total,clocks.sm --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__, torch.cuda.get_device_name(0))"
-pip install --no-deps --no-build-isolation -q -e . > "$OUT/setup.log" 2>&1 || { echo "pip install -e . failed:"; tail -20 "$OUT/setup.log"; }
+if pip install --no-deps --no-build-isolation -q -e . > "$OUT/setup.log" 2>&1; then rm -f "$OUT/setup.log"  # 8 files come back at most
+else echo "pip install -e . failed:"; tail -20 "$OUT/setup.log"; fi
+pack_logs() {  # more than 8 files in $OUT: the logs go into one archive so that the JSON all comes back
+  [ "$(find "$OUT" -maxdepth 1 -type f | wc -l)" -le 8 ] && return
+  (cd "$OUT" && tar czf logs.tar.gz ./*.log ./*.txt 2>/dev/null && rm -f ./*.log ./*.txt)
+}
+trap pack_logs EXIT
 step() { local limit=$1; shift; echo "=== $* (limit ${limit}s)"; local t0=$SECONDS; timeout "$limit" "$@"; echo "=== rc=$? in $((SECONDS - t0))s"; }
 check_parallel() {  # GPU tests in three processes at once (compiles are CPU-bound; 16 cores)
   local limit=$1
