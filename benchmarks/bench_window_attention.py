@@ -173,7 +173,8 @@ def sweep(bench, cases=SWEEP_CASES):
                 rows.append(dict(case=case["name"], dtype=str(dtype), dir="fwd", variant=var, ms=t))
                 print("sweep", rows[-1], flush=True)
             for var in [dict(bm=32, bwd_warps=4), dict(bm=32, bwd_warps=8), dict(bm=16, bwd_warps=4),
-                        dict(bm=16, bwd_warps=8), dict(bm=32, bwd_warps=8, bwd_maxnreg=255), dict(bm=32, bias="dense")]:
+                        dict(bm=16, bwd_warps=8), dict(bm=32, bwd_warps=8, bwd_maxnreg=255), dict(bm=32, bias="dense"),
+                        dict(bm=32, bwd_per_sm=1), dict(bm=32, bwd_per_sm=2), dict(bm=32, bwd_per_sm=8)]:
                 try:
                     t = bench(lambda: kern.backward(g, q, k, v, table, case["heads"], win, shift, case["window"],
                                                     hd**-0.5, True, var))

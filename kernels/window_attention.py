@@ -337,8 +337,20 @@ def _dbias_kernel(part_ptr, dt_ptr, sdt, sdh, N, WD, WH, WW, TSD, TSH, TD1, TH1,
 # host side
 
 
+# The backward's bias-gradient partials (fp32 [programs, NH, BLOCK, BLOCK], summed once after the
+# kernel): their size bounds the number of backward programs. 64 MB is read once by the sum
+# (~25 us at 3 TB/s) and is transient.
+_BWD_PARTIAL_BYTES = 64 << 20
+
+
 def _next_pow2(n: int) -> int:
     return 1 << max(0, (int(n) - 1).bit_length())
+
+
+def _round_iters(n: int) -> int:
+    """The smallest 2^k or 3·2^(k-1) that is ≥ n (1, 2, 3, 4, 6, 8, 12, 16, 24, ...)."""
+    p = _next_pow2(n)
+    return 3 * p // 4 if p >= 4 and 3 * p // 4 >= n else p
 
 
 @functools.lru_cache(maxsize=512)
@@ -385,10 +397,17 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     # 193 registers fits 128 with 36 bytes of spills, or 120 and none at 8 warps)
     fwd_maxnreg = variant.get("fwd_maxnreg") or int(os.environ.get("COSTFORMER_WA_FWD_MAXNREG", 0)) or None
     bwd_maxnreg = variant.get("bwd_maxnreg") or int(os.environ.get("COSTFORMER_WA_BWD_MAXNREG", 0)) or None
+    # backward programs per SM (persistent programs, each with a private bias-gradient partial):
+    # run 2 capped the partials at 8 MB and rounded the tiles per program up to a power of two,
+    # which left 79-88 programs of 4 warps for 132 SMs on the 2x7x7 cases (its fwd+bwd at 20,000
+    # windows, 38.5 ms, was slower than eager's 31.3); now 4 per SM within _BWD_PARTIAL_BYTES
+    # (at 255 registers the kernel holds 2 programs per SM). Untimed: the GPU sweep has 1, 2, 8
+    bwd_per_sm = variant.get("bwd_per_sm") or int(os.environ.get("COSTFORMER_WA_BWD_PER_SM", 0)) or 4
     return dict(
         n=n, n_pad=n_pad, g=g, padded=(dp, hp, wp), nw=(nwd, nwh, nww), tsd=tsd, tsh=tsh, t0=t0,
         bm=bm, fwd_bm=fwd_bm, block_bm=block_bm, bn=bn, fwd_stages=fwd_stages, hdp=hdp, block=block,
         num_warps=num_warps, bwd_warps=bwd_warps, fwd_maxnreg=fwd_maxnreg, bwd_maxnreg=bwd_maxnreg, bias=bias,
+        bwd_per_sm=bwd_per_sm,
         prec=fp32 if dtype == torch.float32 else "tf32",
     )
 
@@ -517,10 +536,11 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
     if q.device.type != "cuda":
         target = 4
     else:
-        budget = max(1, (8 << 20) // (4 * num_heads * block * block))  # ≤ ~8 MB of partials
-        target = max(sms, min(4 * sms, budget))
-    # tiles per program rounded up to a power of two (few distinct compiled kernels)
-    iters = _next_pow2(-(-n_tiles // target))
+        budget = max(1, _BWD_PARTIAL_BYTES // (4 * num_heads * block * block)) if need_dbias else n_tiles
+        target = max(sms, min(pl["bwd_per_sm"] * sms, budget))
+    # tiles per program rounded up to 2^k or 3·2^(k-1) (ITERS is constexpr: few distinct compiled
+    # kernels, and at most 25 % fewer programs than the target, where a power of two lost up to half)
+    iters = _round_iters(-(-n_tiles // target))
     n_prog = -(-n_tiles // iters)
     part = torch.empty((n_prog, num_heads, block, block) if need_dbias else (1,), dtype=torch.float32, device=q.device)
     dx = dq.stride()
