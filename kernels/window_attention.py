@@ -486,8 +486,8 @@ def dense_bias(bias_table, window, table_window, n_pad) -> torch.Tensor:
     ``[T, NH]`` once per call (one small gather) so that the kernels' bias read is affine in
     (query, key): fewer integer instructions than the per-pair gather, more registers
     (``compile_check.py --sass --unroll``, shifted 2x7x7 bf16 forward: 2280 vs 3527 integer
-    instructions executed per thread, 193 vs 128 registers). The index is cached per geometry (built on the first call: warm up before a
-    CUDA-graph capture)."""
+    instructions executed per thread, 193 vs 128 registers). The index is cached per geometry
+    (built on the first call: warm up before a CUDA-graph capture)."""
     idx = _bias_index(tuple(int(x) for x in window), tuple(int(x) for x in table_window), int(n_pad),
                       bias_table.device)
     return bias_table.t()[:, idx]
