@@ -5,7 +5,8 @@ Cases (1152x864 input, 5 views = reference + 4 sources):
   2 (1/4, C32 G8 D16), 1 (1/2, C16 G4 D8); one single-view group correlation (stage 3);
   CasMVSNet variance cost at 1/4 (C32 D48), 1/2 (C16 D32), full resolution (C8 D8).
 Implementations: eager reference (grid_sample + reduce), torch.compile of it, fused triton,
-fused cuda; float32 and bfloat16; forward and forward+backward (feature and view-weight
+fused cuda, and ``cuda[mode]`` for each backward mode of ``--bwd-modes``
+(``COSTFORMER_CORR_BWD``: plain / split / cl; the forward is the same kernel); float32 and bfloat16; forward and forward+backward (feature and view-weight
 gradients). Reports median times (triton.testing.do_bench, rotating input sets larger than
 L2), peak memory above the inputs, the memory floor (features read once, output written once,
 over the device-to-device copy bandwidth measured here), relative errors against a float64
@@ -174,6 +175,11 @@ def main():
     ap.add_argument("--compile", default="fp32", choices=["none", "fp32", "all"],
                     help="which dtypes get a torch.compile baseline (compiles are slow)")
     ap.add_argument("--cases", default="", help="comma-separated case names (default all)")
+    ap.add_argument("--dtypes", default="float32,bfloat16")
+    ap.add_argument("--skip", default="", help="comma-separated impls to leave out (e.g. triton)")
+    ap.add_argument("--bwd-modes", default="plain;split;cl;split,cl",
+                    help="COSTFORMER_CORR_BWD modes of the CUDA backward, ';'-separated: each is an impl "
+                         "'cuda[mode]' beside the default 'cuda'")
     ap.add_argument("--out", default="")
     ap.add_argument("--write-auto", default="", metavar="TABLE",
                     help="write this card's measured backend order into TABLE (costformer/ops/auto_table.json)")
@@ -216,7 +222,7 @@ def main():
         out64 = call(op, ref64)
         g64 = torch.randn(out64.shape, generator=torch.Generator().manual_seed(7), dtype=torch.float64).to(device)
         grads64 = torch.autograd.grad(out64, grad_inputs(op, ref64), g64)
-        for dtype in (torch.float32, torch.bfloat16):
+        for dtype in [getattr(torch, n) for n in args.dtypes.split(",")]:
             dname = str(dtype).replace("torch.", "")
             base = make_inputs(case, dtype, device, seed=1)
             in_bytes = sum(nbytes(x) for k, x in base.items() if isinstance(x, torch.Tensor))
@@ -241,8 +247,17 @@ def main():
             if args.compile == "all" or (args.compile == "fp32" and dtype == torch.float32):
                 impls.append(("compile", None, "compile"))
             impls += [("triton", "triton", None), ("cuda", "cuda", None)]
+            impls += [(f"cuda[{m}]", "cuda", m) for m in filter(None, args.bwd_modes.split(";"))]
+            impls = [i for i in impls if i[0] not in args.skip.split(",")]
+            default_mode = os.environ.get("COSTFORMER_CORR_BWD")
             for iname, backend, special in impls:
                 rec = {}
+                if backend == "cuda" and special:  # a backward variant (costformer.ops.correlation.cuda_backward_plan)
+                    os.environ["COSTFORMER_CORR_BWD"] = special
+                elif default_mode is None:
+                    os.environ.pop("COSTFORMER_CORR_BWD", None)
+                else:
+                    os.environ["COSTFORMER_CORR_BWD"] = default_mode
                 try:
                     fn = None
                     if special == "compile":
@@ -299,6 +314,10 @@ def main():
                     rec["error"] = f"{type(exc).__name__}: {str(exc)[:400]}"
                 entry["impls"][iname] = rec
                 torch.cuda.empty_cache()
+            if default_mode is None:
+                os.environ.pop("COSTFORMER_CORR_BWD", None)
+            else:
+                os.environ["COSTFORMER_CORR_BWD"] = default_mode
             e = entry["impls"].get("eager", {})
             for iname, rec in entry["impls"].items():
                 if "fwd_ms" in rec and "fwd_ms" in e:
@@ -324,13 +343,13 @@ def main():
     # summary table
     print(f"\n{card}, copy {bw / 1e12:.2f} TB/s. fwd ms / fwd+bwd ms (speedup vs eager), fwd/floor, peak/out")
     for e in results:
-        for iname in ("triton", "cuda", "compile"):
+        for iname in [k for k in e["impls"] if k != "eager"]:
             rec = e["impls"].get(iname)
             if not rec or "fwd_ms" not in rec:
                 if rec:
-                    print(f"{e['case']:18s} {e['dtype']:8s} {iname:7s} {rec.get('error', '')[:120]}")
+                    print(f"{e['case']:18s} {e['dtype']:8s} {iname:15s} {rec.get('error', '')[:120]}")
                 continue
-            print(f"{e['case']:18s} {e['dtype']:8s} {iname:7s} eager {e['impls']['eager']['fwd_ms']:.3f}/"
+            print(f"{e['case']:18s} {e['dtype']:8s} {iname:15s} eager {e['impls']['eager']['fwd_ms']:.3f}/"
                   f"{e['impls']['eager']['fwdbwd_ms']:.3f}  {rec['fwd_ms']:.3f}/{rec['fwdbwd_ms']:.3f} "
                   f"({rec['speedup_fwd']:.1f}x/{rec['speedup_fwdbwd']:.1f}x) floor {rec['fwd_over_floor']:.1f}x "
                   f"mem {rec['peak_fwd_over_out']:.2f} err {rec['err_fwd']:.1e} "

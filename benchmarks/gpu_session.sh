@@ -5,7 +5,8 @@
 #   bash benchmarks/gpu_session.sh bench    # kernel benchmarks -> $OUT/*.json (copy into benchmarks/results/)
 #   bash benchmarks/gpu_session.sh all      # check (shards in parallel: they warm Triton's cache) + the
 #                                           # window-attention benchmark + e2e of all six models + a profile
-#   bash benchmarks/gpu_session.sh run3     # e2e, window-attention benchmark, cascade GPU tests, a short sweep, profile
+#   bash benchmarks/gpu_session.sh run3     # e2e, window-attention benchmark, cascade + correlation GPU tests, a short sweep,
+#                                           # the correlation backward's variants, profile
 #   bash benchmarks/gpu_session.sh short    # run3's kernels + the PatchmatchNet builds, for a call of ~7 minutes
 #   bash benchmarks/gpu_session.sh mini     # six attention cases, the PatchmatchNet builds in fp32, the sweep: ~5 minutes
 #   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
@@ -66,19 +67,23 @@ case "$part" in
     grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -40
     ;;
   run3)  # after the constexpr-geometry / dense-bias kernels: the headline numbers first, in one call
-    # limits: bash gpu_session.sh run3 [e2e wa check sweep profile] (default 200 140 110 75 30)
-    step "${2:-200}" python benchmarks/bench_e2e.py --bf16 --reps 10 --train-reps 5 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    # limits: bash gpu_session.sh run3 [e2e wa check sweep corr profile] (default 160 110 100 45 60 20)
+    step "${2:-160}" python benchmarks/bench_e2e.py --bf16 --reps 10 --train-reps 5 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
     grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -40
-    step "${3:-140}" python benchmarks/bench_window_attention.py --quick --budget-s $(( ${3:-140} * 3 / 5 )) --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
+    step "${3:-110}" python benchmarks/bench_window_attention.py --quick --budget-s $(( ${3:-110} * 3 / 5 )) --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
     grep -E "^(infer|train|large)|FAILED|rc=|totals|  infer|  train" "$OUT/bench.log" | cut -c1-230 | tail -60
-    { step "${4:-110}" python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py tests/test_correlation_fused.py
-      step 60 python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320
+    { step "${4:-100}" python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py tests/test_correlation_fused.py
+      step 45 python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320
     } > "$OUT/check.log" 2>&1
     grep -E "passed|failed|Error|error|rc=|depth|assert" "$OUT/check.log" | tail -30
-    step "${5:-75}" python benchmarks/bench_window_attention.py --sweep-only --sweep-cases infer1152x864/rdact_s1_D8/damsa1_shift \
+    step "${5:-45}" python benchmarks/bench_window_attention.py --sweep-only --sweep-cases infer1152x864/rdact_s1_D8/damsa1_shift \
       --out "$OUT/window_attention_sweep.json" > "$OUT/sweep.log" 2>&1
     grep -E "^sweep" "$OUT/sweep.log" | cut -c1-200 | tail -40
-    step "${6:-30}" python benchmarks/profile_model.py --model costformer-patchmatchnet --rows 40 --out "$OUT/prof.txt" > /dev/null 2>&1
+    # the CUDA correlation backward's variants (COSTFORMER_CORR_BWD: plain / split / cl), fp32
+    step "${6:-60}" python benchmarks/bench_correlation.py --quick --compile none --dtypes float32 --skip triton \
+      --cases pmn_stage3_D32,pmn_stage1,cas_stage2 --out "$OUT/correlation_bwd.json" > "$OUT/corr.log" 2>&1
+    grep -E "cuda|rc=|Error" "$OUT/corr.log" | tail -20
+    step "${7:-20}" python benchmarks/profile_model.py --model costformer-patchmatchnet --rows 40 --out "$OUT/prof.txt" > /dev/null 2>&1
     ;;
   short)  # run3 for a call of about 7 minutes: the kernels first, then the two PatchmatchNet builds
     step 120 python benchmarks/bench_window_attention.py --quick --budget-s 60 --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1

@@ -4,6 +4,7 @@
 // (an integer from torch.cuda.current_stream().cuda_stream), so it needs no CUDA headers.
 #include <torch/extension.h>
 
+#include <algorithm>
 #include <string>
 
 #include "correlation.h"
@@ -30,6 +31,21 @@ void check(const at::Tensor& t, const char* name, const at::Tensor& like, bool f
   } else {
     TORCH_CHECK(t.scalar_type() == at::kFloat, "costformer cuda correlation: ", name, " must be float32");
   }
+}
+
+// A split backward accumulates the reference-feature gradient in float32 (correlation.h).
+void check_grad_ref(const at::Tensor& gref, const at::Tensor& ref, bool split) {
+  if (!split) return check(gref, "grad_ref", ref, true);
+  TORCH_CHECK(gref.is_cuda() && gref.is_contiguous() && gref.device() == ref.device(),
+              "costformer cuda correlation: grad_ref must be a contiguous CUDA tensor on ref_feat's device");
+  TORCH_CHECK(gref.scalar_type() == at::kFloat, "costformer cuda correlation: a split backward needs a float32 grad_ref");
+}
+
+// Whether the backward runs in more than one split (the kernels' grid.y, correlation_kernels.cu).
+bool is_split(int64_t vsplit, int64_t dchunk, int64_t views, int64_t depth) {
+  TORCH_CHECK(vsplit == 0 || vsplit == 1, "costformer cuda correlation: vsplit must be 0 or 1");
+  TORCH_CHECK(dchunk >= 1, "costformer cuda correlation: dchunk must be >= 1, got ", dchunk);
+  return (vsplit ? views : 1) * std::max<int64_t>(1, (depth + dchunk - 1) / dchunk) > 1;
 }
 
 void check_rc(int rc, const char* what) {
@@ -61,13 +77,15 @@ void corr_forward(const at::Tensor& ref, const at::Tensor& src, const at::Tensor
 void corr_backward(const at::Tensor& gout, const at::Tensor& out, const at::Tensor& ref,
                    const at::Tensor& src, const at::Tensor& proj, const at::Tensor& depth,
                    const c10::optional<at::Tensor>& weights, at::Tensor& gref, at::Tensor& gsrc,
-                   const c10::optional<at::Tensor>& gw, int64_t groups, int64_t stream) {
+                   const c10::optional<at::Tensor>& gw, int64_t groups, int64_t vsplit,
+                   int64_t dchunk, bool channels_last_grad, int64_t stream) {
   check(gout, "grad_out", ref, true);
   check(out, "out", ref, true);
   check(ref, "ref_feat", ref, true);
   check(src, "src_feats", ref, true);
-  check(gref, "grad_ref", ref, true);
+  check_grad_ref(gref, ref, is_split(vsplit, dchunk, src.size(1), depth.size(1)));
   check(gsrc, "grad_src", ref, false);
+  TORCH_CHECK(gsrc.numel() == src.numel(), "costformer cuda correlation: grad_src must have src_feats' size");
   check(proj, "proj", ref, false);
   check(depth, "depth", ref, false);
   const float* w = nullptr;
@@ -83,7 +101,8 @@ void corr_backward(const at::Tensor& gout, const at::Tensor& out, const at::Tens
                                      src.data_ptr(), proj.data_ptr<float>(), depth.data_ptr<float>(), w,
                                      gref.data_ptr(), gsrc.data_ptr<float>(), gwp, ref.size(0), ref.size(1),
                                      ref.size(2), ref.size(3), src.size(3), src.size(4), depth.size(1),
-                                     src.size(1), groups, stream_ptr(stream)),
+                                     src.size(1), groups, vsplit, dchunk, channels_last_grad,
+                                     stream_ptr(stream)),
            "corr_backward");
 }
 
@@ -103,19 +122,20 @@ void var_forward(const at::Tensor& ref, const at::Tensor& src, const at::Tensor&
 
 void var_backward(const at::Tensor& gout, const at::Tensor& ref, const at::Tensor& src,
                   const at::Tensor& proj, const at::Tensor& depth, at::Tensor& gref,
-                  at::Tensor& gsrc, int64_t stream) {
+                  at::Tensor& gsrc, int64_t dchunk, bool channels_last_grad, int64_t stream) {
   check(gout, "grad_out", ref, true);
   check(ref, "ref_feat", ref, true);
   check(src, "src_feats", ref, true);
-  check(gref, "grad_ref", ref, true);
+  check_grad_ref(gref, ref, is_split(0, dchunk, src.size(1), depth.size(1)));
   check(gsrc, "grad_src", ref, false);
+  TORCH_CHECK(gsrc.numel() == src.numel(), "costformer cuda correlation: grad_src must have src_feats' size");
   check(proj, "proj", ref, false);
   check(depth, "depth", ref, false);
   check_rc(costformer::var_backward(dtype_code(ref), gout.data_ptr(), ref.data_ptr(), src.data_ptr(),
                                     proj.data_ptr<float>(), depth.data_ptr<float>(), gref.data_ptr(),
                                     gsrc.data_ptr<float>(), ref.size(0), ref.size(1), ref.size(2),
                                     ref.size(3), src.size(3), src.size(4), depth.size(1), src.size(1),
-                                    stream_ptr(stream)),
+                                    dchunk, channels_last_grad, stream_ptr(stream)),
            "var_backward");
 }
 

@@ -5,8 +5,13 @@
 // Layouts (contiguous): ref [B,C,H,W], src [B,V,C,Hs,Ws] in the feature dtype; proj [B,V,12]
 // float32 (rows of (src_proj @ inv(ref_proj))[:3,:4]); depth [B,D,H,W], weights [B,V,H,W]
 // float32; out [B,G,D,H,W] (correlation) or [B,C,D,H,W] (variance) in the feature dtype.
-// Gradients: gref in the feature dtype, gsrc float32 (zero-initialised by the caller,
-// accumulated with atomicAdd), gw partials float32 [G,B,V,H,W].
+// Gradients: gsrc float32 (zero-initialised by the caller, accumulated with atomicAdd), gw
+// partials float32 [G,B,V,H,W]. The backward passes run in splits (grid.y): the views one by one
+// (vsplit, correlation only) and chunks of dchunk hypotheses. With one split gref is in the
+// feature dtype and stored (deterministic); with more, gref is float32, zero-initialised by the
+// caller and accumulated with atomicAdd, and so is gw when there is more than one chunk. With cl
+// gsrc is channels-last, [B,V,Hs,Ws,C], and four channels take one atomic (C / G, or C for the
+// variance, a multiple of 4).
 #pragma once
 #include <cstdint>
 
@@ -20,14 +25,14 @@ int corr_forward(int dtype, const void* ref, const void* src, const float* proj,
 int corr_backward(int dtype, const void* gout, const void* out, const void* ref, const void* src,
                   const float* proj, const float* depth, const float* weights, void* gref,
                   float* gsrc, float* gw, int B, int C, int H, int W, int Hs, int Ws, int D,
-                  int V, int G, void* stream);
+                  int V, int G, int vsplit, int dchunk, int cl, void* stream);
 
 int var_forward(int dtype, const void* ref, const void* src, const float* proj, const float* depth,
                 void* out, int B, int C, int H, int W, int Hs, int Ws, int D, int V, void* stream);
 
 int var_backward(int dtype, const void* gout, const void* ref, const void* src, const float* proj,
                  const float* depth, void* gref, float* gsrc, int B, int C, int H, int W, int Hs,
-                 int Ws, int D, int V, void* stream);
+                 int Ws, int D, int V, int dchunk, int cl, void* stream);
 
 // Largest channels-per-group the correlation kernels keep in registers.
 constexpr int kMaxChannelsPerGroup = 16;

@@ -3,9 +3,10 @@
 // `nvcc -c -arch=sm_90 correlation_kernels.cu`. Interface and layouts: correlation.h.
 //
 // One thread per output element in the forward passes (the warped volume is never written);
-// the backward passes give one thread a (batch, group or channel chunk, pixel) and loop over
-// views and hypotheses, so reference-feature and view-weight gradients are gathered in
-// registers (deterministic) and source-feature gradients are scattered with float32 atomicAdd.
+// the backward passes give one thread a (batch, group or channel chunk, pixel) and a split of
+// the views and hypotheses (grid.y, chosen by the caller), gather the reference-feature and
+// view-weight gradients in registers (stored when unsplit, added across splits with float32
+// atomicAdd) and scatter the source-feature gradients with float32 atomicAdd.
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 #include <cuda_runtime.h>
@@ -85,6 +86,35 @@ __device__ __forceinline__ void scatter(float* __restrict__ plane, const Corners
   if (c.m[3]) atomicAdd(plane + c.i00 + Ws + 1, t * c.w[3]);
 }
 
+__device__ __forceinline__ void add4(float* __restrict__ p, float a, float b, float c, float d) {
+#if __CUDA_ARCH__ >= 900
+  atomicAdd(reinterpret_cast<float4*>(p), make_float4(a, b, c, d));  // one REDG.ADD.F32x4
+#else
+  atomicAdd(p, a);
+  atomicAdd(p + 1, b);
+  atomicAdd(p + 2, c);
+  atomicAdd(p + 3, d);
+#endif
+}
+
+// Channels-last bilinear scatter into a float32 gradient [.., Hs, Ws, C]: ``base`` points at
+// channel c0 of pixel 0, t[k] goes to channel c0 + k for k < n. n, c0 and C are multiples of 4
+// (16-byte alignment), so four channels take one vector atomic (sm_90) instead of four.
+template <int kN>
+__device__ __forceinline__ void scatter_cl(float* __restrict__ base, const Corners& c, int Ws, int C,
+                                           const float (&t)[kN], int n) {
+  const int off[4] = {0, 1, Ws, Ws + 1};
+#pragma unroll
+  for (int m = 0; m < 4; ++m) {
+    if (!c.m[m]) continue;
+    float* q = base + (long long)(c.i00 + off[m]) * C;
+    const float w = c.w[m];
+#pragma unroll
+    for (int k = 0; k < kN; k += 4)
+      if (k < n) add4(q + k, t[k] * w, t[k + 1] * w, t[k + 2] * w, t[k + 3] * w);
+  }
+}
+
 // out[b,g,d,p] = Σ_v w_v S_v / (Σ_v w_v + ε), or S_0 unweighted (eq. 2).
 template <typename T, bool WEIGHTED, int kMaxK>
 __global__ void __launch_bounds__(kThreads) corr_fwd_kernel(
@@ -133,13 +163,19 @@ __global__ void __launch_bounds__(kThreads) corr_fwd_kernel(
   st(out + idx, acc);
 }
 
-// One thread per (b, g, p): loops over views and hypotheses.
-template <typename T, bool WEIGHTED, int kMaxK>
+// One thread per (b, g, p) and split: blockIdx.y picks the views (all, or one with vsplit) and
+// a chunk of dchunk hypotheses. Unsplit (gridDim.y == 1) the thread owns its reference-feature
+// gradient and stores it in T (deterministic); split, the splits of a pixel add theirs into a
+// zero-initialised float32 buffer with atomicAdd, and so do the view-weight partials when the
+// hypotheses are chunked (more than one chunk). CL: the source-feature gradient is channels-last,
+// [B, V, Hs, Ws, C], scattered four channels per atomic (needs C / G a multiple of 4).
+template <typename T, bool WEIGHTED, bool CL, int kMaxK>
 __global__ void __launch_bounds__(kThreads, 1) corr_bwd_kernel(
     const T* __restrict__ gout, const T* __restrict__ out, const T* __restrict__ ref,
     const T* __restrict__ src, const float* __restrict__ proj, const float* __restrict__ depth,
-    const float* __restrict__ weights, T* __restrict__ gref, float* __restrict__ gsrc,
-    float* __restrict__ gw, int B, int C, int H, int W, int Hs, int Ws, int D, int V, int G) {
+    const float* __restrict__ weights, void* __restrict__ gref_out, float* __restrict__ gsrc,
+    float* __restrict__ gw, int B, int C, int H, int W, int Hs, int Ws, int D, int V, int G,
+    int vsplit, int dchunk) {
   const long long HW = (long long)H * W, HWs = (long long)Hs * Ws;
   const long long idx = (long long)blockIdx.x * blockDim.x + threadIdx.x;
   if (idx >= (long long)B * G * HW) return;
@@ -147,6 +183,12 @@ __global__ void __launch_bounds__(kThreads, 1) corr_bwd_kernel(
   const long long t = idx / HW;
   const int g = (int)(t % G);
   const int b = (int)(t / G);
+  const int nchunks = max(1, (D + dchunk - 1) / dchunk);  // D = 0: one empty chunk (zero gradients)
+  const int split = (int)blockIdx.y;
+  const int chunk = split % nchunks;
+  const int v0 = vsplit ? split / nchunks : 0, v1 = vsplit ? v0 + 1 : V;
+  const int d0 = chunk * dchunk, d1 = min(D, d0 + dchunk);
+  const bool atomic_gref = gridDim.y > 1, atomic_gw = nchunks > 1;
   const int cpg = C / G;
   const float inv_cpg = 1.f / (float)cpg;
   const float px = (float)(p % W), py = (float)(p / W);
@@ -163,16 +205,16 @@ __global__ void __launch_bounds__(kThreads, 1) corr_bwd_kernel(
     for (int v = 0; v < V; ++v) wsum += __ldg(weights + ((long long)b * V + v) * HW + p);
     inv_den = 1.f / (wsum + kViewWeightEps);
   }
-  for (int v = 0; v < V; ++v) {
+  for (int v = v0; v < v1; ++v) {
     float P[12];
     load_proj(proj + ((long long)b * V + v) * 12, P);
     const float scale =
         (WEIGHTED ? __ldg(weights + ((long long)b * V + v) * HW + p) * inv_den : 1.f) * inv_cpg;
     const long long sbase = (((long long)b * V + v) * C + (long long)g * cpg) * HWs;
     const T* sp = src + sbase;
-    float* gp = gsrc + sbase;
+    float* gp = CL ? gsrc + ((long long)b * V + v) * HWs * C + (long long)g * cpg : gsrc + sbase;
     float gwacc = 0.f;
-    for (int d = 0; d < D; ++d) {
+    for (int d = d0; d < d1; ++d) {
       const long long oidx = (((long long)b * G + g) * D + d) * HW + p;
       const float go = ld(gout + oidx);
       const float dep = __ldg(depth + ((long long)b * D + d) * HW + p);
@@ -186,17 +228,35 @@ __global__ void __launch_bounds__(kThreads, 1) corr_bwd_kernel(
             const float s = sample(sp + k * HWs, cr, Ws);
             dot += r[k] * s;
             gr[k] += gs * s;
-            scatter(gp + k * HWs, cr, Ws, gs * r[k]);
+            if (!CL) scatter(gp + k * HWs, cr, Ws, gs * r[k]);
           }
+        }
+        if (CL) {
+          float tk[kMaxK];
+#pragma unroll
+          for (int k = 0; k < kMaxK; ++k) tk[k] = gs * r[k];
+          scatter_cl(gp, cr, Ws, C, tk, cpg);
         }
       }
       if (WEIGHTED) gwacc += go * (dot * inv_cpg - ld(out + oidx));
     }
-    if (WEIGHTED) gw[(((long long)g * B + b) * V + v) * HW + p] = gwacc * inv_den;
+    if (WEIGHTED) {
+      float* gwp = gw + (((long long)g * B + b) * V + v) * HW + p;
+      if (atomic_gw) atomicAdd(gwp, gwacc * inv_den);
+      else *gwp = gwacc * inv_den;
+    }
   }
+  if (atomic_gref) {
+    float* gref = static_cast<float*>(gref_out);
 #pragma unroll
-  for (int k = 0; k < kMaxK; ++k)
-    if (k < cpg) st(gref + cbase + k * HW, gr[k]);
+    for (int k = 0; k < kMaxK; ++k)
+      if (k < cpg) atomicAdd(gref + cbase + k * HW, gr[k]);
+  } else {
+    T* gref = static_cast<T*>(gref_out);
+#pragma unroll
+    for (int k = 0; k < kMaxK; ++k)
+      if (k < cpg) st(gref + cbase + k * HW, gr[k]);
+  }
 }
 
 // Variance: one thread per (b, channel chunk, d, p).
@@ -250,12 +310,15 @@ __global__ void __launch_bounds__(kThreads) var_fwd_kernel(
   }
 }
 
-// Variance backward: one thread per (b, channel chunk, p), loops over hypotheses.
-template <typename T>
+// Variance backward: one thread per (b, channel chunk, p) and chunk of dchunk hypotheses
+// (blockIdx.y). With one chunk the thread stores its reference-feature gradient in T; with more,
+// the chunks add theirs into a zero-initialised float32 buffer with atomicAdd. CL: the
+// source-feature gradient is channels-last, [B, V, Hs, Ws, C] (needs C a multiple of 4).
+template <typename T, bool CL>
 __global__ void __launch_bounds__(kThreads) var_bwd_kernel(
     const T* __restrict__ gout, const T* __restrict__ ref, const T* __restrict__ src,
-    const float* __restrict__ proj, const float* __restrict__ depth, T* __restrict__ gref,
-    float* __restrict__ gsrc, int B, int C, int H, int W, int Hs, int Ws, int D, int V) {
+    const float* __restrict__ proj, const float* __restrict__ depth, void* __restrict__ gref_out,
+    float* __restrict__ gsrc, int B, int C, int H, int W, int Hs, int Ws, int D, int V, int dchunk) {
   const long long HW = (long long)H * W, HWs = (long long)Hs * Ws;
   const int ncb = (C + kVarChunk - 1) / kVarChunk;
   const long long idx = (long long)blockIdx.x * blockDim.x + threadIdx.x;
@@ -273,7 +336,8 @@ __global__ void __launch_bounds__(kThreads) var_bwd_kernel(
     r[k] = c0 + k < C ? ld(ref + ((long long)b * C + c0 + k) * HW + p) : 0.f;
     gr[k] = 0.f;
   }
-  for (int d = 0; d < D; ++d) {
+  const int d0 = (int)blockIdx.y * dchunk, d1 = min(D, d0 + dchunk);
+  for (int d = d0; d < d1; ++d) {
     const float dep = __ldg(depth + ((long long)b * D + d) * HW + p);
     float kk[kVarChunk], mean[kVarChunk];
 #pragma unroll
@@ -302,18 +366,30 @@ __global__ void __launch_bounds__(kThreads) var_bwd_kernel(
       const Corners cr = project(P, px, py, dep, Hs, Ws);
       if (!cr.any) continue;
       const long long sbase = (((long long)b * V + v) * C + c0) * HWs;
+      float tk[kVarChunk];
 #pragma unroll
       for (int k = 0; k < kVarChunk; ++k) {
+        tk[k] = 0.f;
         if (c0 + k < C) {
           const float s = sample(src + sbase + k * HWs, cr, Ws);
-          scatter(gsrc + sbase + k * HWs, cr, Ws, kk[k] * (s - mean[k]));
+          tk[k] = kk[k] * (s - mean[k]);
+          if (!CL) scatter(gsrc + sbase + k * HWs, cr, Ws, tk[k]);
         }
       }
+      if (CL) scatter_cl(gsrc + ((long long)b * V + v) * HWs * C + c0, cr, Ws, C, tk, min(kVarChunk, C - c0));
     }
   }
+  if (gridDim.y > 1) {
+    float* gref = static_cast<float*>(gref_out);
 #pragma unroll
-  for (int k = 0; k < kVarChunk; ++k)
-    if (c0 + k < C) st(gref + ((long long)b * C + c0 + k) * HW + p, gr[k]);
+    for (int k = 0; k < kVarChunk; ++k)
+      if (c0 + k < C) atomicAdd(gref + ((long long)b * C + c0 + k) * HW + p, gr[k]);
+  } else {
+    T* gref = static_cast<T*>(gref_out);
+#pragma unroll
+    for (int k = 0; k < kVarChunk; ++k)
+      if (c0 + k < C) st(gref + ((long long)b * C + c0 + k) * HW + p, gr[k]);
+  }
 }
 
 inline unsigned blocks(long long n) { return (unsigned)((n + kThreads - 1) / kThreads); }
@@ -323,6 +399,13 @@ inline unsigned blocks(long long n) { return (unsigned)((n + kThreads - 1) / kTh
   if ((cpg) <= 4) KERNEL<T, WEIGHTED, 4><<<grid, kThreads, 0, s>>>(__VA_ARGS__);            \
   else if ((cpg) <= 8) KERNEL<T, WEIGHTED, 8><<<grid, kThreads, 0, s>>>(__VA_ARGS__);       \
   else KERNEL<T, WEIGHTED, 16><<<grid, kThreads, 0, s>>>(__VA_ARGS__);
+
+template <typename T, bool WEIGHTED, bool CL, typename... Args>
+void launch_corr_bwd(int cpg, dim3 grid, cudaStream_t s, Args... args) {
+  if (cpg <= 4) corr_bwd_kernel<T, WEIGHTED, CL, 4><<<grid, kThreads, 0, s>>>(args...);
+  else if (cpg <= 8) corr_bwd_kernel<T, WEIGHTED, CL, 8><<<grid, kThreads, 0, s>>>(args...);
+  else corr_bwd_kernel<T, WEIGHTED, CL, 16><<<grid, kThreads, 0, s>>>(args...);
+}
 
 template <typename T>
 int corr_forward_t(const void* ref, const void* src, const float* proj, const float* depth,
@@ -345,19 +428,19 @@ template <typename T>
 int corr_backward_t(const void* gout, const void* out, const void* ref, const void* src,
                     const float* proj, const float* depth, const float* weights, void* gref,
                     float* gsrc, float* gw, int B, int C, int H, int W, int Hs, int Ws, int D,
-                    int V, int G, cudaStream_t s) {
+                    int V, int G, int vsplit, int dchunk, int cl, cudaStream_t s) {
   const long long n = (long long)B * G * H * W;
   if (n == 0) return 0;
-  const unsigned grid = blocks(n);
-  if (weights) {
-    COSTFORMER_DISPATCH_K(C / G, corr_bwd_kernel, true, (const T*)gout, (const T*)out, (const T*)ref,
-                          (const T*)src, proj, depth, weights, (T*)gref, gsrc, gw, B, C, H, W, Hs, Ws,
-                          D, V, G)
-  } else {
-    COSTFORMER_DISPATCH_K(C / G, corr_bwd_kernel, false, (const T*)gout, (const T*)out, (const T*)ref,
-                          (const T*)src, proj, depth, weights, (T*)gref, gsrc, gw, B, C, H, W, Hs, Ws,
-                          D, V, G)
-  }
+  const dim3 grid(blocks(n), (vsplit ? V : 1) * max(1, (D + dchunk - 1) / dchunk));
+#define COSTFORMER_CORR_BWD_ARGS                                                               \
+  (const T*)gout, (const T*)out, (const T*)ref, (const T*)src, proj, depth, weights, gref, gsrc, \
+      gw, B, C, H, W, Hs, Ws, D, V, G, vsplit, dchunk
+  const int cpg = C / G;
+  if (weights && cl) launch_corr_bwd<T, true, true>(cpg, grid, s, COSTFORMER_CORR_BWD_ARGS);
+  else if (weights) launch_corr_bwd<T, true, false>(cpg, grid, s, COSTFORMER_CORR_BWD_ARGS);
+  else if (cl) launch_corr_bwd<T, false, true>(cpg, grid, s, COSTFORMER_CORR_BWD_ARGS);
+  else launch_corr_bwd<T, false, false>(cpg, grid, s, COSTFORMER_CORR_BWD_ARGS);
+#undef COSTFORMER_CORR_BWD_ARGS
   return (int)cudaGetLastError();
 }
 
@@ -375,12 +458,16 @@ int var_forward_t(const void* ref, const void* src, const float* proj, const flo
 template <typename T>
 int var_backward_t(const void* gout, const void* ref, const void* src, const float* proj,
                    const float* depth, void* gref, float* gsrc, int B, int C, int H, int W,
-                   int Hs, int Ws, int D, int V, cudaStream_t s) {
+                   int Hs, int Ws, int D, int V, int dchunk, int cl, cudaStream_t s) {
   const long long n = (long long)B * ((C + kVarChunk - 1) / kVarChunk) * H * W;
   if (n == 0) return 0;
-  var_bwd_kernel<T><<<blocks(n), kThreads, 0, s>>>((const T*)gout, (const T*)ref, (const T*)src,
-                                                    proj, depth, (T*)gref, gsrc, B, C, H, W, Hs,
-                                                    Ws, D, V);
+  const dim3 grid(blocks(n), max(1, (D + dchunk - 1) / dchunk));
+  if (cl)
+    var_bwd_kernel<T, true><<<grid, kThreads, 0, s>>>((const T*)gout, (const T*)ref, (const T*)src, proj,
+                                                      depth, gref, gsrc, B, C, H, W, Hs, Ws, D, V, dchunk);
+  else
+    var_bwd_kernel<T, false><<<grid, kThreads, 0, s>>>((const T*)gout, (const T*)ref, (const T*)src, proj,
+                                                       depth, gref, gsrc, B, C, H, W, Hs, Ws, D, V, dchunk);
   return (int)cudaGetLastError();
 }
 
@@ -405,10 +492,11 @@ int corr_forward(int dtype, const void* ref, const void* src, const float* proj,
 int corr_backward(int dtype, const void* gout, const void* out, const void* ref, const void* src,
                   const float* proj, const float* depth, const float* weights, void* gref,
                   float* gsrc, float* gw, int B, int C, int H, int W, int Hs, int Ws, int D,
-                  int V, int G, void* stream) {
-  if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup) return (int)cudaErrorInvalidValue;
+                  int V, int G, int vsplit, int dchunk, int cl, void* stream) {
+  if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup || dchunk <= 0) return (int)cudaErrorInvalidValue;
+  if (cl && (C / G) % 4) return (int)cudaErrorInvalidValue;
   COSTFORMER_DISPATCH(dtype, corr_backward_t, gout, out, ref, src, proj, depth, weights, gref,
-                      gsrc, gw, B, C, H, W, Hs, Ws, D, V, G, (cudaStream_t)stream)
+                      gsrc, gw, B, C, H, W, Hs, Ws, D, V, G, vsplit, dchunk, cl, (cudaStream_t)stream)
 }
 
 int var_forward(int dtype, const void* ref, const void* src, const float* proj, const float* depth,
@@ -419,9 +507,10 @@ int var_forward(int dtype, const void* ref, const void* src, const float* proj, 
 
 int var_backward(int dtype, const void* gout, const void* ref, const void* src, const float* proj,
                  const float* depth, void* gref, float* gsrc, int B, int C, int H, int W, int Hs,
-                 int Ws, int D, int V, void* stream) {
+                 int Ws, int D, int V, int dchunk, int cl, void* stream) {
+  if (dchunk <= 0 || (cl && C % 4)) return (int)cudaErrorInvalidValue;
   COSTFORMER_DISPATCH(dtype, var_backward_t, gout, ref, src, proj, depth, gref, gsrc, B, C, H, W,
-                      Hs, Ws, D, V, (cudaStream_t)stream)
+                      Hs, Ws, D, V, dchunk, cl, (cudaStream_t)stream)
 }
 
 }  // namespace costformer

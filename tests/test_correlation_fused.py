@@ -309,9 +309,32 @@ def _poison_allocator():
     del x
 
 
+def test_cuda_backward_plan():
+    """The CUDA backward's splits (no GPU needed: the plan is host arithmetic)."""
+    plan = corr.cuda_backward_plan
+    # run 2's launch unless asked
+    assert plan(124416, 4, 32, True, mode="plain") == dict(vsplit=0, dchunk=32, cl=False)
+    # PatchmatchNet stage 3 at 1152x864 (B1 G8 144x108): 124k threads -> the views, then 2 chunks
+    p = plan(124416, 4, 32, True, mode="split")
+    assert p == dict(vsplit=1, dchunk=16, cl=False)
+    assert 4 * 124416 * (32 // p["dchunk"]) >= corr._BWD_TARGET_THREADS
+    # enough threads already (stage 1, 995k): no split; channels-last only where 4-wide fits
+    assert plan(995328, 4, 8, True, mode="split,cl") == dict(vsplit=0, dchunk=8, cl=True)
+    assert plan(995328, 4, 8, False, mode="cl")["cl"] is False
+    # chunks keep at least _BWD_MIN_CHUNK hypotheses; no view split for the variance
+    p = plan(1000, 4, 6, True, mode="split", view_split=False)
+    assert p["vsplit"] == 0 and p["dchunk"] >= min(6, corr._BWD_MIN_CHUNK)
+    assert plan(1000, 1, 48, True, mode="split")["vsplit"] == 0  # one view: nothing to split
+    with pytest.raises(ValueError, match="COSTFORMER_CORR_BWD"):
+        plan(1000, 4, 8, True, mode="fast")
+
+
+CUDA_BWD_MODES = ("plain", "split", "cl", "split,cl")
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("case_idx", range(8))
-def test_gpu_benchmark_shapes(case_idx):
+def test_gpu_benchmark_shapes(case_idx, monkeypatch):
     bench = _bench_module()
     case = bench.CASES[case_idx]
     op = case[1]
@@ -330,28 +353,31 @@ def test_gpu_benchmark_shapes(case_idx):
         eager_err = rel(eager, out64)
         eager_g = torch.autograd.grad(eager, [t[k] for k in grad_keys(op)], gout.to(dtype))
         del eager
-        for backend in ("triton", "cuda"):
+        for backend, mode in [("triton", "plain")] + [("cuda", m) for m in CUDA_BWD_MODES]:
+            monkeypatch.setenv("COSTFORMER_CORR_BWD", mode)
             _poison_allocator()
             out = bench.call(op, t, backend=backend)
-            assert torch.isfinite(out).all(), f"{case[0]} {dtype} {backend}: non-finite output"
+            label = backend if backend == "triton" else f"cuda[{mode}]"
+            assert torch.isfinite(out).all(), f"{case[0]} {dtype} {label}: non-finite output"
             err = rel(out, out64)
             # fp32: within 10x eager's error (floor 1e-4). Measured on an H100: the fused kernels and
             # torch.compile of the reference agree at 2e-5..1e-4, eager grid_sample is ~4x closer to
             # float64; one fp32 ulp of a pixel coordinate near x = 1000 is 6e-5 px.
             tol = min(max(10 * eager_err, 1e-4), 1e-3) if dtype == torch.float32 else max(2 * eager_err, 5e-3)
-            assert err < tol, f"{case[0]} {dtype} {backend}: fwd err {err:.2e} (eager {eager_err:.2e})"
+            assert err < tol, f"{case[0]} {dtype} {label}: fwd err {err:.2e} (eager {eager_err:.2e})"
             grads = torch.autograd.grad(out, [t[k] for k in grad_keys(op)], gout.to(dtype))
             for k, g, g64, ge in zip(grad_keys(op), grads, grads64, eager_g):
                 e, ee = rel(g, g64), rel(ge, g64)
                 gtol = min(max(10 * ee, 1e-4), 1e-3) if dtype == torch.float32 else max(2 * ee, 1e-2)
-                assert e < gtol, f"{case[0]} {dtype} {backend} grad {k}: {e:.2e} (eager {ee:.2e})"
+                assert e < gtol, f"{case[0]} {dtype} {label} grad {k}: {e:.2e} (eager {ee:.2e})"
             del out, grads
 
 
 @pytest.mark.gpu
-def test_gpu_opcheck_compile_and_auto():
+def test_gpu_opcheck_compile_and_auto(monkeypatch):
     t = make_case(2, 3, 16, 9, 13, 11, 14, 5, device="cuda")
-    for backend in ("triton", "cuda"):
+    for backend, mode in [("triton", "plain")] + [("cuda", m) for m in CUDA_BWD_MODES]:
+        monkeypatch.setenv("COSTFORMER_CORR_BWD", mode)
         ref, srcs, proj, dep, w = _kernel_args(t)
         corr_op, var_op = corr.FUSED_OPS[backend]
         for x in (ref, srcs, w):

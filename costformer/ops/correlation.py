@@ -239,8 +239,10 @@ def cuda_extension():
     return _CUDA["module"]
 
 
+@torch.compiler.assume_constant_result
 def cuda_unavailable_reason() -> Optional[str]:
-    """Why the CUDA extension cannot be used (``None`` if it loaded)."""
+    """Why the CUDA extension cannot be used (``None`` if it loaded). A constant to
+    ``torch.compile``, which cannot trace the extension's build on first use."""
     cuda_extension()
     return _CUDA["error"]
 
@@ -252,6 +254,60 @@ def _stream(t: torch.Tensor) -> int:
 def _contiguous(*tensors):
     """The CUDA kernels index dense tensors: views (e.g. ``srcs[:, :1]``) are copied first."""
     return tuple(t.contiguous() if t is not None else None for t in tensors)
+
+
+# The CUDA backward's launch plan (csrc/correlation.h). Run 2 (H100) ran one thread per
+# (batch, group, pixel) over every view and hypothesis, scattering the source gradient channel
+# by channel: its fwd+bwd was 2.2-3.3x faster than eager against a 3x goal, and its backward cost
+# about 4x its forward at every PatchmatchNet stage (the same number of bilinear atomics, ~5e8,
+# at stage 3 and stage 1). Two remedies, untimed until a GPU run:
+#   "split": the views one by one and chunks of hypotheses in parallel (grid.y), up to about
+#            _BWD_TARGET_THREADS threads, for the coarse stages (stage 3: 124k threads of 128
+#            iterations); the reference gradient is then added across splits in float32;
+#   "cl":    a channels-last float32 source gradient, four channels per vector atomic
+#            (REDG.ADD.F32x4 on sm_90), transposed back once.
+# COSTFORMER_CORR_BWD = "plain" (run 2's, the default until timed), "split", "cl" or "split,cl".
+_BWD_TARGET_THREADS = 1 << 19
+_BWD_MIN_CHUNK = 4  # hypotheses per split at least (the per-thread setup is V loads of weights)
+_BWD_MODES = ("plain", "split", "cl")
+
+
+def cuda_backward_plan(threads: int, views: int, depth: int, vector_ok: bool, view_split: bool = True,
+                       mode: Optional[str] = None) -> dict:
+    """``dict(vsplit, dchunk, cl)`` for the CUDA backward of ``threads`` (pixel, group or channel
+    chunk) threads over ``views`` x ``depth``; ``vector_ok``: the channels allow 4-wide atomics.
+    ``mode`` (default ``COSTFORMER_CORR_BWD``): comma-separated words of ``_BWD_MODES``."""
+    mode = mode if mode is not None else os.environ.get("COSTFORMER_CORR_BWD", "plain")
+    words = {m.strip() for m in mode.split(",") if m.strip()}
+    if not words <= set(_BWD_MODES):
+        raise ValueError(f"COSTFORMER_CORR_BWD must be comma-separated words of {_BWD_MODES}, got {mode!r}")
+    plan = dict(vsplit=0, dchunk=max(1, depth), cl=bool("cl" in words and vector_ok))
+    need = -(-_BWD_TARGET_THREADS // max(1, threads))
+    if "split" in words and need > 1 and depth > 0:
+        if view_split and views > 1:
+            plan["vsplit"] = 1
+            need = -(-need // views)
+        chunks = max(1, min(need, depth // _BWD_MIN_CHUNK))
+        plan["dchunk"] = -(-depth // chunks)
+    return plan
+
+
+def _split_buffers(ref, plan, views, depth):
+    """The reference-gradient buffer of a backward plan: float32 zeros when split, else ref's dtype."""
+    split = (views if plan["vsplit"] else 1) * max(1, -(-depth // plan["dchunk"])) > 1
+    return (torch.zeros(ref.shape, device=ref.device, dtype=torch.float32) if split else torch.empty_like(ref)), split
+
+
+def _source_grad(srcs, plan):
+    """Zeroed float32 source-gradient buffer (channels-last ``[B, V, Hs, Ws, C]`` with ``cl``)."""
+    b, v, c, hs, ws = srcs.shape
+    shape = (b, v, hs, ws, c) if plan["cl"] else (b, v, c, hs, ws)
+    return torch.zeros(shape, device=srcs.device, dtype=torch.float32)
+
+
+def _source_grad_out(gsrc, plan):
+    """``[B, V, C, Hs, Ws]`` contiguous float32 from a buffer of :func:`_source_grad`."""
+    return gsrc.permute(0, 1, 4, 2, 3).contiguous() if plan["cl"] else gsrc
 
 
 def _kernel_impls(backend: str):
@@ -274,14 +330,20 @@ def _kernel_impls(backend: str):
 
     def corr_bwd(gout, out, ref, srcs, proj, depth, weights, groups):
         gout, out, ref, srcs, proj, depth, weights = _contiguous(gout, out, ref, srcs, proj, depth, weights)
-        gref = torch.empty_like(ref)
-        gsrc = torch.zeros(srcs.shape, device=ref.device, dtype=torch.float32)
+        b, c, h, w = ref.shape
+        v, d = srcs.shape[1], depth.shape[1]
+        plan = cuda_backward_plan(b * groups * h * w, v, d, (c // groups) % 4 == 0)
+        gref, split = _split_buffers(ref, plan, v, d)
+        gsrc = _source_grad(srcs, plan)
         gw = None
-        if weights is not None:
-            gw = torch.empty((groups,) + tuple(weights.shape), device=ref.device, dtype=torch.float32)
+        if weights is not None:  # partials per group; added over hypothesis chunks when chunked
+            alloc = torch.zeros if plan["dchunk"] < d else torch.empty
+            gw = alloc((groups,) + tuple(weights.shape), device=ref.device, dtype=torch.float32)
         with torch.cuda.device(ref.device):
-            ext.corr_backward(gout, out, ref, srcs, proj, depth, weights, gref, gsrc, gw, groups, _stream(ref))
-        return gref, gsrc, (gw.sum(0) if gw is not None else None)
+            ext.corr_backward(gout, out, ref, srcs, proj, depth, weights, gref, gsrc, gw, groups,
+                              plan["vsplit"], plan["dchunk"], plan["cl"], _stream(ref))
+        gref = gref.to(ref.dtype) if split else gref
+        return gref, _source_grad_out(gsrc, plan), (gw.sum(0) if gw is not None else None)
 
     def var_fwd(ref, srcs, proj, depth):
         ref, srcs, proj, depth = _contiguous(ref, srcs, proj, depth)
@@ -293,11 +355,16 @@ def _kernel_impls(backend: str):
 
     def var_bwd(gout, ref, srcs, proj, depth):
         gout, ref, srcs, proj, depth = _contiguous(gout, ref, srcs, proj, depth)
-        gref = torch.empty_like(ref)
-        gsrc = torch.zeros(srcs.shape, device=ref.device, dtype=torch.float32)
+        b, c, h, w = ref.shape
+        v, d = srcs.shape[1], depth.shape[1]
+        # one thread per 8 channels (kVarChunk); the views stay together (each needs the mean)
+        plan = cuda_backward_plan(b * -(-c // 8) * h * w, v, d, c % 4 == 0, view_split=False)
+        gref, split = _split_buffers(ref, plan, v, d)
+        gsrc = _source_grad(srcs, plan)
         with torch.cuda.device(ref.device):
-            ext.var_backward(gout, ref, srcs, proj, depth, gref, gsrc, _stream(ref))
-        return gref, gsrc
+            ext.var_backward(gout, ref, srcs, proj, depth, gref, gsrc, plan["dchunk"], plan["cl"], _stream(ref))
+        gref = gref.to(ref.dtype) if split else gref
+        return gref, _source_grad_out(gsrc, plan)
 
     return corr_fwd, corr_bwd, var_fwd, var_bwd
 
@@ -437,12 +504,18 @@ def _can_run_triton(ref_feat, *args) -> Optional[str]:
     reason = _common_reason(ref_feat, *args)
     if reason:
         return reason
-    if not ref_feat.is_cuda:
-        if os.environ.get("TRITON_INTERPRET", "0") != "1":
-            return "CPU tensors run the Triton kernels only under TRITON_INTERPRET=1"
+    return _triton_reason(ref_feat.is_cuda)
+
+
+@torch.compiler.assume_constant_result
+def _triton_reason(on_cuda: bool) -> Optional[str]:
+    """Why the Triton kernels cannot run on this device type (``None``: they can). A constant to
+    ``torch.compile``, which cannot trace the kernels' first import."""
+    if not on_cuda and os.environ.get("TRITON_INTERPRET", "0") != "1":
+        return "CPU tensors run the Triton kernels only under TRITON_INTERPRET=1"
     if _triton() is None:
         return _TRITON["error"]
-    if _TRITON["interpret"] != (not ref_feat.is_cuda):
+    if _TRITON["interpret"] != (not on_cuda):
         mode = "interpreter" if _TRITON["interpret"] else "GPU"
         return f"the Triton kernels were imported in {mode} mode (TRITON_INTERPRET is read at first import)"
     return None
