@@ -256,7 +256,7 @@ def _contiguous(*tensors):
     return tuple(t.contiguous() if t is not None else None for t in tensors)
 
 
-# The CUDA backward's launch plan (csrc/correlation.h). Run 2 (H100) ran one thread per
+# The CUDA backward's launch plan (csrc/correlation.h). Run 1 (H100) ran one thread per
 # (batch, group, pixel) over every view and hypothesis, scattering the source gradient channel
 # by channel: its fwd+bwd was 2.2-3.3x faster than eager against a 3x goal, and its backward cost
 # about 4x its forward at every PatchmatchNet stage (the same number of bilinear atomics, ~5e8,
@@ -266,7 +266,7 @@ def _contiguous(*tensors):
 #            iterations); the reference gradient is then added across splits in float32;
 #   "cl":    a channels-last float32 source gradient, four channels per vector atomic
 #            (REDG.ADD.F32x4 on sm_90), transposed back once.
-# COSTFORMER_CORR_BWD = "plain" (run 2's, the default until timed), "split", "cl" or "split,cl".
+# COSTFORMER_CORR_BWD = "plain" (run 1's, the default until timed), "split", "cl" or "split,cl".
 _BWD_TARGET_THREADS = 1 << 19
 _BWD_MIN_CHUNK = 4  # hypotheses per split at least (the per-thread setup is V loads of weights)
 _BWD_MODES = ("plain", "split", "cl")
