@@ -3,6 +3,12 @@ import os
 import pytest
 import torch
 
+# Without a GPU the Triton kernels run only through the interpreter, and Triton reads
+# TRITON_INTERPRET when its language module is first imported: set it before any test module
+# imports triton (a fixture would be too late for `pytest tests/test_compiled_layers.py` alone).
+if not torch.cuda.is_available():
+    os.environ.setdefault("TRITON_INTERPRET", "1")
+
 
 def pytest_collection_modifyitems(config, items):
     if torch.cuda.is_available():
