@@ -32,7 +32,10 @@ pack_logs() {  # more than 8 files in $OUT: the logs go into one archive so that
   (cd "$OUT" && tar czf logs.tar.gz ./*.log ./*.txt 2>/dev/null && rm -f ./*.log ./*.txt)
 }
 trap pack_logs EXIT
-step() { local limit=$1; shift; echo "=== $* (limit ${limit}s)"; local t0=$SECONDS; timeout "$limit" "$@"; echo "=== rc=$? in $((SECONDS - t0))s"; }
+step() {  # step LIMIT CMD...: CMD under a time limit of LIMIT seconds (0: skipped)
+  local limit=$1; shift
+  if [ "$limit" -le 0 ]; then echo "=== skipped: $*"; return 0; fi
+  echo "=== $* (limit ${limit}s)"; local t0=$SECONDS; timeout "$limit" "$@"; echo "=== rc=$? in $((SECONDS - t0))s"; }
 check_parallel() {  # GPU tests in three processes at once (compiles are CPU-bound; 16 cores)
   local limit=$1
   ( step "$limit" python -m pytest -q -m gpu tests/test_window_attention_triton.py > "$OUT/check_wa.log" 2>&1 ) &
