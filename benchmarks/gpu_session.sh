@@ -9,6 +9,7 @@
 #                                           # the correlation backward's variants, profile
 #   bash benchmarks/gpu_session.sh short    # run3's kernels + the PatchmatchNet builds, for a call of ~7 minutes
 #   bash benchmarks/gpu_session.sh mini     # six attention cases, the PatchmatchNet builds in fp32, the sweep: ~5 minutes
+#   bash benchmarks/gpu_session.sh tiny     # mini without the sweep: ~4 minutes
 #   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
 #   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
@@ -100,7 +101,7 @@ case "$part" in
     step 90 python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py > "$OUT/check.log" 2>&1
     grep -E "passed|failed|Error|rc=|assert" "$OUT/check.log" | tail -20
     ;;
-  mini)  # the least that tells whether the fifth session's kernels pay: about 5 minutes
+  mini|tiny)  # the least that tells whether the fifth session's kernels pay: about 5 minutes (tiny: no sweep, ~4)
     step 100 python benchmarks/bench_window_attention.py --budget-s 30 --out "$OUT/window_attention.json" \
       --only infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rdact_s1_D8/damsa2,infer1152x864/rrt_s1_D8_E8,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rdact_s3_D48/damsa1,large/20000win_2x7x7_1x8 \
       > "$OUT/bench.log" 2>&1
@@ -108,6 +109,7 @@ case "$part" in
     step 100 python benchmarks/bench_e2e.py --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
       --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
     grep -E "ms|rc=|Error" "$OUT/e2e.log" | tail -20
+    [ "$part" = tiny ] && exit 0
     step 60 python benchmarks/bench_window_attention.py --sweep-only --sweep-cases infer1152x864/rdact_s1_D8/damsa1_shift \
       --out "$OUT/window_attention_sweep.json" > "$OUT/sweep.log" 2>&1
     grep -E "^sweep" "$OUT/sweep.log" | cut -c1-200 | tail -40
@@ -138,5 +140,5 @@ case "$part" in
       --export "$OUT/weights" --results "$OUT" > "$OUT/train.log" 2>&1
     grep -vE "^\s*$" "$OUT/train.log" | tail -30
     ;;
-  *) echo "usage: $0 check|bench|all|run3|short|mini|corr|last|e2e|train"; exit 2 ;;
+  *) echo "usage: $0 check|bench|all|run3|short|mini|tiny|corr|last|e2e|train"; exit 2 ;;
 esac
