@@ -312,7 +312,7 @@ def _poison_allocator():
 def test_cuda_backward_plan():
     """The CUDA backward's splits (no GPU needed: the plan is host arithmetic)."""
     plan = corr.cuda_backward_plan
-    # run 2's launch unless asked
+    # run 1's launch unless asked
     assert plan(124416, 4, 32, True, mode="plain") == dict(vsplit=0, dchunk=32, cl=False)
     # PatchmatchNet stage 3 at 1152x864 (B1 G8 144x108): 124k threads -> the views, then 2 chunks
     p = plan(124416, 4, 32, True, mode="split")
