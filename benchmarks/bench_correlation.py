@@ -5,9 +5,9 @@ Cases (1152x864 input, 5 views = reference + 4 sources):
   2 (1/4, C32 G8 D16), 1 (1/2, C16 G4 D8); one single-view group correlation (stage 3);
   CasMVSNet variance cost at 1/4 (C32 D48), 1/2 (C16 D32), full resolution (C8 D8).
 Implementations: eager reference (grid_sample + reduce), torch.compile of it, fused triton,
-fused cuda, and ``cuda[mode]`` for each backward mode of ``--bwd-modes``
-(``COSTFORMER_CORR_BWD``: plain / split / cl; the forward is the same kernel); float32 and bfloat16; forward and forward+backward (feature and view-weight
-gradients). Reports median times (triton.testing.do_bench, rotating input sets larger than
+fused cuda (its default backward), and ``cuda[mode]`` for each backward mode of ``--bwd-modes``
+(``COSTFORMER_CORR_BWD``: plain / split / cl; the forward is the same kernel); float32 and
+bfloat16; forward and forward+backward (feature and view-weight gradients). Reports median times (triton.testing.do_bench, rotating input sets larger than
 L2), peak memory above the inputs, the memory floor (features read once, output written once,
 over the device-to-device copy bandwidth measured here), relative errors against a float64
 reference, and the card. Writes benchmarks/results/correlation_<card>.json.
@@ -17,6 +17,7 @@ reference, and the card. Writes benchmarks/results/correlation_<card>.json.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -150,6 +151,21 @@ def auto_entries(results) -> list:
     return entries
 
 
+@contextlib.contextmanager
+def backward_mode(mode):
+    """``COSTFORMER_CORR_BWD=mode`` inside (the CUDA backward's variant); ``None`` leaves it as it is."""
+    old = os.environ.get("COSTFORMER_CORR_BWD")
+    if mode is not None:
+        os.environ["COSTFORMER_CORR_BWD"] = mode
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("COSTFORMER_CORR_BWD", None)
+        else:
+            os.environ["COSTFORMER_CORR_BWD"] = old
+
+
 def nbytes(x):
     return x.numel() * x.element_size()
 
@@ -177,9 +193,9 @@ def main():
     ap.add_argument("--cases", default="", help="comma-separated case names (default all)")
     ap.add_argument("--dtypes", default="float32,bfloat16")
     ap.add_argument("--skip", default="", help="comma-separated impls to leave out (e.g. triton)")
-    ap.add_argument("--bwd-modes", default="plain;split;cl;split,cl",
+    ap.add_argument("--bwd-modes", default="split;cl;split,cl",
                     help="COSTFORMER_CORR_BWD modes of the CUDA backward, ';'-separated: each is an impl "
-                         "'cuda[mode]' beside the default 'cuda'")
+                         "'cuda[mode]' beside 'cuda' (the default mode, plain unless the variable is set)")
     ap.add_argument("--out", default="")
     ap.add_argument("--write-auto", default="", metavar="TABLE",
                     help="write this card's measured backend order into TABLE (costformer/ops/auto_table.json)")
@@ -249,75 +265,65 @@ def main():
             impls += [("triton", "triton", None), ("cuda", "cuda", None)]
             impls += [(f"cuda[{m}]", "cuda", m) for m in filter(None, args.bwd_modes.split(";"))]
             impls = [i for i in impls if i[0] not in args.skip.split(",")]
-            default_mode = os.environ.get("COSTFORMER_CORR_BWD")
             for iname, backend, special in impls:
                 rec = {}
-                if backend == "cuda" and special:  # a backward variant (costformer.ops.correlation.cuda_backward_plan)
-                    os.environ["COSTFORMER_CORR_BWD"] = special
-                elif default_mode is None:
-                    os.environ.pop("COSTFORMER_CORR_BWD", None)
-                else:
-                    os.environ["COSTFORMER_CORR_BWD"] = default_mode
-                try:
-                    fn = None
-                    if special == "compile":
-                        key = op
-                        if key not in compiled:
-                            ref_fn = {"view_weighted": corr.view_weighted_correlation_reference,
-                                      "group": corr.group_correlation_reference,
-                                      "variance": corr.variance_cost_reference}[op]
-                            compiled[key] = torch.compile(ref_fn, dynamic=True)
-                        fn = compiled[key]
-                    counter = [0]
+                with backward_mode(special if backend == "cuda" else None):
+                    try:
+                        fn = None
+                        if special == "compile":
+                            key = op
+                            if key not in compiled:
+                                ref_fn = {"view_weighted": corr.view_weighted_correlation_reference,
+                                          "group": corr.group_correlation_reference,
+                                          "variance": corr.variance_cost_reference}[op]
+                                compiled[key] = torch.compile(ref_fn, dynamic=True)
+                            fn = compiled[key]
+                        counter = [0]
 
-                    def fwd():
-                        s = sets[counter[0] % len(sets)]
-                        counter[0] += 1
-                        return call(op, s, backend=backend, fn=fn)
+                        def fwd():
+                            s = sets[counter[0] % len(sets)]
+                            counter[0] += 1
+                            return call(op, s, backend=backend, fn=fn)
 
-                    def fwdbwd():
-                        s = sets[counter[0] % len(sets)]
-                        counter[0] += 1
-                        o = call(op, s, backend=backend, fn=fn)
-                        return torch.autograd.grad(o, grad_inputs(op, s), gout)
+                        def fwdbwd():
+                            s = sets[counter[0] % len(sets)]
+                            counter[0] += 1
+                            o = call(op, s, backend=backend, fn=fn)
+                            return torch.autograd.grad(o, grad_inputs(op, s), gout)
 
-                    tc = time.time()
-                    with torch.no_grad():
-                        o = call(op, base, backend=backend, fn=fn)  # compile / warm up
-                    o2 = call(op, base, backend=backend, fn=fn)
-                    grads = torch.autograd.grad(o2, grad_inputs(op, base), g64.to(dtype))
-                    torch.cuda.synchronize()
-                    rec["first_call_s"] = time.time() - tc
-                    rec["err_fwd"] = rel(o, out64)
-                    rec["err_grads"] = [rel(a, b) for a, b in zip(grads, grads64)]
-                    del o, o2, grads
-                    torch.cuda.synchronize()
-                    torch.cuda.empty_cache()
-                    before = torch.cuda.memory_allocated()
-                    torch.cuda.reset_peak_memory_stats()
-                    with torch.no_grad():
-                        o = call(op, base, backend=backend, fn=fn)
-                    torch.cuda.synchronize()
-                    rec["peak_fwd_bytes"] = torch.cuda.max_memory_allocated() - before
-                    del o
-                    torch.cuda.reset_peak_memory_stats()
-                    gg = fwdbwd()
-                    torch.cuda.synchronize()
-                    rec["peak_fwdbwd_bytes"] = torch.cuda.max_memory_allocated() - before
-                    del gg
-                    with torch.no_grad():
-                        rec["fwd_ms"] = tt.do_bench(fwd, warmup=warm, rep=rep, return_mode="median")
-                    rec["fwdbwd_ms"] = tt.do_bench(fwdbwd, warmup=warm, rep=rep, return_mode="median")
-                    rec["fwd_ms_repeat"] = tt.do_bench(fwd, warmup=warm, rep=rep, return_mode="median") \
-                        if iname in ("triton", "cuda") else None
-                except Exception as exc:  # report and go on
-                    rec["error"] = f"{type(exc).__name__}: {str(exc)[:400]}"
+                        tc = time.time()
+                        with torch.no_grad():
+                            o = call(op, base, backend=backend, fn=fn)  # compile / warm up
+                        o2 = call(op, base, backend=backend, fn=fn)
+                        grads = torch.autograd.grad(o2, grad_inputs(op, base), g64.to(dtype))
+                        torch.cuda.synchronize()
+                        rec["first_call_s"] = time.time() - tc
+                        rec["err_fwd"] = rel(o, out64)
+                        rec["err_grads"] = [rel(a, b) for a, b in zip(grads, grads64)]
+                        del o, o2, grads
+                        torch.cuda.synchronize()
+                        torch.cuda.empty_cache()
+                        before = torch.cuda.memory_allocated()
+                        torch.cuda.reset_peak_memory_stats()
+                        with torch.no_grad():
+                            o = call(op, base, backend=backend, fn=fn)
+                        torch.cuda.synchronize()
+                        rec["peak_fwd_bytes"] = torch.cuda.max_memory_allocated() - before
+                        del o
+                        torch.cuda.reset_peak_memory_stats()
+                        gg = fwdbwd()
+                        torch.cuda.synchronize()
+                        rec["peak_fwdbwd_bytes"] = torch.cuda.max_memory_allocated() - before
+                        del gg
+                        with torch.no_grad():
+                            rec["fwd_ms"] = tt.do_bench(fwd, warmup=warm, rep=rep, return_mode="median")
+                        rec["fwdbwd_ms"] = tt.do_bench(fwdbwd, warmup=warm, rep=rep, return_mode="median")
+                        rec["fwd_ms_repeat"] = tt.do_bench(fwd, warmup=warm, rep=rep, return_mode="median") \
+                            if iname in ("triton", "cuda") else None
+                    except Exception as exc:  # report and go on
+                        rec["error"] = f"{type(exc).__name__}: {str(exc)[:400]}"
                 entry["impls"][iname] = rec
                 torch.cuda.empty_cache()
-            if default_mode is None:
-                os.environ.pop("COSTFORMER_CORR_BWD", None)
-            else:
-                os.environ["COSTFORMER_CORR_BWD"] = default_mode
             e = entry["impls"].get("eager", {})
             for iname, rec in entry["impls"].items():
                 if "fwd_ms" in rec and "fwd_ms" in e:
