@@ -4,8 +4,8 @@ Times, per case, fp32 and bf16, forward and forward+backward (q, k, v and bias-t
 the eager reference, ``torch.compile`` of it (selected cases: compiling every case costs
 minutes), FlexAttention where it runs (head dim >= 16, selected cases) and the fused Triton
 kernel (per call, and replayed from a CUDA graph, which removes the host launch cost: the
-forward, beside the eager forward replayed the same way, and the forward + backward kernels
-called through the registered ops, given against the floor only). Also the
+forward, and the forward + backward kernels called through the registered ops; these are given
+against the floor, not as speed-ups over the ungraphed eager reference). Also the
 memory floor (q, k, v read once + out written once, over the copy bandwidth measured here),
 the error against the reference on fresh random inputs, and the card's name. JSON to
 ``benchmarks/results/window_attention_<card>.json``.
@@ -301,10 +301,8 @@ def main():
         # Forward only: inference is where a CUDA graph is used (the model's forward is captured
         # whole in bench_e2e.py). A failed capture of autograd's backward left the CUDA RNG in
         # capture state on an H100 and broke every later case, so autograd's backward is not captured.
-        # Both forwards are replayed from a graph, so that the graph's speed-up compares like with like.
         try:
             times["fused_graph_fwd_ms"] = bench(graphed(fwd(window_attention_triton)))
-            times["eager_graph_fwd_ms"] = bench(graphed(fwd(window_attention_reference)))
         except Exception as e:  # pragma: no cover
             row["graph_error"] = repr(e)[:300]
         # Forward + backward of the fused op's kernels replayed from a CUDA graph: the two
@@ -345,20 +343,18 @@ def main():
         row.update(times)
         row["speedup_fwd"] = times["eager_fwd_ms"] / times["fused_fwd_ms"]
         row["speedup_fwdbwd"] = times["eager_fwdbwd_ms"] / times["fused_fwdbwd_ms"]
+        # The graphed times are given against the floor, never as a speed-up: the eager reference
+        # cannot be captured (its masks are checked on the host), and a graphed fused time over an
+        # ungraphed eager one would not compare like with like.
         if "fused_graph_fwd_ms" in times:
             row["graph_fwd_over_floor"] = times["fused_graph_fwd_ms"] / row["floor_fwd_ms"]
-        if "eager_graph_fwd_ms" in times:
-            row["speedup_graph_fwd"] = times["eager_graph_fwd_ms"] / times["fused_graph_fwd_ms"]
         if "fused_graph_fwdbwd_ms" in times:
-            # no speed-up: autograd's backward of the reference is not captured (see above), and a
-            # graphed fused time over an ungraphed eager one would not compare like with like
             row["graph_fwdbwd_over_floor"] = times["fused_graph_fwdbwd_ms"] / row["floor_fwdbwd_ms"]
         result["cases"].append(row)
         print(f"{case['name']:<48} {row['dtype']:<8} win {row['windows']:>6} "
               f"eager {times['eager_fwd_ms']:.3f}/{times['eager_fwdbwd_ms']:.3f} "
               f"fused {times['fused_fwd_ms']:.3f}/{times['fused_fwdbwd_ms']:.3f} "
-              f"graph eager {times.get('eager_graph_fwd_ms', float('nan')):.4f} "
-              f"fused {times.get('fused_graph_fwd_ms', float('nan')):.4f}/{times.get('fused_graph_fwdbwd_ms', float('nan')):.4f} "
+              f"graph {times.get('fused_graph_fwd_ms', float('nan')):.4f}/{times.get('fused_graph_fwdbwd_ms', float('nan')):.4f} "
               f"floor {row['floor_fwd_ms']:.4f} err {row['err_out']:.1e}/{row['err_dqkv']:.1e}/{row['err_dtable']:.1e}"
               + (f" compile {times['compile_fwd_ms']:.3f}/{times['compile_fwdbwd_ms']:.3f}" if "compile_fwd_ms" in times else "")
               + (f" flex {times['flex_fwd_ms']:.3f}/{times['flex_fwdbwd_ms']:.3f}" if "flex_fwd_ms" in times else ""),
@@ -384,8 +380,8 @@ def main():
             continue
         key = f"{r['name'].split('/')[0]}/{r['dtype']}"
         t = totals.setdefault(key, {})
-        for m in ("eager_fwd_ms", "eager_fwdbwd_ms", "fused_fwd_ms", "fused_fwdbwd_ms", "eager_graph_fwd_ms",
-                  "fused_graph_fwd_ms", "fused_graph_fwdbwd_ms"):
+        for m in ("eager_fwd_ms", "eager_fwdbwd_ms", "fused_fwd_ms", "fused_fwdbwd_ms", "fused_graph_fwd_ms",
+                  "fused_graph_fwdbwd_ms"):
             if m in r:
                 t[m] = t.get(m, 0.0) + r[m] * r["calls_per_forward"]
     result["model_totals"] = totals
@@ -394,8 +390,7 @@ def main():
     for key, t in totals.items():
         print(f"  {key:<28} eager {t.get('eager_fwd_ms', 0):.2f}/{t.get('eager_fwdbwd_ms', 0):.2f} "
               f"fused {t.get('fused_fwd_ms', 0):.2f}/{t.get('fused_fwdbwd_ms', 0):.2f} "
-              f"graph eager {t.get('eager_graph_fwd_ms', 0):.3f} fused {t.get('fused_graph_fwd_ms', 0):.3f}/"
-              f"{t.get('fused_graph_fwdbwd_ms', 0):.3f}")
+              f"graph {t.get('fused_graph_fwd_ms', 0):.3f}/{t.get('fused_graph_fwdbwd_ms', 0):.3f}")
     print(f"wrote {out_path} in {time.time() - t_start:.0f} s")
 
 

@@ -15,7 +15,7 @@ def _f(x, fmt="{:.3f}"):
 
 def window_attention(doc) -> str:
     lines = [f"Window attention on {doc['card']} (copy {doc['copy_bandwidth_GBps']:.0f} GB/s); ms, median",
-             "", "| case | dtype | windows | eager fwd | fused fwd | graph fwd eager / fused | speed-up fwd (graph) | eager f+b | fused f+b | "
+             "", "| case | dtype | windows | eager fwd | fused fwd | fused graph fwd | speed-up fwd | eager f+b | fused f+b | "
              "speed-up f+b | floor fwd | graph/floor | err out / dqkv / dtable |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in doc["cases"]:
@@ -24,8 +24,7 @@ def window_attention(doc) -> str:
             continue
         lines.append(
             f"| {r['name']} | {r['dtype']} | {r['windows']} | {_f(r['eager_fwd_ms'])} | {_f(r['fused_fwd_ms'])} | "
-            f"{_f(r.get('eager_graph_fwd_ms'), '{:.4f}')} / {_f(r.get('fused_graph_fwd_ms'), '{:.4f}')} | "
-            f"{r['speedup_fwd']:.1f}x ({_f(r.get('speedup_graph_fwd'), '{:.1f}x')}) | "
+            f"{_f(r.get('fused_graph_fwd_ms'), '{:.4f}')} | {r['speedup_fwd']:.1f}x | "
             f"{_f(r['eager_fwdbwd_ms'])} | {_f(r['fused_fwdbwd_ms'])} | "
             f"{r['speedup_fwdbwd']:.1f}x | {r['floor_fwd_ms']:.4f} | "
             f"{_f(r.get('graph_fwd_over_floor'), '{:.1f}')} | {r['err_out']:.1e} / {r['err_dqkv']:.1e} / {r['err_dtable']:.1e} |"

@@ -51,7 +51,7 @@ def test_profile_model_cpu_smoke(tmp_path):
 def test_window_attention_table_renders(tmp_path):
     """tables.py on a window-attention result: every row has as many cells as the header."""
     case = {"name": "infer/x", "dtype": "float32", "windows": 5, "eager_fwd_ms": 1.0, "fused_fwd_ms": 0.1,
-            "eager_graph_fwd_ms": 0.5, "fused_graph_fwd_ms": 0.05, "speedup_fwd": 10.0, "speedup_graph_fwd": 10.0, "eager_fwdbwd_ms": 3.0,
+            "fused_graph_fwd_ms": 0.05, "speedup_fwd": 10.0, "eager_fwdbwd_ms": 3.0,
             "fused_fwdbwd_ms": 0.3, "speedup_fwdbwd": 10.0, "floor_fwd_ms": 0.01, "graph_fwd_over_floor": 5.0,
             "err_out": 1e-6, "err_dqkv": 2e-6, "err_dtable": 3e-6}
     doc = {"card": "card", "copy_bandwidth_GBps": 3000.0, "cases": [case],
