@@ -14,6 +14,11 @@ finished ones, so a seed can be added to an earlier comparison without retrainin
 Depth metrics (:class:`costformer.eval.metrics.DepthMetrics`) pooled over the ground-truth-valid
 pixels of every reference view: mean absolute error (mm), RMSE, % within 1 / 2 / 4 mm, and EPE /
 e1 / e3 in depth-interval units (the interval of the scenes' cam files), as BlendedMVS tables report.
+
+Controls, overall only: ``swapped_sources`` (each sample's source images from another held-out
+scene, cameras kept: what is left when matching is impossible), ``fixed_rig`` (the held-out scenes
+on the fixed rig of ``costformer render``) and ``<2W>x<2H>`` (the held-out scenes at twice the
+training size).
 """
 from __future__ import annotations
 
@@ -39,31 +44,44 @@ from costformer.eval.metrics import DepthMetrics  # noqa: E402
 HELD_OUT_SEED = 900_000  # training scenes use seeds seed * 100003 + i; these never collide
 
 
-def held_out_scenes(root: str, count: int, views: int, width: int, height: int) -> list[tuple[str, str]]:
+def held_out_scenes(root: str, count: int, views: int, width: int, height: int, rig: str = "random") -> list[tuple[str, str]]:
     out = []
+    tag = "" if rig == "fixed" else f"_{rig}rig"
     for i in range(count):
         kind = "repetitive" if i % 2 else "mixed"
-        d = os.path.join(root, f"heldout{i:03d}_{kind}_{width}x{height}")
+        d = os.path.join(root, f"heldout{i:03d}_{kind}_{width}x{height}{tag}")
         if not os.path.isfile(os.path.join(d, "scene.json")):
-            write_scene(d, seed=HELD_OUT_SEED + i, num_views=views, width=width, height=height, kind=kind)
+            write_scene(d, seed=HELD_OUT_SEED + i, num_views=views, width=width, height=height, kind=kind, rig=rig)
         out.append((d, kind))
     return out
 
 
 @torch.no_grad()
-def evaluate(ckpt: str, scenes, views: int, device) -> dict:
-    """Depth metrics of a checkpoint, pooled over the pixels of every view, per scene kind and overall."""
+def evaluate(ckpt: str, scene_sets: dict, views: int, device) -> dict:
+    """Depth metrics of a checkpoint, pooled over the pixels of every view: per scene kind and
+    overall on the main held-out set (``scene_sets["main"]``), overall on every other set, and the
+    control ``swapped_sources``: the main set with each sample's source images taken from the next
+    held-out scene (cameras kept). A network that matches across views must fail the control; one
+    that has learnt depth from image content and position alone keeps its score."""
     model = load_model(ckpt, map_location="cpu").to(device)
-    acc = {"all": DepthMetrics()}
-    for scene, kind in scenes:
-        ds = MVSSceneDataset(scene, convention="mvsnet", num_views=views)
-        for i in range(len(ds)):
-            s = ds[i]
-            out = model(s["images"][None].to(device), s["intrinsics"][None].to(device), s["extrinsics"][None].to(device),
-                        s["depth_min"][None].to(device), s["depth_max"][None].to(device))
-            args = (out["depth"][0, 0].cpu().numpy(), s["depth"][0].numpy(), s["mask"][0].numpy() > 0.5, float(s["depth_interval"]))
-            acc["all"].update(*args)
-            acc.setdefault(kind, DepthMetrics()).update(*args)
+    acc = {}
+
+    def run(s, images, keys):
+        out = model(images[None].to(device), s["intrinsics"][None].to(device), s["extrinsics"][None].to(device),
+                    s["depth_min"][None].to(device), s["depth_max"][None].to(device))
+        args = (out["depth"][0, 0].cpu().numpy(), s["depth"][0].numpy(), s["mask"][0].numpy() > 0.5, float(s["depth_interval"]))
+        for k in keys:
+            acc.setdefault(k, DepthMetrics()).update(*args)
+
+    for set_name, scenes in scene_sets.items():
+        sets = [MVSSceneDataset(scene, convention="mvsnet", num_views=views) for scene, _ in scenes]
+        for j, ((scene, kind), ds) in enumerate(zip(scenes, sets)):
+            other = sets[(j + 1) % len(sets)]
+            for i in range(len(ds)):
+                s = ds[i]
+                run(s, s["images"], ["all", kind] if set_name == "main" else [set_name])
+                if set_name == "main" and len(sets) > 1:
+                    run(s, torch.cat([s["images"][:1], other[i % len(other)]["images"][1:]]), ["swapped_sources"])
     return {k: m.result() for k, m in acc.items()}
 
 
@@ -72,7 +90,8 @@ def _train_cmd(args, model, seed, out, cache, steps, log_every=None):
             "--cache", cache, "--scenes", str(args.train_scenes), "--steps", str(steps),
             "--batch-size", str(args.batch_size), "--width", str(args.width), "--height", str(args.height),
             "--views", str(args.views), "--workers", str(args.workers), "--checkpoint-every", str(max(steps // 4, 1)),
-            "--log-every", str(log_every or min(50, steps)), "--no-progress", "--resume"] + (["--bf16"] if args.bf16 else [])
+            "--log-every", str(log_every or min(50, steps)), "--no-progress", "--resume", "--rig", args.rig] \
+        + (["--bf16"] if args.bf16 else [])
 
 
 def probe_steps(args, cache) -> int:
@@ -124,6 +143,10 @@ def main() -> int:
     p.add_argument("--train-scenes", type=int, default=48)
     p.add_argument("--eval-scenes", type=int, default=6)
     p.add_argument("--bf16", action="store_true")
+    p.add_argument("--rig", choices=["random", "fixed"], default="random",
+                   help="cameras of the training and held-out scenes (costformer train --rig; default random)")
+    p.add_argument("--no-controls", action="store_true",
+                   help="skip the control sets: held-out scenes on the fixed rig, at twice the size")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--skip-train", action="store_true", help="evaluate the checkpoints already in --out")
     p.add_argument("--export", default="", help="folder for seed 0's weights (e.g. costformer/weights)")
@@ -143,7 +166,8 @@ def main() -> int:
         from costformer.train import synthetic_scene_dirs
 
         t0 = time.time()
-        synthetic_scene_dirs(cache, args.train_scenes, 0, 10, args.width, args.height, workers=os.cpu_count() or 1)
+        synthetic_scene_dirs(cache, args.train_scenes, 0, 10, args.width, args.height, workers=os.cpu_count() or 1,
+                             rig=args.rig)
         print(f"rendered {args.train_scenes} training scenes in {time.time() - t0:.0f} s", flush=True)
         if args.steps <= 0:
             args.steps = probe_steps(args, cache)
@@ -167,10 +191,16 @@ def main() -> int:
             time.sleep(1)
         print("training wall times (s):", json.dumps(timings), flush=True)
 
-    scenes = held_out_scenes(os.path.join(args.out, "heldout"), args.eval_scenes, 10, args.width, args.height)
+    heldout = os.path.join(args.out, "heldout")
+    scene_sets = {"main": held_out_scenes(heldout, args.eval_scenes, 10, args.width, args.height, args.rig)}
+    if not args.no_controls:  # the same scenes on another rig, and at twice the training size
+        scene_sets["fixed_rig" if args.rig == "random" else "random_rig"] = held_out_scenes(
+            heldout, args.eval_scenes, 10, args.width, args.height, "fixed" if args.rig == "random" else "random")
+        scene_sets[f"{2 * args.width}x{2 * args.height}"] = held_out_scenes(
+            heldout, args.eval_scenes, 10, 2 * args.width, 2 * args.height, args.rig)
     results = {}
     for (m, s), out in runs.items():
-        results.setdefault(m, {})[s] = evaluate(os.path.join(out, "last.pt"), scenes, args.eval_views, device)
+        results.setdefault(m, {})[s] = evaluate(os.path.join(out, "last.pt"), scene_sets, args.eval_views, device)
         print(m, s, json.dumps(results[m][s]["all"]), flush=True)
 
     summary = {}
@@ -183,10 +213,10 @@ def main() -> int:
                     "std": float(np.std([by_seed[s][kind][k] for s in by_seed]))} for k in metrics
             }
     cols = ("abs_error", "within_2_%", "epe", "e1_%", "e3_%")
-    print(f"\n{'model':<28} {'scenes':<11} " + " ".join(f"{k:>16}" for k in cols))
+    print(f"\n{'model':<28} {'scenes':<16} " + " ".join(f"{k:>16}" for k in cols))
     for m in summary:
         for kind, row in summary[m].items():
-            print(f"{m:<28} {kind:<11} " + " ".join(f"{row[k]['mean']:>9.3f}±{row[k]['std']:<6.3f}" for k in cols))
+            print(f"{m:<28} {kind:<16} " + " ".join(f"{row[k]['mean']:>9.3f}±{row[k]['std']:<6.3f}" for k in cols))
 
     if args.export:
         os.makedirs(args.export, exist_ok=True)

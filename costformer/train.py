@@ -50,6 +50,7 @@ class TrainConfig:
     scenes: int = 16
     scene_seed: int = 0
     scene_views: int = 10
+    rig: str = "random"
     views: int = 3
     width: int = 160
     height: int = 128
@@ -67,6 +68,8 @@ class TrainConfig:
     def validate(self) -> None:
         if self.batch_size < 1 or self.steps < 1 or self.views < 2:
             raise ValueError("need batch_size >= 1, steps >= 1 and views >= 2")
+        if self.rig not in ("random", "fixed"):
+            raise ValueError(f"rig must be 'random' or 'fixed', got {self.rig!r}")
         if self.width % 8 or self.height % 8:
             raise ValueError(f"--width/--height must be multiples of 8, got {self.width}x{self.height}")
 
@@ -104,21 +107,25 @@ def init_distributed(device: Optional[str] = None) -> Dist:
 def _render_one(job) -> None:
     from .data.synthetic import write_scene
 
-    d, seed, views, width, height, kind = job
-    write_scene(d, seed=seed, num_views=views, width=width, height=height, kind=kind)
+    d, seed, views, width, height, kind, rig = job
+    write_scene(d, seed=seed, num_views=views, width=width, height=height, kind=kind, rig=rig)
 
 
-def synthetic_scene_dirs(cache: str, count: int, seed: int, views: int, width: int, height: int, workers: int = 0) -> list[str]:
+def synthetic_scene_dirs(cache: str, count: int, seed: int, views: int, width: int, height: int, workers: int = 0,
+                         rig: str = "random") -> list[str]:
     """Render (once) ``count`` synthetic scenes into ``cache``; odd-indexed scenes are repetitive.
 
-    Scene ``i`` has seed ``seed * 100003 + i``; ``workers`` > 1 renders in parallel processes.
+    Scene ``i`` has seed ``seed * 100003 + i``; ``rig`` ``"random"`` draws each scene's cameras from
+    that seed (:func:`~costformer.data.synthetic.random_rig`), ``"fixed"`` puts every scene on the
+    rig of ``costformer render``; ``workers`` > 1 renders in parallel processes.
     """
     dirs, jobs = [], []
+    tag = "" if rig == "fixed" else f"_{rig}rig"
     for i in range(count):
         kind = "repetitive" if i % 2 else "mixed"
-        d = os.path.join(cache, f"scene{seed:04d}_{i:04d}_{kind}_{views}v_{width}x{height}")
+        d = os.path.join(cache, f"scene{seed:04d}_{i:04d}_{kind}_{views}v_{width}x{height}{tag}")
         if not os.path.isfile(os.path.join(d, "scene.json")):  # scene.json is written last
-            jobs.append((d, seed * 100003 + i, views, width, height, kind))
+            jobs.append((d, seed * 100003 + i, views, width, height, kind, rig))
         dirs.append(d)
     if workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
@@ -140,10 +147,10 @@ def build_dataset(cfg: TrainConfig, main_process: bool = True):
         cache = cfg.cache or os.path.join(os.path.expanduser("~"), ".cache", "costformer", "synthetic")
         args = (cache, cfg.scenes, cfg.scene_seed, cfg.scene_views, cfg.width, cfg.height)
         if main_process:
-            synthetic_scene_dirs(*args, workers=max(cfg.workers, 1))
+            synthetic_scene_dirs(*args, workers=max(cfg.workers, 1), rig=cfg.rig)
         if dist.is_initialized():
             dist.barrier()  # rank 0 renders, the others wait for the files
-        dirs = synthetic_scene_dirs(*args)
+        dirs = synthetic_scene_dirs(*args, rig=cfg.rig)
         root = os.path.commonpath(dirs) if len(dirs) > 1 else os.path.dirname(dirs[0])
         return MVSSceneDataset(root, convention=cfg.convention, num_views=cfg.views,
                                scenes=[os.path.relpath(d, root) for d in dirs], size=size)
@@ -307,8 +314,8 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     step = 0
     if resume and os.path.isfile(last_path):
         ckpt = load_checkpoint(last_path, map_location="cpu")
-        saved = ckpt.get("train_config", {})
-        for key in ("model", "model_overrides", "seed", "scene_seed", "batch_size", "steps", "data"):
+        saved = {"rig": "fixed", **ckpt.get("train_config", {})}  # runs from before --rig had the fixed rig
+        for key in ("model", "model_overrides", "seed", "scene_seed", "batch_size", "steps", "data", "rig"):
             if key in saved and saved[key] != getattr(cfg, key):
                 raise ValueError(f"--resume: checkpoint {last_path} was made with {key}={saved[key]!r}, "
                                  f"this run asks for {getattr(cfg, key)!r}")
@@ -407,6 +414,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene-seed", type=int, default=c.scene_seed, help="seed of the synthetic training scenes, "
                    f"independent of --seed so runs of several seeds share their data (default {c.scene_seed})")
     p.add_argument("--scene-views", type=int, default=c.scene_views, help=f"cameras per synthetic scene (default {c.scene_views})")
+    p.add_argument("--rig", default=c.rig, choices=["random", "fixed"],
+                   help="cameras of the synthetic scenes: 'random' (distance, elevation, field of view, arc, roll "
+                        "drawn per scene, so depth cannot be read off the pixel position) or 'fixed' (one rig for "
+                        f"all, the runs before this option; default {c.rig})")
     p.add_argument("--cache", default=c.cache, help="folder for rendered synthetic scenes (default ~/.cache/costformer/synthetic)")
     p.add_argument("--views", type=int, default=c.views, help=f"views per sample, reference included (default {c.views})")
     p.add_argument("--width", type=int, default=c.width, help=f"training image width, multiple of 8 (default {c.width})")
@@ -416,7 +427,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=c.lr, help=f"Adam learning rate (default {c.lr}); halved at 10/16, 12/16, 14/16 of the steps")
     p.add_argument("--grad-clip", type=float, default=c.grad_clip, help=f"gradient-norm clip, 0 = off (default {c.grad_clip})")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast (geometry stays fp32)")
-    p.add_argument("--seed", type=int, default=c.seed, help=f"seed of data order, initialisation and synthetic scenes (default {c.seed})")
+    p.add_argument("--seed", type=int, default=c.seed, help=f"seed of data order and initialisation; --scene-seed picks the scenes (default {c.seed})")
     p.add_argument("--checkpoint-every", type=int, default=c.checkpoint_every, help=f"steps between checkpoints (default {c.checkpoint_every})")
     p.add_argument("--log-every", type=int, default=c.log_every, help=f"steps between log lines (default {c.log_every})")
     p.add_argument("--workers", type=int, default=c.workers, help="data-loading worker processes (default 0)")
@@ -432,7 +443,7 @@ def config_from_args(args) -> TrainConfig:
         raise SystemExit(f"--model-overrides is not valid JSON: {e}")
     return TrainConfig(
         model=args.model, model_overrides=overrides, data=args.data, format=args.format, convention=args.convention,
-        scenes=args.scenes, scene_seed=args.scene_seed, scene_views=args.scene_views, views=args.views, width=args.width, height=args.height,
+        scenes=args.scenes, scene_seed=args.scene_seed, scene_views=args.scene_views, rig=args.rig, views=args.views, width=args.width, height=args.height,
         batch_size=args.batch_size, steps=args.steps, lr=args.lr, grad_clip=args.grad_clip, bf16=args.bf16,
         seed=args.seed, checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
         cache=args.cache,

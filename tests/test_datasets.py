@@ -118,7 +118,7 @@ def test_dtu_train_lighting_intrinsics_and_depth(dtu):
     assert s0["depth_max"].item() == pytest.approx(cam.depth_min + cam.depth_interval * 191, rel=1e-6)
     # depth upsampled x4 from the quarter map: at pixels (4u, 4v) it is the full-resolution depth
     scene = S.random_scene(1 * 1000 + 2)
-    full_cam = S._make_cameras("ring", 3, 64, 48, scene, 450.0, 35.0, 50.0)[0]
+    full_cam = S.Rig().make(3, 64, 48, scene)[0]
     full = S.render(scene, full_cam, 64, 48, shadows=False)["depth"]
     np.testing.assert_allclose(s0["depth"][0, ::4, ::4].numpy(), full[::4, ::4], rtol=1e-5)
     assert s0["mask"].sum() > 0 and (s0["mask"] <= (s0["depth"] > 0)).all()

@@ -322,8 +322,9 @@ def random_scene(seed: int = 0, kind: str = "mixed", extent: float = 150.0, num_
     return Scene(shapes, light, sky, np.array([0, 0, extent * 0.2]), extent, seed, kind)
 
 
-def look_at(center, target, width, height, fov_deg) -> Camera:
-    """A camera at ``center`` looking at ``target`` with world +z up (image y down), horizontal FOV."""
+def look_at(center, target, width, height, fov_deg, roll_deg: float = 0.0) -> Camera:
+    """A camera at ``center`` looking at ``target`` with world +z up (image y down), horizontal FOV,
+    turned by ``roll_deg`` about its optical axis."""
     c = np.asarray(center, float)
     f = _unit(np.asarray(target, float) - c)
     right = np.cross(f, [0, 0, 1.0])
@@ -331,6 +332,9 @@ def look_at(center, target, width, height, fov_deg) -> Camera:
         right = np.array([1.0, 0, 0])
     right = _unit(right)
     down = np.cross(f, right)
+    if roll_deg:
+        r = math.radians(roll_deg)
+        right, down = math.cos(r) * right + math.sin(r) * down, -math.sin(r) * right + math.cos(r) * down
     rot = np.stack([right, down, f])
     ext = np.eye(4)
     ext[:3, :3], ext[:3, 3] = rot, -rot @ c
@@ -339,7 +343,8 @@ def look_at(center, target, width, height, fov_deg) -> Camera:
     return Camera(k, ext)
 
 
-def ring_cameras(num, width, height, target, radius=450.0, elevation_deg=35.0, arc_deg=150.0, fov_deg=50.0, start_deg=-90.0):
+def ring_cameras(num, width, height, target, radius=450.0, elevation_deg=35.0, arc_deg=150.0, fov_deg=50.0, start_deg=-90.0,
+                 roll_deg=0.0):
     """``num`` cameras evenly spread over an arc (full circle when ``arc_deg >= 360``)."""
     step = arc_deg / num if arc_deg >= 360 else arc_deg / max(num - 1, 1)
     el = math.radians(elevation_deg)
@@ -347,21 +352,22 @@ def ring_cameras(num, width, height, target, radius=450.0, elevation_deg=35.0, a
     for i in range(num):
         az = math.radians(start_deg - arc_deg / 2 + i * step) if arc_deg < 360 else math.radians(start_deg + i * step)
         c = np.asarray(target) + radius * np.array([math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)])
-        cams.append(look_at(c, target, width, height, fov_deg))
+        cams.append(look_at(c, target, width, height, fov_deg, roll_deg))
     return cams
 
 
-def hemisphere_cameras(num, width, height, target, radius=450.0, min_el=20.0, max_el=70.0, fov_deg=50.0):
+def hemisphere_cameras(num, width, height, target, radius=450.0, min_el=20.0, max_el=70.0, fov_deg=50.0, start_deg=0.0,
+                       roll_deg=0.0):
     """``num`` cameras on a Fibonacci spiral over the band of elevations ``[min_el, max_el]``."""
     golden = math.pi * (3 - math.sqrt(5))
     lo, hi = math.sin(math.radians(min_el)), math.sin(math.radians(max_el))
     cams = []
     for i in range(num):
         z = lo + (hi - lo) * (i + 0.5) / num
-        az = i * golden
+        az = i * golden + math.radians(start_deg)
         rxy = math.sqrt(1 - z * z)
         c = np.asarray(target) + radius * np.array([rxy * math.cos(az), rxy * math.sin(az), z])
-        cams.append(look_at(c, target, width, height, fov_deg))
+        cams.append(look_at(c, target, width, height, fov_deg, roll_deg))
     return cams
 
 
@@ -490,27 +496,83 @@ def depth_range(depths) -> tuple[float, float]:
     return float(vals.min() * 0.95), float(vals.max() * 1.05)
 
 
-def _make_cameras(kind, num, width, height, scene, radius, elevation, fov):
-    if kind == "ring":
-        return ring_cameras(num, width, height, scene.center, radius, elevation, fov_deg=fov)
-    if kind == "hemisphere":
-        return hemisphere_cameras(num, width, height, scene.center, radius, fov_deg=fov)
-    raise ValueError(f"cameras must be 'ring' or 'hemisphere', got {kind!r}")
+@dataclasses.dataclass(frozen=True)
+class Rig:
+    """Where a scene's cameras stand: ``cameras`` ``"ring"`` (an arc of ``arc`` degrees centred on
+    azimuth ``start`` at one ``elevation``) or ``"hemisphere"`` (a band of elevations ``elevation``
+    ± 15°, spiral starting at ``start``), all at ``radius`` mm from the scene centre moved by
+    ``target_offset`` mm, looking at it with horizontal ``fov`` and ``roll`` degrees about the axis.
+    The defaults are the fixed rig of ``costformer render``."""
+
+    cameras: str = "ring"
+    radius: float = 450.0
+    elevation: float = 35.0
+    fov: float = 50.0
+    arc: float = 150.0
+    start: float = -90.0
+    roll: float = 0.0
+    target_offset: tuple = (0.0, 0.0, 0.0)
+
+    def make(self, num: int, width: int, height: int, scene: Scene) -> list[Camera]:
+        target = np.asarray(scene.center, float) + np.asarray(self.target_offset, float)
+        if self.cameras == "ring":
+            return ring_cameras(num, width, height, target, self.radius, self.elevation, self.arc, self.fov,
+                                self.start, self.roll)
+        if self.cameras == "hemisphere":
+            lo, hi = max(self.elevation - 15, 5.0), min(self.elevation + 15, 85.0)
+            return hemisphere_cameras(num, width, height, target, self.radius, lo, hi, self.fov, self.start, self.roll)
+        raise ValueError(f"cameras must be 'ring' or 'hemisphere', got {self.cameras!r}")
+
+    def describe(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+def random_rig(seed: int) -> Rig:
+    """A rig drawn from ``seed`` (its own random stream, so the scene of the same seed is unchanged).
+
+    Decision: training on one fixed rig lets a network learn depth from pixel position alone (the
+    ground plane is always at the same depth in the same place of the image), so the training and
+    held-out scenes draw distance (330–620 mm), elevation (20–60°), field of view (40–62°), arc
+    (100–180°), azimuth, roll (±12°) and a shifted look-at point (±25 mm) per scene; a quarter of
+    them are hemisphere bands."""
+    rng = np.random.default_rng([int(seed), 7])
+    return Rig(
+        cameras="hemisphere" if rng.uniform() < 0.25 else "ring",
+        radius=float(rng.uniform(330, 620)), elevation=float(rng.uniform(20, 60)), fov=float(rng.uniform(40, 62)),
+        arc=float(rng.uniform(100, 180)), start=float(rng.uniform(0, 360)), roll=float(rng.uniform(-12, 12)),
+        target_offset=tuple(float(x) for x in rng.uniform(-25, 25, 3)),
+    )
+
+
+def _rig(rig, seed, cameras, radius, elevation, fov) -> Rig:
+    if rig is None:
+        return Rig(cameras, radius, elevation, fov)
+    if isinstance(rig, Rig):
+        return rig
+    if rig == "random":
+        return random_rig(seed)
+    if rig == "fixed":
+        return Rig(cameras, radius, elevation, fov)
+    raise ValueError(f"rig must be 'fixed', 'random' or a Rig, got {rig!r}")
 
 
 def write_scene(
     out_dir, seed: int = 0, num_views: int = 10, width: int = 640, height: int = 512, kind: str = "mixed",
     cameras: str = "ring", image_ext: str = "png", gt_density: float = 1.0, num_src: int = 10,
     radius: float = 450.0, elevation: float = 35.0, fov: float = 50.0, supersample: int = 1, shadows: bool = True,
+    rig=None,
 ) -> dict:
     """Render a scene into the evaluation layout (module doc). Returns a summary dict (also ``scene.json``).
 
     ``gt_points.ply`` holds surface samples (``gt_density`` per mm²) seen by at least one view, with
-    normals, albedo colour and ``views`` = how many views see each point.
+    normals, albedo colour and ``views`` = how many views see each point. ``rig``: ``None`` /
+    ``"fixed"`` (the rig of ``cameras``, ``radius``, ``elevation``, ``fov``), ``"random"``
+    (:func:`random_rig` of ``seed``) or a :class:`Rig`.
     """
     out_dir = os.fspath(out_dir)
     scene = random_scene(seed, kind)
-    cams = _make_cameras(cameras, num_views, width, height, scene, radius, elevation, fov)
+    rig = _rig(rig, seed, cameras, radius, elevation, fov)
+    cams = rig.make(num_views, width, height, scene)
     renders = [render(scene, cam, width, height, shadows=shadows, supersample=supersample) for cam in cams]
     dmin, dmax = depth_range([r["depth"] for r in renders])
     pts, nrms, cols = surface_samples(scene, gt_density, seed)
@@ -529,7 +591,8 @@ def write_scene(
 
     write_ply(os.path.join(out_dir, "gt_points.ply"), pts[keep], colors=cols[keep], normals=nrms[keep], views=seen[keep].astype(np.uint8))
     summary = {
-        "layout": "eval", "seed": seed, "num_views": num_views, "width": width, "height": height, "cameras": cameras,
+        "layout": "eval", "seed": seed, "num_views": num_views, "width": width, "height": height, "cameras": rig.cameras,
+        "rig": rig.describe(),
         "depth_min": dmin, "depth_max": dmax, "depth_num": NUM_DEPTH, "gt_points": int(keep.sum()), "gt_density": gt_density,
         "scene": scene.describe(),
     }
@@ -552,17 +615,19 @@ def dtu_lights(scene: Scene) -> list[Light]:
 def write_dtu_train(
     root, scans=(1, 2), num_views: int = 8, width: int = 640, height: int = 512, seed: int = 0, kind: str = "mixed",
     cameras: str = "ring", num_src: int = 10, radius: float = 450.0, elevation: float = 35.0, fov: float = 50.0,
+    rig=None,
 ) -> dict:
     """Render scans into the DTU training layout (:mod:`costformer.data.dtu`): shared cams for an image
     of ``width/4 x height/4`` with the 2-field ``MIN INTERVAL`` line (192 hypotheses), 7 lights per view,
     depth maps at a quarter of the image size rendered with the quarter camera (the MVSNet convention),
-    ``depth_visual`` masks. ``width`` and ``height`` must be multiples of 4."""
+    ``depth_visual`` masks. ``width`` and ``height`` must be multiples of 4. ``rig`` as in
+    :func:`write_scene` (one rig for every scan, as DTU has; ``"random"`` draws it from ``seed``)."""
     if width % 4 or height % 4:
         raise ValueError("width and height must be multiples of 4")
     root = os.fspath(root)
     scenes = {scan: random_scene(seed * 1000 + scan, kind) for scan in scans}
     first = scenes[scans[0]]
-    cams = _make_cameras(cameras, num_views, width, height, first, radius, elevation, fov)
+    cams = _rig(rig, seed, cameras, radius, elevation, fov).make(num_views, width, height, first)
     quarter = [c.scaled(0.25) for c in cams]
     depths = {scan: [render(sc, q, width // 4, height // 4, shadows=False)["depth"] for q in quarter] for scan, sc in scenes.items()}
     dmin, dmax = depth_range([d for ds in depths.values() for d in ds])
@@ -601,6 +666,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--radius", type=float, default=450.0, help="camera distance to the scene centre in mm (default 450)")
     p.add_argument("--elevation", type=float, default=35.0, help="ring elevation in degrees (default 35)")
     p.add_argument("--fov", type=float, default=50.0, help="horizontal field of view in degrees (default 50)")
+    p.add_argument("--rig", choices=["fixed", "random"], default="fixed",
+                   help="'fixed': the rig of --cameras/--radius/--elevation/--fov; 'random': distance, elevation, "
+                        "field of view, arc, roll and look-at point drawn from --seed (as the training scenes; default fixed)")
     p.add_argument("--layout", choices=["eval", "dtu-train"], default="eval",
                    help="'eval': scene/{images,cams,pair.txt,depths,masks,gt_points.ply}; 'dtu-train': the DTU training layout")
     p.add_argument("--scans", type=int, nargs="+", default=[1, 2], help="scan numbers for --layout dtu-train (default 1 2)")
@@ -616,7 +684,8 @@ def run(args) -> int:
 
     t0 = time.time()
     common = dict(seed=args.seed, num_views=args.views, width=args.width, height=args.height, kind=args.kind,
-                  cameras=args.cameras, num_src=args.num_src, radius=args.radius, elevation=args.elevation, fov=args.fov)
+                  cameras=args.cameras, num_src=args.num_src, radius=args.radius, elevation=args.elevation, fov=args.fov,
+                  rig=args.rig)
     if args.layout == "eval":
         s = write_scene(args.out, image_ext=args.image_format, gt_density=args.gt_density, supersample=args.supersample,
                         shadows=not args.no_shadows, **common)
