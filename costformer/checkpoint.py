@@ -8,9 +8,10 @@ Loading uses ``torch.load(weights_only=True)``: only tensors and plain container
 from __future__ import annotations
 
 import os
-import tempfile
 
 import torch
+
+from .data.io import temporary_sibling
 
 FORMAT = "costformer-checkpoint"
 VERSION = 1
@@ -30,15 +31,10 @@ def save_checkpoint(path, model, model_name: str, config: dict | None = None, **
     payload = {"format": FORMAT, "version": VERSION, "model_name": str(model_name), "config": dict(config or {}),
                "model": state, **extra}
     path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
+    fd, tmp = temporary_sibling(path)  # mode 0o666 & ~umask, as any ordinary file
     os.close(fd)
     try:
         torch.save(payload, tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a checkpoint is an ordinary file
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
