@@ -65,7 +65,10 @@ def get_backend() -> str:
         return override
     env = os.environ.get(ENV_VAR)
     if env:
-        return _check(env)
+        try:
+            return _check(env)
+        except ValueError as e:
+            raise ValueError(f"environment variable {ENV_VAR}={env!r}: {e}") from None
     return "auto"
 
 

@@ -63,11 +63,41 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     return ckpt
 
 
-def load_model(path, map_location="cpu", strict: bool = True):
-    """``build_model(model_name, **config)`` with the checkpoint's weights, in eval mode."""
+def state_mismatch(expected: dict, given: dict) -> tuple[list, list, list]:
+    """``(missing, unexpected, other_shape)`` keys of state dict ``given`` against ``expected``."""
+    missing = [k for k in expected if k not in given]
+    unexpected = [k for k in given if k not in expected]
+    other_shape = [k for k in expected if k in given and tuple(given[k].shape) != tuple(expected[k].shape)]
+    return missing, unexpected, other_shape
+
+
+def _some(keys: list, n: int = 3) -> str:
+    return ", ".join(keys[:n]) + (f", ... ({len(keys)} in all)" if len(keys) > n else "")
+
+
+def build_checkpoint_model(ckpt: dict, path=""):
+    """``build_model(model_name, **config)`` of a loaded checkpoint; :class:`CheckpointError` when the
+    checkpoint names an unknown model or setting."""
     from . import build_model
 
+    try:
+        return build_model(ckpt["model_name"], **ckpt["config"])
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: cannot build its model: {e}") from None
+
+
+def load_model(path, map_location="cpu", strict: bool = True):
+    """``build_model(model_name, **config)`` with the checkpoint's weights, in eval mode.
+
+    :class:`CheckpointError` when the model cannot be built or (``strict``) the weights do not fit it."""
     ckpt = load_checkpoint(path, map_location)
-    model = build_model(ckpt["model_name"], **ckpt["config"])
+    model = build_checkpoint_model(ckpt, path)
+    if strict:
+        missing, unexpected, other_shape = state_mismatch(model.state_dict(), ckpt["model"])
+        if missing or unexpected or other_shape:
+            parts = [f"{what} {_some(keys)}" for what, keys in
+                     (("missing", missing), ("unexpected", unexpected), ("of another shape", other_shape)) if keys]
+            raise CheckpointError(f"{path}: its weights do not fit model_name {ckpt['model_name']!r} "
+                                  f"(config {ckpt['config']}): tensors {'; '.join(parts)}")
     model.load_state_dict(ckpt["model"], strict=strict)
     return model.eval()

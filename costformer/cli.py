@@ -3,12 +3,22 @@
 Each sub-command lives in the module that does its work and exposes
 ``add_arguments(parser)`` and ``run(args) -> int``; this file only lists them, so adding a
 command is one line in ``COMMANDS`` and never touches another command.
+
+Errors: bad input (the package raises ``ValueError`` for it — :class:`~costformer.data.FormatError`,
+:class:`~costformer.checkpoint.CheckpointError` and the checks of every command — and
+:class:`~costformer.backend.BackendUnavailable`) prints one line ``costformer <cmd>: error: ...`` and
+exits with 2, as argparse does for a bad flag; ``COSTFORMER_DEBUG=1`` shows the traceback instead.
+Anything else (an internal bug) keeps its traceback. Ctrl-C prints one line and exits with 130
+(checkpoints and outputs are written to a temporary name and renamed, so none is left half-written).
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+DEBUG_ENV = "COSTFORMER_DEBUG"
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -26,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="costformer",
         description="CostFormer multi-view stereo: models, kernels and the MVS pipeline.",
+        epilog=f"Bad input exits with status 2 and a one-line error; {DEBUG_ENV}=1 shows the traceback.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
@@ -38,14 +49,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .backend import BackendUnavailable
-    from .checkpoint import CheckpointError
-    from .data.errors import FormatError
+    from .backend import BackendUnavailable, get_backend
 
     args = build_parser().parse_args(argv)
+    debug = os.environ.get(DEBUG_ENV, "") not in ("", "0")
     try:
+        get_backend()  # a bad COSTFORMER_BACKEND fails here, not in the middle of the work
         return int(args._module.run(args) or 0)
-    except (FormatError, CheckpointError, BackendUnavailable) as e:  # bad input: say what, not where in our code
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"\ncostformer {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, BackendUnavailable) as e:  # bad input: say what, not where in our code
+        if debug:
+            raise
         print(f"costformer {args.command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -17,7 +17,7 @@ from .errors import FormatError
 from .images import find_image
 from .pair import read_pair
 from .pfm import read_depth
-from .sample import build_sample, source_views
+from .sample import build_sample, check_num_views, source_views
 
 MIN_DEPTH_FRACTION = 0.01
 
@@ -33,6 +33,7 @@ class BlendedMVSDataset(Dataset):
     sub-folders of ``root`` with ``cams/pair.txt``)."""
 
     def __init__(self, root, scenes=None, num_views: int = 5, size=None, max_size=None, multiple: int = 8, fit="resize"):
+        check_num_views(num_views)
         self.root = os.fspath(root)
         if isinstance(scenes, (str, os.PathLike)):
             scenes = read_scene_list(scenes)

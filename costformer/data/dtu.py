@@ -30,7 +30,7 @@ from .errors import FormatError
 from .images import crop, read_image, read_mask
 from .pair import read_pair
 from .pfm import read_depth
-from .sample import build_sample, source_views
+from .sample import build_sample, check_num_views, source_views
 
 NUM_LIGHTS = 7
 
@@ -63,6 +63,7 @@ class DTUTrainDataset(Dataset):
         self, root, scans=None, num_views: int = 5, lighting="all", depth_num: int = 192, intrinsics_scale: float = 4.0,
         crop_size=None, crop_mode: str = "center", multiple: int = 8,
     ):
+        check_num_views(num_views)
         self.root = os.fspath(root)
         if scans is None:
             rect = os.path.join(self.root, "Rectified")

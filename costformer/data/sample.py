@@ -21,6 +21,14 @@ from .errors import FormatError
 from .images import fit_multiple, read_image, resize, target_size
 
 
+def check_num_views(num_views: int) -> int:
+    """``num_views`` if it is a reference plus at least one source, else ``ValueError``."""
+    if int(num_views) < 2:
+        raise ValueError(f"views per sample (--num-views / --views) must be at least 2, a reference and a source; "
+                         f"got {num_views}")
+    return int(num_views)
+
+
 def source_views(srcs: list[int], count: int) -> list[int]:
     """The first ``count`` sources; a short list is cycled (decision: keeps N fixed for batching)."""
     if count <= 0:

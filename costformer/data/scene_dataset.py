@@ -16,7 +16,7 @@ from .errors import FormatError
 from .images import find_image, read_mask
 from .pair import read_pair
 from .pfm import read_depth
-from .sample import build_sample, source_views
+from .sample import build_sample, check_num_views, source_views
 
 
 def find_scenes(root) -> list[str]:
@@ -50,6 +50,7 @@ class MVSSceneDataset(Dataset):
         self, root, convention: str, num_views: int = 5, scenes=None, cams_dir: str = "cams", size=None,
         max_size=None, multiple: int = 8, fit: str = "resize", load_depth: bool = True, depth_num: int = 192,
     ):
+        check_num_views(num_views)
         if scenes is None:
             self.scenes = find_scenes(root)
         else:

@@ -99,14 +99,14 @@ def run(args) -> int:
     if args.depth_dir:
         gt_dir = args.gt_depth_dir or (scene and os.path.join(scene, "depths"))
         if not gt_dir:
-            raise SystemExit("evaluate: --depth-dir needs --gt-depth-dir or --scene")
+            raise ValueError("--depth-dir needs --gt-depth-dir or --scene")
         mask_dir = args.mask_dir or (scene and os.path.join(scene, "masks"))
         cams_dir = args.cams_dir or (scene and os.path.join(scene, "cams"))
         results["depth"] = evaluate_depths(args.depth_dir, gt_dir, mask_dir, cams_dir, args.convention, args.thresholds)
     if args.ply:
         gt_ply = args.gt_ply or (scene and os.path.join(scene, "gt_points.ply"))
         if not gt_ply:
-            raise SystemExit("evaluate: --ply needs --gt-ply or --scene")
+            raise ValueError("--ply needs --gt-ply or --scene")
         data, gt = _xyz(args.ply), _xyz(gt_ply, args.gt_min_views)
         if args.protocol == "dtu":
             obs = load_obs_mask(args.obs_mask) if args.obs_mask else None
@@ -115,7 +115,7 @@ def run(args) -> int:
         else:
             results["points"] = [fscore(data, gt, t, args.voxel) for t in args.tau]
     if not results:
-        raise SystemExit("evaluate: nothing to do: give --depth-dir and/or --ply")
+        raise ValueError("nothing to do: give --depth-dir and/or --ply")
     for section, res in results.items():
         rows = res if isinstance(res, list) else [res]
         for r in rows:
