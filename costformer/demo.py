@@ -42,6 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-views", type=int, default=5, help="views per inference sample (default 5)")
     p.add_argument("--width", type=int, help="image width (default: the weights' training width, else 320)")
     p.add_argument("--height", type=int, help="image height (default: the weights' training height, else 256)")
+    p.add_argument("--rig", choices=["fixed", "random"],
+                   help="scene cameras (costformer render --rig; default: the rig the weights were trained on)")
     p.add_argument("--tau", type=float, nargs="+", default=[1.0, 2.0], help="F-score thresholds in mm (default 1 2)")
     p.add_argument("--device", help="torch device (default cuda when available, else cpu)")
 
@@ -63,13 +65,16 @@ def run(args) -> int:
     trained = (blob.get("trained") or {}).get("train_config") or blob.get("train_config") or {}
     args.width = args.width or int(trained.get("width", 320))
     args.height = args.height or int(trained.get("height", 256))
+    args.rig = args.rig or trained.get("rig", "fixed")  # runs from before --rig trained on the fixed rig
     scene = os.path.join(args.out, "scene")
     times = {}
 
     t = time.time()
-    info = write_scene(scene, seed=args.seed, num_views=args.views, width=args.width, height=args.height, kind=args.kind)
+    info = write_scene(scene, seed=args.seed, num_views=args.views, width=args.width, height=args.height, kind=args.kind,
+                       rig=args.rig)
     times["render"] = time.time() - t
-    print(f"rendered {args.views} views ({args.kind}) {args.width}x{args.height} in {times['render']:.1f} s -> {scene}")
+    print(f"rendered {args.views} views ({args.kind}, {args.rig} rig) {args.width}x{args.height} in {times['render']:.1f} s "
+          f"-> {scene}")
 
     t = time.time()
     model = load_model(ckpt, map_location="cpu")
