@@ -168,3 +168,27 @@ def test_dtu_train_layout_written(tmp_path):
     assert d.shape == (12, 16)
     lines = (tmp_path / "Cameras/train/00000000_cam.txt").read_text().strip().splitlines()
     assert len(lines[-1].split()) == 2  # DTU's MIN INTERVAL line
+
+
+def test_random_rigs_vary_per_seed_and_keep_the_scene_in_view(tmp_path):
+    """Each seed draws its own rig (so depth cannot be read off the pixel position across scenes);
+    the same seed gives the same rig, the look-at point projects to the image centre whatever the
+    roll, the depth ranges differ, and scene.json records the rig."""
+    rigs = [S.random_rig(seed) for seed in range(12)]
+    assert S.random_rig(3) == rigs[3]
+    assert len({round(r.radius) for r in rigs}) == 12 and {r.cameras for r in rigs} == {"ring", "hemisphere"}
+    scene = S.random_scene(3)
+    for rig in rigs:
+        target = np.asarray(scene.center) + np.asarray(rig.target_offset)
+        for cam in rig.make(4, 80, 64, scene):
+            uv, z = cam.project(target[None])
+            assert z[0] > 0 and np.allclose(uv[0], [39.5, 31.5], atol=1e-6)
+            assert np.allclose(cam.rotation @ cam.rotation.T, np.eye(3), atol=1e-9)
+            assert np.linalg.det(cam.rotation) > 0
+    a = S.write_scene(tmp_path / "a", seed=5, num_views=4, width=80, height=64, gt_density=0.2, rig="random")
+    b = S.write_scene(tmp_path / "b", seed=5, num_views=4, width=80, height=64, gt_density=0.2)
+    assert a["rig"] == S.random_rig(5).describe() and b["rig"] == S.Rig().describe()
+    assert (a["depth_min"], a["depth_max"]) != (b["depth_min"], b["depth_max"])
+    assert (read_pfm(tmp_path / "a/depths/00000000.pfm") > 0).mean() > 0.2
+    with pytest.raises(ValueError, match="rig"):
+        S.write_scene(tmp_path / "c", seed=5, num_views=2, width=16, height=16, rig="moving")
