@@ -10,7 +10,11 @@
 * Reproducible and resumable: the data order is a pure function of (seed, step), checkpoints
   hold model, optimiser, scheduler, step and every rank's RNG states, written atomically every
   ``--checkpoint-every`` steps and at the end; ``--resume`` continues a killed run exactly where
-  its last checkpoint stopped, on the same loss curve.
+  its last checkpoint stopped, on the same loss curve. It refuses any changed setting of the run
+  (:data:`RESUME_MAY_CHANGE` lists the few that may change), ``--steps`` included: the learning-rate
+  schedule is given in fractions of the steps, so a longer run is another run.
+* A run folder holds one run: without ``--resume`` a folder with a previous run's checkpoint or
+  logs is refused, unless ``--overwrite`` (which deletes them first).
 * Several processes: ``torchrun --nproc_per_node=N -m costformer.cli train ...`` (NCCL on GPUs,
   gloo on CPUs); each rank takes its slice of the global batch.
 * Logs: a progress bar with loss and throughput, ``metrics.jsonl`` (one line per logged step),
@@ -31,16 +35,25 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .models import build_model
 
 LR_MILESTONES = (10 / 16, 12 / 16, 14 / 16)
 LR_GAMMA = 0.5
+# Settings --resume accepts changed: they change neither the data, the model nor the numbers (the
+# synthetic scenes are a pure function of their settings, so another --cache renders the same ones).
+RESUME_MAY_CHANGE = ("log_every", "checkpoint_every", "workers", "cache")
+FORMATS = ("eval", "dtu", "blendedmvs")
+CONVENTIONS = ("mvsnet", "min_max")
 
 
 @dataclass
 class TrainConfig:
-    """Everything that defines a run (stored in every checkpoint)."""
+    """Everything that defines a run (stored in every checkpoint).
+
+    ``width`` x ``height``: the training image size; ``format="dtu"`` has the fixed size of MVSNet's
+    DTU training set (:data:`~costformer.data.dtu.IMAGE_SIZE`, 640x512), which they must equal.
+    """
 
     model: str = "costformer-patchmatchnet"
     model_overrides: dict = field(default_factory=dict)
@@ -66,12 +79,30 @@ class TrainConfig:
     cache: str = ""
 
     def validate(self) -> None:
-        if self.batch_size < 1 or self.steps < 1 or self.views < 2:
-            raise ValueError("need batch_size >= 1, steps >= 1 and views >= 2")
+        """``ValueError`` for a setting no run can have (checked before anything is built or written)."""
+        from .data.dtu import IMAGE_SIZE as DTU_SIZE
+        from .models.registry import MODEL_NAMES
+
+        for key, low in (("batch_size", 1), ("steps", 1), ("views", 2), ("scenes", 1), ("scene_views", 2),
+                         ("checkpoint_every", 1), ("log_every", 1), ("workers", 0)):
+            if getattr(self, key) < low:
+                raise ValueError(f"--{key.replace('_', '-')} must be at least {low}, got {getattr(self, key)}")
+        if not self.lr > 0 or not self.grad_clip >= 0:
+            raise ValueError(f"need --lr > 0 and --grad-clip >= 0, got {self.lr} and {self.grad_clip}")
         if self.rig not in ("random", "fixed"):
             raise ValueError(f"rig must be 'random' or 'fixed', got {self.rig!r}")
-        if self.width % 8 or self.height % 8:
-            raise ValueError(f"--width/--height must be multiples of 8, got {self.width}x{self.height}")
+        if self.format not in FORMATS or self.convention not in CONVENTIONS:
+            raise ValueError(f"--format must be one of {', '.join(FORMATS)} and --convention one of "
+                             f"{', '.join(CONVENTIONS)}; got {self.format!r}, {self.convention!r}")
+        if self.model.strip().lower() not in MODEL_NAMES:
+            raise ValueError(f"unknown --model {self.model!r}; choose one of {', '.join(MODEL_NAMES)}")
+        if not isinstance(self.model_overrides, dict):
+            raise ValueError(f"--model-overrides must be a JSON object (a dict), got {self.model_overrides!r}")
+        if self.width < 8 or self.height < 8 or self.width % 8 or self.height % 8:
+            raise ValueError(f"--width/--height must be positive multiples of 8, got {self.width}x{self.height}")
+        if self.data != "synthetic" and self.format == "dtu" and (self.width, self.height) != DTU_SIZE:
+            raise ValueError(f"--format dtu has the fixed image size {DTU_SIZE[0]}x{DTU_SIZE[1]} (MVSNet's DTU "
+                             f"training set, cameras for it); --width/--height {self.width}x{self.height} cannot change it")
 
 
 # ---------------------------------------------------------------- distributed
@@ -155,7 +186,14 @@ def build_dataset(cfg: TrainConfig, main_process: bool = True):
         return MVSSceneDataset(root, convention=cfg.convention, num_views=cfg.views,
                                scenes=[os.path.relpath(d, root) for d in dirs], size=size)
     if cfg.format == "eval":
-        return MVSSceneDataset(cfg.data, convention=cfg.convention, num_views=cfg.views, size=size)
+        ds = MVSSceneDataset(cfg.data, convention=cfg.convention, num_views=cfg.views, size=size)
+        missing = ds.missing_depths()
+        if missing:
+            scene, ref = missing[0]
+            raise ValueError(f"--data {cfg.data}: training needs ground-truth depth maps, and {len(missing)} of "
+                             f"{len(ds)} reference views have none (e.g. {os.path.join(scene, 'depths', f'{ref:08d}.pfm')}); "
+                             f"a scene of the evaluation layout without depths/ can be inferred on, not trained on")
+        return ds
     if cfg.format == "dtu":
         return DTUTrainDataset(cfg.data, num_views=cfg.views)
     if cfg.format == "blendedmvs":
@@ -255,6 +293,68 @@ def _gather_rng(d: Dist) -> list:
     return states
 
 
+def run_files(out: str) -> list[str]:
+    """The files of a previous run in ``out``: ``last.pt``, ``metrics.jsonl``, TensorBoard event files."""
+    files = [os.path.join(out, n) for n in ("last.pt", "metrics.jsonl") if os.path.isfile(os.path.join(out, n))]
+    tb = os.path.join(out, "tensorboard")
+    if os.path.isdir(tb):
+        files += sorted(os.path.join(tb, n) for n in os.listdir(tb) if n.startswith("events.out.tfevents."))
+    return files
+
+
+def _refuse_previous_run(out: str, files: list[str]) -> None:
+    last = os.path.join(out, "last.pt")
+    what = "logs (no checkpoint yet)"
+    if last in files:
+        try:
+            ckpt = load_checkpoint(last)
+            what = f"a checkpoint at step {ckpt.get('step', '?')} of {(ckpt.get('train_config') or {}).get('steps', '?')}"
+        except ValueError:
+            what = "a last.pt"
+    raise ValueError(f"--out {out} already holds a run ({what}): pass --resume to continue it, --overwrite to "
+                     f"start afresh (deletes its last.pt, metrics.jsonl and TensorBoard events), or another --out")
+
+
+def check_resume(saved: dict, cfg: TrainConfig, path: str) -> None:
+    """``ValueError`` unless ``cfg`` is the run of checkpoint config ``saved`` (only
+    :data:`RESUME_MAY_CHANGE` may differ), naming every changed key with both values."""
+    from .data.dtu import IMAGE_SIZE as DTU_SIZE
+
+    saved = {"rig": "fixed", **saved}  # runs from before --rig had the fixed rig
+    if saved.get("format") == "dtu" and saved.get("data") != "synthetic":  # the size was ignored before it was checked
+        saved["width"], saved["height"] = DTU_SIZE
+    new = asdict(cfg)
+    if "steps" in saved and saved["steps"] != cfg.steps:
+        raise ValueError(f"--resume: {path} is a run of {saved['steps']} steps, this one asks for --steps {cfg.steps}; "
+                         f"the learning-rate schedule is set in fractions of the steps (halved at 10/16, 12/16, 14/16), "
+                         f"so a run of {cfg.steps} steps is another run, not a continuation: keep --steps "
+                         f"{saved['steps']}, or start a new run in another --out")
+    changed = [f"{k}: saved {saved[k]!r}, now {new[k]!r}" for k in new
+               if k in saved and k not in RESUME_MAY_CHANGE and saved[k] != new[k]]
+    if changed:
+        raise ValueError(f"--resume: this run's settings differ from those of {path}: {'; '.join(changed)} "
+                         f"(only {', '.join('--' + k.replace('_', '-') for k in RESUME_MAY_CHANGE)} may change)")
+
+
+def _load_training_checkpoint(path: str, cfg: TrainConfig) -> dict:
+    ckpt = load_checkpoint(path, map_location="cpu")
+    lacking = [k for k in ("optimizer", "scheduler", "step", "rng", "train_config") if k not in ckpt]
+    if lacking:
+        raise CheckpointError(f"--resume: {path} is a weights file (model {ckpt['model_name']!r} without "
+                              f"{', '.join(lacking)}), not a training checkpoint of costformer train; "
+                              f"to start from its weights, train in a new --out")
+    check_resume(ckpt["train_config"], cfg, path)
+    return ckpt
+
+
+def build_train_model(cfg: TrainConfig):
+    """``build_model(cfg.model, **cfg.model_overrides)``; ``ValueError`` for an unknown setting."""
+    try:
+        return build_model(cfg.model, **cfg.model_overrides)
+    except TypeError as e:
+        raise ValueError(f"--model-overrides: {e}") from None
+
+
 def _truncate_metrics(path: str, step: int) -> None:
     """Drop log lines past ``step`` (written by a run killed after its last checkpoint)."""
     if not os.path.isfile(path):
@@ -301,24 +401,38 @@ class _Logger:
             self.tb.close()
 
 
-def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str] = None, progress: bool = True) -> dict:
-    """Run (or continue) training; returns ``{"step", "loss"}`` of the last step."""
+def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str] = None, progress: bool = True,
+          overwrite: bool = False) -> dict:
+    """Run (or continue) training; returns ``{"step", "loss"}`` of the last step.
+
+    ``resume``: continue ``out/last.pt`` (same settings, see :func:`check_resume`). Otherwise a folder
+    holding a previous run is refused unless ``overwrite``, which deletes that run's files first.
+    Every check runs before anything in ``out`` is changed."""
     cfg.validate()
+    if resume and overwrite:
+        raise ValueError("--resume continues the run in --out, --overwrite deletes it: give one of them")
     d = init_distributed(device)
-    os.makedirs(out, exist_ok=True)
     last_path = os.path.join(out, "last.pt")
     seed_everything(cfg.seed + d.rank)
 
-    model = build_model(cfg.model, **cfg.model_overrides).to(d.device)
+    model = build_train_model(cfg).to(d.device)
     opt, sched = make_optimizer(model, cfg)
     step = 0
-    if resume and os.path.isfile(last_path):
-        ckpt = load_checkpoint(last_path, map_location="cpu")
-        saved = {"rig": "fixed", **ckpt.get("train_config", {})}  # runs from before --rig had the fixed rig
-        for key in ("model", "model_overrides", "seed", "scene_seed", "batch_size", "steps", "data", "rig"):
-            if key in saved and saved[key] != getattr(cfg, key):
-                raise ValueError(f"--resume: checkpoint {last_path} was made with {key}={saved[key]!r}, "
-                                 f"this run asks for {getattr(cfg, key)!r}")
+    ckpt = _load_training_checkpoint(last_path, cfg) if resume and os.path.isfile(last_path) else None
+    stale = run_files(out) if ckpt is None else []  # a previous run's files, to delete before starting afresh
+    if stale and not resume and not overwrite:
+        _refuse_previous_run(out, stale)
+    dataset = build_dataset(cfg, d.main)
+    if len(dataset) == 0:
+        raise ValueError(f"the training set at {cfg.data!r} is empty")
+    os.makedirs(out, exist_ok=True)
+    if stale and d.main:  # --overwrite, or --resume of a run killed before its first checkpoint
+        for f in stale:
+            os.remove(f)
+        print(f"deleted the previous run's {', '.join(os.path.relpath(f, out) for f in stale)} in {out}", flush=True)
+    if d.world > 1:
+        dist.barrier()  # nobody logs before the old files are gone
+    if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
@@ -337,9 +451,6 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     if d.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[d.local_rank] if d.device.type == "cuda" else None)
 
-    dataset = build_dataset(cfg, d.main)
-    if len(dataset) == 0:
-        raise ValueError(f"the training set at {cfg.data!r} is empty")
     loader = torch.utils.data.DataLoader(
         dataset,
         batch_sampler=StepBatches(len(dataset), cfg.batch_size, d.world, d.rank, cfg.seed, step, cfg.steps),
@@ -407,9 +518,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=c.model, help=f"model name for build_model (default {c.model})")
     p.add_argument("--model-overrides", default="{}", help="JSON dict of build_model settings, e.g. '{\"rdact_layers\": 2}'")
     p.add_argument("--data", default=c.data, help="'synthetic' (default: scenes rendered into --cache) or a dataset folder")
-    p.add_argument("--format", default=c.format, choices=["eval", "dtu", "blendedmvs"],
-                   help="layout of --data: eval (scene/{images,cams,pair.txt} + depths/), dtu (DTU training), blendedmvs")
-    p.add_argument("--convention", default=c.convention, help="cam.txt depth-line convention of eval-layout data (default mvsnet)")
+    p.add_argument("--format", default=c.format, choices=FORMATS,
+                   help="layout of --data: eval (scene/{images,cams,pair.txt} + depths/), dtu (DTU training, fixed "
+                        "640x512 images), blendedmvs")
+    p.add_argument("--convention", default=c.convention, choices=CONVENTIONS,
+                   help="cam.txt depth-line convention of eval-layout data: mvsnet (MIN INTERVAL) or min_max "
+                        "(MIN MAX) for a 2-field depth line (default mvsnet)")
     p.add_argument("--scenes", type=int, default=c.scenes, help=f"synthetic scenes to render (default {c.scenes})")
     p.add_argument("--scene-seed", type=int, default=c.scene_seed, help="seed of the synthetic training scenes, "
                    f"independent of --seed so runs of several seeds share their data (default {c.scene_seed})")
@@ -420,8 +534,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         f"all, the runs before this option; default {c.rig})")
     p.add_argument("--cache", default=c.cache, help="folder for rendered synthetic scenes (default ~/.cache/costformer/synthetic)")
     p.add_argument("--views", type=int, default=c.views, help=f"views per sample, reference included (default {c.views})")
-    p.add_argument("--width", type=int, default=c.width, help=f"training image width, multiple of 8 (default {c.width})")
-    p.add_argument("--height", type=int, default=c.height, help=f"training image height, multiple of 8 (default {c.height})")
+    p.add_argument("--width", type=int, help=f"training image width, multiple of 8 (default {c.width}); images are "
+                   "resized to it, except with --format dtu, whose size is fixed (640x512: giving another is an error)")
+    p.add_argument("--height", type=int, help=f"training image height, multiple of 8 (default {c.height}; see --width)")
     p.add_argument("--batch-size", type=int, default=c.batch_size, help=f"samples per process and step (default {c.batch_size})")
     p.add_argument("--steps", type=int, default=c.steps, help=f"optimiser steps in all (default {c.steps})")
     p.add_argument("--lr", type=float, default=c.lr, help=f"Adam learning rate (default {c.lr}); halved at 10/16, 12/16, 14/16 of the steps")
@@ -432,18 +547,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-every", type=int, default=c.log_every, help=f"steps between log lines (default {c.log_every})")
     p.add_argument("--workers", type=int, default=c.workers, help="data-loading worker processes (default 0)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
-    p.add_argument("--resume", action="store_true", help="continue from --out/last.pt (same settings required)")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true",
+                       help="continue the run in --out from its last.pt: every setting must be the one it was started "
+                            f"with, --steps included, except {', '.join('--' + k.replace('_', '-') for k in RESUME_MAY_CHANGE)}")
+    again.add_argument("--overwrite", action="store_true",
+                       help="start afresh in an --out that holds a previous run, deleting its last.pt, metrics.jsonl "
+                            "and TensorBoard events (without --resume or --overwrite such a folder is refused)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def config_from_args(args) -> TrainConfig:
+    from .data.dtu import IMAGE_SIZE as DTU_SIZE
+
     try:
         overrides = json.loads(args.model_overrides)
     except json.JSONDecodeError as e:
-        raise SystemExit(f"--model-overrides is not valid JSON: {e}")
+        raise ValueError(f"--model-overrides is not valid JSON: {e}") from None
+    c = TrainConfig()
+    width, height = (c.width, c.height) if args.data == "synthetic" or args.format != "dtu" else DTU_SIZE
     return TrainConfig(
         model=args.model, model_overrides=overrides, data=args.data, format=args.format, convention=args.convention,
-        scenes=args.scenes, scene_seed=args.scene_seed, scene_views=args.scene_views, rig=args.rig, views=args.views, width=args.width, height=args.height,
+        scenes=args.scenes, scene_seed=args.scene_seed, scene_views=args.scene_views, rig=args.rig, views=args.views,
+        width=width if args.width is None else args.width, height=height if args.height is None else args.height,
         batch_size=args.batch_size, steps=args.steps, lr=args.lr, grad_clip=args.grad_clip, bf16=args.bf16,
         seed=args.seed, checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
         cache=args.cache,
@@ -452,7 +578,8 @@ def config_from_args(args) -> TrainConfig:
 
 def run(args) -> int:
     cfg = config_from_args(args)
-    result = train(cfg, args.out, resume=args.resume, device=args.device, progress=not args.no_progress)
+    result = train(cfg, args.out, resume=args.resume, device=args.device, progress=not args.no_progress,
+                   overwrite=args.overwrite)
     if int(os.environ.get("RANK", "0")) == 0:
         if result["loss"] is None:
             print(f"nothing to do: {args.out} is at step {result['step']} of {cfg.steps}")

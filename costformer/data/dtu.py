@@ -33,6 +33,7 @@ from .pfm import read_depth
 from .sample import build_sample, check_num_views, source_views
 
 NUM_LIGHTS = 7
+IMAGE_SIZE = (640, 512)  # (W, H) of the rectified images the cameras (x intrinsics_scale) are for
 
 
 def rectified_path(root, scan: int, view: int, light: int) -> str:

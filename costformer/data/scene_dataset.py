@@ -66,6 +66,13 @@ class MVSSceneDataset(Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
+    def depth_path(self, scene: str, view: int) -> str:
+        return os.path.join(scene, "depths", f"{view:08d}.pfm")
+
+    def missing_depths(self) -> list[tuple[str, int]]:
+        """``(scene, reference view)`` of every sample without a ground-truth depth map."""
+        return [(scene, ref) for scene, ref, _ in self.items if not os.path.isfile(self.depth_path(scene, ref))]
+
     def cam_path(self, scene: str, view: int) -> str:
         return os.path.join(scene, self.cams_dir, f"{view:08d}_cam.txt")
 
@@ -75,7 +82,7 @@ class MVSSceneDataset(Dataset):
         paths = [find_image(os.path.join(scene, "images"), f"{v:08d}") for v in views]
         cams = [read_cam(self.cam_path(scene, v), self.convention, self.depth_num) for v in views]
         depth = mask = None
-        dpath = os.path.join(scene, "depths", f"{ref:08d}.pfm")
+        dpath = self.depth_path(scene, ref)
         if self.load_depth and os.path.isfile(dpath):
             depth = read_depth(dpath)
             mpath = os.path.join(scene, "masks", f"{ref:08d}.png")
