@@ -13,6 +13,9 @@
   its last checkpoint stopped, on the same loss curve. It refuses any changed setting of the run
   (:data:`RESUME_MAY_CHANGE` lists the few that may change), ``--steps`` included: the learning-rate
   schedule is given in fractions of the steps, so a longer run is another run.
+* Fine-tuning: ``--init PATH`` starts from the weights of a weights file or training checkpoint of
+  this package (not its optimiser or step), e.g. a backbone's weights into the CostFormer build of
+  that backbone (:func:`init_weights`).
 * A run folder holds one run: without ``--resume`` a folder with a previous run's checkpoint or
   logs is refused, unless ``--overwrite`` (which deletes them first).
 * Several processes: ``torchrun --nproc_per_node=N -m costformer.cli train ...`` (NCCL on GPUs,
@@ -28,7 +31,7 @@ import os
 import random
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Optional
 
 import numpy as np
@@ -77,6 +80,7 @@ class TrainConfig:
     log_every: int = 10
     workers: int = 0
     cache: str = ""
+    init: str = ""  # weights the run started from (--init), "" = random initialisation
 
     def validate(self) -> None:
         """``ValueError`` for a setting no run can have (checked before anything is built or written)."""
@@ -343,8 +347,55 @@ def _load_training_checkpoint(path: str, cfg: TrainConfig) -> dict:
         raise CheckpointError(f"--resume: {path} is a weights file (model {ckpt['model_name']!r} without "
                               f"{', '.join(lacking)}), not a training checkpoint of costformer train; "
                               f"to start from its weights, train in a new --out")
+    cfg.init = ckpt["train_config"].get("init", "")  # the run keeps the weights it was started from
     check_resume(ckpt["train_config"], cfg, path)
     return ckpt
+
+
+def _backbone_name(model_name: str) -> str:
+    name = model_name.strip().lower()
+    return name[len("costformer-"):] if name.startswith("costformer-") else name
+
+
+def _prefixes(keys, depth: int = 2) -> str:
+    counts: dict = {}
+    for k in keys:
+        p = ".".join(k.split(".")[:depth])
+        counts[p] = counts.get(p, 0) + 1
+    return ", ".join(f"{p} ({n})" for p, n in counts.items())
+
+
+def init_weights(model, model_name: str, path: str) -> str:
+    """Load the weights of ``path`` (a weights file or training checkpoint of this package) into
+    ``model`` (built as ``model_name``); returns a one-line report.
+
+    The checkpoint's model must have the same backbone: the same model, a backbone into its
+    CostFormer build (its tensors under ``backbone.``; RDACT and RRT keep their initialisation, the
+    identity) or a CostFormer build into its backbone (the plug-ins' tensors unused). ``ValueError``
+    when no tensor matches or a matched tensor has another shape (a different configuration)."""
+    ckpt = load_checkpoint(path)
+    if _backbone_name(ckpt["model_name"]) != _backbone_name(model_name):
+        raise ValueError(f"--init {path}: it holds {ckpt['model_name']!r} weights, which cannot initialise "
+                         f"{model_name!r} (another backbone)")
+    source, target = ckpt["model"], model.state_dict()
+    renames = (lambda k: k, lambda k: "backbone." + k, lambda k: k[len("backbone."):] if k.startswith("backbone.") else None)
+    mapped = max(({rename(k): k for k in source if rename(k) is not None} for rename in renames),
+                 key=lambda m: sum(k in target for k in m))
+    matched = [k for k in target if k in mapped]
+    if not matched:
+        raise ValueError(f"--init {path}: none of its {len(source)} tensors matches a tensor of {model_name!r}")
+    other_shape = [f"{k} {tuple(source[mapped[k]].shape)} vs {tuple(target[k].shape)}" for k in matched
+                   if tuple(source[mapped[k]].shape) != tuple(target[k].shape)]
+    if other_shape:
+        raise ValueError(f"--init {path}: {len(other_shape)} tensors have other shapes than in {model_name!r} "
+                         f"(another configuration? compare --model-overrides with its config {ckpt['config']}), "
+                         f"e.g. {'; '.join(other_shape[:3])}")
+    model.load_state_dict({k: source[mapped[k]] for k in matched}, strict=False)
+    left = [k for k in target if k not in mapped]
+    unused = [k for k in source if k not in {mapped[m] for m in matched}]
+    return (f"initialised {len(matched)} of {len(target)} tensors of {model_name} from {path} ({ckpt['model_name']})"
+            + (f"; left at their initialisation: {_prefixes(left)}" if left else "")
+            + (f"; not used from {path}: {_prefixes(unused)}" if unused else ""))
 
 
 def build_train_model(cfg: TrainConfig):
@@ -408,9 +459,13 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     ``resume``: continue ``out/last.pt`` (same settings, see :func:`check_resume`). Otherwise a folder
     holding a previous run is refused unless ``overwrite``, which deletes that run's files first.
     Every check runs before anything in ``out`` is changed."""
+    cfg = replace(cfg)  # a copy: the stored run config gets the --init it was started from
     cfg.validate()
     if resume and overwrite:
         raise ValueError("--resume continues the run in --out, --overwrite deletes it: give one of them")
+    if resume and cfg.init:
+        raise ValueError("--init starts a new run from given weights, --resume continues the run in --out "
+                         "(which keeps the --init it was started with): give one of them")
     d = init_distributed(device)
     last_path = os.path.join(out, "last.pt")
     seed_everything(cfg.seed + d.rank)
@@ -422,6 +477,11 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     stale = run_files(out) if ckpt is None else []  # a previous run's files, to delete before starting afresh
     if stale and not resume and not overwrite:
         _refuse_previous_run(out, stale)
+    if cfg.init and ckpt is None:  # (a resumed run has its weights in last.pt)
+        report = init_weights(model, cfg.model, cfg.init)
+        cfg.init = os.path.abspath(cfg.init)  # the run config names the file wherever the run is resumed
+        if d.main:
+            print(report, flush=True)
     dataset = build_dataset(cfg, d.main)
     if len(dataset) == 0:
         raise ValueError(f"the training set at {cfg.data!r} is empty")
@@ -554,6 +614,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     again.add_argument("--overwrite", action="store_true",
                        help="start afresh in an --out that holds a previous run, deleting its last.pt, metrics.jsonl "
                             "and TensorBoard events (without --resume or --overwrite such a folder is refused)")
+    p.add_argument("--init", default="", metavar="PATH",
+                   help="fine-tune: start from the model weights of PATH, a weights file (e.g. costformer/weights/*.pt) "
+                        "or training checkpoint of this package (its optimiser and step are not used); a backbone's "
+                        "weights initialise that backbone inside its costformer-* build (RDACT and RRT keep their "
+                        "identity initialisation). Not with --resume")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -572,7 +637,7 @@ def config_from_args(args) -> TrainConfig:
         width=width if args.width is None else args.width, height=height if args.height is None else args.height,
         batch_size=args.batch_size, steps=args.steps, lr=args.lr, grad_clip=args.grad_clip, bf16=args.bf16,
         seed=args.seed, checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
-        cache=args.cache,
+        cache=args.cache, init=args.init,
     )
 
 

@@ -129,3 +129,43 @@ def test_ctrl_c_during_a_checkpoint_leaves_the_last_one_whole(tmp_path, cache, c
     assert rc == 130 and "costformer train: interrupted" in err and "Traceback" not in err
     assert load_checkpoint(out / "last.pt")["step"] == 1
     assert sorted(os.listdir(out)) == sorted(n for n in ("last.pt", "metrics.jsonl", "tensorboard") if (out / n).exists())
+
+
+def test_init_fine_tunes_from_weights_and_checkpoints(tmp_path, cache, capsys):
+    from costformer.models import build_model
+    from costformer.train import init_weights
+
+    weights = os.path.join(ROOT, "costformer", "weights")
+    backbone = load_checkpoint(os.path.join(weights, "patchmatchnet.pt"))["model"]
+    model = build_model("costformer-patchmatchnet")
+    report = init_weights(model, "costformer-patchmatchnet", os.path.join(weights, "patchmatchnet.pt"))
+    assert f"initialised {len(backbone)} of {len(model.state_dict())} tensors" in report
+    assert "left at their initialisation: backbone.cost_transformers" in report and "backbone.regression_transformers" in report
+    for k, v in backbone.items():
+        assert torch.equal(model.state_dict()["backbone." + k], v), k
+
+    out = tmp_path / "fine"
+    rc, stdout, err = train(capsys, out, cache, "--model", "costformer-patchmatchnet", "--init",
+                            os.path.join(weights, "patchmatchnet.pt"), steps=1)
+    assert rc == 0 and "initialised 212 of 592 tensors" in stdout, err
+    ckpt = load_checkpoint(out / "last.pt")
+    assert ckpt["train_config"]["init"] == os.path.join(weights, "patchmatchnet.pt") and ckpt["step"] == 1
+    rc, stdout, _ = train(capsys, out, cache, "--model", "costformer-patchmatchnet", "--resume", steps=1)
+    assert rc == 0 and "is at step 1 of 1" in stdout and "initialised" not in stdout  # keeps its --init
+    refused(train(capsys, out, cache, "--model", "costformer-patchmatchnet", "--resume", "--init", str(out / "last.pt"),
+                  steps=1), "--init starts a new run", "--resume")
+    # a training checkpoint initialises too (its model only)
+    rc, stdout, _ = train(capsys, tmp_path / "again", cache, "--model", "costformer-patchmatchnet", "--init",
+                          str(out / "last.pt"), steps=1)
+    assert rc == 0 and "initialised 592 of 592 tensors" in stdout and "left at" not in stdout
+
+    bad = tmp_path / "bad"
+    refused(train(capsys, bad, cache, "--init", os.path.join(weights, "casmvsnet.pt")), "another backbone")
+    refused(train(capsys, bad, cache, "--init", os.path.join(weights, "patchmatchnet.pt"), "--model-overrides",
+                  '{"groups": [4, 4, 4]}'), "other shapes")
+    from costformer.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "foreign.pt", torch.nn.Linear(2, 2), "patchmatchnet")
+    refused(train(capsys, bad, cache, "--init", str(tmp_path / "foreign.pt")), "none of its 2 tensors matches")
+    refused(train(capsys, bad, cache, "--init", str(tmp_path / "missing.pt")), "not found")
+    assert not bad.exists()
