@@ -16,4 +16,12 @@ def build_model(name: str, **overrides):
     return _build(name, **overrides)
 
 
-__all__ = ["build_model", "get_backend", "set_backend", "use_backend", "__version__"]
+def check_inputs(images, intrinsics, extrinsics, depth_min, depth_max, where: str = "") -> None:
+    """``ValueError`` unless the model inputs are finite, images in [0, 1] and ``0 < depth_min < depth_max``;
+    see :func:`costformer.data.sample.check_inputs` (the models themselves do not check)."""
+    from .data.sample import check_inputs as _check
+
+    _check(images, intrinsics, extrinsics, depth_min, depth_max, where)
+
+
+__all__ = ["build_model", "check_inputs", "get_backend", "set_backend", "use_backend", "__version__"]

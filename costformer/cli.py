@@ -8,7 +8,7 @@ Errors: bad input (the package raises ``ValueError`` for it — :class:`~costfor
 :class:`~costformer.checkpoint.CheckpointError` and the checks of every command — and
 :class:`~costformer.backend.BackendUnavailable`) prints one line ``costformer <cmd>: error: ...`` and
 exits with 2, as argparse does for a bad flag; ``COSTFORMER_DEBUG=1`` shows the traceback instead.
-Anything else (an internal bug) keeps its traceback. Ctrl-C prints one line and exits with 130
+Anything else (an internal bug) keeps its traceback. Warnings print as ``costformer <cmd>: warning: ...``. Ctrl-C prints one line and exits with 130
 (checkpoints and outputs are written to a temporary name and renamed, so none is left half-written).
 """
 from __future__ import annotations
@@ -17,6 +17,7 @@ import argparse
 import importlib
 import os
 import sys
+import warnings
 
 DEBUG_ENV = "COSTFORMER_DEBUG"
 
@@ -53,9 +54,16 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     debug = os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+    def show_warning(message, category, filename, lineno, file=None, line=None):
+        print(f"costformer {args.command}: warning: {message}", file=sys.stderr)
+
     try:
-        get_backend()  # a bad COSTFORMER_BACKEND fails here, not in the middle of the work
-        return int(args._module.run(args) or 0)
+        with warnings.catch_warnings():
+            if not debug:
+                warnings.showwarning = show_warning
+            get_backend()  # a bad COSTFORMER_BACKEND fails here, not in the middle of the work
+            return int(args._module.run(args) or 0)
     except KeyboardInterrupt:
         if debug:
             raise

@@ -19,12 +19,13 @@ IMAGE_EXTS = (".jpg", ".png", ".jpeg", ".JPG", ".PNG", ".bmp", ".tif", ".tiff")
 
 
 def read_image(path) -> np.ndarray:
-    """``[H, W, 3]`` float32 RGB in [0, 1] (8- or 16-bit files; gray is replicated)."""
+    """``[H, W, 3]`` float32 RGB in [0, 1] (8- or 16-bit files; float files, e.g. TIFF, as stored, so
+    :func:`~costformer.data.sample.check_inputs` refuses them outside [0, 1]; gray is replicated)."""
     p = require_file(path)
     img = cv2.imread(p, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise FormatError(p, "not a readable image (expected PNG/JPEG/...)")
-    scale = 65535.0 if img.dtype == np.uint16 else 255.0
+    scale = 1.0 if img.dtype.kind == "f" else 65535.0 if img.dtype == np.uint16 else 255.0  # float files: as stored
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, 2)
     elif img.shape[2] == 4:

@@ -10,6 +10,11 @@ batching (view 0 = reference):
   (mask 1 where the depth is valid, else 0),
 * ``valid_hw`` ``[2]`` int64: the rows/columns holding image content (``< H, W`` only when padded),
 * ``view_ids`` ``[N]`` int64 and ``scene`` (str).
+
+:func:`check_inputs` validates what a model is given (finite images in [0, 1], finite cameras,
+``0 < depth_min < depth_max``); :func:`build_sample` and ``costformer infer`` call it, on the host,
+before the model runs — the models do not check (a check in ``forward`` would sync the GPU and break
+CUDA-graph capture), so one NaN would silently turn a whole depth map into NaN.
 """
 from __future__ import annotations
 
@@ -19,6 +24,57 @@ import torch
 from .camera import DEFAULT_DEPTH_NUM, Camera
 from .errors import FormatError
 from .images import fit_multiple, read_image, resize, target_size
+
+
+IMAGE_TOLERANCE = 1e-3  # how far outside [0, 1] an image value may lie (resampling rounding)
+
+
+def _array(x) -> np.ndarray:
+    return x.detach().float().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, np.float64)
+
+
+def _prefix(where: str) -> str:
+    return f"{where}: " if where else ""
+
+
+def check_images(images, where: str = "") -> None:
+    """``ValueError`` unless ``images`` are finite and within [0, 1] (± :data:`IMAGE_TOLERANCE`)."""
+    imgs = _array(images)
+    bad = ~np.isfinite(imgs)
+    if bad.any():
+        raise ValueError(f"{_prefix(where)}the image holds {int(bad.sum())} non-finite values (NaN/inf) of {imgs.size}; "
+                         f"a model would return NaN depth for the whole view")
+    lo, hi = (float(imgs.min()), float(imgs.max())) if imgs.size else (0.0, 0.0)
+    if lo < -IMAGE_TOLERANCE or hi > 1 + IMAGE_TOLERANCE:
+        hint = " (8-bit values? divide by 255)" if hi > 1.5 else ""
+        raise ValueError(f"{_prefix(where)}images must be floats in [0, 1], this ranges over [{lo:g}, {hi:g}]{hint}")
+
+
+def check_cameras(intrinsics, extrinsics, where: str = "") -> None:
+    """``ValueError`` unless the intrinsics and extrinsics are finite."""
+    for name, value in (("intrinsics", intrinsics), ("extrinsics", extrinsics)):
+        a = _array(value)
+        bad = ~np.isfinite(a)
+        if bad.any():
+            raise ValueError(f"{_prefix(where)}the {name} hold non-finite values ({int(bad.sum())} of {a.size} are NaN/inf)")
+
+
+def check_depth_range(depth_min, depth_max, where: str = "") -> None:
+    """``ValueError`` unless ``0 < depth_min < depth_max``, both finite."""
+    dmin, dmax = _array(depth_min), _array(depth_max)
+    if not (np.isfinite(dmin).all() and np.isfinite(dmax).all() and (dmin > 0).all() and (dmax > dmin).all()):
+        raise ValueError(f"{_prefix(where)}the depth range must be finite with 0 < depth_min < depth_max, "
+                         f"got depth_min {dmin.tolist()}, depth_max {dmax.tolist()}")
+
+
+def check_inputs(images, intrinsics, extrinsics, depth_min, depth_max, where: str = "") -> None:
+    """``ValueError`` unless the model inputs are usable: images finite and within [0, 1]
+    (± :data:`IMAGE_TOLERANCE`), intrinsics / extrinsics finite, depth range finite with
+    ``0 < depth_min < depth_max``. Torch tensors or numpy arrays, any batch shape; ``where``
+    (e.g. the scene and view) starts the message."""
+    check_images(images, where)
+    check_cameras(intrinsics, extrinsics, where)
+    check_depth_range(depth_min, depth_max, where)
 
 
 def check_num_views(num_views: int) -> int:
@@ -64,11 +120,14 @@ def build_sample(
     ref = cams[0]
     if ref.depth_min is None or ref.depth_max is None:
         raise FormatError(image_paths[0], "the reference camera has no depth range")
+    check_depth_range(ref.depth_min, ref.depth_max, f"{image_paths[0]}: the reference camera")
     imgs, ks, es = [], [], []
     first_hw = None
     valid_hw = None
     for v, (path, cam) in enumerate(zip(image_paths, cams)):
         img = read_image(path) if images is None else images[v]
+        check_images(img, path)
+        check_cameras(cam.intrinsics, cam.extrinsics, f"{path}: its camera")
         if first_hw is None:
             first_hw = img.shape[:2]
         elif img.shape[:2] != first_hw:

@@ -52,7 +52,13 @@ def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png:
                 fold_bn: bool = True) -> list[int]:
     """Run ``model`` over every sample of ``dataset`` (batch 1) and write the maps; returns the view ids.
 
-    ``fold_bn``: fold batch norm into the convolutions first (a copy; same outputs to rounding, faster)."""
+    ``fold_bn``: fold batch norm into the convolutions first (a copy; same outputs to rounding, faster).
+    Every sample's inputs are checked first (:func:`~costformer.data.sample.check_inputs`: a NaN
+    pixel or camera entry, or images outside [0, 1], is a ``ValueError``); a view whose depth comes
+    back with no finite pixel is warned about (it is written as 0, no depth)."""
+    import warnings
+
+    from ..data.sample import check_inputs
     from ..models.inference import fold_batchnorm
 
     model = model.to(device).eval()
@@ -62,7 +68,10 @@ def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png:
     indices = range(len(dataset))
     for i in (progress(indices) if progress else indices):
         s = dataset[i]
-        args = [s[k].unsqueeze(0).to(device) for k in ("images", "intrinsics", "extrinsics", "depth_min", "depth_max")]
+        names = ("images", "intrinsics", "extrinsics", "depth_min", "depth_max")
+        ref = int(s["view_ids"][0]) if "view_ids" in s else i
+        check_inputs(*(s[k] for k in names), where=f"sample {i} (scene {s.get('scene', '?')!r}, view {ref})")
+        args = [s[k].unsqueeze(0).to(device) for k in names]
         out = model(*args)
         if not isinstance(out, dict) or "depth" not in out:
             raise TypeError("the model must return a dict with 'depth' [B, 1, H, W] (and 'confidence')")
@@ -77,9 +86,10 @@ def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png:
         depth, conf = _crop_valid(depth, s["valid_hw"], in_hw), _crop_valid(conf, s["valid_hw"], in_hw)
         d = depth[0].cpu().numpy()
         c = conf[0].cpu().numpy()
+        if not np.isfinite(d).any():
+            warnings.warn(f"infer: view {ref}: the model returned no finite depth; written as 0 (no depth)", stacklevel=2)
         d = np.where(np.isfinite(d) & (d > 0), d, 0).astype(np.float32)  # 0 = no depth (the PFM convention here)
         c = np.where(np.isfinite(c), c, 0).astype(np.float32)
-        ref = int(s["view_ids"][0])
         write_pfm(os.path.join(out_dir, "depth", f"{ref:08d}.pfm"), d)
         write_pfm(os.path.join(out_dir, "confidence", f"{ref:08d}.pfm"), c)
         if write_png:
