@@ -90,3 +90,15 @@ def read_depth(path, allow_negative: bool = False) -> np.ndarray:
         r, c = np.argwhere(d < 0)[0]
         raise FormatError(path, f"negative depth {d[r, c]} at row {r}, column {c}; expected depth >= 0 (0 = invalid)")
     return d
+
+
+def read_estimated_depth(path) -> tuple[np.ndarray, int]:
+    """An estimated depth map (another method's, say) and how many of its pixels were invalid:
+    NaN, inf and negative values — what many MVS methods write where they have no depth — become 0
+    (no depth). Ground truth goes through the strict :func:`read_depth`."""
+    d = read_pfm(path)
+    if d.ndim != 2:
+        raise FormatError(path, f"expected a 1-channel depth map ('Pf'), found {d.shape[2]} channels", 1)
+    invalid = ~np.isfinite(d) | (d < 0)
+    n = int(invalid.sum())
+    return (np.where(invalid, 0, d).astype(np.float32) if n else d), n

@@ -6,13 +6,20 @@ to the ground truth's with nearest neighbour; EPE / e1 / e3 use each view's dept
 ``cam.txt``. Points: ``--ply`` against ``--gt-ply`` with the DTU protocol (optionally the official
 ``ObsMask*.mat`` / ``Plane*.mat``) or precision / recall / F-score at ``--tau``.
 See :mod:`costformer.eval.metrics` for the definitions.
+
+Estimated depth maps may mark invalid pixels NaN, inf or negative (as many MVS methods do): they
+count as no depth, and a warning says how many there were. A view with ground truth but no estimate
+(or the reverse) is skipped with a warning naming it. A metric with nothing to average (an empty or
+far-off cloud) is NaN with a warning; ``--json`` writes it as ``null`` (strict JSON).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import time
+import warnings
 
 import cv2
 import numpy as np
@@ -21,23 +28,32 @@ from ..data.camera import read_cam
 from ..data.errors import FormatError
 from ..data.images import read_mask
 from ..data.io import write_text
-from ..data.pfm import read_depth
+from ..data.pfm import read_depth, read_estimated_depth
 from ..data.sample import depth_interval
 from .metrics import DepthMetrics, dtu_metrics, fscore, load_obs_mask, load_plane
 from .ply import read_ply
 
 
 def evaluate_depths(est_dir, gt_dir, mask_dir=None, cams_dir=None, convention="mvsnet", thresholds=(1.0, 2.0, 4.0)) -> dict:
-    """Pooled depth metrics over the views present in both folders."""
+    """Pooled depth metrics over the views present in both folders (a view in only one is skipped
+    with a warning; invalid estimated pixels, see the module doc, count as no depth)."""
     if not os.path.isdir(est_dir):
         raise FormatError(est_dir, "depth folder not found")
-    names = sorted(f for f in os.listdir(est_dir) if f.endswith(".pfm") and os.path.isfile(os.path.join(gt_dir, f)))
+    estimated = {f for f in os.listdir(est_dir) if f.endswith(".pfm")}
+    truth = {f for f in os.listdir(gt_dir) if f.endswith(".pfm")} if os.path.isdir(gt_dir) else set()
+    names = sorted(estimated & truth)
     if not names:
         raise FormatError(gt_dir, f"no ground-truth depth map matches a .pfm of {est_dir}")
+    for where, missing in ((est_dir, truth - estimated), (gt_dir, estimated - truth)):
+        if missing:
+            warnings.warn(f"{where} has no depth map for {len(missing)} of the views: {_list(missing)}; "
+                          f"they are skipped", stacklevel=2)
     acc = DepthMetrics(thresholds)
+    invalid = 0
     for name in names:
         gt = read_depth(os.path.join(gt_dir, name))
-        est = read_depth(os.path.join(est_dir, name), allow_negative=True)
+        est, n = read_estimated_depth(os.path.join(est_dir, name))
+        invalid += n
         if est.shape != gt.shape:
             est = cv2.resize(est, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST)
         mask = None
@@ -50,7 +66,36 @@ def evaluate_depths(est_dir, gt_dir, mask_dir=None, cams_dir=None, convention="m
         acc.update(est, gt, mask, interval)
     out = acc.result()
     out["views"] = len(names)
+    out["invalid_estimate_pixels"] = invalid
+    if invalid:
+        warnings.warn(f"{est_dir}: {invalid} estimated depth pixels were NaN, inf or negative; "
+                      f"they count as no depth", stacklevel=2)
     return out
+
+
+def _list(names, n: int = 8) -> str:
+    names = sorted(names)
+    return ", ".join(names[:n]) + (f", ... ({len(names)} in all)" if len(names) > n else "")
+
+
+def warn_empty_metrics(section: str, result: dict, source: str) -> None:
+    """Warn about the NaN metrics of ``result`` (nothing to average), saying why."""
+    bad = [k for k, v in result.items() if isinstance(v, float) and not math.isfinite(v)]
+    if bad:
+        counts = ", ".join(f"{k} {v}" for k, v in result.items() if isinstance(v, int) and not isinstance(v, bool))
+        warnings.warn(f"[{section}] {', '.join(bad)} undefined (NaN, null in --json): nothing to average in {source} "
+                      f"({counts}); an empty cloud, or one farther than --max-dist from the ground truth?", stacklevel=2)
+
+
+def finite_or_none(x):
+    """``x`` with every non-finite float replaced by ``None`` (for strict JSON)."""
+    if isinstance(x, dict):
+        return {k: finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite_or_none(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
 
 
 def _xyz(path, min_views=None):
@@ -73,7 +118,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mask-dir", help="ground-truth masks %%08d.png (default SCENE/masks when present)")
     p.add_argument("--cams-dir", help="cameras for the depth intervals of EPE/e1/e3 (default SCENE/cams)")
     p.add_argument("--convention", choices=["mvsnet", "min_max"], default="mvsnet",
-                   help="cam.txt depth-line convention for the intervals (default mvsnet)")
+                   help="cam.txt depth-line convention for the intervals: mvsnet (a 2-field line is MIN INTERVAL) "
+                   "or min_max (MIN MAX) (default mvsnet)")
     p.add_argument("--thresholds", type=float, nargs="+", default=[1.0, 2.0, 4.0],
                    help="absolute depth-error thresholds for the 'within' percentages (default 1 2 4, scene units)")
     p.add_argument("--ply", help="reconstructed point cloud to score (e.g. the output of fuse)")
@@ -108,10 +154,13 @@ def run(args) -> int:
         if not gt_ply:
             raise ValueError("--ply needs --gt-ply or --scene")
         data, gt = _xyz(args.ply), _xyz(gt_ply, args.gt_min_views)
+        if len(data) == 0:
+            warnings.warn(f"{args.ply} holds no point", stacklevel=1)
         if args.protocol == "dtu":
             obs = load_obs_mask(args.obs_mask) if args.obs_mask else None
             plane = load_plane(args.plane) if args.plane else None
             results["points"] = dtu_metrics(data, gt, obs, plane, args.downsample, args.max_dist, args.seed)
+            warn_empty_metrics("points", results["points"], args.ply)
         else:
             results["points"] = [fscore(data, gt, t, args.voxel) for t in args.tau]
     if not results:
@@ -124,5 +173,5 @@ def run(args) -> int:
                 print(f"  {k:<26} {v:.4f}" if isinstance(v, float) else f"  {k:<26} {v}")
     print(f"({time.time() - t0:.1f} s)")
     if args.json:
-        write_text(args.json, json.dumps(results, indent=1) + "\n")
+        write_text(args.json, json.dumps(finite_or_none(results), indent=1, allow_nan=False) + "\n")
     return 0

@@ -10,7 +10,9 @@ reprojected depths (PatchmatchNet's recipe), its colour the reference image's.
 
 Presets (min consistent views, confidence): DTU 3 / 0.8, ETH3D 2 / 0.6, Tanks & Temples 5 / 0.8.
 Depth maps may be at any resolution: the cameras are scaled from the image size to the depth size.
-CLI: ``costformer fuse``.
+Pixels that are NaN, inf or negative (how many MVS methods mark invalid pixels) count as no depth,
+and a view of ``pair.txt`` without a depth map is left out; both with a warning that says how many
+pixels / which views. CLI: ``costformer fuse``.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import argparse
 import dataclasses
 import os
 import time
+import warnings
 
 import cv2
 import numpy as np
@@ -29,7 +32,7 @@ from ..data.errors import FormatError
 from ..data.images import find_image, read_image
 from ..data.io import progress as progress_bar
 from ..data.pair import read_pair
-from ..data.pfm import read_depth, read_pfm
+from ..data.pfm import read_estimated_depth, read_pfm
 from .ply import write_ply
 
 PRESETS = {"dtu": (3, 0.8), "eth3d": (2, 0.6), "tanks": (5, 0.8)}
@@ -152,15 +155,19 @@ def fuse_views(
 
 
 def load_views(scene_dir, depth_dir, confidence_dir=None, convention="mvsnet", cams_dir="cams", depth_pattern="{:08d}.pfm"):
-    """Read what :func:`fuse_views` needs from disk; cameras scaled to each depth map's size."""
+    """Read what :func:`fuse_views` needs from disk; cameras scaled to each depth map's size.
+    Missing maps and invalid pixels are warned about (module doc)."""
     pairs = read_pair(os.path.join(scene_dir, "pair.txt"))
     views = sorted({r for r, _ in pairs} | {s for _, ss in pairs for s in ss})
     depths, confs, cams, images = {}, ({} if confidence_dir else None), {}, {}
+    missing, invalid = [], 0
     for v in views:
         dpath = os.path.join(depth_dir, depth_pattern.format(v))
         if not os.path.isfile(dpath):
+            missing.append(v)
             continue
-        d = read_depth(dpath)
+        d, n = read_estimated_depth(dpath)
+        invalid += n
         h, w = d.shape
         cam = read_cam(os.path.join(scene_dir, cams_dir, f"{v:08d}_cam.txt"), convention, require_depth=False,
                        allow_nonpositive_min=True)
@@ -177,6 +184,13 @@ def load_views(scene_dir, depth_dir, confidence_dir=None, convention="mvsnet", c
             confs[v] = c
     if not depths:
         raise FormatError(os.path.join(depth_dir, depth_pattern.format(views[0])), "no depth map found for any view of pair.txt")
+    if missing:
+        shown = ", ".join(str(v) for v in missing[:10]) + (", ..." if len(missing) > 10 else "")
+        warnings.warn(f"{depth_dir}: no depth map for {len(missing)} of the {len(views)} views of pair.txt "
+                      f"(views {shown}); fused without them", stacklevel=2)
+    if invalid:
+        warnings.warn(f"{depth_dir}: {invalid} depth pixels were NaN, inf or negative; they count as no depth",
+                      stacklevel=2)
     return depths, confs, cams, images, pairs
 
 
@@ -208,7 +222,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-src", type=int, default=10, help="source views of pair.txt used per reference (default 10)")
     p.add_argument("--cams-dir", default="cams", help="camera folder inside the scene (default cams; cams_1 for ETH3D/T&T)")
     p.add_argument("--convention", choices=["mvsnet", "min_max"], default="mvsnet",
-                   help="cam.txt depth-line convention (fusion only needs K and [R|t]; default mvsnet)")
+                   help="cam.txt depth-line convention: mvsnet (a 2-field line is MIN INTERVAL) or min_max (MIN MAX); "
+                   "fusion only needs K and [R|t] (default mvsnet)")
     p.add_argument("--device", help="torch device (default cuda when available, else cpu)")
 
 
