@@ -7,8 +7,9 @@ Backends:
   ``auto``       the fused implementation on a GPU when one exists for the op and the inputs,
                  the reference elsewhere.
 
-The choice comes from, in order: ``use_backend(...)`` / ``set_backend(...)`` in code, then the
-environment variable ``COSTFORMER_BACKEND``, then ``auto``.
+The choice comes from, in order: ``with use_backend(...):`` / ``set_backend(...)`` in code, then the
+environment variable ``COSTFORMER_BACKEND``, then ``auto``. ``use_backend`` is a context manager
+only: a bare ``use_backend("triton")`` statement changes nothing, and warns so when it is dropped.
 
 Each op registers its implementations with :func:`register` together with a ``can_run``
 function that returns ``None`` when the implementation serves the given inputs and a reason
@@ -24,7 +25,7 @@ import os
 import threading
 import warnings
 from dataclasses import dataclass
-from typing import Callable, Iterator, Optional
+from typing import Callable, Optional
 
 BACKENDS = ("auto", "reference", "triton", "cuda")
 ENV_VAR = "COSTFORMER_BACKEND"
@@ -77,15 +78,34 @@ def set_backend(name: Optional[str]) -> None:
     _state.backend = None if name is None else _check(name)
 
 
-@contextlib.contextmanager
-def use_backend(name: str) -> Iterator[None]:
-    """Context manager: run the enclosed ops with backend ``name``."""
-    previous = getattr(_state, "backend", None)
-    set_backend(name)
-    try:
-        yield
-    finally:
-        _state.backend = previous
+class use_backend(contextlib.ContextDecorator):
+    """Context manager: run the enclosed ops with backend ``name`` (``with use_backend("triton"): ...``).
+
+    Called without ``with`` it does nothing, so an object dropped without ever being entered warns
+    (``set_backend(name)`` is the statement form)."""
+
+    def __init__(self, name: str):
+        self.name = _check(name)  # (a refused name leaves no _entered: nothing to warn about)
+        self._previous: list = []
+        self._entered = False
+
+    def __enter__(self) -> None:
+        self._entered = True
+        self._previous.append(getattr(_state, "backend", None))
+        set_backend(self.name)
+
+    def __exit__(self, *exc) -> None:
+        _state.backend = self._previous.pop()
+
+    def __call__(self, func):  # as a decorator: each call of ``func`` enters it
+        self._entered = True
+        return super().__call__(func)
+
+    def __del__(self):
+        if not getattr(self, "_entered", True):
+            warnings.warn(f"costformer.use_backend({self.name!r}) was never entered, so it changed nothing: it is a "
+                          f"context manager (with costformer.use_backend({self.name!r}): ...); "
+                          f"costformer.set_backend({self.name!r}) sets the backend", stacklevel=2)
 
 
 def register(op: str, backend: str, fn: Callable, can_run: Callable[..., Optional[str]]) -> None:
