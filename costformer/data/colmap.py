@@ -7,6 +7,9 @@ Decisions:
 * Only undistorted models are accepted (SIMPLE_PINHOLE, PINHOLE, or a radial/OpenCV model whose
   distortion is exactly zero); anything else is an error asking for ``colmap image_undistorter``.
 * Depth ranges and ``pair.txt`` follow :mod:`costformer.data.view_selection`.
+
+``costformer colmap2mvs SPARSE_DIR IMAGES_DIR OUT`` (:func:`colmap_to_mvs`) writes a model and its
+images as a scene folder of the evaluation layout.
 """
 from __future__ import annotations
 
@@ -247,3 +250,77 @@ def write_colmap(model_dir, names, cameras, sizes, points=None, colors=None, vis
     write_text(os.path.join(model_dir, "cameras.txt"), "\n".join(cam_lines) + "\n")
     write_text(os.path.join(model_dir, "images.txt"), "\n".join(img_lines) + "\n")
     write_text(os.path.join(model_dir, "points3D.txt"), "\n".join(pt_lines) + "\n")
+
+
+# ----------------------------------------------------------------------- costformer colmap2mvs
+def colmap_to_mvs(sparse_dir, images_dir, out_dir, num_src: int = 10, depth_num: int = 192) -> dict:
+    """Convert a COLMAP text model and its (undistorted) images into the evaluation layout
+    ``OUT/{images/%08d.<ext>, cams/%08d_cam.txt, pair.txt, view_names.txt}`` (:func:`read_colmap`:
+    views by image name, pairs by :mod:`~costformer.data.view_selection`, depth ranges from the
+    sparse points; the depth line is ``MIN INTERVAL NUM MAX``, the same under both conventions).
+
+    Every image must exist in ``images_dir`` at its COLMAP camera's size (:class:`FormatError`
+    otherwise). A view that sees no sparse point gets a camera without a depth range and no pair
+    entry. Returns ``{"views", "without_depth_range", "points"}``.
+    """
+    import cv2
+
+    from .camera import write_cam
+    from .images import IMAGE_EXTS
+    from .io import write_bytes, write_image
+    from .pair import write_pair
+
+    model = read_colmap(sparse_dir, num_src=num_src, depth_num=depth_num)
+    images_dir, out_dir = os.fspath(images_dir), os.fspath(out_dir)
+    sources = []
+    for name, (w, h) in zip(model.names, model.sizes):  # every check before anything is written
+        path = os.path.join(images_dir, name)
+        if not os.path.isfile(path):
+            raise FormatError(path, f"image {name!r} of {os.path.join(os.fspath(sparse_dir), 'images.txt')} not found")
+        img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise FormatError(path, "not a readable image")
+        if img.shape[:2] != (h, w):
+            raise FormatError(path, f"image is {img.shape[1]}x{img.shape[0]}, its COLMAP camera {w}x{h} "
+                                    f"(give the undistorted images of this model)")
+        sources.append((path, img))
+    names = []
+    for v, ((path, img), cam) in enumerate(zip(sources, model.cameras)):
+        ext = os.path.splitext(path)[1]
+        if ext in IMAGE_EXTS:
+            with open(path, "rb") as f:
+                write_bytes(os.path.join(out_dir, "images", f"{v:08d}{ext}"), f.read())
+        else:  # a format find_image does not look for: re-encode losslessly
+            rgb = img if img.ndim == 2 else cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+            write_image(os.path.join(out_dir, "images", f"{v:08d}.png"), rgb)
+        write_cam(os.path.join(out_dir, "cams", f"{v:08d}_cam.txt"), cam, "mvsnet")
+        names.append(f"{v:08d} {model.names[v]}")
+    write_text(os.path.join(out_dir, "view_names.txt"), "\n".join(names) + "\n")
+    write_pair(os.path.join(out_dir, "pair.txt"), model.pairs, num_views=len(model.names))
+    no_range = [model.names[v] for v, cam in enumerate(model.cameras) if cam.depth_min is None]
+    return {"views": len(model.names), "without_depth_range": no_range, "points": int(len(model.points))}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("sparse_dir", help="COLMAP text model folder: cameras.txt, images.txt, points3D.txt "
+                   "(colmap model_converter --output_type TXT; pinhole cameras, i.e. after image_undistorter)")
+    p.add_argument("images_dir", help="folder of the model's (undistorted) images, named as in images.txt")
+    p.add_argument("out", help="scene folder to write: images/, cams/, pair.txt, view_names.txt")
+    p.add_argument("--num-src", type=int, default=10, help="source views per reference in pair.txt (default 10)")
+    p.add_argument("--depth-num", type=int, default=192,
+                   help="depth hypotheses written in each cam.txt's depth line (default 192)")
+
+
+def run(args) -> int:
+    """``costformer colmap2mvs``: a COLMAP text model → the evaluation layout (:func:`colmap_to_mvs`)."""
+    import warnings
+
+    if args.num_src < 1 or args.depth_num < 2:
+        raise ValueError(f"need --num-src >= 1 and --depth-num >= 2, got {args.num_src} and {args.depth_num}")
+    stats = colmap_to_mvs(args.sparse_dir, args.images_dir, args.out, args.num_src, args.depth_num)
+    if stats["without_depth_range"]:
+        warnings.warn(f"{len(stats['without_depth_range'])} views see no sparse point, so they have no depth range "
+                      f"and are no reference in pair.txt: {', '.join(stats['without_depth_range'][:8])}", stacklevel=1)
+    print(f"wrote {stats['views']} views ({stats['points']} sparse points) to {args.out}; "
+          f"run e.g. costformer infer {args.out} --convention mvsnet --checkpoint ...")
+    return 0
