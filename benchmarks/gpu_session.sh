@@ -10,6 +10,7 @@
 #   bash benchmarks/gpu_session.sh short    # run3's kernels + the PatchmatchNet builds, for a call of ~7 minutes
 #   bash benchmarks/gpu_session.sh mini     # six attention cases, the PatchmatchNet builds in fp32, the sweep: ~5 minutes
 #   bash benchmarks/gpu_session.sh tiny     # mini without the sweep: ~4 minutes
+#   bash benchmarks/gpu_session.sh wa-debug # run 3's window-attention fault: blocking launch, compute-sanitizer, every case
 #   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
 #   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
@@ -113,6 +114,24 @@ case "$part" in
     step 60 python benchmarks/bench_window_attention.py --sweep-only --sweep-cases infer1152x864/rdact_s1_D8/damsa1_shift \
       --out "$OUT/window_attention_sweep.json" > "$OUT/sweep.log" 2>&1
     grep -E "^sweep" "$OUT/sweep.log" | cut -c1-200 | tail -40
+    ;;
+  wa-debug)  # run 3's fault (bf16, shifted 2x7x7, RDACT stage 3 D48): which kernel, where, and every other case
+    # limits: bash gpu_session.sh wa-debug [blocking sanitizer all bench] (default 60 150 200 0)
+    c=infer1152x864/rdact_s3_D48/damsa1_shift
+    step "${2:-60}" env CUDA_LAUNCH_BLOCKING=1 python benchmarks/check_wa_case.py --case $c --dtype bfloat16 > "$OUT/blocking.log" 2>&1
+    grep -vE "^\s*(File|\^)" "$OUT/blocking.log" | tail -12 | cut -c1-300
+    step "${3:-150}" compute-sanitizer --print-limit 4 --show-backtrace device python benchmarks/check_wa_case.py --case $c \
+      --dtype bfloat16 > "$OUT/sanitizer.log" 2>&1
+    grep -E "Invalid|at |by thread|Address|ok|ERROR SUMMARY|rc=" "$OUT/sanitizer.log" | head -30 | cut -c1-300
+    t_end=$(( SECONDS + ${4:-200} )); after=""
+    while [ $SECONDS -lt $t_end ]; do  # every case, a new process after each fault
+      timeout $(( t_end - SECONDS )) python benchmarks/check_wa_case.py --all ${after:+--after $after} >> "$OUT/all.log" 2>&1
+      rc=$?; [ $rc -ne 3 ] && break
+      after=$(grep "^FAIL" "$OUT/all.log" | tail -1 | cut -d' ' -f2)
+    done
+    grep -E "^(FAIL|BAD|ALL)" "$OUT/all.log" | cut -c1-260 | tail -40; grep -c "^OK" "$OUT/all.log"
+    [ "${5:-0}" -gt 0 ] && step "$5" python benchmarks/bench_window_attention.py --quick --budget-s $(( $5 * 3 / 5 )) \
+      --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
     ;;
   corr)  # the correlation benchmark and the measured auto table
     step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
