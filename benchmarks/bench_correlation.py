@@ -193,9 +193,9 @@ def main():
     ap.add_argument("--cases", default="", help="comma-separated case names (default all)")
     ap.add_argument("--dtypes", default="float32,bfloat16")
     ap.add_argument("--skip", default="", help="comma-separated impls to leave out (e.g. triton)")
-    ap.add_argument("--bwd-modes", default="split;cl;split,cl",
+    ap.add_argument("--bwd-modes", default="plain;split;cl",
                     help="COSTFORMER_CORR_BWD modes of the CUDA backward, ';'-separated: each is an impl "
-                         "'cuda[mode]' beside 'cuda' (the default mode, plain unless the variable is set)")
+                         "'cuda[mode]' beside 'cuda' (the default mode, split,cl unless the variable is set)")
     ap.add_argument("--out", default="")
     ap.add_argument("--write-auto", default="", metavar="TABLE",
                     help="write this card's measured backend order into TABLE (costformer/ops/auto_table.json)")

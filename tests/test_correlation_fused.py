@@ -309,10 +309,12 @@ def _poison_allocator():
     del x
 
 
-def test_cuda_backward_plan():
+def test_cuda_backward_plan(monkeypatch):
     """The CUDA backward's splits (no GPU needed: the plan is host arithmetic)."""
     plan = corr.cuda_backward_plan
-    # run 1's launch unless asked
+    # the default is split + channels-last (run 3's fastest), run 1's launch when asked
+    monkeypatch.delenv("COSTFORMER_CORR_BWD", raising=False)
+    assert plan(124416, 4, 32, True) == plan(124416, 4, 32, True, mode="split,cl") == dict(vsplit=1, dchunk=16, cl=True)
     assert plan(124416, 4, 32, True, mode="plain") == dict(vsplit=0, dchunk=32, cl=False)
     # PatchmatchNet stage 3 at 1152x864 (B1 G8 144x108): 124k threads -> the views, then 2 chunks
     p = plan(124416, 4, 32, True, mode="split")

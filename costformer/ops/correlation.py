@@ -260,13 +260,17 @@ def _contiguous(*tensors):
 # (batch, group, pixel) over every view and hypothesis, scattering the source gradient channel
 # by channel: its fwd+bwd was 2.2-3.3x faster than eager against a 3x goal, and its backward cost
 # about 4x its forward at every PatchmatchNet stage (the same number of bilinear atomics, ~5e8,
-# at stage 3 and stage 1). Two remedies, untimed until a GPU run:
+# at stage 3 and stage 1). Two remedies:
 #   "split": the views one by one and chunks of hypotheses in parallel (grid.y), up to about
 #            _BWD_TARGET_THREADS threads, for the coarse stages (stage 3: 124k threads of 128
 #            iterations); the reference gradient is then added across splits in float32;
 #   "cl":    a channels-last float32 source gradient, four channels per vector atomic
 #            (REDG.ADD.F32x4 on sm_90), transposed back once.
-# COSTFORMER_CORR_BWD = "plain" (run 1's, the default until timed), "split", "cl" or "split,cl".
+# COSTFORMER_CORR_BWD = "plain" (run 1's), "split", "cl" or "split,cl" (the default). Run 3 (H100,
+# fp32, bench_correlation.py, fwd+bwd ms plain / split / cl / split,cl): PatchmatchNet stage 3 D32
+# 2.64 / 2.37 / 1.93 / 1.91, stage 1 2.66 / 2.66 / 2.41 / 2.40, CasMVSNet stage 2 11.0 / 10.9 /
+# 9.76 / 9.65; every mode passed the GPU tests against the float64 reference.
+_BWD_DEFAULT = "split,cl"
 _BWD_TARGET_THREADS = 1 << 19
 _BWD_MIN_CHUNK = 4  # hypotheses per split at least (the per-thread setup is V loads of weights)
 _BWD_MODES = ("plain", "split", "cl")
@@ -277,7 +281,7 @@ def cuda_backward_plan(threads: int, views: int, depth: int, vector_ok: bool, vi
     """``dict(vsplit, dchunk, cl)`` for the CUDA backward of ``threads`` (pixel, group or channel
     chunk) threads over ``views`` x ``depth``; ``vector_ok``: the channels allow 4-wide atomics.
     ``mode`` (default ``COSTFORMER_CORR_BWD``): comma-separated words of ``_BWD_MODES``."""
-    mode = mode if mode is not None else os.environ.get("COSTFORMER_CORR_BWD", "plain")
+    mode = mode if mode is not None else os.environ.get("COSTFORMER_CORR_BWD", _BWD_DEFAULT)
     words = {m.strip() for m in mode.split(",") if m.strip()}
     if not words <= set(_BWD_MODES):
         raise ValueError(f"COSTFORMER_CORR_BWD must be comma-separated words of {_BWD_MODES}, got {mode!r}")
