@@ -36,6 +36,11 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
+# (case, dtype) that faulted on the GPU: a fault poisons the CUDA context and loses every later case,
+# so they are skipped unless asked (benchmarks/check_wa_case.py runs one in isolation)
+KNOWN_FAULTS = {("infer1152x864/rdact_s3_D48/damsa1_shift", "torch.bfloat16")}
+
+
 def _ceil(a, b):
     return -(-a // b)
 
@@ -197,6 +202,7 @@ def main():
     ap.add_argument("--sweep", action="store_true", help="time kernel variants (query chunk, warps) first")
     ap.add_argument("--only", default="", help="comma-separated case names, run in this order (default: all)")
     ap.add_argument("--sweep-only", action="store_true", help="only the variant sweep")
+    ap.add_argument("--include-faults", action="store_true", help="also run the cases of KNOWN_FAULTS")
     ap.add_argument("--sweep-cases", default=SWEEP_CASES, help="comma-separated case names of the sweep")
     args = ap.parse_args()
 
@@ -366,6 +372,11 @@ def main():
 
     for case in cases:
         for dtype in dtypes:
+            if (case["name"], str(dtype)) in KNOWN_FAULTS and not args.include_faults:
+                print(f"{case['name']} {dtype}: skipped (run 3's illegal memory access; --include-faults runs it)", flush=True)
+                result["cases"].append(dict(name=case["name"], dtype=str(dtype).replace("torch.", ""),
+                                            error="skipped: run 3's illegal memory access (--include-faults)"))
+                continue
             try:
                 run_case(case, dtype)
             except Exception as e:  # one failing case must not lose the others

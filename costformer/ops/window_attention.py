@@ -408,6 +408,14 @@ def _triton_can_run(q, k, v, bias_table, num_heads, window_size, shift_size=(0, 
     n = win[0] * win[1] * win[2]
     if n > 128:
         return f"windows of {n} tokens (> 128) are not supported"
+    if (q.device.type == "cuda" and q.dtype != torch.float32 and torch.is_grad_enabled()
+            and any(t.requires_grad for t in tensors) and os.environ.get("COSTFORMER_WA_16BIT_GRAD", "0") != "1"):
+        # Run 3 (H100): the bf16 shifted 2x7x7 case of RDACT stage 3 (D48) stopped with an illegal
+        # memory access in the fused forward or backward (its fp32 twin and the unshifted bf16
+        # case passed). Until it is found, 16-bit attention with gradients runs the reference
+        # under `auto` (and `triton` says why); inference is unaffected.
+        return ("16-bit window attention with gradients is off on CUDA until run 3's illegal memory access is "
+                "found (README, 'A fault'); COSTFORMER_WA_16BIT_GRAD=1 turns it back on")
     return None
 
 
