@@ -149,6 +149,8 @@ def main() -> int:
                    help="skip the control sets: held-out scenes on the fixed rig, at twice the size")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--skip-train", action="store_true", help="evaluate the checkpoints already in --out")
+    p.add_argument("--checkpoints", nargs="+", default=[],
+                   help="evaluate these checkpoints (e.g. costformer/weights/*.pt) on the held-out sets instead of training")
     p.add_argument("--export", default="", help="folder for seed 0's weights (e.g. costformer/weights)")
     p.add_argument("--results", default=os.path.join(HERE, "results"))
     p.add_argument("--name", default="compare_models", help="results file: RESULTS/NAME_<card>.json")
@@ -158,7 +160,10 @@ def main() -> int:
     card = torch.cuda.get_device_name(0) if device.type == "cuda" else f"cpu-{os.cpu_count()}cores"
     os.makedirs(args.out, exist_ok=True)
     cache = os.path.join(args.out, "synthetic")
-    runs = {(m, s): os.path.join(args.out, f"{m}_seed{s}") for m in args.models for s in args.seeds}
+    runs = {(m, s): os.path.join(args.out, f"{m}_seed{s}", "last.pt") for m in args.models for s in args.seeds}
+    if args.checkpoints:  # given weights, one "seed" each, nothing trained or exported
+        runs = {(load_checkpoint(c)["model_name"], i): c for i, c in enumerate(args.checkpoints)}
+        args.models, args.seeds, args.skip_train, args.export = sorted({m for m, _ in runs}), sorted({i for _, i in runs}), True, ""
 
     timings = {}
     if not args.skip_train:
@@ -172,7 +177,8 @@ def main() -> int:
         if args.steps <= 0:
             args.steps = probe_steps(args, cache)
         procs = {}
-        for (m, s), out in runs.items():
+        for (m, s), ckpt in runs.items():
+            out = os.path.dirname(ckpt)
             cmd = _train_cmd(args, m, s, out, cache, args.steps)
             log = open(out + ".log", "w")
             procs[(m, s)] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT), time.time(), log)
@@ -186,7 +192,7 @@ def main() -> int:
                 log.close()
                 timings[f"{key[0]}_seed{key[1]}"] = time.time() - start
                 if rc != 0:
-                    print(open(runs[key] + ".log").read()[-3000:])
+                    print(open(os.path.dirname(runs[key]) + ".log").read()[-3000:])
                     raise SystemExit(f"training {key} failed with exit code {rc}")
             time.sleep(1)
         print("training wall times (s):", json.dumps(timings), flush=True)
@@ -199,8 +205,8 @@ def main() -> int:
         scene_sets[f"{2 * args.width}x{2 * args.height}"] = held_out_scenes(
             heldout, args.eval_scenes, 10, 2 * args.width, 2 * args.height, args.rig)
     results = {}
-    for (m, s), out in runs.items():
-        results.setdefault(m, {})[s] = evaluate(os.path.join(out, "last.pt"), scene_sets, args.eval_views, device)
+    for (m, s), ckpt in runs.items():
+        results.setdefault(m, {})[s] = evaluate(ckpt, scene_sets, args.eval_views, device)
         print(m, s, json.dumps(results[m][s]["all"]), flush=True)
 
     summary = {}
@@ -222,8 +228,8 @@ def main() -> int:
         os.makedirs(args.export, exist_ok=True)
         for m in args.models:
             src = runs[(m, args.seeds[0])]
-            model = load_model(os.path.join(src, "last.pt"))
-            blob = load_checkpoint(os.path.join(src, "last.pt"))
+            model = load_model(src)
+            blob = load_checkpoint(src)
             info = {"command": " ".join(sys.argv), "card": card, "steps": blob["step"],
                     "train_config": blob.get("train_config"), "heldout_metrics": results[m][args.seeds[0]],
                     "train_seconds": timings.get(f"{m}_seed{args.seeds[0]}")}

@@ -28,3 +28,12 @@ def test_compare_models_reports_the_controls(tmp_path):
 
     info = load_checkpoint(str(tmp_path / "weights" / "patchmatchnet.pt"))["trained"]
     assert info["train_config"]["rig"] == "random" and info["steps"] == 2
+
+    # the same held-out sets for given weights, nothing trained
+    cmd2 = cmd[:cmd.index("--export")] + ["--checkpoints", str(tmp_path / "weights" / "patchmatchnet.pt"),
+                                           "--results", str(tmp_path / "given"), "--name", "given"]
+    r = subprocess.run(cmd2, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    (path,) = (tmp_path / "given").iterdir()
+    given = json.loads(path.read_text())["per_seed"]["patchmatchnet"]["0"]
+    assert given["all"] == metrics["all"]  # the exported weights are the trained run's
