@@ -116,7 +116,7 @@ case "$part" in
     grep -E "^sweep" "$OUT/sweep.log" | cut -c1-200 | tail -40
     ;;
   wa-debug)  # run 3's fault (bf16, shifted 2x7x7, RDACT stage 3 D48): which kernel, where, and every other case
-    # limits: bash gpu_session.sh wa-debug [blocking sanitizer all bench] (default 60 150 200 0)
+    # limits: bash gpu_session.sh wa-debug [blocking sanitizer all bench tests] (default 60 150 200 0 0)
     c=infer1152x864/rdact_s3_D48/damsa1_shift
     step "${2:-60}" env CUDA_LAUNCH_BLOCKING=1 python benchmarks/check_wa_case.py --case $c --dtype bfloat16 > "$OUT/blocking.log" 2>&1
     grep -vE "^\s*(File|\^)" "$OUT/blocking.log" | tail -12 | cut -c1-300
@@ -132,6 +132,10 @@ case "$part" in
     grep -E "^(FAIL|BAD|ALL)" "$OUT/all.log" | cut -c1-260 | tail -40; grep -c "^OK" "$OUT/all.log"
     [ "${5:-0}" -gt 0 ] && step "$5" python benchmarks/bench_window_attention.py --quick --budget-s $(( $5 * 3 / 5 )) \
       --out "$OUT/window_attention.json" > "$OUT/bench.log" 2>&1
+    if [ "${6:-0}" -gt 0 ]; then  # the attention GPU tests (odd shapes, masks, the 16-bit guard)
+      step "$6" python -m pytest -q -x -rf --tb=short -m gpu tests/test_window_attention_triton.py \
+        > "$OUT/tests.log" 2>&1; grep -E "passed|failed|Error|rc=|assert" "$OUT/tests.log" | tail -15 | cut -c1-300
+    fi
     ;;
   corr)  # the correlation benchmark and the measured auto table
     step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
