@@ -53,3 +53,20 @@ def paper_attention_cases():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod.paper_cases(include_large=False)
+
+
+@pytest.fixture(scope="session")
+def render_scene(tmp_path_factory):
+    """Factory: ``render_scene(name, views=, width=, height=, gt_density=, seed=None)`` renders one
+    synthetic scene with ``costformer render`` into a new directory and returns its path (the
+    modules' scene fixtures call it once each; ``seed=None`` keeps the command's default)."""
+    from costformer import cli
+
+    def render(name, *, views, width, height, gt_density, seed=None):
+        root = tmp_path_factory.mktemp(name) / "scene"
+        argv = ["render", str(root), "--views", str(views), "--width", str(width), "--height", str(height),
+                "--gt-density", str(gt_density)] + ([] if seed is None else ["--seed", str(seed)])
+        assert cli.main(argv) == 0
+        return root
+
+    return render

@@ -372,11 +372,8 @@ def test_train_command_runs_the_cascade(name, tmp_path, synthetic_cache):
 
 
 @pytest.fixture(scope="module")
-def tiny_scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cascade_cli") / "scene"
-    assert cli.main(["render", str(root), "--views", "4", "--width", "80", "--height", "64", "--seed", "3",
-                     "--gt-density", "0.3"]) == 0
-    return root
+def tiny_scene(render_scene):
+    return render_scene("cascade_cli", views=4, width=80, height=64, seed=3, gt_density=0.3)
 
 
 def test_infer_command_with_costformer_unimvsnet(tiny_scene, tmp_path):

@@ -1,7 +1,6 @@
 """Bad input ends in one line ``costformer <cmd>: error: ...`` and exit status 2, not a traceback;
 Ctrl-C in one line and 130; internal bugs (and ``COSTFORMER_DEBUG=1``) keep their tracebacks."""
 import pytest
-import torch
 
 from costformer import cli
 from costformer.checkpoint import CheckpointError, load_model, save_checkpoint
@@ -9,11 +8,8 @@ from costformer.models import build_model
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("errors") / "scene"
-    assert cli.main(["render", str(root), "--views", "3", "--width", "64", "--height", "48", "--seed", "1",
-                     "--gt-density", "0.1"]) == 0
-    return root
+def scene(render_scene):
+    return render_scene("errors", views=3, width=64, height=48, seed=1, gt_density=0.1)
 
 
 def user_error(capsys, argv, *needles):

@@ -21,11 +21,8 @@ def _one_thread(one_thread):
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cli") / "scene"
-    assert cli.main(["render", str(root), "--views", "4", "--width", "96", "--height", "64", "--seed", "2",
-                     "--gt-density", "0.3"]) == 0
-    return root
+def tiny(render_scene):
+    return render_scene("cli", views=4, width=96, height=64, seed=2, gt_density=0.3)
 
 
 def test_every_flag_has_help():

@@ -17,11 +17,8 @@ def _one_thread(one_thread):
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("edge") / "scene"
-    assert cli.main(["render", str(root), "--views", "4", "--width", "64", "--height", "48", "--seed", "3",
-                     "--gt-density", "0.2"]) == 0
-    return root
+def scene(render_scene):
+    return render_scene("edge", views=4, width=64, height=48, seed=3, gt_density=0.2)
 
 
 def _strict_json(path):

@@ -5,7 +5,6 @@ import os
 import cv2
 import numpy as np
 import pytest
-import torch
 
 import costformer
 from costformer import cli
@@ -15,10 +14,8 @@ from costformer.testing import toy_batch
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("inputs") / "scene"
-    assert cli.main(["render", str(root), "--views", "3", "--width", "64", "--height", "48", "--gt-density", "0.1"]) == 0
-    return root
+def scene(render_scene):
+    return render_scene("inputs", views=3, width=64, height=48, gt_density=0.1)
 
 
 def _views(scene):
