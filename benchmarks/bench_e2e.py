@@ -203,6 +203,9 @@ def bench_inference(name, args, log) -> dict:
         variants.append(("fused+fold+compiled", compile_transformer_layers(folded), "auto", False))
     if args.bf16:
         variants += [("eager/bf16", model, "reference", True), ("fused+fold/bf16", folded, "auto", True)]
+    if args.variants:
+        keep = set(args.variants.split(","))
+        variants = [v for v in variants if v[0] in keep]
     for label, m, backend, bf16 in variants:
         rec = {}
         try:
@@ -339,6 +342,8 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--bf16", action="store_true", help="also bf16 autocast variants")
     ap.add_argument("--no-graphs", action="store_true")
+    ap.add_argument("--variants", default="", help="comma-separated inference variants to run (default: all; "
+                    "the graphed ones follow unless --no-graphs)")
     ap.add_argument("--compile", action="store_true", help="also torch.compile of the eager model (slow to compile) "
                     "and the fused model with compiled transformer layers")
     ap.add_argument("--compile-layers", action="store_true", help="also the fused model with compiled transformer layers")

@@ -149,8 +149,9 @@ def flex_attention_fn(case, dtype):
 SWEEP_CASES = "infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s3_D32_E64_shift"
 
 
-def sweep(bench, cases=SWEEP_CASES):
-    """Kernel variants at RDACT stage 1 (1152x864, DA-MSA1 shifted) and the RRT E=64 layer."""
+def sweep(bench, cases=SWEEP_CASES, fwd_only=False):
+    """Kernel variants at RDACT stage 1 (1152x864, DA-MSA1 shifted) and the RRT E=64 layer
+    (or ``cases``); ``fwd_only``: the forward's variants only."""
     from costformer.ops.window_attention import _triton_kernels, effective_window
 
     kern = _triton_kernels("cuda")
@@ -168,7 +169,11 @@ def sweep(bench, cases=SWEEP_CASES):
                             dict(fwd_bm=64, bn=64), dict(fwd_bm=64, bn=32, fwd_stages=2),
                             dict(fwd_bm=64, bn=32, fwd_warps=8), dict(fwd_bm=64, bn=32, fwd_maxnreg=128),
                             dict(fwd_bm=128, bn=32, fwd_warps=8, fwd_maxnreg=128), dict(fwd_bm=128, bn=64, fwd_warps=8),
-                            dict(fwd_bm=64, bn=32, bias="dense")]
+                            dict(fwd_bm=64, bn=32, bias="dense"),
+                            # more programs per window tile: query chunks and heads over the grid
+                            dict(fwd_bm=64, bn=32, fwd_qsplit=2), dict(fwd_bm=32, bn=32, fwd_qsplit=4),
+                            dict(fwd_bm=64, bn=32, fwd_hsplit=8), dict(fwd_bm=64, bn=32, fwd_qsplit=2, fwd_hsplit=8),
+                            dict(fwd_bm=32, bn=32, fwd_qsplit=4, fwd_hsplit=8)]
             if dtype == torch.float32:
                 fwd_variants.append(dict(fwd_bm=64, bn=32, fp32="tf32"))
             for var in fwd_variants:
@@ -178,7 +183,7 @@ def sweep(bench, cases=SWEEP_CASES):
                     t = repr(e)[:200]
                 rows.append(dict(case=case["name"], dtype=str(dtype), dir="fwd", variant=var, ms=t))
                 print("sweep", rows[-1], flush=True)
-            for var in [dict(bm=32, bwd_warps=4), dict(bm=32, bwd_warps=8), dict(bm=16, bwd_warps=4),
+            for var in [] if fwd_only else [dict(bm=32, bwd_warps=4), dict(bm=32, bwd_warps=8), dict(bm=16, bwd_warps=4),
                         dict(bm=16, bwd_warps=8), dict(bm=32, bwd_warps=8, bwd_maxnreg=255), dict(bm=32, bias="dense"),
                         dict(bm=32, bwd_per_sm=1), dict(bm=32, bwd_per_sm=2), dict(bm=32, bwd_per_sm=8)]:
                 try:
@@ -204,6 +209,7 @@ def main():
     ap.add_argument("--sweep-only", action="store_true", help="only the variant sweep")
     ap.add_argument("--include-faults", action="store_true", help="also run the cases of KNOWN_FAULTS")
     ap.add_argument("--sweep-cases", default=SWEEP_CASES, help="comma-separated case names of the sweep")
+    ap.add_argument("--sweep-fwd-only", action="store_true", help="the sweep's forward variants only")
     args = ap.parse_args()
 
     import triton
@@ -240,7 +246,7 @@ def main():
 
     if args.sweep or args.sweep_only:
         try:
-            result["sweep"] = sweep(bench, args.sweep_cases)
+            result["sweep"] = sweep(bench, args.sweep_cases, args.sweep_fwd_only)
         except Exception as e:
             print("sweep FAILED", repr(e)[:300], flush=True)
         out_path.write_text(json.dumps(result, indent=1))

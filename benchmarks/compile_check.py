@@ -134,7 +134,9 @@ def configurations(kern, bench) -> list[tuple]:
                 if hasattr(kern, "_bias_constexpr"):
                     common["BIAS"] = kern._bias_constexpr(pl, heads, win)
             cfgs = [
-                ("_fwd_kernel", dict(common, BM=pl.get("fwd_bm", pl["bm"]), BN=pl.get("bn")), pl["num_warps"],
+                ("_fwd_kernel", dict(common, BM=pl.get("fwd_bm", pl["bm"]), BN=pl.get("bn"),
+                                     **({"QS": pl["fwd_qsplit"], "HS": pl["fwd_hsplit"]} if "fwd_qsplit" in pl else {})),
+                 pl["num_warps"],
                  pl.get("fwd_stages", 3)),
                 ("_bwd_kernel", dict(common, BM=pl["bm"], DBIAS=True, ITERS=1), pl["bwd_warps"], 3),
             ]
@@ -142,7 +144,9 @@ def configurations(kern, bench) -> list[tuple]:
                 cp = max(16, kern._next_pow2(c))
                 for has_res in (True, False):
                     cfgs.append(("_attn_block_kernel", dict(common, C=c, CP=cp, BM=pl.get("block_bm", pl["bm"]),
-                                                            BN=pl.get("bn"), HAS_RES=has_res), pl["num_warps"],
+                                                            BN=pl.get("bn"), HAS_RES=has_res,
+                                                            **({"QS": pl["block_qsplit"]} if "block_qsplit" in pl else {})),
+                                 pl["num_warps"],
                                  pl.get("fwd_stages", 3)))
                 hid = 4 * c
                 hidp = max(16, kern._next_pow2(hid))

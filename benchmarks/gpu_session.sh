@@ -11,6 +11,7 @@
 #   bash benchmarks/gpu_session.sh mini     # six attention cases, the PatchmatchNet builds in fp32, the sweep: ~5 minutes
 #   bash benchmarks/gpu_session.sh tiny     # mini without the sweep: ~4 minutes
 #   bash benchmarks/gpu_session.sh wa-debug # run 3's window-attention fault: blocking launch, compute-sanitizer, every case
+#   bash benchmarks/gpu_session.sh split    # the attention kernels' query / head split: sweep + CostFormer-PatchmatchNet e2e
 #   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
 #   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
@@ -137,6 +138,19 @@ case "$part" in
         > "$OUT/tests.log" 2>&1; grep -E "passed|failed|Error|rc=|assert" "$OUT/tests.log" | tail -15 | cut -c1-300
     fi
     ;;
+  split)  # the query-chunk / head split of the attention kernels: the sweep at RDACT stages 1 and 3, then
+    # CostFormer-PatchmatchNet's inference with the attention block's split at 1, 2, 4 (one process each)
+    # limits: bash gpu_session.sh split [sweep e2e-each] (default 70 45)
+    step "${2:-70}" python benchmarks/bench_window_attention.py --sweep-only --sweep-fwd-only \
+      --sweep-cases infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s3_D32_E64_shift \
+      --out "$OUT/window_attention_split.json" > "$OUT/split_sweep.log" 2>&1
+    grep -E "^sweep" "$OUT/split_sweep.log" | cut -c1-200 | tail -40
+    for qs in 1 2 4; do
+      step "${3:-45}" env COSTFORMER_WA_BLOCK_QSPLIT=$qs python benchmarks/bench_e2e.py --reps 10 --models costformer-patchmatchnet \
+        --train-models "" --variants eager,fused+fold --out "$OUT/e2e_block_qsplit$qs.json" > "$OUT/e2e_split.log" 2>&1
+      echo "block_qsplit=$qs"; grep -E " ms|rc=|Error" "$OUT/e2e_split.log" | tail -4
+    done
+    ;;
   corr)  # the correlation benchmark and the measured auto table
     step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
       --write-auto costformer/ops/auto_table.json > "$OUT/corr.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
@@ -163,5 +177,5 @@ case "$part" in
       --export "$OUT/weights" --results "$OUT" > "$OUT/train.log" 2>&1
     grep -vE "^\s*$" "$OUT/train.log" | tail -30
     ;;
-  *) echo "usage: $0 check|bench|all|run3|short|mini|tiny|corr|last|e2e|train"; exit 2 ;;
+  *) echo "usage: $0 check|bench|all|run3|short|mini|tiny|wa-debug|split|corr|last|e2e|train"; exit 2 ;;
 esac

@@ -216,15 +216,19 @@ def _fwd_kernel(
     N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, SD: tl.constexpr, SH: tl.constexpr,
     SW: tl.constexpr, I64: tl.constexpr, BIAS: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, N_PAD: tl.constexpr, G: tl.constexpr,
-    BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr,
+    BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr, QS: tl.constexpr, HS: tl.constexpr,
 ):
-    """One program = G windows × all heads, queries in chunks of BM rows, keys in chunks of BN
-    (online softmax, so no ``[BM, BLOCK]`` tile is ever live): ``out = softmax(scale·q kᵀ + B) v``
-    (eqs. 9 / 11)."""
+    """One program = G windows × NH / HS heads × (BLOCK / BM) / QS query chunks of BM rows (grid
+    ``(tiles, QS, HS)``: more programs where the windows are few), keys in chunks of BN (online
+    softmax, so no ``[BM, BLOCK]`` tile is ever live): ``out = softmax(scale·q kᵀ + B) v`` (eqs. 9 / 11)."""
     BLOCK: tl.constexpr = G * N_PAD
+    MC: tl.constexpr = BLOCK // BM // QS
+    HC: tl.constexpr = NH // HS
     tile = tl.program_id(0)
-    for h in range(NH):
-        for mc in range(BLOCK // BM):
+    for hi in range(HC):
+        h = tl.program_id(2) * HC + hi
+        for mi in range(MC):
+            mc = tl.program_id(1) * MC + mi
             rq = mc * BM + tl.arange(0, BM)
             qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
                 rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
@@ -403,7 +407,22 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     # windows, 38.5 ms, was slower than eager's 31.3); now 4 per SM within _BWD_PARTIAL_BYTES
     # (at 255 registers the kernel holds 2 programs per SM). Untimed: the GPU sweep has 1, 2, 8
     bwd_per_sm = variant.get("bwd_per_sm") or int(os.environ.get("COSTFORMER_WA_BWD_PER_SM", 0)) or 4
+    # programs per window tile along the query chunks (forward and attention block) and the heads
+    # (forward): 1 keeps a tile's chunks and heads in one program; more give more programs where
+    # the windows are few (RDACT stage 3: 576 windows for 132 SMs). Rounded down to a divisor.
+    def divisor(k, n):
+        k = max(1, min(int(k), n))
+        while n % k:
+            k -= 1
+        return k
+    fwd_qsplit = divisor(variant.get("fwd_qsplit") or int(os.environ.get("COSTFORMER_WA_FWD_QSPLIT", 0)) or 1,
+                         block // fwd_bm)
+    fwd_hsplit = divisor(variant.get("fwd_hsplit") or int(os.environ.get("COSTFORMER_WA_FWD_HSPLIT", 0)) or 1,
+                         num_heads)
+    block_qsplit = divisor(variant.get("block_qsplit") or int(os.environ.get("COSTFORMER_WA_BLOCK_QSPLIT", 0)) or 1,
+                           block // block_bm)
     return dict(
+        fwd_qsplit=fwd_qsplit, fwd_hsplit=fwd_hsplit, block_qsplit=block_qsplit,
         n=n, n_pad=n_pad, g=g, padded=(dp, hp, wp), nw=(nwd, nwh, nww), tsd=tsd, tsh=tsh, t0=t0,
         bm=bm, fwd_bm=fwd_bm, block_bm=block_bm, bn=bn, fwd_stages=fwd_stages, hdp=hdp, block=block,
         num_warps=num_warps, bwd_warps=bwd_warps, fwd_maxnreg=fwd_maxnreg, bwd_maxnreg=bwd_maxnreg, bias=bias,
@@ -505,12 +524,13 @@ def forward(q, k, v, bias_table, num_heads, window, shift, table_window, scale, 
     n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (q, k, v, out))
     bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
     n_tiles = -(-n_windows // pl["g"])
-    _fwd_kernel[(n_tiles,)](
+    _fwd_kernel[(n_tiles, pl["fwd_qsplit"], pl["fwd_hsplit"])](
         q, k, v, out, bias_arg,
         *q.stride(), *k.stride(), *v.stride(), *out.stride(),
         *args, **geom, BIAS=bias_kind,
         NH=num_heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], BM=pl["fwd_bm"], BN=pl["bn"],
-        PREC=pl["prec"], num_warps=pl["num_warps"], num_stages=pl["fwd_stages"], maxnreg=pl["fwd_maxnreg"],
+        PREC=pl["prec"], QS=pl["fwd_qsplit"], HS=pl["fwd_hsplit"], num_warps=pl["num_warps"],
+        num_stages=pl["fwd_stages"], maxnreg=pl["fwd_maxnreg"],
     )
     return out
 
@@ -626,16 +646,19 @@ def _attn_block_kernel(
     SW: tl.constexpr, I64: tl.constexpr, BIAS: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
     N_PAD: tl.constexpr, G: tl.constexpr, BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr,
-    HAS_RES: tl.constexpr,
+    HAS_RES: tl.constexpr, QS: tl.constexpr,
 ):
     """One program = G windows: ``LN`` → ``qkv`` → window attention (all heads) → ``proj`` [→ + res],
     x / res with channel stride 1, out contiguous ``[B, D, H, W, C]``. Queries in chunks of BM,
     keys in chunks of BN with the online softmax (as ``_fwd_kernel``); each key chunk's rows are
-    normalised and projected where they are used (tiny tensor-core products) rather than kept."""
+    normalised and projected where they are used (tiny tensor-core products) rather than kept.
+    Grid ``(tiles, QS)``: each program takes (BLOCK / BM) / QS of the query chunks."""
     BLOCK: tl.constexpr = G * N_PAD
+    MC: tl.constexpr = BLOCK // BM // QS
     tile = tl.program_id(0)
     cc = tl.arange(0, CP)
-    for mc in range(BLOCK // BM):
+    for mi in range(MC):
+        mc = tl.program_id(1) * MC + mi
         rq = mc * BM + tl.arange(0, BM)
         qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
             rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
@@ -706,13 +729,14 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
     n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (x, res, out))
     bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
     n_tiles = -(-n_windows // pl["g"])
-    _attn_block_kernel[(n_tiles,)](
+    _attn_block_kernel[(n_tiles, pl["block_qsplit"])](
         x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias,
         bias_arg,
         *x.stride()[:4], *res.stride()[:4],
         *args, float(eps), **geom, BIAS=bias_kind,
         NH=num_heads, HD=hd, HDP=pl["hdp"], C=c, CP=max(16, _next_pow2(c)), N_PAD=pl["n_pad"], G=pl["g"],
-        BM=pl["block_bm"], BN=pl["bn"], PREC=pl["prec"], HAS_RES=residual is not None, num_warps=pl["num_warps"],
+        BM=pl["block_bm"], BN=pl["bn"], PREC=pl["prec"], HAS_RES=residual is not None, QS=pl["block_qsplit"],
+        num_warps=pl["num_warps"],
         num_stages=pl["fwd_stages"], maxnreg=pl["fwd_maxnreg"],
     )
     return out

@@ -79,9 +79,10 @@ def test_attention_block_matches_reference(interpret_triton, shape, heads, windo
     assert rel(out, ref) < 2e-6
 
 
-@pytest.mark.parametrize("block_bm,bn", [(32, 32), (16, 64), (128, 16)])
-def test_attention_block_chunking_variants(interpret_triton, block_bm, bn):
-    """The GPU's default chunks (the CPU runs whole tiles): several query and key chunks per tile."""
+@pytest.mark.parametrize("block_bm,bn,qsplit", [(32, 32, 1), (16, 64, 1), (128, 16, 1), (32, 32, 2), (16, 32, 8)])
+def test_attention_block_chunking_variants(interpret_triton, block_bm, bn, qsplit):
+    """The GPU's default chunks (the CPU runs whole tiles): several query and key chunks per tile,
+    and the query chunks spread over ``qsplit`` programs per tile."""
     kernels = tb_mod._triton_kernels("cpu")
     for shape, heads, window, shift in (((1, 4, 9, 10, 8), 2, (2, 7, 7), (1, 3, 3)), ((1, 1, 10, 13, 32), 2, (1, 8, 8), (0, 4, 4))):
         p, _ = block_params(shape[-1], heads, window)
@@ -90,7 +91,7 @@ def test_attention_block_chunking_variants(interpret_triton, block_bm, bn):
         out = kernels.attention_block_forward(
             x, r, p["ln_weight"], p["ln_bias"], p["eps"], p["qkv_weight"], p["qkv_bias"], p["proj_weight"],
             p["proj_bias"], p["bias_table"], heads, list(win), list(sh), list(window), (shape[-1] // heads) ** -0.5,
-            torch.float32, variant=(("block_bm", block_bm), ("bn", bn)))
+            torch.float32, variant=(("block_bm", block_bm), ("bn", bn), ("block_qsplit", qsplit)))
         with use_backend("reference"):
             ref = run_attention(attention_block_reference, x, r, p, heads, window, shift)
         assert rel(out, ref) < 2e-6, shape

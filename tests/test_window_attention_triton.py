@@ -84,10 +84,12 @@ def test_interpreter_matches_reference(interpret_triton, shape, heads, head_dim,
     assert max(errs.values()) < FP32_TOL, errs
 
 
-@pytest.mark.parametrize("fwd_bm,bn", [(16, 16), (32, 64), (128, 32), (128, 128)])
-def test_forward_chunking_variants(interpret_triton, fwd_bm, bn):
+@pytest.mark.parametrize("fwd_bm,bn,qsplit,hsplit", [(16, 16, 1, 1), (32, 64, 1, 1), (128, 32, 1, 1), (128, 128, 1, 1),
+                                                   (16, 32, 2, 2), (32, 32, 4, 1), (16, 16, 3, 2)])
+def test_forward_chunking_variants(interpret_triton, fwd_bm, bn, qsplit, hsplit):
     """The online-softmax forward at other query / key chunk sizes: many key chunks (a row's keys
-    split over them, some chunks wholly masked for a row), one chunk, and G > 1 windows per tile."""
+    split over them, some chunks wholly masked for a row), one chunk, and G > 1 windows per tile;
+    query chunks and heads spread over programs (a split that does not divide is rounded down)."""
     kernels = wa_mod._triton_kernels("cpu")
     for shape, heads, hd, window, shift in (((1, 4, 9, 10), 2, 4, (2, 7, 7), (1, 3, 3)),
                                             ((2, 5, 3, 4), 2, 4, (2, 1, 1), (1, 0, 0)),
@@ -95,7 +97,8 @@ def test_forward_chunking_variants(interpret_triton, fwd_bm, bn):
         q, k, v, table, _ = make_inputs(shape, heads, hd, window)
         win, sh = wa_mod._shrunk(q.shape, window, shift)
         out = kernels.forward(q.detach(), k.detach(), v.detach(), table.detach(), heads, win, sh, list(window),
-                              hd ** -0.5, variant=(("bn", bn), ("fwd_bm", fwd_bm)))
+                              hd ** -0.5, variant=(("bn", bn), ("fwd_bm", fwd_bm), ("fwd_qsplit", qsplit),
+                                                   ("fwd_hsplit", hsplit)))
         ref = window_attention_reference(q, k, v, table, heads, window, shift)
         assert rel(out, ref) < FP32_TOL, (shape, window)
 
