@@ -419,10 +419,15 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
                          block // fwd_bm)
     fwd_hsplit = divisor(variant.get("fwd_hsplit") or int(os.environ.get("COSTFORMER_WA_FWD_HSPLIT", 0)) or 1,
                          num_heads)
+    # the attention block's keys: "chunk" (each key chunk normalised and projected where it is used,
+    # online softmax) or "window" (the tile's rows normalised once per program, full-row softmax)
+    block_kv = variant.get("block_kv") or os.environ.get("COSTFORMER_WA_BLOCK_KV", "chunk")
+    if block_kv not in ("chunk", "window"):
+        raise ValueError(f"COSTFORMER_WA_BLOCK_KV must be 'chunk' or 'window', got {block_kv!r}")
     block_qsplit = divisor(variant.get("block_qsplit") or int(os.environ.get("COSTFORMER_WA_BLOCK_QSPLIT", 0)) or 1,
                            block // block_bm)
     return dict(
-        fwd_qsplit=fwd_qsplit, fwd_hsplit=fwd_hsplit, block_qsplit=block_qsplit,
+        fwd_qsplit=fwd_qsplit, fwd_hsplit=fwd_hsplit, block_qsplit=block_qsplit, block_kv=block_kv,
         n=n, n_pad=n_pad, g=g, padded=(dp, hp, wp), nw=(nwd, nwh, nww), tsd=tsd, tsh=tsh, t0=t0,
         bm=bm, fwd_bm=fwd_bm, block_bm=block_bm, bn=bn, fwd_stages=fwd_stages, hdp=hdp, block=block,
         num_warps=num_warps, bwd_warps=bwd_warps, fwd_maxnreg=fwd_maxnreg, bwd_maxnreg=bwd_maxnreg, bias=bias,
@@ -646,17 +651,27 @@ def _attn_block_kernel(
     SW: tl.constexpr, I64: tl.constexpr, BIAS: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
     N_PAD: tl.constexpr, G: tl.constexpr, BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr,
-    HAS_RES: tl.constexpr, QS: tl.constexpr,
+    HAS_RES: tl.constexpr, QS: tl.constexpr, KVW: tl.constexpr,
 ):
     """One program = G windows: ``LN`` → ``qkv`` → window attention (all heads) → ``proj`` [→ + res],
     x / res with channel stride 1, out contiguous ``[B, D, H, W, C]``. Queries in chunks of BM,
     keys in chunks of BN with the online softmax (as ``_fwd_kernel``); each key chunk's rows are
     normalised and projected where they are used (tiny tensor-core products) rather than kept.
-    Grid ``(tiles, QS)``: each program takes (BLOCK / BM) / QS of the query chunks."""
+    With KVW the tile's rows are normalised once per program and kept (``[BLOCK, CP]``); each
+    (query chunk, head) projects them to K, V for the whole tile and takes one full-row softmax
+    (no key chunks). Grid ``(tiles, QS)``: each program takes (BLOCK / BM) / QS of the query chunks."""
     BLOCK: tl.constexpr = G * N_PAD
     MC: tl.constexpr = BLOCK // BM // QS
     tile = tl.program_id(0)
     cc = tl.arange(0, CP)
+    if KVW:
+        rw = tl.arange(0, BLOCK)
+        wkey, wlin, wb, wd, wh, ww, wvalid = _tokens(
+            rw, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
+            G, N_PAD)
+        wkey = tl.where(wvalid, wkey, -1)
+        xw = _layer_norm_rows(_load_rows(x_ptr, wb * sxb + wd * sxd + wh * sxh + ww * sxw, 1, wvalid, C, CP),
+                              lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
     for mi in range(MC):
         mc = tl.program_id(1) * MC + mi
         rq = mc * BM + tl.arange(0, BM)
@@ -669,24 +684,32 @@ def _attn_block_kernel(
         for h in range(NH):
             qt = _mm(xq, _weight_t(wqkv_ptr, h * HD, HD, HDP, C, CP), PREC) + _vec(bqkv_ptr, h * HD, HD, HDP)[None, :]
             qt = qt.to(xq.dtype)
-            m = tl.full([BM], float("-inf"), dtype=tl.float32)
-            l = tl.zeros([BM], dtype=tl.float32)
-            acc = tl.zeros([BM, HDP], dtype=tl.float32)
-            for kc in range(BLOCK // BN):
-                rk = kc * BN + tl.arange(0, BN)
-                kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                    rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
-                    G, N_PAD)
-                kkey = tl.where(kvalid, kkey, -1)
-                xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C, CP),
-                                      lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
-                kt = _mm(xk, _weight_t(wqkv_ptr, C + h * HD, HD, HDP, C, CP), PREC) \
+            if KVW:
+                kt = _mm(xw, _weight_t(wqkv_ptr, C + h * HD, HD, HDP, C, CP), PREC) \
                     + _vec(bqkv_ptr, C + h * HD, HD, HDP)[None, :]
-                vt = _mm(xk, _weight_t(wqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP), PREC) \
+                vt = _mm(xw, _weight_t(wqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP), PREC) \
                     + _vec(bqkv_ptr, 2 * C + h * HD, HD, HDP)[None, :]
-                m, l, acc = _online_step(qt, kt.to(xq.dtype), vt.to(xq.dtype), bias_ptr, h, qkey, qlin,
-                                         qvalid, kkey, klin, scale, m, l, acc, N_PAD, BIAS, PREC)
-            o = _finish(acc, l).to(xq.dtype)
+                p = _probs(qt, kt.to(xq.dtype), bias_ptr, h, qkey, qlin, qvalid, wkey, wlin, scale, N_PAD, BIAS, PREC)
+                o = _mm(p.to(xq.dtype), vt.to(xq.dtype), PREC).to(xq.dtype)
+            else:
+                m = tl.full([BM], float("-inf"), dtype=tl.float32)
+                l = tl.zeros([BM], dtype=tl.float32)
+                acc = tl.zeros([BM, HDP], dtype=tl.float32)
+                for kc in range(BLOCK // BN):
+                    rk = kc * BN + tl.arange(0, BN)
+                    kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
+                        rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW,
+                        I64, G, N_PAD)
+                    kkey = tl.where(kvalid, kkey, -1)
+                    xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C,
+                                                     CP), lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
+                    kt = _mm(xk, _weight_t(wqkv_ptr, C + h * HD, HD, HDP, C, CP), PREC) \
+                        + _vec(bqkv_ptr, C + h * HD, HD, HDP)[None, :]
+                    vt = _mm(xk, _weight_t(wqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP), PREC) \
+                        + _vec(bqkv_ptr, 2 * C + h * HD, HD, HDP)[None, :]
+                    m, l, acc = _online_step(qt, kt.to(xq.dtype), vt.to(xq.dtype), bias_ptr, h, qkey, qlin,
+                                             qvalid, kkey, klin, scale, m, l, acc, N_PAD, BIAS, PREC)
+                o = _finish(acc, l).to(xq.dtype)
             out += _mm(o, _weight_cols_t(wp_ptr, h * HD, C, CP, C, HD, HDP), PREC)
         out += _vec(bp_ptr, 0, C, CP)[None, :]
         if HAS_RES:
@@ -736,7 +759,7 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
         *args, float(eps), **geom, BIAS=bias_kind,
         NH=num_heads, HD=hd, HDP=pl["hdp"], C=c, CP=max(16, _next_pow2(c)), N_PAD=pl["n_pad"], G=pl["g"],
         BM=pl["block_bm"], BN=pl["bn"], PREC=pl["prec"], HAS_RES=residual is not None, QS=pl["block_qsplit"],
-        num_warps=pl["num_warps"],
+        KVW=pl["block_kv"] == "window", num_warps=pl["num_warps"],
         num_stages=pl["fwd_stages"], maxnreg=pl["fwd_maxnreg"],
     )
     return out

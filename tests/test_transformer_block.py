@@ -79,10 +79,13 @@ def test_attention_block_matches_reference(interpret_triton, shape, heads, windo
     assert rel(out, ref) < 2e-6
 
 
-@pytest.mark.parametrize("block_bm,bn,qsplit", [(32, 32, 1), (16, 64, 1), (128, 16, 1), (32, 32, 2), (16, 32, 8)])
-def test_attention_block_chunking_variants(interpret_triton, block_bm, bn, qsplit):
+@pytest.mark.parametrize("block_bm,bn,qsplit,kv", [(32, 32, 1, "chunk"), (16, 64, 1, "chunk"), (128, 16, 1, "chunk"),
+                                                  (32, 32, 2, "chunk"), (16, 32, 8, "chunk"), (32, 32, 1, "window"),
+                                                  (16, 32, 2, "window")])
+def test_attention_block_chunking_variants(interpret_triton, block_bm, bn, qsplit, kv):
     """The GPU's default chunks (the CPU runs whole tiles): several query and key chunks per tile,
-    and the query chunks spread over ``qsplit`` programs per tile."""
+    the query chunks spread over ``qsplit`` programs per tile, and the keys of the whole tile
+    normalised once per program (``kv="window"``)."""
     kernels = tb_mod._triton_kernels("cpu")
     for shape, heads, window, shift in (((1, 4, 9, 10, 8), 2, (2, 7, 7), (1, 3, 3)), ((1, 1, 10, 13, 32), 2, (1, 8, 8), (0, 4, 4))):
         p, _ = block_params(shape[-1], heads, window)
@@ -91,7 +94,7 @@ def test_attention_block_chunking_variants(interpret_triton, block_bm, bn, qspli
         out = kernels.attention_block_forward(
             x, r, p["ln_weight"], p["ln_bias"], p["eps"], p["qkv_weight"], p["qkv_bias"], p["proj_weight"],
             p["proj_bias"], p["bias_table"], heads, list(win), list(sh), list(window), (shape[-1] // heads) ** -0.5,
-            torch.float32, variant=(("block_bm", block_bm), ("bn", bn), ("block_qsplit", qsplit)))
+            torch.float32, variant=(("block_bm", block_bm), ("bn", bn), ("block_qsplit", qsplit), ("block_kv", kv)))
         with use_backend("reference"):
             ref = run_attention(attention_block_reference, x, r, p, heads, window, shift)
         assert rel(out, ref) < 2e-6, shape
