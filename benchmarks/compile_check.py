@@ -145,7 +145,8 @@ def configurations(kern, bench) -> list[tuple]:
                 for has_res in (True, False):
                     cfgs.append(("_attn_block_kernel", dict(common, C=c, CP=cp, BM=pl.get("block_bm", pl["bm"]),
                                                             BN=pl.get("bn"), HAS_RES=has_res,
-                                                            **({"QS": pl["block_qsplit"]} if "block_qsplit" in pl else {})),
+                                                            **({"QS": pl["block_qsplit"], "KVW": pl["block_kv"] == "window"}
+                                                               if "block_qsplit" in pl else {})),
                                  pl["num_warps"],
                                  pl.get("fwd_stages", 3)))
                 hid = 4 * c

@@ -139,13 +139,13 @@ case "$part" in
     fi
     ;;
   split)  # the query-chunk / head split of the attention kernels: the sweep at RDACT stages 1 and 3, then
-    # CostFormer-PatchmatchNet's inference with the attention block's split (1, 2) and keys (chunk, window), one process each
+    # CostFormer-PatchmatchNet's inference with the attention block's split (1, 2) and keys (chunk, window, small), one process each
     # limits: bash gpu_session.sh split [sweep e2e-each] (default 70 45)
     step "${2:-70}" python benchmarks/bench_window_attention.py --sweep-only --sweep-fwd-only \
       --sweep-cases infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s3_D32_E64_shift \
       --out "$OUT/window_attention_split.json" > "$OUT/split_sweep.log" 2>&1
     grep -E "^sweep" "$OUT/split_sweep.log" | cut -c1-200 | tail -40
-    for cfg in 1,chunk 2,chunk 1,window 2,window; do
+    for cfg in 1,chunk 2,chunk 1,window 1,small; do
       qs=${cfg%,*}; kv=${cfg#*,}
       step "${3:-45}" env COSTFORMER_WA_BLOCK_QSPLIT=$qs COSTFORMER_WA_BLOCK_KV=$kv python benchmarks/bench_e2e.py --reps 10 \
         --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold \

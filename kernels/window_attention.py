@@ -420,10 +420,14 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     fwd_hsplit = divisor(variant.get("fwd_hsplit") or int(os.environ.get("COSTFORMER_WA_FWD_HSPLIT", 0)) or 1,
                          num_heads)
     # the attention block's keys: "chunk" (each key chunk normalised and projected where it is used,
-    # online softmax) or "window" (the tile's rows normalised once per program, full-row softmax)
+    # online softmax), "window" (the tile's rows normalised once per program, full-row softmax) or
+    # "small" (window for tiles of at most 64 rows: compile_check.py, sm_90a, gave the 8x8 RRT tiles
+    # fewer fp32 registers with it, the 2x7x7 tiles 255 and spills)
     block_kv = variant.get("block_kv") or os.environ.get("COSTFORMER_WA_BLOCK_KV", "chunk")
-    if block_kv not in ("chunk", "window"):
-        raise ValueError(f"COSTFORMER_WA_BLOCK_KV must be 'chunk' or 'window', got {block_kv!r}")
+    if block_kv not in ("chunk", "window", "small"):
+        raise ValueError(f"COSTFORMER_WA_BLOCK_KV must be 'chunk', 'window' or 'small', got {block_kv!r}")
+    if block_kv == "small":
+        block_kv = "window" if block <= 64 else "chunk"
     block_qsplit = divisor(variant.get("block_qsplit") or int(os.environ.get("COSTFORMER_WA_BLOCK_QSPLIT", 0)) or 1,
                            block // block_bm)
     return dict(
