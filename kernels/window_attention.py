@@ -77,17 +77,26 @@ def _roll_axis(a, i, P, WN: tl.constexpr, S: tl.constexpr):
 
 
 @triton.jit
-def _tokens(r, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP,
-            N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, SD: tl.constexpr,
-            SH: tl.constexpr, SW: tl.constexpr, I64: tl.constexpr, G: tl.constexpr, N_PAD: tl.constexpr):
+def _tokens(r, tile, geo, WIN: tl.constexpr, G: tl.constexpr, N_PAD: tl.constexpr):
     """Per tile row: ``key`` (window slot and shift region: equal keys may attend), ``t`` (the
     token's index in its window: the dense bias is ``[h, t_q, t_k]``), original b, d, h, w
     coordinates (int64 only with I64) and validity (a real token of a real window).
+    ``geo`` = (n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP) at run time (the kernels'
+    ``_GEOM``); ``WIN`` = (N, WD, WH, WW, SD, SH, SW, I64) constexpr (:func:`_common_args`).
 
     The window shape and shift are constexpr, so the in-window split of ``t`` is shifts and
     multiplies; with one window per program (G = 1) the window's coordinates are per-program
     scalars. Run 2's version took every size at run time (RRT stage 1 bf16: 5032 SASS
     instructions, 89 % of them integer; ``compile_check.py --sass``)."""
+    n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP = geo
+    N: tl.constexpr = WIN[0]
+    WD: tl.constexpr = WIN[1]
+    WH: tl.constexpr = WIN[2]
+    WW: tl.constexpr = WIN[3]
+    SD: tl.constexpr = WIN[4]
+    SH: tl.constexpr = WIN[5]
+    SW: tl.constexpr = WIN[6]
+    I64: tl.constexpr = WIN[7]
     t = r % N_PAD
     iw = t % WW
     ih = (t // WW) % WH
@@ -213,8 +222,7 @@ def _fwd_kernel(
     svb, svd, svh, svw, svc,
     sob, sod, soh, sow, soc,
     n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale,
-    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, SD: tl.constexpr, SH: tl.constexpr,
-    SW: tl.constexpr, I64: tl.constexpr, BIAS: tl.constexpr,
+    WIN: tl.constexpr, BIAS: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, N_PAD: tl.constexpr, G: tl.constexpr,
     BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr, QS: tl.constexpr, HS: tl.constexpr,
 ):
@@ -225,23 +233,20 @@ def _fwd_kernel(
     MC: tl.constexpr = BLOCK // BM // QS
     HC: tl.constexpr = NH // HS
     tile = tl.program_id(0)
+    geo = (n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP)
     for hi in range(HC):
         h = tl.program_id(2) * HC + hi
         for mi in range(MC):
             mc = tl.program_id(1) * MC + mi
             rq = mc * BM + tl.arange(0, BM)
-            qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
-                rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
-                G, N_PAD)
+            qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(rq, tile, geo, WIN, G, N_PAD)
             qt = _load_heads(q_ptr, qb * sqb + qd * sqd + qh * sqh + qw * sqw, sqc, h, qvalid, HD, HDP)
             m = tl.full([BM], float("-inf"), dtype=tl.float32)
             l = tl.zeros([BM], dtype=tl.float32)
             acc = tl.zeros([BM, HDP], dtype=tl.float32)
             for kc in range(BLOCK // BN):
                 rk = kc * BN + tl.arange(0, BN)
-                kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                    rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
-                    G, N_PAD)
+                kkey, klin, kb, kd, kh, kw, kvalid = _tokens(rk, tile, geo, WIN, G, N_PAD)
                 kkey = tl.where(kvalid, kkey, -1)
                 kt = _load_heads(k_ptr, kb * skb + kd * skd + kh * skh + kw * skw, skc, h, kvalid, HD, HDP)
                 vt = _load_heads(v_ptr, kb * svb + kd * svd + kh * svh + kw * svw, svc, h, kvalid, HD, HDP)
@@ -259,8 +264,7 @@ def _bwd_kernel(
     sgb, sgd, sgh, sgw, sgc,
     sxb, sxd, sxh, sxw, sxc,
     n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale,
-    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, SD: tl.constexpr, SH: tl.constexpr,
-    SW: tl.constexpr, I64: tl.constexpr, BIAS: tl.constexpr,
+    WIN: tl.constexpr, BIAS: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, N_PAD: tl.constexpr, G: tl.constexpr,
     BM: tl.constexpr, PREC: tl.constexpr, DBIAS: tl.constexpr, ITERS: tl.constexpr,
 ):
@@ -271,13 +275,12 @@ def _bwd_kernel(
     BLOCK: tl.constexpr = G * N_PAD
     pid = tl.program_id(0)
     nprog = tl.num_programs(0)
+    geo = (n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP)
     rk = tl.arange(0, BLOCK)
     for h in range(NH):
         for it in range(ITERS):
             tile = pid + it * nprog
-            kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
-                G, N_PAD)
+            kkey, klin, kb, kd, kh, kw, kvalid = _tokens(rk, tile, geo, WIN, G, N_PAD)
             kkey = tl.where(kvalid, kkey, -1)
             kt = _load_heads(k_ptr, kb * skb + kd * skd + kh * skh + kw * skw, skc, h, kvalid, HD, HDP)
             vt = _load_heads(v_ptr, kb * svb + kd * svd + kh * svh + kw * svw, svc, h, kvalid, HD, HDP)
@@ -285,9 +288,7 @@ def _bwd_kernel(
             dv = tl.zeros([BLOCK, HDP], dtype=tl.float32)
             for mc in range(BLOCK // BM):
                 rq = mc * BM + tl.arange(0, BM)
-                qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
-                    rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
-                    G, N_PAD)
+                qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(rq, tile, geo, WIN, G, N_PAD)
                 qt = _load_heads(q_ptr, qb * sqb + qd * sqd + qh * sqh + qw * sqw, sqc, h, qvalid, HD, HDP)
                 gt = _load_heads(do_ptr, qb * sgb + qd * sgd + qh * sgh + qw * sgw, sgc, h, qvalid, HD, HDP)
                 gt = gt.to(vt.dtype)
@@ -471,8 +472,8 @@ def _common_args(pl, b, size, window, shift, num_heads, scale, tensors=()):
     if any(not 0 <= int(s) < int(k) for s, k in zip(shift, window)):
         raise ValueError(f"shift {tuple(shift)} must lie in [0, window) per axis, window {tuple(window)}")
     reach = max([sum((n - 1) * st for n, st in zip(t.shape, t.stride())) + 1 for t in tensors if t.numel()] or [0])
-    consts = dict(N=pl["n"], WD=int(window[0]), WH=int(window[1]), WW=int(window[2]), SD=int(shift[0]),
-                  SH=int(shift[1]), SW=int(shift[2]), I64=reach >= 2 ** 31 - 1)
+    consts = dict(WIN=(pl["n"], int(window[0]), int(window[1]), int(window[2]), int(shift[0]), int(shift[1]),
+                       int(shift[2]), reach >= 2 ** 31 - 1))
     return n_windows, [n_windows, nwd * nwh * nww, nwh * nww, nww, d, h, w, dp, hp, wp, float(scale)], consts
 
 
@@ -651,8 +652,7 @@ def _attn_block_kernel(
     x_ptr, res_ptr, o_ptr, lnw_ptr, lnb_ptr, wqkv_ptr, bqkv_ptr, wp_ptr, bp_ptr, bias_ptr,
     sxb, sxd, sxh, sxw, srb, srd, srh, srw,
     n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, eps,
-    N: tl.constexpr, WD: tl.constexpr, WH: tl.constexpr, WW: tl.constexpr, SD: tl.constexpr, SH: tl.constexpr,
-    SW: tl.constexpr, I64: tl.constexpr, BIAS: tl.constexpr,
+    WIN: tl.constexpr, BIAS: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
     N_PAD: tl.constexpr, G: tl.constexpr, BM: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr,
     HAS_RES: tl.constexpr, QS: tl.constexpr, KVW: tl.constexpr,
@@ -668,20 +668,17 @@ def _attn_block_kernel(
     MC: tl.constexpr = BLOCK // BM // QS
     tile = tl.program_id(0)
     cc = tl.arange(0, CP)
+    geo = (n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP)
     if KVW:
         rw = tl.arange(0, BLOCK)
-        wkey, wlin, wb, wd, wh, ww, wvalid = _tokens(
-            rw, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
-            G, N_PAD)
+        wkey, wlin, wb, wd, wh, ww, wvalid = _tokens(rw, tile, geo, WIN, G, N_PAD)
         wkey = tl.where(wvalid, wkey, -1)
         xw = _layer_norm_rows(_load_rows(x_ptr, wb * sxb + wd * sxd + wh * sxh + ww * sxw, 1, wvalid, C, CP),
                               lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
     for mi in range(MC):
         mc = tl.program_id(1) * MC + mi
         rq = mc * BM + tl.arange(0, BM)
-        qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(
-            rq, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW, I64,
-            G, N_PAD)
+        qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(rq, tile, geo, WIN, G, N_PAD)
         xq = _layer_norm_rows(_load_rows(x_ptr, qb * sxb + qd * sxd + qh * sxh + qw * sxw, 1, qvalid, C, CP),
                               lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
         out = tl.zeros([BM, CP], dtype=tl.float32)
@@ -701,9 +698,7 @@ def _attn_block_kernel(
                 acc = tl.zeros([BM, HDP], dtype=tl.float32)
                 for kc in range(BLOCK // BN):
                     rk = kc * BN + tl.arange(0, BN)
-                    kkey, klin, kb, kd, kh, kw, kvalid = _tokens(
-                        rk, tile, n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, N, WD, WH, WW, SD, SH, SW,
-                        I64, G, N_PAD)
+                    kkey, klin, kb, kd, kh, kw, kvalid = _tokens(rk, tile, geo, WIN, G, N_PAD)
                     kkey = tl.where(kvalid, kkey, -1)
                     xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C,
                                                      CP), lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
