@@ -76,11 +76,12 @@ class CountOps(TorchDispatchMode):
         return out
 
 
-def count(name: str, backend: str, height: int, width: int, views: int, bytes_depth: int = 0) -> CountOps:
+def count(name: str, backend: str, height: int, width: int, views: int, bytes_depth: int = 0,
+          bf16: bool = False) -> CountOps:
     torch.manual_seed(0)
     model = fold_batchnorm(build_model(name).eval())
     inputs = toy_batch(1, views, height, width, "cpu", seed=0)
-    with torch.no_grad(), use_backend(backend):
+    with torch.no_grad(), use_backend(backend), torch.autocast("cpu", torch.bfloat16, enabled=bf16):
         model(*inputs)  # first call: caches, lazy imports
         tracker = ModuleTracker() if bytes_depth else None
         counter = CountOps(tracker, bytes_depth)
@@ -102,17 +103,18 @@ def main() -> int:
     ap.add_argument("--bandwidth-gbs", type=float, default=0.0,
                     help="with --bytes-depth: also print bytes over this bandwidth (GB/s) as a time floor per part")
     ap.add_argument("--out", default="", help="also write the counts as JSON")
+    ap.add_argument("--bf16", action="store_true", help="under bf16 autocast (the CPU's; its casts count as ops)")
     args = ap.parse_args()
     command = " ".join(["python", os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
     if os.environ.get("TRITON_INTERPRET"):
         command = f"TRITON_INTERPRET={os.environ['TRITON_INTERPRET']} " + command
-    result = {"command": command, "backend": args.backend, "size": [args.height, args.width], "views": args.views, "models": {}}
+    result = {"command": command, "backend": args.backend, "bf16": args.bf16, "size": [args.height, args.width], "views": args.views, "models": {}}
     for name in filter(None, args.models.split(",")):
-        counter = count(name, args.backend, args.height, args.width, args.views, args.bytes_depth)
+        counter = count(name, args.backend, args.height, args.width, args.views, args.bytes_depth, args.bf16)
         counts = counter.counts
         result["models"][name] = {"total": sum(counts.values()), "by_op": dict(sorted(counts.items(), key=lambda x: -x[1]))}
         top = ", ".join(f"{k} {v}" for k, v in list(result["models"][name]["by_op"].items())[:args.top])
-        print(f"{name}: {result['models'][name]['total']} ops per forward ({args.backend}); {top}", flush=True)
+        print(f"{name}: {result['models'][name]['total']} ops per forward ({args.backend}{', bf16' if args.bf16 else ''}); {top}", flush=True)
         if args.bytes_depth:
             parts = dict(sorted(counter.bytes.items(), key=lambda x: -x[1]))
             result["models"][name]["bytes_by_part"] = parts

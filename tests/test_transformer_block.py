@@ -169,6 +169,60 @@ def test_bf16_autocast_matches_reference(interpret_triton):
         assert torch.isfinite(out).all() and rel(out, ref) < 3e-2
 
 
+def test_weight_casts_are_kept_until_the_weight_changes():
+    """Inference re-uses a weight's cast copy; an in-place change (an optimiser step) makes a new one;
+    a weight autograd tracks, or one already in the dtype, is never cached."""
+    import gc
+
+    from costformer.ops.transformer_block import _CAST_CACHE, _weight_as
+
+    w = torch.randn(24, 8, requires_grad=True)
+    with torch.no_grad():
+        a = _weight_as(w, torch.bfloat16)
+        assert _weight_as(w, torch.bfloat16) is a and torch.equal(a, w.to(torch.bfloat16))
+        w.mul_(-2.0)
+        b = _weight_as(w, torch.bfloat16)
+        assert b is not a and torch.equal(b, w.to(torch.bfloat16))
+        assert _weight_as(w, torch.float32) is w  # already the dtype: no copy
+    tracked = _weight_as(w, torch.bfloat16)  # grad enabled, w requires grad: a differentiable cast
+    assert tracked.requires_grad and tracked is not b
+    key = (id(w), torch.bfloat16)
+    assert key in _CAST_CACHE
+    del w, a, b, tracked
+    gc.collect()
+    assert key not in _CAST_CACHE  # the entry goes with its weight
+
+
+def test_bf16_blocks_cast_weights_once(interpret_triton):
+    """A second bf16 forward of the fused blocks launches no weight casts (``aten._to_copy`` of a
+    weight), and a changed weight changes the result."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Casts(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.n = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.n += func is torch.ops.aten._to_copy.default and args[0].dim() <= 2
+            return func(*args, **(kwargs or {}))
+
+    attn_p, mlp_p = block_params(8, 2, (2, 7, 7))
+    x = torch.randn(1, 4, 9, 10, 8)
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16), use_backend("triton"):
+        first = run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+        run_mlp(mlp_block, x, mlp_p)
+        with Casts() as casts:
+            again = run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+            run_mlp(mlp_block, x, mlp_p)
+        assert casts.n == 0 and torch.equal(first, again)
+        attn_p["proj_weight"].mul_(0.5)
+        changed = run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+        with use_backend("reference"):
+            ref = run_attention(attention_block_reference, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+    assert rel(changed, ref) < 3e-2 and rel(changed, first) > 1e-2
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 def test_no_nan_with_heavy_padding(interpret_triton, dtype):
     """A 1x1x1 volume in 2x7x7 windows and an 8x8 window on a 1x9 strip: mostly padding, no NaN."""

@@ -20,14 +20,17 @@ the bias and the residual never leave the chip. Decided here:
     reference composition runs, so training and ``COSTFORMER_BACKEND=triton`` training are
     unchanged. ``COSTFORMER_FUSED_BLOCKS=0`` turns the fused blocks off (benchmarks compare).
   * **Autocast.** Under CUDA/CPU autocast the projections run in the autocast dtype as
-    ``F.linear`` would (weights cast once per call, LayerNorm and softmax in fp32); the result
-    has the dtype the composition gives (the residual's promoted with the autocast dtype).
+    ``F.linear`` would (LayerNorm and softmax in fp32); the result has the dtype the composition
+    gives (the residual's promoted with the autocast dtype). The weights' casts are kept between
+    calls while the weights are unchanged (:func:`_weight_as`): a bf16 forward of
+    CostFormer-PatchmatchNet cast ~290 small weight tensors, one launch each, at every call.
   * Registered as ``torch.library`` custom ops with fake implementations (``torch.compile``
     and ``opcheck`` accept them); no autograd formula is registered (forward only, above).
 """
 from __future__ import annotations
 
 import os
+import weakref
 from typing import Optional, Sequence
 
 import torch
@@ -81,6 +84,29 @@ def _fused_blocks_reason(x: torch.Tensor, *tensors, max_channels: int = MAX_FUSE
     if any(t is not None and t.device != x.device for t in tensors):
         return "tensors on different devices"
     return None
+
+
+# (id(weight), dtype) -> (weakref to the weight, its version counter, the cast copy)
+_CAST_CACHE: dict = {}
+
+
+def _weight_as(t: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
+    """``t`` in ``dt``, contiguous. Where no gradient flows to ``t``, the cast copy is kept and
+    reused while ``t`` lives and is unchanged (its version counter: an optimiser step or
+    ``load_state_dict`` makes a new copy), so inference does not re-cast its weights at every call.
+    With autograd, under ``torch.compile`` or for fake / inference tensors: a plain ``.to``."""
+    if t.dtype == dt and t.is_contiguous():
+        return t
+    if (t.requires_grad and torch.is_grad_enabled()) or torch.compiler.is_compiling() or \
+            isinstance(t, torch._subclasses.FakeTensor) or t.is_inference():
+        return t.to(dt).contiguous()
+    key = (id(t), dt)
+    hit = _CAST_CACHE.get(key)
+    if hit is not None and hit[0]() is t and hit[1] == t._version:
+        return hit[2]
+    out = t.detach().to(dt).contiguous()
+    _CAST_CACHE[key] = (weakref.ref(t, lambda _, key=key: _CAST_CACHE.pop(key, None)), t._version, out)
+    return out
 
 
 def _compute_dtype(x: torch.Tensor) -> torch.dtype:
@@ -165,8 +191,8 @@ def attention_block(x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight
     if residual is not None and residual.stride(-1) != 1:
         residual = residual.contiguous()
     return torch.ops.costformer.attention_block(
-        x, residual, ln_weight, ln_bias, float(eps), qkv_weight.to(dt).contiguous(), qkv_bias.to(dt).contiguous(),
-        proj_weight.to(dt).contiguous(), proj_bias.to(dt).contiguous(), bias_table, int(num_heads),
+        x, residual, ln_weight, ln_bias, float(eps), _weight_as(qkv_weight, dt), _weight_as(qkv_bias, dt),
+        _weight_as(proj_weight, dt), _weight_as(proj_bias, dt), bias_table, int(num_heads),
         list(window_size), list(shift_size), scale, out_dtype)
 
 
@@ -186,8 +212,8 @@ def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_b
         return mlp_block_reference(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
     dt = _compute_dtype(x)
     return torch.ops.costformer.mlp_block(
-        x.contiguous(), ln_weight, ln_bias, float(eps), fc1_weight.to(dt).contiguous(), fc1_bias.to(dt).contiguous(),
-        fc2_weight.to(dt).contiguous(), fc2_bias.to(dt).contiguous(),
+        x.contiguous(), ln_weight, ln_bias, float(eps), _weight_as(fc1_weight, dt), _weight_as(fc1_bias, dt),
+        _weight_as(fc2_weight, dt), _weight_as(fc2_bias, dt),
         x.dtype if x.dtype == dt else torch.promote_types(x.dtype, dt))
 
 
@@ -277,7 +303,7 @@ def embed_norm(x: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float) ->
         return embed_norm_reference(x, weight, bias, ln_weight, ln_bias, eps)
     dt = _compute_dtype(x)
     out_dtype = torch.float32 if torch.is_autocast_enabled(x.device.type) else x.dtype  # layer_norm autocasts to fp32
-    return torch.ops.costformer.embed_norm(x, weight.to(dt).contiguous(), bias.to(dt).contiguous(), ln_weight,
+    return torch.ops.costformer.embed_norm(x, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight,
                                            ln_bias, float(eps), out_dtype)
 
 
@@ -289,5 +315,5 @@ def norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, res
         raise ValueError(f"residual {tuple(residual.shape)} does not match the output {(x.shape[0], x.shape[1], weight.shape[0])}")
     dt = _compute_dtype(x)
     out_dtype = dt if residual is None or residual.dtype == dt else torch.promote_types(residual.dtype, dt)
-    return torch.ops.costformer.norm_head(x, ln_weight, ln_bias, float(eps), weight.to(dt).contiguous(),
-                                          bias.to(dt).contiguous(), residual, out_dtype)
+    return torch.ops.costformer.norm_head(x, ln_weight, ln_bias, float(eps), _weight_as(weight, dt),
+                                          _weight_as(bias, dt), residual, out_dtype)
