@@ -145,12 +145,12 @@ case "$part" in
       --sweep-cases infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s3_D32_E64_shift \
       --out "$OUT/window_attention_split.json" > "$OUT/split_sweep.log" 2>&1
     grep -E "^sweep" "$OUT/split_sweep.log" | cut -c1-200 | tail -40
-    for cfg in 1,chunk 2,chunk 1,window 1,small; do
-      qs=${cfg%,*}; kv=${cfg#*,}
+    for cfg in ${SPLIT_CFGS:-1,chunk 2,chunk 1,window 1,small}; do  # the first also in bf16 (the weight-cast cache)
+      qs=${cfg%,*}; kv=${cfg#*,}; bf=""; [ "$cfg" = "1,chunk" ] && bf="--bf16"
       step "${3:-45}" env COSTFORMER_WA_BLOCK_QSPLIT=$qs COSTFORMER_WA_BLOCK_KV=$kv python benchmarks/bench_e2e.py --reps 10 \
-        --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold \
+        --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold,fused+fold/bf16 $bf \
         --out "$OUT/e2e_block_${qs}_$kv.json" > "$OUT/e2e_split.log" 2>&1
-      echo "block_qsplit=$qs block_kv=$kv"; grep -E " ms|rc=|Error" "$OUT/e2e_split.log" | tail -4
+      echo "block_qsplit=$qs block_kv=$kv"; grep -E " ms|rc=|Error" "$OUT/e2e_split.log" | tail -6
     done
     ;;
   corr)  # the correlation benchmark and the measured auto table
