@@ -647,6 +647,14 @@ def _vec(ptr, off0, R: tl.constexpr, RP: tl.constexpr):
     return tl.load(ptr + off0 + r, mask=r < R, other=0.0).to(tl.float32)
 
 
+@triton.jit
+def _head_proj(x, w_ptr, b_ptr, row0, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
+               PREC: tl.constexpr):
+    """``[rows, HDP]`` = ``x`` ``[rows, CP]`` times rows ``row0 … row0+HD-1`` of the ``[3C, C]`` qkv
+    weight, transposed, plus their bias (fp32): one head's q, k or v."""
+    return _mm(x, _weight_t(w_ptr, row0, HD, HDP, C, CP), PREC) + _vec(b_ptr, row0, HD, HDP)[None, :]
+
+
 @triton.jit(do_not_specialize=_GEOM + ["sxb", "sxd", "sxh", "sxw", "srb", "srd", "srh", "srw", "eps"])
 def _attn_block_kernel(
     x_ptr, res_ptr, o_ptr, lnw_ptr, lnb_ptr, wqkv_ptr, bqkv_ptr, wp_ptr, bp_ptr, bias_ptr,
@@ -683,13 +691,10 @@ def _attn_block_kernel(
                               lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
         out = tl.zeros([BM, CP], dtype=tl.float32)
         for h in range(NH):
-            qt = _mm(xq, _weight_t(wqkv_ptr, h * HD, HD, HDP, C, CP), PREC) + _vec(bqkv_ptr, h * HD, HD, HDP)[None, :]
-            qt = qt.to(xq.dtype)
+            qt = _head_proj(xq, wqkv_ptr, bqkv_ptr, h * HD, HD, HDP, C, CP, PREC).to(xq.dtype)
             if KVW:
-                kt = _mm(xw, _weight_t(wqkv_ptr, C + h * HD, HD, HDP, C, CP), PREC) \
-                    + _vec(bqkv_ptr, C + h * HD, HD, HDP)[None, :]
-                vt = _mm(xw, _weight_t(wqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP), PREC) \
-                    + _vec(bqkv_ptr, 2 * C + h * HD, HD, HDP)[None, :]
+                kt = _head_proj(xw, wqkv_ptr, bqkv_ptr, C + h * HD, HD, HDP, C, CP, PREC)
+                vt = _head_proj(xw, wqkv_ptr, bqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP, PREC)
                 p = _probs(qt, kt.to(xq.dtype), bias_ptr, h, qkey, qlin, qvalid, wkey, wlin, scale, N_PAD, BIAS, PREC)
                 o = _mm(p.to(xq.dtype), vt.to(xq.dtype), PREC).to(xq.dtype)
             else:
@@ -702,10 +707,8 @@ def _attn_block_kernel(
                     kkey = tl.where(kvalid, kkey, -1)
                     xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C,
                                                      CP), lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
-                    kt = _mm(xk, _weight_t(wqkv_ptr, C + h * HD, HD, HDP, C, CP), PREC) \
-                        + _vec(bqkv_ptr, C + h * HD, HD, HDP)[None, :]
-                    vt = _mm(xk, _weight_t(wqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP), PREC) \
-                        + _vec(bqkv_ptr, 2 * C + h * HD, HD, HDP)[None, :]
+                    kt = _head_proj(xk, wqkv_ptr, bqkv_ptr, C + h * HD, HD, HDP, C, CP, PREC)
+                    vt = _head_proj(xk, wqkv_ptr, bqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP, PREC)
                     m, l, acc = _online_step(qt, kt.to(xq.dtype), vt.to(xq.dtype), bias_ptr, h, qkey, qlin,
                                              qvalid, kkey, klin, scale, m, l, acc, N_PAD, BIAS, PREC)
                 o = _finish(acc, l).to(xq.dtype)

@@ -87,7 +87,8 @@ def test_attention_block_chunking_variants(interpret_triton, block_bm, bn, qspli
     the query chunks spread over ``qsplit`` programs per tile, and the keys of the whole tile
     normalised once per program (``kv="window"``)."""
     kernels = tb_mod._triton_kernels("cpu")
-    for shape, heads, window, shift in (((1, 4, 9, 10, 8), 2, (2, 7, 7), (1, 3, 3)), ((1, 1, 10, 13, 32), 2, (1, 8, 8), (0, 4, 4))):
+    for shape, heads, window, shift in (((1, 4, 9, 10, 8), 2, (2, 7, 7), (1, 3, 3)), ((1, 1, 10, 13, 32), 2, (1, 8, 8), (0, 4, 4)),
+                                        ((2, 5, 3, 4, 8), 2, (2, 1, 1), (1, 0, 0))):  # DA-MSA2: many windows per tile
         p, _ = block_params(shape[-1], heads, window)
         x, r = torch.randn(shape), torch.randn(shape)
         win, sh = tb_mod.effective_window(shape[1:4], window, shift)
