@@ -2,9 +2,11 @@
 masked-in load and store address must lie inside a tensor argument of the current launch (its
 extent from shape and strides). Runs the fused forward and backward of the named cases of
 ``bench_window_attention.paper_cases()`` with the GPU's chunk sizes; an out-of-bounds access
-raises with the kernel's name. Slow (minutes per stage-3 case).
+raises with the kernel's name. Slow (minutes per stage-3 case). ``--sms N`` gives the backward
+the program count and tiles per program of a GPU with N SMs (132: the H100), not the
+interpreter's 4 programs.
 
-    python benchmarks/check_wa_bounds.py infer1152x864/rdact_s3_D48/damsa1_shift
+    python benchmarks/check_wa_bounds.py [--sms 132] infer1152x864/rdact_s3_D48/damsa1_shift
 """
 import os, pathlib, sys
 import numpy as np, torch
@@ -53,6 +55,14 @@ from costformer.ops.window_attention import _triton_kernels
 cases = {c["name"]: c for c in paper_cases(include_large=False)}
 names = sys.argv[1:]
 K = _triton_kernels("cpu")
+if names[:1] == ["--sms"]:
+    sms, names = int(names[1]), names[2:]
+    cpu_programs = K._bwd_programs
+    def gpu_programs(pl, n_tiles, num_heads, need_dbias, _sms):
+        iters, n_prog = cpu_programs(pl, n_tiles, num_heads, need_dbias, sms)
+        print(f"backward: {n_prog} programs x {iters} tiles for {n_tiles} tiles ({sms} SMs)", flush=True)
+        return iters, n_prog
+    K._bwd_programs = gpu_programs
 for nm in names:
     c = dict(cases[nm])
     torch.manual_seed(0)

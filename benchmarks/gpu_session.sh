@@ -12,6 +12,8 @@
 #   bash benchmarks/gpu_session.sh tiny     # mini without the sweep: ~4 minutes
 #   bash benchmarks/gpu_session.sh wa-debug # run 3's window-attention fault: blocking launch, compute-sanitizer, every case
 #   bash benchmarks/gpu_session.sh split    # the attention kernels' query / head split: sweep + CostFormer-PatchmatchNet e2e
+#   bash benchmarks/gpu_session.sh blocks   # the fused attention / MLP blocks per layer shape and launch variant
+#   bash benchmarks/gpu_session.sh ncu      # Nsight Compute: occupancy and stalls of the attention kernels
 #   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
 #   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
@@ -152,6 +154,32 @@ case "$part" in
         --out "$OUT/e2e_block_${qs}_$kv.json" > "$OUT/e2e_split.log" 2>&1
       echo "block_qsplit=$qs block_kv=$kv"; grep -E " ms|rc=|Error" "$OUT/e2e_split.log" | tail -6
     done
+    ;;
+  blocks)  # the fused attention / MLP blocks per layer shape (bench_blocks.py), the launch variants included;
+    # Triton's compiles are warmed first in 8 processes (CPU-bound), then one timed process
+    # limits: bash gpu_session.sh blocks [warm timed] (default 150 200); BLOCK_VARIANT_CASES narrows the variants
+    names=$(python -c "import sys; sys.path[:0] = ['benchmarks']; from bench_blocks import block_cases; print(' '.join(c['name'] for c in block_cases()))")
+    for i in 0 1 2 3 4 5 6 7; do
+      grp=$(echo $names | tr ' ' '\n' | awk -v i=$i 'NR % 8 == i' | paste -sd, -)
+      [ -n "$grp" ] && ( timeout "${2:-150}" python benchmarks/bench_blocks.py --once --variants --mlp --only "$grp" \
+        ${BLOCK_VARIANT_CASES:+--variant-cases $BLOCK_VARIANT_CASES} > "$OUT/blocks_warm_$i.log" 2>&1 ) &
+    done
+    t0=$SECONDS; wait; echo "=== warm-up in $((SECONDS - t0))s"; grep -h -E "Error|FAILED" "$OUT"/blocks_warm_*.log | head -5
+    cat "$OUT"/blocks_warm_*.log > "$OUT/blocks_warm.log"; rm -f "$OUT"/blocks_warm_*.log
+    step "${3:-200}" python benchmarks/bench_blocks.py --variants --mlp --budget-s $(( ${3:-200} * 4 / 5 )) \
+      ${BLOCK_VARIANT_CASES:+--variant-cases $BLOCK_VARIANT_CASES} --out "$OUT/blocks.json" > "$OUT/blocks.log" 2>&1
+    grep -E "^(infer|per forward)|Error|rc=" "$OUT/blocks.log" | cut -c1-330 | tail -60
+    ;;
+  ncu)  # Nsight Compute on one launch of each attention kernel (occupancy, stalls, throughput) at two paper shapes
+    # limits: bash gpu_session.sh ncu [limit] (default 150)
+    sec="--section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats --section SchedulerStats"
+    step "${2:-150}" ncu --clock-control none $sec -k "regex:_fwd_kernel|_bwd_kernel|_dbias_kernel" \
+      python benchmarks/check_wa_case.py --case infer1152x864/rdact_s1_D8/damsa1_shift --dtype float32 > "$OUT/ncu_wa.txt" 2>&1
+    step "${2:-150}" ncu --clock-control none $sec -k "regex:_attn_block_kernel|_mlp_block_kernel" python benchmarks/bench_blocks.py \
+      --once --mlp --dtypes float32 --only infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rrt_s1_D8_E8_shift,infer1152x864/rrt_s3_D32_E64_shift \
+      > "$OUT/ncu_block.txt" 2>&1
+    grep -h -E "^  [_a-z]+kernel|Duration|Registers Per|Achieved Occupancy|Theoretical Occupancy|Warp Cycles Per Issued|Compute \(SM\) Throughput|Memory Throughput|Block Limit|stalled|Issue Slots Busy" \
+      "$OUT/ncu_wa.txt" "$OUT/ncu_block.txt" | cut -c1-200 | head -90
     ;;
   corr)  # the correlation benchmark and the measured auto table
     step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \

@@ -462,6 +462,21 @@ def _sm_count(index: int) -> int:
     return torch.cuda.get_device_properties(index).multi_processor_count
 
 
+def _bwd_programs(pl, n_tiles, num_heads, need_dbias, sms):
+    """``(tiles per program, programs)`` of the persistent backward; ``sms`` 0 (the interpreter):
+    4 programs. Tiles per program are rounded up to 2^k or 3·2^(k-1) (ITERS is constexpr: few
+    distinct compiled kernels, and at most 25 % fewer programs than the target, where a power of
+    two lost up to half)."""
+    if sms <= 0:
+        target = 4
+    else:
+        block = pl["block"]
+        budget = max(1, _BWD_PARTIAL_BYTES // (4 * num_heads * block * block)) if need_dbias else n_tiles
+        target = max(sms, min(pl["bwd_per_sm"] * sms, budget))
+    iters = _round_iters(-(-n_tiles // target))
+    return iters, -(-n_tiles // iters)
+
+
 def _common_args(pl, b, size, window, shift, num_heads, scale, tensors=()):
     """``(n_windows, run-time geometry args, constexpr geometry)`` of one launch; ``I64`` when an
     element offset of one of ``tensors`` may pass 2**31 - 1."""
@@ -562,16 +577,8 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
     bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
     n_tiles = -(-n_windows // pl["g"])
     block = pl["block"]
-    sms = _num_sms(q.device)
-    if q.device.type != "cuda":
-        target = 4
-    else:
-        budget = max(1, _BWD_PARTIAL_BYTES // (4 * num_heads * block * block)) if need_dbias else n_tiles
-        target = max(sms, min(pl["bwd_per_sm"] * sms, budget))
-    # tiles per program rounded up to 2^k or 3·2^(k-1) (ITERS is constexpr: few distinct compiled
-    # kernels, and at most 25 % fewer programs than the target, where a power of two lost up to half)
-    iters = _round_iters(-(-n_tiles // target))
-    n_prog = -(-n_tiles // iters)
+    sms = _num_sms(q.device) if q.device.type == "cuda" else 0
+    iters, n_prog = _bwd_programs(pl, n_tiles, num_heads, need_dbias, sms)
     part = torch.empty((n_prog, num_heads, block, block) if need_dbias else (1,), dtype=torch.float32, device=q.device)
     dx = dq.stride()
     _bwd_kernel[(n_prog,)](
