@@ -178,8 +178,11 @@ case "$part" in
     step "${2:-150}" ncu --clock-control none $sec -k "regex:_attn_block_kernel|_mlp_block_kernel" python benchmarks/bench_blocks.py \
       --once --mlp --dtypes float32 --only infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rrt_s1_D8_E8_shift,infer1152x864/rrt_s3_D32_E64_shift \
       > "$OUT/ncu_block.txt" 2>&1
+    [ -n "${NCU_CORR:-1}" ] && step "${2:-150}" ncu --clock-control none $sec -k "regex:corr_fwd_kernel|corr_bwd_kernel" --launch-count 3 \
+      python benchmarks/bench_correlation.py --quick --compile none --skip triton --dtypes float32 --cases pmn_stage3_D32,pmn_stage1 \
+      > "$OUT/ncu_corr.txt" 2>&1
     grep -h -E "^  [_a-z]+kernel|Duration|Registers Per|Achieved Occupancy|Theoretical Occupancy|Warp Cycles Per Issued|Compute \(SM\) Throughput|Memory Throughput|Block Limit|stalled|Issue Slots Busy" \
-      "$OUT/ncu_wa.txt" "$OUT/ncu_block.txt" | cut -c1-200 | head -90
+      "$OUT/ncu_wa.txt" "$OUT/ncu_block.txt" "$OUT/ncu_corr.txt" | cut -c1-200 | head -120
     ;;
   corr)  # the correlation benchmark and the measured auto table
     step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
