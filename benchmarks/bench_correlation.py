@@ -5,8 +5,9 @@ Cases (1152x864 input, 5 views = reference + 4 sources):
   2 (1/4, C32 G8 D16), 1 (1/2, C16 G4 D8); one single-view group correlation (stage 3);
   CasMVSNet variance cost at 1/4 (C32 D48), 1/2 (C16 D32), full resolution (C8 D8).
 Implementations: eager reference (grid_sample + reduce), torch.compile of it, fused triton,
-fused cuda (its default backward), and ``cuda[mode]`` for each backward mode of ``--bwd-modes``
-(``COSTFORMER_CORR_BWD``: plain / split / cl; the forward is the same kernel); float32 and
+fused cuda (its default backward), ``cuda[mode]`` for each backward mode of ``--bwd-modes``
+(``COSTFORMER_CORR_BWD``: plain / split / cl; the forward is the same kernel) and
+``cuda{fwd=mode}`` for each forward mode of ``--fwd-modes`` (``COSTFORMER_CORR_FWD``); float32 and
 bfloat16; forward and forward+backward (feature and view-weight gradients). Reports median times (triton.testing.do_bench, rotating input sets larger than
 L2), peak memory above the inputs, the memory floor (features read once, output written once,
 over the device-to-device copy bandwidth measured here), relative errors against a float64
@@ -152,18 +153,19 @@ def auto_entries(results) -> list:
 
 
 @contextlib.contextmanager
-def backward_mode(mode):
-    """``COSTFORMER_CORR_BWD=mode`` inside (the CUDA backward's variant); ``None`` leaves it as it is."""
-    old = os.environ.get("COSTFORMER_CORR_BWD")
+def backward_mode(mode, var="COSTFORMER_CORR_BWD"):
+    """``var=mode`` inside (``COSTFORMER_CORR_BWD``: the CUDA backward's variant, or
+    ``COSTFORMER_CORR_FWD``: the forward's); ``None`` leaves it as it is."""
+    old = os.environ.get(var)
     if mode is not None:
-        os.environ["COSTFORMER_CORR_BWD"] = mode
+        os.environ[var] = mode
     try:
         yield
     finally:
         if old is None:
-            os.environ.pop("COSTFORMER_CORR_BWD", None)
+            os.environ.pop(var, None)
         else:
-            os.environ["COSTFORMER_CORR_BWD"] = old
+            os.environ[var] = old
 
 
 def nbytes(x):
@@ -193,6 +195,9 @@ def main():
     ap.add_argument("--cases", default="", help="comma-separated case names (default all)")
     ap.add_argument("--dtypes", default="float32,bfloat16")
     ap.add_argument("--skip", default="", help="comma-separated impls to leave out (e.g. triton)")
+    ap.add_argument("--fwd-modes", default="all_groups",
+                    help="COSTFORMER_CORR_FWD modes of the CUDA correlation forward, ';'-separated: each is an "
+                         "impl cuda{fwd=MODE} (the default backward)")
     ap.add_argument("--bwd-modes", default="plain;split;cl",
                     help="COSTFORMER_CORR_BWD modes of the CUDA backward, ';'-separated: each is an impl "
                          "'cuda[mode]' beside 'cuda' (the default mode, split,cl unless the variable is set)")
@@ -264,10 +269,14 @@ def main():
                 impls.append(("compile", None, "compile"))
             impls += [("triton", "triton", None), ("cuda", "cuda", None)]
             impls += [(f"cuda[{m}]", "cuda", m) for m in filter(None, args.bwd_modes.split(";"))]
+            if op != "variance":
+                impls += [(f"cuda{{fwd={m}}}", "cuda", f"fwd={m}") for m in filter(None, args.fwd_modes.split(";"))]
             impls = [i for i in impls if i[0] not in args.skip.split(",")]
             for iname, backend, special in impls:
                 rec = {}
-                with backward_mode(special if backend == "cuda" else None):
+                fwd_special = special is not None and special.startswith("fwd=")
+                with backward_mode(special if backend == "cuda" and not fwd_special else None), \
+                        backward_mode(special[4:] if fwd_special else None, "COSTFORMER_CORR_FWD"):
                     try:
                         fn = None
                         if special == "compile":

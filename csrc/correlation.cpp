@@ -56,7 +56,7 @@ void* stream_ptr(int64_t stream) { return reinterpret_cast<void*>(static_cast<in
 
 void corr_forward(const at::Tensor& ref, const at::Tensor& src, const at::Tensor& proj,
                   const at::Tensor& depth, const c10::optional<at::Tensor>& weights,
-                  at::Tensor& out, int64_t groups, int64_t stream) {
+                  at::Tensor& out, int64_t groups, int64_t all_groups, int64_t stream) {
   check(ref, "ref_feat", ref, true);
   check(src, "src_feats", ref, true);
   check(out, "out", ref, true);
@@ -70,7 +70,7 @@ void corr_forward(const at::Tensor& ref, const at::Tensor& src, const at::Tensor
   check_rc(costformer::corr_forward(dtype_code(ref), ref.data_ptr(), src.data_ptr(), proj.data_ptr<float>(),
                                     depth.data_ptr<float>(), w, out.data_ptr(), ref.size(0), ref.size(1),
                                     ref.size(2), ref.size(3), src.size(3), src.size(4), depth.size(1),
-                                    src.size(1), groups, stream_ptr(stream)),
+                                    src.size(1), groups, static_cast<int>(all_groups), stream_ptr(stream)),
            "corr_forward");
 }
 

@@ -163,6 +163,61 @@ __global__ void __launch_bounds__(kThreads) corr_fwd_kernel(
   st(out + idx, acc);
 }
 
+// The same output with the groups of a pixel and hypothesis in one thread, kGB groups per pass
+// (registers: kGB·kCpg reference channels stay live over the views): a view's projection and
+// corner weights are computed once per pass, G / kGB times, where the kernel above computes them
+// G times, and the pass's kGB dot products are independent work for the thread.
+template <typename T, bool WEIGHTED, int kCpg, int kGB>
+__global__ void __launch_bounds__(kThreads) corr_fwd_allg_kernel(
+    const T* __restrict__ ref, const T* __restrict__ src, const float* __restrict__ proj,
+    const float* __restrict__ depth, const float* __restrict__ weights, T* __restrict__ out,
+    int B, int C, int H, int W, int Hs, int Ws, int D, int V, int G) {
+  const long long HW = (long long)H * W, HWs = (long long)Hs * Ws;
+  const long long idx = (long long)blockIdx.x * blockDim.x + threadIdx.x;
+  if (idx >= (long long)B * D * HW) return;
+  const int p = (int)(idx % HW);
+  const long long t = idx / HW;
+  const int d = (int)(t % D);
+  const int b = (int)(t / D);
+  constexpr float inv_cpg = 1.f / (float)kCpg;
+  const float px = (float)(p % W), py = (float)(p / W);
+  const float dep = __ldg(depth + ((long long)b * D + d) * HW + p);
+  for (int g0 = 0; g0 < G; g0 += kGB) {
+    float r[kGB * kCpg], acc[kGB];
+    const T* refp = ref + ((long long)b * C + (long long)g0 * kCpg) * HW + p;
+#pragma unroll
+    for (int j = 0; j < kGB; ++j) {
+      acc[j] = 0.f;
+#pragma unroll
+      for (int k = 0; k < kCpg; ++k) r[j * kCpg + k] = g0 + j < G ? ld(refp + (j * kCpg + k) * HW) : 0.f;
+    }
+    float wsum = 0.f;
+    for (int v = 0; v < V; ++v) {
+      float P[12];
+      load_proj(proj + ((long long)b * V + v) * 12, P);
+      const Corners cr = project(P, px, py, dep, Hs, Ws);
+      const float wv = WEIGHTED ? __ldg(weights + ((long long)b * V + v) * HW + p) : 1.f;
+      wsum += wv;
+      if (!cr.any) continue;
+      const T* sp = src + (((long long)b * V + v) * C + (long long)g0 * kCpg) * HWs;
+#pragma unroll
+      for (int j = 0; j < kGB; ++j) {
+        if (g0 + j < G) {
+          float dot = 0.f;
+#pragma unroll
+          for (int k = 0; k < kCpg; ++k) dot += r[j * kCpg + k] * sample(sp + (j * kCpg + k) * HWs, cr, Ws);
+          acc[j] += wv * dot * inv_cpg;
+        }
+      }
+    }
+    const float norm = WEIGHTED ? 1.f / (wsum + kViewWeightEps) : 1.f;
+    T* o = out + (((long long)b * G + g0) * D + d) * HW + p;
+#pragma unroll
+    for (int j = 0; j < kGB; ++j)
+      if (g0 + j < G) st(o + (long long)j * D * HW, acc[j] * norm);
+  }
+}
+
 // One thread per (b, g, p) and split: blockIdx.y picks the views (all, or one with vsplit) and
 // a chunk of dchunk hypotheses. Unsplit (gridDim.y == 1) the thread owns its reference-feature
 // gradient and stores it in T (deterministic); split, the splits of a pixel add theirs into a
@@ -407,12 +462,38 @@ void launch_corr_bwd(int cpg, dim3 grid, cudaStream_t s, Args... args) {
   else corr_bwd_kernel<T, WEIGHTED, CL, 16><<<grid, kThreads, 0, s>>>(args...);
 }
 
+// The all-groups forward where it has an instance (C / G of 4 or 8: 4 groups per pass).
+template <typename T, bool WEIGHTED>
+bool launch_corr_fwd_allg(cudaStream_t s, const T* ref, const T* src, const float* proj,
+                          const float* depth, const float* weights, T* out, int B, int C, int H,
+                          int W, int Hs, int Ws, int D, int V, int G) {
+  const int cpg = C / G;
+  const unsigned grid = blocks((long long)B * D * H * W);
+  if (cpg == 4)
+    corr_fwd_allg_kernel<T, WEIGHTED, 4, 4><<<grid, kThreads, 0, s>>>(ref, src, proj, depth, weights, out, B, C,
+                                                                      H, W, Hs, Ws, D, V, G);
+  else if (cpg == 8)
+    corr_fwd_allg_kernel<T, WEIGHTED, 8, 4><<<grid, kThreads, 0, s>>>(ref, src, proj, depth, weights, out, B, C,
+                                                                      H, W, Hs, Ws, D, V, G);
+  else
+    return false;
+  return true;
+}
+
 template <typename T>
 int corr_forward_t(const void* ref, const void* src, const float* proj, const float* depth,
                    const float* weights, void* out, int B, int C, int H, int W, int Hs, int Ws,
-                   int D, int V, int G, cudaStream_t s) {
+                   int D, int V, int G, int all_groups, cudaStream_t s) {
   const long long n = (long long)B * G * D * H * W;
   if (n == 0) return 0;
+  if (all_groups) {
+    const bool done = weights
+        ? launch_corr_fwd_allg<T, true>(s, (const T*)ref, (const T*)src, proj, depth, weights, (T*)out, B, C,
+                                        H, W, Hs, Ws, D, V, G)
+        : launch_corr_fwd_allg<T, false>(s, (const T*)ref, (const T*)src, proj, depth, weights, (T*)out, B, C,
+                                         H, W, Hs, Ws, D, V, G);
+    if (done) return (int)cudaGetLastError();
+  }
   const unsigned grid = blocks(n);
   if (weights) {
     COSTFORMER_DISPATCH_K(C / G, corr_fwd_kernel, true, (const T*)ref, (const T*)src, proj, depth,
@@ -483,10 +564,10 @@ int var_backward_t(const void* gout, const void* ref, const void* src, const flo
 
 int corr_forward(int dtype, const void* ref, const void* src, const float* proj, const float* depth,
                  const float* weights, void* out, int B, int C, int H, int W, int Hs, int Ws, int D,
-                 int V, int G, void* stream) {
+                 int V, int G, int all_groups, void* stream) {
   if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup) return (int)cudaErrorInvalidValue;
   COSTFORMER_DISPATCH(dtype, corr_forward_t, ref, src, proj, depth, weights, out, B, C, H, W, Hs,
-                      Ws, D, V, G, (cudaStream_t)stream)
+                      Ws, D, V, G, all_groups, (cudaStream_t)stream)
 }
 
 int corr_backward(int dtype, const void* gout, const void* out, const void* ref, const void* src,

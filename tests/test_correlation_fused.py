@@ -331,7 +331,22 @@ def test_cuda_backward_plan(monkeypatch):
         plan(1000, 4, 8, True, mode="fast")
 
 
+def test_cuda_forward_mode(monkeypatch):
+    """``COSTFORMER_CORR_FWD`` picks the CUDA forward (host logic: no GPU needed)."""
+    monkeypatch.delenv("COSTFORMER_CORR_FWD", raising=False)
+    assert corr.cuda_forward_all_groups() is False  # the default until a GPU run times both
+    monkeypatch.setenv("COSTFORMER_CORR_FWD", "all_groups")
+    assert corr.cuda_forward_all_groups() is True
+    assert corr.cuda_forward_all_groups("group") is False
+    with pytest.raises(ValueError, match="COSTFORMER_CORR_FWD"):
+        corr.cuda_forward_all_groups("fast")
+
+
 CUDA_BWD_MODES = ("plain", "split", "cl", "split,cl")
+# (backend, COSTFORMER_CORR_BWD, COSTFORMER_CORR_FWD) of the GPU tests: every backward mode, and the
+# all-groups forward with the default backward
+GPU_MODES = ([("triton", "plain", "group")] + [("cuda", m, "group") for m in CUDA_BWD_MODES]
+             + [("cuda", "split,cl", "all_groups")])
 
 
 @pytest.mark.gpu
@@ -355,11 +370,12 @@ def test_gpu_benchmark_shapes(case_idx, monkeypatch):
         eager_err = rel(eager, out64)
         eager_g = torch.autograd.grad(eager, [t[k] for k in grad_keys(op)], gout.to(dtype))
         del eager
-        for backend, mode in [("triton", "plain")] + [("cuda", m) for m in CUDA_BWD_MODES]:
+        for backend, mode, fwd_mode in GPU_MODES:
             monkeypatch.setenv("COSTFORMER_CORR_BWD", mode)
+            monkeypatch.setenv("COSTFORMER_CORR_FWD", fwd_mode)
             _poison_allocator()
             out = bench.call(op, t, backend=backend)
-            label = backend if backend == "triton" else f"cuda[{mode}]"
+            label = backend if backend == "triton" else f"cuda[{mode}, fwd {fwd_mode}]"
             assert torch.isfinite(out).all(), f"{case[0]} {dtype} {label}: non-finite output"
             err = rel(out, out64)
             # fp32: within 10x eager's error (floor 1e-4). Measured on an H100: the fused kernels and
@@ -378,8 +394,9 @@ def test_gpu_benchmark_shapes(case_idx, monkeypatch):
 @pytest.mark.gpu
 def test_gpu_opcheck_compile_and_auto(monkeypatch):
     t = make_case(2, 3, 16, 9, 13, 11, 14, 5, device="cuda")
-    for backend, mode in [("triton", "plain")] + [("cuda", m) for m in CUDA_BWD_MODES]:
+    for backend, mode, fwd_mode in GPU_MODES:
         monkeypatch.setenv("COSTFORMER_CORR_BWD", mode)
+        monkeypatch.setenv("COSTFORMER_CORR_FWD", fwd_mode)
         ref, srcs, proj, dep, w = _kernel_args(t)
         corr_op, var_op = corr.FUSED_OPS[backend]
         for x in (ref, srcs, w):

@@ -296,6 +296,22 @@ def cuda_backward_plan(threads: int, views: int, depth: int, vector_ok: bool, vi
     return plan
 
 
+# The CUDA forward of the (view-weighted) group correlation: "group" (one thread per output
+# element: a view's projection computed G times per pixel and hypothesis) or "all_groups" (one
+# thread per pixel and hypothesis, 4 groups per pass: the projection G / 4 times; C / G of 4 or 8,
+# else "group"). COSTFORMER_CORR_FWD picks it; "group" stays the default until a GPU run times both.
+_FWD_DEFAULT = "group"
+_FWD_MODES = ("group", "all_groups")
+
+
+def cuda_forward_all_groups(mode: Optional[str] = None) -> bool:
+    """Whether the CUDA correlation forward runs every group in one thread (``COSTFORMER_CORR_FWD``)."""
+    mode = (mode if mode is not None else os.environ.get("COSTFORMER_CORR_FWD", _FWD_DEFAULT)).strip()
+    if mode not in _FWD_MODES:
+        raise ValueError(f"COSTFORMER_CORR_FWD must be one of {_FWD_MODES}, got {mode!r}")
+    return mode == "all_groups"
+
+
 def _split_buffers(ref, plan, views, depth):
     """The reference-gradient buffer of a backward plan: float32 zeros when split, else ref's dtype."""
     split = (views if plan["vsplit"] else 1) * max(1, -(-depth // plan["dchunk"])) > 1
@@ -329,7 +345,8 @@ def _kernel_impls(backend: str):
         b, c, h, w = ref.shape
         out = ref.new_empty((b, groups, depth.shape[1], h, w))
         with torch.cuda.device(ref.device):
-            ext.corr_forward(ref, srcs, proj, depth, weights, out, groups, _stream(ref))
+            ext.corr_forward(ref, srcs, proj, depth, weights, out, groups, int(cuda_forward_all_groups()),
+                             _stream(ref))
         return out
 
     def corr_bwd(gout, out, ref, srcs, proj, depth, weights, groups):
