@@ -14,7 +14,9 @@ end-to-end benchmark only gives its total. This script times it per RDACT / RRT 
 * ``fused``     the public ``attention_block`` op (the fused kernel, host cost included);
 * ``graph``     the fused kernel replayed from a CUDA graph (no host cost);
 * variants of the fused kernel (``--variants``: the query split, the window keys, the query
-  chunk), called through the kernel module with explicit launch settings;
+  chunk), called through the kernel module with explicit launch settings (``default``: the
+  kernel's defaults, without the launch table); ``--write-table`` keeps the fastest per shape
+  (``costformer/ops/block_launch_table.py``), which the public op then uses;
 
 plus the MLP block of the same layer (``--mlp``: eager, fused), the memory floor (x, residual and
 output once, weights once, over the measured copy bandwidth), the FLOPs, the error of every
@@ -132,6 +134,8 @@ def main():
     ap.add_argument("--compile-cases", default="infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s1_D8_E8_shift")
     ap.add_argument("--budget-s", type=float, default=400, help="skip compile and variants once this much time has passed")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--write-table", default="", metavar="PATH",
+                    help="with --variants: write the measured launch table (costformer/ops/block_launch_table.json)")
     args = ap.parse_args()
 
     if args.device == "cpu":
@@ -242,8 +246,10 @@ def main():
                         and (not variant_cases or case["name"] in variant_cases)):
                     win, shift = effective_window(tuple(case["shape"][1:]), case["window"], case["shift"])
                     hd = case["head_dim"]
-                    for var in BLOCK_VARIANTS[1:]:
-                        label = ",".join(f"{k}={v}" for k, v in var.items())
+                    row["window_eff"], row["head_dim"], row["variants"] = list(win), hd, {}
+                    for var in BLOCK_VARIANTS:
+                        label = ",".join(f"{k}={v}" for k, v in var.items()) or "default"
+                        row["variants"][label] = var
                         call = (lambda var=var: kernels.attention_block_forward(
                             p["x"], p["residual"], p["ln_weight"], p["ln_bias"], p["eps"], p["qkv_weight"],
                             p["qkv_bias"], p["proj_weight"], p["proj_bias"], p["bias_table"], case["heads"],
@@ -283,6 +289,15 @@ def main():
         print(f"per forward ({dtype}, time x calls, every layer shape): "
               + "  ".join(f"{k} {v:.3f}" for k, v in totals.items() if k in ("eager", "unfused", "fused", "graph",
                                                                                    "mlp_eager", "mlp_fused")), flush=True)
+    if args.write_table and cuda and not args.once:
+        from costformer.ops.block_launch_table import best_entries
+
+        entries = best_entries(result["rows"], card)
+        result["launch_table"] = entries
+        doc = dict(card=card, command=result["command"], torch=torch.__version__, triton=triton.__version__,
+                   entries=entries)
+        pathlib.Path(args.write_table).write_text(json.dumps(doc, indent=1) + "\n")
+        print(f"launch table: {len(entries)} entries -> {args.write_table}", flush=True)
     if out_path:
         out_path.parent.mkdir(parents=True, exist_ok=True)
         out_path.write_text(json.dumps(result, indent=1))

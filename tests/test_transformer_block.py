@@ -298,6 +298,29 @@ def test_opcheck(interpret_triton):
         torch.float32))
 
 
+def test_block_launch_table(tmp_path, monkeypatch):
+    """The measured launch table: entries come from benchmark rows only where a block-kernel
+    variant gains enough, lookups match the exact key, and the table is off on the CPU and under
+    an explicit COSTFORMER_WA_BLOCK_* setting."""
+    lt = importlib.import_module("costformer.ops.block_launch_table")
+    row = dict(name="case", dtype="float32", shape=[1, 8, 108, 144, 4], heads=1, head_dim=4, window_eff=[2, 7, 7],
+               ms={"default": 1.0, "block_qsplit=2": 0.8, "bn=64": 0.5, "block_kv=window": 0.9},
+               variants={"default": {}, "block_qsplit=2": {"block_qsplit": 2}, "bn=64": {"bn": 64},
+                         "block_kv=window": {"block_kv": "window"}})
+    flat = dict(row, ms={"default": 1.0, "block_qsplit=2": 0.99})  # within MIN_GAIN: nothing written
+    entries = lt.best_entries([row, flat], "Card X")
+    assert len(entries) == 1 and entries[0]["variant"] == {"block_qsplit": 2}  # bn is not the block's own
+    path = tmp_path / "table.json"
+    path.write_text(__import__("json").dumps({"entries": entries}))
+    key = ((1, 8, 108, 144), (2, 7, 7), 1, 4)
+    assert lt.lookup(*key, torch.float32, "Card X", path) == (("block_qsplit", 2),)
+    assert lt.lookup(*key, torch.bfloat16, "Card X", path) == ()
+    assert lt.lookup(*key, torch.float32, "Card Y", path) == ()
+    assert lt.lookup((2, 8, 108, 144), (2, 7, 7), 1, 4, torch.float32, "Card X", path) == ()
+    x = torch.zeros(1, 8, 108, 144, 4)
+    assert lt.block_variant(x, (2, 7, 7), 1, 4, torch.float32) == ()  # CPU: the kernels' defaults
+
+
 # ------------------------------------------------------------------------------------------ GPU
 
 
@@ -323,3 +346,23 @@ def test_gpu_paper_shapes(dtype, paper_attention_cases):
         if not (torch.isfinite(out).all() and max(errs) < tol):
             failures.append((case["name"], errs))
     assert not failures, failures
+
+
+@pytest.mark.gpu
+def test_gpu_block_launch_table_changes_the_launch_only(tmp_path, monkeypatch):
+    """A table entry reaches the kernel (another launch) and the result stays the default's."""
+    lt = importlib.import_module("costformer.ops.block_launch_table")
+    b, d, h, w, c, heads, window, shift = 1, 8, 27, 36, 8, 2, (2, 7, 7), (1, 3, 3)
+    attn_p, _ = block_params(c, heads, window, device="cuda")
+    x = torch.randn(b, d, h, w, c, device="cuda")
+    with torch.no_grad(), use_backend("auto"):
+        base = run_attention(attention_block, x, x, attn_p, heads, window, shift)
+        for variant in ({"block_qsplit": 2}, {"block_kv": "window"}, {"block_bm": 16}):
+            path = tmp_path / f"t{len(variant)}{list(variant)[0]}.json"
+            key = lt.entry_key((b, d, h, w), window, heads, c // heads, "float32", torch.cuda.get_device_name(0))
+            path.write_text(__import__("json").dumps({"entries": [{"key": key, "variant": variant}]}))
+            monkeypatch.setattr(lt, "TABLE_PATH", path)
+            assert lt.block_variant(x, window, heads, c // heads, torch.float32) == tuple(variant.items())
+            out = run_attention(attention_block, x, x, attn_p, heads, window, shift)
+            assert rel(out, base) < 1e-5, variant
+

@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from ..backend import get_backend
+from .block_launch_table import block_variant
 from .window_attention import (
     _triple,
     _triton_can_run,
@@ -133,9 +134,10 @@ def _attention_block_op(
             f(x), f(residual), f(ln_weight), f(ln_bias), eps, f(qkv_weight), f(qkv_bias), f(proj_weight), f(proj_bias),
             bias_table, num_heads, list(win), list(shift), list(window_size), scale, torch.float32)
         return out.to(out_dtype)
+    variant = block_variant(x, win, num_heads, x.shape[-1] // num_heads, qkv_weight.dtype)
     return kernels.attention_block_forward(
         x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table,
-        num_heads, list(win), list(shift), list(window_size), scale, out_dtype)
+        num_heads, list(win), list(shift), list(window_size), scale, out_dtype, variant)
 
 
 @_attention_block_op.register_fake
