@@ -167,7 +167,8 @@ case "$part" in
     t0=$SECONDS; wait; echo "=== warm-up in $((SECONDS - t0))s"; grep -h -E "Error|FAILED" "$OUT"/blocks_warm_*.log | head -5
     cat "$OUT"/blocks_warm_*.log > "$OUT/blocks_warm.log"; rm -f "$OUT"/blocks_warm_*.log
     step "${3:-200}" python benchmarks/bench_blocks.py --variants --mlp --budget-s $(( ${3:-200} * 4 / 5 )) \
-      ${BLOCK_VARIANT_CASES:+--variant-cases $BLOCK_VARIANT_CASES} --out "$OUT/blocks.json" > "$OUT/blocks.log" 2>&1
+      ${BLOCK_VARIANT_CASES:+--variant-cases $BLOCK_VARIANT_CASES} --write-table "$OUT/block_launch_table.json" \
+      --out "$OUT/blocks.json" > "$OUT/blocks.log" 2>&1
     grep -E "^(infer|per forward)|Error|rc=" "$OUT/blocks.log" | cut -c1-330 | tail -60
     ;;
   ncu)  # Nsight Compute on one launch of each attention kernel (occupancy, stalls, throughput) at two paper shapes
