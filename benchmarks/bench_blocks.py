@@ -52,6 +52,7 @@ BLOCK_VARIANTS = [
     {"block_bm": 64},
     {"bn": 64},
     {"bias": "dense"},
+    {"min_k": 16},  # fp32: head dims and channels padded to 16 (before the tenth session), not 8
 ]
 
 

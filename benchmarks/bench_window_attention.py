@@ -175,7 +175,8 @@ def sweep(bench, cases=SWEEP_CASES, fwd_only=False):
                             dict(fwd_bm=64, bn=32, fwd_hsplit=8), dict(fwd_bm=64, bn=32, fwd_qsplit=2, fwd_hsplit=8),
                             dict(fwd_bm=32, bn=32, fwd_qsplit=4, fwd_hsplit=8)]
             if dtype == torch.float32:
-                fwd_variants.append(dict(fwd_bm=64, bn=32, fp32="tf32"))
+                # plain tf32; the head dim padded to 16 columns as before the tenth session (now 8 in fp32)
+                fwd_variants += [dict(fwd_bm=64, bn=32, fp32="tf32"), dict(fwd_bm=64, bn=32, min_k=16)]
             for var in fwd_variants:
                 try:
                     t = bench(lambda: kern.forward(q, k, v, table, case["heads"], win, shift, case["window"], hd**-0.5, var))
@@ -183,9 +184,12 @@ def sweep(bench, cases=SWEEP_CASES, fwd_only=False):
                     t = repr(e)[:200]
                 rows.append(dict(case=case["name"], dtype=str(dtype), dir="fwd", variant=var, ms=t))
                 print("sweep", rows[-1], flush=True)
-            for var in [] if fwd_only else [dict(bm=32, bwd_warps=4), dict(bm=32, bwd_warps=8), dict(bm=16, bwd_warps=4),
-                        dict(bm=16, bwd_warps=8), dict(bm=32, bwd_warps=8, bwd_maxnreg=255), dict(bm=32, bias="dense"),
-                        dict(bm=32, bwd_per_sm=1), dict(bm=32, bwd_per_sm=2), dict(bm=32, bwd_per_sm=8)]:
+            bwd_variants = [dict(bm=32, bwd_warps=4), dict(bm=32, bwd_warps=8), dict(bm=16, bwd_warps=4),
+                            dict(bm=16, bwd_warps=8), dict(bm=32, bwd_warps=8, bwd_maxnreg=255), dict(bm=32, bias="dense"),
+                            dict(bm=32, bwd_per_sm=1), dict(bm=32, bwd_per_sm=2), dict(bm=32, bwd_per_sm=8)]
+            if dtype == torch.float32:
+                bwd_variants.append(dict(bm=32, min_k=16))
+            for var in [] if fwd_only else bwd_variants:
                 try:
                     t = bench(lambda: kern.backward(g, q, k, v, table, case["heads"], win, shift, case["window"],
                                                     hd**-0.5, True, var))

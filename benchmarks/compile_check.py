@@ -37,6 +37,20 @@ def _load(path: Path, name: str):
     return mod
 
 
+@functools.lru_cache(maxsize=4)
+def _ptxas(arch: int) -> str:
+    """The ptxas this Triton uses for ``arch`` (its PTX version follows that one: Triton 3.9 takes
+    its CUDA 13 ``ptxas-blackwell`` for sm_90 too), else the bundled ``ptxas``."""
+    import triton
+
+    try:
+        from triton.backends.nvidia.compiler import get_ptxas
+
+        return get_ptxas(arch).path
+    except Exception:  # noqa: BLE001 - an older Triton: one bundled ptxas
+        return os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
+
+
 def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_stages: int, arch: int,
                 nvdisasm: str = "") -> dict:
     """Front end + ptxas for one configuration: registers, spill bytes, shared memory (or the error);
@@ -65,7 +79,7 @@ def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_st
     except Exception as e:  # a GPU-compile error the interpreter never shows
         row["error"] = f"{type(e).__name__}: {str(e)[:300]}"
         return row
-    ptxas = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
+    ptxas = _ptxas(arch)
     with tempfile.TemporaryDirectory() as tmp:
         ptx = Path(tmp) / "k.ptx"
         ptx.write_text(cc.asm["ptx"])
@@ -141,7 +155,8 @@ def configurations(kern, bench) -> list[tuple]:
                 ("_bwd_kernel", dict(common, BM=pl["bm"], DBIAS=True, ITERS=1), pl["bwd_warps"], 3),
             ]
             if c <= 64 and hasattr(kern, "_attn_block_kernel"):
-                cp = max(16, kern._next_pow2(c))
+                pad = getattr(kern, "_dot_pad", lambda n, dt: max(16, kern._next_pow2(n)))  # older kernel files: 16
+                cp = pad(c, dtype)
                 for has_res in (True, False):
                     cfgs.append(("_attn_block_kernel", dict(common, C=c, CP=cp, BM=pl.get("block_bm", pl["bm"]),
                                                             BN=pl.get("bn"), HAS_RES=has_res,
@@ -150,10 +165,10 @@ def configurations(kern, bench) -> list[tuple]:
                                  pl["num_warps"],
                                  pl.get("fwd_stages", 3)))
                 hid = 4 * c
-                hidp = max(16, kern._next_pow2(hid))
+                hidp = pad(hid, dtype)
                 cfgs.append(("_mlp_block_kernel", dict(C=c, CP=cp, HID=hid, HIDP=hidp, BM=32 if hidp <= 64 else 16,
                                                        PREC=pl["prec"]), 8 if hidp >= 256 else 4, 3))
-            for kname, consts, warps, stages in cfgs + _embedding_cfgs(kern, pl["prec"]):
+            for kname, consts, warps, stages in cfgs + _embedding_cfgs(kern, pl["prec"], dtype):
                 key = (kname, tuple(sorted(consts.items())), ptr, warps, stages)
                 if key not in seen:
                     seen.add(key)
@@ -177,13 +192,14 @@ def _embedding_shapes() -> tuple:
     return tuple(dict.fromkeys(shapes))
 
 
-def _embedding_cfgs(kern, prec: str) -> list[tuple]:
+def _embedding_cfgs(kern, prec: str, dtype=torch.float32) -> list[tuple]:
     """``_linear_norm_kernel`` at every (re-)embedding of CostFormer-PatchmatchNet (from the model's weights)."""
     if not hasattr(kern, "_linear_norm_kernel"):
         return []
     out = []
     for k, n, norm_in, has_res in _embedding_shapes():
-        kp, np_ = max(16, kern._next_pow2(k)), max(16, kern._next_pow2(n))
+        pad = getattr(kern, "_dot_pad", lambda n, dt: max(16, kern._next_pow2(n)))
+        kp, np_ = pad(k, dtype), pad(n, dtype)
         out.append(("_linear_norm_kernel", dict(K=k, KP=kp, N=n, NP=np_, BM=32 if kp * np_ <= 64 * 64 else 16,
                                                      NORM_IN=norm_in, HAS_RES=has_res, PREC=prec), 4, 3))
     return out

@@ -352,6 +352,33 @@ def _next_pow2(n: int) -> int:
     return 1 << max(0, (int(n) - 1).bit_length())
 
 
+@functools.lru_cache(maxsize=4)
+def _min_dot_k(bits: int) -> int:
+    """The smallest inner size ``K`` of ``tl.dot`` on NVIDIA GPUs for inputs of ``bits`` bits, as
+    this Triton's compiler states it (``min_dot_size``: 8 for fp32 / tf32 since Triton 3.2, 16 for
+    16-bit); 16 where it cannot be read. ``COSTFORMER_WA_MIN_K`` overrides it (e.g. 16 to compare)."""
+    env = int(os.environ.get("COSTFORMER_WA_MIN_K", 0))
+    if env:
+        return env
+    try:
+        from triton.backends.compiler import GPUTarget
+        from triton.backends.nvidia.compiler import min_dot_size
+
+        t = tl.float32 if bits == 32 else tl.bfloat16
+        return max(1, int(min_dot_size(GPUTarget("cuda", 90, 32))(t, t)[2]))
+    except Exception:  # noqa: BLE001 - another backend or Triton version: the safe padding
+        return 16
+
+
+def _dot_pad(n: int, dtype, min_k: int = 0) -> int:
+    """``n`` (a head dim or channel count) padded to a power of two that ``tl.dot`` accepts as K
+    for products in ``dtype``: fp32 head dims of 4 take 8 columns, not 16 (half the MMA work and
+    half the registers of every q / k / v tile). ``min_k`` (the variant key) overrides the rule.
+    Offline (compile_check.py, sm_90a, Triton 3.9, fp32): the 2x7x7 attention block at E = 8
+    went from 247 to 167 registers, the forward from 255 to 226; untimed."""
+    return max(int(min_k) or _min_dot_k(32 if dtype == torch.float32 else 16), _next_pow2(n))
+
+
 def _round_iters(n: int) -> int:
     """The smallest 2^k or 3·2^(k-1) that is ≥ n (1, 2, 3, 4, 6, 8, 12, 16, 24, ...)."""
     p = _next_pow2(n)
@@ -373,7 +400,7 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     tsh = 2 * tw - 1
     tsd = (2 * th - 1) * tsh
     t0 = (td - 1) * tsd + (th - 1) * tsh + (tw - 1)
-    hdp = max(16, _next_pow2(head_dim))  # tl.dot needs K >= 16 on the GPU
+    hdp = _dot_pad(head_dim, dtype, variant.get("min_k", 0))  # tl.dot's smallest K: 8 (fp32), 16 (16-bit)
     block = g * n_pad
     bm = min(block, variant.get("bm") or int(os.environ.get("COSTFORMER_WA_BM", 0)) or 32)
     # forward: query chunk and key chunk of the online softmax (registers: a [fwd_bm, bn] score tile)
@@ -766,7 +793,8 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
         bias_arg,
         *x.stride()[:4], *res.stride()[:4],
         *args, float(eps), **geom, BIAS=bias_kind,
-        NH=num_heads, HD=hd, HDP=pl["hdp"], C=c, CP=max(16, _next_pow2(c)), N_PAD=pl["n_pad"], G=pl["g"],
+        NH=num_heads, HD=hd, HDP=pl["hdp"], C=c, CP=_dot_pad(c, qkv_weight.dtype, dict(variant).get("min_k", 0)),
+        N_PAD=pl["n_pad"], G=pl["g"],
         BM=pl["block_bm"], BN=pl["bn"], PREC=pl["prec"], HAS_RES=residual is not None, QS=pl["block_qsplit"],
         KVW=pl["block_kv"] == "window", num_warps=pl["num_warps"],
         num_stages=pl["fwd_stages"], maxnreg=pl["fwd_maxnreg"],
@@ -782,7 +810,7 @@ def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weig
     m = x.numel() // c if c else 0
     if m == 0:
         return out
-    hidp = max(16, _next_pow2(hid))
+    hidp = _dot_pad(hid, fc1_weight.dtype)
     # no spills (ptxas -v, sm_90a): 32 rows up to a hidden size of 64, 16 rows above, 8 warps at 256
     bm = 32 if hidp <= 64 else 16
     warps = 8 if hidp >= 256 else 4
@@ -791,7 +819,7 @@ def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weig
     prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if fc1_weight.dtype == torch.float32 else "tf32"
     _mlp_block_kernel[(-(-m // bm),)](
         x, out, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, m, float(eps),
-        C=c, CP=max(16, _next_pow2(c)), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=warps,
+        C=c, CP=_dot_pad(c, fc1_weight.dtype), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=warps,
     )
     return out
 
@@ -832,7 +860,7 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
     m = x.numel() // k if k else 0
     if m == 0:
         return out
-    kp, np_ = max(16, _next_pow2(k)), max(16, _next_pow2(n))
+    kp, np_ = _dot_pad(k, weight.dtype), _dot_pad(n, weight.dtype)
     bm = 32 if kp * np_ <= 64 * 64 else 16
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256

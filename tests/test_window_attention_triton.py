@@ -122,6 +122,27 @@ def test_dense_bias_variant(interpret_triton):
             assert rel(a, b) < FP32_TOL, shape
 
 
+def test_head_dim_padding_follows_tritons_dot_rule(interpret_triton):
+    """fp32 head dims pad to tl.dot's smallest K for 32-bit inputs (8 in this Triton), 16-bit ones
+    to 16; the old padding (variant ``min_k=16``) gives the same forward and backward."""
+    kernels = wa_mod._triton_kernels("cpu")
+    k32 = kernels._min_dot_k(32)
+    assert k32 in (8, 16) and kernels._min_dot_k(16) == 16
+    plan = kernels._plan((4, 9, 10), (2, 7, 7), (1, 3, 3), (2, 7, 7), 2, 4, torch.float32)
+    assert plan["hdp"] == k32
+    assert kernels._plan((4, 9, 10), (2, 7, 7), (1, 3, 3), (2, 7, 7), 2, 4, torch.bfloat16)["hdp"] == 16
+    assert kernels._dot_pad(24, torch.float32) == 32 and kernels._dot_pad(4, torch.float32, 16) == 16
+    q, k, v, table, _ = make_inputs((1, 4, 9, 10), 2, 4, (2, 7, 7))
+    q, k, v, table = (t.detach() for t in (q, k, v, table))
+    win, sh = wa_mod._shrunk(q.shape, (2, 7, 7), (1, 3, 3))
+    args = (q, k, v, table, 2, win, sh, [2, 7, 7], 0.5)
+    out = kernels.forward(*args)
+    assert rel(out, kernels.forward(*args, variant=(("min_k", 16),))) < FP32_TOL
+    g = torch.randn_like(out)
+    for a, b in zip(kernels.backward(g, *args, True), kernels.backward(g, *args, True, variant=(("min_k", 16),))):
+        assert rel(a, b) < FP32_TOL
+
+
 def test_interpreter_contiguous_inputs_custom_scale(interpret_triton):
     errs = fused_vs_reference((1, 2, 5, 6), 2, 4, (2, 3, 3), (1, 1, 1), scale=0.37, noncontig=False,
                               grad_noncontig=False)
