@@ -147,29 +147,44 @@ def _store_heads(ptr, off, sc, h, valid, x, HD: tl.constexpr, HDP: tl.constexpr)
 
 
 @triton.jit
-def _bias(bias_ptr, h, tq, tk, mask, N_PAD: tl.constexpr, BIAS: tl.constexpr):
-    """``[rows, cols]`` bias of the pairs (tq, tk) of head ``h``. ``BIAS = (0,)``: ``bias_ptr`` is the
+def _store_heads_t(ptr, off, sc, h, valid, xT, HD: tl.constexpr, HDP: tl.constexpr):
+    """:func:`_store_heads` of a transposed ``[HDP, rows]`` tile."""
+    c = tl.arange(0, HDP)
+    tl.store(ptr + off[None, :] + (h * HD + c)[:, None] * sc, xT.to(ptr.dtype.element_ty),
+             mask=valid[None, :] & (c < HD)[:, None])
+
+
+@triton.jit
+def _bias(bias_ptr, h, tq, tk, mask, N_PAD: tl.constexpr, BIAS: tl.constexpr, KEYS_FIRST: tl.constexpr = False):
+    """``[rows, cols]`` bias of the pairs (tq, tk) of head ``h`` (``[keys, queries]`` with
+    ``KEYS_FIRST``, the backward's orientation). ``BIAS = (0,)``: ``bias_ptr`` is the
     dense ``[NH, N_PAD, N_PAD]`` tile of :func:`dense_bias` (an affine read; padded rows and
     columns hold row 0 of the table). ``BIAS = (1, NH, WH, WW,
     TSD, TSH, T0, N)``: ``bias_ptr`` is the contiguous ``[T, NH]`` table itself, gathered per pair
     (row ``lin_q - lin_k + T0``, ``lin = d·TSD + h·TSH + w``). ``mask`` covers the keys only:
     padded query rows (``tq >= N``, never stored) read row 0's pairs, never past the table."""
     if BIAS[0] == 0:
-        return tl.load(bias_ptr + (h * N_PAD + tq[:, None]) * N_PAD + tk[None, :], mask=mask, other=0.0)
+        if KEYS_FIRST:
+            return tl.load(bias_ptr + (h * N_PAD + tq[None, :]) * N_PAD + tk[:, None], mask=mask, other=0.0)
+        else:
+            return tl.load(bias_ptr + (h * N_PAD + tq[:, None]) * N_PAD + tk[None, :], mask=mask, other=0.0)
     else:
         tq = tl.where(tq < BIAS[7], tq, 0)
         lq = (tq // (BIAS[2] * BIAS[3])) * BIAS[4] + ((tq // BIAS[3]) % BIAS[2]) * BIAS[5] + tq % BIAS[3]
         lk = (tk // (BIAS[2] * BIAS[3])) * BIAS[4] + ((tk // BIAS[3]) % BIAS[2]) * BIAS[5] + tk % BIAS[3]
-        return tl.load(bias_ptr + (lq[:, None] - lk[None, :] + BIAS[6]) * BIAS[1] + h, mask=mask, other=0.0)
+        if KEYS_FIRST:
+            return tl.load(bias_ptr + (lq[None, :] - lk[:, None] + BIAS[6]) * BIAS[1] + h, mask=mask, other=0.0)
+        else:
+            return tl.load(bias_ptr + (lq[:, None] - lk[None, :] + BIAS[6]) * BIAS[1] + h, mask=mask, other=0.0)
 
 
 @triton.jit
-def _probs(qt, kt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD: tl.constexpr, BIAS: tl.constexpr,
+def _probs(qt, kT, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD: tl.constexpr, BIAS: tl.constexpr,
            PREC: tl.constexpr):
-    """Softmax rows ``P`` ``[BM, BLOCK]`` (fp32) of ``scale·q kᵀ + B`` with the hard masks; a row
-    with no admissible key is all zeros."""
+    """Softmax rows ``P`` ``[BM, BLOCK]`` (fp32) of ``scale·q kᵀ + B`` with the hard masks (``kT``:
+    the keys transposed, ``[HDP, BLOCK]``); a row with no admissible key is all zeros."""
     allowed = (qkey[:, None] == kkey[None, :]) & qvalid[:, None]
-    s = _mm(qt, tl.trans(kt), PREC)
+    s = _mm(qt, kT, PREC)
     bias = _bias(bias_ptr, h, qlin, klin, allowed, N_PAD, BIAS)
     s = (s * scale + bias.to(tl.float32)) * 1.4426950408889634
     s = tl.where(allowed, s, float("-inf"))
@@ -182,13 +197,14 @@ def _probs(qt, kt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD: tl
 
 
 @triton.jit
-def _online_step(qt, kt, vt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, m, l, acc,
+def _online_step(qt, kT, vt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, m, l, acc,
                  N_PAD: tl.constexpr, BIAS: tl.constexpr, PREC: tl.constexpr):
     """One key chunk of the forward's online softmax (FlashAttention's recurrence, base 2):
-    running row max ``m``, row sum ``l`` and unnormalised output ``acc`` ``[BM, HDP]`` (fp32).
-    A row whose keys so far are all masked keeps ``m = -inf``, ``l = 0``, ``acc = 0``."""
+    running row max ``m``, row sum ``l`` and unnormalised output ``acc`` ``[BM, HDP]`` (fp32);
+    ``kT`` is the chunk's keys transposed, ``[HDP, BN]``. A row whose keys so far are all masked
+    keeps ``m = -inf``, ``l = 0``, ``acc = 0``."""
     allowed = qkey[:, None] == kkey[None, :]  # invalid keys carry key -1; invalid query rows are never stored
-    s = _mm(qt, tl.trans(kt), PREC)
+    s = _mm(qt, kT, PREC)
     bias = _bias(bias_ptr, h, qlin, klin, allowed, N_PAD, BIAS)
     s = (s * scale + bias.to(tl.float32)) * 1.4426950408889634
     s = tl.where(allowed, s, float("-inf"))
@@ -199,6 +215,27 @@ def _online_step(qt, kt, vt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale,
     l = l * alpha + tl.sum(p, 1)
     acc = acc * alpha[:, None] + _mm(p.to(vt.dtype), vt, PREC)
     return m_new, l, acc
+
+
+@triton.jit
+def _probs_t(kt, qT, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD: tl.constexpr, BIAS: tl.constexpr,
+             PREC: tl.constexpr):
+    """:func:`_probs` transposed, ``Pᵀ`` ``[BLOCK, BM]`` (keys x queries) from ``k`` ``[BLOCK, HDP]``
+    and ``qᵀ`` ``[HDP, BM]``: the backward's orientation, so that its products ``Pᵀ·dO``, ``dSᵀ·Q``
+    and ``Kᵀ·dSᵀ`` take the dot results as they come. (A dot result transposed and fed to another
+    dot is what Triton 3.4-3.6 miscompiles on Hopper for 16-bit operands: flash-linear-attention
+    #826 saw wrong gradients, triton-lang/triton #11366 an illegal shared-memory read.)"""
+    allowed = (kkey[:, None] == qkey[None, :]) & qvalid[None, :]
+    s = _mm(kt, qT, PREC)
+    bias = _bias(bias_ptr, h, qlin, klin, allowed, N_PAD, BIAS, True)
+    s = (s * scale + bias.to(tl.float32)) * 1.4426950408889634
+    s = tl.where(allowed, s, float("-inf"))
+    m = tl.max(s, 0)
+    m = tl.where(m == float("-inf"), 0.0, m)
+    p = tl.exp2(s - m[None, :])
+    l = tl.sum(p, 0)
+    inv = tl.where(l > 0.0, 1.0 / tl.where(l > 0.0, l, 1.0), 0.0)
+    return p * inv[None, :]
 
 
 @triton.jit
@@ -250,8 +287,8 @@ def _fwd_kernel(
                 kkey = tl.where(kvalid, kkey, -1)
                 kt = _load_heads(k_ptr, kb * skb + kd * skd + kh * skh + kw * skw, skc, h, kvalid, HD, HDP)
                 vt = _load_heads(v_ptr, kb * svb + kd * svd + kh * svh + kw * svw, svc, h, kvalid, HD, HDP)
-                m, l, acc = _online_step(qt, kt, vt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, m, l,
-                                         acc, N_PAD, BIAS, PREC)
+                m, l, acc = _online_step(qt, tl.trans(kt), vt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale,
+                                         m, l, acc, N_PAD, BIAS, PREC)
             _store_heads(o_ptr, qb * sob + qd * sod + qh * soh + qw * sow, soc, h, qvalid, _finish(acc, l), HD, HDP)
 
 
@@ -286,25 +323,27 @@ def _bwd_kernel(
             vt = _load_heads(v_ptr, kb * svb + kd * svd + kh * svh + kw * svw, svc, h, kvalid, HD, HDP)
             dk = tl.zeros([BLOCK, HDP], dtype=tl.float32)
             dv = tl.zeros([BLOCK, HDP], dtype=tl.float32)
+            kT = tl.trans(kt)
             for mc in range(BLOCK // BM):
                 rq = mc * BM + tl.arange(0, BM)
                 qkey, qlin, qb, qd, qh, qw, qvalid = _tokens(rq, tile, geo, WIN, G, N_PAD)
                 qt = _load_heads(q_ptr, qb * sqb + qd * sqd + qh * sqh + qw * sqw, sqc, h, qvalid, HD, HDP)
                 gt = _load_heads(do_ptr, qb * sgb + qd * sgd + qh * sgh + qw * sgw, sgc, h, qvalid, HD, HDP)
                 gt = gt.to(vt.dtype)
-                p = _probs(qt, kt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD, BIAS, PREC)
-                dp = _mm(gt, tl.trans(vt), PREC)
-                delta = tl.sum(p * dp, 1)
-                ds = p * (dp - delta[:, None])
-                dv += _mm(tl.trans(p.to(vt.dtype)), gt, PREC)
+                # keys x queries: every product takes the previous one's result untransposed (_probs_t)
+                p = _probs_t(kt, tl.trans(qt), bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD, BIAS, PREC)
+                dp = _mm(vt, tl.trans(gt), PREC)
+                delta = tl.sum(p * dp, 0)
+                ds = p * (dp - delta[None, :])
+                dv += _mm(p.to(vt.dtype), gt, PREC)
                 dsl = ds.to(qt.dtype)
-                dk += _mm(tl.trans(dsl), qt, PREC)
-                dq = _mm(dsl, kt, PREC) * scale
-                _store_heads(dq_ptr, qb * sxb + qd * sxd + qh * sxh + qw * sxw, sxc, h, qvalid, dq, HD, HDP)
+                dk += _mm(dsl, qt, PREC)
+                dqT = _mm(kT, dsl, PREC) * scale
+                _store_heads_t(dq_ptr, qb * sxb + qd * sxd + qh * sxh + qw * sxw, sxc, h, qvalid, dqT, HD, HDP)
                 if DBIAS:
-                    pp = part_ptr + ((pid * NH + h) * BLOCK + rq[:, None]) * BLOCK + rk[None, :]
+                    pp = part_ptr + ((pid * NH + h) * BLOCK + rq[None, :]) * BLOCK + rk[:, None]
                     tl.debug_barrier()
-                    old = tl.load(pp, mask=(rq[:, None] >= 0) & (it > 0), other=0.0)
+                    old = tl.load(pp, mask=(rq[None, :] >= 0) & (it > 0), other=0.0)
                     tl.store(pp, old + ds)
             xoff = kb * sxb + kd * sxd + kh * sxh + kw * sxw
             _store_heads(dk_ptr, xoff, sxc, h, kvalid, dk * scale, HD, HDP)
@@ -689,6 +728,17 @@ def _head_proj(x, w_ptr, b_ptr, row0, HD: tl.constexpr, HDP: tl.constexpr, C: tl
     return _mm(x, _weight_t(w_ptr, row0, HD, HDP, C, CP), PREC) + _vec(b_ptr, row0, HD, HDP)[None, :]
 
 
+@triton.jit
+def _head_proj_t(x, w_ptr, b_ptr, row0, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
+                 PREC: tl.constexpr):
+    """:func:`_head_proj` transposed, ``[HDP, rows]``: the keys as the score product takes them, so
+    no dot result is transposed (see :func:`_probs_t`); ``x`` is a loaded / normalised tile."""
+    rr = tl.arange(0, HDP)
+    kk = tl.arange(0, CP)
+    w = tl.load(w_ptr + (row0 + rr)[:, None] * C + kk[None, :], mask=(rr < HD)[:, None] & (kk < C)[None, :], other=0.0)
+    return _mm(w, tl.trans(x), PREC) + _vec(b_ptr, row0, HD, HDP)[:, None]
+
+
 @triton.jit(do_not_specialize=_GEOM + ["sxb", "sxd", "sxh", "sxw", "srb", "srd", "srh", "srw", "eps"])
 def _attn_block_kernel(
     x_ptr, res_ptr, o_ptr, lnw_ptr, lnb_ptr, wqkv_ptr, bqkv_ptr, wp_ptr, bp_ptr, bias_ptr,
@@ -727,9 +777,9 @@ def _attn_block_kernel(
         for h in range(NH):
             qt = _head_proj(xq, wqkv_ptr, bqkv_ptr, h * HD, HD, HDP, C, CP, PREC).to(xq.dtype)
             if KVW:
-                kt = _head_proj(xw, wqkv_ptr, bqkv_ptr, C + h * HD, HD, HDP, C, CP, PREC)
+                kT = _head_proj_t(xw, wqkv_ptr, bqkv_ptr, C + h * HD, HD, HDP, C, CP, PREC)
                 vt = _head_proj(xw, wqkv_ptr, bqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP, PREC)
-                p = _probs(qt, kt.to(xq.dtype), bias_ptr, h, qkey, qlin, qvalid, wkey, wlin, scale, N_PAD, BIAS, PREC)
+                p = _probs(qt, kT.to(xq.dtype), bias_ptr, h, qkey, qlin, qvalid, wkey, wlin, scale, N_PAD, BIAS, PREC)
                 o = _mm(p.to(xq.dtype), vt.to(xq.dtype), PREC).to(xq.dtype)
             else:
                 m = tl.full([BM], float("-inf"), dtype=tl.float32)
@@ -741,9 +791,9 @@ def _attn_block_kernel(
                     kkey = tl.where(kvalid, kkey, -1)
                     xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C,
                                                      CP), lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
-                    kt = _head_proj(xk, wqkv_ptr, bqkv_ptr, C + h * HD, HD, HDP, C, CP, PREC)
+                    kT = _head_proj_t(xk, wqkv_ptr, bqkv_ptr, C + h * HD, HD, HDP, C, CP, PREC)
                     vt = _head_proj(xk, wqkv_ptr, bqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP, PREC)
-                    m, l, acc = _online_step(qt, kt.to(xq.dtype), vt.to(xq.dtype), bias_ptr, h, qkey, qlin,
+                    m, l, acc = _online_step(qt, kT.to(xq.dtype), vt.to(xq.dtype), bias_ptr, h, qkey, qlin,
                                              qvalid, kkey, klin, scale, m, l, acc, N_PAD, BIAS, PREC)
                 o = _finish(acc, l).to(xq.dtype)
             out += _mm(o, _weight_cols_t(wp_ptr, h * HD, C, CP, C, HD, HDP), PREC)
