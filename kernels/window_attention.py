@@ -729,14 +729,20 @@ def _head_proj(x, w_ptr, b_ptr, row0, HD: tl.constexpr, HDP: tl.constexpr, C: tl
 
 
 @triton.jit
-def _head_proj_t(x, w_ptr, b_ptr, row0, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
+def _head_keys_t(x, w_ptr, b_ptr, row0, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
                  PREC: tl.constexpr):
-    """:func:`_head_proj` transposed, ``[HDP, rows]``: the keys as the score product takes them, so
-    no dot result is transposed (see :func:`_probs_t`); ``x`` is a loaded / normalised tile."""
-    rr = tl.arange(0, HDP)
-    kk = tl.arange(0, CP)
-    w = tl.load(w_ptr + (row0 + rr)[:, None] * C + kk[None, :], mask=(rr < HD)[:, None] & (kk < C)[None, :], other=0.0)
-    return _mm(w, tl.trans(x), PREC) + _vec(b_ptr, row0, HD, HDP)[:, None]
+    """:func:`_head_proj` transposed, ``[HDP, rows]``: one head's keys as the score product takes
+    them. 16-bit products project ``xᵀ`` (a loaded, normalised tile), so no dot result is
+    transposed (see :func:`_probs_t`); fp32 transposes the projection, which that miscompile does
+    not touch and which spills less (compile_check.py, RRT E = 64: 204 against 792 bytes)."""
+    if x.dtype == tl.float32:
+        return tl.trans(_head_proj(x, w_ptr, b_ptr, row0, HD, HDP, C, CP, PREC))
+    else:
+        rr = tl.arange(0, HDP)
+        kk = tl.arange(0, CP)
+        w = tl.load(w_ptr + (row0 + rr)[:, None] * C + kk[None, :], mask=(rr < HD)[:, None] & (kk < C)[None, :],
+                    other=0.0)
+        return _mm(w, tl.trans(x), PREC) + _vec(b_ptr, row0, HD, HDP)[:, None]
 
 
 @triton.jit(do_not_specialize=_GEOM + ["sxb", "sxd", "sxh", "sxw", "srb", "srd", "srh", "srw", "eps"])
@@ -777,7 +783,7 @@ def _attn_block_kernel(
         for h in range(NH):
             qt = _head_proj(xq, wqkv_ptr, bqkv_ptr, h * HD, HD, HDP, C, CP, PREC).to(xq.dtype)
             if KVW:
-                kT = _head_proj_t(xw, wqkv_ptr, bqkv_ptr, C + h * HD, HD, HDP, C, CP, PREC)
+                kT = _head_keys_t(xw, wqkv_ptr, bqkv_ptr, C + h * HD, HD, HDP, C, CP, PREC)
                 vt = _head_proj(xw, wqkv_ptr, bqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP, PREC)
                 p = _probs(qt, kT.to(xq.dtype), bias_ptr, h, qkey, qlin, qvalid, wkey, wlin, scale, N_PAD, BIAS, PREC)
                 o = _mm(p.to(xq.dtype), vt.to(xq.dtype), PREC).to(xq.dtype)
@@ -791,7 +797,7 @@ def _attn_block_kernel(
                     kkey = tl.where(kvalid, kkey, -1)
                     xk = _layer_norm_rows(_load_rows(x_ptr, kb * sxb + kd * sxd + kh * sxh + kw * sxw, 1, kvalid, C,
                                                      CP), lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
-                    kT = _head_proj_t(xk, wqkv_ptr, bqkv_ptr, C + h * HD, HD, HDP, C, CP, PREC)
+                    kT = _head_keys_t(xk, wqkv_ptr, bqkv_ptr, C + h * HD, HD, HDP, C, CP, PREC)
                     vt = _head_proj(xk, wqkv_ptr, bqkv_ptr, 2 * C + h * HD, HD, HDP, C, CP, PREC)
                     m, l, acc = _online_step(qt, kT.to(xq.dtype), vt.to(xq.dtype), bias_ptr, h, qkey, qlin,
                                              qvalid, kkey, klin, scale, m, l, acc, N_PAD, BIAS, PREC)

@@ -101,6 +101,27 @@ def test_attention_block_chunking_variants(interpret_triton, block_bm, bn, qspli
         assert rel(out, ref) < 2e-6, shape
 
 
+def test_attention_block_16bit_keys(interpret_triton):
+    """16-bit products take the keys' transposed projection (``_head_keys_t``: no dot result is
+    transposed, the pattern Triton miscompiles on Hopper); fp16 runs it in the interpreter (bf16
+    is upcast there), chunked and window keys, 3D and 2D windows."""
+    kernels = tb_mod._triton_kernels("cpu")
+    for shape, heads, window, shift in (((1, 4, 9, 10, 8), 2, (2, 7, 7), (1, 3, 3)),
+                                        ((1, 1, 10, 13, 32), 2, (1, 8, 8), (0, 4, 4))):
+        p, _ = block_params(shape[-1], heads, window)
+        x, r = torch.randn(shape), torch.randn(shape)
+        win, sh = tb_mod.effective_window(shape[1:4], window, shift)
+        h = {k: (t.half() if k in ("qkv_weight", "qkv_bias", "proj_weight", "proj_bias") else t) for k, t in p.items()}
+        with use_backend("reference"):
+            ref = run_attention(attention_block_reference, x, r, p, heads, window, shift)
+        for kv in ("chunk", "window"):
+            out = kernels.attention_block_forward(
+                x.half(), r.half(), h["ln_weight"], h["ln_bias"], h["eps"], h["qkv_weight"], h["qkv_bias"],
+                h["proj_weight"], h["proj_bias"], h["bias_table"], heads, list(win), list(sh), list(window),
+                (shape[-1] // heads) ** -0.5, torch.float32, variant=(("block_kv", kv),))
+            assert rel(out, ref) < 2e-3, (shape, kv)
+
+
 def test_embed_norm_and_norm_head(interpret_triton):
     """RDACT's and RRT's (re-)embeddings with their LayerNorms: strided input (the cost read as
     [B, H·W, D]), K up to 128, and the residual written in the cost's layout."""

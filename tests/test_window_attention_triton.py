@@ -149,6 +149,15 @@ def test_interpreter_contiguous_inputs_custom_scale(interpret_triton):
     assert max(errs.values()) < FP32_TOL, errs
 
 
+@pytest.mark.parametrize("case", [0, 5], ids=lambda i: CPU_CASES[i].id)
+def test_interpreter_fp16_runs_the_16bit_kernels(interpret_triton, case):
+    """fp16 runs the kernels with 16-bit operands in the interpreter (bf16 is upcast there): the
+    backward's keys-x-queries products (no dot result transposed), forward and gradients."""
+    shape, heads, head_dim, window, shift = CPU_CASES[case].values
+    errs = fused_vs_reference(shape, heads, head_dim, window, shift, dtype=torch.float16)
+    assert max(errs.values()) < 5e-3, errs
+
+
 @pytest.mark.parametrize("case", [0, 3, 5], ids=lambda i: CPU_CASES[i].id)
 def test_interpreter_bf16_matches_reference(interpret_triton, case):
     """bf16 (as autocast hands the attention): the interpreter has no bf16 arithmetic, so the op
