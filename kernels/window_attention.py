@@ -308,7 +308,8 @@ def _bwd_kernel(
     """Persistent: tiles ``pid + i·P`` for ``i < ITERS`` (tiles past the end are fully masked).
     dq per query chunk, dk / dv accumulated over the chunks in registers (strides ``sx*``, one
     layout for all three); with DBIAS, ``Σ dS`` of this program's tiles per head in
-    ``part[pid, h]`` ``[BLOCK, BLOCK]`` (program-private, so no atomics)."""
+    ``part[pid, h]`` ``[BLOCK, BLOCK]`` (program-private, so no atomics), stored ``[key, query]``
+    as the keys-x-queries ``dSᵀ`` tile comes (contiguous along its second axis)."""
     BLOCK: tl.constexpr = G * N_PAD
     pid = tl.program_id(0)
     nprog = tl.num_programs(0)
@@ -341,7 +342,7 @@ def _bwd_kernel(
                 dqT = _mm(kT, dsl, PREC) * scale
                 _store_heads_t(dq_ptr, qb * sxb + qd * sxd + qh * sxh + qw * sxw, sxc, h, qvalid, dqT, HD, HDP)
                 if DBIAS:
-                    pp = part_ptr + ((pid * NH + h) * BLOCK + rq[None, :]) * BLOCK + rk[:, None]
+                    pp = part_ptr + ((pid * NH + h) * BLOCK + rk[:, None]) * BLOCK + rq[None, :]  # [key, query]
                     tl.debug_barrier()
                     old = tl.load(pp, mask=(rq[None, :] >= 0) & (it > 0), other=0.0)
                     tl.store(pp, old + ds)
@@ -354,7 +355,7 @@ def _bwd_kernel(
 def _dbias_kernel(part_ptr, dt_ptr, sdt, sdh, N, WD, WH, WW, TSD, TSH, TD1, TH1, TW1,
                   NH: tl.constexpr, G: tl.constexpr, N_PAD: tl.constexpr):
     """``dtable[t, h] = Σ`` over the pairs at offset ``t`` of the summed partial ``part``
-    ``[1, NH, BLOCK, BLOCK]`` — a fixed order, deterministic."""
+    ``[1, NH, BLOCK, BLOCK]`` (``[key, query]``) — a fixed order, deterministic."""
     BLOCK: tl.constexpr = G * N_PAD
     t = tl.program_id(0)
     h = tl.program_id(1)
@@ -373,7 +374,7 @@ def _dbias_kernel(part_ptr, dt_ptr, sdt, sdh, N, WD, WH, WW, TSD, TSH, TD1, TH1,
     ok = (i < N) & (jd >= 0) & (jd < WD) & (jh >= 0) & (jh < WH) & (jw >= 0) & (jw < WW)
     col = g * N_PAD + (jd * WH + jh) * WW + jw
     col = tl.where(ok, col, 0)
-    vals = tl.load(part_ptr + (h * BLOCK + r) * BLOCK + col, mask=ok, other=0.0)
+    vals = tl.load(part_ptr + (h * BLOCK + col) * BLOCK + r, mask=ok, other=0.0)  # part is [key, query]
     tl.store(dt_ptr + t * sdt + h * sdh, tl.sum(vals, 0).to(dt_ptr.dtype.element_ty))
 
 
