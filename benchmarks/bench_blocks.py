@@ -46,7 +46,8 @@ BLOCK_VARIANTS = [
     {},
     {"block_qsplit": 2},
     {"block_qsplit": 4},
-    {"block_kv": "window"},
+    {"block_kv": "window"},  # the fp32 default since run 4
+    {"block_kv": "chunk"},   # the 16-bit default
     {"block_kv": "window", "block_qsplit": 2},
     {"block_bm": 16},
     {"block_bm": 64},

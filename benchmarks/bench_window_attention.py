@@ -37,8 +37,9 @@ if str(ROOT) not in sys.path:
 
 
 # (case, dtype) that faulted on the GPU: a fault poisons the CUDA context and loses every later case,
-# so they are skipped unless asked (benchmarks/check_wa_case.py runs one in isolation)
-KNOWN_FAULTS = {("infer1152x864/rdact_s3_D48/damsa1_shift", "torch.bfloat16")}
+# so they are skipped unless asked (benchmarks/check_wa_case.py runs one in isolation). Run 3's
+# (rdact_s3_D48/damsa1_shift, bf16) ran clean in run 4 with the rewritten backward.
+KNOWN_FAULTS: set = set()
 
 
 def _ceil(a, b):

@@ -491,7 +491,12 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     # online softmax), "window" (the tile's rows normalised once per program, full-row softmax) or
     # "small" (window for tiles of at most 64 rows: compile_check.py, sm_90a, gave the 8x8 RRT tiles
     # fewer fp32 registers with it, the 2x7x7 tiles 255 and spills)
-    block_kv = variant.get("block_kv") or os.environ.get("COSTFORMER_WA_BLOCK_KV", "chunk")
+    # Run 4 (H100, bench_blocks.py, fp32): "window" took the shifted 2x7x7 DA-MSA1 block from 0.332
+    # to 0.201 ms at RDACT stage 3 (D48) and from 0.357 to 0.220 at stage 1, and CostFormer-
+    # PatchmatchNet's folded fp32 inference from 40.5 to 38.1 ms; 16-bit is untimed (more registers
+    # offline at the 8x8 tiles), so it keeps "chunk"
+    block_kv = variant.get("block_kv") or os.environ.get("COSTFORMER_WA_BLOCK_KV") or (
+        "window" if dtype == torch.float32 else "chunk")
     if block_kv not in ("chunk", "window", "small"):
         raise ValueError(f"COSTFORMER_WA_BLOCK_KV must be 'chunk', 'window' or 'small', got {block_kv!r}")
     if block_kv == "small":

@@ -101,6 +101,16 @@ def test_attention_block_chunking_variants(interpret_triton, block_bm, bn, qspli
         assert rel(out, ref) < 2e-6, shape
 
 
+def test_block_key_defaults():
+    """Run 4's choice: fp32 blocks keep the tile's keys ("window"), 16-bit ones chunk them; the
+    variant and COSTFORMER_WA_BLOCK_KV override it."""
+    kernels = tb_mod._triton_kernels("cpu")
+    args = ((8, 27, 36), (2, 7, 7), (1, 3, 3), (2, 7, 7), 2, 4)
+    assert kernels._plan(*args, torch.float32)["block_kv"] == "window"
+    assert kernels._plan(*args, torch.bfloat16)["block_kv"] == "chunk"
+    assert kernels._plan(*args, torch.float32, (("block_kv", "chunk"),))["block_kv"] == "chunk"
+
+
 def test_attention_block_16bit_keys(interpret_triton):
     """16-bit products take the keys' transposed projection (``_head_keys_t``: no dot result is
     transposed, the pattern Triton miscompiles on Hopper); fp16 runs it in the interpreter (bf16

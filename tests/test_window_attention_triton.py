@@ -258,16 +258,19 @@ def test_gpu_bias_grad_deterministic_and_auto():
 
 
 @pytest.mark.gpu
-def test_gpu_16bit_with_gradients_runs_the_reference(monkeypatch):
-    """Run 3's fault (bf16, shifted 2x7x7, RDACT stage 3): 16-bit attention with gradients
-    resolves to the reference under auto, to the kernels without gradients or when turned back on."""
+def test_gpu_16bit_with_gradients(monkeypatch):
+    """Run 3's faulting case (bf16, shifted 2x7x7, RDACT stage 3) runs the kernels under auto with
+    gradients, and matches the reference; COSTFORMER_WA_16BIT_GRAD=0 sends it to the reference."""
+    monkeypatch.delenv("COSTFORMER_WA_16BIT_GRAD", raising=False)
     q, k, v, table, leaves = make_inputs((1, 48, 27, 36), 2, 4, (2, 7, 7), torch.bfloat16, "cuda")
     args = (q, k, v, table, 2, (2, 7, 7), (1, 3, 3))
+    assert resolve("window_attention", *args)[0] == "triton"
+    errs = fused_vs_reference((1, 48, 27, 36), 2, 4, (2, 7, 7), (1, 3, 3), dtype=torch.bfloat16, device="cuda")
+    assert max(errs.values()) < GPU_TOL[torch.bfloat16], errs
+    monkeypatch.setenv("COSTFORMER_WA_16BIT_GRAD", "0")
     assert resolve("window_attention", *args)[0] == "reference"
     with torch.no_grad():
         assert resolve("window_attention", *args)[0] == "triton"
-    monkeypatch.setenv("COSTFORMER_WA_16BIT_GRAD", "1")
-    assert resolve("window_attention", *args)[0] == "triton"
 
 
 @pytest.mark.gpu
