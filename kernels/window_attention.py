@@ -415,7 +415,8 @@ def _dot_pad(n: int, dtype, min_k: int = 0) -> int:
     for products in ``dtype``: fp32 head dims of 4 take 8 columns, not 16 (half the MMA work and
     half the registers of every q / k / v tile). ``min_k`` (the variant key) overrides the rule.
     Offline (compile_check.py, sm_90a, Triton 3.9, fp32): the 2x7x7 attention block at E = 8
-    went from 247 to 167 registers, the forward from 255 to 226; untimed."""
+    went from 247 to 167 registers, the forward from 255 to 226; on the H100 (run 4, Triton 3.6)
+    the shifted DA-MSA1 block took the same time either way (0.332 / 0.330 ms at RDACT stage 3)."""
     return max(int(min_k) or _min_dot_k(32 if dtype == torch.float32 else 16), _next_pow2(n))
 
 
