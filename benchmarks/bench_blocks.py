@@ -54,6 +54,11 @@ BLOCK_VARIANTS = [
     {"bn": 64},
     {"bias": "dense"},
     {"min_k": 16},  # fp32: head dims and channels padded to 16 (before the tenth session), not 8
+    # occupancy (run 4's ncu: 2 programs of 4 warps per SM at 230-236 registers)
+    {"block_warps": 8},
+    {"block_maxnreg": 168},
+    {"block_maxnreg": 128},
+    {"block_warps": 8, "block_bm": 64},
 ]
 
 

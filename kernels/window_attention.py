@@ -469,6 +469,10 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     # none by default until a GPU sweep says otherwise (compile_check: the 2x7x7 bf16 forward at
     # 193 registers fits 128 with 36 bytes of spills, or 120 and none at 8 warps)
     fwd_maxnreg = variant.get("fwd_maxnreg") or int(os.environ.get("COSTFORMER_WA_FWD_MAXNREG", 0)) or None
+    # the attention block's own warps and register cap (default: the forward's). Run 4's Nsight
+    # Compute: the block at 230-236 registers holds 2 programs of 4 warps per SM (12.5 % occupancy)
+    block_warps = variant.get("block_warps") or int(os.environ.get("COSTFORMER_WA_BLOCK_WARPS", 0)) or num_warps
+    block_maxnreg = variant.get("block_maxnreg") or int(os.environ.get("COSTFORMER_WA_BLOCK_MAXNREG", 0)) or fwd_maxnreg
     bwd_maxnreg = variant.get("bwd_maxnreg") or int(os.environ.get("COSTFORMER_WA_BWD_MAXNREG", 0)) or None
     # backward programs per SM (persistent programs, each with a private bias-gradient partial):
     # run 2 capped the partials at 8 MB and rounded the tiles per program up to a power of two,
@@ -509,6 +513,7 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
         n=n, n_pad=n_pad, g=g, padded=(dp, hp, wp), nw=(nwd, nwh, nww), tsd=tsd, tsh=tsh, t0=t0,
         bm=bm, fwd_bm=fwd_bm, block_bm=block_bm, bn=bn, fwd_stages=fwd_stages, hdp=hdp, block=block,
         num_warps=num_warps, bwd_warps=bwd_warps, fwd_maxnreg=fwd_maxnreg, bwd_maxnreg=bwd_maxnreg, bias=bias,
+        block_warps=block_warps, block_maxnreg=block_maxnreg,
         bwd_per_sm=bwd_per_sm,
         prec=fp32 if dtype == torch.float32 else "tf32",
     )
@@ -859,8 +864,8 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
         NH=num_heads, HD=hd, HDP=pl["hdp"], C=c, CP=_dot_pad(c, qkv_weight.dtype, dict(variant).get("min_k", 0)),
         N_PAD=pl["n_pad"], G=pl["g"],
         BM=pl["block_bm"], BN=pl["bn"], PREC=pl["prec"], HAS_RES=residual is not None, QS=pl["block_qsplit"],
-        KVW=pl["block_kv"] == "window", num_warps=pl["num_warps"],
-        num_stages=pl["fwd_stages"], maxnreg=pl["fwd_maxnreg"],
+        KVW=pl["block_kv"] == "window", num_warps=pl["block_warps"],
+        num_stages=pl["fwd_stages"], maxnreg=pl["block_maxnreg"],
     )
     return out
 

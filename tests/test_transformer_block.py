@@ -109,6 +109,11 @@ def test_block_key_defaults():
     assert kernels._plan(*args, torch.float32)["block_kv"] == "window"
     assert kernels._plan(*args, torch.bfloat16)["block_kv"] == "chunk"
     assert kernels._plan(*args, torch.float32, (("block_kv", "chunk"),))["block_kv"] == "chunk"
+    # the block's warps and register cap default to the forward's and take their own variant keys
+    pl = kernels._plan(*args, torch.float32)
+    assert (pl["block_warps"], pl["block_maxnreg"]) == (pl["num_warps"], pl["fwd_maxnreg"])
+    pl = kernels._plan(*args, torch.float32, (("block_maxnreg", 128), ("block_warps", 8)))
+    assert (pl["block_warps"], pl["block_maxnreg"], pl["num_warps"]) == (8, 128, 4)
 
 
 def test_attention_block_16bit_keys(interpret_triton):

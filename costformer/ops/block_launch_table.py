@@ -9,7 +9,8 @@ launch without a code change. Decided here:
 
   * The key is the exact shape ``[B, D, H, W]``, the shrunken window, the heads, the head dim and
     the products' dtype, and the card's name: another card or shape takes the kernel's defaults.
-  * Only the block kernel's own settings (``block_qsplit``, ``block_kv``, ``block_bm``) are applied;
+  * Only the block kernel's own settings (``block_qsplit``, ``block_kv``, ``block_bm``,
+    ``block_warps``, ``block_maxnreg``) are applied;
     they change the launch, never the result beyond rounding (the tests cover every value).
   * Any ``COSTFORMER_WA_BLOCK_*`` environment variable, or ``COSTFORMER_BLOCK_TABLE=0``, turns the
     table off, so a sweep's explicit settings are never overridden.
@@ -23,7 +24,7 @@ from pathlib import Path
 from typing import Optional
 
 TABLE_PATH = Path(__file__).with_name("block_launch_table.json")
-BLOCK_KEYS = ("block_qsplit", "block_kv", "block_bm")
+BLOCK_KEYS = ("block_qsplit", "block_kv", "block_bm", "block_warps", "block_maxnreg")
 MIN_GAIN = 0.03  # a variant must be at least 3 % faster than the default launch to be written
 
 
