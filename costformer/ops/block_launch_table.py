@@ -52,9 +52,9 @@ def _card(index: int) -> str:
 def block_variant(x, window, heads: int, head_dim: int, dtype) -> tuple:
     """The table's launch variant for a block call on ``x`` ``[B, D, H, W, C]`` (a sorted tuple of
     items, as the kernels' ``variant`` argument), or ``()``."""
-    if x.device.type != "cuda" or os.environ.get("COSTFORMER_BLOCK_TABLE", "1") == "0":
+    if x.device.type != "cuda" or not _load(str(TABLE_PATH)):  # no table: no per-call cost beyond this
         return ()
-    if any(k.startswith("COSTFORMER_WA_BLOCK_") for k in os.environ):
+    if os.environ.get("COSTFORMER_BLOCK_TABLE", "1") == "0" or any(k.startswith("COSTFORMER_WA_BLOCK_") for k in os.environ):
         return ()
     card = _card(x.device.index if x.device.index is not None else 0)
     return lookup(x.shape[:4], window, heads, head_dim, dtype, card, TABLE_PATH)
