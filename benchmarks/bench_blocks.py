@@ -182,20 +182,10 @@ def main():
                 torch.cuda.synchronize()
             return 0.0
 
+    from bench_window_attention import graphed as graph_replay
+
     def graphed(fn):
-        if args.once:
-            return fn
-        fn()
-        torch.cuda.synchronize()
-        s = torch.cuda.Stream()
-        s.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(s):
-            fn()
-        torch.cuda.current_stream().wait_stream(s)
-        g = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(g):
-            fn()
-        return g.replay
+        return fn if args.once else graph_replay(fn)
 
     def rel(a, b):
         return ((a.float() - b.float()).norm() / b.float().norm()).item()

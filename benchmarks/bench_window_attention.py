@@ -109,6 +109,21 @@ def copy_bandwidth():
     return 2 * (1 << 30) / (ms * 1e-3)  # bytes read + written per second
 
 
+def graphed(fn):
+    """``fn`` captured in a CUDA graph (after a warm-up on a side stream): its ``replay``."""
+    fn()
+    torch.cuda.synchronize()
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        fn()
+    torch.cuda.current_stream().wait_stream(s)
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        fn()
+    return g.replay
+
+
 def flex_attention_fn(case, dtype):
     """FlexAttention on the partitioned windows (torch roll/pad/partition copies + flex + reverse)."""
     from torch.nn.attention.flex_attention import flex_attention
@@ -235,19 +250,6 @@ def main():
 
     def bench(fn):
         return do_bench(fn, warmup=5, rep=30, return_mode="median")
-
-    def graphed(fn):
-        fn()
-        torch.cuda.synchronize()
-        s = torch.cuda.Stream()
-        s.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(s):
-            fn()
-        torch.cuda.current_stream().wait_stream(s)
-        g = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(g):
-            fn()
-        return g.replay
 
     if args.sweep or args.sweep_only:
         try:

@@ -51,6 +51,11 @@ def _ptxas(arch: int) -> str:
         return os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
 
 
+def _dot_pad(kern):
+    """The kernel file's ``_dot_pad(n, dtype)`` (older kernel files padded every dot to 16)."""
+    return getattr(kern, "_dot_pad", lambda n, dt: max(16, kern._next_pow2(n)))
+
+
 def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_stages: int, arch: int,
                 nvdisasm: str = "") -> dict:
     """Front end + ptxas for one configuration: registers, spill bytes, shared memory (or the error);
@@ -155,7 +160,7 @@ def configurations(kern, bench) -> list[tuple]:
                 ("_bwd_kernel", dict(common, BM=pl["bm"], DBIAS=True, ITERS=1), pl["bwd_warps"], 3),
             ]
             if c <= 64 and hasattr(kern, "_attn_block_kernel"):
-                pad = getattr(kern, "_dot_pad", lambda n, dt: max(16, kern._next_pow2(n)))  # older kernel files: 16
+                pad = _dot_pad(kern)
                 cp = pad(c, dtype)
                 for has_res in (True, False):
                     cfgs.append(("_attn_block_kernel", dict(common, C=c, CP=cp, BM=pl.get("block_bm", pl["bm"]),
@@ -198,8 +203,7 @@ def _embedding_cfgs(kern, prec: str, dtype=torch.float32) -> list[tuple]:
         return []
     out = []
     for k, n, norm_in, has_res in _embedding_shapes():
-        pad = getattr(kern, "_dot_pad", lambda n, dt: max(16, kern._next_pow2(n)))
-        kp, np_ = pad(k, dtype), pad(n, dtype)
+        kp, np_ = _dot_pad(kern)(k, dtype), _dot_pad(kern)(n, dtype)
         out.append(("_linear_norm_kernel", dict(K=k, KP=kp, N=n, NP=np_, BM=32 if kp * np_ <= 64 * 64 else 16,
                                                      NORM_IN=norm_in, HAS_RES=has_res, PREC=prec), 4, 3))
     return out

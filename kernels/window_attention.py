@@ -179,21 +179,30 @@ def _bias(bias_ptr, h, tq, tk, mask, N_PAD: tl.constexpr, BIAS: tl.constexpr, KE
 
 
 @triton.jit
-def _probs(qt, kT, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD: tl.constexpr, BIAS: tl.constexpr,
-           PREC: tl.constexpr):
-    """Softmax rows ``P`` ``[BM, BLOCK]`` (fp32) of ``scale·q kᵀ + B`` with the hard masks (``kT``:
-    the keys transposed, ``[HDP, BLOCK]``); a row with no admissible key is all zeros."""
-    allowed = (qkey[:, None] == kkey[None, :]) & qvalid[:, None]
-    s = _mm(qt, kT, PREC)
-    bias = _bias(bias_ptr, h, qlin, klin, allowed, N_PAD, BIAS)
+def _probs(a, b, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD: tl.constexpr, BIAS: tl.constexpr,
+           PREC: tl.constexpr, KEYS_FIRST: tl.constexpr = False):
+    """Softmax rows ``P`` ``[BM, BLOCK]`` (fp32) of ``scale·q kᵀ + B`` with the hard masks, from
+    ``a = q`` ``[BM, HDP]`` and ``b = kᵀ`` ``[HDP, BLOCK]``; a row with no admissible key is all zeros.
+    With ``KEYS_FIRST``, ``Pᵀ`` ``[BLOCK, BM]`` from ``a = k`` and ``b = qᵀ``: the backward's
+    orientation, so that its products ``Pᵀ·dO``, ``dSᵀ·Q`` and ``Kᵀ·dSᵀ`` take the dot results as
+    they come. (A dot result transposed and fed to another dot is what Triton 3.4-3.6 miscompiles
+    on Hopper for 16-bit operands: flash-linear-attention #826 saw wrong gradients, triton-lang/
+    triton #11366 an illegal shared-memory read.)"""
+    AX: tl.constexpr = 0 if KEYS_FIRST else 1  # the keys' axis
+    if KEYS_FIRST:
+        allowed = (kkey[:, None] == qkey[None, :]) & qvalid[None, :]
+    else:
+        allowed = (qkey[:, None] == kkey[None, :]) & qvalid[:, None]
+    s = _mm(a, b, PREC)
+    bias = _bias(bias_ptr, h, qlin, klin, allowed, N_PAD, BIAS, KEYS_FIRST)
     s = (s * scale + bias.to(tl.float32)) * 1.4426950408889634
     s = tl.where(allowed, s, float("-inf"))
-    m = tl.max(s, 1)
+    m = tl.max(s, AX)
     m = tl.where(m == float("-inf"), 0.0, m)
-    p = tl.exp2(s - m[:, None])
-    l = tl.sum(p, 1)
+    p = tl.exp2(s - tl.expand_dims(m, AX))
+    l = tl.sum(p, AX)
     inv = tl.where(l > 0.0, 1.0 / tl.where(l > 0.0, l, 1.0), 0.0)
-    return p * inv[:, None]
+    return p * tl.expand_dims(inv, AX)
 
 
 @triton.jit
@@ -215,27 +224,6 @@ def _online_step(qt, kT, vt, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale,
     l = l * alpha + tl.sum(p, 1)
     acc = acc * alpha[:, None] + _mm(p.to(vt.dtype), vt, PREC)
     return m_new, l, acc
-
-
-@triton.jit
-def _probs_t(kt, qT, bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD: tl.constexpr, BIAS: tl.constexpr,
-             PREC: tl.constexpr):
-    """:func:`_probs` transposed, ``Pᵀ`` ``[BLOCK, BM]`` (keys x queries) from ``k`` ``[BLOCK, HDP]``
-    and ``qᵀ`` ``[HDP, BM]``: the backward's orientation, so that its products ``Pᵀ·dO``, ``dSᵀ·Q``
-    and ``Kᵀ·dSᵀ`` take the dot results as they come. (A dot result transposed and fed to another
-    dot is what Triton 3.4-3.6 miscompiles on Hopper for 16-bit operands: flash-linear-attention
-    #826 saw wrong gradients, triton-lang/triton #11366 an illegal shared-memory read.)"""
-    allowed = (kkey[:, None] == qkey[None, :]) & qvalid[None, :]
-    s = _mm(kt, qT, PREC)
-    bias = _bias(bias_ptr, h, qlin, klin, allowed, N_PAD, BIAS, True)
-    s = (s * scale + bias.to(tl.float32)) * 1.4426950408889634
-    s = tl.where(allowed, s, float("-inf"))
-    m = tl.max(s, 0)
-    m = tl.where(m == float("-inf"), 0.0, m)
-    p = tl.exp2(s - m[None, :])
-    l = tl.sum(p, 0)
-    inv = tl.where(l > 0.0, 1.0 / tl.where(l > 0.0, l, 1.0), 0.0)
-    return p * inv[None, :]
 
 
 @triton.jit
@@ -331,8 +319,9 @@ def _bwd_kernel(
                 qt = _load_heads(q_ptr, qb * sqb + qd * sqd + qh * sqh + qw * sqw, sqc, h, qvalid, HD, HDP)
                 gt = _load_heads(do_ptr, qb * sgb + qd * sgd + qh * sgh + qw * sgw, sgc, h, qvalid, HD, HDP)
                 gt = gt.to(vt.dtype)
-                # keys x queries: every product takes the previous one's result untransposed (_probs_t)
-                p = _probs_t(kt, tl.trans(qt), bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD, BIAS, PREC)
+                # keys x queries: every product takes the previous one's result untransposed (_probs)
+                p = _probs(kt, tl.trans(qt), bias_ptr, h, qkey, qlin, qvalid, kkey, klin, scale, N_PAD, BIAS, PREC,
+                           True)
                 dp = _mm(vt, tl.trans(gt), PREC)
                 delta = tl.sum(p * dp, 0)
                 ds = p * (dp - delta[None, :])
@@ -745,7 +734,7 @@ def _head_keys_t(x, w_ptr, b_ptr, row0, HD: tl.constexpr, HDP: tl.constexpr, C: 
                  PREC: tl.constexpr):
     """:func:`_head_proj` transposed, ``[HDP, rows]``: one head's keys as the score product takes
     them. 16-bit products project ``xᵀ`` (a loaded, normalised tile), so no dot result is
-    transposed (see :func:`_probs_t`); fp32 transposes the projection, which that miscompile does
+    transposed (see :func:`_probs`); fp32 transposes the projection, which that miscompile does
     not touch and which spills less (compile_check.py, RRT E = 64: 204 against 792 bytes)."""
     if x.dtype == tl.float32:
         return tl.trans(_head_proj(x, w_ptr, b_ptr, row0, HD, HDP, C, CP, PREC))
