@@ -185,6 +185,34 @@ case "$part" in
     grep -h -E "^  [_a-z]+kernel|Duration|Registers Per|Achieved Occupancy|Theoretical Occupancy|Warp Cycles Per Issued|Compute \(SM\) Throughput|Memory Throughput|Block Limit|stalled|Issue Slots Busy" \
       "$OUT/ncu_wa.txt" "$OUT/ncu_block.txt" "$OUT/ncu_corr.txt" | cut -c1-200 | head -120
     ;;
+  run5)  # the eleventh session's first call: GPU tests (beside the block warm-up), the blocks in fp32 and bf16,
+    # the attention kernels' instruction mix, PatchmatchNet against CostFormer graphed, the correlation forward modes
+    # limits: bash gpu_session.sh run5 [tests blocks ncu e2e corr] (default 150 140 60 110 70)
+    bc=infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s2_D16/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rdact_s3_D48/damsa2_shift,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rrt_s2_D16_E16_shift,infer1152x864/rrt_s1_D8_E8_shift
+    ( step "${2:-150}" python -m pytest -q -rf --tb=short -m gpu tests/test_window_attention_triton.py \
+        tests/test_transformer_block.py tests/test_correlation_fused.py > "$OUT/tests.log" 2>&1 ) &
+    i=0; for c in ${bc//,/ }; do
+      ( timeout 100 python benchmarks/bench_blocks.py --once --variants --mlp --only "$c" > "$OUT/warm_$i.log" 2>&1 ) & i=$((i+1))
+    done
+    wait; cat "$OUT"/warm_*.log > "$OUT/blocks_warm.log"; rm -f "$OUT"/warm_*.log
+    grep -E "passed|failed|rc=|Error|assert" "$OUT/tests.log" | tail -12 | cut -c1-300
+    step "${3:-140}" python benchmarks/bench_blocks.py --variants --mlp --only "$bc" --budget-s $(( ${3:-140} * 4 / 5 )) \
+      --write-table "$OUT/block_launch_table.json" --out "$OUT/blocks.json" > "$OUT/blocks.log" 2>&1
+    grep -E "^(infer|per forward)|Error|rc=" "$OUT/blocks.log" | cut -c1-400 | tail -20
+    # instruction mix per opcode of the forward kernel and the attention block (RDACT stage 3, shifted 2x7x7)
+    m="--metrics sass__inst_executed_per_opcode,smsp__inst_executed.sum,sm__pipe_alu_cycles_active.avg.pct_of_peak_sustained_active,sm__pipe_fma_cycles_active.avg.pct_of_peak_sustained_active,sm__inst_executed_pipe_lsu.avg.pct_of_peak_sustained_active,smsp__inst_executed_pipe_xu.avg.pct_of_peak_sustained_active,sm__pipe_tensor_cycles_active.avg.pct_of_peak_sustained_active,l1tex__data_pipe_lsu_wavefronts_mem_shared.sum,smsp__average_warp_latency_issue_stalled_barrier,smsp__average_warp_latency_issue_stalled_short_scoreboard,smsp__average_warp_latency_issue_stalled_long_scoreboard,smsp__average_warp_latency_issue_stalled_mio_throttle,smsp__average_warp_latency_issue_stalled_math_pipe_throttle,smsp__average_warp_latency_issue_stalled_wait"
+    step "${4:-60}" ncu --clock-control none $m --print-metric-instances values -k "regex:_fwd_kernel|_attn_block_kernel" --launch-count 3 \
+      python benchmarks/bench_blocks.py --once --dtypes float32 --only infer1152x864/rdact_s3_D48/damsa1_shift > "$OUT/ncu_mix.txt" 2>&1
+    step 30 ncu --clock-control none $m --print-metric-instances values -k "regex:_fwd_kernel" --launch-count 1 \
+      python benchmarks/check_wa_case.py --case infer1152x864/rdact_s3_D48/damsa1_shift --dtype float32 >> "$OUT/ncu_mix.txt" 2>&1
+    grep -E "^  [_a-z]+kernel|inst_executed|pct|stalled|wavefronts" "$OUT/ncu_mix.txt" | cut -c1-600 | head -40
+    step "${5:-110}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
+      --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -12
+    step "${6:-70}" python benchmarks/bench_correlation.py --quick --compile none --cases pmn_stage1,pmn_stage2,pmn_stage3_D32,cas_stage1 \
+      --bwd-modes "" --out "$OUT/correlation.json" > "$OUT/corr.log" 2>&1
+    grep -E "^(pmn|cas)|FAILED|rc=|card" "$OUT/corr.log" | cut -c1-260 | tail -20
+    ;;
   corr)  # the correlation benchmark and the measured auto table
     step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
       --write-auto costformer/ops/auto_table.json > "$OUT/corr.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
