@@ -497,7 +497,18 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
         block_kv = "window" if block <= 64 else "chunk"
     block_qsplit = divisor(variant.get("block_qsplit") or int(os.environ.get("COSTFORMER_WA_BLOCK_QSPLIT", 0)) or 1,
                            block // block_bm)
+    # the row-wise kernels (forward_rows / the attention block's "rows" path): windows per program
+    # (G · N_PAD = 128 query rows), persistent programs per SM, warps; "fwd" picks the forward
+    # ("tiles": the tensor-core tile kernel above; "rows")
+    rows_g = max(1, (variant.get("rows_block") or int(os.environ.get("COSTFORMER_WA_ROWS_BLOCK", 0)) or _ROWS) // n_pad)
+    rows_per_sm = variant.get("rows_per_sm") or int(os.environ.get("COSTFORMER_WA_ROWS_PER_SM", 0)) or 8
+    rows_warps = variant.get("rows_warps") or int(os.environ.get("COSTFORMER_WA_ROWS_WARPS", 0)) or max(
+        1, min(4, rows_g * n_pad // 32))
+    fwd_impl = variant.get("fwd") or os.environ.get("COSTFORMER_WA_FWD") or "tiles"
+    if fwd_impl not in ("tiles", "rows"):
+        raise ValueError(f"COSTFORMER_WA_FWD must be 'tiles' or 'rows', got {fwd_impl!r}")
     return dict(
+        rows_g=rows_g, rows_per_sm=rows_per_sm, rows_warps=rows_warps, fwd_impl=fwd_impl,
         fwd_qsplit=fwd_qsplit, fwd_hsplit=fwd_hsplit, block_qsplit=block_qsplit, block_kv=block_kv,
         n=n, n_pad=n_pad, g=g, padded=(dp, hp, wp), nw=(nwd, nwh, nww), tsd=tsd, tsh=tsh, t0=t0,
         bm=bm, fwd_bm=fwd_bm, block_bm=block_bm, bn=bn, fwd_stages=fwd_stages, hdp=hdp, block=block,
@@ -610,6 +621,8 @@ def forward(q, k, v, bias_table, num_heads, window, shift, table_window, scale, 
     hd = c // num_heads
     pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, q.dtype,
                _freeze(variant, q.device))
+    if pl["fwd_impl"] == "rows":
+        return forward_rows(q, k, v, bias_table, num_heads, window, shift, table_window, scale, variant)
     out = torch.empty((b, d, h, w, c), dtype=q.dtype, device=q.device)
     if out.numel() == 0:
         return out
@@ -668,6 +681,163 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
             num_warps=4 if block >= 64 else 1,
         )
     return dq, dk, dv, dtable
+
+
+# ----------------------------------------------------------------------------------------------
+# Row-wise forward ("rows"): one query row per thread, the window's keys walked one at a time on
+# the CUDA cores. At head dims of 4-16 a tensor-core tile is mostly padding (a 2x7x7 window's 98
+# tokens fill 128 rows, its head dim of 4 a K of 8 or 16) and each tl.dot pays a round trip through
+# shared memory and a barrier; run 4's Nsight Compute saw the tile forward issue ~140 instructions
+# per score at 12.5 % occupancy (190 registers). Here a score costs its HD multiply-adds, one bias
+# load and the online-softmax update, only real keys are visited (N, not N_PAD), and a thread holds
+# its query, its output accumulator and three running scalars.
+#
+# The program's tile of G windows is first staged: its keys and values (all heads) and a key tag
+# (shift region, -1 for padding) are copied to a program-private scratch slot, so that the key loop
+# reads them at affine addresses; a barrier (bar.sync: global writes of the CTA become visible to
+# it) separates the copy from the loop and the loop from the next tile's copy. Programs are
+# persistent (``P`` slots, tiles ``pid, pid + P, ...``), so the scratch is ``P × BLOCK × C``.
+
+_ROWS = 128  # query rows per program of the row-wise kernels: G = max(1, _ROWS // N_PAD) windows
+_LOG2E = 1.4426950408889634
+
+
+@triton.jit
+def _rows_lin(t, N: tl.constexpr, BIAS: tl.constexpr):
+    """The table-linear position ``d·TSD + h·TSH + w`` of in-window index ``t`` (0 past ``N``)."""
+    if BIAS[0] == 1:
+        t = tl.where(t < N, t, 0)
+        return (t // (BIAS[2] * BIAS[3])) * BIAS[4] + ((t // BIAS[3]) % BIAS[2]) * BIAS[5] + t % BIAS[3]
+    else:
+        return t
+
+
+@triton.jit
+def _rows_attend(qh, qkey, qlin, gbase, ks_ptr, vs_ptr, tag_ptr, bias_ptr, h,
+                 WIN: tl.constexpr, BIAS: tl.constexpr, C: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr,
+                 N_PAD: tl.constexpr, BLOCK: tl.constexpr):
+    """``softmax(q kᵀ + B) v`` of one head for every row (eqs. 9 / 11), ``qh`` ``[BLOCK, HDP]``
+    already scaled by ``scale·log2(e)``; keys ``gbase + j`` of the staged slot (``[BLOCK, C]``
+    keys / values, ``[BLOCK]`` tags), ``j`` over the window's N tokens in (d, h, w) order.
+    Online softmax one key at a time, base 2; the running max starts at -1e30, so a row whose keys
+    are all masked keeps ``l = 0`` and returns zeros, and no ``-inf - -inf`` is ever formed."""
+    WD: tl.constexpr = WIN[1]
+    WH: tl.constexpr = WIN[2]
+    WW: tl.constexpr = WIN[3]
+    c = tl.arange(0, HDP)
+    cm = (c < HD)[None, :]
+    m = tl.full([BLOCK], -1.0e30, dtype=tl.float32)
+    l = tl.full([BLOCK], 0.0, dtype=tl.float32)  # (tl.zeros, itself a jit function, fails in an interpreted helper)
+    acc = tl.full([BLOCK, HDP], 0.0, dtype=tl.float32)
+    for kd in range(WD):
+        for kh in range(WH):
+            for kw in tl.static_range(WW):
+                krow = gbase + (kd * WH + kh) * WW + kw
+                kp = krow[:, None] * C + (h * HD + c)[None, :]
+                kj = tl.load(ks_ptr + kp, mask=cm, other=0.0).to(tl.float32)
+                vj = tl.load(vs_ptr + kp, mask=cm, other=0.0).to(tl.float32)
+                s = tl.sum(qh * kj, 1)
+                if BIAS[0] == 1:  # the [T, NH] table, row lin_q - lin_k + T0
+                    lk = kd * BIAS[4] + kh * BIAS[5] + kw
+                    s += tl.load(bias_ptr + (qlin + (BIAS[6] - lk)) * BIAS[1] + h).to(tl.float32) * 1.4426950408889634
+                else:  # the dense [NH, N_PAD, N_PAD] tile of dense_bias()
+                    s += tl.load(bias_ptr + (h * N_PAD + qlin) * N_PAD + (kd * WH + kh) * WW + kw).to(
+                        tl.float32) * 1.4426950408889634
+                s = tl.where(tl.load(tag_ptr + krow) == qkey, s, float("-inf"))
+                m_new = tl.maximum(m, s)
+                alpha = tl.exp2(m - m_new)
+                p = tl.exp2(s - m_new)
+                l = l * alpha + p
+                acc = acc * alpha[:, None] + p[:, None] * vj
+                m = m_new
+    return _finish(acc, l)
+
+
+@triton.jit
+def _rows_stage(ks_ptr, vs_ptr, tag_ptr, r, k_ptr, koff, skc, v_ptr, voff, svc, key, valid,
+                C: tl.constexpr, CP: tl.constexpr):
+    """Copy the tile's keys and values (rows ``r``, all C channels) and their tags to the slot."""
+    cc = tl.arange(0, CP)
+    cm = (cc < C)[None, :]
+    kx = tl.load(k_ptr + koff[:, None] + cc[None, :] * skc, mask=valid[:, None] & cm, other=0.0)
+    vx = tl.load(v_ptr + voff[:, None] + cc[None, :] * svc, mask=valid[:, None] & cm, other=0.0)
+    tl.store(ks_ptr + r[:, None] * C + cc[None, :], kx, mask=cm)
+    tl.store(vs_ptr + r[:, None] * C + cc[None, :], vx, mask=cm)
+    tl.store(tag_ptr + r, tl.where(valid, key, -1))
+
+
+@triton.jit(do_not_specialize=_NOSPEC_FWD + ["n_tiles"])
+def _fwd_rows_kernel(
+    q_ptr, k_ptr, v_ptr, o_ptr, bias_ptr, ks_ptr, vs_ptr, tag_ptr,
+    sqb, sqd, sqh, sqw, sqc,
+    skb, skd, skh, skw, skc,
+    svb, svd, svh, svw, svc,
+    sob, sod, soh, sow, soc,
+    n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, n_tiles,
+    WIN: tl.constexpr, BIAS: tl.constexpr,
+    NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
+    N_PAD: tl.constexpr, G: tl.constexpr,
+):
+    """Persistent row-wise forward: tiles ``pid, pid + P, ...`` of G windows (BLOCK = G·N_PAD rows,
+    one query each); scratch slot ``pid`` of ``ks``/``vs`` ``[P, BLOCK, C]`` and ``tag`` ``[P, BLOCK]``."""
+    BLOCK: tl.constexpr = G * N_PAD
+    pid = tl.program_id(0)
+    r = tl.arange(0, BLOCK)
+    ks = ks_ptr + pid.to(tl.int64) * (BLOCK * C)
+    vs = vs_ptr + pid.to(tl.int64) * (BLOCK * C)
+    tags = tag_ptr + pid.to(tl.int64) * BLOCK
+    if G == 1:
+        gbase = r * 0
+    else:
+        gbase = (r // N_PAD) * N_PAD
+    geo = (n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP)
+    for tile in range(pid, n_tiles, tl.num_programs(0)):
+        key, t, b, od, oh, ow, valid = _tokens(r, tile, geo, WIN, G, N_PAD)
+        _rows_stage(ks, vs, tags, r, k_ptr, b * skb + od * skd + oh * skh + ow * skw, skc,
+                    v_ptr, b * svb + od * svd + oh * svh + ow * svw, svc, key, valid, C, CP)
+        tl.debug_barrier()
+        qlin = _rows_lin(t, WIN[0], BIAS)
+        qoff = b * sqb + od * sqd + oh * sqh + ow * sqw
+        ooff = b * sob + od * sod + oh * soh + ow * sow
+        for h in range(NH):
+            qh = _load_heads(q_ptr, qoff, sqc, h, valid, HD, HDP).to(tl.float32) * (scale * 1.4426950408889634)
+            o = _rows_attend(qh, key, qlin, gbase, ks, vs, tags, bias_ptr, h, WIN, BIAS, C, HD, HDP, N_PAD, BLOCK)
+            _store_heads(o_ptr, ooff, soc, h, valid, o, HD, HDP)
+        tl.debug_barrier()
+
+
+def _rows_programs(n_tiles: int, device: torch.device, per_sm: int) -> int:
+    """Persistent programs of the row-wise kernels: ``per_sm`` per SM (4 on the CPU), at most one per tile."""
+    sms = _num_sms(device)
+    return max(1, min(n_tiles, sms * per_sm if device.type == "cuda" else 4))
+
+
+def forward_rows(q, k, v, bias_table, num_heads, window, shift, table_window, scale, variant=()):
+    """:func:`forward` by the row-wise kernel (same arguments and result)."""
+    b, d, h, w, c = q.shape
+    hd = c // num_heads
+    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, q.dtype,
+               _freeze(variant, q.device))
+    out = torch.empty((b, d, h, w, c), dtype=q.dtype, device=q.device)
+    if out.numel() == 0:
+        return out
+    n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (q, k, v, out))
+    bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
+    g = pl["rows_g"]
+    block = g * pl["n_pad"]
+    n_tiles = -(-n_windows // g)
+    n_prog = _rows_programs(n_tiles, q.device, pl["rows_per_sm"])
+    ks = torch.empty((n_prog, block, c), dtype=q.dtype, device=q.device)
+    vs = torch.empty_like(ks)
+    tags = torch.empty((n_prog, block), dtype=torch.int32, device=q.device)
+    _fwd_rows_kernel[(n_prog,)](
+        q, k, v, out, bias_arg, ks, vs, tags,
+        *q.stride(), *k.stride(), *v.stride(), *out.stride(),
+        *args, n_tiles, **geom, BIAS=bias_kind,
+        NH=num_heads, HD=hd, HDP=_next_pow2(hd), C=c, CP=_next_pow2(c), N_PAD=pl["n_pad"], G=g,
+        num_warps=pl["rows_warps"], num_stages=1,
+    )
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
