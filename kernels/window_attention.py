@@ -734,8 +734,12 @@ def _rows_attend(qh, qkey, qlin, gbase, ks_ptr, vs_ptr, tag_ptr, bias_ptr, h,
             for kw in tl.static_range(WW):
                 krow = gbase + (kd * WH + kh) * WW + kw
                 kp = krow[:, None] * C + (h * HD + c)[None, :]
-                kj = tl.load(ks_ptr + kp, mask=cm, other=0.0).to(tl.float32)
-                vj = tl.load(vs_ptr + kp, mask=cm, other=0.0).to(tl.float32)
+                if HD == HDP:  # no channel mask: a mask of unknown constancy keeps Triton from vectorising
+                    kj = tl.load(ks_ptr + kp).to(tl.float32)
+                    vj = tl.load(vs_ptr + kp).to(tl.float32)
+                else:
+                    kj = tl.load(ks_ptr + kp, mask=cm, other=0.0).to(tl.float32)
+                    vj = tl.load(vs_ptr + kp, mask=cm, other=0.0).to(tl.float32)
                 s = tl.sum(qh * kj, 1)
                 if BIAS[0] == 1:  # the [T, NH] table, row lin_q - lin_k + T0
                     lk = kd * BIAS[4] + kh * BIAS[5] + kw
@@ -754,15 +758,31 @@ def _rows_attend(qh, qkey, qlin, gbase, ks_ptr, vs_ptr, tag_ptr, bias_ptr, h,
 
 
 @triton.jit
+def _rows_load(ptr, off, sc, valid, K: tl.constexpr, KP: tl.constexpr):
+    """``[rows, KP]`` channels ``0 … K-1`` of the rows at ``off`` (channel stride ``sc``); zeros on invalid rows."""
+    cc = tl.arange(0, KP)
+    if K == KP:
+        return tl.load(ptr + off[:, None] + cc[None, :] * sc, mask=valid[:, None], other=0.0)
+    else:
+        return tl.load(ptr + off[:, None] + cc[None, :] * sc, mask=valid[:, None] & (cc < K)[None, :], other=0.0)
+
+
+@triton.jit
+def _rows_put(ptr, off, sc, valid, x, K: tl.constexpr, KP: tl.constexpr):
+    cc = tl.arange(0, KP)
+    if K == KP:
+        tl.store(ptr + off[:, None] + cc[None, :] * sc, x.to(ptr.dtype.element_ty), mask=valid[:, None])
+    else:
+        tl.store(ptr + off[:, None] + cc[None, :] * sc, x.to(ptr.dtype.element_ty), mask=valid[:, None] & (cc < K)[None, :])
+
+
+@triton.jit
 def _rows_stage(ks_ptr, vs_ptr, tag_ptr, r, k_ptr, koff, skc, v_ptr, voff, svc, key, valid,
                 C: tl.constexpr, CP: tl.constexpr):
     """Copy the tile's keys and values (rows ``r``, all C channels) and their tags to the slot."""
-    cc = tl.arange(0, CP)
-    cm = (cc < C)[None, :]
-    kx = tl.load(k_ptr + koff[:, None] + cc[None, :] * skc, mask=valid[:, None] & cm, other=0.0)
-    vx = tl.load(v_ptr + voff[:, None] + cc[None, :] * svc, mask=valid[:, None] & cm, other=0.0)
-    tl.store(ks_ptr + r[:, None] * C + cc[None, :], kx, mask=cm)
-    tl.store(vs_ptr + r[:, None] * C + cc[None, :], vx, mask=cm)
+    everyone = r >= 0
+    _rows_put(ks_ptr, r * C, 1, everyone, _rows_load(k_ptr, koff, skc, valid, C, CP), C, CP)
+    _rows_put(vs_ptr, r * C, 1, everyone, _rows_load(v_ptr, voff, svc, valid, C, CP), C, CP)
     tl.store(tag_ptr + r, tl.where(valid, key, -1))
 
 
@@ -800,9 +820,9 @@ def _fwd_rows_kernel(
         qoff = b * sqb + od * sqd + oh * sqh + ow * sqw
         ooff = b * sob + od * sod + oh * soh + ow * sow
         for h in range(NH):
-            qh = _load_heads(q_ptr, qoff, sqc, h, valid, HD, HDP).to(tl.float32) * (scale * 1.4426950408889634)
+            qh = _rows_load(q_ptr + h * HD * sqc, qoff, sqc, valid, HD, HDP).to(tl.float32) * (scale * 1.4426950408889634)
             o = _rows_attend(qh, key, qlin, gbase, ks, vs, tags, bias_ptr, h, WIN, BIAS, C, HD, HDP, N_PAD, BLOCK)
-            _store_heads(o_ptr, ooff, soc, h, valid, o, HD, HDP)
+            _rows_put(o_ptr + h * HD * soc, ooff, soc, valid, o, HD, HDP)
         tl.debug_barrier()
 
 
