@@ -165,14 +165,25 @@ def flex_attention_fn(case, dtype):
 SWEEP_CASES = "infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s3_D32_E64_shift"
 
 
-def sweep(bench, cases=SWEEP_CASES, fwd_only=False):
+ROWS_VARIANTS = [dict(fwd="rows"), dict(fwd="rows", rows_per_sm=4), dict(fwd="rows", rows_per_sm=16),
+                 dict(fwd="rows", rows_block=64), dict(fwd="rows", rows_block=256, rows_warps=8),
+                 dict(fwd="rows", bias="dense")]
+
+
+def rel_err(a, b):
+    a, b = a.double(), b.double()
+    return ((a - b).norm() / b.norm().clamp_min(1e-30)).item()
+
+
+def sweep(bench, cases=SWEEP_CASES, fwd_only=False, rows_only=False):
     """Kernel variants at RDACT stage 1 (1152x864, DA-MSA1 shifted) and the RRT E=64 layer
-    (or ``cases``); ``fwd_only``: the forward's variants only."""
+    (or ``cases``); ``fwd_only``: the forward's variants only; ``rows_only``: the forward's
+    row-wise variants only (each with its error against the default forward)."""
     from costformer.ops.window_attention import _triton_kernels, effective_window
 
     kern = _triton_kernels("cuda")
     rows = []
-    picks = [c for c in paper_cases(False) if c["name"] in cases.split(",")]
+    picks = [c for c in paper_cases(True) if c["name"] in cases.split(",")]
     for case in picks:
         for dtype in (torch.float32, torch.bfloat16):
             base, q, k, v, table = make_inputs(case, dtype)
@@ -193,19 +204,25 @@ def sweep(bench, cases=SWEEP_CASES, fwd_only=False):
             if dtype == torch.float32:
                 # plain tf32; the head dim padded to 16 columns as before the tenth session (now 8 in fp32)
                 fwd_variants += [dict(fwd_bm=64, bn=32, fp32="tf32"), dict(fwd_bm=64, bn=32, min_k=16)]
+            # the row-wise forward (one query per thread, CUDA cores): programs per SM, warps, bias layouts
+            fwd_variants = ROWS_VARIANTS + ([] if rows_only else fwd_variants)
+            base_out = kern.forward(q, k, v, table, case["heads"], win, shift, case["window"], hd**-0.5)
             for var in fwd_variants:
+                err = None
                 try:
-                    t = bench(lambda: kern.forward(q, k, v, table, case["heads"], win, shift, case["window"], hd**-0.5, var))
+                    run = lambda: kern.forward(q, k, v, table, case["heads"], win, shift, case["window"], hd**-0.5, var)  # noqa: E731
+                    err = rel_err(run(), base_out)
+                    t = bench(run)
                 except Exception as e:
                     t = repr(e)[:200]
-                rows.append(dict(case=case["name"], dtype=str(dtype), dir="fwd", variant=var, ms=t))
+                rows.append(dict(case=case["name"], dtype=str(dtype), dir="fwd", variant=var, ms=t, err_vs_default=err))
                 print("sweep", rows[-1], flush=True)
             bwd_variants = [dict(bm=32, bwd_warps=4), dict(bm=32, bwd_warps=8), dict(bm=16, bwd_warps=4),
                             dict(bm=16, bwd_warps=8), dict(bm=32, bwd_warps=8, bwd_maxnreg=255), dict(bm=32, bias="dense"),
                             dict(bm=32, bwd_per_sm=1), dict(bm=32, bwd_per_sm=2), dict(bm=32, bwd_per_sm=8)]
             if dtype == torch.float32:
                 bwd_variants.append(dict(bm=32, min_k=16))
-            for var in [] if fwd_only else bwd_variants:
+            for var in [] if fwd_only or rows_only else bwd_variants:
                 try:
                     t = bench(lambda: kern.backward(g, q, k, v, table, case["heads"], win, shift, case["window"],
                                                     hd**-0.5, True, var))
@@ -230,6 +247,7 @@ def main():
     ap.add_argument("--include-faults", action="store_true", help="also run the cases of KNOWN_FAULTS")
     ap.add_argument("--sweep-cases", default=SWEEP_CASES, help="comma-separated case names of the sweep")
     ap.add_argument("--sweep-fwd-only", action="store_true", help="the sweep's forward variants only")
+    ap.add_argument("--sweep-rows-only", action="store_true", help="the sweep's row-wise forward variants only")
     args = ap.parse_args()
 
     import triton
@@ -253,7 +271,7 @@ def main():
 
     if args.sweep or args.sweep_only:
         try:
-            result["sweep"] = sweep(bench, args.sweep_cases, args.sweep_fwd_only)
+            result["sweep"] = sweep(bench, args.sweep_cases, args.sweep_fwd_only, args.sweep_rows_only)
         except Exception as e:
             print("sweep FAILED", repr(e)[:300], flush=True)
         out_path.write_text(json.dumps(result, indent=1))

@@ -213,6 +213,16 @@ case "$part" in
       --bwd-modes "" --out "$OUT/correlation.json" > "$OUT/corr.log" 2>&1
     grep -E "^(pmn|cas)|FAILED|rc=|card" "$OUT/corr.log" | cut -c1-260 | tail -20
     ;;
+  rows)  # the row-wise forward against the tile forward (sweep, errors against it), then run5's e2e
+    # limits: bash gpu_session.sh rows [sweep e2e] (default 200 110)
+    rc=infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rdact_s1_D8/damsa2_shift,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rrt_s1_D8_E8_shift,large/20000win_2x7x7_1x8,large/20000win_2x7x7_2x32
+    step "${2:-200}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
+      --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
+    grep -E "^sweep|FAILED|rc=" "$OUT/rows.log" | sed -e "s/'dtype': 'torch\.//" | cut -c1-200 | tail -90
+    step "${3:-110}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
+      --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -12
+    ;;
   corr)  # the correlation benchmark and the measured auto table
     step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
       --write-auto costformer/ops/auto_table.json > "$OUT/corr.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
