@@ -507,8 +507,11 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     fwd_impl = variant.get("fwd") or os.environ.get("COSTFORMER_WA_FWD") or "tiles"
     if fwd_impl not in ("tiles", "rows"):
         raise ValueError(f"COSTFORMER_WA_FWD must be 'tiles' or 'rows', got {fwd_impl!r}")
+    block_impl = variant.get("block") or os.environ.get("COSTFORMER_WA_BLOCK") or "tiles"
+    if block_impl not in ("tiles", "rows"):
+        raise ValueError(f"COSTFORMER_WA_BLOCK must be 'tiles' or 'rows', got {block_impl!r}")
     return dict(
-        rows_g=rows_g, rows_per_sm=rows_per_sm, rows_warps=rows_warps, fwd_impl=fwd_impl,
+        rows_g=rows_g, rows_per_sm=rows_per_sm, rows_warps=rows_warps, fwd_impl=fwd_impl, block_impl=block_impl,
         fwd_qsplit=fwd_qsplit, fwd_hsplit=fwd_hsplit, block_qsplit=block_qsplit, block_kv=block_kv,
         n=n, n_pad=n_pad, g=g, padded=(dp, hp, wp), nw=(nwd, nwh, nww), tsd=tsd, tsh=tsh, t0=t0,
         bm=bm, fwd_bm=fwd_bm, block_bm=block_bm, bn=bn, fwd_stages=fwd_stages, hdp=hdp, block=block,
@@ -1002,6 +1005,64 @@ def _attn_block_kernel(
                  mask=qvalid[:, None] & (cc < C)[None, :])
 
 
+@triton.jit(do_not_specialize=_GEOM + ["sxb", "sxd", "sxh", "sxw", "srb", "srd", "srh", "srw", "eps", "n_tiles"])
+def _attn_block_rows_kernel(
+    x_ptr, res_ptr, o_ptr, lnw_ptr, lnb_ptr, wqkv_ptr, bqkv_ptr, wp_ptr, bp_ptr, bias_ptr, scr_ptr, tag_ptr,
+    sxb, sxd, sxh, sxw, srb, srd, srh, srw,
+    n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, eps, n_tiles,
+    WIN: tl.constexpr, BIAS: tl.constexpr,
+    NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
+    N_PAD: tl.constexpr, G: tl.constexpr, PREC: tl.constexpr, HAS_RES: tl.constexpr,
+):
+    """The attention block of :func:`_attn_block_kernel` with the row-wise attention: per tile,
+    ``LN`` and the q, k, v projections of all rows (tensor-core products of ``[BLOCK, C]`` by
+    ``[C, C]``) go to the program's scratch slot ``scr[pid]`` ``[4, BLOCK, C]`` (q, k, v, o) in the
+    weights' dtype, as the unfused layer rounds them; then each head walks its keys
+    (:func:`_rows_attend`) and writes o; then ``proj`` [+ res] of o. Persistent, as
+    :func:`_fwd_rows_kernel`; two barriers per tile (after the projections, after the attention)."""
+    BLOCK: tl.constexpr = G * N_PAD
+    pid = tl.program_id(0)
+    r = tl.arange(0, BLOCK)
+    cc = tl.arange(0, CP)
+    slot = scr_ptr + pid.to(tl.int64) * (4 * BLOCK * C)
+    qs = slot
+    ks = slot + BLOCK * C
+    vs = slot + 2 * BLOCK * C
+    os_ = slot + 3 * BLOCK * C
+    tags = tag_ptr + pid.to(tl.int64) * BLOCK
+    if G == 1:
+        gbase = r * 0
+    else:
+        gbase = (r // N_PAD) * N_PAD
+    everyone = r >= 0
+    geo = (n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP)
+    for tile in range(pid, n_tiles, tl.num_programs(0)):
+        key, t, b, od, oh, ow, valid = _tokens(r, tile, geo, WIN, G, N_PAD)
+        xn = _layer_norm_rows(_load_rows(x_ptr, b * sxb + od * sxd + oh * sxh + ow * sxw, 1, valid, C, CP),
+                              lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
+        q = _mm(xn, _weight_t(wqkv_ptr, 0, C, CP, C, CP), PREC) + _vec(bqkv_ptr, 0, C, CP)[None, :]
+        _rows_put(qs, r * C, 1, everyone, q, C, CP)
+        k = _mm(xn, _weight_t(wqkv_ptr, C, C, CP, C, CP), PREC) + _vec(bqkv_ptr, C, C, CP)[None, :]
+        _rows_put(ks, r * C, 1, everyone, k, C, CP)
+        v = _mm(xn, _weight_t(wqkv_ptr, 2 * C, C, CP, C, CP), PREC) + _vec(bqkv_ptr, 2 * C, C, CP)[None, :]
+        _rows_put(vs, r * C, 1, everyone, v, C, CP)
+        tl.store(tags + r, tl.where(valid, key, -1))
+        tl.debug_barrier()
+        qlin = _rows_lin(t, WIN[0], BIAS)
+        for h in range(NH):
+            qh = _rows_load(qs + h * HD, r * C, 1, everyone, HD, HDP).to(tl.float32) * (scale * 1.4426950408889634)
+            o = _rows_attend(qh, key, qlin, gbase, ks, vs, tags, bias_ptr, h, WIN, BIAS, C, HD, HDP, N_PAD, BLOCK)
+            _rows_put(os_ + h * HD, r * C, 1, everyone, o, HD, HDP)
+        tl.debug_barrier()
+        o = _rows_load(os_, r * C, 1, everyone, C, CP)
+        out = _mm(o, _weight_t(wp_ptr, 0, C, CP, C, CP), PREC) + _vec(bp_ptr, 0, C, CP)[None, :]
+        if HAS_RES:
+            out += _load_rows(res_ptr, b * srb + od * srd + oh * srh + ow * srw, 1, valid, C, CP)
+        ooff = (((b * D + od) * H + oh) * W + ow) * C
+        tl.store(o_ptr + ooff[:, None] + cc[None, :], out.to(o_ptr.dtype.element_ty),
+                 mask=valid[:, None] & (cc < C)[None, :])
+
+
 @triton.jit(do_not_specialize=["M", "eps"])
 def _mlp_block_kernel(x_ptr, o_ptr, lnw_ptr, lnb_ptr, w1_ptr, b1_ptr, w2_ptr, b2_ptr, M, eps,
                       C: tl.constexpr, CP: tl.constexpr, HID: tl.constexpr, HIDP: tl.constexpr, BM: tl.constexpr,
@@ -1034,6 +1095,21 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
     res = residual if residual is not None else x
     n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (x, res, out))
     bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
+    if pl["block_impl"] == "rows":
+        g = pl["rows_g"]
+        block = g * pl["n_pad"]
+        n_tiles = -(-n_windows // g)
+        n_prog = _rows_programs(n_tiles, x.device, pl["rows_per_sm"])
+        scr = torch.empty((n_prog, 4, block, c), dtype=qkv_weight.dtype, device=x.device)
+        tags = torch.empty((n_prog, block), dtype=torch.int32, device=x.device)
+        _attn_block_rows_kernel[(n_prog,)](
+            x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_arg, scr, tags,
+            *x.stride()[:4], *res.stride()[:4], *args, float(eps), n_tiles, **geom, BIAS=bias_kind,
+            NH=num_heads, HD=hd, HDP=_next_pow2(hd), C=c, CP=_dot_pad(c, qkv_weight.dtype, dict(variant).get("min_k", 0)),
+            N_PAD=pl["n_pad"], G=g, PREC=pl["prec"], HAS_RES=residual is not None,
+            num_warps=pl["rows_warps"], num_stages=1,
+        )
+        return out
     n_tiles = -(-n_windows // pl["g"])
     _attn_block_kernel[(n_tiles, pl["block_qsplit"])](
         x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias,
