@@ -59,6 +59,11 @@ BLOCK_VARIANTS = [
     {"block_maxnreg": 168},
     {"block_maxnreg": 128},
     {"block_warps": 8, "block_bm": 64},
+    # the row-wise block (one query per thread, CUDA cores; the eleventh session)
+    {"block": "rows"},
+    {"block": "rows", "rows_per_sm": 4},
+    {"block": "rows", "rows_per_sm": 16},
+    {"block": "rows", "rows_block": 256, "rows_warps": 8},
 ]
 
 

@@ -507,9 +507,13 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     fwd_impl = variant.get("fwd") or os.environ.get("COSTFORMER_WA_FWD") or "tiles"
     if fwd_impl not in ("tiles", "rows"):
         raise ValueError(f"COSTFORMER_WA_FWD must be 'tiles' or 'rows', got {fwd_impl!r}")
+    if head_dim > 16:  # the row-wise kernels hold at most 4 chunks of 4 channels per row
+        fwd_impl = "tiles"
     block_impl = variant.get("block") or os.environ.get("COSTFORMER_WA_BLOCK") or "tiles"
     if block_impl not in ("tiles", "rows"):
         raise ValueError(f"COSTFORMER_WA_BLOCK must be 'tiles' or 'rows', got {block_impl!r}")
+    if head_dim > 16:
+        block_impl = "tiles"
     return dict(
         rows_g=rows_g, rows_per_sm=rows_per_sm, rows_warps=rows_warps, fwd_impl=fwd_impl, block_impl=block_impl,
         fwd_qsplit=fwd_qsplit, fwd_hsplit=fwd_hsplit, block_qsplit=block_qsplit, block_kv=block_kv,
@@ -716,34 +720,84 @@ def _rows_lin(t, N: tl.constexpr, BIAS: tl.constexpr):
 
 
 @triton.jit
-def _rows_attend(qh, qkey, qlin, gbase, ks_ptr, vs_ptr, tag_ptr, bias_ptr, h,
-                 WIN: tl.constexpr, BIAS: tl.constexpr, C: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr,
-                 N_PAD: tl.constexpr, BLOCK: tl.constexpr):
-    """``softmax(q kᵀ + B) v`` of one head for every row (eqs. 9 / 11), ``qh`` ``[BLOCK, HDP]``
-    already scaled by ``scale·log2(e)``; keys ``gbase + j`` of the staged slot (``[BLOCK, C]``
-    keys / values, ``[BLOCK]`` tags), ``j`` over the window's N tokens in (d, h, w) order.
-    Online softmax one key at a time, base 2; the running max starts at -1e30, so a row whose keys
-    are all masked keeps ``l = 0`` and returns zeros, and no ``-inf - -inf`` is ever formed."""
+def _rows_chunk(ptr, off, sc, valid, c0: tl.constexpr, K: tl.constexpr, CW: tl.constexpr):
+    """``[rows, CW]`` channels ``c0 … c0+CW-1`` (those below K) of the rows at ``off``, as fp32."""
+    c = c0 + tl.arange(0, CW)
+    if c0 + CW <= K:
+        return tl.load(ptr + off[:, None] + c[None, :] * sc, mask=valid[:, None], other=0.0).to(tl.float32)
+    else:
+        return tl.load(ptr + off[:, None] + c[None, :] * sc, mask=valid[:, None] & (c < K)[None, :],
+                       other=0.0).to(tl.float32)
+
+
+@triton.jit
+def _rows_chunk_put(ptr, off, sc, valid, x, c0: tl.constexpr, K: tl.constexpr, CW: tl.constexpr):
+    c = c0 + tl.arange(0, CW)
+    if c0 + CW <= K:
+        tl.store(ptr + off[:, None] + c[None, :] * sc, x.to(ptr.dtype.element_ty), mask=valid[:, None])
+    else:
+        tl.store(ptr + off[:, None] + c[None, :] * sc, x.to(ptr.dtype.element_ty), mask=valid[:, None] & (c < K)[None, :])
+
+
+@triton.jit
+def _rows_key(ks_ptr, krow, c0: tl.constexpr, HD: tl.constexpr, C: tl.constexpr, CW: tl.constexpr):
+    """Key (or value) channels ``c0 … c0+CW-1`` of head-local dim HD at staged rows ``krow`` ([rows, CW])."""
+    c = c0 + tl.arange(0, CW)
+    if c0 + CW <= HD:  # no channel mask: a mask of unknown constancy keeps Triton from vectorising
+        return tl.load(ks_ptr + krow[:, None] * C + c[None, :])
+    else:
+        return tl.load(ks_ptr + krow[:, None] * C + c[None, :], mask=(c < HD)[None, :], other=0.0)
+
+
+@triton.jit
+def _rows_head(q_ptr, qoff, sqc, o_ptr, ooff, soc, qvalid, qkey, qlin, gbase, ks_ptr, vs_ptr, tag_ptr, bias_ptr, h,
+               qscale, WIN: tl.constexpr, BIAS: tl.constexpr, C: tl.constexpr, HD: tl.constexpr, N_PAD: tl.constexpr,
+               BLOCK: tl.constexpr, CW: tl.constexpr):
+    """One head of every row: ``o = softmax(q kᵀ + B) v`` (eqs. 9 / 11) for the queries at
+    ``q_ptr + qoff`` (channels ``h·HD …``, stride ``sqc``; scaled by ``qscale = scale·log2(e)``),
+    written at ``o_ptr + ooff`` for valid rows. Keys ``gbase + j`` of the staged slot
+    (``ks``/``vs`` ``[BLOCK, C]`` fp32 with the head's channels at ``h·HD``; ``tag`` ``[BLOCK]``),
+    ``j`` over the window's N tokens in (d, h, w) order. Online softmax one key at a time, base 2;
+    the running max starts at -1e30, so a row whose keys are all masked keeps ``l = 0`` and returns
+    zeros, and no ``-inf - -inf`` is ever formed.
+
+    The head dim is held in up to four chunks of CW channels (q0..q3, acc0..acc3; HD ≤ 4·CW), each
+    a ``[BLOCK, CW]`` tile with a whole row in one thread: one tile of HD channels would be split
+    over threads by Triton's layouts at HD > CW, and every score would pay shuffles and a barrier."""
     WD: tl.constexpr = WIN[1]
     WH: tl.constexpr = WIN[2]
     WW: tl.constexpr = WIN[3]
-    c = tl.arange(0, HDP)
-    cm = (c < HD)[None, :]
+    NC: tl.constexpr = (HD + CW - 1) // CW
+    q_ptr = q_ptr + h * HD * sqc
+    q0 = _rows_chunk(q_ptr, qoff, sqc, qvalid, 0, HD, CW) * qscale
+    q1 = q0
+    q2 = q0
+    q3 = q0
+    if NC > 1:
+        q1 = _rows_chunk(q_ptr, qoff, sqc, qvalid, CW, HD, CW) * qscale
+    if NC > 2:
+        q2 = _rows_chunk(q_ptr, qoff, sqc, qvalid, 2 * CW, HD, CW) * qscale
+    if NC > 3:
+        q3 = _rows_chunk(q_ptr, qoff, sqc, qvalid, 3 * CW, HD, CW) * qscale
     m = tl.full([BLOCK], -1.0e30, dtype=tl.float32)
     l = tl.full([BLOCK], 0.0, dtype=tl.float32)  # (tl.zeros, itself a jit function, fails in an interpreted helper)
-    acc = tl.full([BLOCK, HDP], 0.0, dtype=tl.float32)
+    acc0 = tl.full([BLOCK, CW], 0.0, dtype=tl.float32)
+    acc1 = acc0
+    acc2 = acc0
+    acc3 = acc0
+    kh_ptr = ks_ptr + h * HD
+    vh_ptr = vs_ptr + h * HD
     for kd in range(WD):
         for kh in range(WH):
             for kw in tl.static_range(WW):
                 krow = gbase + (kd * WH + kh) * WW + kw
-                kp = krow[:, None] * C + (h * HD + c)[None, :]
-                if HD == HDP:  # no channel mask: a mask of unknown constancy keeps Triton from vectorising
-                    kj = tl.load(ks_ptr + kp).to(tl.float32)
-                    vj = tl.load(vs_ptr + kp).to(tl.float32)
-                else:
-                    kj = tl.load(ks_ptr + kp, mask=cm, other=0.0).to(tl.float32)
-                    vj = tl.load(vs_ptr + kp, mask=cm, other=0.0).to(tl.float32)
-                s = tl.sum(qh * kj, 1)
+                s = tl.sum(q0 * _rows_key(kh_ptr, krow, 0, HD, C, CW), 1)
+                if NC > 1:
+                    s += tl.sum(q1 * _rows_key(kh_ptr, krow, CW, HD, C, CW), 1)
+                if NC > 2:
+                    s += tl.sum(q2 * _rows_key(kh_ptr, krow, 2 * CW, HD, C, CW), 1)
+                if NC > 3:
+                    s += tl.sum(q3 * _rows_key(kh_ptr, krow, 3 * CW, HD, C, CW), 1)
                 if BIAS[0] == 1:  # the [T, NH] table, row lin_q - lin_k + T0
                     lk = kd * BIAS[4] + kh * BIAS[5] + kw
                     s += tl.load(bias_ptr + (qlin + (BIAS[6] - lk)) * BIAS[1] + h).to(tl.float32) * 1.4426950408889634
@@ -755,9 +809,25 @@ def _rows_attend(qh, qkey, qlin, gbase, ks_ptr, vs_ptr, tag_ptr, bias_ptr, h,
                 alpha = tl.exp2(m - m_new)
                 p = tl.exp2(s - m_new)
                 l = l * alpha + p
-                acc = acc * alpha[:, None] + p[:, None] * vj
+                alpha = alpha[:, None]
+                p = p[:, None]
+                acc0 = acc0 * alpha + p * _rows_key(vh_ptr, krow, 0, HD, C, CW)
+                if NC > 1:
+                    acc1 = acc1 * alpha + p * _rows_key(vh_ptr, krow, CW, HD, C, CW)
+                if NC > 2:
+                    acc2 = acc2 * alpha + p * _rows_key(vh_ptr, krow, 2 * CW, HD, C, CW)
+                if NC > 3:
+                    acc3 = acc3 * alpha + p * _rows_key(vh_ptr, krow, 3 * CW, HD, C, CW)
                 m = m_new
-    return _finish(acc, l)
+    inv = tl.where(l > 0.0, 1.0 / tl.where(l > 0.0, l, 1.0), 0.0)[:, None]
+    o_ptr = o_ptr + h * HD * soc
+    _rows_chunk_put(o_ptr, ooff, soc, qvalid, acc0 * inv, 0, HD, CW)
+    if NC > 1:
+        _rows_chunk_put(o_ptr, ooff, soc, qvalid, acc1 * inv, CW, HD, CW)
+    if NC > 2:
+        _rows_chunk_put(o_ptr, ooff, soc, qvalid, acc2 * inv, 2 * CW, HD, CW)
+    if NC > 3:
+        _rows_chunk_put(o_ptr, ooff, soc, qvalid, acc3 * inv, 3 * CW, HD, CW)
 
 
 @triton.jit
@@ -798,7 +868,7 @@ def _fwd_rows_kernel(
     sob, sod, soh, sow, soc,
     n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, n_tiles,
     WIN: tl.constexpr, BIAS: tl.constexpr,
-    NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
+    NH: tl.constexpr, HD: tl.constexpr, CW: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
     N_PAD: tl.constexpr, G: tl.constexpr,
 ):
     """Persistent row-wise forward: tiles ``pid, pid + P, ...`` of G windows (BLOCK = G·N_PAD rows,
@@ -823,10 +893,16 @@ def _fwd_rows_kernel(
         qoff = b * sqb + od * sqd + oh * sqh + ow * sqw
         ooff = b * sob + od * sod + oh * soh + ow * sow
         for h in range(NH):
-            qh = _rows_load(q_ptr + h * HD * sqc, qoff, sqc, valid, HD, HDP).to(tl.float32) * (scale * 1.4426950408889634)
-            o = _rows_attend(qh, key, qlin, gbase, ks, vs, tags, bias_ptr, h, WIN, BIAS, C, HD, HDP, N_PAD, BLOCK)
-            _rows_put(o_ptr + h * HD * soc, ooff, soc, valid, o, HD, HDP)
+            _rows_head(q_ptr, qoff, sqc, o_ptr, ooff, soc, valid, key, qlin, gbase, ks, vs, tags, bias_ptr, h,
+                       scale * 1.4426950408889634, WIN, BIAS, C, HD, N_PAD, BLOCK, CW)
         tl.debug_barrier()
+
+
+def _rows_chunk_width(head_dim: int) -> int:
+    """Channels per chunk of the row-wise kernels (at most 4 chunks, so head dims up to 16)."""
+    if head_dim > 16:
+        raise ValueError(f"the row-wise kernels take head dims up to 16, got {head_dim}")
+    return min(4, _next_pow2(head_dim))
 
 
 def _rows_programs(n_tiles: int, device: torch.device, per_sm: int) -> int:
@@ -850,14 +926,14 @@ def forward_rows(q, k, v, bias_table, num_heads, window, shift, table_window, sc
     block = g * pl["n_pad"]
     n_tiles = -(-n_windows // g)
     n_prog = _rows_programs(n_tiles, q.device, pl["rows_per_sm"])
-    ks = torch.empty((n_prog, block, c), dtype=q.dtype, device=q.device)
+    ks = torch.empty((n_prog, block, c), dtype=torch.float32, device=q.device)  # fp32: no unpacking per key
     vs = torch.empty_like(ks)
     tags = torch.empty((n_prog, block), dtype=torch.int32, device=q.device)
     _fwd_rows_kernel[(n_prog,)](
         q, k, v, out, bias_arg, ks, vs, tags,
         *q.stride(), *k.stride(), *v.stride(), *out.stride(),
         *args, n_tiles, **geom, BIAS=bias_kind,
-        NH=num_heads, HD=hd, HDP=_next_pow2(hd), C=c, CP=_next_pow2(c), N_PAD=pl["n_pad"], G=g,
+        NH=num_heads, HD=hd, CW=_rows_chunk_width(hd), C=c, CP=_next_pow2(c), N_PAD=pl["n_pad"], G=g,
         num_warps=pl["rows_warps"], num_stages=1,
     )
     return out
@@ -1011,7 +1087,7 @@ def _attn_block_rows_kernel(
     sxb, sxd, sxh, sxw, srb, srd, srh, srw,
     n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, eps, n_tiles,
     WIN: tl.constexpr, BIAS: tl.constexpr,
-    NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
+    NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, CW: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
     N_PAD: tl.constexpr, G: tl.constexpr, PREC: tl.constexpr, HAS_RES: tl.constexpr,
 ):
     """The attention block of :func:`_attn_block_kernel` with the row-wise attention: per tile,
@@ -1040,27 +1116,25 @@ def _attn_block_rows_kernel(
         key, t, b, od, oh, ow, valid = _tokens(r, tile, geo, WIN, G, N_PAD)
         xn = _layer_norm_rows(_load_rows(x_ptr, b * sxb + od * sxd + oh * sxh + ow * sxw, 1, valid, C, CP),
                               lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
-        q = _mm(xn, _weight_t(wqkv_ptr, 0, C, CP, C, CP), PREC) + _vec(bqkv_ptr, 0, C, CP)[None, :]
-        _rows_put(qs, r * C, 1, everyone, q, C, CP)
-        k = _mm(xn, _weight_t(wqkv_ptr, C, C, CP, C, CP), PREC) + _vec(bqkv_ptr, C, C, CP)[None, :]
-        _rows_put(ks, r * C, 1, everyone, k, C, CP)
-        v = _mm(xn, _weight_t(wqkv_ptr, 2 * C, C, CP, C, CP), PREC) + _vec(bqkv_ptr, 2 * C, C, CP)[None, :]
-        _rows_put(vs, r * C, 1, everyone, v, C, CP)
+        for j in range(3 * NH):  # q, k, v one head at a time: [BLOCK, HD] accumulators, not [BLOCK, C]
+            y = _head_proj(xn, wqkv_ptr, bqkv_ptr, j * HD, HD, HDP, C, CP, PREC)
+            _rows_put(slot + (j // NH) * (BLOCK * C) + (j % NH) * HD, r * C, 1, everyone,
+                      y.to(wqkv_ptr.dtype.element_ty), HD, HDP)  # rounded as the unfused layer rounds them
         tl.store(tags + r, tl.where(valid, key, -1))
         tl.debug_barrier()
         qlin = _rows_lin(t, WIN[0], BIAS)
         for h in range(NH):
-            qh = _rows_load(qs + h * HD, r * C, 1, everyone, HD, HDP).to(tl.float32) * (scale * 1.4426950408889634)
-            o = _rows_attend(qh, key, qlin, gbase, ks, vs, tags, bias_ptr, h, WIN, BIAS, C, HD, HDP, N_PAD, BLOCK)
-            _rows_put(os_ + h * HD, r * C, 1, everyone, o, HD, HDP)
+            _rows_head(qs, r * C, 1, os_, r * C, 1, everyone, key, qlin, gbase, ks, vs, tags, bias_ptr, h,
+                       scale * 1.4426950408889634, WIN, BIAS, C, HD, N_PAD, BLOCK, CW)
         tl.debug_barrier()
-        o = _rows_load(os_, r * C, 1, everyone, C, CP)
-        out = _mm(o, _weight_t(wp_ptr, 0, C, CP, C, CP), PREC) + _vec(bp_ptr, 0, C, CP)[None, :]
-        if HAS_RES:
-            out += _load_rows(res_ptr, b * srb + od * srd + oh * srh + ow * srw, 1, valid, C, CP)
+        o = _rows_load(os_, r * C, 1, everyone, C, CP).to(wqkv_ptr.dtype.element_ty)
         ooff = (((b * D + od) * H + oh) * W + ow) * C
-        tl.store(o_ptr + ooff[:, None] + cc[None, :], out.to(o_ptr.dtype.element_ty),
-                 mask=valid[:, None] & (cc < C)[None, :])
+        roff = b * srb + od * srd + oh * srh + ow * srw
+        for j in range(NH):  # the projection's output columns in chunks of HD
+            out = _head_proj(o, wp_ptr, bp_ptr, j * HD, HD, HDP, C, CP, PREC)
+            if HAS_RES:
+                out += _rows_load(res_ptr + j * HD, roff, 1, valid, HD, HDP).to(tl.float32)
+            _rows_put(o_ptr + j * HD, ooff, 1, valid, out, HD, HDP)
 
 
 @triton.jit(do_not_specialize=["M", "eps"])
@@ -1100,12 +1174,13 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
         block = g * pl["n_pad"]
         n_tiles = -(-n_windows // g)
         n_prog = _rows_programs(n_tiles, x.device, pl["rows_per_sm"])
-        scr = torch.empty((n_prog, 4, block, c), dtype=qkv_weight.dtype, device=x.device)
+        scr = torch.empty((n_prog, 4, block, c), dtype=torch.float32, device=x.device)
         tags = torch.empty((n_prog, block), dtype=torch.int32, device=x.device)
         _attn_block_rows_kernel[(n_prog,)](
             x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_arg, scr, tags,
             *x.stride()[:4], *res.stride()[:4], *args, float(eps), n_tiles, **geom, BIAS=bias_kind,
-            NH=num_heads, HD=hd, HDP=_next_pow2(hd), C=c, CP=_dot_pad(c, qkv_weight.dtype, dict(variant).get("min_k", 0)),
+            NH=num_heads, HD=hd, HDP=pl["hdp"], CW=_rows_chunk_width(hd), C=c,
+            CP=_dot_pad(c, qkv_weight.dtype, dict(variant).get("min_k", 0)),
             N_PAD=pl["n_pad"], G=g, PREC=pl["prec"], HAS_RES=residual is not None,
             num_warps=pl["rows_warps"], num_stages=1,
         )
