@@ -122,6 +122,53 @@ def test_dense_bias_variant(interpret_triton):
             assert rel(a, b) < FP32_TOL, shape
 
 
+ROWS_CASES = [  # small: the interpreter walks the keys one at a time
+    pytest.param((1, 2, 8, 9), 2, 4, (2, 7, 7), (1, 3, 3), id="damsa1-shift-pad-heads2"),
+    pytest.param((2, 1, 5, 9), 1, 4, (2, 7, 7), (1, 3, 3), id="damsa1-shrunk-batch2"),
+    pytest.param((2, 5, 3, 4), 2, 4, (2, 1, 1), (1, 0, 0), id="damsa2-many-windows-per-tile"),
+    pytest.param((1, 3, 3, 5), 2, 3, (4, 1, 1), (2, 0, 0), id="depth-shrunk-hd3-masked-chunk"),
+    pytest.param((1, 1, 9, 11), 1, 16, (1, 8, 8), (0, 4, 4), id="rrt-hd16-four-chunks"),
+    pytest.param((1, 1, 7, 9), 2, 8, (1, 8, 8), (0, 4, 4), id="rrt-shrunk-hd8-two-chunks"),
+    pytest.param((1, 2, 4, 5), 1, 12, (2, 3, 3), (1, 1, 2), id="hd12-three-chunks"),
+]
+
+
+@pytest.mark.parametrize("shape,heads,head_dim,window,shift", ROWS_CASES)
+@pytest.mark.parametrize("bias", ["table", "dense"])
+def test_rows_forward_matches_reference(interpret_triton, shape, heads, head_dim, window, shift, bias):
+    """The row-wise forward (one query per thread, the keys walked one at a time; variant
+    ``fwd="rows"``): G > 1 windows per tile, head dims in 1-4 chunks (a masked one at HD = 3),
+    shift regions, padding, shrunken windows, both bias layouts; fewer programs than tiles, so
+    each program takes several tiles through its scratch slot."""
+    kernels = wa_mod._triton_kernels("cpu")
+    q, k, v, table, _ = make_inputs(shape, heads, head_dim, window)
+    q, k, v, table = (t.detach() for t in (q, k, v, table))
+    win, sh = wa_mod._shrunk(q.shape, window, shift)
+    variant = (("fwd", "rows"), ("bias", bias), ("rows_block", 32))  # 32 rows: several tiles per program
+    plan = kernels._plan(tuple(q.shape[1:4]), tuple(win), tuple(sh), window, heads, head_dim, torch.float32,
+                         kernels._freeze(variant))
+    assert plan["fwd_impl"] == "rows"
+    out = kernels.forward(q, k, v, table, heads, win, sh, list(window), head_dim ** -0.5, variant=variant)
+    ref = window_attention_reference(q, k, v, table, heads, window, shift)
+    assert torch.isfinite(out).all() and rel(out, ref) < FP32_TOL
+
+
+def test_rows_forward_no_nan_and_fallback(interpret_triton):
+    """Heavy padding and large logits give no NaN in the row-wise forward; head dims above 16
+    (more than four chunks) take the tile kernel instead, and a bad knob is refused."""
+    kernels = wa_mod._triton_kernels("cpu")
+    q, k, v, table, _ = make_inputs((1, 2, 8, 8), 1, 4, (2, 7, 7))
+    q, k, v, table = (t.detach() for t in (q, k, v, table))
+    win, sh = wa_mod._shrunk(q.shape, (2, 7, 7), (1, 3, 3))
+    out = kernels.forward(q * 30, k, v, table, 1, win, sh, [2, 7, 7], 0.5, variant=(("fwd", "rows"),))
+    assert torch.isfinite(out).all()
+    assert rel(out, window_attention_reference(q * 30, k, v, table, 1, (2, 7, 7), (1, 3, 3), 0.5)) < FP32_TOL
+    assert kernels._plan((3, 5, 6), (2, 3, 3), (1, 1, 2), (2, 3, 3), 2, 20, torch.float32, (("fwd", "rows"),))[
+        "fwd_impl"] == "tiles"
+    with pytest.raises(ValueError, match="COSTFORMER_WA_FWD"):
+        kernels._plan((3, 5, 6), (2, 3, 3), (1, 1, 2), (2, 3, 3), 2, 4, torch.float32, (("fwd", "row"),))
+
+
 def test_head_dim_padding_follows_tritons_dot_rule(interpret_triton):
     """fp32 head dims pad to tl.dot's smallest K for 32-bit inputs (8 in this Triton), 16-bit ones
     to 16; the old padding (variant ``min_k=16``) gives the same forward and backward."""
