@@ -509,6 +509,11 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
         raise ValueError(f"COSTFORMER_WA_FWD must be 'tiles' or 'rows', got {fwd_impl!r}")
     if head_dim > 16:  # the row-wise kernels hold at most 4 chunks of 4 channels per row
         fwd_impl = "tiles"
+    bwd_impl = variant.get("bwd") or os.environ.get("COSTFORMER_WA_BWD") or "tiles"
+    if bwd_impl not in ("tiles", "rows"):
+        raise ValueError(f"COSTFORMER_WA_BWD must be 'tiles' or 'rows', got {bwd_impl!r}")
+    if head_dim > 16:
+        bwd_impl = "tiles"
     block_impl = variant.get("block") or os.environ.get("COSTFORMER_WA_BLOCK") or "tiles"
     if block_impl not in ("tiles", "rows"):
         raise ValueError(f"COSTFORMER_WA_BLOCK must be 'tiles' or 'rows', got {block_impl!r}")
@@ -516,6 +521,7 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
         block_impl = "tiles"
     return dict(
         rows_g=rows_g, rows_per_sm=rows_per_sm, rows_warps=rows_warps, fwd_impl=fwd_impl, block_impl=block_impl,
+        bwd_impl=bwd_impl,
         fwd_qsplit=fwd_qsplit, fwd_hsplit=fwd_hsplit, block_qsplit=block_qsplit, block_kv=block_kv,
         n=n, n_pad=n_pad, g=g, padded=(dp, hp, wp), nw=(nwd, nwh, nww), tsd=tsd, tsh=tsh, t0=t0,
         bm=bm, fwd_bm=fwd_bm, block_bm=block_bm, bn=bn, fwd_stages=fwd_stages, hdp=hdp, block=block,
@@ -653,6 +659,9 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
     b, d, h, w, c = q.shape
     hd = c // num_heads
     pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, q.dtype, _freeze(variant))
+    if pl["bwd_impl"] == "rows":
+        return backward_rows(grad_out, q, k, v, bias_table, num_heads, window, shift, table_window, scale, need_dbias,
+                             variant)
     dq = torch.empty((b, d, h, w, c), dtype=q.dtype, device=q.device)
     dk = torch.empty_like(dq)
     dv = torch.empty_like(dq)
@@ -898,6 +907,236 @@ def _fwd_rows_kernel(
         tl.debug_barrier()
 
 
+@triton.jit
+def _rows_dot(x0, x1, x2, x3, ptr, row, HD: tl.constexpr, C: tl.constexpr, CW: tl.constexpr):
+    """``Σ_c x[:, c] · staged[row, c]`` over the head's HD channels in chunks (fp32, ``[rows]``)."""
+    NC: tl.constexpr = (HD + CW - 1) // CW
+    s = tl.sum(x0 * _rows_key(ptr, row, 0, HD, C, CW), 1)
+    if NC > 1:
+        s += tl.sum(x1 * _rows_key(ptr, row, CW, HD, C, CW), 1)
+    if NC > 2:
+        s += tl.sum(x2 * _rows_key(ptr, row, 2 * CW, HD, C, CW), 1)
+    if NC > 3:
+        s += tl.sum(x3 * _rows_key(ptr, row, 3 * CW, HD, C, CW), 1)
+    return s
+
+
+@triton.jit
+def _rows_chunks(ptr, row, scale, HD: tl.constexpr, C: tl.constexpr, CW: tl.constexpr):
+    """The head's HD staged channels of rows ``row`` as four ``[rows, CW]`` chunks (unused ones repeat the first)."""
+    NC: tl.constexpr = (HD + CW - 1) // CW
+    x0 = _rows_key(ptr, row, 0, HD, C, CW) * scale
+    x1 = x0
+    x2 = x0
+    x3 = x0
+    if NC > 1:
+        x1 = _rows_key(ptr, row, CW, HD, C, CW) * scale
+    if NC > 2:
+        x2 = _rows_key(ptr, row, 2 * CW, HD, C, CW) * scale
+    if NC > 3:
+        x3 = _rows_key(ptr, row, 3 * CW, HD, C, CW) * scale
+    return x0, x1, x2, x3
+
+
+@triton.jit
+def _rows_put_chunks(ptr, off, sc, valid, x0, x1, x2, x3, HD: tl.constexpr, CW: tl.constexpr):
+    NC: tl.constexpr = (HD + CW - 1) // CW
+    _rows_chunk_put(ptr, off, sc, valid, x0, 0, HD, CW)
+    if NC > 1:
+        _rows_chunk_put(ptr, off, sc, valid, x1, CW, HD, CW)
+    if NC > 2:
+        _rows_chunk_put(ptr, off, sc, valid, x2, 2 * CW, HD, CW)
+    if NC > 3:
+        _rows_chunk_put(ptr, off, sc, valid, x3, 3 * CW, HD, CW)
+
+
+@triton.jit
+def _rows_logit(s, bias_ptr, h, lin_q, lin_k, t_q, t_k, BIAS: tl.constexpr, N_PAD: tl.constexpr):
+    """``s + B[h, q, k]·log2(e)`` (the table's row ``lin_q - lin_k + T0``, or the dense tile)."""
+    if BIAS[0] == 1:
+        return s + tl.load(bias_ptr + (lin_q - lin_k + BIAS[6]) * BIAS[1] + h).to(tl.float32) * 1.4426950408889634
+    else:
+        return s + tl.load(bias_ptr + (h * N_PAD + t_q) * N_PAD + t_k).to(tl.float32) * 1.4426950408889634
+
+
+@triton.jit
+def _rows_bwd_queries(qs, gs, ks, vs, tags, stat, dq_ptr, dqoff, sdc, qvalid, qkey, qlin, t, gbase, bias_ptr, h,
+                      qscale, scale, WIN: tl.constexpr, BIAS: tl.constexpr, NH: tl.constexpr, C: tl.constexpr,
+                      HD: tl.constexpr, N_PAD: tl.constexpr, BLOCK: tl.constexpr, CW: tl.constexpr):
+    """Backward, one query row per thread, one head: the row's softmax statistics (``lse`` in base
+    2 and ``δ = Σ_j P_j dP_j``) by an online pass over the keys, then ``dq = s·Σ_j dS_j k_j`` with
+    ``dS_j = P_j (dO·v_j − δ)``. ``lse`` and ``δ`` go to ``stat`` ``[NH, 2, BLOCK]`` for the
+    keys' pass; a row without admissible keys gets ``lse = +inf`` (so ``P = 0``), never NaN."""
+    WD: tl.constexpr = WIN[1]
+    WH: tl.constexpr = WIN[2]
+    WW: tl.constexpr = WIN[3]
+    r = tl.arange(0, BLOCK)
+    q0, q1, q2, q3 = _rows_chunks(qs + h * HD, r, qscale, HD, C, CW)
+    g0, g1, g2, g3 = _rows_chunks(gs + h * HD, r, 1.0, HD, C, CW)
+    kh_ptr = ks + h * HD
+    vh_ptr = vs + h * HD
+    m = tl.full([BLOCK], -1.0e30, dtype=tl.float32)
+    l = tl.full([BLOCK], 0.0, dtype=tl.float32)
+    dd = tl.full([BLOCK], 0.0, dtype=tl.float32)
+    for kd in range(WD):
+        for kh in range(WH):
+            for kw in tl.static_range(WW):
+                j = (kd * WH + kh) * WW + kw
+                krow = gbase + j
+                s = _rows_logit(_rows_dot(q0, q1, q2, q3, kh_ptr, krow, HD, C, CW), bias_ptr, h, qlin,
+                                kd * BIAS[4] + kh * BIAS[5] + kw, t, j, BIAS, N_PAD)
+                s = tl.where(tl.load(tags + krow) == qkey, s, float("-inf"))
+                dp = _rows_dot(g0, g1, g2, g3, vh_ptr, krow, HD, C, CW)
+                m_new = tl.maximum(m, s)
+                alpha = tl.exp2(m - m_new)
+                p = tl.exp2(s - m_new)
+                l = l * alpha + p
+                dd = dd * alpha + p * dp
+                m = m_new
+    live = l > 0.0
+    lse = tl.where(live, m + tl.log2(tl.where(live, l, 1.0)), float("inf"))
+    delta = tl.where(live, dd / tl.where(live, l, 1.0), 0.0)
+    tl.store(stat + (h * 2) * BLOCK + r, lse)
+    tl.store(stat + (h * 2 + 1) * BLOCK + r, delta)
+    a0 = tl.full([BLOCK, CW], 0.0, dtype=tl.float32)
+    a1 = a0
+    a2 = a0
+    a3 = a0
+    NC: tl.constexpr = (HD + CW - 1) // CW
+    for kd in range(WD):
+        for kh in range(WH):
+            for kw in tl.static_range(WW):
+                j = (kd * WH + kh) * WW + kw
+                krow = gbase + j
+                s = _rows_logit(_rows_dot(q0, q1, q2, q3, kh_ptr, krow, HD, C, CW), bias_ptr, h, qlin,
+                                kd * BIAS[4] + kh * BIAS[5] + kw, t, j, BIAS, N_PAD)
+                s = tl.where(tl.load(tags + krow) == qkey, s, float("-inf"))
+                ds = tl.exp2(s - lse) * (_rows_dot(g0, g1, g2, g3, vh_ptr, krow, HD, C, CW) - delta)
+                ds = ds[:, None]
+                a0 += ds * _rows_key(kh_ptr, krow, 0, HD, C, CW)
+                if NC > 1:
+                    a1 += ds * _rows_key(kh_ptr, krow, CW, HD, C, CW)
+                if NC > 2:
+                    a2 += ds * _rows_key(kh_ptr, krow, 2 * CW, HD, C, CW)
+                if NC > 3:
+                    a3 += ds * _rows_key(kh_ptr, krow, 3 * CW, HD, C, CW)
+    _rows_put_chunks(dq_ptr + h * HD * sdc, dqoff, sdc, qvalid, a0 * scale, a1 * scale, a2 * scale, a3 * scale, HD, CW)
+
+
+@triton.jit
+def _rows_bwd_keys(qs, gs, ks, vs, tags, qtags, stat, dk_ptr, dv_ptr, xoff, sdc, kvalid, klin, t, gbase, bias_ptr,
+                   part, h, qscale, scale, WIN: tl.constexpr, BIAS: tl.constexpr, C: tl.constexpr, HD: tl.constexpr,
+                   N_PAD: tl.constexpr, BLOCK: tl.constexpr, CW: tl.constexpr, DBIAS: tl.constexpr):
+    """Backward, one key row per thread, one head: ``dv = Σ_i P_i dO_i``, ``dk = s·Σ_i dS_i q_i``
+    over the queries of the row's window (their staged q, dO, ``lse``, ``δ``); with DBIAS, ``dS``
+    added into the program's partial ``part[h]`` ``[BLOCK (query), BLOCK (key)]``: each element
+    belongs to one thread of one program, so the read-add-write needs no atomics."""
+    WD: tl.constexpr = WIN[1]
+    WH: tl.constexpr = WIN[2]
+    WW: tl.constexpr = WIN[3]
+    NC: tl.constexpr = (HD + CW - 1) // CW
+    r = tl.arange(0, BLOCK)
+    k0, k1, k2, k3 = _rows_chunks(ks + h * HD, r, qscale, HD, C, CW)
+    v0, v1, v2, v3 = _rows_chunks(vs + h * HD, r, 1.0, HD, C, CW)
+    ktag = tl.load(tags + r)
+    qh_ptr = qs + h * HD
+    gh_ptr = gs + h * HD
+    dk0 = tl.full([BLOCK, CW], 0.0, dtype=tl.float32)
+    dk1 = dk0
+    dk2 = dk0
+    dk3 = dk0
+    dv0 = dk0
+    dv1 = dk0
+    dv2 = dk0
+    dv3 = dk0
+    for qd in range(WD):
+        for qh in range(WH):
+            for qw in tl.static_range(WW):
+                i = (qd * WH + qh) * WW + qw
+                qrow = gbase + i
+                s = _rows_logit(_rows_dot(k0, k1, k2, k3, qh_ptr, qrow, HD, C, CW), bias_ptr, h,
+                                qd * BIAS[4] + qh * BIAS[5] + qw, klin, i, t, BIAS, N_PAD)
+                s = tl.where(tl.load(qtags + qrow) == ktag, s, float("-inf"))
+                p = tl.exp2(s - tl.load(stat + (h * 2) * BLOCK + qrow))
+                ds = p * (_rows_dot(v0, v1, v2, v3, gh_ptr, qrow, HD, C, CW) - tl.load(stat + (h * 2 + 1) * BLOCK + qrow))
+                if DBIAS:
+                    pp = part + (h * BLOCK + qrow) * BLOCK + r
+                    tl.store(pp, tl.load(pp) + ds)
+                p = p[:, None]
+                ds = ds[:, None]
+                dv0 += p * _rows_key(gh_ptr, qrow, 0, HD, C, CW)
+                dk0 += ds * _rows_key(qh_ptr, qrow, 0, HD, C, CW)
+                if NC > 1:
+                    dv1 += p * _rows_key(gh_ptr, qrow, CW, HD, C, CW)
+                    dk1 += ds * _rows_key(qh_ptr, qrow, CW, HD, C, CW)
+                if NC > 2:
+                    dv2 += p * _rows_key(gh_ptr, qrow, 2 * CW, HD, C, CW)
+                    dk2 += ds * _rows_key(qh_ptr, qrow, 2 * CW, HD, C, CW)
+                if NC > 3:
+                    dv3 += p * _rows_key(gh_ptr, qrow, 3 * CW, HD, C, CW)
+                    dk3 += ds * _rows_key(qh_ptr, qrow, 3 * CW, HD, C, CW)
+    _rows_put_chunks(dk_ptr + h * HD * sdc, xoff, sdc, kvalid, dk0 * scale, dk1 * scale, dk2 * scale, dk3 * scale, HD, CW)
+    _rows_put_chunks(dv_ptr + h * HD * sdc, xoff, sdc, kvalid, dv0, dv1, dv2, dv3, HD, CW)
+
+
+@triton.jit(do_not_specialize=_NOSPEC_BWD + ["n_tiles"])
+def _bwd_rows_kernel(
+    q_ptr, k_ptr, v_ptr, do_ptr, bias_ptr, dq_ptr, dk_ptr, dv_ptr, part_ptr, scr_ptr, tag_ptr, stat_ptr,
+    sqb, sqd, sqh, sqw, sqc,
+    skb, skd, skh, skw, skc,
+    svb, svd, svh, svw, svc,
+    sgb, sgd, sgh, sgw, sgc,
+    sxb, sxd, sxh, sxw, sxc,
+    n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, n_tiles,
+    WIN: tl.constexpr, BIAS: tl.constexpr,
+    NH: tl.constexpr, HD: tl.constexpr, CW: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
+    N_PAD: tl.constexpr, G: tl.constexpr, DBIAS: tl.constexpr,
+):
+    """Persistent row-wise backward. Per tile: q, k, v, dO (all heads, fp32) and the tags go to
+    slot ``pid`` (``scr`` ``[P, 4, BLOCK, C]``; ``tag`` ``[P, 2, BLOCK]``: key tags, query region
+    keys; ``stat`` ``[P, 2·NH, BLOCK]``: per head ``lse`` and ``δ``); then per head the queries' pass
+    (:func:`_rows_bwd_queries`: statistics, dq) and, after a barrier, the keys' pass
+    (:func:`_rows_bwd_keys`: dk, dv, the bias partial). Three barriers per tile."""
+    BLOCK: tl.constexpr = G * N_PAD
+    pid = tl.program_id(0)
+    r = tl.arange(0, BLOCK)
+    slot = scr_ptr + pid.to(tl.int64) * (4 * BLOCK * C)
+    qs = slot
+    ks = slot + BLOCK * C
+    vs = slot + 2 * BLOCK * C
+    gs = slot + 3 * BLOCK * C
+    tags = tag_ptr + pid.to(tl.int64) * (2 * BLOCK)
+    qtags = tags + BLOCK
+    stat = stat_ptr + pid.to(tl.int64) * (2 * NH * BLOCK)
+    part = part_ptr + pid.to(tl.int64) * (NH * BLOCK * BLOCK)
+    if G == 1:
+        gbase = r * 0
+    else:
+        gbase = (r // N_PAD) * N_PAD
+    everyone = r >= 0
+    qscale = scale * 1.4426950408889634
+    geo = (n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP)
+    for tile in range(pid, n_tiles, tl.num_programs(0)):
+        key, t, b, od, oh, ow, valid = _tokens(r, tile, geo, WIN, G, N_PAD)
+        _rows_put(qs, r * C, 1, everyone, _rows_load(q_ptr, b * sqb + od * sqd + oh * sqh + ow * sqw, sqc, valid, C, CP), C, CP)
+        _rows_put(ks, r * C, 1, everyone, _rows_load(k_ptr, b * skb + od * skd + oh * skh + ow * skw, skc, valid, C, CP), C, CP)
+        _rows_put(vs, r * C, 1, everyone, _rows_load(v_ptr, b * svb + od * svd + oh * svh + ow * svw, svc, valid, C, CP), C, CP)
+        _rows_put(gs, r * C, 1, everyone, _rows_load(do_ptr, b * sgb + od * sgd + oh * sgh + ow * sgw, sgc, valid, C, CP), C, CP)
+        tl.store(tags + r, tl.where(valid, key, -1))
+        tl.store(qtags + r, key)
+        tl.debug_barrier()
+        lin = _rows_lin(t, WIN[0], BIAS)
+        xoff = b * sxb + od * sxd + oh * sxh + ow * sxw
+        for h in range(NH):
+            _rows_bwd_queries(qs, gs, ks, vs, tags, stat, dq_ptr, xoff, sxc, valid, key, lin, t, gbase, bias_ptr, h,
+                              qscale, scale, WIN, BIAS, NH, C, HD, N_PAD, BLOCK, CW)
+        tl.debug_barrier()
+        for h in range(NH):
+            _rows_bwd_keys(qs, gs, ks, vs, tags, qtags, stat, dk_ptr, dv_ptr, xoff, sxc, valid, lin, t, gbase, bias_ptr,
+                           part, h, qscale, scale, WIN, BIAS, C, HD, N_PAD, BLOCK, CW, DBIAS)
+        tl.debug_barrier()
+
+
 def _rows_chunk_width(head_dim: int) -> int:
     """Channels per chunk of the row-wise kernels (at most 4 chunks, so head dims up to 16)."""
     if head_dim > 16:
@@ -937,6 +1176,54 @@ def forward_rows(q, k, v, bias_table, num_heads, window, shift, table_window, sc
         num_warps=pl["rows_warps"], num_stages=1,
     )
     return out
+
+
+def backward_rows(grad_out, q, k, v, bias_table, num_heads, window, shift, table_window, scale, need_dbias=True,
+                  variant=()):
+    """:func:`backward` by the row-wise kernel (same arguments and results). The bias gradient:
+    each program adds ``dS`` of its tiles into its own ``[NH, BLOCK, BLOCK]`` partial (no atomics;
+    the programs are capped so that the partials stay within ``_BWD_PARTIAL_BYTES``), the partials
+    are summed (``torch.sum``) and :func:`_dbias_kernel` gathers the table rows: deterministic."""
+    b, d, h, w, c = q.shape
+    hd = c // num_heads
+    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, q.dtype,
+               _freeze(variant, q.device))
+    dq = torch.empty((b, d, h, w, c), dtype=q.dtype, device=q.device)
+    dk = torch.empty_like(dq)
+    dv = torch.empty_like(dq)
+    dtable = torch.zeros(bias_table.shape, dtype=bias_table.dtype, device=bias_table.device)
+    if dq.numel() == 0:
+        return dq, dk, dv, dtable
+    n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale,
+                                         (q, k, v, grad_out, dq))
+    bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
+    g = pl["rows_g"]
+    block = g * pl["n_pad"]
+    n_tiles = -(-n_windows // g)
+    n_prog = _rows_programs(n_tiles, q.device, pl["rows_per_sm"])
+    if need_dbias:
+        n_prog = max(1, min(n_prog, _BWD_PARTIAL_BYTES // (4 * num_heads * block * block)))
+    part = torch.zeros((n_prog, num_heads, block, block) if need_dbias else (1,), dtype=torch.float32, device=q.device)
+    scr = torch.empty((n_prog, 4, block, c), dtype=torch.float32, device=q.device)
+    tags = torch.empty((n_prog, 2, block), dtype=torch.int32, device=q.device)
+    stat = torch.empty((n_prog, 2 * num_heads, block), dtype=torch.float32, device=q.device)
+    _bwd_rows_kernel[(n_prog,)](
+        q, k, v, grad_out, bias_arg, dq, dk, dv, part, scr, tags, stat,
+        *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(),
+        *args, n_tiles, **geom, BIAS=bias_kind,
+        NH=num_heads, HD=hd, CW=_rows_chunk_width(hd), C=c, CP=_next_pow2(c), N_PAD=pl["n_pad"], G=g,
+        DBIAS=bool(need_dbias), num_warps=pl["rows_warps"], num_stages=1,
+    )
+    if need_dbias:
+        td, th, tw = table_window
+        part = part.sum(0, keepdim=True).transpose(-1, -2).contiguous()  # [1, NH, key, query]
+        _dbias_kernel[(bias_table.shape[0], num_heads)](
+            part, dtable, *dtable.stride(), pl["n"], *window,
+            pl["tsd"], pl["tsh"], td - 1, th - 1, tw - 1,
+            NH=num_heads, G=g, N_PAD=pl["n_pad"],
+            num_warps=4 if block >= 64 else 1,
+        )
+    return dq, dk, dv, dtable
 
 
 # ----------------------------------------------------------------------------------------------
