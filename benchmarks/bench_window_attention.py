@@ -168,6 +168,7 @@ SWEEP_CASES = "infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s3_D32_E
 ROWS_VARIANTS = [dict(fwd="rows"), dict(fwd="rows", rows_per_sm=4), dict(fwd="rows", rows_per_sm=16),
                  dict(fwd="rows", rows_block=64), dict(fwd="rows", rows_block=256, rows_warps=8),
                  dict(fwd="rows", bias="dense")]
+ROWS_BWD_VARIANTS = [dict(bwd="rows"), dict(bwd="rows", rows_per_sm=4), dict(bwd="rows", bias="dense")]
 
 
 def rel_err(a, b):
@@ -222,13 +223,19 @@ def sweep(bench, cases=SWEEP_CASES, fwd_only=False, rows_only=False):
                             dict(bm=32, bwd_per_sm=1), dict(bm=32, bwd_per_sm=2), dict(bm=32, bwd_per_sm=8)]
             if dtype == torch.float32:
                 bwd_variants.append(dict(bm=32, min_k=16))
-            for var in [] if fwd_only or rows_only else bwd_variants:
+            bwd_variants = ROWS_BWD_VARIANTS + ([] if rows_only else bwd_variants)
+            base_grads = None if fwd_only else kern.backward(g, q, k, v, table, case["heads"], win, shift,
+                                                             case["window"], hd**-0.5, True)
+            for var in [] if fwd_only else bwd_variants:
+                err = None
                 try:
-                    t = bench(lambda: kern.backward(g, q, k, v, table, case["heads"], win, shift, case["window"],
-                                                    hd**-0.5, True, var))
+                    run = lambda: kern.backward(g, q, k, v, table, case["heads"], win, shift, case["window"],  # noqa: E731
+                                                hd**-0.5, True, var)
+                    err = max(rel_err(a, b) for a, b in zip(run(), base_grads))
+                    t = bench(run)
                 except Exception as e:
                     t = repr(e)[:200]
-                rows.append(dict(case=case["name"], dtype=str(dtype), dir="bwd", variant=var, ms=t))
+                rows.append(dict(case=case["name"], dtype=str(dtype), dir="bwd", variant=var, ms=t, err_vs_default=err))
                 print("sweep", rows[-1], flush=True)
     return rows
 
