@@ -951,6 +951,15 @@ def _rows_put_chunks(ptr, off, sc, valid, x0, x1, x2, x3, HD: tl.constexpr, CW: 
 
 
 @triton.jit
+def _rows_tlin(a, b, c, BIAS: tl.constexpr):
+    """The table-linear position of in-window (d, h, w) = (a, b, c) (0 with the dense bias)."""
+    if BIAS[0] == 1:
+        return a * BIAS[4] + b * BIAS[5] + c
+    else:
+        return 0
+
+
+@triton.jit
 def _rows_logit(s, bias_ptr, h, lin_q, lin_k, t_q, t_k, BIAS: tl.constexpr, N_PAD: tl.constexpr):
     """``s + B[h, q, k]·log2(e)`` (the table's row ``lin_q - lin_k + T0``, or the dense tile)."""
     if BIAS[0] == 1:
@@ -984,7 +993,7 @@ def _rows_bwd_queries(qs, gs, ks, vs, tags, stat, dq_ptr, dqoff, sdc, qvalid, qk
                 j = (kd * WH + kh) * WW + kw
                 krow = gbase + j
                 s = _rows_logit(_rows_dot(q0, q1, q2, q3, kh_ptr, krow, HD, C, CW), bias_ptr, h, qlin,
-                                kd * BIAS[4] + kh * BIAS[5] + kw, t, j, BIAS, N_PAD)
+                                _rows_tlin(kd, kh, kw, BIAS), t, j, BIAS, N_PAD)
                 s = tl.where(tl.load(tags + krow) == qkey, s, float("-inf"))
                 dp = _rows_dot(g0, g1, g2, g3, vh_ptr, krow, HD, C, CW)
                 m_new = tl.maximum(m, s)
@@ -1009,7 +1018,7 @@ def _rows_bwd_queries(qs, gs, ks, vs, tags, stat, dq_ptr, dqoff, sdc, qvalid, qk
                 j = (kd * WH + kh) * WW + kw
                 krow = gbase + j
                 s = _rows_logit(_rows_dot(q0, q1, q2, q3, kh_ptr, krow, HD, C, CW), bias_ptr, h, qlin,
-                                kd * BIAS[4] + kh * BIAS[5] + kw, t, j, BIAS, N_PAD)
+                                _rows_tlin(kd, kh, kw, BIAS), t, j, BIAS, N_PAD)
                 s = tl.where(tl.load(tags + krow) == qkey, s, float("-inf"))
                 ds = tl.exp2(s - lse) * (_rows_dot(g0, g1, g2, g3, vh_ptr, krow, HD, C, CW) - delta)
                 ds = ds[:, None]
@@ -1055,7 +1064,7 @@ def _rows_bwd_keys(qs, gs, ks, vs, tags, qtags, stat, dk_ptr, dv_ptr, xoff, sdc,
                 i = (qd * WH + qh) * WW + qw
                 qrow = gbase + i
                 s = _rows_logit(_rows_dot(k0, k1, k2, k3, qh_ptr, qrow, HD, C, CW), bias_ptr, h,
-                                qd * BIAS[4] + qh * BIAS[5] + qw, klin, i, t, BIAS, N_PAD)
+                                _rows_tlin(qd, qh, qw, BIAS), klin, i, t, BIAS, N_PAD)
                 s = tl.where(tl.load(qtags + qrow) == ktag, s, float("-inf"))
                 p = tl.exp2(s - tl.load(stat + (h * 2) * BLOCK + qrow))
                 ds = p * (_rows_dot(v0, v1, v2, v3, gh_ptr, qrow, HD, C, CW) - tl.load(stat + (h * 2 + 1) * BLOCK + qrow))

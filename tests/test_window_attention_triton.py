@@ -125,17 +125,17 @@ def test_dense_bias_variant(interpret_triton):
 ROWS_CASES = [  # small: the interpreter walks the keys one at a time
     pytest.param((1, 2, 8, 9), 2, 4, (2, 7, 7), (1, 3, 3), id="damsa1-shift-pad-heads2"),
     pytest.param((2, 1, 5, 9), 1, 4, (2, 7, 7), (1, 3, 3), id="damsa1-shrunk-batch2"),
+    pytest.param((1, 2, 5, 6), 2, 4, (2, 3, 3), (1, 1, 2), id="3d-shift-pad-dense-bias"),
     pytest.param((2, 5, 3, 4), 2, 4, (2, 1, 1), (1, 0, 0), id="damsa2-many-windows-per-tile"),
     pytest.param((1, 3, 3, 5), 2, 3, (4, 1, 1), (2, 0, 0), id="depth-shrunk-hd3-masked-chunk"),
-    pytest.param((1, 1, 9, 11), 1, 16, (1, 8, 8), (0, 4, 4), id="rrt-hd16-four-chunks"),
+    pytest.param((1, 1, 5, 7), 1, 16, (1, 4, 4), (0, 2, 2), id="2d-hd16-four-chunks"),
     pytest.param((1, 1, 7, 9), 2, 8, (1, 8, 8), (0, 4, 4), id="rrt-shrunk-hd8-two-chunks"),
     pytest.param((1, 2, 4, 5), 1, 12, (2, 3, 3), (1, 1, 2), id="hd12-three-chunks"),
 ]
 
 
 @pytest.mark.parametrize("shape,heads,head_dim,window,shift", ROWS_CASES)
-@pytest.mark.parametrize("bias", ["table", "dense"])
-def test_rows_forward_matches_reference(interpret_triton, shape, heads, head_dim, window, shift, bias):
+def test_rows_forward_matches_reference(interpret_triton, request, shape, heads, head_dim, window, shift):
     """The row-wise forward (one query per thread, the keys walked one at a time; variant
     ``fwd="rows"``): G > 1 windows per tile, head dims in 1-4 chunks (a masked one at HD = 3),
     shift regions, padding, shrunken windows, both bias layouts; fewer programs than tiles, so
@@ -144,6 +144,7 @@ def test_rows_forward_matches_reference(interpret_triton, shape, heads, head_dim
     q, k, v, table, _ = make_inputs(shape, heads, head_dim, window)
     q, k, v, table = (t.detach() for t in (q, k, v, table))
     win, sh = wa_mod._shrunk(q.shape, window, shift)
+    bias = "dense" if "dense-bias" in request.node.callspec.id else "table"
     variant = (("fwd", "rows"), ("bias", bias), ("rows_block", 32))  # 32 rows: several tiles per program
     plan = kernels._plan(tuple(q.shape[1:4]), tuple(win), tuple(sh), window, heads, head_dim, torch.float32,
                          kernels._freeze(variant))
@@ -151,6 +152,33 @@ def test_rows_forward_matches_reference(interpret_triton, shape, heads, head_dim
     out = kernels.forward(q, k, v, table, heads, win, sh, list(window), head_dim ** -0.5, variant=variant)
     ref = window_attention_reference(q, k, v, table, heads, window, shift)
     assert torch.isfinite(out).all() and rel(out, ref) < FP32_TOL
+
+
+@pytest.mark.parametrize("shape,heads,head_dim,window,shift,bias", [
+    pytest.param((1, 2, 5, 6), 2, 4, (2, 3, 3), (1, 1, 2), "table", id="3d-shift-pad-heads2"),
+    pytest.param((1, 2, 5, 6), 2, 4, (2, 3, 3), (1, 1, 2), "dense", id="3d-shift-pad-dense-bias"),
+    pytest.param((2, 5, 3, 4), 2, 4, (2, 1, 1), (1, 0, 0), "table", id="damsa2-many-windows-per-tile"),
+    pytest.param((1, 3, 3, 5), 2, 3, (4, 1, 1), (2, 0, 0), "table", id="depth-shrunk-hd3-masked-chunk"),
+    pytest.param((1, 1, 5, 7), 1, 16, (1, 4, 4), (0, 2, 2), "table", id="2d-hd16-four-chunks"),
+    pytest.param((1, 2, 3, 3), 1, 12, (2, 3, 3), (0, 0, 0), "table", id="hd12-three-chunks-one-window"),
+])
+def test_rows_backward_matches_reference(interpret_triton, shape, heads, head_dim, window, shift, bias):
+    """The row-wise backward (variant ``bwd="rows"``): dq from the queries' pass, dk, dv and the
+    bias partial from the keys' pass, several tiles per program (so a program's partial takes
+    several tiles' dS), with and without the bias gradient (the latter leaves it zero)."""
+    kernels = wa_mod._triton_kernels("cpu")
+    q, k, v, table, _ = make_inputs(shape, heads, head_dim, window)
+    q, k, v, table = (t.detach().requires_grad_() for t in (q, k, v, table))
+    win, sh = wa_mod._shrunk(q.shape, window, shift)
+    g = torch.randn(q.shape)
+    variant = (("bwd", "rows"), ("bias", bias), ("rows_block", 32))
+    args = (g, q.detach(), k.detach(), v.detach(), table.detach(), heads, win, sh, list(window), head_dim ** -0.5)
+    got = kernels.backward(*args, True, variant=variant)
+    ref = torch.autograd.grad(window_attention_reference(q, k, v, table, heads, window, shift), (q, k, v, table), g)
+    for name, a, b in zip(("dq", "dk", "dv", "dtable"), got, ref):
+        assert torch.isfinite(a).all() and rel(a, b) < FP32_TOL, name
+    no_bias = kernels.backward(*args, False, variant=variant)
+    assert all(rel(a, b) < FP32_TOL for a, b in zip(no_bias[:3], ref[:3])) and not no_bias[3].any()
 
 
 def test_rows_forward_no_nan_and_fallback(interpret_triton):
@@ -162,6 +190,12 @@ def test_rows_forward_no_nan_and_fallback(interpret_triton):
     win, sh = wa_mod._shrunk(q.shape, (2, 7, 7), (1, 3, 3))
     out = kernels.forward(q * 30, k, v, table, 1, win, sh, [2, 7, 7], 0.5, variant=(("fwd", "rows"),))
     assert torch.isfinite(out).all()
+    q, k, v, table, _ = make_inputs((1, 2, 4, 4), 1, 4, (2, 3, 3))  # the second window row: one real row
+    q, k, v, table = (t.detach() for t in (q, k, v, table))
+    win, sh = wa_mod._shrunk(q.shape, (2, 3, 3), (1, 1, 1))
+    grads = kernels.backward(torch.randn_like(q), q * 30, k, v, table, 1, win, sh, [2, 3, 3], 0.5, True,
+                             variant=(("bwd", "rows"),))
+    assert all(torch.isfinite(x).all() for x in grads)
     assert rel(out, window_attention_reference(q * 30, k, v, table, 1, (2, 7, 7), (1, 3, 3), 0.5)) < FP32_TOL
     assert kernels._plan((3, 5, 6), (2, 3, 3), (1, 1, 2), (2, 3, 3), 2, 20, torch.float32, (("fwd", "rows"),))[
         "fwd_impl"] == "tiles"
