@@ -190,13 +190,13 @@ def test_rows_forward_no_nan_and_fallback(interpret_triton):
     win, sh = wa_mod._shrunk(q.shape, (2, 7, 7), (1, 3, 3))
     out = kernels.forward(q * 30, k, v, table, 1, win, sh, [2, 7, 7], 0.5, variant=(("fwd", "rows"),))
     assert torch.isfinite(out).all()
+    assert rel(out, window_attention_reference(q * 30, k, v, table, 1, (2, 7, 7), (1, 3, 3), 0.5)) < FP32_TOL
     q, k, v, table, _ = make_inputs((1, 2, 4, 4), 1, 4, (2, 3, 3))  # the second window row: one real row
     q, k, v, table = (t.detach() for t in (q, k, v, table))
     win, sh = wa_mod._shrunk(q.shape, (2, 3, 3), (1, 1, 1))
     grads = kernels.backward(torch.randn_like(q), q * 30, k, v, table, 1, win, sh, [2, 3, 3], 0.5, True,
                              variant=(("bwd", "rows"),))
     assert all(torch.isfinite(x).all() for x in grads)
-    assert rel(out, window_attention_reference(q * 30, k, v, table, 1, (2, 7, 7), (1, 3, 3), 0.5)) < FP32_TOL
     assert kernels._plan((3, 5, 6), (2, 3, 3), (1, 1, 2), (2, 3, 3), 2, 20, torch.float32, (("fwd", "rows"),))[
         "fwd_impl"] == "tiles"
     with pytest.raises(ValueError, match="COSTFORMER_WA_FWD"):
