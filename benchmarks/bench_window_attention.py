@@ -166,9 +166,8 @@ SWEEP_CASES = "infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s3_D32_E
 
 
 ROWS_VARIANTS = [dict(fwd="rows"), dict(fwd="rows", rows_per_sm=4), dict(fwd="rows", rows_per_sm=16),
-                 dict(fwd="rows", rows_block=64), dict(fwd="rows", rows_block=256, rows_warps=8),
                  dict(fwd="rows", bias="dense")]
-ROWS_BWD_VARIANTS = [dict(bwd="rows"), dict(bwd="rows", rows_per_sm=4), dict(bwd="rows", bias="dense")]
+ROWS_BWD_VARIANTS = [dict(bwd="rows"), dict(bwd="rows", bias="dense")]
 
 
 def rel_err(a, b):

@@ -216,7 +216,7 @@ case "$part" in
   rows)  # the row-wise forward against the tile forward (sweep, errors against it), the blocks with the row-wise
     # variants, PatchmatchNet and CostFormer e2e, CostFormer with the row-wise kernels
     # limits: bash gpu_session.sh rows [sweep blocks e2e e2e-rows] (default 170 150 100 60)
-    rc=infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rdact_s1_D8/damsa2_shift,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rrt_s1_D8_E8_shift,large/20000win_2x7x7_1x8,large/20000win_2x7x7_2x32
+    rc=infer1152x864/rdact_s3_D48/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rdact_s1_D8/damsa2_shift,infer1152x864/rrt_s1_D8_E8_shift
     step "${2:-170}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
       --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
     grep -E "^sweep|FAILED|rc=" "$OUT/rows.log" | sed -e "s/'dtype': 'torch\.//" | cut -c1-200 | tail -90
