@@ -56,6 +56,11 @@ def _dot_pad(kern):
     return getattr(kern, "_dot_pad", lambda n, dt: max(16, kern._next_pow2(n)))
 
 
+_CHANNEL_STRIDES = ("sqc", "skc", "svc", "soc", "sgc", "sxc")
+# fp32 whatever the activations: the bias table, the partials, LayerNorm's parameters, the row-wise scratch
+_FP32_POINTERS = ("bias_ptr", "part_ptr", "lnw_ptr", "lnb_ptr", "ks_ptr", "vs_ptr", "scr_ptr", "stat_ptr")
+
+
 def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_stages: int, arch: int,
                 nvdisasm: str = "") -> dict:
     """Front end + ptxas for one configuration: registers, spill bytes, shared memory (or the error);
@@ -67,19 +72,26 @@ def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_st
     fn = getattr(kern, kname)
     params = list(inspect.signature(fn.fn).parameters)
     consts = {k: v for k, v in consts.items() if k in params}  # an older kernel file may lack a knob
+    row = dict(kernel=kname, consts=dict(consts), ptr=ptr, num_warps=num_warps, num_stages=num_stages)
+    # as a launch specializes them: channel strides of 1 become constexpr 1 (the model's q, k, v, x
+    # have channel stride 1), pointers are 16-byte aligned (Triton's tt.divisibility = 16). Without
+    # these the offline compile saw no vector loads and other layouts than the GPU runs.
+    consts.update({p: 1 for p in params if p in _CHANNEL_STRIDES})
     sig = {}
     for p in params:
         if p in consts:
             sig[p] = "constexpr"
+        elif p == "tag_ptr":
+            sig[p] = "*i32"
         elif p.endswith("_ptr"):
-            sig[p] = "*fp32" if p in ("bias_ptr", "part_ptr", "lnw_ptr", "lnb_ptr") else ptr
+            sig[p] = "*fp32" if p in _FP32_POINTERS else ptr
         elif p in ("scale", "eps"):
             sig[p] = "fp32"
         else:
             sig[p] = "i32"
-    row = dict(kernel=kname, consts=consts, ptr=ptr, num_warps=num_warps, num_stages=num_stages)
+    attrs = {(params.index(p),): [["tt.divisibility", 16]] for p in params if sig[p].startswith("*")}
     try:
-        src = ASTSource(fn=fn, signature=sig, constexprs={(params.index(n),): v for n, v in consts.items()})
+        src = ASTSource(fn=fn, signature=sig, constexprs={(params.index(n),): v for n, v in consts.items()}, attrs=attrs)
         cc = triton.compile(src, target=GPUTarget("cuda", arch, 32), options={"num_warps": num_warps, "num_stages": num_stages})
     except Exception as e:  # a GPU-compile error the interpreter never shows
         row["error"] = f"{type(e).__name__}: {str(e)[:300]}"
@@ -159,6 +171,15 @@ def configurations(kern, bench) -> list[tuple]:
                  pl.get("fwd_stages", 3)),
                 ("_bwd_kernel", dict(common, BM=pl["bm"], DBIAS=True, ITERS=1), pl["bwd_warps"], 3),
             ]
+            if "rows_g" in pl and hd <= 16:  # the row-wise kernels (fwd="rows", bwd="rows", block="rows")
+                rows_common = dict(common, CW=kern._rows_chunk_width(hd), C=c, G=pl["rows_g"])
+                rows_common.pop("HDP", None)
+                rows_common.pop("PREC", None)
+                cfgs += [("_fwd_rows_kernel", dict(rows_common, CP=kern._next_pow2(c)), pl["rows_warps"], 1),
+                         ("_bwd_rows_kernel", dict(rows_common, CP=kern._next_pow2(c), DBIAS=True), pl["rows_warps"], 1)]
+                if c <= 64:
+                    cfgs.append(("_attn_block_rows_kernel", dict(rows_common, HDP=pl["hdp"], CP=_dot_pad(kern)(c, dtype),
+                                                                 PREC=pl["prec"], HAS_RES=True), pl["rows_warps"], 1))
             if c <= 64 and hasattr(kern, "_attn_block_kernel"):
                 pad = _dot_pad(kern)
                 cp = pad(c, dtype)
