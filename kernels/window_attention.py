@@ -43,6 +43,18 @@ No atomics anywhere.
 
 Padded queries (and tile rows past ``N``) attend to nothing and are never written.
 Shapes: ``N = wd·wh·ww ≤ 128`` tokens per (shrunken) window, padded to ``N_PAD`` (power of 2).
+
+Row-wise kernels (``fwd="rows"``, ``bwd="rows"``, ``block="rows"``; ``COSTFORMER_WA_FWD`` /
+``_BWD`` / ``_BLOCK``; head dims up to 16, else the tile kernels): one query row per thread and
+the window's keys walked one at a time on the CUDA cores, from a program-private scratch copy of
+the tile's keys and values (persistent programs, barriers between the copy and the walk). No
+tensor-core tile, no padding of the keys to ``N_PAD`` or of the head dim to a dot's K, no shuffles
+or shared-memory round trips in the key loop (the head dim is held in chunks of 4 channels, each
+a whole row per thread): offline (sm_90a) the shifted 2x7x7 forward's key loop is 29 instructions
+per key and warp of 32 queries, at 56-64 registers, against the tile forward's 190-255 registers.
+The backward: a queries' pass (the row's ``lse`` and ``δ`` online, then dq) and a keys' pass
+(dk, dv, and the bias gradient added into a program-private partial that each element's thread
+owns, so no atomics). Timing pending: the defaults stay the tile kernels until a GPU says.
 """
 from __future__ import annotations
 
