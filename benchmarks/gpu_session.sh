@@ -231,6 +231,13 @@ case "$part" in
       --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e_rows.json" > "$OUT/e2e_rows.log" 2>&1
     echo "rows:"; grep -E " ms|rc=|Error" "$OUT/e2e_rows.log" | tail -8
     ;;
+  rows-min)  # the least that says whether the row-wise kernels pay: their sweep at RDACT stage 3 and 20,000 windows
+    # limits: bash gpu_session.sh rows-min [sweep] (default 100)
+    step "${2:-100}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only \
+      --sweep-cases infer1152x864/rdact_s3_D48/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift \
+      --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
+    grep -E "^sweep|FAILED|rc=" "$OUT/rows.log" | sed -e "s/'dtype': 'torch\.//" | cut -c1-200 | tail -60
+    ;;
   corr)  # the correlation benchmark and the measured auto table
     step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \
       --write-auto costformer/ops/auto_table.json > "$OUT/corr.log" 2>&1; cp costformer/ops/auto_table.json "$OUT/" 2>/dev/null
