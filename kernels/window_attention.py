@@ -727,7 +727,6 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
 # persistent (``P`` slots, tiles ``pid, pid + P, ...``), so the scratch is ``P × BLOCK × C``.
 
 _ROWS = 128  # query rows per program of the row-wise kernels: G = max(1, _ROWS // N_PAD) windows
-_LOG2E = 1.4426950408889634
 
 
 @triton.jit
@@ -811,20 +810,10 @@ def _rows_head(q_ptr, qoff, sqc, o_ptr, ooff, soc, qvalid, qkey, qlin, gbase, ks
     for kd in range(WD):
         for kh in range(WH):
             for kw in tl.static_range(WW):
-                krow = gbase + (kd * WH + kh) * WW + kw
-                s = tl.sum(q0 * _rows_key(kh_ptr, krow, 0, HD, C, CW), 1)
-                if NC > 1:
-                    s += tl.sum(q1 * _rows_key(kh_ptr, krow, CW, HD, C, CW), 1)
-                if NC > 2:
-                    s += tl.sum(q2 * _rows_key(kh_ptr, krow, 2 * CW, HD, C, CW), 1)
-                if NC > 3:
-                    s += tl.sum(q3 * _rows_key(kh_ptr, krow, 3 * CW, HD, C, CW), 1)
-                if BIAS[0] == 1:  # the [T, NH] table, row lin_q - lin_k + T0
-                    lk = kd * BIAS[4] + kh * BIAS[5] + kw
-                    s += tl.load(bias_ptr + (qlin + (BIAS[6] - lk)) * BIAS[1] + h).to(tl.float32) * 1.4426950408889634
-                else:  # the dense [NH, N_PAD, N_PAD] tile of dense_bias()
-                    s += tl.load(bias_ptr + (h * N_PAD + qlin) * N_PAD + (kd * WH + kh) * WW + kw).to(
-                        tl.float32) * 1.4426950408889634
+                j = (kd * WH + kh) * WW + kw
+                krow = gbase + j
+                s = _rows_logit(_rows_dot(q0, q1, q2, q3, kh_ptr, krow, HD, C, CW), bias_ptr, h, qlin,
+                                _rows_tlin(kd, kh, kw, BIAS), qlin, j, BIAS, N_PAD)
                 s = tl.where(tl.load(tag_ptr + krow) == qkey, s, float("-inf"))
                 m_new = tl.maximum(m, s)
                 alpha = tl.exp2(m - m_new)
@@ -975,7 +964,8 @@ def _rows_tlin(a, b, c, BIAS: tl.constexpr):
 def _rows_logit(s, bias_ptr, h, lin_q, lin_k, t_q, t_k, BIAS: tl.constexpr, N_PAD: tl.constexpr):
     """``s + B[h, q, k]·log2(e)`` (the table's row ``lin_q - lin_k + T0``, or the dense tile)."""
     if BIAS[0] == 1:
-        return s + tl.load(bias_ptr + (lin_q - lin_k + BIAS[6]) * BIAS[1] + h).to(tl.float32) * 1.4426950408889634
+        # (T0 - lin_k folds into the load's offset where lin_k is a loop constant, as in the forward)
+        return s + tl.load(bias_ptr + (lin_q + (BIAS[6] - lin_k)) * BIAS[1] + h).to(tl.float32) * 1.4426950408889634
     else:
         return s + tl.load(bias_ptr + (h * N_PAD + t_q) * N_PAD + t_k).to(tl.float32) * 1.4426950408889634
 
