@@ -10,9 +10,9 @@ launch without a code change. Decided here:
   * The key is the exact shape ``[B, D, H, W]``, the shrunken window, the heads, the head dim and
     the products' dtype, and the card's name: another card or shape takes the kernel's defaults.
   * Only the block kernel's own settings (``block_qsplit``, ``block_kv``, ``block_bm``,
-    ``block_warps``, ``block_maxnreg``) are applied;
+    ``block_warps``, ``block_maxnreg``; ``block="rows"`` and the row-wise kernel's ``rows_*``) are applied;
     they change the launch, never the result beyond rounding (the tests cover every value).
-  * Any ``COSTFORMER_WA_BLOCK_*`` environment variable, or ``COSTFORMER_BLOCK_TABLE=0``, turns the
+  * Any ``COSTFORMER_WA_BLOCK*`` or ``COSTFORMER_WA_ROWS_*`` environment variable, or ``COSTFORMER_BLOCK_TABLE=0``, turns the
     table off, so a sweep's explicit settings are never overridden.
 """
 from __future__ import annotations
@@ -24,7 +24,8 @@ from pathlib import Path
 from typing import Optional
 
 TABLE_PATH = Path(__file__).with_name("block_launch_table.json")
-BLOCK_KEYS = ("block_qsplit", "block_kv", "block_bm", "block_warps", "block_maxnreg")
+BLOCK_KEYS = ("block_qsplit", "block_kv", "block_bm", "block_warps", "block_maxnreg",
+              "block", "rows_per_sm", "rows_block", "rows_warps")
 MIN_GAIN = 0.03  # a variant must be at least 3 % faster than the default launch to be written
 
 
@@ -54,7 +55,8 @@ def block_variant(x, window, heads: int, head_dim: int, dtype) -> tuple:
     items, as the kernels' ``variant`` argument), or ``()``."""
     if x.device.type != "cuda" or not _load(str(TABLE_PATH)):  # no table: no per-call cost beyond this
         return ()
-    if os.environ.get("COSTFORMER_BLOCK_TABLE", "1") == "0" or any(k.startswith("COSTFORMER_WA_BLOCK_") for k in os.environ):
+    if os.environ.get("COSTFORMER_BLOCK_TABLE", "1") == "0" or any(
+            k.startswith(("COSTFORMER_WA_BLOCK", "COSTFORMER_WA_ROWS_")) for k in os.environ):
         return ()
     card = _card(x.device.index if x.device.index is not None else 0)
     return lookup(x.shape[:4], window, heads, head_dim, dtype, card, TABLE_PATH)
