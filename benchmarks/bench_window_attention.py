@@ -177,8 +177,8 @@ def rel_err(a, b):
 
 def sweep(bench, cases=SWEEP_CASES, fwd_only=False, rows_only=False):
     """Kernel variants at RDACT stage 1 (1152x864, DA-MSA1 shifted) and the RRT E=64 layer
-    (or ``cases``); ``fwd_only``: the forward's variants only; ``rows_only``: the forward's
-    row-wise variants only (each with its error against the default forward)."""
+    (or ``cases``); ``fwd_only``: the forward's variants only; ``rows_only``: the row-wise
+    forward and backward variants only. Every variant records its error against the default."""
     from costformer.ops.window_attention import _triton_kernels, effective_window
 
     kern = _triton_kernels("cuda")
@@ -253,7 +253,7 @@ def main():
     ap.add_argument("--include-faults", action="store_true", help="also run the cases of KNOWN_FAULTS")
     ap.add_argument("--sweep-cases", default=SWEEP_CASES, help="comma-separated case names of the sweep")
     ap.add_argument("--sweep-fwd-only", action="store_true", help="the sweep's forward variants only")
-    ap.add_argument("--sweep-rows-only", action="store_true", help="the sweep's row-wise forward variants only")
+    ap.add_argument("--sweep-rows-only", action="store_true", help="the sweep's row-wise forward and backward variants only")
     args = ap.parse_args()
 
     import triton
