@@ -119,11 +119,30 @@ _INTEGER_OPS = {"IMAD", "ISETP", "SEL", "VIADD", "LOP3", "PRMT", "LEA", "IABS", 
                 "MOV", "IMNMX", "I2F", "F2I", "POPC", "FLO", "BREV", "SGXT", "BMSK", "IDP", "IMUL"}
 
 
+_SASS_OP = re.compile(r"^\s*/\*[0-9a-f]+\*/\s+(?:@!?U?P[0-9T]+\s+)?([A-Z][A-Z0-9_]*)")
+
+
 def _sass_counts(sass: str) -> dict:
-    """Instruction count of a disassembly and its integer share (uniform-datapath ``U*`` ops included)."""
-    ops = re.findall(r"^\s*/\*[0-9a-f]+\*/\s+(?:@!?U?P[0-9T]+\s+)?([A-Z][A-Z0-9_]*)", sass, flags=re.M)
+    """Instruction count of a disassembly and its integer share (uniform-datapath ``U*`` ops
+    included); and the innermost loop that holds ``MUFU`` (the softmax's exp2): its instructions
+    and MUFU count (a row-wise key loop takes 2 MUFU per key, so instructions / (MUFU / 2) is the
+    cost of one key for a warp of queries)."""
+    ops = re.findall(_SASS_OP.pattern, sass, flags=re.M)
     integer = sum(1 for op in ops if op in _INTEGER_OPS or (op.startswith("U") and op[1:] in _INTEGER_OPS | {"LDC"}))
-    return {"sass_instructions": len(ops), "sass_integer": integer}
+    row = {"sass_instructions": len(ops), "sass_integer": integer}
+    lines = sass.splitlines()
+    labels = {m.group(1): i for i, line in enumerate(lines) if (m := re.match(r"\s*(\.L_x_\d+):", line))}
+    best = None
+    for i, line in enumerate(lines):
+        m = re.search(r"BRA\s+`\((\.L_x_\d+)\)", line)
+        if m and labels.get(m.group(1), i) < i:  # a backward branch: a loop body
+            body = [x for x in lines[labels[m.group(1)]:i + 1] if _SASS_OP.match(x)]
+            mufu = sum(_SASS_OP.match(x).group(1) == "MUFU" for x in body)
+            if mufu and (best is None or len(body) < best[0]):
+                best = (len(body), mufu)
+    if best:
+        row.update(sass_loop_instructions=best[0], sass_loop_mufu=best[1])
+    return row
 
 
 def _unrolled_source(path: Path) -> Path:
@@ -143,6 +162,8 @@ def _describe(row: dict) -> str:
     if row.get("registers") is None:
         return f"compiled; ptxas gave no register count ({row.get('ptxas', '')[:120]}); {shared}"
     sass = f"  sass {row['sass_instructions']:5d} ({row['sass_integer']} integer)" if "sass_instructions" in row else ""
+    if "sass_loop_instructions" in row:
+        sass += f"  innermost exp2 loop {row['sass_loop_instructions']} ({row['sass_loop_mufu']} MUFU)"
     return f"regs {row['registers']:3d}  spill {row['spill_bytes']:5d} B  {shared}{sass}"
 
 

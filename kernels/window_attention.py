@@ -51,7 +51,8 @@ the tile's keys and values (persistent programs, barriers between the copy and t
 tensor-core tile, no padding of the keys to ``N_PAD`` or of the head dim to a dot's K, no shuffles
 or shared-memory round trips in the key loop (the head dim is held in chunks of 4 channels, each
 a whole row per thread): offline (sm_90a) the shifted 2x7x7 forward's key loop is 29 instructions
-per key and warp of 32 queries, at 56-64 registers, against the tile forward's 190-255 registers.
+per key and warp of 32 queries, at 52-72 registers, against the tile forward's 190-255 registers
+(``compile_check.py --sass``; ``benchmarks/results/compile_check_sm90a_rows.json``).
 The backward: a queries' pass (the row's ``lse`` and ``δ`` online, then dq) and a keys' pass
 (dk, dv, and the bias gradient added into a program-private partial that each element's thread
 owns, so no atomics). Timing pending: the defaults stay the tile kernels until a GPU says.
@@ -509,7 +510,7 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
         block_kv = "window" if block <= 64 else "chunk"
     block_qsplit = divisor(variant.get("block_qsplit") or int(os.environ.get("COSTFORMER_WA_BLOCK_QSPLIT", 0)) or 1,
                            block // block_bm)
-    # the row-wise kernels (forward_rows / the attention block's "rows" path): windows per program
+    # the row-wise kernels (_fwd_rows, _bwd_rows, the attention block's "rows" path): windows per program
     # (G · N_PAD = 128 query rows), persistent programs per SM, warps; "fwd" picks the forward
     # ("tiles": the tensor-core tile kernel above; "rows")
     rows_g = max(1, (variant.get("rows_block") or int(os.environ.get("COSTFORMER_WA_ROWS_BLOCK", 0)) or _ROWS) // n_pad)
@@ -646,13 +647,14 @@ def forward(q, k, v, bias_table, num_heads, window, shift, table_window, scale, 
     hd = c // num_heads
     pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, q.dtype,
                _freeze(variant, q.device))
-    if pl["fwd_impl"] == "rows":
-        return forward_rows(q, k, v, bias_table, num_heads, window, shift, table_window, scale, variant)
     out = torch.empty((b, d, h, w, c), dtype=q.dtype, device=q.device)
     if out.numel() == 0:
         return out
     n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (q, k, v, out))
     bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
+    if pl["fwd_impl"] == "rows":
+        _fwd_rows(pl, q, k, v, out, bias_arg, bias_kind, n_windows, args, geom, num_heads)
+        return out
     n_tiles = -(-n_windows // pl["g"])
     _fwd_kernel[(n_tiles, pl["fwd_qsplit"], pl["fwd_hsplit"])](
         q, k, v, out, bias_arg,
@@ -671,9 +673,6 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
     b, d, h, w, c = q.shape
     hd = c // num_heads
     pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, q.dtype, _freeze(variant))
-    if pl["bwd_impl"] == "rows":
-        return backward_rows(grad_out, q, k, v, bias_table, num_heads, window, shift, table_window, scale, need_dbias,
-                             variant)
     dq = torch.empty((b, d, h, w, c), dtype=q.dtype, device=q.device)
     dk = torch.empty_like(dq)
     dv = torch.empty_like(dq)
@@ -683,6 +682,12 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
     n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale,
                                          (q, k, v, grad_out, dq))
     bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
+    if pl["bwd_impl"] == "rows":
+        part, g = _bwd_rows(pl, q, k, v, grad_out, dq, dk, dv, bias_arg, bias_kind, n_windows, args, geom, num_heads,
+                            need_dbias)
+        if need_dbias:  # the row-wise partial is [query, key]
+            _table_grad(part.sum(0, keepdim=True).transpose(-1, -2).contiguous(), dtable, pl, g, window, table_window)
+        return dq, dk, dv, dtable
     n_tiles = -(-n_windows // pl["g"])
     block = pl["block"]
     sms = _num_sms(q.device) if q.device.type == "cuda" else 0
@@ -697,25 +702,31 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
         DBIAS=bool(need_dbias), ITERS=iters, num_warps=pl["bwd_warps"], maxnreg=pl["bwd_maxnreg"],
     )
     if need_dbias:
-        td, th, tw = table_window
         # Sum the programs' partials first: one coalesced, deterministic reduction over the
         # programs (torch.sum uses no atomics), so the table kernel gathers from one [BLOCK, BLOCK]
         # per head instead of n_prog of them (it read every partial once per table row).
-        part = part.sum(0, keepdim=True)
-        _dbias_kernel[(bias_table.shape[0], num_heads)](
-            part, dtable, *dtable.stride(), pl["n"], *window,
-            pl["tsd"], pl["tsh"], td - 1, th - 1, tw - 1,
-            NH=num_heads, G=pl["g"], N_PAD=pl["n_pad"],
-            num_warps=4 if block >= 64 else 1,
-        )
+        _table_grad(part.sum(0, keepdim=True), dtable, pl, pl["g"], window, table_window)
     return dq, dk, dv, dtable
+
+
+def _table_grad(part, dtable, pl, g, window, table_window):
+    """``dtable`` ``[T, NH]`` from the summed partial ``[1, NH, BLOCK, BLOCK]`` ([key, query]) of G-window tiles."""
+    td, th, tw = table_window
+    num_heads = dtable.shape[1]
+    block = g * pl["n_pad"]
+    _dbias_kernel[(dtable.shape[0], num_heads)](
+        part, dtable, *dtable.stride(), pl["n"], *window,
+        pl["tsd"], pl["tsh"], td - 1, th - 1, tw - 1,
+        NH=num_heads, G=g, N_PAD=pl["n_pad"],
+        num_warps=4 if block >= 64 else 1,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
 # Row-wise forward ("rows"): one query row per thread, the window's keys walked one at a time on
 # the CUDA cores. At head dims of 4-16 a tensor-core tile is mostly padding (a 2x7x7 window's 98
 # tokens fill 128 rows, its head dim of 4 a K of 8 or 16) and each tl.dot pays a round trip through
-# shared memory and a barrier; run 4's Nsight Compute saw the tile forward issue ~140 instructions
+# shared memory and a barrier; from run 4's Nsight Compute figures the tile forward issues roughly 140 instructions
 # per score at 12.5 % occupancy (190 registers). Here a score costs its HD multiply-adds, one bias
 # load and the online-softmax update, only real keys are visited (N, not N_PAD), and a thread holds
 # its query, its output accumulator and three running scalars.
@@ -1155,27 +1166,21 @@ def _rows_chunk_width(head_dim: int) -> int:
     return min(4, _next_pow2(head_dim))
 
 
-def _rows_programs(n_tiles: int, device: torch.device, per_sm: int) -> int:
-    """Persistent programs of the row-wise kernels: ``per_sm`` per SM (4 on the CPU), at most one per tile."""
-    sms = _num_sms(device)
-    return max(1, min(n_tiles, sms * per_sm if device.type == "cuda" else 4))
-
-
-def forward_rows(q, k, v, bias_table, num_heads, window, shift, table_window, scale, variant=()):
-    """:func:`forward` by the row-wise kernel (same arguments and result)."""
-    b, d, h, w, c = q.shape
-    hd = c // num_heads
-    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, q.dtype,
-               _freeze(variant, q.device))
-    out = torch.empty((b, d, h, w, c), dtype=q.dtype, device=q.device)
-    if out.numel() == 0:
-        return out
-    n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (q, k, v, out))
-    bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
+def _rows_grid(pl, n_windows: int, device: torch.device) -> tuple:
+    """``(G, BLOCK, tiles, programs)`` of a row-wise launch: G windows per tile, persistent programs
+    ``rows_per_sm`` per SM (on the CPU ``rows_per_sm / 2``: 4 by default; the tests take 1, so that
+    one slot serves every tile), at most one per tile."""
     g = pl["rows_g"]
-    block = g * pl["n_pad"]
     n_tiles = -(-n_windows // g)
-    n_prog = _rows_programs(n_tiles, q.device, pl["rows_per_sm"])
+    per_sm = pl["rows_per_sm"] * _num_sms(device) if device.type == "cuda" else pl["rows_per_sm"] // 2
+    return g, g * pl["n_pad"], n_tiles, max(1, min(n_tiles, per_sm))
+
+
+def _fwd_rows(pl, q, k, v, out, bias_arg, bias_kind, n_windows, args, geom, num_heads):
+    """Launch :func:`_fwd_rows_kernel` for :func:`forward` (its plan, geometry and bias operand)."""
+    c = q.shape[-1]
+    hd = c // num_heads
+    g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, q.device)
     ks = torch.empty((n_prog, block, c), dtype=torch.float32, device=q.device)  # fp32: no unpacking per key
     vs = torch.empty_like(ks)
     tags = torch.empty((n_prog, block), dtype=torch.int32, device=q.device)
@@ -1186,32 +1191,16 @@ def forward_rows(q, k, v, bias_table, num_heads, window, shift, table_window, sc
         NH=num_heads, HD=hd, CW=_rows_chunk_width(hd), C=c, CP=_next_pow2(c), N_PAD=pl["n_pad"], G=g,
         num_warps=pl["rows_warps"], num_stages=1,
     )
-    return out
 
 
-def backward_rows(grad_out, q, k, v, bias_table, num_heads, window, shift, table_window, scale, need_dbias=True,
-                  variant=()):
-    """:func:`backward` by the row-wise kernel (same arguments and results). The bias gradient:
-    each program adds ``dS`` of its tiles into its own ``[NH, BLOCK, BLOCK]`` partial (no atomics;
-    the programs are capped so that the partials stay within ``_BWD_PARTIAL_BYTES``), the partials
-    are summed (``torch.sum``) and :func:`_dbias_kernel` gathers the table rows: deterministic."""
-    b, d, h, w, c = q.shape
+def _bwd_rows(pl, q, k, v, grad_out, dq, dk, dv, bias_arg, bias_kind, n_windows, args, geom, num_heads, need_dbias):
+    """Launch :func:`_bwd_rows_kernel` for :func:`backward`; returns ``(partial, G)``. The bias
+    gradient: each program adds ``dS`` of its tiles into its own ``[NH, BLOCK, BLOCK]`` partial
+    ([query, key]; no atomics), the programs capped so that the partials stay within
+    ``_BWD_PARTIAL_BYTES``; the caller sums them and gathers the table rows: deterministic."""
+    c = q.shape[-1]
     hd = c // num_heads
-    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, q.dtype,
-               _freeze(variant, q.device))
-    dq = torch.empty((b, d, h, w, c), dtype=q.dtype, device=q.device)
-    dk = torch.empty_like(dq)
-    dv = torch.empty_like(dq)
-    dtable = torch.zeros(bias_table.shape, dtype=bias_table.dtype, device=bias_table.device)
-    if dq.numel() == 0:
-        return dq, dk, dv, dtable
-    n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale,
-                                         (q, k, v, grad_out, dq))
-    bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
-    g = pl["rows_g"]
-    block = g * pl["n_pad"]
-    n_tiles = -(-n_windows // g)
-    n_prog = _rows_programs(n_tiles, q.device, pl["rows_per_sm"])
+    g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, q.device)
     if need_dbias:
         n_prog = max(1, min(n_prog, _BWD_PARTIAL_BYTES // (4 * num_heads * block * block)))
     part = torch.zeros((n_prog, num_heads, block, block) if need_dbias else (1,), dtype=torch.float32, device=q.device)
@@ -1225,16 +1214,7 @@ def backward_rows(grad_out, q, k, v, bias_table, num_heads, window, shift, table
         NH=num_heads, HD=hd, CW=_rows_chunk_width(hd), C=c, CP=_next_pow2(c), N_PAD=pl["n_pad"], G=g,
         DBIAS=bool(need_dbias), num_warps=pl["rows_warps"], num_stages=1,
     )
-    if need_dbias:
-        td, th, tw = table_window
-        part = part.sum(0, keepdim=True).transpose(-1, -2).contiguous()  # [1, NH, key, query]
-        _dbias_kernel[(bias_table.shape[0], num_heads)](
-            part, dtable, *dtable.stride(), pl["n"], *window,
-            pl["tsd"], pl["tsh"], td - 1, th - 1, tw - 1,
-            NH=num_heads, G=g, N_PAD=pl["n_pad"],
-            num_warps=4 if block >= 64 else 1,
-        )
-    return dq, dk, dv, dtable
+    return part, g
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1468,10 +1448,7 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
     n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (x, res, out))
     bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
     if pl["block_impl"] == "rows":
-        g = pl["rows_g"]
-        block = g * pl["n_pad"]
-        n_tiles = -(-n_windows // g)
-        n_prog = _rows_programs(n_tiles, x.device, pl["rows_per_sm"])
+        g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, x.device)
         scr = torch.empty((n_prog, 4, block, c), dtype=torch.float32, device=x.device)
         tags = torch.empty((n_prog, block), dtype=torch.int32, device=x.device)
         _attn_block_rows_kernel[(n_prog,)](

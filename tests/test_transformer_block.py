@@ -105,7 +105,7 @@ def test_attention_block_chunking_variants(interpret_triton, block_bm, bn, qspli
     ((1, 2, 8, 9, 8), 2, (2, 7, 7), (1, 3, 3), True)], ids=lambda c: str(c))
 def test_attention_block_rows(interpret_triton, shape, heads, window, shift, res):
     """The row-wise attention block (variant ``block="rows"``: projections to a scratch slot, the
-    keys walked one at a time per query row), several tiles per program (32-row tiles)."""
+    keys walked one at a time per query row), 32-row tiles all through one program's slot."""
     kernels = tb_mod._triton_kernels("cpu")
     p, _ = block_params(shape[-1], heads, window)
     x, r = torch.randn(shape), (torch.randn(shape) if res else None)
@@ -113,7 +113,7 @@ def test_attention_block_rows(interpret_triton, shape, heads, window, shift, res
     out = kernels.attention_block_forward(
         x, r, p["ln_weight"], p["ln_bias"], p["eps"], p["qkv_weight"], p["qkv_bias"], p["proj_weight"],
         p["proj_bias"], p["bias_table"], heads, list(win), list(sh), list(window), (shape[-1] // heads) ** -0.5,
-        torch.float32, variant=(("block", "rows"), ("rows_block", 32)))
+        torch.float32, variant=(("block", "rows"), ("rows_block", 32), ("rows_per_sm", 2)))
     with use_backend("reference"):
         ref = run_attention(attention_block_reference, x, r, p, heads, window, shift)
     assert torch.isfinite(out).all() and rel(out, ref) < 2e-6

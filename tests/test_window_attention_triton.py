@@ -123,29 +123,35 @@ def test_dense_bias_variant(interpret_triton):
 
 
 ROWS_CASES = [  # small: the interpreter walks the keys one at a time
-    pytest.param((1, 2, 8, 9), 2, 4, (2, 7, 7), (1, 3, 3), id="damsa1-shift-pad-heads2"),
-    pytest.param((2, 1, 5, 9), 1, 4, (2, 7, 7), (1, 3, 3), id="damsa1-shrunk-batch2"),
-    pytest.param((1, 2, 5, 6), 2, 4, (2, 3, 3), (1, 1, 2), id="3d-shift-pad-dense-bias"),
-    pytest.param((2, 5, 3, 4), 2, 4, (2, 1, 1), (1, 0, 0), id="damsa2-many-windows-per-tile"),
-    pytest.param((1, 3, 3, 5), 2, 3, (4, 1, 1), (2, 0, 0), id="depth-shrunk-hd3-masked-chunk"),
-    pytest.param((1, 1, 5, 7), 1, 16, (1, 4, 4), (0, 2, 2), id="2d-hd16-four-chunks"),
-    pytest.param((1, 1, 7, 9), 2, 8, (1, 8, 8), (0, 4, 4), id="rrt-shrunk-hd8-two-chunks"),
-    pytest.param((1, 2, 4, 5), 1, 12, (2, 3, 3), (1, 1, 2), id="hd12-three-chunks"),
+    pytest.param((1, 2, 8, 9), 2, 4, (2, 7, 7), (1, 3, 3), "table", id="damsa1-shift-pad-heads2"),
+    pytest.param((2, 1, 5, 9), 1, 4, (2, 7, 7), (1, 3, 3), "table", id="damsa1-shrunk-batch2"),
+    pytest.param((1, 2, 5, 6), 2, 4, (2, 3, 3), (1, 1, 2), "dense", id="3d-shift-pad-dense-bias"),
+    pytest.param((2, 5, 3, 4), 2, 4, (2, 1, 1), (1, 0, 0), "table", id="damsa2-many-windows-per-tile"),
+    pytest.param((1, 3, 3, 5), 2, 3, (4, 1, 1), (2, 0, 0), "table", id="depth-shrunk-hd3-masked-chunk"),
+    pytest.param((1, 1, 5, 7), 1, 16, (1, 4, 4), (0, 2, 2), "table", id="2d-hd16-four-chunks"),
+    pytest.param((1, 1, 7, 9), 2, 8, (1, 8, 8), (0, 4, 4), "table", id="rrt-shrunk-hd8-two-chunks"),
+    pytest.param((1, 2, 4, 5), 1, 12, (2, 3, 3), (1, 1, 2), "table", id="hd12-three-chunks"),
 ]
+# 32-row tiles and one program on the CPU (rows_per_sm 2): every tile of a call goes through one scratch slot
+ROWS_ONE_PROGRAM = (("rows_block", 32), ("rows_per_sm", 2))
 
 
-@pytest.mark.parametrize("shape,heads,head_dim,window,shift", ROWS_CASES)
-def test_rows_forward_matches_reference(interpret_triton, request, shape, heads, head_dim, window, shift):
+def kernel_inputs(shape, heads, head_dim, window, shift):
+    """Detached random q, k, v, table and the shrunken window and shift, for direct kernel calls."""
+    q, k, v, table, _ = make_inputs(shape, heads, head_dim, window)
+    win, sh = wa_mod._shrunk(q.shape, window, shift)
+    return q.detach(), k.detach(), v.detach(), table.detach(), win, sh
+
+
+@pytest.mark.parametrize("shape,heads,head_dim,window,shift,bias", ROWS_CASES)
+def test_rows_forward_matches_reference(interpret_triton, shape, heads, head_dim, window, shift, bias):
     """The row-wise forward (one query per thread, the keys walked one at a time; variant
     ``fwd="rows"``): G > 1 windows per tile, head dims in 1-4 chunks (a masked one at HD = 3),
-    shift regions, padding, shrunken windows, both bias layouts; fewer programs than tiles, so
-    each program takes several tiles through its scratch slot."""
+    shift regions, padding, shrunken windows, both bias layouts; one program takes every tile
+    through its scratch slot."""
     kernels = wa_mod._triton_kernels("cpu")
-    q, k, v, table, _ = make_inputs(shape, heads, head_dim, window)
-    q, k, v, table = (t.detach() for t in (q, k, v, table))
-    win, sh = wa_mod._shrunk(q.shape, window, shift)
-    bias = "dense" if "dense-bias" in request.node.callspec.id else "table"
-    variant = (("fwd", "rows"), ("bias", bias), ("rows_block", 32))  # 32 rows: several tiles per program
+    q, k, v, table, win, sh = kernel_inputs(shape, heads, head_dim, window, shift)
+    variant = (("fwd", "rows"), ("bias", bias)) + ROWS_ONE_PROGRAM
     plan = kernels._plan(tuple(q.shape[1:4]), tuple(win), tuple(sh), window, heads, head_dim, torch.float32,
                          kernels._freeze(variant))
     assert plan["fwd_impl"] == "rows"
@@ -164,14 +170,13 @@ def test_rows_forward_matches_reference(interpret_triton, request, shape, heads,
 ])
 def test_rows_backward_matches_reference(interpret_triton, shape, heads, head_dim, window, shift, bias):
     """The row-wise backward (variant ``bwd="rows"``): dq from the queries' pass, dk, dv and the
-    bias partial from the keys' pass, several tiles per program (so a program's partial takes
-    several tiles' dS), with and without the bias gradient (the latter leaves it zero)."""
+    bias partial from the keys' pass, one program for every tile (so its partial takes every
+    tile's dS), with and without the bias gradient (the latter leaves it zero)."""
     kernels = wa_mod._triton_kernels("cpu")
-    q, k, v, table, _ = make_inputs(shape, heads, head_dim, window)
-    q, k, v, table = (t.detach().requires_grad_() for t in (q, k, v, table))
-    win, sh = wa_mod._shrunk(q.shape, window, shift)
+    q, k, v, table, win, sh = kernel_inputs(shape, heads, head_dim, window, shift)
+    q, k, v, table = (t.requires_grad_() for t in (q, k, v, table))
     g = torch.randn(q.shape)
-    variant = (("bwd", "rows"), ("bias", bias), ("rows_block", 32))
+    variant = (("bwd", "rows"), ("bias", bias)) + ROWS_ONE_PROGRAM
     args = (g, q.detach(), k.detach(), v.detach(), table.detach(), heads, win, sh, list(window), head_dim ** -0.5)
     got = kernels.backward(*args, True, variant=variant)
     ref = torch.autograd.grad(window_attention_reference(q, k, v, table, heads, window, shift), (q, k, v, table), g)
@@ -185,15 +190,11 @@ def test_rows_forward_no_nan_and_fallback(interpret_triton):
     """Heavy padding and large logits give no NaN in the row-wise forward; head dims above 16
     (more than four chunks) take the tile kernel instead, and a bad knob is refused."""
     kernels = wa_mod._triton_kernels("cpu")
-    q, k, v, table, _ = make_inputs((1, 2, 8, 8), 1, 4, (2, 7, 7))
-    q, k, v, table = (t.detach() for t in (q, k, v, table))
-    win, sh = wa_mod._shrunk(q.shape, (2, 7, 7), (1, 3, 3))
+    q, k, v, table, win, sh = kernel_inputs((1, 2, 8, 8), 1, 4, (2, 7, 7), (1, 3, 3))
     out = kernels.forward(q * 30, k, v, table, 1, win, sh, [2, 7, 7], 0.5, variant=(("fwd", "rows"),))
     assert torch.isfinite(out).all()
     assert rel(out, window_attention_reference(q * 30, k, v, table, 1, (2, 7, 7), (1, 3, 3), 0.5)) < FP32_TOL
-    q, k, v, table, _ = make_inputs((1, 2, 4, 4), 1, 4, (2, 3, 3))  # the second window row: one real row
-    q, k, v, table = (t.detach() for t in (q, k, v, table))
-    win, sh = wa_mod._shrunk(q.shape, (2, 3, 3), (1, 1, 1))
+    q, k, v, table, win, sh = kernel_inputs((1, 2, 4, 4), 1, 4, (2, 3, 3), (1, 1, 1))  # second window row: one real row
     grads = kernels.backward(torch.randn_like(q), q * 30, k, v, table, 1, win, sh, [2, 3, 3], 0.5, True,
                              variant=(("bwd", "rows"),))
     assert all(torch.isfinite(x).all() for x in grads)
