@@ -379,10 +379,14 @@ def test_block_launch_table(tmp_path, monkeypatch):
 
 
 @pytest.mark.gpu
+@pytest.mark.parametrize("impl", ["default", "rows"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
-def test_gpu_paper_shapes(dtype, paper_attention_cases):
+def test_gpu_paper_shapes(dtype, impl, paper_attention_cases, monkeypatch):
     """Every RDACT / RRT attention of the paper's shapes as a fused block, against the composition
-    (fp32: the reference; bf16: the composition under autocast, against an fp32 reference)."""
+    (fp32: the reference; bf16: the composition under autocast, against an fp32 reference), under
+    the default block kernel and the row-wise one (``COSTFORMER_WA_BLOCK=rows``)."""
+    if impl == "rows":
+        monkeypatch.setenv("COSTFORMER_WA_BLOCK", "rows")
     failures = []
     for case in paper_attention_cases:
         b, d, h, w = case["shape"]

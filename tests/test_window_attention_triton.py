@@ -316,8 +316,14 @@ GPU_TOL = {torch.float32: 2e-5, torch.bfloat16: 2e-2}
 
 
 @pytest.mark.gpu
+@pytest.mark.parametrize("impl", ["default", "rows"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
-def test_gpu_paper_shapes(dtype, paper_attention_cases):
+def test_gpu_paper_shapes(dtype, impl, paper_attention_cases, monkeypatch):
+    """Every paper shape, forward and backward, under the default kernels and the row-wise ones
+    (``COSTFORMER_WA_FWD`` / ``_BWD=rows``; head dims above 16 fall back to the tiles)."""
+    if impl == "rows":
+        monkeypatch.setenv("COSTFORMER_WA_FWD", "rows")
+        monkeypatch.setenv("COSTFORMER_WA_BWD", "rows")
     failures = []
     for case in paper_attention_cases:
         errs = fused_vs_reference(case["shape"], case["heads"], case["head_dim"], case["window"], case["shift"],
