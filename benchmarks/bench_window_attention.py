@@ -165,8 +165,9 @@ def flex_attention_fn(case, dtype):
 SWEEP_CASES = "infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s3_D32_E64_shift"
 
 
-ROWS_VARIANTS = [dict(fwd="rows"), dict(fwd="rows", rows_per_sm=4), dict(fwd="rows", rows_per_sm=16),
-                 dict(fwd="rows", bias="dense")]
+ROWS_VARIANTS = [dict(fwd="rows"), dict(fwd="rows", rows_pack=1), dict(fwd="rows", rows_per_sm=4),
+                 dict(fwd="rows", rows_per_sm=16), dict(fwd="rows", bias="dense"),
+                 dict(fwd="rows", rows_pack=1, rows_block=256)]
 ROWS_BWD_VARIANTS = [dict(bwd="rows"), dict(bwd="rows", bias="dense")]
 
 

@@ -513,10 +513,18 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     # the row-wise kernels (_fwd_rows, _bwd_rows, the attention block's "rows" path): windows per program
     # (G · N_PAD = 128 query rows), persistent programs per SM, warps; "fwd" picks the forward
     # ("tiles": the tensor-core tile kernel above; "rows")
-    rows_g = max(1, (variant.get("rows_block") or int(os.environ.get("COSTFORMER_WA_ROWS_BLOCK", 0)) or _ROWS) // n_pad)
+    rows_max = variant.get("rows_block") or int(os.environ.get("COSTFORMER_WA_ROWS_BLOCK", 0))
+    rows_g = max(1, (rows_max or _ROWS) // n_pad)
     rows_per_sm = variant.get("rows_per_sm") or int(os.environ.get("COSTFORMER_WA_ROWS_PER_SM", 0)) or 8
-    rows_warps = variant.get("rows_warps") or int(os.environ.get("COSTFORMER_WA_ROWS_WARPS", 0)) or max(
-        1, min(4, rows_g * n_pad // 32))
+    warps_knob = variant.get("rows_warps") or int(os.environ.get("COSTFORMER_WA_ROWS_WARPS", 0))
+    rows_warps = warps_knob or max(1, min(4, rows_g * n_pad // 32))
+    # the forward's and the block's tiles: G windows of N_PAD rows each, or with rows_pack of N rows
+    # each (the windows packed end to end: a 2x7x7 window's 98 rows padded to 128 leave its fourth
+    # warp 2 real queries, 23 % of the key walk wasted; five packed windows fill 490 of 512 rows)
+    rows_pack = variant.get("rows_pack", int(os.environ.get("COSTFORMER_WA_ROWS_PACK", 0)))
+    rows_rs, rows_fwd_g = (_rows_packing(n, rows_max or _ROWS_PACKED) if rows_pack else (n_pad, rows_g))
+    rows_fwd_block = _next_pow2(rows_fwd_g * rows_rs)
+    rows_fwd_warps = warps_knob or max(1, min(16, rows_fwd_block // 32))
     fwd_impl = variant.get("fwd") or os.environ.get("COSTFORMER_WA_FWD") or "tiles"
     if fwd_impl not in ("tiles", "rows"):
         raise ValueError(f"COSTFORMER_WA_FWD must be 'tiles' or 'rows', got {fwd_impl!r}")
@@ -534,6 +542,7 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
         block_impl = "tiles"
     return dict(
         rows_g=rows_g, rows_per_sm=rows_per_sm, rows_warps=rows_warps, fwd_impl=fwd_impl, block_impl=block_impl,
+        rows_rs=rows_rs, rows_fwd_g=rows_fwd_g, rows_fwd_block=rows_fwd_block, rows_fwd_warps=rows_fwd_warps,
         bwd_impl=bwd_impl,
         fwd_qsplit=fwd_qsplit, fwd_hsplit=fwd_hsplit, block_qsplit=block_qsplit, block_kv=block_kv,
         n=n, n_pad=n_pad, g=g, padded=(dp, hp, wp), nw=(nwd, nwh, nww), tsd=tsd, tsh=tsh, t0=t0,
@@ -738,6 +747,21 @@ def _table_grad(part, dtable, pl, g, window, table_window):
 # persistent (``P`` slots, tiles ``pid, pid + P, ...``), so the scratch is ``P × BLOCK × C``.
 
 _ROWS = 128  # query rows per program of the row-wise kernels: G = max(1, _ROWS // N_PAD) windows
+_ROWS_PACKED = 512  # the most rows of a packed tile (rows_pack)
+
+
+def _rows_packing(n: int, max_rows: int) -> tuple:
+    """``(RS, G)`` of a packed row-wise tile: G windows of N = RS rows end to end in
+    ``next_pow2(G·N)`` rows, at least ``min(128, max_rows)`` and at most ``max_rows`` of them where
+    a window fits, G the one that wastes the fewest rows (ties: the smaller); N = 98 (2x7x7): 5
+    windows in 512 rows (4 % padded, against 23 % for one window in 128)."""
+    lo = max(1, min(-(-min(_ROWS, max_rows) // n), max_rows // n))
+    hi = max(lo, max_rows // n)
+    best = lo
+    for g in range(lo, hi + 1):
+        if (_next_pow2(g * n) - g * n) * _next_pow2(best * n) < (_next_pow2(best * n) - best * n) * _next_pow2(g * n):
+            best = g
+    return n, best
 
 
 @triton.jit
@@ -880,6 +904,28 @@ def _rows_stage(ks_ptr, vs_ptr, tag_ptr, r, k_ptr, koff, skc, v_ptr, voff, svc, 
     tl.store(tag_ptr + r, tl.where(valid, key, -1))
 
 
+@triton.jit
+def _rows_window_base(r, G: tl.constexpr, RS: tl.constexpr, BLOCK: tl.constexpr):
+    """The slot row of the first token of row ``r``'s window (0 for the rows past G·RS, which
+    hold no query, so that their key walk stays inside the slot)."""
+    if G == 1:
+        return r * 0
+    elif G * RS == BLOCK:
+        return (r // RS) * RS
+    else:
+        return tl.where(r < G * RS, (r // RS) * RS, 0)
+
+
+@triton.jit
+def _rows_tokens(r, tile, geo, WIN: tl.constexpr, G: tl.constexpr, RS: tl.constexpr, BLOCK: tl.constexpr):
+    """:func:`_tokens` of a row-wise tile of G windows of RS rows in BLOCK rows (the rows past
+    G·RS, there when RS is not a power of two, are no token)."""
+    key, t, b, od, oh, ow, valid = _tokens(r, tile, geo, WIN, G, RS)
+    if G * RS < BLOCK:
+        valid = valid & (r < G * RS)
+    return key, t, b, od, oh, ow, valid
+
+
 @triton.jit(do_not_specialize=_NOSPEC_FWD + ["n_tiles"])
 def _fwd_rows_kernel(
     q_ptr, k_ptr, v_ptr, o_ptr, bias_ptr, ks_ptr, vs_ptr, tag_ptr,
@@ -890,23 +936,20 @@ def _fwd_rows_kernel(
     n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, n_tiles,
     WIN: tl.constexpr, BIAS: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, CW: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
-    N_PAD: tl.constexpr, G: tl.constexpr,
+    N_PAD: tl.constexpr, G: tl.constexpr, RS: tl.constexpr, BLOCK: tl.constexpr,
 ):
-    """Persistent row-wise forward: tiles ``pid, pid + P, ...`` of G windows (BLOCK = G·N_PAD rows,
-    one query each); scratch slot ``pid`` of ``ks``/``vs`` ``[P, BLOCK, C]`` and ``tag`` ``[P, BLOCK]``."""
-    BLOCK: tl.constexpr = G * N_PAD
+    """Persistent row-wise forward: tiles ``pid, pid + P, ...`` of G windows of RS rows each (N_PAD,
+    or N where packed; BLOCK ≥ G·RS rows, one query each); scratch slot ``pid`` of ``ks``/``vs``
+    ``[P, BLOCK, C]`` and ``tag`` ``[P, BLOCK]``."""
     pid = tl.program_id(0)
     r = tl.arange(0, BLOCK)
     ks = ks_ptr + pid.to(tl.int64) * (BLOCK * C)
     vs = vs_ptr + pid.to(tl.int64) * (BLOCK * C)
     tags = tag_ptr + pid.to(tl.int64) * BLOCK
-    if G == 1:
-        gbase = r * 0
-    else:
-        gbase = (r // N_PAD) * N_PAD
+    gbase = _rows_window_base(r, G, RS, BLOCK)
     geo = (n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP)
     for tile in range(pid, n_tiles, tl.num_programs(0)):
-        key, t, b, od, oh, ow, valid = _tokens(r, tile, geo, WIN, G, N_PAD)
+        key, t, b, od, oh, ow, valid = _rows_tokens(r, tile, geo, WIN, G, RS, BLOCK)
         _rows_stage(ks, vs, tags, r, k_ptr, b * skb + od * skd + oh * skh + ow * skw, skc,
                     v_ptr, b * svb + od * svd + oh * svh + ow * svw, svc, key, valid, C, CP)
         tl.debug_barrier()
@@ -1166,21 +1209,26 @@ def _rows_chunk_width(head_dim: int) -> int:
     return min(4, _next_pow2(head_dim))
 
 
-def _rows_grid(pl, n_windows: int, device: torch.device) -> tuple:
-    """``(G, BLOCK, tiles, programs)`` of a row-wise launch: G windows per tile, persistent programs
-    ``rows_per_sm`` per SM (on the CPU ``rows_per_sm / 2``: 4 by default; the tests take 1, so that
-    one slot serves every tile), at most one per tile."""
-    g = pl["rows_g"]
+def _rows_grid(pl, n_windows: int, device: torch.device, forward: bool = False) -> tuple:
+    """``(G, BLOCK, tiles, programs)`` of a row-wise launch: G windows per tile (the forward's and
+    the block's: ``rows_fwd_g``, maybe packed; the backward's: ``rows_g`` of N_PAD rows), persistent
+    programs ``rows_per_sm`` per SM, as many fewer as a tile has more than 128 rows (on the CPU
+    ``rows_per_sm / 2``: 4 by default; the tests take 1, so that one slot serves every tile), at
+    most one per tile."""
+    g, block = (pl["rows_fwd_g"], pl["rows_fwd_block"]) if forward else (pl["rows_g"], pl["rows_g"] * pl["n_pad"])
     n_tiles = -(-n_windows // g)
-    per_sm = pl["rows_per_sm"] * _num_sms(device) if device.type == "cuda" else pl["rows_per_sm"] // 2
-    return g, g * pl["n_pad"], n_tiles, max(1, min(n_tiles, per_sm))
+    if device.type == "cuda":
+        per_sm = _num_sms(device) * max(1, pl["rows_per_sm"] * _ROWS // max(block, _ROWS))
+    else:
+        per_sm = pl["rows_per_sm"] // 2
+    return g, block, n_tiles, max(1, min(n_tiles, per_sm))
 
 
 def _fwd_rows(pl, q, k, v, out, bias_arg, bias_kind, n_windows, args, geom, num_heads):
     """Launch :func:`_fwd_rows_kernel` for :func:`forward` (its plan, geometry and bias operand)."""
     c = q.shape[-1]
     hd = c // num_heads
-    g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, q.device)
+    g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, q.device, forward=True)
     ks = torch.empty((n_prog, block, c), dtype=torch.float32, device=q.device)  # fp32: no unpacking per key
     vs = torch.empty_like(ks)
     tags = torch.empty((n_prog, block), dtype=torch.int32, device=q.device)
@@ -1189,7 +1237,7 @@ def _fwd_rows(pl, q, k, v, out, bias_arg, bias_kind, n_windows, args, geom, num_
         *q.stride(), *k.stride(), *v.stride(), *out.stride(),
         *args, n_tiles, **geom, BIAS=bias_kind,
         NH=num_heads, HD=hd, CW=_rows_chunk_width(hd), C=c, CP=_next_pow2(c), N_PAD=pl["n_pad"], G=g,
-        num_warps=pl["rows_warps"], num_stages=1,
+        RS=pl["rows_rs"], BLOCK=block, num_warps=pl["rows_fwd_warps"], num_stages=1,
     )
 
 
@@ -1366,15 +1414,16 @@ def _attn_block_rows_kernel(
     n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, eps, n_tiles,
     WIN: tl.constexpr, BIAS: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, CW: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
-    N_PAD: tl.constexpr, G: tl.constexpr, PREC: tl.constexpr, HAS_RES: tl.constexpr,
+    N_PAD: tl.constexpr, G: tl.constexpr, RS: tl.constexpr, BLOCK: tl.constexpr, PREC: tl.constexpr,
+    HAS_RES: tl.constexpr,
 ):
     """The attention block of :func:`_attn_block_kernel` with the row-wise attention: per tile,
     ``LN`` and the q, k, v projections of all rows (tensor-core products of ``[BLOCK, C]`` by
     ``[C, C]``) go to the program's scratch slot ``scr[pid]`` ``[4, BLOCK, C]`` (q, k, v, o) in the
     weights' dtype, as the unfused layer rounds them; then each head walks its keys
     (:func:`_rows_attend`) and writes o; then ``proj`` [+ res] of o. Persistent, as
-    :func:`_fwd_rows_kernel`; two barriers per tile (after the projections, after the attention)."""
-    BLOCK: tl.constexpr = G * N_PAD
+    :func:`_fwd_rows_kernel` (its tiles of G windows of RS rows in BLOCK rows); two barriers per
+    tile (after the projections, after the attention)."""
     pid = tl.program_id(0)
     r = tl.arange(0, BLOCK)
     cc = tl.arange(0, CP)
@@ -1384,14 +1433,11 @@ def _attn_block_rows_kernel(
     vs = slot + 2 * BLOCK * C
     os_ = slot + 3 * BLOCK * C
     tags = tag_ptr + pid.to(tl.int64) * BLOCK
-    if G == 1:
-        gbase = r * 0
-    else:
-        gbase = (r // N_PAD) * N_PAD
+    gbase = _rows_window_base(r, G, RS, BLOCK)
     everyone = r >= 0
     geo = (n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP)
     for tile in range(pid, n_tiles, tl.num_programs(0)):
-        key, t, b, od, oh, ow, valid = _tokens(r, tile, geo, WIN, G, N_PAD)
+        key, t, b, od, oh, ow, valid = _rows_tokens(r, tile, geo, WIN, G, RS, BLOCK)
         xn = _layer_norm_rows(_load_rows(x_ptr, b * sxb + od * sxd + oh * sxh + ow * sxw, 1, valid, C, CP),
                               lnw_ptr, lnb_ptr, eps, C, CP).to(wqkv_ptr.dtype.element_ty)
         for j in range(3 * NH):  # q, k, v one head at a time: [BLOCK, HD] accumulators, not [BLOCK, C]
@@ -1448,7 +1494,7 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
     n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (x, res, out))
     bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
     if pl["block_impl"] == "rows":
-        g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, x.device)
+        g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, x.device, forward=True)
         scr = torch.empty((n_prog, 4, block, c), dtype=torch.float32, device=x.device)
         tags = torch.empty((n_prog, block), dtype=torch.int32, device=x.device)
         _attn_block_rows_kernel[(n_prog,)](
@@ -1456,8 +1502,8 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
             *x.stride()[:4], *res.stride()[:4], *args, float(eps), n_tiles, **geom, BIAS=bias_kind,
             NH=num_heads, HD=hd, HDP=pl["hdp"], CW=_rows_chunk_width(hd), C=c,
             CP=_dot_pad(c, qkv_weight.dtype, dict(variant).get("min_k", 0)),
-            N_PAD=pl["n_pad"], G=g, PREC=pl["prec"], HAS_RES=residual is not None,
-            num_warps=pl["rows_warps"], num_stages=1,
+            N_PAD=pl["n_pad"], G=g, RS=pl["rows_rs"], BLOCK=block, PREC=pl["prec"], HAS_RES=residual is not None,
+            num_warps=pl["rows_fwd_warps"], num_stages=1,
         )
         return out
     n_tiles = -(-n_windows // pl["g"])

@@ -119,6 +119,31 @@ def test_attention_block_rows(interpret_triton, shape, heads, window, shift, res
     assert torch.isfinite(out).all() and rel(out, ref) < 2e-6
 
 
+@pytest.mark.parametrize("shape,heads,window,shift,max_rows", [
+    ((1, 2, 8, 9, 8), 2, (2, 7, 7), (1, 3, 3), 256),  # 2 windows of 98 rows in 256; the last tile half full
+    ((1, 3, 5, 7, 8), 2, (2, 3, 3), (1, 1, 2), 64),   # 3 windows of 18 rows in 64
+    ((1, 6, 8, 8, 8), 2, (2, 1, 1), (1, 0, 0), 32),   # DA-MSA2: 16 windows of 2 rows
+], ids=["2x7x7-shift", "2x3x3-shift", "damsa2-shift"])
+def test_attention_block_rows_packed(interpret_triton, shape, heads, window, shift, max_rows):
+    """The row-wise block with packed tiles (variant ``rows_pack``: G windows of N rows end to end,
+    the rows past G·N no token), one program for every tile."""
+    kernels = tb_mod._triton_kernels("cpu")
+    p, _ = block_params(shape[-1], heads, window)
+    x, r = torch.randn(shape), torch.randn(shape)
+    win, sh = tb_mod.effective_window(shape[1:4], window, shift)
+    variant = (("block", "rows"), ("rows_pack", 1), ("rows_block", max_rows), ("rows_per_sm", 2))
+    pl = kernels._plan(tuple(shape[1:4]), tuple(win), tuple(sh), window, heads, shape[-1] // heads, torch.float32,
+                       kernels._freeze(variant))
+    assert pl["rows_rs"] == win[0] * win[1] * win[2] and pl["rows_fwd_block"] <= max_rows
+    out = kernels.attention_block_forward(
+        x, r, p["ln_weight"], p["ln_bias"], p["eps"], p["qkv_weight"], p["qkv_bias"], p["proj_weight"],
+        p["proj_bias"], p["bias_table"], heads, list(win), list(sh), list(window), (shape[-1] // heads) ** -0.5,
+        torch.float32, variant=variant)
+    with use_backend("reference"):
+        ref = run_attention(attention_block_reference, x, r, p, heads, window, shift)
+    assert torch.isfinite(out).all() and rel(out, ref) < 2e-6
+
+
 def test_block_key_defaults():
     """Run 4's choice: fp32 blocks keep the tile's keys ("window"), 16-bit ones chunk them; the
     variant and COSTFORMER_WA_BLOCK_KV override it."""

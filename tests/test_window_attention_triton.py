@@ -160,6 +160,46 @@ def test_rows_forward_matches_reference(interpret_triton, shape, heads, head_dim
     assert torch.isfinite(out).all() and rel(out, ref) < FP32_TOL
 
 
+@pytest.mark.parametrize("shape,heads,head_dim,window,shift,bias,max_rows", [
+    pytest.param((1, 2, 8, 9), 2, 4, (2, 7, 7), (1, 3, 3), "table", 256, id="2x7x7-two-windows-in-256"),
+    pytest.param((1, 3, 5, 7), 2, 4, (2, 3, 3), (1, 1, 2), "dense", 64, id="2x3x3-three-windows-in-64-dense"),
+    pytest.param((2, 5, 3, 4), 2, 4, (2, 1, 1), (1, 0, 0), "table", 32, id="damsa2-sixteen-windows"),
+    pytest.param((1, 1, 7, 9), 2, 8, (1, 8, 8), (0, 4, 4), "table", 128, id="rrt-shrunk-56-rows"),
+])
+def test_rows_packed_forward_matches_reference(interpret_triton, shape, heads, head_dim, window, shift, bias,
+                                               max_rows):
+    """Packed row-wise tiles (variant ``rows_pack``): G windows of N rows end to end in the next
+    power of two of G·N rows (at most ``rows_block``); the rows past G·N hold no query and walk no
+    key outside the slot; one program takes every tile, the last one part-full."""
+    kernels = wa_mod._triton_kernels("cpu")
+    q, k, v, table, win, sh = kernel_inputs(shape, heads, head_dim, window, shift)
+    variant = (("fwd", "rows"), ("bias", bias), ("rows_pack", 1), ("rows_block", max_rows), ("rows_per_sm", 2))
+    pl = kernels._plan(tuple(q.shape[1:4]), tuple(win), tuple(sh), window, heads, head_dim, torch.float32,
+                       kernels._freeze(variant))
+    n = win[0] * win[1] * win[2]
+    assert pl["rows_rs"] == n and pl["rows_fwd_block"] <= max(max_rows, kernels._next_pow2(n))
+    out = kernels.forward(q, k, v, table, heads, win, sh, list(window), head_dim ** -0.5, variant=variant)
+    ref = window_attention_reference(q, k, v, table, heads, window, shift)
+    assert torch.isfinite(out).all() and rel(out, ref) < FP32_TOL
+
+
+def test_rows_packing_choice():
+    """The packed tile's windows: the fewest padded rows within the row limit, at least 128 rows where
+    the limit allows (2x7x7: 5 windows in 512 rows; DA-MSA2's 2-token windows: 64 in 128)."""
+    kernels = wa_mod._triton_kernels("cpu")
+    assert kernels._rows_packing(98, 512) == (98, 5)
+    assert kernels._rows_packing(2, 512) == (2, 64)
+    assert kernels._rows_packing(64, 512) == (64, 2)
+    assert kernels._rows_packing(98, 32) == (98, 1)
+    for n in range(1, 129):
+        rs, g = kernels._rows_packing(n, 512)
+        assert rs == n and kernels._next_pow2(g * n) <= max(512, kernels._next_pow2(n))
+        assert kernels._next_pow2(g * n) >= min(128, kernels._next_pow2(n))
+    plan = kernels._plan((8, 108, 144), (2, 7, 7), (1, 3, 3), (2, 7, 7), 1, 4, torch.float32, (("rows_pack", 1),))
+    assert (plan["rows_fwd_g"], plan["rows_fwd_block"], plan["rows_fwd_warps"]) == (5, 512, 16)
+    assert (plan["rows_g"], plan["rows_warps"]) == (1, 4)  # the backward keeps one padded window per tile
+
+
 @pytest.mark.parametrize("shape,heads,head_dim,window,shift,bias", [
     pytest.param((1, 2, 5, 6), 2, 4, (2, 3, 3), (1, 1, 2), "table", id="3d-shift-pad-heads2"),
     pytest.param((1, 2, 5, 6), 2, 4, (2, 3, 3), (1, 1, 2), "dense", id="3d-shift-pad-dense-bias"),
