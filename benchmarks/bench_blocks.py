@@ -62,6 +62,7 @@ BLOCK_VARIANTS = [
     # the row-wise block (one query per thread, CUDA cores; the eleventh session)
     {"block": "rows"},
     {"block": "rows", "rows_pack": 1},  # G windows of N rows end to end (2x7x7: 5 in 512 rows)
+    {"block": "rows", "rows_pack": 1, "rows_maxnreg": 64},
     {"block": "rows", "rows_per_sm": 4},
     {"block": "rows", "rows_per_sm": 16},
     {"block": "rows", "rows_block": 256, "rows_warps": 8},

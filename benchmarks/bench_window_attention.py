@@ -167,7 +167,7 @@ SWEEP_CASES = "infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s3_D32_E
 
 ROWS_VARIANTS = [dict(fwd="rows"), dict(fwd="rows", rows_pack=1), dict(fwd="rows", rows_per_sm=4),
                  dict(fwd="rows", rows_per_sm=16), dict(fwd="rows", bias="dense"),
-                 dict(fwd="rows", rows_pack=1, rows_block=256)]
+                 dict(fwd="rows", rows_pack=1, rows_maxnreg=64), dict(fwd="rows", rows_pack=1, rows_warps=8)]
 ROWS_BWD_VARIANTS = [dict(bwd="rows"), dict(bwd="rows", bias="dense")]
 
 
@@ -206,7 +206,7 @@ def sweep(bench, cases=SWEEP_CASES, fwd_only=False, rows_only=False):
                 # plain tf32; the head dim padded to 16 columns as before the tenth session (now 8 in fp32)
                 fwd_variants += [dict(fwd_bm=64, bn=32, fp32="tf32"), dict(fwd_bm=64, bn=32, min_k=16)]
             # the row-wise forward (one query per thread, CUDA cores): programs per SM, warps, bias layouts
-            fwd_variants = ROWS_VARIANTS + ([] if rows_only else fwd_variants)
+            fwd_variants = [dict()] + ROWS_VARIANTS + ([] if rows_only else fwd_variants)  # dict(): the default
             base_out = kern.forward(q, k, v, table, case["heads"], win, shift, case["window"], hd**-0.5)
             for var in fwd_variants:
                 err = None
@@ -223,7 +223,7 @@ def sweep(bench, cases=SWEEP_CASES, fwd_only=False, rows_only=False):
                             dict(bm=32, bwd_per_sm=1), dict(bm=32, bwd_per_sm=2), dict(bm=32, bwd_per_sm=8)]
             if dtype == torch.float32:
                 bwd_variants.append(dict(bm=32, min_k=16))
-            bwd_variants = ROWS_BWD_VARIANTS + ([] if rows_only else bwd_variants)
+            bwd_variants = [dict()] + ROWS_BWD_VARIANTS + ([] if rows_only else bwd_variants)
             base_grads = None if fwd_only else kern.backward(g, q, k, v, table, case["heads"], win, shift,
                                                              case["window"], hd**-0.5, True)
             for var in [] if fwd_only else bwd_variants:

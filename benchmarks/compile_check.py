@@ -196,11 +196,18 @@ def configurations(kern, bench) -> list[tuple]:
                 rows_common = dict(common, CW=kern._rows_chunk_width(hd), C=c, G=pl["rows_g"])
                 rows_common.pop("HDP", None)
                 rows_common.pop("PREC", None)
-                cfgs += [("_fwd_rows_kernel", dict(rows_common, CP=kern._next_pow2(c)), pl["rows_warps"], 1),
-                         ("_bwd_rows_kernel", dict(rows_common, CP=kern._next_pow2(c), DBIAS=True), pl["rows_warps"], 1)]
-                if c <= 64:
-                    cfgs.append(("_attn_block_rows_kernel", dict(rows_common, HDP=pl["hdp"], CP=_dot_pad(kern)(c, dtype),
-                                                                 PREC=pl["prec"], HAS_RES=True), pl["rows_warps"], 1))
+                tiles = [(dict(RS=pl["n_pad"], BLOCK=pl["rows_g"] * pl["n_pad"]), pl["rows_warps"])]
+                if hasattr(kern, "_rows_packing"):  # packed tiles (rows_pack): G windows of N rows end to end
+                    rs, g = kern._rows_packing(pl["n"], kern._ROWS_PACKED)
+                    block = kern._next_pow2(g * rs)
+                    if (rs, block) != (pl["n_pad"], pl["rows_g"] * pl["n_pad"]):
+                        tiles.append((dict(G=g, RS=rs, BLOCK=block), max(1, min(16, block // 32))))
+                cfgs.append(("_bwd_rows_kernel", dict(rows_common, CP=kern._next_pow2(c), DBIAS=True), pl["rows_warps"], 1))
+                for tile, warps in tiles:
+                    cfgs.append(("_fwd_rows_kernel", dict(rows_common, CP=kern._next_pow2(c), **tile), warps, 1))
+                    if c <= 64:
+                        cfgs.append(("_attn_block_rows_kernel", dict(rows_common, HDP=pl["hdp"], CP=_dot_pad(kern)(c, dtype),
+                                                                     PREC=pl["prec"], HAS_RES=True, **tile), warps, 1))
             if c <= 64 and hasattr(kern, "_attn_block_kernel"):
                 pad = _dot_pad(kern)
                 cp = pad(c, dtype)

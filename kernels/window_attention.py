@@ -525,6 +525,9 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     rows_rs, rows_fwd_g = (_rows_packing(n, rows_max or _ROWS_PACKED) if rows_pack else (n_pad, rows_g))
     rows_fwd_block = _next_pow2(rows_fwd_g * rows_rs)
     rows_fwd_warps = warps_knob or max(1, min(16, rows_fwd_block // 32))
+    # a register cap for the row-wise forward and block (compile_check.py, sm_90a, packed 2x7x7 tiles
+    # of 512 rows at 16 warps: 64-128 registers; at 128 one program of 16 warps fills an SM)
+    rows_maxnreg = variant.get("rows_maxnreg") or int(os.environ.get("COSTFORMER_WA_ROWS_MAXNREG", 0)) or None
     fwd_impl = variant.get("fwd") or os.environ.get("COSTFORMER_WA_FWD") or "tiles"
     if fwd_impl not in ("tiles", "rows"):
         raise ValueError(f"COSTFORMER_WA_FWD must be 'tiles' or 'rows', got {fwd_impl!r}")
@@ -543,6 +546,7 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     return dict(
         rows_g=rows_g, rows_per_sm=rows_per_sm, rows_warps=rows_warps, fwd_impl=fwd_impl, block_impl=block_impl,
         rows_rs=rows_rs, rows_fwd_g=rows_fwd_g, rows_fwd_block=rows_fwd_block, rows_fwd_warps=rows_fwd_warps,
+        rows_maxnreg=rows_maxnreg,
         bwd_impl=bwd_impl,
         fwd_qsplit=fwd_qsplit, fwd_hsplit=fwd_hsplit, block_qsplit=block_qsplit, block_kv=block_kv,
         n=n, n_pad=n_pad, g=g, padded=(dp, hp, wp), nw=(nwd, nwh, nww), tsd=tsd, tsh=tsh, t0=t0,
@@ -1237,7 +1241,7 @@ def _fwd_rows(pl, q, k, v, out, bias_arg, bias_kind, n_windows, args, geom, num_
         *q.stride(), *k.stride(), *v.stride(), *out.stride(),
         *args, n_tiles, **geom, BIAS=bias_kind,
         NH=num_heads, HD=hd, CW=_rows_chunk_width(hd), C=c, CP=_next_pow2(c), N_PAD=pl["n_pad"], G=g,
-        RS=pl["rows_rs"], BLOCK=block, num_warps=pl["rows_fwd_warps"], num_stages=1,
+        RS=pl["rows_rs"], BLOCK=block, num_warps=pl["rows_fwd_warps"], num_stages=1, maxnreg=pl["rows_maxnreg"],
     )
 
 
@@ -1503,7 +1507,7 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
             NH=num_heads, HD=hd, HDP=pl["hdp"], CW=_rows_chunk_width(hd), C=c,
             CP=_dot_pad(c, qkv_weight.dtype, dict(variant).get("min_k", 0)),
             N_PAD=pl["n_pad"], G=g, RS=pl["rows_rs"], BLOCK=block, PREC=pl["prec"], HAS_RES=residual is not None,
-            num_warps=pl["rows_fwd_warps"], num_stages=1,
+            num_warps=pl["rows_fwd_warps"], num_stages=1, maxnreg=pl["rows_maxnreg"],
         )
         return out
     n_tiles = -(-n_windows // pl["g"])

@@ -25,7 +25,7 @@ from typing import Optional
 
 TABLE_PATH = Path(__file__).with_name("block_launch_table.json")
 BLOCK_KEYS = ("block_qsplit", "block_kv", "block_bm", "block_warps", "block_maxnreg",
-              "block", "rows_per_sm", "rows_block", "rows_warps", "rows_pack")
+              "block", "rows_per_sm", "rows_block", "rows_warps", "rows_pack", "rows_maxnreg")
 MIN_GAIN = 0.03  # a variant must be at least 3 % faster than the default launch to be written
 
 
