@@ -213,23 +213,27 @@ case "$part" in
       --bwd-modes "" --out "$OUT/correlation.json" > "$OUT/corr.log" 2>&1
     grep -E "^(pmn|cas)|FAILED|rc=|card" "$OUT/corr.log" | cut -c1-260 | tail -20
     ;;
-  rows)  # the row-wise forward against the tile forward (sweep, errors against it), the blocks with the row-wise
-    # variants, PatchmatchNet and CostFormer e2e, CostFormer with the row-wise kernels
-    # limits: bash gpu_session.sh rows [sweep blocks e2e e2e-rows] (default 170 150 100 60)
+  rows)  # the row-wise forward / backward against the default launch (sweep, errors against it), PatchmatchNet and
+    # CostFormer e2e, CostFormer with the row-wise kernels (padded, then packed tiles); the blocks' variants if asked
+    # limits: bash gpu_session.sh rows [sweep e2e e2e-rows e2e-packed blocks] (default 180 100 70 70 0)
     rc=infer1152x864/rdact_s3_D48/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rdact_s1_D8/damsa2_shift,infer1152x864/rrt_s1_D8_E8_shift
-    step "${2:-170}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
+    step "${2:-180}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
       --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
-    grep -E "^sweep|FAILED|rc=" "$OUT/rows.log" | sed -e "s/'dtype': 'torch\.//" | cut -c1-200 | tail -90
-    bc=infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rdact_s1_D8/damsa2_shift,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rrt_s1_D8_E8_shift
-    BLOCK_VARIANT_CASES=$bc step "${3:-150}" python benchmarks/bench_blocks.py --variants --only "$bc" --budget-s $(( ${3:-150} * 4 / 5 )) \
-      --variant-cases "$bc" --out "$OUT/blocks_rows.json" > "$OUT/blocks.log" 2>&1
-    grep -E "^(infer|per forward)|Error|rc=" "$OUT/blocks.log" | cut -c1-600 | tail -14
-    step "${4:-100}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
+    grep -E "^sweep|FAILED|rc=" "$OUT/rows.log" | sed -e "s/'dtype': 'torch\.//" | cut -c1-200 | tail -120
+    step "${3:-100}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
       --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
     grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -12
-    step "${5:-60}" env COSTFORMER_WA_BLOCK=rows COSTFORMER_WA_FWD=rows python benchmarks/bench_e2e.py --bf16 --reps 10 \
+    step "${4:-70}" env COSTFORMER_WA_BLOCK=rows COSTFORMER_WA_FWD=rows python benchmarks/bench_e2e.py --bf16 --reps 10 \
       --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e_rows.json" > "$OUT/e2e_rows.log" 2>&1
     echo "rows:"; grep -E " ms|rc=|Error" "$OUT/e2e_rows.log" | tail -8
+    step "${5:-70}" env COSTFORMER_WA_BLOCK=rows COSTFORMER_WA_FWD=rows COSTFORMER_WA_ROWS_PACK=1 python benchmarks/bench_e2e.py --bf16 \
+      --reps 10 --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold,fused+fold/bf16 \
+      --out "$OUT/e2e_packed.json" > "$OUT/e2e_packed.log" 2>&1
+    echo "rows, packed:"; grep -E " ms|rc=|Error" "$OUT/e2e_packed.log" | tail -8
+    bc=infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rdact_s1_D8/damsa2_shift,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rrt_s1_D8_E8_shift
+    BLOCK_VARIANT_CASES=$bc step "${6:-0}" python benchmarks/bench_blocks.py --variants --only "$bc" --budget-s $(( ${6:-0} * 4 / 5 )) \
+      --variant-cases "$bc" --out "$OUT/blocks_rows.json" > "$OUT/blocks.log" 2>&1
+    [ "${6:-0}" -gt 0 ] && grep -E "^(infer|per forward)|Error|rc=" "$OUT/blocks.log" | cut -c1-600 | tail -14
     ;;
   rows-min)  # the least that says whether the row-wise kernels pay: their sweep at RDACT stage 3 and 20,000 windows
     # limits: bash gpu_session.sh rows-min [sweep] (default 100)
