@@ -176,10 +176,11 @@ def rel_err(a, b):
     return ((a - b).norm() / b.norm().clamp_min(1e-30)).item()
 
 
-def sweep(bench, cases=SWEEP_CASES, fwd_only=False, rows_only=False):
+def sweep(bench, cases=SWEEP_CASES, fwd_only=False, rows_only=False, on_row=None):
     """Kernel variants at RDACT stage 1 (1152x864, DA-MSA1 shifted) and the RRT E=64 layer
     (or ``cases``); ``fwd_only``: the forward's variants only; ``rows_only``: the row-wise
-    forward and backward variants only. Every variant records its error against the default."""
+    forward and backward variants only. Every variant records its error against the default.
+    ``on_row(rows)`` after each variant (the caller saves them: a run cut by a time limit keeps them)."""
     from costformer.ops.window_attention import _triton_kernels, effective_window
 
     kern = _triton_kernels("cuda")
@@ -218,6 +219,8 @@ def sweep(bench, cases=SWEEP_CASES, fwd_only=False, rows_only=False):
                     t = repr(e)[:200]
                 rows.append(dict(case=case["name"], dtype=str(dtype), dir="fwd", variant=var, ms=t, err_vs_default=err))
                 print("sweep", rows[-1], flush=True)
+                if on_row is not None:
+                    on_row(rows)
             bwd_variants = [dict(bm=32, bwd_warps=4), dict(bm=32, bwd_warps=8), dict(bm=16, bwd_warps=4),
                             dict(bm=16, bwd_warps=8), dict(bm=32, bwd_warps=8, bwd_maxnreg=255), dict(bm=32, bias="dense"),
                             dict(bm=32, bwd_per_sm=1), dict(bm=32, bwd_per_sm=2), dict(bm=32, bwd_per_sm=8)]
@@ -237,6 +240,8 @@ def sweep(bench, cases=SWEEP_CASES, fwd_only=False, rows_only=False):
                     t = repr(e)[:200]
                 rows.append(dict(case=case["name"], dtype=str(dtype), dir="bwd", variant=var, ms=t, err_vs_default=err))
                 print("sweep", rows[-1], flush=True)
+                if on_row is not None:
+                    on_row(rows)
     return rows
 
 
@@ -278,7 +283,13 @@ def main():
 
     if args.sweep or args.sweep_only:
         try:
-            result["sweep"] = sweep(bench, args.sweep_cases, args.sweep_fwd_only, args.sweep_rows_only)
+            def save(rows):  # atomically: a kill mid-write leaves the last complete file
+                result["sweep"] = rows
+                tmp = out_path.with_name(out_path.name + ".part")
+                tmp.write_text(json.dumps(result, indent=1))
+                tmp.replace(out_path)
+
+            result["sweep"] = sweep(bench, args.sweep_cases, args.sweep_fwd_only, args.sweep_rows_only, on_row=save)
         except Exception as e:
             print("sweep FAILED", repr(e)[:300], flush=True)
         out_path.write_text(json.dumps(result, indent=1))

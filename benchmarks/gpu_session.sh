@@ -54,6 +54,11 @@ check_parallel() {  # GPU tests in three processes at once (compiles are CPU-bou
   rm -f "$OUT/check_wa.log" "$OUT/check_corr.log" "$OUT/check_model.log"
   grep -E "passed|failed|error|rc=|depth" "$OUT/check.log" | tail -30
 }
+rows_summary() {  # the row-wise sweep ranked against the default launch; the raw lines where the step was cut before its JSON
+  grep -E "FAILED|rc=" "$OUT/rows.log"
+  if [ -f "$OUT/window_attention_rows.json" ]; then python benchmarks/tables.py "$OUT/window_attention_rows.json" | cut -c1-150
+  else grep -E "^sweep" "$OUT/rows.log" | sed -e "s/'dtype': 'torch\.//" | cut -c1-170 | tail -60; fi
+}
 case "$part" in
   check)
     check_parallel 330
@@ -219,7 +224,7 @@ case "$part" in
     rc=infer1152x864/rdact_s3_D48/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rdact_s1_D8/damsa2_shift,infer1152x864/rrt_s1_D8_E8_shift
     step "${2:-180}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
       --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
-    grep -E "^sweep|FAILED|rc=" "$OUT/rows.log" | sed -e "s/'dtype': 'torch\.//" | cut -c1-200 | tail -120
+    rows_summary
     step "${3:-100}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
       --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
     grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -12
@@ -240,7 +245,7 @@ case "$part" in
     step "${2:-100}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only \
       --sweep-cases infer1152x864/rdact_s3_D48/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift \
       --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
-    grep -E "^sweep|FAILED|rc=" "$OUT/rows.log" | sed -e "s/'dtype': 'torch\.//" | cut -c1-200 | tail -60
+    rows_summary
     ;;
   corr)  # the correlation benchmark and the measured auto table
     step "${2:-220}" python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation.json" \

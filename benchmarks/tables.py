@@ -2,6 +2,10 @@
 
     python benchmarks/tables.py benchmarks/results/window_attention_*.json benchmarks/results/correlation_*.json \
         benchmarks/results/e2e_*.json
+
+A window-attention file with a variant sweep (``--sweep`` / ``--sweep-only``) also gets the
+sweep's table: per case, dtype and direction, every variant against the default launch
+(``{}``), fastest first, so the winners to make defaults in ``_plan`` can be read off.
 """
 from __future__ import annotations
 
@@ -34,6 +38,30 @@ def window_attention(doc) -> str:
     for k, t in doc.get("model_totals", {}).items():
         lines.append(f"| {k} | {_f(t.get('eager_fwd_ms'))} | {_f(t.get('fused_fwd_ms'))} | {_f(t.get('fused_graph_fwd_ms'))} | "
                      f"{_f(t.get('eager_fwdbwd_ms'))} | {_f(t.get('fused_fwdbwd_ms'))} |")
+    return "\n".join(lines)
+
+
+def _variant(v) -> str:
+    return "default" if not v else ", ".join(f"{k}={x}" for k, x in v.items())
+
+
+def sweep(rows) -> str:
+    """The variant sweep: per (case, dtype, fwd/bwd) group, ms, speed-up over the default launch
+    (the group's ``{}`` variant; "–" where it failed or is absent) and the error against it."""
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["case"], r["dtype"].replace("torch.", ""), r["dir"]), []).append(r)
+    lines = ["Variant sweep; ms, median (speed-up over the default launch of the same case, dtype and direction)",
+             "", "| case | dtype | dir | variant | ms | vs default | err vs default |", "|---|---|---|---|---|---|---|"]
+    for (case, dtype, direction), rs in groups.items():
+        timed = [r for r in rs if isinstance(r["ms"], (int, float))]
+        base = next((r["ms"] for r in timed if not r["variant"]), None)
+        for r in sorted(timed, key=lambda r: r["ms"]) + [r for r in rs if r not in timed]:
+            ok = r in timed
+            speed = f"{base / r['ms']:.2f}x" if ok and base else "–"
+            err = "–" if r.get("err_vs_default") is None else f"{r['err_vs_default']:.1e}"
+            ms = f"{r['ms']:.4f}" if ok else "error: " + str(r["ms"])[:60].replace("|", "/")
+            lines.append(f"| {case} | {dtype} | {direction} | {_variant(r['variant'])} | {ms} | {speed} | {err} |")
     return "\n".join(lines)
 
 
@@ -84,7 +112,10 @@ def main(paths) -> int:
     for p in paths:
         doc = json.load(open(p))
         if "cases" in doc:
-            print(window_attention(doc))
+            if doc["cases"] or "sweep" not in doc:
+                print(window_attention(doc))
+            if doc.get("sweep"):
+                print(sweep(doc["sweep"]))
         elif "results" in doc:
             print(correlation(doc))
         elif "inference" in doc:

@@ -70,6 +70,29 @@ def test_window_attention_table_renders(tmp_path):
     assert "| infer/x | float32 | 5 |" in t.stdout
 
 
+def test_sweep_table_ranks_variants_against_the_default(tmp_path):
+    """tables.py on a sweep-only result: fastest first, speed-ups over the same group's default,
+    a failed variant listed last as an error, and no speed-up where a group has no default."""
+    def row(direction, variant, ms, err):
+        return dict(case="infer/x", dtype="torch.float32", dir=direction, variant=variant, ms=ms, err_vs_default=err)
+
+    sweep = [row("fwd", {}, 0.2, 0.0), row("fwd", {"fwd": "rows"}, 0.05, 1e-7),
+             row("fwd", {"fwd": "rows", "rows_pack": 1}, "RuntimeError('a|b')", None),
+             row("fwd", {"fwd": "rows", "rows_per_sm": 4}, 0.4, 2e-7), row("bwd", {"bwd": "rows"}, 0.3, 3e-7)]
+    path = tmp_path / "window_attention_rows.json"
+    path.write_text(json.dumps({"card": "card", "copy_bandwidth_GBps": 3000.0, "cases": [], "sweep": sweep}))
+    t = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tables.py"), str(path)], capture_output=True,
+                       text=True, timeout=60, cwd=ROOT)
+    assert t.returncode == 0, t.stderr
+    rows = [line for line in t.stdout.splitlines() if line.startswith("| infer/x")]
+    assert len({line.count("|") for line in rows}) == 1, rows
+    assert [r.split("|")[4].strip() for r in rows] == ["fwd=rows", "default", "fwd=rows, rows_per_sm=4",
+                                                       "fwd=rows, rows_pack=1", "bwd=rows"]
+    assert "| 4.00x |" in rows[0] and "| 1.00x |" in rows[1] and "| 0.50x |" in rows[2]
+    assert "error: RuntimeError('a/b')" in rows[3]
+    assert rows[4].split("|")[6].strip() == "–"  # the backward group has no default to compare with
+
+
 def test_compile_check_for_sm90a():
     """The GPU compiler accepts what the interpreter ran: the MLP block configurations of the
     paper's shapes compile for sm_90a offline (Triton's front end + its bundled ptxas, no GPU)."""
