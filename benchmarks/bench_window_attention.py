@@ -282,17 +282,17 @@ def main():
         return do_bench(fn, warmup=5, rep=30, return_mode="median")
 
     if args.sweep or args.sweep_only:
-        try:
-            def save(rows):  # atomically: a kill mid-write leaves the last complete file
-                result["sweep"] = rows
-                tmp = out_path.with_name(out_path.name + ".part")
-                tmp.write_text(json.dumps(result, indent=1))
-                tmp.replace(out_path)
+        def save(rows):  # after every variant, atomically: a kill mid-write leaves the last complete file
+            result["sweep"] = rows
+            tmp = out_path.with_name(out_path.name + ".part")
+            tmp.write_text(json.dumps(result, indent=1))
+            tmp.replace(out_path)
 
-            result["sweep"] = sweep(bench, args.sweep_cases, args.sweep_fwd_only, args.sweep_rows_only, on_row=save)
+        try:
+            sweep(bench, args.sweep_cases, args.sweep_fwd_only, args.sweep_rows_only, on_row=save)
         except Exception as e:
             print("sweep FAILED", repr(e)[:300], flush=True)
-        out_path.write_text(json.dumps(result, indent=1))
+        save(result.get("sweep", []))
         if args.sweep_only:
             return
 
