@@ -192,6 +192,14 @@ def configurations(kern, bench) -> list[tuple]:
                  pl.get("fwd_stages", 3)),
                 ("_bwd_kernel", dict(common, BM=pl["bm"], DBIAS=True, ITERS=1), pl["bwd_warps"], 3),
             ]
+            if hasattr(kern, "_dbias_rows_per_program"):  # the bias-table gradient of the tile and row-wise backward
+                n_rows = 1
+                for t in case["window"]:
+                    n_rows *= 2 * t - 1
+                for g in dict.fromkeys((pl["g"], pl.get("rows_g", pl["g"]))):
+                    block = g * pl["n_pad"]
+                    bt = kern._dbias_rows_per_program(n_rows, block)
+                    cfgs.append(("_dbias_kernel", dict(NH=heads, G=g, N_PAD=pl["n_pad"], BT=bt), kern._dbias_warps(bt, block), 3))
             if "rows_g" in pl and hd <= 16:  # the row-wise kernels (fwd="rows", bwd="rows", block="rows")
                 rows_common = dict(common, CW=kern._rows_chunk_width(hd), C=c, G=pl["rows_g"])
                 rows_common.pop("HDP", None)

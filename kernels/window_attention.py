@@ -353,18 +353,19 @@ def _bwd_kernel(
             _store_heads(dv_ptr, xoff, sxc, h, kvalid, dv, HD, HDP)
 
 
-@triton.jit(do_not_specialize=["sdt", "sdh", "N", "WD", "WH", "WW", "TSD", "TSH", "TD1", "TH1", "TW1"])
-def _dbias_kernel(part_ptr, dt_ptr, sdt, sdh, N, WD, WH, WW, TSD, TSH, TD1, TH1, TW1,
-                  NH: tl.constexpr, G: tl.constexpr, N_PAD: tl.constexpr):
+@triton.jit(do_not_specialize=["sdt", "sdh", "T", "N", "WD", "WH", "WW", "TSD", "TSH", "TD1", "TH1", "TW1"])
+def _dbias_kernel(part_ptr, dt_ptr, sdt, sdh, T, N, WD, WH, WW, TSD, TSH, TD1, TH1, TW1,
+                  NH: tl.constexpr, G: tl.constexpr, N_PAD: tl.constexpr, BT: tl.constexpr):
     """``dtable[t, h] = Σ`` over the pairs at offset ``t`` of the summed partial ``part``
-    ``[1, NH, BLOCK, BLOCK]`` (``[key, query]``) — a fixed order, deterministic."""
+    ``[1, NH, BLOCK, BLOCK]`` (``[key, query]``) — a fixed order, deterministic. A program takes
+    ``BT`` table rows of one head (a ``[BT, BLOCK]`` gather, one row sum each)."""
     BLOCK: tl.constexpr = G * N_PAD
-    t = tl.program_id(0)
+    t = tl.program_id(0) * BT + tl.arange(0, BT)
     h = tl.program_id(1)
-    dd = t // TSD - TD1
-    dh = (t % TSD) // TSH - TH1
-    dw = t % TSH - TW1
-    r = tl.arange(0, BLOCK)
+    dd = (t // TSD - TD1)[:, None]
+    dh = ((t % TSD) // TSH - TH1)[:, None]
+    dw = (t % TSH - TW1)[:, None]
+    r = tl.arange(0, BLOCK)[None, :]
     g = r // N_PAD
     i = r % N_PAD
     iw = i % WW
@@ -373,11 +374,11 @@ def _dbias_kernel(part_ptr, dt_ptr, sdt, sdh, N, WD, WH, WW, TSD, TSH, TD1, TH1,
     jd = idd - dd
     jh = ih - dh
     jw = iw - dw
-    ok = (i < N) & (jd >= 0) & (jd < WD) & (jh >= 0) & (jh < WH) & (jw >= 0) & (jw < WW)
+    ok = (t < T)[:, None] & (i < N) & (jd >= 0) & (jd < WD) & (jh >= 0) & (jh < WH) & (jw >= 0) & (jw < WW)
     col = g * N_PAD + (jd * WH + jh) * WW + jw
     col = tl.where(ok, col, 0)
     vals = tl.load(part_ptr + (h * BLOCK + col) * BLOCK + r, mask=ok, other=0.0)  # part is [key, query]
-    tl.store(dt_ptr + t * sdt + h * sdh, tl.sum(vals, 0).to(dt_ptr.dtype.element_ty))
+    tl.store(dt_ptr + t * sdt + h * sdh, tl.sum(vals, 1).to(dt_ptr.dtype.element_ty), mask=t < T)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -727,12 +728,27 @@ def _table_grad(part, dtable, pl, g, window, table_window):
     td, th, tw = table_window
     num_heads = dtable.shape[1]
     block = g * pl["n_pad"]
-    _dbias_kernel[(dtable.shape[0], num_heads)](
-        part, dtable, *dtable.stride(), pl["n"], *window,
+    n_rows = dtable.shape[0]
+    bt = _dbias_rows_per_program(n_rows, block)
+    _dbias_kernel[(-(-n_rows // bt), num_heads)](
+        part, dtable, *dtable.stride(), n_rows, pl["n"], *window,
         pl["tsd"], pl["tsh"], td - 1, th - 1, tw - 1,
-        NH=num_heads, G=g, N_PAD=pl["n_pad"],
-        num_warps=4 if block >= 64 else 1,
+        NH=num_heads, G=g, N_PAD=pl["n_pad"], BT=bt,
+        num_warps=_dbias_warps(bt, block),
     )
+
+
+def _dbias_rows_per_program(n_rows: int, block: int) -> int:
+    """Table rows ``BT`` per program of :func:`_dbias_kernel`: a ``[BT, BLOCK]`` gather of at most
+    2048 values. On the H100 (run 4) one row per program took 3.5 us over 507 programs, bound by
+    their start-up; under the interpreter each program costs tens of milliseconds, and 507 of them
+    per head per backward made this kernel 80 % of the interpreted whole-model check (245 s → 61 s
+    with BT = 16)."""
+    return max(1, min(_next_pow2(n_rows), 2048 // block))
+
+
+def _dbias_warps(bt: int, block: int) -> int:
+    return 4 if bt * block >= 64 else 1
 
 
 # ----------------------------------------------------------------------------------------------
