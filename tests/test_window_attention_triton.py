@@ -84,7 +84,9 @@ def test_interpreter_matches_reference(interpret_triton, shape, heads, head_dim,
     assert max(errs.values()) < FP32_TOL, errs
 
 
-@pytest.mark.parametrize("fwd_bm,bn,qsplit,hsplit", [(16, 16, 1, 1), (32, 64, 1, 1), (128, 32, 1, 1), (128, 128, 1, 1),
+# (16, 16) chunks run once, with splits: 64 chunk pairs per 2x7x7 window make it the slowest case
+# under the interpreter (about a minute), and the splits leave each program's key loop unchanged.
+@pytest.mark.parametrize("fwd_bm,bn,qsplit,hsplit", [(32, 64, 1, 1), (128, 32, 1, 1), (128, 128, 1, 1),
                                                    (16, 32, 2, 2), (32, 32, 4, 1), (16, 16, 3, 2)])
 def test_forward_chunking_variants(interpret_triton, fwd_bm, bn, qsplit, hsplit):
     """The online-softmax forward at other query / key chunk sizes: many key chunks (a row's keys
