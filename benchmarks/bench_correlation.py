@@ -195,7 +195,7 @@ def main():
     ap.add_argument("--cases", default="", help="comma-separated case names (default all)")
     ap.add_argument("--dtypes", default="float32,bfloat16")
     ap.add_argument("--skip", default="", help="comma-separated impls to leave out (e.g. triton)")
-    ap.add_argument("--fwd-modes", default="all_groups",
+    ap.add_argument("--fwd-modes", default="all_groups;all_groups_cl",
                     help="COSTFORMER_CORR_FWD modes of the CUDA correlation forward, ';'-separated: each is an "
                          "impl cuda{fwd=MODE} (the default backward)")
     ap.add_argument("--bwd-modes", default="plain;split;cl",

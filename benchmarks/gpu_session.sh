@@ -220,7 +220,7 @@ case "$part" in
     ;;
   rows)  # the row-wise forward / backward against the default launch (sweep, errors against it), PatchmatchNet and
     # CostFormer e2e, CostFormer with the row-wise kernels (padded, then packed tiles); the blocks' variants if asked
-    # limits: bash gpu_session.sh rows [sweep e2e e2e-rows e2e-packed blocks tests] (default 180 100 70 70 0 60)
+    # limits: bash gpu_session.sh rows [sweep e2e e2e-rows e2e-packed blocks tests corr] (default 180 100 70 70 0 60 45)
     rc=infer1152x864/rdact_s3_D48/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rdact_s1_D8/damsa2_shift,infer1152x864/rrt_s1_D8_E8_shift
     step "${2:-180}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
       --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
@@ -239,6 +239,10 @@ case "$part" in
     BLOCK_VARIANT_CASES=$bc step "${6:-0}" python benchmarks/bench_blocks.py --variants --only "$bc" --budget-s $(( ${6:-0} * 4 / 5 )) \
       --variant-cases "$bc" --out "$OUT/blocks_rows.json" > "$OUT/blocks.log" 2>&1
     [ "${6:-0}" -gt 0 ] && grep -E "^(infer|per forward)|Error|rc=" "$OUT/blocks.log" | cut -c1-600 | tail -14
+    # the CUDA correlation forwards (group, all_groups, all_groups_cl) at PatchmatchNet's stages 1 and 3
+    step "${8:-45}" python benchmarks/bench_correlation.py --quick --compile none --skip triton \
+      --cases pmn_stage1,pmn_stage3_D32 --bwd-modes "" --out "$OUT/correlation_fwd.json" > "$OUT/corr.log" 2>&1
+    grep -E "^(pmn|cas)|FAILED|rc=|card" "$OUT/corr.log" | cut -c1-260 | tail -12
     # issue 5's GPU check of every paper shape with the default kernels, fp32 and bf16 (run 4 stopped after fp32)
     step "${7:-60}" python -m pytest -q -rf --tb=line -m gpu tests/test_window_attention_triton.py -k "paper_shapes and default" \
       > "$OUT/check_wa.log" 2>&1

@@ -28,6 +28,56 @@ __device__ __forceinline__ void st(float* p, float v) { *p = v; }
 __device__ __forceinline__ void st(__nv_bfloat16* p, float v) { *p = __float2bfloat16(v); }
 __device__ __forceinline__ void st(__half* p, float v) { *p = __float2half(v); }
 
+// kN consecutive feature values from p (16-byte loads; p aligned to kN elements of T, kN of
+// 4 or 8), as float32.
+template <int kN>
+__device__ __forceinline__ void ld_vec(const float* __restrict__ p, float (&o)[kN]) {
+#pragma unroll
+  for (int i = 0; i < kN; i += 4) {
+    const float4 q = __ldg(reinterpret_cast<const float4*>(p + i));
+    o[i] = q.x;
+    o[i + 1] = q.y;
+    o[i + 2] = q.z;
+    o[i + 3] = q.w;
+  }
+}
+
+__device__ __forceinline__ float2 to_float2(__nv_bfloat162 h) { return __bfloat1622float2(h); }
+__device__ __forceinline__ float2 to_float2(__half2 h) { return __half22float2(h); }
+
+template <typename H2, int kN>
+__device__ __forceinline__ void ld_vec16(const void* __restrict__ p, float (&o)[kN]) {
+  static_assert(kN == 4 || kN == 8, "4 or 8 16-bit values");
+  if constexpr (kN == 4) {
+    const uint2 q = __ldg(reinterpret_cast<const uint2*>(p));
+    const H2* h = reinterpret_cast<const H2*>(&q);
+#pragma unroll
+    for (int i = 0; i < 2; ++i) {
+      const float2 f = to_float2(h[i]);
+      o[2 * i] = f.x;
+      o[2 * i + 1] = f.y;
+    }
+  } else {
+    const uint4 q = __ldg(reinterpret_cast<const uint4*>(p));
+    const H2* h = reinterpret_cast<const H2*>(&q);
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      const float2 f = to_float2(h[i]);
+      o[2 * i] = f.x;
+      o[2 * i + 1] = f.y;
+    }
+  }
+}
+
+template <int kN>
+__device__ __forceinline__ void ld_vec(const __nv_bfloat16* __restrict__ p, float (&o)[kN]) {
+  ld_vec16<__nv_bfloat162, kN>(p, o);
+}
+template <int kN>
+__device__ __forceinline__ void ld_vec(const __half* __restrict__ p, float (&o)[kN]) {
+  ld_vec16<__half2, kN>(p, o);
+}
+
 struct Corners {
   int i00;          // flat index of the top-left corner
   float w[4];       // bilinear weights: (y0,x0), (y0,x1), (y1,x0), (y1,x1)
@@ -166,9 +216,14 @@ __global__ void __launch_bounds__(kThreads) corr_fwd_kernel(
 // The same output with the groups of a pixel and hypothesis in one thread, kGB groups per pass
 // (registers: kGB·kCpg reference channels stay live over the views): a view's projection and
 // corner weights are computed once per pass, G / kGB times, where the kernel above computes them
-// G times, and the pass's kGB dot products are independent work for the thread.
-template <typename T, bool WEIGHTED, int kCpg, int kGB>
-__global__ void __launch_bounds__(kThreads) corr_fwd_allg_kernel(
+// G times, and the pass's kGB dot products are independent work for the thread. SCL: the source
+// features are channels-last, [B, V, Hs, Ws, C], and a corner's kCpg channels of a group are one
+// or two 16-byte loads (8 bytes for 4 16-bit values) instead of kCpg scalar ones.
+// (With SCL, a minimum of one block per SM: ptxas otherwise held the fp32 unweighted C / G = 4
+// instance at 64 registers and spilled 20 bytes; with it, 80 and no spill. Without SCL the bound
+// is the same as before, 80-106 registers.)
+template <typename T, bool WEIGHTED, bool SCL, int kCpg, int kGB>
+__global__ void __launch_bounds__(kThreads, SCL ? 1 : 0) corr_fwd_allg_kernel(
     const T* __restrict__ ref, const T* __restrict__ src, const float* __restrict__ proj,
     const float* __restrict__ depth, const float* __restrict__ weights, T* __restrict__ out,
     int B, int C, int H, int W, int Hs, int Ws, int D, int V, int G) {
@@ -199,14 +254,40 @@ __global__ void __launch_bounds__(kThreads) corr_fwd_allg_kernel(
       const float wv = WEIGHTED ? __ldg(weights + ((long long)b * V + v) * HW + p) : 1.f;
       wsum += wv;
       if (!cr.any) continue;
-      const T* sp = src + (((long long)b * V + v) * C + (long long)g0 * kCpg) * HWs;
+      if constexpr (SCL) {
+        // channel g0·kCpg of source pixel 0; corner m is the pixel at i00 + (m & 1) + (m >> 1)·Ws
+        const T* sp = src + ((long long)b * V + v) * HWs * C + (long long)g0 * kCpg;
 #pragma unroll
-      for (int j = 0; j < kGB; ++j) {
-        if (g0 + j < G) {
-          float dot = 0.f;
+        for (int j = 0; j < kGB; ++j) {
+          if (g0 + j < G) {
+            float smp[kCpg];
 #pragma unroll
-          for (int k = 0; k < kCpg; ++k) dot += r[j * kCpg + k] * sample(sp + (j * kCpg + k) * HWs, cr, Ws);
-          acc[j] += wv * dot * inv_cpg;
+            for (int k = 0; k < kCpg; ++k) smp[k] = 0.f;
+#pragma unroll
+            for (int m = 0; m < 4; ++m) {
+              if (cr.m[m]) {
+                float f[kCpg];
+                ld_vec<kCpg>(sp + (long long)(cr.i00 + (m & 1) + (m >> 1) * Ws) * C + j * kCpg, f);
+#pragma unroll
+                for (int k = 0; k < kCpg; ++k) smp[k] += cr.w[m] * f[k];
+              }
+            }
+            float dot = 0.f;
+#pragma unroll
+            for (int k = 0; k < kCpg; ++k) dot += r[j * kCpg + k] * smp[k];
+            acc[j] += wv * dot * inv_cpg;
+          }
+        }
+      } else {
+        const T* sp = src + (((long long)b * V + v) * C + (long long)g0 * kCpg) * HWs;
+#pragma unroll
+        for (int j = 0; j < kGB; ++j) {
+          if (g0 + j < G) {
+            float dot = 0.f;
+#pragma unroll
+            for (int k = 0; k < kCpg; ++k) dot += r[j * kCpg + k] * sample(sp + (j * kCpg + k) * HWs, cr, Ws);
+            acc[j] += wv * dot * inv_cpg;
+          }
         }
       }
     }
@@ -463,18 +544,18 @@ void launch_corr_bwd(int cpg, dim3 grid, cudaStream_t s, Args... args) {
 }
 
 // The all-groups forward where it has an instance (C / G of 4 or 8: 4 groups per pass).
-template <typename T, bool WEIGHTED>
+template <typename T, bool WEIGHTED, bool SCL>
 bool launch_corr_fwd_allg(cudaStream_t s, const T* ref, const T* src, const float* proj,
                           const float* depth, const float* weights, T* out, int B, int C, int H,
                           int W, int Hs, int Ws, int D, int V, int G) {
   const int cpg = C / G;
   const unsigned grid = blocks((long long)B * D * H * W);
   if (cpg == 4)
-    corr_fwd_allg_kernel<T, WEIGHTED, 4, 4><<<grid, kThreads, 0, s>>>(ref, src, proj, depth, weights, out, B, C,
-                                                                      H, W, Hs, Ws, D, V, G);
+    corr_fwd_allg_kernel<T, WEIGHTED, SCL, 4, 4><<<grid, kThreads, 0, s>>>(ref, src, proj, depth, weights, out, B,
+                                                                           C, H, W, Hs, Ws, D, V, G);
   else if (cpg == 8)
-    corr_fwd_allg_kernel<T, WEIGHTED, 8, 4><<<grid, kThreads, 0, s>>>(ref, src, proj, depth, weights, out, B, C,
-                                                                      H, W, Hs, Ws, D, V, G);
+    corr_fwd_allg_kernel<T, WEIGHTED, SCL, 8, 4><<<grid, kThreads, 0, s>>>(ref, src, proj, depth, weights, out, B,
+                                                                           C, H, W, Hs, Ws, D, V, G);
   else
     return false;
   return true;
@@ -487,11 +568,14 @@ int corr_forward_t(const void* ref, const void* src, const float* proj, const fl
   const long long n = (long long)B * G * D * H * W;
   if (n == 0) return 0;
   if (all_groups) {
-    const bool done = weights
-        ? launch_corr_fwd_allg<T, true>(s, (const T*)ref, (const T*)src, proj, depth, weights, (T*)out, B, C,
-                                        H, W, Hs, Ws, D, V, G)
-        : launch_corr_fwd_allg<T, false>(s, (const T*)ref, (const T*)src, proj, depth, weights, (T*)out, B, C,
-                                         H, W, Hs, Ws, D, V, G);
+#define COSTFORMER_ALLG_ARGS \
+  s, (const T*)ref, (const T*)src, proj, depth, weights, (T*)out, B, C, H, W, Hs, Ws, D, V, G
+    const bool scl = all_groups == 2;
+    const bool done = weights ? (scl ? launch_corr_fwd_allg<T, true, true>(COSTFORMER_ALLG_ARGS)
+                                     : launch_corr_fwd_allg<T, true, false>(COSTFORMER_ALLG_ARGS))
+                              : (scl ? launch_corr_fwd_allg<T, false, true>(COSTFORMER_ALLG_ARGS)
+                                     : launch_corr_fwd_allg<T, false, false>(COSTFORMER_ALLG_ARGS));
+#undef COSTFORMER_ALLG_ARGS
     if (done) return (int)cudaGetLastError();
   }
   const unsigned grid = blocks(n);
@@ -565,7 +649,11 @@ int var_backward_t(const void* gout, const void* ref, const void* src, const flo
 int corr_forward(int dtype, const void* ref, const void* src, const float* proj, const float* depth,
                  const float* weights, void* out, int B, int C, int H, int W, int Hs, int Ws, int D,
                  int V, int G, int all_groups, void* stream) {
-  if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup) return (int)cudaErrorInvalidValue;
+  if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup || all_groups < 0 || all_groups > 2)
+    return (int)cudaErrorInvalidValue;
+  // channels-last sources have only the all-groups kernel: C / G of 4 or 8, 16-byte aligned
+  if (all_groups == 2 && ((C / G != 4 && C / G != 8) || reinterpret_cast<uintptr_t>(src) % 16))
+    return (int)cudaErrorInvalidValue;
   COSTFORMER_DISPATCH(dtype, corr_forward_t, ref, src, proj, depth, weights, out, B, C, H, W, Hs,
                       Ws, D, V, G, all_groups, (cudaStream_t)stream)
 }

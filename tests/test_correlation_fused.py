@@ -334,19 +334,34 @@ def test_cuda_backward_plan(monkeypatch):
 def test_cuda_forward_mode(monkeypatch):
     """``COSTFORMER_CORR_FWD`` picks the CUDA forward (host logic: no GPU needed)."""
     monkeypatch.delenv("COSTFORMER_CORR_FWD", raising=False)
-    assert corr.cuda_forward_all_groups() is False  # the default until a GPU run times both
-    monkeypatch.setenv("COSTFORMER_CORR_FWD", "all_groups")
-    assert corr.cuda_forward_all_groups() is True
-    assert corr.cuda_forward_all_groups("group") is False
+    assert corr.cuda_forward_mode() == "group"  # the default until a GPU run times them
+    monkeypatch.setenv("COSTFORMER_CORR_FWD", "all_groups_cl")
+    assert corr.cuda_forward_mode() == "all_groups_cl"
+    assert corr.cuda_forward_mode("all_groups") == "all_groups"
     with pytest.raises(ValueError, match="COSTFORMER_CORR_FWD"):
-        corr.cuda_forward_all_groups("fast")
+        corr.cuda_forward_mode("fast")
+    # the extension's code: channels-last sources only where the all-groups kernel has an instance
+    assert [corr.cuda_forward_code(m, 4) for m in ("group", "all_groups", "all_groups_cl")] == [0, 1, 2]
+    assert corr.cuda_forward_code("all_groups_cl", 8) == 2
+    assert corr.cuda_forward_code("all_groups_cl", 16) == 0 and corr.cuda_forward_code("all_groups", 16) == 1
+
+
+def test_channels_last_sources_are_aligned_copies():
+    srcs = torch.randn(2, 3, 8, 5, 7)
+    cl = corr._channels_last_sources(srcs)
+    assert cl.shape == (2, 3, 5, 7, 8) and cl.is_contiguous() and cl.data_ptr() % 16 == 0
+    assert torch.equal(cl, srcs.permute(0, 1, 3, 4, 2))
+    # already channels-last in memory, at an odd offset: copied to an aligned address
+    base = torch.randn(1 + 2 * 3 * 5 * 7 * 8)[1:].view(2, 3, 5, 7, 8)
+    cl = corr._channels_last_sources(base.permute(0, 1, 4, 2, 3))
+    assert cl.data_ptr() % 16 == 0 and torch.equal(cl, base)
 
 
 CUDA_BWD_MODES = ("plain", "split", "cl", "split,cl")
 # (backend, COSTFORMER_CORR_BWD, COSTFORMER_CORR_FWD) of the GPU tests: every backward mode, and the
-# all-groups forward with the default backward
+# all-groups forwards (channel-first and channels-last sources) with the default backward
 GPU_MODES = ([("triton", "plain", "group")] + [("cuda", m, "group") for m in CUDA_BWD_MODES]
-             + [("cuda", "split,cl", "all_groups")])
+             + [("cuda", "split,cl", "all_groups"), ("cuda", "split,cl", "all_groups_cl")])
 
 
 @pytest.mark.gpu

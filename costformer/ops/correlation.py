@@ -297,19 +297,36 @@ def cuda_backward_plan(threads: int, views: int, depth: int, vector_ok: bool, vi
 
 
 # The CUDA forward of the (view-weighted) group correlation: "group" (one thread per output
-# element: a view's projection computed G times per pixel and hypothesis) or "all_groups" (one
+# element: a view's projection computed G times per pixel and hypothesis), "all_groups" (one
 # thread per pixel and hypothesis, 4 groups per pass: the projection G / 4 times; C / G of 4 or 8,
-# else "group"). COSTFORMER_CORR_FWD picks it; "group" stays the default until a GPU run times both.
+# else "group") or "all_groups_cl" (the same on the source features made channels-last first,
+# [B, V, Hs, Ws, C]: a corner's C / G channels are one 16-byte load instead of C / G scalar
+# ones; C / G of 4 or 8, else "group"). COSTFORMER_CORR_FWD picks it; "group" stays the default
+# until a GPU run times them.
 _FWD_DEFAULT = "group"
-_FWD_MODES = ("group", "all_groups")
+_FWD_MODES = ("group", "all_groups", "all_groups_cl")
 
 
-def cuda_forward_all_groups(mode: Optional[str] = None) -> bool:
-    """Whether the CUDA correlation forward runs every group in one thread (``COSTFORMER_CORR_FWD``)."""
+def cuda_forward_mode(mode: Optional[str] = None) -> str:
+    """The CUDA correlation forward (``COSTFORMER_CORR_FWD``): one of :data:`_FWD_MODES`."""
     mode = (mode if mode is not None else os.environ.get("COSTFORMER_CORR_FWD", _FWD_DEFAULT)).strip()
     if mode not in _FWD_MODES:
         raise ValueError(f"COSTFORMER_CORR_FWD must be one of {_FWD_MODES}, got {mode!r}")
-    return mode == "all_groups"
+    return mode
+
+
+def cuda_forward_code(mode: str, channels_per_group: int) -> int:
+    """The extension's ``all_groups`` argument (csrc/correlation.h) for a forward mode: 0 one thread
+    per group, 1 all groups, 2 all groups on channels-last sources (only where C / G is 4 or 8)."""
+    if mode == "all_groups_cl":
+        return 2 if channels_per_group in (4, 8) else 0
+    return int(mode == "all_groups")
+
+
+def _channels_last_sources(srcs: torch.Tensor) -> torch.Tensor:
+    """``[B, V, C, Hs, Ws]`` → contiguous ``[B, V, Hs, Ws, C]`` at a 16-byte aligned address."""
+    cl = srcs.permute(0, 1, 3, 4, 2).contiguous()
+    return cl if cl.data_ptr() % 16 == 0 else cl.clone()
 
 
 def _split_buffers(ref, plan, views, depth):
@@ -344,9 +361,11 @@ def _kernel_impls(backend: str):
         ref, srcs, proj, depth, weights = _contiguous(ref, srcs, proj, depth, weights)
         b, c, h, w = ref.shape
         out = ref.new_empty((b, groups, depth.shape[1], h, w))
+        code = cuda_forward_code(cuda_forward_mode(), c // groups)
+        if code == 2:
+            srcs = _channels_last_sources(srcs)
         with torch.cuda.device(ref.device):
-            ext.corr_forward(ref, srcs, proj, depth, weights, out, groups, int(cuda_forward_all_groups()),
-                             _stream(ref))
+            ext.corr_forward(ref, srcs, proj, depth, weights, out, groups, code, _stream(ref))
         return out
 
     def corr_bwd(gout, out, ref, srcs, proj, depth, weights, groups):
