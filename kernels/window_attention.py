@@ -748,6 +748,7 @@ def _dbias_rows_per_program(n_rows: int, block: int) -> int:
 
 
 def _dbias_warps(bt: int, block: int) -> int:
+    """Warps of a :func:`_dbias_kernel` program gathering ``bt × block`` values."""
     return 4 if bt * block >= 64 else 1
 
 
