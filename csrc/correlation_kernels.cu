@@ -11,6 +11,8 @@
 #include <cuda_fp16.h>
 #include <cuda_runtime.h>
 
+#include <type_traits>
+
 #include "correlation.h"
 
 namespace costformer {
@@ -28,8 +30,8 @@ __device__ __forceinline__ void st(float* p, float v) { *p = v; }
 __device__ __forceinline__ void st(__nv_bfloat16* p, float v) { *p = __float2bfloat16(v); }
 __device__ __forceinline__ void st(__half* p, float v) { *p = __float2half(v); }
 
-// kN consecutive feature values from p (16-byte loads; p aligned to kN elements of T, kN of
-// 4 or 8), as float32.
+// kN consecutive feature values from p, as float32, in vector loads of kN·sizeof(T) bytes (at
+// most 16: float32 takes kN / 4 of them); p aligned to that size, kN of 4 or 8.
 template <int kN>
 __device__ __forceinline__ void ld_vec(const float* __restrict__ p, float (&o)[kN]) {
 #pragma unroll
@@ -48,24 +50,14 @@ __device__ __forceinline__ float2 to_float2(__half2 h) { return __half22float2(h
 template <typename H2, int kN>
 __device__ __forceinline__ void ld_vec16(const void* __restrict__ p, float (&o)[kN]) {
   static_assert(kN == 4 || kN == 8, "4 or 8 16-bit values");
-  if constexpr (kN == 4) {
-    const uint2 q = __ldg(reinterpret_cast<const uint2*>(p));
-    const H2* h = reinterpret_cast<const H2*>(&q);
+  using Vec = std::conditional_t<kN == 4, uint2, uint4>;  // 8 or 16 bytes
+  const Vec q = __ldg(reinterpret_cast<const Vec*>(p));
+  const H2* h = reinterpret_cast<const H2*>(&q);
 #pragma unroll
-    for (int i = 0; i < 2; ++i) {
-      const float2 f = to_float2(h[i]);
-      o[2 * i] = f.x;
-      o[2 * i + 1] = f.y;
-    }
-  } else {
-    const uint4 q = __ldg(reinterpret_cast<const uint4*>(p));
-    const H2* h = reinterpret_cast<const H2*>(&q);
-#pragma unroll
-    for (int i = 0; i < 4; ++i) {
-      const float2 f = to_float2(h[i]);
-      o[2 * i] = f.x;
-      o[2 * i + 1] = f.y;
-    }
+  for (int i = 0; i < kN / 2; ++i) {
+    const float2 f = to_float2(h[i]);
+    o[2 * i] = f.x;
+    o[2 * i + 1] = f.y;
   }
 }
 

@@ -358,12 +358,12 @@ def _kernel_impls(backend: str):
         raise RuntimeError(f"costformer cuda backend unavailable: {_CUDA['error']}")
 
     def corr_fwd(ref, srcs, proj, depth, weights, groups):
+        code = cuda_forward_code(cuda_forward_mode(), ref.shape[1] // groups)
+        if code == 2:  # one copy into the kernel's layout (none to channel-first before it)
+            srcs = _channels_last_sources(srcs)
         ref, srcs, proj, depth, weights = _contiguous(ref, srcs, proj, depth, weights)
         b, c, h, w = ref.shape
         out = ref.new_empty((b, groups, depth.shape[1], h, w))
-        code = cuda_forward_code(cuda_forward_mode(), c // groups)
-        if code == 2:
-            srcs = _channels_last_sources(srcs)
         with torch.cuda.device(ref.device):
             ext.corr_forward(ref, srcs, proj, depth, weights, out, groups, code, _stream(ref))
         return out
