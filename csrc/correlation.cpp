@@ -48,6 +48,14 @@ bool is_split(int64_t vsplit, int64_t dchunk, int64_t views, int64_t depth) {
   return (vsplit ? views : 1) * std::max<int64_t>(1, (depth + dchunk - 1) / dchunk) > 1;
 }
 
+// The kernels read proj in 16-byte loads and address a view's channel planes with 32-bit offsets.
+void check_geometry(const at::Tensor& proj, int64_t hs, int64_t ws) {
+  TORCH_CHECK(reinterpret_cast<uintptr_t>(proj.data_ptr()) % 16 == 0,
+              "costformer cuda correlation: proj must be 16-byte aligned");
+  TORCH_CHECK(hs * ws <= costformer::kMaxSourcePlane, "costformer cuda correlation: a source plane of ", hs, "x", ws,
+              " pixels exceeds the kernels' ", costformer::kMaxSourcePlane, " (32-bit offsets)");
+}
+
 void check_rc(int rc, const char* what) {
   TORCH_CHECK(rc == 0, "costformer cuda correlation: ", what, " failed with CUDA error ", rc);
 }
@@ -74,6 +82,7 @@ void corr_forward(const at::Tensor& ref, const at::Tensor& src, const at::Tensor
               "costformer cuda correlation: src_feats must be ", scl ? "[B, V, Hs, Ws, C]" : "[B, V, C, Hs, Ws]",
               " with ref_feat's C");
   const int64_t hs = src.size(scl ? 2 : 3), ws = src.size(scl ? 3 : 4);
+  check_geometry(proj, hs, ws);
   check_rc(costformer::corr_forward(dtype_code(ref), ref.data_ptr(), src.data_ptr(), proj.data_ptr<float>(),
                                     depth.data_ptr<float>(), w, out.data_ptr(), ref.size(0), ref.size(1),
                                     ref.size(2), ref.size(3), hs, ws, depth.size(1),
@@ -95,6 +104,7 @@ void corr_backward(const at::Tensor& gout, const at::Tensor& out, const at::Tens
   TORCH_CHECK(gsrc.numel() == src.numel(), "costformer cuda correlation: grad_src must have src_feats' size");
   check(proj, "proj", ref, false);
   check(depth, "depth", ref, false);
+  check_geometry(proj, src.size(3), src.size(4));
   const float* w = nullptr;
   float* gwp = nullptr;
   if (weights.has_value()) {
@@ -120,6 +130,7 @@ void var_forward(const at::Tensor& ref, const at::Tensor& src, const at::Tensor&
   check(out, "out", ref, true);
   check(proj, "proj", ref, false);
   check(depth, "depth", ref, false);
+  check_geometry(proj, src.size(3), src.size(4));
   check_rc(costformer::var_forward(dtype_code(ref), ref.data_ptr(), src.data_ptr(), proj.data_ptr<float>(),
                                    depth.data_ptr<float>(), out.data_ptr(), ref.size(0), ref.size(1),
                                    ref.size(2), ref.size(3), src.size(3), src.size(4), depth.size(1),
@@ -138,6 +149,7 @@ void var_backward(const at::Tensor& gout, const at::Tensor& ref, const at::Tenso
   TORCH_CHECK(gsrc.numel() == src.numel(), "costformer cuda correlation: grad_src must have src_feats' size");
   check(proj, "proj", ref, false);
   check(depth, "depth", ref, false);
+  check_geometry(proj, src.size(3), src.size(4));
   check_rc(costformer::var_backward(dtype_code(ref), gout.data_ptr(), ref.data_ptr(), src.data_ptr(),
                                     proj.data_ptr<float>(), depth.data_ptr<float>(), gref.data_ptr(),
                                     gsrc.data_ptr<float>(), ref.size(0), ref.size(1), ref.size(2),

@@ -3,7 +3,7 @@
 // interface (raw pointers, no torch), so the kernels compile standalone with nvcc.
 //
 // Layouts (contiguous): ref [B,C,H,W], src [B,V,C,Hs,Ws] in the feature dtype; proj [B,V,12]
-// float32 (rows of (src_proj @ inv(ref_proj))[:3,:4]); depth [B,D,H,W], weights [B,V,H,W]
+// float32 (rows of (src_proj @ inv(ref_proj))[:3,:4]), 16-byte aligned; depth [B,D,H,W], weights [B,V,H,W]
 // float32; out [B,G,D,H,W] (correlation) or [B,C,D,H,W] (variance) in the feature dtype.
 // Gradients: gsrc float32 (zero-initialised by the caller, accumulated with atomicAdd), gw
 // partials float32 [G,B,V,H,W]. The backward passes run in splits (grid.y): the views one by one
@@ -40,5 +40,11 @@ int var_backward(int dtype, const void* gout, const void* ref, const void* src, 
 
 // Largest channels-per-group the correlation kernels keep in registers.
 constexpr int kMaxChannelsPerGroup = 16;
+
+// Largest source plane Hs·Ws: the kernels address up to 32 channel planes of a view from one
+// pointer with 32-bit offsets (the all-groups forward: 4 groups of 8), plus a corner index of up to
+// one more plane and row: 64 planes of headroom. Larger, or proj not 16-byte aligned:
+// cudaErrorInvalidValue.
+constexpr long long kMaxSourcePlane = (1LL << 31) / 64;
 
 }  // namespace costformer

@@ -72,21 +72,24 @@ __device__ __forceinline__ void ld_vec(const __half* __restrict__ p, float (&o)[
 
 struct Corners {
   int i00;          // flat index of the top-left corner
+  int i10;          // i00 + Ws: the corner below it
   float w[4];       // bilinear weights: (y0,x0), (y0,x1), (y1,x0), (y1,x1)
   bool m[4];        // corner inside the source image (and the point in front of the camera)
   bool any;
 };
 
-// Eq. 1: project reference pixel (px, py) at depth dep with the 3x4 matrix P (float32).
+// Eq. 1: project reference pixel (px, py) at depth dep with the 3x4 matrix P (float32). The
+// perspective division is one approximate reciprocal (MUFU.RCP, ~1 ulp) and two products, as the
+// Triton kernel's division (div.full, 2 ulp); IEEE division cost about 20 instructions a view.
 __device__ __forceinline__ Corners project(const float* __restrict__ P, float px, float py,
                                            float dep, int Hs, int Ws) {
   const float X = (P[0] * px + P[1] * py + P[2]) * dep + P[3];
   const float Y = (P[4] * px + P[5] * py + P[6]) * dep + P[7];
   const float Z = (P[8] * px + P[9] * py + P[10]) * dep + P[11];
   const bool valid = Z > kMinSourceDepth;
-  const float zs = valid ? Z : 1.f;
-  const float x = fminf(fmaxf(X / zs, -2.f), (float)Ws + 1.f);
-  const float y = fminf(fmaxf(Y / zs, -2.f), (float)Hs + 1.f);
+  const float rz = __fdividef(1.f, valid ? Z : 1.f);
+  const float x = fminf(fmaxf(X * rz, -2.f), (float)Ws + 1.f);
+  const float y = fminf(fmaxf(Y * rz, -2.f), (float)Hs + 1.f);
   const float x0f = floorf(x), y0f = floorf(y);
   const float fx = x - x0f, fy = y - y0f;
   const int x0 = (int)x0f, y0 = (int)y0f;
@@ -94,6 +97,7 @@ __device__ __forceinline__ Corners project(const float* __restrict__ P, float px
   const bool vy0 = valid && y0 >= 0 && y0 < Hs, vy1 = valid && y0 >= -1 && y0 < Hs - 1;
   Corners c;
   c.i00 = y0 * Ws + x0;
+  c.i10 = c.i00 + Ws;
   c.w[0] = (1.f - fx) * (1.f - fy);
   c.w[1] = fx * (1.f - fy);
   c.w[2] = (1.f - fx) * fy;
@@ -106,26 +110,42 @@ __device__ __forceinline__ Corners project(const float* __restrict__ P, float px
   return c;
 }
 
+// A view's 12 projection values in three 16-byte loads (proj is 16-byte aligned, which the
+// launchers check, and its rows are 48 bytes).
 __device__ __forceinline__ void load_proj(const float* __restrict__ proj, float* P) {
 #pragma unroll
-  for (int i = 0; i < 12; ++i) P[i] = __ldg(proj + i);
+  for (int i = 0; i < 3; ++i) {
+    const float4 q = __ldg(reinterpret_cast<const float4*>(proj) + i);
+    P[4 * i] = q.x;
+    P[4 * i + 1] = q.y;
+    P[4 * i + 2] = q.z;
+    P[4 * i + 3] = q.w;
+  }
 }
 
+// The bilinear sample of the channel plane at base + off (off: its element offset from base, such
+// as k·Hs·Ws for channel k; the launchers keep Hs·Ws·kMaxChannelsPerGroup below 2^31). Each
+// corner row's address is base plus one 32-bit index (one wide multiply-add): ptxas turned the
+// 64-bit per-channel index arithmetic of plane pointers into 10-16 instructions a channel.
 template <typename T>
-__device__ __forceinline__ float sample(const T* __restrict__ plane, const Corners& c, int Ws) {
+__device__ __forceinline__ float sample(const T* __restrict__ base, const Corners& c, int off) {
+  const T* p0 = base + (c.i00 + off);
+  const T* p1 = base + (c.i10 + off);
   float s = 0.f;
-  if (c.m[0]) s += c.w[0] * ld(plane + c.i00);
-  if (c.m[1]) s += c.w[1] * ld(plane + c.i00 + 1);
-  if (c.m[2]) s += c.w[2] * ld(plane + c.i00 + Ws);
-  if (c.m[3]) s += c.w[3] * ld(plane + c.i00 + Ws + 1);
+  if (c.m[0]) s += c.w[0] * ld(p0);
+  if (c.m[1]) s += c.w[1] * ld(p0 + 1);
+  if (c.m[2]) s += c.w[2] * ld(p1);
+  if (c.m[3]) s += c.w[3] * ld(p1 + 1);
   return s;
 }
 
-__device__ __forceinline__ void scatter(float* __restrict__ plane, const Corners& c, int Ws, float t) {
-  if (c.m[0]) atomicAdd(plane + c.i00, t * c.w[0]);
-  if (c.m[1]) atomicAdd(plane + c.i00 + 1, t * c.w[1]);
-  if (c.m[2]) atomicAdd(plane + c.i00 + Ws, t * c.w[2]);
-  if (c.m[3]) atomicAdd(plane + c.i00 + Ws + 1, t * c.w[3]);
+__device__ __forceinline__ void scatter(float* __restrict__ base, const Corners& c, int off, float t) {
+  float* p0 = base + (c.i00 + off);
+  float* p1 = base + (c.i10 + off);
+  if (c.m[0]) atomicAdd(p0, t * c.w[0]);
+  if (c.m[1]) atomicAdd(p0 + 1, t * c.w[1]);
+  if (c.m[2]) atomicAdd(p1, t * c.w[2]);
+  if (c.m[3]) atomicAdd(p1 + 1, t * c.w[3]);
 }
 
 __device__ __forceinline__ void add4(float* __restrict__ p, float a, float b, float c, float d) {
@@ -159,11 +179,12 @@ __device__ __forceinline__ void scatter_cl(float* __restrict__ base, const Corne
 
 // out[b,g,d,p] = Σ_v w_v S_v / (Σ_v w_v + ε), or S_0 unweighted (eq. 2).
 template <typename T, bool WEIGHTED, int kMaxK>
-__global__ void __launch_bounds__(kThreads) corr_fwd_kernel(
+__global__ void __launch_bounds__(kThreads, 1) corr_fwd_kernel(
     const T* __restrict__ ref, const T* __restrict__ src, const float* __restrict__ proj,
     const float* __restrict__ depth, const float* __restrict__ weights, T* __restrict__ out,
     int B, int C, int H, int W, int Hs, int Ws, int D, int V, int G) {
   const long long HW = (long long)H * W, HWs = (long long)Hs * Ws;
+  const int HWs32 = Hs * Ws;  // at most kMaxSourcePlane (the launchers check)
   const long long idx = (long long)blockIdx.x * blockDim.x + threadIdx.x;
   if (idx >= (long long)B * G * D * HW) return;
   const int p = (int)(idx % HW);
@@ -180,21 +201,24 @@ __global__ void __launch_bounds__(kThreads) corr_fwd_kernel(
 #pragma unroll
   for (int k = 0; k < kMaxK; ++k) r[k] = k < cpg ? ld(refp + k * HW) : 0.f;
   const float dep = __ldg(depth + ((long long)b * D + d) * HW + p);
+  // per view: the projection, the group's first source channel plane and the pixel's weight
+  const float* pv = proj + (long long)b * V * 12;
+  const T* sv = src + ((long long)b * V * C + (long long)g * cpg) * HWs;
+  const float* wvp = WEIGHTED ? weights + (long long)b * V * HW + p : nullptr;
   float acc = 0.f, wsum = 0.f;
-  for (int v = 0; v < V; ++v) {
+  for (int v = 0; v < V; ++v, pv += 12, sv += C * HWs) {
     float P[12];
-    load_proj(proj + ((long long)b * V + v) * 12, P);
+    load_proj(pv, P);
     const Corners cr = project(P, px, py, dep, Hs, Ws);
     float dot = 0.f;
     if (cr.any) {
-      const T* sp = src + (((long long)b * V + v) * C + (long long)g * cpg) * HWs;
 #pragma unroll
       for (int k = 0; k < kMaxK; ++k)
-        if (k < cpg) dot += r[k] * sample(sp + k * HWs, cr, Ws);
+        if (k < cpg) dot += r[k] * sample(sv, cr, k * HWs32);
     }
     const float sim = dot * inv_cpg;
     if (WEIGHTED) {
-      const float wv = __ldg(weights + ((long long)b * V + v) * HW + p);
+      const float wv = __ldg(wvp + v * HW);
       acc += wv * sim;
       wsum += wv;
     } else {
@@ -215,11 +239,12 @@ __global__ void __launch_bounds__(kThreads) corr_fwd_kernel(
 // instance at 64 registers and spilled 20 bytes; with it, 80 and no spill. Without SCL the bound
 // is the same as before, 80-106 registers.)
 template <typename T, bool WEIGHTED, bool SCL, int kCpg, int kGB>
-__global__ void __launch_bounds__(kThreads, SCL ? 1 : 0) corr_fwd_allg_kernel(
+__global__ void __launch_bounds__(kThreads, 1) corr_fwd_allg_kernel(
     const T* __restrict__ ref, const T* __restrict__ src, const float* __restrict__ proj,
     const float* __restrict__ depth, const float* __restrict__ weights, T* __restrict__ out,
     int B, int C, int H, int W, int Hs, int Ws, int D, int V, int G) {
   const long long HW = (long long)H * W, HWs = (long long)Hs * Ws;
+  const int HWs32 = Hs * Ws;  // at most kMaxSourcePlane (the launchers check)
   const long long idx = (long long)blockIdx.x * blockDim.x + threadIdx.x;
   if (idx >= (long long)B * D * HW) return;
   const int p = (int)(idx % HW);
@@ -239,16 +264,21 @@ __global__ void __launch_bounds__(kThreads, SCL ? 1 : 0) corr_fwd_allg_kernel(
       for (int k = 0; k < kCpg; ++k) r[j * kCpg + k] = g0 + j < G ? ld(refp + (j * kCpg + k) * HW) : 0.f;
     }
     float wsum = 0.f;
-    for (int v = 0; v < V; ++v) {
+    // per view (SCL: channel g0·kCpg of source pixel 0, else the pass's first channel plane)
+    const float* pv = proj + (long long)b * V * 12;
+    const T* sv = src + (SCL ? (long long)b * V * HWs * C + (long long)g0 * kCpg
+                             : ((long long)b * V * C + (long long)g0 * kCpg) * HWs);
+    for (int v = 0; v < V; ++v, pv += 12, sv += C * HWs) {
       float P[12];
-      load_proj(proj + ((long long)b * V + v) * 12, P);
+      load_proj(pv, P);
       const Corners cr = project(P, px, py, dep, Hs, Ws);
       const float wv = WEIGHTED ? __ldg(weights + ((long long)b * V + v) * HW + p) : 1.f;
       wsum += wv;
       if (!cr.any) continue;
       if constexpr (SCL) {
-        // channel g0·kCpg of source pixel 0; corner m is the pixel at i00 + (m & 1) + (m >> 1)·Ws
-        const T* sp = src + ((long long)b * V + v) * HWs * C + (long long)g0 * kCpg;
+        // the four corner pixels' channel g0·kCpg; group j of the pass at + j·kCpg
+        const T* cp[4] = {sv + (long long)cr.i00 * C, sv + (long long)(cr.i00 + 1) * C,
+                          sv + (long long)cr.i10 * C, sv + (long long)(cr.i10 + 1) * C};
 #pragma unroll
         for (int j = 0; j < kGB; ++j) {
           if (g0 + j < G) {
@@ -259,7 +289,7 @@ __global__ void __launch_bounds__(kThreads, SCL ? 1 : 0) corr_fwd_allg_kernel(
             for (int m = 0; m < 4; ++m) {
               if (cr.m[m]) {
                 float f[kCpg];
-                ld_vec<kCpg>(sp + (long long)(cr.i00 + (m & 1) + (m >> 1) * Ws) * C + j * kCpg, f);
+                ld_vec<kCpg>(cp[m] + j * kCpg, f);
 #pragma unroll
                 for (int k = 0; k < kCpg; ++k) smp[k] += cr.w[m] * f[k];
               }
@@ -271,13 +301,12 @@ __global__ void __launch_bounds__(kThreads, SCL ? 1 : 0) corr_fwd_allg_kernel(
           }
         }
       } else {
-        const T* sp = src + (((long long)b * V + v) * C + (long long)g0 * kCpg) * HWs;
 #pragma unroll
         for (int j = 0; j < kGB; ++j) {
           if (g0 + j < G) {
             float dot = 0.f;
 #pragma unroll
-            for (int k = 0; k < kCpg; ++k) dot += r[j * kCpg + k] * sample(sp + (j * kCpg + k) * HWs, cr, Ws);
+            for (int k = 0; k < kCpg; ++k) dot += r[j * kCpg + k] * sample(sv, cr, (j * kCpg + k) * HWs32);
             acc[j] += wv * dot * inv_cpg;
           }
         }
@@ -305,6 +334,7 @@ __global__ void __launch_bounds__(kThreads, 1) corr_bwd_kernel(
     float* __restrict__ gw, int B, int C, int H, int W, int Hs, int Ws, int D, int V, int G,
     int vsplit, int dchunk) {
   const long long HW = (long long)H * W, HWs = (long long)Hs * Ws;
+  const int HWs32 = Hs * Ws;  // at most kMaxSourcePlane (the launchers check)
   const long long idx = (long long)blockIdx.x * blockDim.x + threadIdx.x;
   if (idx >= (long long)B * G * HW) return;
   const int p = (int)(idx % HW);
@@ -353,10 +383,10 @@ __global__ void __launch_bounds__(kThreads, 1) corr_bwd_kernel(
 #pragma unroll
         for (int k = 0; k < kMaxK; ++k) {
           if (k < cpg) {
-            const float s = sample(sp + k * HWs, cr, Ws);
+            const float s = sample(sp, cr, k * HWs32);
             dot += r[k] * s;
             gr[k] += gs * s;
-            if (!CL) scatter(gp + k * HWs, cr, Ws, gs * r[k]);
+            if (!CL) scatter(gp, cr, k * HWs32, gs * r[k]);
           }
         }
         if (CL) {
@@ -394,6 +424,7 @@ __global__ void __launch_bounds__(kThreads) var_fwd_kernel(
     const float* __restrict__ depth, T* __restrict__ out, int B, int C, int H, int W, int Hs,
     int Ws, int D, int V) {
   const long long HW = (long long)H * W, HWs = (long long)Hs * Ws;
+  const int HWs32 = Hs * Ws;  // at most kMaxSourcePlane (the launchers check)
   const int ncb = (C + kVarChunk - 1) / kVarChunk;
   const long long idx = (long long)blockIdx.x * blockDim.x + threadIdx.x;
   if (idx >= (long long)B * ncb * D * HW) return;
@@ -423,7 +454,7 @@ __global__ void __launch_bounds__(kThreads) var_fwd_kernel(
 #pragma unroll
     for (int k = 0; k < kVarChunk; ++k) {
       if (c0 + k < C) {
-        const float s = sample(sp + k * HWs, cr, Ws);
+        const float s = sample(sp, cr, k * HWs32);
         s1[k] += s;
         s2[k] += s * s;
       }
@@ -443,11 +474,12 @@ __global__ void __launch_bounds__(kThreads) var_fwd_kernel(
 // the chunks add theirs into a zero-initialised float32 buffer with atomicAdd. CL: the
 // source-feature gradient is channels-last, [B, V, Hs, Ws, C] (needs C a multiple of 4).
 template <typename T, bool CL>
-__global__ void __launch_bounds__(kThreads) var_bwd_kernel(
+__global__ void __launch_bounds__(kThreads, 1) var_bwd_kernel(
     const T* __restrict__ gout, const T* __restrict__ ref, const T* __restrict__ src,
     const float* __restrict__ proj, const float* __restrict__ depth, void* __restrict__ gref_out,
     float* __restrict__ gsrc, int B, int C, int H, int W, int Hs, int Ws, int D, int V, int dchunk) {
   const long long HW = (long long)H * W, HWs = (long long)Hs * Ws;
+  const int HWs32 = Hs * Ws;  // at most kMaxSourcePlane (the launchers check)
   const int ncb = (C + kVarChunk - 1) / kVarChunk;
   const long long idx = (long long)blockIdx.x * blockDim.x + threadIdx.x;
   if (idx >= (long long)B * ncb * HW) return;
@@ -481,7 +513,7 @@ __global__ void __launch_bounds__(kThreads) var_bwd_kernel(
       const T* sp = src + (((long long)b * V + v) * C + c0) * HWs;
 #pragma unroll
       for (int k = 0; k < kVarChunk; ++k)
-        if (c0 + k < C) mean[k] += sample(sp + k * HWs, cr, Ws);
+        if (c0 + k < C) mean[k] += sample(sp, cr, k * HWs32);
     }
 #pragma unroll
     for (int k = 0; k < kVarChunk; ++k) {
@@ -499,9 +531,9 @@ __global__ void __launch_bounds__(kThreads) var_bwd_kernel(
       for (int k = 0; k < kVarChunk; ++k) {
         tk[k] = 0.f;
         if (c0 + k < C) {
-          const float s = sample(src + sbase + k * HWs, cr, Ws);
+          const float s = sample(src + sbase, cr, k * HWs32);
           tk[k] = kk[k] * (s - mean[k]);
-          if (!CL) scatter(gsrc + sbase + k * HWs, cr, Ws, tk[k]);
+          if (!CL) scatter(gsrc + sbase, cr, k * HWs32, tk[k]);
         }
       }
       if (CL) scatter_cl(gsrc + ((long long)b * V + v) * HWs * C + c0, cr, Ws, C, tk, min(kVarChunk, C - c0));
@@ -521,6 +553,11 @@ __global__ void __launch_bounds__(kThreads) var_bwd_kernel(
 }
 
 inline unsigned blocks(long long n) { return (unsigned)((n + kThreads - 1) / kThreads); }
+
+// What every launcher needs of its source planes and projections (correlation.h).
+inline bool bad_geometry(const float* proj, int Hs, int Ws) {
+  return (long long)Hs * Ws > kMaxSourcePlane || reinterpret_cast<uintptr_t>(proj) % 16 != 0;
+}
 
 // Channels per group kept in registers: 4, 8 or 16 (the smallest that holds C / G).
 #define COSTFORMER_DISPATCH_K(cpg, KERNEL, WEIGHTED, ...)                                   \
@@ -641,7 +678,8 @@ int var_backward_t(const void* gout, const void* ref, const void* src, const flo
 int corr_forward(int dtype, const void* ref, const void* src, const float* proj, const float* depth,
                  const float* weights, void* out, int B, int C, int H, int W, int Hs, int Ws, int D,
                  int V, int G, int all_groups, void* stream) {
-  if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup || all_groups < 0 || all_groups > 2)
+  if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup || all_groups < 0 || all_groups > 2 ||
+      bad_geometry(proj, Hs, Ws))
     return (int)cudaErrorInvalidValue;
   // channels-last sources have only the all-groups kernel: C / G of 4 or 8, 16-byte aligned
   if (all_groups == 2 && ((C / G != 4 && C / G != 8) || reinterpret_cast<uintptr_t>(src) % 16))
@@ -654,7 +692,8 @@ int corr_backward(int dtype, const void* gout, const void* out, const void* ref,
                   const float* proj, const float* depth, const float* weights, void* gref,
                   float* gsrc, float* gw, int B, int C, int H, int W, int Hs, int Ws, int D,
                   int V, int G, int vsplit, int dchunk, int cl, void* stream) {
-  if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup || dchunk <= 0) return (int)cudaErrorInvalidValue;
+  if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup || dchunk <= 0 || bad_geometry(proj, Hs, Ws))
+    return (int)cudaErrorInvalidValue;
   if (cl && (C / G) % 4) return (int)cudaErrorInvalidValue;
   COSTFORMER_DISPATCH(dtype, corr_backward_t, gout, out, ref, src, proj, depth, weights, gref,
                       gsrc, gw, B, C, H, W, Hs, Ws, D, V, G, vsplit, dchunk, cl, (cudaStream_t)stream)
@@ -662,6 +701,7 @@ int corr_backward(int dtype, const void* gout, const void* out, const void* ref,
 
 int var_forward(int dtype, const void* ref, const void* src, const float* proj, const float* depth,
                 void* out, int B, int C, int H, int W, int Hs, int Ws, int D, int V, void* stream) {
+  if (bad_geometry(proj, Hs, Ws)) return (int)cudaErrorInvalidValue;
   COSTFORMER_DISPATCH(dtype, var_forward_t, ref, src, proj, depth, out, B, C, H, W, Hs, Ws, D, V,
                       (cudaStream_t)stream)
 }
@@ -669,7 +709,7 @@ int var_forward(int dtype, const void* ref, const void* src, const float* proj, 
 int var_backward(int dtype, const void* gout, const void* ref, const void* src, const float* proj,
                  const float* depth, void* gref, float* gsrc, int B, int C, int H, int W, int Hs,
                  int Ws, int D, int V, int dchunk, int cl, void* stream) {
-  if (dchunk <= 0 || (cl && C % 4)) return (int)cudaErrorInvalidValue;
+  if (dchunk <= 0 || (cl && C % 4) || bad_geometry(proj, Hs, Ws)) return (int)cudaErrorInvalidValue;
   COSTFORMER_DISPATCH(dtype, var_backward_t, gout, ref, src, proj, depth, gref, gsrc, B, C, H, W,
                       Hs, Ws, D, V, dchunk, cl, (cudaStream_t)stream)
 }

@@ -357,6 +357,30 @@ def test_channels_last_sources_are_aligned_copies():
     assert cl.data_ptr() % 16 == 0 and torch.equal(cl, base)
 
 
+def test_cuda_inputs_align_the_projections():
+    """The CUDA kernels read a view's projection in 16-byte loads: a misaligned view is copied."""
+    base = torch.randn(1 + 2 * 3 * 12)
+    proj = base[1:].view(2, 3, 12)  # 4 bytes past an aligned address
+    assert proj.data_ptr() % 16 != 0
+    ref, srcs, aligned, depth, weights = corr._cuda_inputs(torch.randn(1, 4, 3, 3), torch.randn(1, 2, 4, 3, 3)[:, :1],
+                                                            proj, torch.randn(1, 2, 3, 3), None)
+    assert aligned.data_ptr() % 16 == 0 and torch.equal(aligned, proj) and weights is None
+    assert srcs.is_contiguous() and srcs.shape == (1, 1, 4, 3, 3)
+    fresh = torch.randn(2, 3, 12)
+    assert corr._aligned16(fresh) is fresh  # no copy where none is needed
+
+
+def test_cuda_rejects_source_planes_beyond_32bit_offsets():
+    """Source planes past kMaxSourcePlane (csrc/correlation.h) are left to the other backends, with the reason."""
+    big = torch.empty(1).expand(1, 2, 1, 6000, 6000)  # 36M pixels a plane, no memory
+    ref = torch.empty(1).expand(1, 2, 4, 4)
+    reason = corr._can_run_cuda(ref, big, torch.eye(4).expand(1, 1, 4, 4), torch.eye(4).expand(1, 4, 4),
+                                torch.empty(1).expand(1, 2, 4, 4))
+    assert reason and "exceed" in reason and str(corr._CUDA_MAX_SOURCE_PLANE) in reason
+    text = (REPO / "csrc" / "correlation.h").read_text()
+    assert "kMaxSourcePlane = (1LL << 31) / 64" in text and corr._CUDA_MAX_SOURCE_PLANE == (1 << 31) // 64
+
+
 CUDA_BWD_MODES = ("plain", "split", "cl", "split,cl")
 # (backend, COSTFORMER_CORR_BWD, COSTFORMER_CORR_FWD) of the GPU tests: every backward mode, and the
 # all-groups forwards (channel-first and channels-last sources) with the default backward

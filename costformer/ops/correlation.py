@@ -323,10 +323,22 @@ def cuda_forward_code(mode: str, channels_per_group: int) -> int:
     return int(mode == "all_groups")
 
 
+def _aligned16(t: torch.Tensor) -> torch.Tensor:
+    """``t`` (contiguous) at a 16-byte aligned address: a copy where it is not (a view into a
+    larger tensor); the CUDA kernels read such tensors in 16-byte loads."""
+    return t if t.data_ptr() % 16 == 0 else t.clone()
+
+
 def _channels_last_sources(srcs: torch.Tensor) -> torch.Tensor:
     """``[B, V, C, Hs, Ws]`` → contiguous ``[B, V, Hs, Ws, C]`` at a 16-byte aligned address."""
-    cl = srcs.permute(0, 1, 3, 4, 2).contiguous()
-    return cl if cl.data_ptr() % 16 == 0 else cl.clone()
+    return _aligned16(srcs.permute(0, 1, 3, 4, 2).contiguous())
+
+
+def _cuda_inputs(*tensors):
+    """The CUDA kernels index dense tensors (views such as ``srcs[:, :1]`` are copied first) and
+    read the projections (the third) in 16-byte loads, so those are aligned too."""
+    out = _contiguous(*tensors)
+    return out[:2] + (_aligned16(out[2]),) + out[3:]
 
 
 def _split_buffers(ref, plan, views, depth):
@@ -361,7 +373,7 @@ def _kernel_impls(backend: str):
         code = cuda_forward_code(cuda_forward_mode(), ref.shape[1] // groups)
         if code == 2:  # one copy into the kernel's layout (none to channel-first before it)
             srcs = _channels_last_sources(srcs)
-        ref, srcs, proj, depth, weights = _contiguous(ref, srcs, proj, depth, weights)
+        ref, srcs, proj, depth, weights = _cuda_inputs(ref, srcs, proj, depth, weights)
         b, c, h, w = ref.shape
         out = ref.new_empty((b, groups, depth.shape[1], h, w))
         with torch.cuda.device(ref.device):
@@ -369,7 +381,7 @@ def _kernel_impls(backend: str):
         return out
 
     def corr_bwd(gout, out, ref, srcs, proj, depth, weights, groups):
-        gout, out, ref, srcs, proj, depth, weights = _contiguous(gout, out, ref, srcs, proj, depth, weights)
+        ref, srcs, proj, depth, weights, gout, out = _cuda_inputs(ref, srcs, proj, depth, weights, gout, out)
         b, c, h, w = ref.shape
         v, d = srcs.shape[1], depth.shape[1]
         plan = cuda_backward_plan(b * groups * h * w, v, d, (c // groups) % 4 == 0)
@@ -386,7 +398,7 @@ def _kernel_impls(backend: str):
         return gref, _source_grad_out(gsrc, plan), (gw.sum(0) if gw is not None else None)
 
     def var_fwd(ref, srcs, proj, depth):
-        ref, srcs, proj, depth = _contiguous(ref, srcs, proj, depth)
+        ref, srcs, proj, depth = _cuda_inputs(ref, srcs, proj, depth)
         b, c, h, w = ref.shape
         out = ref.new_empty((b, c, depth.shape[1], h, w))
         with torch.cuda.device(ref.device):
@@ -394,7 +406,7 @@ def _kernel_impls(backend: str):
         return out
 
     def var_bwd(gout, ref, srcs, proj, depth):
-        gout, ref, srcs, proj, depth = _contiguous(gout, ref, srcs, proj, depth)
+        ref, srcs, proj, depth, gout = _cuda_inputs(ref, srcs, proj, depth, gout)
         b, c, h, w = ref.shape
         v, d = srcs.shape[1], depth.shape[1]
         # one thread per 8 channels (kVarChunk); the views stay together (each needs the mean)
@@ -561,10 +573,18 @@ def _triton_reason(on_cuda: bool) -> Optional[str]:
     return None
 
 
+# The CUDA kernels address a view's channel planes with 32-bit offsets: Hs·Ws at most this
+# (csrc/correlation.h, kMaxSourcePlane).
+_CUDA_MAX_SOURCE_PLANE = (1 << 31) // 64
+
+
 def _can_run_cuda(ref_feat, *args) -> Optional[str]:
     reason = _common_reason(ref_feat, *args)
     if reason:
         return reason
+    src = args[0]
+    if src.dim() >= 2 and src.shape[-2] * src.shape[-1] > _CUDA_MAX_SOURCE_PLANE:
+        return f"source planes of {src.shape[-2]}x{src.shape[-1]} pixels exceed the CUDA kernels' {_CUDA_MAX_SOURCE_PLANE}"
     if not ref_feat.is_cuda:
         return "inputs are not on a CUDA GPU"
     return cuda_unavailable_reason()
