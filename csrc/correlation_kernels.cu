@@ -70,6 +70,19 @@ __device__ __forceinline__ void ld_vec(const __half* __restrict__ p, float (&o)[
   ld_vec16<__half2, kN>(p, o);
 }
 
+// p, held in registers as it is: ptxas otherwise splits a loop-invariant pointer back into
+// its kernel-argument base and a 64-bit index and adds them again at every load (the backward's
+// bilinear samples: 5 instructions a load). Read-only pointers only: the loads through it are
+// __ldg's ld.global.nc whatever the compiler knows of its address space.
+template <typename T>
+__device__ __forceinline__ const T* in_registers(const T* p) {
+  uintptr_t u = reinterpret_cast<uintptr_t>(p);
+#ifdef __CUDA_ARCH__
+  asm("" : "+l"(u));
+#endif
+  return reinterpret_cast<const T*>(u);
+}
+
 struct Corners {
   int i00;          // flat index of the top-left corner
   int i10;          // i00 + Ws: the corner below it
@@ -165,11 +178,14 @@ __device__ __forceinline__ void add4(float* __restrict__ p, float a, float b, fl
 template <int kN>
 __device__ __forceinline__ void scatter_cl(float* __restrict__ base, const Corners& c, int Ws, int C,
                                            const float (&t)[kN], int n) {
-  const int off[4] = {0, 1, Ws, Ws + 1};
+  // the corners' channel c0: one wide multiply-add for the first, a 32-bit step to the others
+  float* const q00 = base + (long long)c.i00 * C;
+  float* const q10 = q00 + Ws * C;
+  float* const qs[4] = {q00, q00 + C, q10, q10 + C};
 #pragma unroll
   for (int m = 0; m < 4; ++m) {
     if (!c.m[m]) continue;
-    float* q = base + (long long)(c.i00 + off[m]) * C;
+    float* q = qs[m];
     const float w = c.w[m];
 #pragma unroll
     for (int k = 0; k < kN; k += 4)
@@ -212,9 +228,10 @@ __global__ void __launch_bounds__(kThreads, 1) corr_fwd_kernel(
     const Corners cr = project(P, px, py, dep, Hs, Ws);
     float dot = 0.f;
     if (cr.any) {
+      const T* sp = in_registers(sv);
 #pragma unroll
       for (int k = 0; k < kMaxK; ++k)
-        if (k < cpg) dot += r[k] * sample(sv, cr, k * HWs32);
+        if (k < cpg) dot += r[k] * sample(sp, cr, k * HWs32);
     }
     const float sim = dot * inv_cpg;
     if (WEIGHTED) {
@@ -277,8 +294,9 @@ __global__ void __launch_bounds__(kThreads, 1) corr_fwd_allg_kernel(
       if (!cr.any) continue;
       if constexpr (SCL) {
         // the four corner pixels' channel g0·kCpg; group j of the pass at + j·kCpg
-        const T* cp[4] = {sv + (long long)cr.i00 * C, sv + (long long)(cr.i00 + 1) * C,
-                          sv + (long long)cr.i10 * C, sv + (long long)(cr.i10 + 1) * C};
+        const T* c00 = in_registers(sv + (long long)cr.i00 * C);
+        const T* c10 = c00 + Ws * C;
+        const T* cp[4] = {c00, c00 + C, c10, c10 + C};
 #pragma unroll
         for (int j = 0; j < kGB; ++j) {
           if (g0 + j < G) {
@@ -301,12 +319,13 @@ __global__ void __launch_bounds__(kThreads, 1) corr_fwd_allg_kernel(
           }
         }
       } else {
+        const T* sp = in_registers(sv);
 #pragma unroll
         for (int j = 0; j < kGB; ++j) {
           if (g0 + j < G) {
             float dot = 0.f;
 #pragma unroll
-            for (int k = 0; k < kCpg; ++k) dot += r[j * kCpg + k] * sample(sv, cr, (j * kCpg + k) * HWs32);
+            for (int k = 0; k < kCpg; ++k) dot += r[j * kCpg + k] * sample(sp, cr, (j * kCpg + k) * HWs32);
             acc[j] += wv * dot * inv_cpg;
           }
         }
@@ -369,7 +388,7 @@ __global__ void __launch_bounds__(kThreads, 1) corr_bwd_kernel(
     const float scale =
         (WEIGHTED ? __ldg(weights + ((long long)b * V + v) * HW + p) * inv_den : 1.f) * inv_cpg;
     const long long sbase = (((long long)b * V + v) * C + (long long)g * cpg) * HWs;
-    const T* sp = src + sbase;
+    const T* sp = in_registers(src + sbase);
     float* gp = CL ? gsrc + ((long long)b * V + v) * HWs * C + (long long)g * cpg : gsrc + sbase;
     float gwacc = 0.f;
     for (int d = d0; d < d1; ++d) {
@@ -450,7 +469,7 @@ __global__ void __launch_bounds__(kThreads) var_fwd_kernel(
     load_proj(proj + ((long long)b * V + v) * 12, P);
     const Corners cr = project(P, px, py, dep, Hs, Ws);
     if (!cr.any) continue;
-    const T* sp = src + (((long long)b * V + v) * C + c0) * HWs;
+    const T* sp = in_registers(src + (((long long)b * V + v) * C + c0) * HWs);
 #pragma unroll
     for (int k = 0; k < kVarChunk; ++k) {
       if (c0 + k < C) {
@@ -510,7 +529,7 @@ __global__ void __launch_bounds__(kThreads, 1) var_bwd_kernel(
       load_proj(proj + ((long long)b * V + v) * 12, P);
       const Corners cr = project(P, px, py, dep, Hs, Ws);
       if (!cr.any) continue;
-      const T* sp = src + (((long long)b * V + v) * C + c0) * HWs;
+      const T* sp = in_registers(src + (((long long)b * V + v) * C + c0) * HWs);
 #pragma unroll
       for (int k = 0; k < kVarChunk; ++k)
         if (c0 + k < C) mean[k] += sample(sp, cr, k * HWs32);
@@ -526,12 +545,13 @@ __global__ void __launch_bounds__(kThreads, 1) var_bwd_kernel(
       const Corners cr = project(P, px, py, dep, Hs, Ws);
       if (!cr.any) continue;
       const long long sbase = (((long long)b * V + v) * C + c0) * HWs;
+      const T* sp = in_registers(src + sbase);
       float tk[kVarChunk];
 #pragma unroll
       for (int k = 0; k < kVarChunk; ++k) {
         tk[k] = 0.f;
         if (c0 + k < C) {
-          const float s = sample(src + sbase, cr, k * HWs32);
+          const float s = sample(sp, cr, k * HWs32);
           tk[k] = kk[k] * (s - mean[k]);
           if (!CL) scatter(gsrc + sbase, cr, k * HWs32, tk[k]);
         }
@@ -554,22 +574,34 @@ __global__ void __launch_bounds__(kThreads, 1) var_bwd_kernel(
 
 inline unsigned blocks(long long n) { return (unsigned)((n + kThreads - 1) / kThreads); }
 
+// Every launch: kThreads a block on the caller's stream. With COSTFORMER_HOST_EMULATION (a host
+// C++ compiler and the shim headers of tests/cuda_host/) the grid runs as a loop over its blocks
+// and threads, so the CPU tests check these kernels and launchers against the references.
+template <typename... KArgs, typename... Args>
+void launch(void (*kernel)(KArgs...), dim3 grid, cudaStream_t s, Args... args) {
+#ifdef COSTFORMER_HOST_EMULATION
+  costformer_host::run_grid(grid, kThreads, [&] { kernel(static_cast<KArgs>(args)...); });
+#else
+  kernel<<<grid, kThreads, 0, s>>>(static_cast<KArgs>(args)...);
+#endif
+}
+
 // What every launcher needs of its source planes and projections (correlation.h).
 inline bool bad_geometry(const float* proj, int Hs, int Ws) {
   return (long long)Hs * Ws > kMaxSourcePlane || reinterpret_cast<uintptr_t>(proj) % 16 != 0;
 }
 
 // Channels per group kept in registers: 4, 8 or 16 (the smallest that holds C / G).
-#define COSTFORMER_DISPATCH_K(cpg, KERNEL, WEIGHTED, ...)                                   \
-  if ((cpg) <= 4) KERNEL<T, WEIGHTED, 4><<<grid, kThreads, 0, s>>>(__VA_ARGS__);            \
-  else if ((cpg) <= 8) KERNEL<T, WEIGHTED, 8><<<grid, kThreads, 0, s>>>(__VA_ARGS__);       \
-  else KERNEL<T, WEIGHTED, 16><<<grid, kThreads, 0, s>>>(__VA_ARGS__);
+#define COSTFORMER_DISPATCH_K(cpg, KERNEL, WEIGHTED, ...)                   \
+  if ((cpg) <= 4) launch(KERNEL<T, WEIGHTED, 4>, grid, s, __VA_ARGS__);      \
+  else if ((cpg) <= 8) launch(KERNEL<T, WEIGHTED, 8>, grid, s, __VA_ARGS__); \
+  else launch(KERNEL<T, WEIGHTED, 16>, grid, s, __VA_ARGS__);
 
 template <typename T, bool WEIGHTED, bool CL, typename... Args>
 void launch_corr_bwd(int cpg, dim3 grid, cudaStream_t s, Args... args) {
-  if (cpg <= 4) corr_bwd_kernel<T, WEIGHTED, CL, 4><<<grid, kThreads, 0, s>>>(args...);
-  else if (cpg <= 8) corr_bwd_kernel<T, WEIGHTED, CL, 8><<<grid, kThreads, 0, s>>>(args...);
-  else corr_bwd_kernel<T, WEIGHTED, CL, 16><<<grid, kThreads, 0, s>>>(args...);
+  if (cpg <= 4) launch(corr_bwd_kernel<T, WEIGHTED, CL, 4>, grid, s, args...);
+  else if (cpg <= 8) launch(corr_bwd_kernel<T, WEIGHTED, CL, 8>, grid, s, args...);
+  else launch(corr_bwd_kernel<T, WEIGHTED, CL, 16>, grid, s, args...);
 }
 
 // The all-groups forward where it has an instance (C / G of 4 or 8: 4 groups per pass).
@@ -580,11 +612,11 @@ bool launch_corr_fwd_allg(cudaStream_t s, const T* ref, const T* src, const floa
   const int cpg = C / G;
   const unsigned grid = blocks((long long)B * D * H * W);
   if (cpg == 4)
-    corr_fwd_allg_kernel<T, WEIGHTED, SCL, 4, 4><<<grid, kThreads, 0, s>>>(ref, src, proj, depth, weights, out, B,
-                                                                           C, H, W, Hs, Ws, D, V, G);
+    launch(corr_fwd_allg_kernel<T, WEIGHTED, SCL, 4, 4>, grid, s, ref, src, proj, depth, weights, out, B, C, H, W,
+           Hs, Ws, D, V, G);
   else if (cpg == 8)
-    corr_fwd_allg_kernel<T, WEIGHTED, SCL, 8, 4><<<grid, kThreads, 0, s>>>(ref, src, proj, depth, weights, out, B,
-                                                                           C, H, W, Hs, Ws, D, V, G);
+    launch(corr_fwd_allg_kernel<T, WEIGHTED, SCL, 8, 4>, grid, s, ref, src, proj, depth, weights, out, B, C, H, W,
+           Hs, Ws, D, V, G);
   else
     return false;
   return true;
@@ -644,8 +676,8 @@ int var_forward_t(const void* ref, const void* src, const float* proj, const flo
                   cudaStream_t s) {
   const long long n = (long long)B * ((C + kVarChunk - 1) / kVarChunk) * D * H * W;
   if (n == 0) return 0;
-  var_fwd_kernel<T><<<blocks(n), kThreads, 0, s>>>((const T*)ref, (const T*)src, proj, depth,
-                                                    (T*)out, B, C, H, W, Hs, Ws, D, V);
+  launch(var_fwd_kernel<T>, blocks(n), s, (const T*)ref, (const T*)src, proj, depth, (T*)out, B, C, H, W, Hs, Ws,
+         D, V);
   return (int)cudaGetLastError();
 }
 
@@ -657,11 +689,11 @@ int var_backward_t(const void* gout, const void* ref, const void* src, const flo
   if (n == 0) return 0;
   const dim3 grid(blocks(n), max(1, (D + dchunk - 1) / dchunk));
   if (cl)
-    var_bwd_kernel<T, true><<<grid, kThreads, 0, s>>>((const T*)gout, (const T*)ref, (const T*)src, proj,
-                                                      depth, gref, gsrc, B, C, H, W, Hs, Ws, D, V, dchunk);
+    launch(var_bwd_kernel<T, true>, grid, s, (const T*)gout, (const T*)ref, (const T*)src, proj, depth, gref, gsrc,
+           B, C, H, W, Hs, Ws, D, V, dchunk);
   else
-    var_bwd_kernel<T, false><<<grid, kThreads, 0, s>>>((const T*)gout, (const T*)ref, (const T*)src, proj,
-                                                       depth, gref, gsrc, B, C, H, W, Hs, Ws, D, V, dchunk);
+    launch(var_bwd_kernel<T, false>, grid, s, (const T*)gout, (const T*)ref, (const T*)src, proj, depth, gref,
+           gsrc, B, C, H, W, Hs, Ws, D, V, dchunk);
   return (int)cudaGetLastError();
 }
 
