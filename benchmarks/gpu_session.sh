@@ -220,9 +220,10 @@ case "$part" in
     ;;
   rows)  # the row-wise forward / backward against the default launch (sweep, errors against it), PatchmatchNet and
     # CostFormer e2e, CostFormer with the row-wise kernels (padded, then packed tiles); the blocks' variants if asked
-    # limits: bash gpu_session.sh rows [sweep e2e e2e-rows e2e-packed blocks tests corr] (default 180 100 70 70 0 60 45)
+    # limits: bash gpu_session.sh rows [sweep e2e e2e-rows e2e-packed blocks tests corr corr-tests]
+    # (default 150 100 70 70 0 60 45 60)
     rc=infer1152x864/rdact_s3_D48/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rdact_s1_D8/damsa2_shift,infer1152x864/rrt_s1_D8_E8_shift
-    step "${2:-180}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
+    step "${2:-150}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
       --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
     rows_summary
     step "${3:-100}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
@@ -247,6 +248,9 @@ case "$part" in
     step "${7:-60}" python -m pytest -q -rf --tb=line -m gpu tests/test_window_attention_triton.py -k "paper_shapes and default" \
       > "$OUT/check_wa.log" 2>&1
     grep -E "passed|failed|FAILED|error|rc=" "$OUT/check_wa.log" | cut -c1-400 | tail -8
+    # the CUDA correlation kernels (fifteenth session: 32-bit plane offsets) at every benchmark shape, fp32 + bf16
+    step "${9:-60}" python -m pytest -q -rf --tb=line -m gpu tests/test_correlation_fused.py > "$OUT/check_corr.log" 2>&1
+    grep -E "passed|failed|FAILED|error|rc=" "$OUT/check_corr.log" | cut -c1-400 | tail -8
     ;;
   rows-min)  # the least that says whether the row-wise kernels pay: their sweep at RDACT stage 3 and 20,000 windows
     # limits: bash gpu_session.sh rows-min [sweep] (default 100)
