@@ -137,7 +137,7 @@ __device__ __forceinline__ void load_proj(const float* __restrict__ proj, float*
 }
 
 // The bilinear sample of the channel plane at base + off (off: its element offset from base, such
-// as k·Hs·Ws for channel k; the launchers keep Hs·Ws·kMaxChannelsPerGroup below 2^31). Each
+// as k·Hs·Ws for channel k; the launchers keep Hs·Ws at most kMaxSourcePlane, so it fits). Each
 // corner row's address is base plus one 32-bit index (one wide multiply-add): ptxas turned the
 // 64-bit per-channel index arithmetic of plane pointers into 10-16 instructions a channel.
 template <typename T>
@@ -252,9 +252,8 @@ __global__ void __launch_bounds__(kThreads, 1) corr_fwd_kernel(
 // G times, and the pass's kGB dot products are independent work for the thread. SCL: the source
 // features are channels-last, [B, V, Hs, Ws, C], and a corner's kCpg channels of a group are one
 // or two 16-byte loads (8 bytes for 4 16-bit values) instead of kCpg scalar ones.
-// (With SCL, a minimum of one block per SM: ptxas otherwise held the fp32 unweighted C / G = 4
-// instance at 64 registers and spilled 20 bytes; with it, 80 and no spill. Without SCL the bound
-// is the same as before, 80-106 registers.)
+// (A minimum of one block per SM in the launch bounds, as every kernel here has: without it ptxas
+// held some instances at 64-128 registers and spilled; with it, 94-158 and no spill.)
 template <typename T, bool WEIGHTED, bool SCL, int kCpg, int kGB>
 __global__ void __launch_bounds__(kThreads, 1) corr_fwd_allg_kernel(
     const T* __restrict__ ref, const T* __restrict__ src, const float* __restrict__ proj,
