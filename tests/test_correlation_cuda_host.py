@@ -58,7 +58,9 @@ def _ptr(t):
 
 class HostExtension:
     """``csrc/correlation.cpp``'s four functions (same arguments, same checks of layout and
-    alignment) over the host-compiled kernels; a nonzero return code raises, as the binding does."""
+    alignment) over the host-compiled kernels; a nonzero return code raises, as the binding does.
+    Every buffer the kernels must write whole (not the zero-initialised atomic targets) is filled
+    with NaN first, so an element they miss fails the comparison with the reference."""
 
     def __init__(self, lib):
         self.lib = lib
@@ -80,6 +82,7 @@ class HostExtension:
         hs, ws = (src.shape[2], src.shape[3]) if scl else (src.shape[3], src.shape[4])
         assert src.shape[4 if scl else 2] == ref.shape[1]
         self._check(proj, hs, ws, ref, src, depth, weights, out)
+        out.fill_(float("nan"))
         b, c, h, w = ref.shape
         self._rc(self.lib.cf_corr_forward(_DTYPES[ref.dtype], _ptr(ref), _ptr(src), _ptr(proj), _ptr(depth),
                                           _ptr(weights), _ptr(out), b, c, h, w, hs, ws, depth.shape[1], src.shape[1],
@@ -89,6 +92,11 @@ class HostExtension:
                       stream):
         self._check(proj, src.shape[3], src.shape[4], gout, out, ref, src, depth, weights, gref, gsrc, gw)
         assert gsrc.dtype == torch.float32 and gsrc.numel() == src.numel()
+        chunks = -(-depth.shape[1] // dchunk)
+        if (src.shape[1] if vsplit else 1) * chunks == 1:  # unsplit: stored, not accumulated
+            gref.fill_(float("nan"))
+        if gw is not None and chunks == 1:
+            gw.fill_(float("nan"))
         b, c, h, w = ref.shape
         self._rc(self.lib.cf_corr_backward(_DTYPES[ref.dtype], _ptr(gout), _ptr(out), _ptr(ref), _ptr(src),
                                            _ptr(proj), _ptr(depth), _ptr(weights), _ptr(gref), _ptr(gsrc), _ptr(gw),
@@ -97,6 +105,7 @@ class HostExtension:
 
     def var_forward(self, ref, src, proj, depth, out, stream):
         self._check(proj, src.shape[3], src.shape[4], ref, src, depth, out)
+        out.fill_(float("nan"))
         b, c, h, w = ref.shape
         self._rc(self.lib.cf_var_forward(_DTYPES[ref.dtype], _ptr(ref), _ptr(src), _ptr(proj), _ptr(depth),
                                          _ptr(out), b, c, h, w, src.shape[3], src.shape[4], depth.shape[1],
@@ -104,6 +113,8 @@ class HostExtension:
 
     def var_backward(self, gout, ref, src, proj, depth, gref, gsrc, dchunk, cl, stream):
         self._check(proj, src.shape[3], src.shape[4], gout, ref, src, depth, gref, gsrc)
+        if -(-depth.shape[1] // dchunk) == 1:
+            gref.fill_(float("nan"))
         b, c, h, w = ref.shape
         self._rc(self.lib.cf_var_backward(_DTYPES[ref.dtype], _ptr(gout), _ptr(ref), _ptr(src), _ptr(proj),
                                           _ptr(depth), _ptr(gref), _ptr(gsrc), b, c, h, w, src.shape[3],
