@@ -173,8 +173,9 @@ def test_backward_modes(host_cuda, op, bwd):
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
-@pytest.mark.parametrize("fwd", ["group", "all_groups_cl"])
-@pytest.mark.parametrize("op", ["view_weighted", "variance"])
+# the forward mode picks the correlation kernel only: the variance cost has one
+@pytest.mark.parametrize("op,fwd", [("view_weighted", "group"), ("view_weighted", "all_groups_cl"),
+                                    ("variance", "group")])
 def test_16bit_features(host_cuda, op, fwd, dtype):
     host_cuda.setenv("COSTFORMER_CORR_FWD", fwd)
     t, ref_t, g = _case((1, 2, 16, 2, 5, 6, 6, 5, 3), dtype)
