@@ -14,6 +14,7 @@
 #   bash benchmarks/gpu_session.sh split    # the attention kernels' query / head split: sweep + CostFormer-PatchmatchNet e2e
 #   bash benchmarks/gpu_session.sh blocks   # the fused attention / MLP blocks per layer shape and launch variant
 #   bash benchmarks/gpu_session.sh ncu      # Nsight Compute: occupancy and stalls of the attention kernels
+#   bash benchmarks/gpu_session.sh close    # issues 5 and 6: the GPU tests in fp32 + bf16, correlation, e2e, the row-wise kernels
 #   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
 #   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
@@ -218,6 +219,38 @@ case "$part" in
       --bwd-modes "" --out "$OUT/correlation.json" > "$OUT/corr.log" 2>&1
     grep -E "^(pmn|cas)|FAILED|rc=|card" "$OUT/corr.log" | cut -c1-260 | tail -20
     ;;
+  close)  # what issues 5 and 6 still need, tests first: the GPU tests of every paper / benchmark shape in fp32 and bf16
+    # (three processes at once; they also build the CUDA extension and warm Triton's cache), then the correlation
+    # forward + backward, the PatchmatchNet builds end to end, the row-wise sweep and CostFormer with the row-wise kernels
+    # limits: bash gpu_session.sh close [tests corr e2e sweep e2e-rows e2e-packed] (default 150 70 95 120 60 60)
+    ( step "${2:-150}" python -m pytest -q -rf --tb=line -m gpu tests/test_window_attention_triton.py \
+        -k "paper_shapes or 16bit or deterministic" > "$OUT/check_wa.log" 2>&1 ) &
+    ( step "${2:-150}" python -m pytest -q -rf --tb=line -m gpu tests/test_correlation_fused.py tests/test_transformer_block.py \
+        > "$OUT/check_corr.log" 2>&1 ) &
+    ( { step "${2:-150}" python -m pytest -q -rf --tb=line -m gpu tests/test_cascade_models.py
+        step 45 python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320
+        step 45 python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320 --bf16
+      } > "$OUT/check_model.log" 2>&1 ) &
+    wait
+    for f in check_wa check_corr check_model; do echo "--- $f"; grep -E "passed|failed|FAILED|rror|rc=|depth|grad" "$OUT/$f.log" | cut -c1-400 | tail -10; done
+    step "${3:-70}" python benchmarks/bench_correlation.py --quick --compile none --dtypes float32 --cases pmn_stage1,pmn_stage3_D32,cas_stage1 \
+      --out "$OUT/correlation.json" > "$OUT/corr.log" 2>&1
+    grep -E "^(pmn|cas)|FAILED|rc=|card" "$OUT/corr.log" | cut -c1-260 | tail -16
+    step "${4:-95}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
+      --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -12
+    rc=infer1152x864/rdact_s3_D48/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rdact_s1_D8/damsa2_shift
+    step "${5:-120}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
+      --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
+    rows_summary
+    step "${6:-60}" env COSTFORMER_WA_BLOCK=rows COSTFORMER_WA_FWD=rows python benchmarks/bench_e2e.py --bf16 --reps 10 \
+      --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e_rows.json" > "$OUT/e2e_rows.log" 2>&1
+    echo "rows:"; grep -E " ms|rc=|Error" "$OUT/e2e_rows.log" | tail -8
+    step "${7:-60}" env COSTFORMER_WA_BLOCK=rows COSTFORMER_WA_FWD=rows COSTFORMER_WA_ROWS_PACK=1 python benchmarks/bench_e2e.py --bf16 \
+      --reps 10 --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold,fused+fold/bf16 \
+      --out "$OUT/e2e_packed.json" > "$OUT/e2e_packed.log" 2>&1
+    echo "rows, packed:"; grep -E " ms|rc=|Error" "$OUT/e2e_packed.log" | tail -8
+    ;;
   rows)  # the row-wise forward / backward against the default launch (sweep, errors against it), PatchmatchNet and
     # CostFormer e2e, CostFormer with the row-wise kernels (padded, then packed tiles); the blocks' variants if asked
     # limits: bash gpu_session.sh rows [sweep e2e e2e-rows e2e-packed blocks tests corr corr-tests]
@@ -285,5 +318,5 @@ case "$part" in
       --export "$OUT/weights" --results "$OUT" > "$OUT/train.log" 2>&1
     grep -vE "^\s*$" "$OUT/train.log" | tail -30
     ;;
-  *) echo "usage: $0 check|bench|all|run3|short|mini|tiny|wa-debug|split|corr|last|e2e|train"; exit 2 ;;
+  *) echo "usage: $0 check|bench|all|run3|close|rows|short|mini|tiny|wa-debug|split|corr|last|e2e|train"; exit 2 ;;
 esac
