@@ -232,7 +232,7 @@ case "$part" in
         step 45 python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320 --bf16
       } > "$OUT/check_model.log" 2>&1 ) &
     wait
-    for f in check_wa check_corr check_model; do echo "--- $f"; grep -E "passed|failed|FAILED|rror|rc=|depth|grad" "$OUT/$f.log" | cut -c1-400 | tail -10; done
+    for f in check_wa check_corr check_model; do echo "--- $f"; grep -E "passed|failed|FAILED|skipped|rror|rc=|depth|grad" "$OUT/$f.log" | cut -c1-400 | tail -10; done
     step "${3:-70}" python benchmarks/bench_correlation.py --quick --compile none --dtypes float32 --cases pmn_stage1,pmn_stage3_D32,cas_stage1 \
       --out "$OUT/correlation.json" > "$OUT/corr.log" 2>&1
     grep -E "^(pmn|cas)|FAILED|rc=|card" "$OUT/corr.log" | cut -c1-260 | tail -16
