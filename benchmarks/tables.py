@@ -9,6 +9,7 @@ sweep's table: per case, dtype and direction, every variant against the default 
 """
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 
@@ -108,9 +109,15 @@ def e2e(doc) -> str:
     return "\n".join(lines)
 
 
-def main(paths) -> int:
-    for p in paths:
-        doc = json.load(open(p))
+def main(argv) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("paths", nargs="+", metavar="JSON", help="benchmark result files (window attention, correlation, e2e)")
+    for p in ap.parse_args(argv).paths:
+        try:
+            with open(p) as f:
+                doc = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            ap.error(f"{p}: {e}")
         if "cases" in doc:
             if doc["cases"] or "sweep" not in doc:
                 print(window_attention(doc))

@@ -1,0 +1,110 @@
+"""``benchmarks/gpu_session.sh`` asks for nothing its scripts do not take.
+
+Device time is scarce and a call comes rarely: a misspelt flag or a renamed test would cost the
+whole call. On the CPU, for every command line of the script (continuation lines joined):
+the shell parses it, every benchmark script and test file it names exists, every ``--flag`` it
+gives a benchmark script is in that script's ``--help``, and every pytest ``-k`` selection
+collects at least one GPU test.
+"""
+from __future__ import annotations
+
+import re
+import shlex
+import subprocess
+import sys
+from functools import lru_cache
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks" / "gpu_session.sh"
+
+
+def _logical_lines() -> list[str]:
+    """The script's lines with backslash continuations joined and comments dropped."""
+    text = re.sub(r"\\\n\s*", " ", SCRIPT.read_text())
+    return [ln.split(" # ")[0] for ln in text.splitlines() if not ln.lstrip().startswith("#")]
+
+
+def _commands(prog: str) -> list[str]:
+    """Every command line segment that runs ``prog`` up to its redirection, pipe or subshell end."""
+    out = []
+    for ln in _logical_lines():
+        for m in re.finditer(re.escape(prog) + r"([^>|;&)]*)", ln):
+            out.append(m.group(1))
+    return out
+
+
+@lru_cache(maxsize=None)
+def _help(script: str) -> str:
+    run = subprocess.run([sys.executable, str(ROOT / script), "--help"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 0, f"{script} --help failed:\n{run.stderr[-2000:]}"
+    return run.stdout
+
+
+def test_the_shell_parses_it():
+    run = subprocess.run(["bash", "-n", str(SCRIPT)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+
+
+def test_every_named_file_exists():
+    text = SCRIPT.read_text()
+    named = set(re.findall(r"\b((?:benchmarks|tests)/[A-Za-z0-9_]+\.py)\b", text))
+    assert named, "the script names no file: the pattern is wrong"
+    missing = sorted(p for p in named if not (ROOT / p).is_file())
+    assert not missing, missing
+
+
+def _benchmark_invocations() -> list[tuple[str, list[str]]]:
+    calls = []
+    for ln in _logical_lines():
+        for m in re.finditer(r"python (benchmarks/[A-Za-z0-9_]+\.py)([^>|;&)]*)", ln):
+            flags = re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*)", m.group(2))
+            calls.append((m.group(1), flags))
+    return calls
+
+
+def test_the_script_runs_many_benchmarks():
+    assert len(_benchmark_invocations()) > 20, "too few benchmark calls found: the pattern is wrong"
+
+
+@pytest.mark.parametrize("script", sorted({s for s, flags in _benchmark_invocations() if flags}))
+def test_every_benchmark_flag_is_one_the_script_takes(script):
+    unknown = []
+    for name, flags in _benchmark_invocations():
+        if name != script:
+            continue
+        accepted = set(re.findall(r"(--[a-z][a-z0-9-]*)", _help(script)))
+        unknown += [(script, f) for f in flags if f not in accepted]
+    assert not unknown, sorted(set(unknown))
+
+
+def test_a_misspelt_flag_would_be_caught():
+    """The check above can fail: the flags of a real script's help do not include a made-up one."""
+    assert "--quick" in _help("benchmarks/bench_correlation.py")
+    assert "--quik" not in set(re.findall(r"(--[a-z][a-z0-9-]*)", _help("benchmarks/bench_correlation.py")))
+
+
+def _pytest_selections() -> list[list[str]]:
+    sels = []
+    for seg in _commands("python -m pytest"):
+        args = shlex.split(seg.replace('"${', "'${").replace('}"', "}'"))
+        if "-k" in args:
+            sels.append(args)
+    return sels
+
+
+@pytest.mark.parametrize("index", range(2))
+def test_every_k_selection_collects_tests(index):
+    sels = _pytest_selections()
+    assert len(sels) >= 2, "fewer -k selections than the script has: the pattern is wrong"
+    for args in sels[index::2]:
+        files = [a for a in args if a.startswith("tests/")]
+        k = args[args.index("-k") + 1]
+        marker = ["-m", args[args.index("-m") + 1]] if "-m" in args else []
+        run = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:xdist", *marker,
+                              "-k", k, *files], cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0 and re.search(r"\b[1-9]\d*(/\d+)? tests? collected", run.stdout), \
+            (files, k, run.stdout[-1500:], run.stderr[-1500:])
