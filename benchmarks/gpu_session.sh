@@ -221,7 +221,8 @@ case "$part" in
     ;;
   close)  # what issues 5 and 6 still need, tests first: the GPU tests of every paper / benchmark shape in fp32 and bf16
     # (three processes at once; they also build the CUDA extension and warm Triton's cache), then the correlation
-    # forward + backward, the PatchmatchNet builds end to end, the row-wise sweep and CostFormer with the row-wise kernels
+    # forward + backward (CUDA against eager; Triton was slower at every shape in run 1), the PatchmatchNet builds end to end,
+    # the row-wise sweep and CostFormer with the row-wise kernels
     # limits: bash gpu_session.sh close [tests corr e2e sweep e2e-rows e2e-packed] (default 150 70 95 120 60 60)
     ( step "${2:-150}" python -m pytest -q -rf --tb=line -m gpu tests/test_window_attention_triton.py \
         -k "paper_shapes or 16bit or deterministic" > "$OUT/check_wa.log" 2>&1 ) &
@@ -233,7 +234,7 @@ case "$part" in
       } > "$OUT/check_model.log" 2>&1 ) &
     wait
     for f in check_wa check_corr check_model; do echo "--- $f"; grep -E "passed|failed|FAILED|skipped|rror|rc=|depth|grad" "$OUT/$f.log" | cut -c1-400 | tail -10; done
-    step "${3:-70}" python benchmarks/bench_correlation.py --quick --compile none --dtypes float32 --cases pmn_stage1,pmn_stage3_D32,cas_stage1 \
+    step "${3:-70}" python benchmarks/bench_correlation.py --quick --compile none --dtypes float32 --skip triton --cases pmn_stage1,pmn_stage3_D32,cas_stage1 \
       --out "$OUT/correlation.json" > "$OUT/corr.log" 2>&1
     grep -E "^(pmn|cas)|FAILED|rc=|card" "$OUT/corr.log" | cut -c1-260 | tail -16
     step "${4:-95}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
