@@ -60,6 +60,21 @@ rows_summary() {  # the row-wise sweep ranked against the default launch; the ra
   if [ -f "$OUT/window_attention_rows.json" ]; then python benchmarks/tables.py "$OUT/window_attention_rows.json" | cut -c1-150
   else grep -E "^sweep" "$OUT/rows.log" | sed -e "s/'dtype': 'torch\.//" | cut -c1-170 | tail -60; fi
 }
+e2e_backbones() {  # e2e_backbones LIMIT: PatchmatchNet and CostFormer-PatchmatchNet inference, eager / fused, fp32 / bf16
+  step "$1" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
+    --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+  grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -12
+}
+e2e_rows() {  # e2e_rows LIMIT LIMIT_PACKED: CostFormer-PatchmatchNet with the row-wise attention kernels, padded then packed tiles
+  local name limit pack
+  for name in rows packed; do
+    if [ "$name" = rows ]; then limit=$1 pack=0; else limit=$2 pack=1; fi
+    step "$limit" env COSTFORMER_WA_BLOCK=rows COSTFORMER_WA_FWD=rows COSTFORMER_WA_ROWS_PACK=$pack python benchmarks/bench_e2e.py \
+      --bf16 --reps 10 --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold,fused+fold/bf16 \
+      --out "$OUT/e2e_$name.json" > "$OUT/e2e_$name.log" 2>&1
+    echo "$name:"; grep -E " ms|rc=|Error" "$OUT/e2e_$name.log" | tail -8
+  done
+}
 case "$part" in
   check)
     check_parallel 330
@@ -212,9 +227,7 @@ case "$part" in
     step 30 ncu --clock-control none $m --print-metric-instances values -k "regex:_fwd_kernel" --launch-count 1 \
       python benchmarks/check_wa_case.py --case infer1152x864/rdact_s3_D48/damsa1_shift --dtype float32 >> "$OUT/ncu_mix.txt" 2>&1
     grep -E "^  [_a-z]+kernel|inst_executed|pct|stalled|wavefronts" "$OUT/ncu_mix.txt" | cut -c1-600 | head -40
-    step "${5:-110}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
-      --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
-    grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -12
+    e2e_backbones "${5:-110}"
     step "${6:-70}" python benchmarks/bench_correlation.py --quick --compile none --cases pmn_stage1,pmn_stage2,pmn_stage3_D32,cas_stage1 \
       --bwd-modes "" --out "$OUT/correlation.json" > "$OUT/corr.log" 2>&1
     grep -E "^(pmn|cas)|FAILED|rc=|card" "$OUT/corr.log" | cut -c1-260 | tail -20
@@ -237,20 +250,12 @@ case "$part" in
     step "${3:-70}" python benchmarks/bench_correlation.py --quick --compile none --dtypes float32 --skip triton --cases pmn_stage1,pmn_stage3_D32,cas_stage1 \
       --out "$OUT/correlation.json" > "$OUT/corr.log" 2>&1
     grep -E "^(pmn|cas)|FAILED|rc=|card" "$OUT/corr.log" | cut -c1-260 | tail -16
-    step "${4:-95}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
-      --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
-    grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -12
+    e2e_backbones "${4:-95}"
     rc=infer1152x864/rdact_s3_D48/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rdact_s1_D8/damsa2_shift
     step "${5:-120}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
       --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
     rows_summary
-    step "${6:-60}" env COSTFORMER_WA_BLOCK=rows COSTFORMER_WA_FWD=rows python benchmarks/bench_e2e.py --bf16 --reps 10 \
-      --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e_rows.json" > "$OUT/e2e_rows.log" 2>&1
-    echo "rows:"; grep -E " ms|rc=|Error" "$OUT/e2e_rows.log" | tail -8
-    step "${7:-60}" env COSTFORMER_WA_BLOCK=rows COSTFORMER_WA_FWD=rows COSTFORMER_WA_ROWS_PACK=1 python benchmarks/bench_e2e.py --bf16 \
-      --reps 10 --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold,fused+fold/bf16 \
-      --out "$OUT/e2e_packed.json" > "$OUT/e2e_packed.log" 2>&1
-    echo "rows, packed:"; grep -E " ms|rc=|Error" "$OUT/e2e_packed.log" | tail -8
+    e2e_rows "${6:-60}" "${7:-60}"
     ;;
   rows)  # the row-wise forward / backward against the default launch (sweep, errors against it), PatchmatchNet and
     # CostFormer e2e, CostFormer with the row-wise kernels (padded, then packed tiles); the blocks' variants if asked
@@ -260,16 +265,8 @@ case "$part" in
     step "${2:-150}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
       --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
     rows_summary
-    step "${3:-100}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
-      --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
-    grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -12
-    step "${4:-70}" env COSTFORMER_WA_BLOCK=rows COSTFORMER_WA_FWD=rows python benchmarks/bench_e2e.py --bf16 --reps 10 \
-      --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold,fused+fold/bf16 --out "$OUT/e2e_rows.json" > "$OUT/e2e_rows.log" 2>&1
-    echo "rows:"; grep -E " ms|rc=|Error" "$OUT/e2e_rows.log" | tail -8
-    step "${5:-70}" env COSTFORMER_WA_BLOCK=rows COSTFORMER_WA_FWD=rows COSTFORMER_WA_ROWS_PACK=1 python benchmarks/bench_e2e.py --bf16 \
-      --reps 10 --models costformer-patchmatchnet --train-models "" --variants eager,fused+fold,fused+fold/bf16 \
-      --out "$OUT/e2e_packed.json" > "$OUT/e2e_packed.log" 2>&1
-    echo "rows, packed:"; grep -E " ms|rc=|Error" "$OUT/e2e_packed.log" | tail -8
+    e2e_backbones "${3:-100}"
+    e2e_rows "${4:-70}" "${5:-70}"
     bc=infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rdact_s1_D8/damsa2_shift,infer1152x864/rrt_s3_D32_E64_shift,infer1152x864/rrt_s1_D8_E8_shift
     BLOCK_VARIANT_CASES=$bc step "${6:-0}" python benchmarks/bench_blocks.py --variants --only "$bc" --budget-s $(( ${6:-0} * 4 / 5 )) \
       --variant-cases "$bc" --out "$OUT/blocks_rows.json" > "$OUT/blocks.log" 2>&1
