@@ -70,21 +70,21 @@ def test_the_script_runs_many_benchmarks():
     assert len(_benchmark_invocations()) > 20, "too few benchmark calls found: the pattern is wrong"
 
 
+def _unknown_flags(script: str, flags: list[str]) -> list[str]:
+    """The flags of ``flags`` that ``script --help`` does not list."""
+    accepted = set(re.findall(r"(--[a-z][a-z0-9-]*)", _help(script)))
+    return [f for f in flags if f not in accepted]
+
+
 @pytest.mark.parametrize("script", sorted({s for s, flags in _benchmark_invocations() if flags}))
 def test_every_benchmark_flag_is_one_the_script_takes(script):
-    unknown = []
-    for name, flags in _benchmark_invocations():
-        if name != script:
-            continue
-        accepted = set(re.findall(r"(--[a-z][a-z0-9-]*)", _help(script)))
-        unknown += [(script, f) for f in flags if f not in accepted]
-    assert not unknown, sorted(set(unknown))
+    unknown = {f for name, flags in _benchmark_invocations() if name == script for f in _unknown_flags(script, flags)}
+    assert not unknown, sorted(unknown)
 
 
 def test_a_misspelt_flag_would_be_caught():
-    """The check above can fail: the flags of a real script's help do not include a made-up one."""
-    assert "--quick" in _help("benchmarks/bench_correlation.py")
-    assert "--quik" not in set(re.findall(r"(--[a-z][a-z0-9-]*)", _help("benchmarks/bench_correlation.py")))
+    """The check above can fail: of a real flag and a misspelt one, it names the misspelt one."""
+    assert _unknown_flags("benchmarks/bench_correlation.py", ["--quick", "--quik", "--cases"]) == ["--quik"]
 
 
 def _pytest_selections() -> list[list[str]]:
