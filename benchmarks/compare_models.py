@@ -63,7 +63,13 @@ def evaluate(ckpt: str, scene_sets: dict, views: int, device) -> dict:
     control ``swapped_sources``: the main set with each sample's source images taken from the next
     held-out scene (cameras kept). A network that matches across views must fail the control; one
     that has learnt depth from image content and position alone keeps its score."""
-    model = load_model(ckpt, map_location="cpu").to(device)
+    return evaluate_model(load_model(ckpt, map_location="cpu").to(device), scene_sets, views, device)
+
+
+@torch.no_grad()
+def evaluate_model(model: torch.nn.Module, scene_sets: dict, views: int, device) -> dict:
+    """:func:`evaluate` of a model already built (e.g. one with a plug-in removed)."""
+    model.eval()
     acc = {}
 
     def run(s, images, keys):
