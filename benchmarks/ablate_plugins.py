@@ -8,7 +8,7 @@ leaves its backbone's cost unchanged: a valid, if not retrained, network. Nothin
 the weights are the checkpoint's.
 
 It also prints, per plug-in and size, the token grid each attention layer sees and the window and
-shift it actually uses (:func:`costformer.ops.window_attention.effective_window`): an axis no
+shift it actually uses (:mod:`costformer.models.window_report`): an axis no
 larger than its window is attended whole and never shifted, so a plug-in trained on small images
 may meet shifted windows, their masks and bias offsets for the first time at a larger size.
 The "in training tiles" variants test that: the named plug-ins' layers attend within tiles of the
@@ -39,8 +39,7 @@ from compare_models import _processor, evaluate_model, held_out_scenes  # noqa: 
 
 from costformer.checkpoint import load_checkpoint, load_model  # noqa: E402
 from costformer.data import MVSSceneDataset  # noqa: E402
-from costformer.models.costformer import RDACT, RRT  # noqa: E402
-from costformer.ops.window_attention import effective_window  # noqa: E402
+from costformer.models.window_report import record_windows  # noqa: E402
 
 
 def ablations(model: torch.nn.Module) -> dict[str, torch.nn.Module]:
@@ -119,38 +118,10 @@ def tiled_variants(model: torch.nn.Module, train_rows: list[dict]) -> dict[str, 
 
 @torch.no_grad()
 def window_use(model: torch.nn.Module, sample: dict) -> list[dict]:
-    """Per plug-in call of one forward: the token grid ``(D, H, W)`` of its attention layers and,
-    per layer, the window and shift :func:`effective_window` gives them (DA-MSA2 included)."""
-    rows, hooks = [], []
-
-    def record(name):
-        def hook(module, inputs):
-            cost = inputs[0]
-            if isinstance(module, RDACT):
-                _, ph, pw = module.patch_size
-                grid = (cost.shape[2], -(-cost.shape[3] // ph), -(-cost.shape[4] // pw))
-            else:
-                grid = (1, cost.shape[2], cost.shape[3])
-            layers = []
-            for layer in module.layers:
-                win, shift = effective_window(grid, layer.window_size, layer.shift_size)
-                entry = {"window": list(win), "shift": list(shift)}
-                if layer.depth_attention:
-                    dwin, dshift = effective_window(grid, (layer.window_size[0], 1, 1), (layer.shift_size[0], 0, 0))
-                    entry.update(depth_window=dwin[0], depth_shift=dshift[0])
-                layers.append(entry)
-            rows.append({"plugin": name, "tokens": list(grid), "layers": layers})
-        return hook
-
-    bb = model.backbone
-    for k, m in list(bb.cost_transformers.items()) + list(bb.regression_transformers.items()):
-        hooks.append(m.register_forward_pre_hook(record(k)))
-    try:
+    """:func:`costformer.models.window_report.record_windows` of one forward on ``sample``."""
+    with record_windows(model) as rows:
         model(sample["images"][None], sample["intrinsics"][None], sample["extrinsics"][None],
               sample["depth_min"][None], sample["depth_max"][None])
-    finally:
-        for h in hooks:
-            h.remove()
     return rows
 
 

@@ -26,6 +26,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import random
@@ -40,6 +41,7 @@ import torch.distributed as dist
 
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .models import build_model
+from .models.window_report import record_windows, unshifted_warning
 
 LR_MILESTONES = (10 / 16, 12 / 16, 14 / 16)
 LR_GAMMA = 0.5
@@ -530,10 +532,16 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     last = {"step": step, "loss": None}  # loss None: no step left to run
     t0, seen = time.time(), 0
     config_blob = {"train_config": asdict(cfg)}
+    first = True
     for batch in loader:
         batch = _to(batch, d.device)
-        with autocast:
+        with autocast, (record_windows(model) if first and d.main else contextlib.nullcontext()) as windows:
             outputs = net(batch["images"], batch["intrinsics"], batch["extrinsics"], batch["depth_min"], batch["depth_max"])
+        if first and d.main:
+            message = unshifted_warning(windows)
+            if message:
+                print("warning: " + message, flush=True)
+        first = False
         outputs = float_outputs(outputs)
         loss, terms = model.loss(outputs, batch["depth"], batch["mask"] > 0.5)
         opt.zero_grad(set_to_none=True)

@@ -54,6 +54,7 @@ def test_a_previous_run_is_refused_unless_resume_or_overwrite(tmp_path, cache, c
     events = os.listdir(out / "tensorboard") if (out / "tensorboard").is_dir() else []
     rc, stdout, _ = train(capsys, out, cache, "--overwrite")
     assert rc == 0 and "deleted the previous run's last.pt, metrics.jsonl" in stdout
+    assert "warning: CostFormer" not in stdout  # a backbone alone has no plug-in windows
     assert steps_logged(out) == [1, 2]  # afresh, not appended
     if events:
         assert not set(events) & set(os.listdir(out / "tensorboard"))  # the old events are gone
@@ -148,6 +149,9 @@ def test_init_fine_tunes_from_weights_and_checkpoints(tmp_path, cache, capsys):
     rc, stdout, err = train(capsys, out, cache, "--model", "costformer-patchmatchnet", "--init",
                             os.path.join(weights, "patchmatchnet.pt"), steps=1)
     assert rc == 0 and "initialised 212 of 592 tensors" in stdout, err
+    # at 32x32 every RDACT's grid is within its window: said once, before the first step's line
+    assert stdout.count("warning: CostFormer plug-ins attend in windows no smaller than their token grid at 32x32") == 1
+    assert stdout.index("warning: CostFormer") < stdout.index("step 1:")
     ckpt = load_checkpoint(out / "last.pt")
     assert ckpt["train_config"]["init"] == os.path.join(weights, "patchmatchnet.pt") and ckpt["step"] == 1
     rc, stdout, _ = train(capsys, out, cache, "--model", "costformer-patchmatchnet", "--resume", steps=1)
