@@ -3,11 +3,14 @@
 Every RDACT / RRT layer attends in windows of its configured size, shrunk to the token grid on an
 axis no larger than the window, and then never shifted there
 (:func:`costformer.ops.window_attention.effective_window`). A plug-in trained where its grid is
-that small — RDACT's stage 3 at PatchmatchNet's 1/8 scale and 4x4 patches sees a 4x5 grid at
-160x128 against its 7x7 window — learns one window over the whole grid and no shifted windows,
-masks or bias offsets beyond the grid, and meets all of them on a larger image. On the shipped
-weights (trained so) that is the largest part of CostFormer's loss at twice the training size
-(``benchmarks/ablate_plugins.py``).
+that small attends over the whole image: RDACT's stage 3, at PatchmatchNet's 1/8 scale and 4x4
+patches, sees a 4x5 grid at 160x128 against its 7x7 window. On a larger image the same window
+covers part of it. The shipped CostFormer-PatchmatchNet weights were trained so, and
+``benchmarks/ablate_plugins.py`` measures the cost (``benchmarks/results/ablate_plugins_cpu-2cores.json``).
+At twice the training size their error is 35.4 mm with the stage-3 RDACT and 27.0 mm without it.
+At the training size it is 13.8 mm with it and 15.6 mm without it. The unshifted windows alone do
+not explain this: run in tiles of its training grid, the stage-3 RDACT does worse at 320x256
+(42.8 mm). It learnt whole-image attention.
 
 :func:`record_windows` records it per plug-in call; :func:`unshifted_axes` lists the plug-ins
 whose shifted layers cannot shift on an axis, and the image size at which they would.
@@ -124,5 +127,6 @@ def unshifted_warning(rows: list[dict]) -> str | None:
     pixels = rows[0]["pixels"] if rows and rows[0]["pixels"] else None
     size = f" at {pixels[1]}x{pixels[0]}" if pixels else ""
     return ("CostFormer plug-ins attend in windows no smaller than their token grid" + size + ": "
-            + "; ".join(parts) + ". They learn one window over the whole grid and no shifted windows, and meet "
-            "both on larger images (benchmarks/ablate_plugins.py measures what that costs)" + hint + ".")
+            + "; ".join(parts) + ". Such a layer learns attention over the whole image, which its window no "
+            "longer covers on a larger image (benchmarks/ablate_plugins.py measures what that costs the shipped "
+            "weights, trained so at 160x128)" + hint + ".")
