@@ -43,7 +43,7 @@ from costformer.models.window_report import record_windows  # noqa: E402
 
 
 def ablations(model: torch.nn.Module) -> dict[str, torch.nn.Module]:
-    """``{name: model}``: the model whole and with plug-ins removed (deep copies; the input is kept)."""
+    """``{name: model}``: the model whole (itself) and with plug-ins removed (deep copies: the input keeps them)."""
     backbone = model.backbone
     rdact = sorted(backbone.cost_transformers.keys())
     if not rdact and not len(backbone.regression_transformers):
