@@ -43,7 +43,8 @@ def test_unshifted_axes_and_the_size_that_cures_them(model):
     assert [(f["plugin"], f["axes"], f["min_pixels"]) for f in found] == [("stage3", ["H", "W"], [256, 256])]
     message = unshifted_warning(_forward_rows(model, 128, 160))
     assert "RDACT stage3 sees a 48x4x5 token grid against its 2x7x7 window (never shifted in H, W)" in message
-    assert "at 256x256 (width x height) or larger" in message
+    assert "at 256x256 (width x height) or larger every plug-in shifts in H and W" in message
+    assert "depth axis" not in message
     # at the size it names, nothing is left to warn about; one token less on H and stage 3 is back
     assert unshifted_axes(_forward_rows(model, 256, 256)) == [] and unshifted_warning(_forward_rows(model, 256, 256)) is None
     again = unshifted_axes(_forward_rows(model, 224, 256))
@@ -54,3 +55,13 @@ def test_a_backbone_alone_records_nothing():
     torch.manual_seed(0)
     rows = _forward_rows(build_model("patchmatchnet").eval(), 64, 64)
     assert rows == [] and unshifted_warning(rows) is None
+
+
+def test_a_depth_axis_within_its_window_is_named_without_an_image_size():
+    rows = [{"plugin": "stage3", "kind": "RDACT", "tokens": [2, 10, 10], "pixels": [320, 320], "layers": [
+        {"window": [2, 7, 7], "shift": [0, 3, 3], "configured_window": [2, 7, 7], "configured_shift": [1, 3, 3]}]}]
+    (found,) = unshifted_axes(rows)
+    assert found["axes"] == ["D"] and found["min_pixels"] == [320, 320]
+    message = unshifted_warning(rows)
+    assert "never shifted in D" in message and "more hypotheses than the depth window" in message
+    assert "width x height" not in message

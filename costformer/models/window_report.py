@@ -118,12 +118,14 @@ def unshifted_warning(rows: list[dict]) -> str | None:
         return None
     parts = [f"{f['kind']} {f['plugin']} sees a {'x'.join(map(str, f['tokens']))} token grid against its "
              f"{'x'.join(map(str, f['window']))} window (never shifted in {', '.join(f['axes'])})" for f in found]
-    sizes = [f["min_pixels"] for f in found if f["min_pixels"]]
+    sizes = [f["min_pixels"] for f in found if f["min_pixels"] and set(f["axes"]) & {"H", "W"}]
     hint = ""
     if sizes:
         h = max(s[0] for s in sizes)
         w = max(s[1] for s in sizes)
-        hint = f"; at {w}x{h} (width x height) or larger every plug-in shifts on every axis"
+        hint = f"; at {w}x{h} (width x height) or larger every plug-in shifts in H and W"
+    if any("D" in f["axes"] for f in found):
+        hint += "; the depth axis shifts only with more hypotheses than the depth window"
     pixels = rows[0]["pixels"] if rows and rows[0]["pixels"] else None
     size = f" at {pixels[1]}x{pixels[0]}" if pixels else ""
     return ("CostFormer plug-ins attend in windows no smaller than their token grid" + size + ": "
