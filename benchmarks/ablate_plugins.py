@@ -13,7 +13,10 @@ larger than its window is attended whole and never shifted, so a plug-in trained
 may meet shifted windows, their masks and bias offsets for the first time at a larger size.
 The "in training tiles" variants test that: the named plug-ins' layers attend within tiles of the
 token grid they had at the training size (:class:`TiledLayer`), so their windows, shifts and bias
-offsets are the trained ones while the rest of the network runs at the larger size.
+offsets are the trained ones while the rest of the network runs at the larger size. On the shipped
+weights they do worse than the whole model at 320x256 (42.8 against 35.4 mm), while removing the
+stage-3 RDACT helps (27.0 mm): it learnt attention over the whole image, not just unshifted windows
+(README, "Why CostFormer degrades at twice the size").
 
     python benchmarks/ablate_plugins.py --out runs/ablate            # shipped weights, 160x128 and 320x256
 

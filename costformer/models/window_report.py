@@ -10,7 +10,9 @@ covers part of it. The shipped CostFormer-PatchmatchNet weights were trained so,
 At twice the training size their error is 35.4 mm with the stage-3 RDACT and 27.0 mm without it.
 At the training size it is 13.8 mm with it and 15.6 mm without it. The unshifted windows alone do
 not explain this: run in tiles of its training grid, the stage-3 RDACT does worse at 320x256
-(42.8 mm). It learnt whole-image attention.
+(42.8 mm). It learnt whole-image attention. Trained at 256x256 instead, where that grid is 8x8,
+CostFormer beat PatchmatchNet at 256x256 and at 512x512 (one seed,
+``benchmarks/results/compare_models_256_cpu-2cores.json``).
 
 :func:`record_windows` records it per plug-in call; :func:`unshifted_axes` lists the plug-ins
 whose shifted layers cannot shift on an axis, and the image size at which they would.
@@ -41,7 +43,8 @@ def _plugins(model: nn.Module) -> list[tuple[str, nn.Module]]:
 def record_windows(model: nn.Module) -> Iterator[list[dict]]:
     """Within the block, every plug-in call of ``model`` appends to the yielded list
     ``{"plugin", "kind", "tokens": [D, H, W], "pixels": [H, W] (of the image), "layers": [{"window",
-    "shift", "configured_shift", ["depth_window", "depth_shift"]}]}`` (windows and shifts as used).
+    "shift", "configured_window", "configured_shift", ["depth_window", "depth_shift"]}]}``: the
+    windows and shifts as used, and as configured.
 
     ``pixels`` is the image size of the forward's first input (``[B, V, 3, H, W]``), recorded so a
     caller can tell how many pixels one token spans."""
