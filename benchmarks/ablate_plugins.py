@@ -106,17 +106,17 @@ def tiled(model: torch.nn.Module, train_rows: list[dict], keys) -> torch.nn.Modu
     return m.eval()
 
 
+TILED_VARIANTS = ("RDACT stage3 in training tiles", "RDACT in training tiles", "all plug-ins in training tiles")
+
+
 def tiled_variants(model: torch.nn.Module, train_rows: list[dict]) -> dict[str, torch.nn.Module]:
-    """The stage-3 RDACT, every RDACT, and every plug-in attending in tiles of their training grids."""
+    """:data:`TILED_VARIANTS`: the stage-3 RDACT, every RDACT, and every plug-in attending in tiles
+    of their training grids (those the model has)."""
     bb = model.backbone
     rdact = sorted(bb.cost_transformers.keys())
-    out = {}
-    if "stage3" in rdact:
-        out["RDACT stage3 in training tiles"] = tiled(model, train_rows, ["stage3"])
-    if rdact:
-        out["RDACT in training tiles"] = tiled(model, train_rows, rdact)
-    out["all plug-ins in training tiles"] = tiled(model, train_rows, rdact + sorted(bb.regression_transformers.keys()))
-    return out
+    keys = {TILED_VARIANTS[0]: ["stage3"] if "stage3" in rdact else [], TILED_VARIANTS[1]: rdact,
+            TILED_VARIANTS[2]: rdact + sorted(bb.regression_transformers.keys())}
+    return {name: tiled(model, train_rows, k) for name, k in keys.items() if k}
 
 
 @torch.no_grad()
@@ -165,9 +165,8 @@ def main() -> int:
     rig = train_cfg.get("rig", "random")
     model = load_model(args.checkpoint, map_location="cpu")
     variants = ablations(model)
-    tiled_names = ("RDACT stage3 in training tiles", "RDACT in training tiles", "all plug-ins in training tiles")
     if args.variants:
-        unknown = sorted(set(args.variants) - set(variants) - set(tiled_names))
+        unknown = sorted(set(args.variants) - set(variants) - set(TILED_VARIANTS))
         if unknown:
             p.error(f"unknown variants {unknown}; this model has {sorted(variants)}")
         variants = {k: v for k, v in variants.items() if k in args.variants}
@@ -190,7 +189,8 @@ def main() -> int:
         print(f"{size}:\n    {_describe(windows[size])}", flush=True)
         for name, m in variants.items():
             try:
-                r = evaluate_model(m, {"main": scenes}, args.eval_views, device)["all"]
+                # a set not named "main": overall metrics only, without the swapped-sources control's second pass
+                r = evaluate_model(m, {"all": scenes}, args.eval_views, device)["all"]
             except ValueError as err:  # a tiled variant on a grid its tiles do not divide
                 if "tile" not in str(err):
                     raise

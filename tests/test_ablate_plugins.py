@@ -26,41 +26,6 @@ def _costformer_with_live_plugins(seed=0):
     return model.eval()
 
 
-def test_ablations_remove_exactly_the_named_plugins():
-    model = _costformer_with_live_plugins()
-    variants = ablations(model)
-    bb = model.backbone
-    assert set(variants) == {"whole", "no RDACT", "no RDACT stage1", "no RDACT stage2", "no RDACT stage3", "no RRT",
-                             "neither (backbone only)"}
-    assert set(variants["no RDACT stage2"].backbone.cost_transformers) == {"stage1", "stage3"}
-    assert len(variants["no RDACT"].backbone.cost_transformers) == 0
-    assert len(variants["no RRT"].backbone.regression_transformers) == 0
-    assert set(variants["no RRT"].backbone.cost_transformers) == set(bb.cost_transformers)
-    assert len(bb.cost_transformers) == 3 and len(bb.regression_transformers) == 5  # the input is kept
-
-    g = torch.Generator().manual_seed(1)
-    images = torch.rand(1, 3, 3, 64, 64, generator=g)
-    k = torch.tensor([[[60.0, 0, 32], [0, 60, 32], [0, 0, 1]]]).repeat(1, 3, 1, 1)
-    e = torch.eye(4).repeat(1, 3, 1, 1)
-    e[0, 1, 0, 3], e[0, 2, 0, 3] = 0.1, -0.1
-    args = (images, k, e, torch.tensor([1.0]), torch.tensor([3.0]))
-    with torch.no_grad():
-        depth = {n: m(*args)["depth"] for n, m in variants.items()}
-    for n in variants:
-        assert torch.isfinite(depth[n]).all()
-        if n != "whole":  # every removal changes the result: the plug-ins were live
-            assert (depth[n] - depth["whole"]).abs().max() > 0, n
-
-    rows = window_use(model, {"images": images[0], "intrinsics": k[0], "extrinsics": e[0],
-                              "depth_min": torch.tensor(1.0), "depth_max": torch.tensor(3.0)})
-    names = [r["plugin"] for r in rows]
-    assert names.count("stage3") == 2 and "stage1_iter1" in names  # stage 3 runs RDACT once per iteration
-    stage3 = rows[names.index("stage3")]
-    # 64x64 -> 8x8 features at stage 3 -> 2x2 tokens: the 7x7 window shrinks to the grid, never shifted in H, W
-    assert stage3["tokens"][1:] == [2, 2]
-    assert all(la["window"][1:] == [2, 2] and la["shift"][1:] == [0, 0] for la in stage3["layers"])
-
-
 def _sample(size, seed=1):
     g = torch.Generator().manual_seed(seed)
     k = torch.tensor([[60.0 * size / 64, 0, size / 2], [0, 60 * size / 64, size / 2], [0, 0, 1]]).repeat(3, 1, 1)
@@ -74,6 +39,34 @@ def _depth(model, s):
     with torch.no_grad():
         return model(s["images"][None], s["intrinsics"][None], s["extrinsics"][None], s["depth_min"][None],
                      s["depth_max"][None])["depth"]
+
+
+def test_ablations_remove_exactly_the_named_plugins():
+    model = _costformer_with_live_plugins()
+    variants = ablations(model)
+    bb = model.backbone
+    assert set(variants) == {"whole", "no RDACT", "no RDACT stage1", "no RDACT stage2", "no RDACT stage3", "no RRT",
+                             "neither (backbone only)"}
+    assert set(variants["no RDACT stage2"].backbone.cost_transformers) == {"stage1", "stage3"}
+    assert len(variants["no RDACT"].backbone.cost_transformers) == 0
+    assert len(variants["no RRT"].backbone.regression_transformers) == 0
+    assert set(variants["no RRT"].backbone.cost_transformers) == set(bb.cost_transformers)
+    assert len(bb.cost_transformers) == 3 and len(bb.regression_transformers) == 5  # the input is kept
+
+    sample = _sample(64)
+    depth = {n: _depth(m, sample) for n, m in variants.items()}
+    for n in variants:
+        assert torch.isfinite(depth[n]).all()
+        if n != "whole":  # every removal changes the result: the plug-ins were live
+            assert (depth[n] - depth["whole"]).abs().max() > 0, n
+
+    rows = window_use(model, sample)
+    names = [r["plugin"] for r in rows]
+    assert names.count("stage3") == 2 and "stage1_iter1" in names  # stage 3 runs RDACT once per iteration
+    stage3 = rows[names.index("stage3")]
+    # 64x64 -> 8x8 features at stage 3 -> 2x2 tokens: the 7x7 window shrinks to the grid, never shifted in H, W
+    assert stage3["tokens"][1:] == [2, 2]
+    assert all(la["window"][1:] == [2, 2] and la["shift"][1:] == [0, 0] for la in stage3["layers"])
 
 
 def test_training_tiles_are_the_whole_grid_at_the_training_size():
