@@ -10,6 +10,8 @@ are exported, optimiser stripped, to ``--export`` (the package ships them).
 
 Runs are trained with ``--resume``: the same command again continues killed runs and reuses
 finished ones, so a seed can be added to an earlier comparison without retraining the others.
+Each run's training wall time is kept in ``<run>/train_seconds.json`` (summed over the calls that
+finished training it), so a reused run still reports the time it took.
 
 Depth metrics (:class:`costformer.eval.metrics.DepthMetrics`) pooled over the ground-truth-valid
 pixels of every reference view: mean absolute error (mm), RMSE, % within 1 / 2 / 4 mm, and EPE /
@@ -89,6 +91,30 @@ def evaluate_model(model: torch.nn.Module, scene_sets: dict, views: int, device)
                 if set_name == "main" and len(sets) > 1:
                     run(s, torch.cat([s["images"][:1], other[i % len(other)]["images"][1:]]), ["swapped_sources"])
     return {k: m.result() for k, m in acc.items()}
+
+
+def _checkpoint_step(ckpt: str) -> int:
+    """The step a run's ``last.pt`` is at (0 when it has none)."""
+    return int(load_checkpoint(ckpt)["step"]) if os.path.isfile(ckpt) else 0
+
+
+def _stored_seconds(run_dir: str):
+    """The training wall time recorded for a run (``train_seconds.json``), or None."""
+    path = os.path.join(run_dir, "train_seconds.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return float(json.load(f)["seconds"])
+
+
+def _add_seconds(run_dir: str, seconds: float, steps: int) -> float:
+    """Add one call's training wall time to the run's record; returns the total."""
+    total = (_stored_seconds(run_dir) or 0.0) + seconds
+    path = os.path.join(run_dir, "train_seconds.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump({"seconds": total, "steps": steps}, f)
+    os.replace(path + ".tmp", path)
+    return total
 
 
 def _train_cmd(args, model, seed, out, cache, steps, log_every=None):
@@ -182,9 +208,10 @@ def main() -> int:
         print(f"rendered {args.train_scenes} training scenes in {time.time() - t0:.0f} s", flush=True)
         if args.steps <= 0:
             args.steps = probe_steps(args, cache)
-        procs = {}
+        procs, trains = {}, {}
         for (m, s), ckpt in runs.items():
             out = os.path.dirname(ckpt)
+            trains[(m, s)] = _checkpoint_step(ckpt) < args.steps  # False: finished earlier, reused
             cmd = _train_cmd(args, m, s, out, cache, args.steps)
             log = open(out + ".log", "w")
             procs[(m, s)] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT), time.time(), log)
@@ -196,10 +223,12 @@ def main() -> int:
                     continue
                 del pending[key]
                 log.close()
-                timings[f"{key[0]}_seed{key[1]}"] = time.time() - start
+                run_dir = os.path.dirname(runs[key])
                 if rc != 0:
-                    print(open(os.path.dirname(runs[key]) + ".log").read()[-3000:])
+                    print(open(run_dir + ".log").read()[-3000:])
                     raise SystemExit(f"training {key} failed with exit code {rc}")
+                timings[f"{key[0]}_seed{key[1]}"] = (_add_seconds(run_dir, time.time() - start, args.steps)
+                                                     if trains[key] else _stored_seconds(run_dir))
             time.sleep(1)
         print("training wall times (s):", json.dumps(timings), flush=True)
 

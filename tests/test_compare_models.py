@@ -28,6 +28,17 @@ def test_compare_models_reports_the_controls(tmp_path):
 
     info = load_checkpoint(str(tmp_path / "weights" / "patchmatchnet.pt"))["trained"]
     assert info["train_config"]["rig"] == "random" and info["steps"] == 2
+    seconds = record["train_seconds"]["patchmatchnet_seed0"]
+    assert seconds > 0 and info["train_seconds"] == seconds
+
+    # the same command again reuses the finished run and still reports the time it took to train
+    cmd_again = cmd[:cmd.index("--export")] + ["--no-controls", "--results", str(tmp_path / "again")]
+    r = subprocess.run(cmd_again, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    (path,) = (tmp_path / "again").iterdir()
+    again = json.loads(path.read_text())
+    assert again["train_seconds"]["patchmatchnet_seed0"] == seconds
+    assert again["per_seed"]["patchmatchnet"]["0"]["all"] == metrics["all"]
 
     # the same held-out sets for given weights, nothing trained
     cmd2 = cmd[:cmd.index("--export")] + ["--checkpoints", str(tmp_path / "weights" / "patchmatchnet.pt"),
