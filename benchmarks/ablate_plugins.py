@@ -157,7 +157,8 @@ def main() -> int:
         p.error(f"no checkpoint at {args.checkpoint}")
 
     ckpt = load_checkpoint(args.checkpoint, "cpu")
-    train_cfg = (ckpt.get("trained") or {}).get("train_config") or {}
+    # exported weights keep it under "trained", a run's last.pt at the top
+    train_cfg = (ckpt.get("trained") or {}).get("train_config") or ckpt.get("train_config") or {}
     width = args.width or train_cfg.get("width")
     height = args.height or train_cfg.get("height")
     if not (width and height):
