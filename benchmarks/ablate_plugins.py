@@ -28,6 +28,7 @@ import argparse
 import copy
 import json
 import os
+import shlex
 import sys
 import time
 
@@ -206,7 +207,7 @@ def main() -> int:
     os.makedirs(args.results, exist_ok=True)
     path = os.path.join(args.results, f"{args.name}_{card}.json")
     with open(path, "w") as f:
-        json.dump({"command": "python " + " ".join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:]),
+        json.dump({"command": "python " + shlex.join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:]),
                    "card": card, "processor": _processor(), "checkpoint": os.path.relpath(args.checkpoint, ROOT),
                    "trained": {k: train_cfg.get(k) for k in ("width", "height", "steps", "rig", "views")},
                    "eval_scenes": args.eval_scenes, "eval_views": args.eval_views,
