@@ -11,8 +11,9 @@ At twice the training size their error is 35.4 mm with the stage-3 RDACT and 27.
 At the training size it is 13.8 mm with it and 15.6 mm without it. The unshifted windows alone do
 not explain this: run in tiles of its training grid, the stage-3 RDACT does worse at 320x256
 (42.8 mm). It learnt whole-image attention. Trained at 256x256 instead, where that grid is 8x8,
-CostFormer beat PatchmatchNet at 256x256 and at 512x512 (one seed,
-``benchmarks/results/compare_models_256_cpu-2cores.json``).
+two CostFormer seeds of three carried over to 512x512 and one did not, with no single plug-in to
+blame (``benchmarks/results/compare_models_256_cpu-2cores.json``, ``..._256_seed2_...``,
+``ablate_plugins_256_seed1_...``): shifting windows are needed, not enough.
 
 :func:`record_windows` records it per plug-in call; :func:`unshifted_axes` lists the plug-ins
 whose shifted layers cannot shift on an axis, and the image size at which they would.
