@@ -12,7 +12,7 @@ At the training size it is 13.8 mm with it and 15.6 mm without it. The unshifted
 not explain this: run in tiles of its training grid, the stage-3 RDACT does worse at 320x256
 (42.8 mm). It learnt whole-image attention. Trained at 256x256 instead, where that grid is 8x8,
 two CostFormer seeds of three carried over to 512x512 and one did not, with no single plug-in to
-blame (``benchmarks/results/compare_models_256_cpu-2cores.json``, ``..._256_seed2_...``,
+blame, while all three PatchmatchNet seeds did (``benchmarks/results/compare_models_256_3seeds_cpu-2cores.json``,
 ``ablate_plugins_256_seed1_...``): shifting windows are needed, not enough.
 
 :func:`record_windows` records it per plug-in call; :func:`unshifted_axes` lists the plug-ins
