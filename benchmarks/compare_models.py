@@ -152,6 +152,29 @@ def probe_steps(args, cache) -> int:
     return steps
 
 
+def summarise(results: dict) -> dict:
+    """``{model: {seed: {scene set: {metric: value}}}}`` -> ``{model: {scene set: {metric: {mean, std}}}}``
+    (population std over the seeds)."""
+    summary = {}
+    for m, by_seed in results.items():
+        summary[m] = {}
+        for kind in next(iter(by_seed.values())):
+            metrics = next(iter(by_seed.values()))[kind]
+            summary[m][kind] = {
+                k: {"mean": float(np.mean([by_seed[s][kind][k] for s in by_seed])),
+                    "std": float(np.std([by_seed[s][kind][k] for s in by_seed]))} for k in metrics
+            }
+    return summary
+
+
+def print_summary(summary: dict) -> None:
+    cols = ("abs_error", "within_2_%", "epe", "e1_%", "e3_%")
+    print(f"\n{'model':<28} {'scenes':<16} " + " ".join(f"{k:>16}" for k in cols))
+    for m in summary:
+        for kind, row in summary[m].items():
+            print(f"{m:<28} {kind:<16} " + " ".join(f"{row[k]['mean']:>9.3f}±{row[k]['std']:<6.3f}" for k in cols))
+
+
 def _processor() -> str:
     try:
         with open("/proc/cpuinfo") as f:
@@ -244,20 +267,8 @@ def main() -> int:
         results.setdefault(m, {})[s] = evaluate(ckpt, scene_sets, args.eval_views, device)
         print(m, s, json.dumps(results[m][s]["all"]), flush=True)
 
-    summary = {}
-    for m, by_seed in results.items():
-        summary[m] = {}
-        for kind in next(iter(by_seed.values())):
-            metrics = next(iter(by_seed.values()))[kind]
-            summary[m][kind] = {
-                k: {"mean": float(np.mean([by_seed[s][kind][k] for s in by_seed])),
-                    "std": float(np.std([by_seed[s][kind][k] for s in by_seed]))} for k in metrics
-            }
-    cols = ("abs_error", "within_2_%", "epe", "e1_%", "e3_%")
-    print(f"\n{'model':<28} {'scenes':<16} " + " ".join(f"{k:>16}" for k in cols))
-    for m in summary:
-        for kind, row in summary[m].items():
-            print(f"{m:<28} {kind:<16} " + " ".join(f"{row[k]['mean']:>9.3f}±{row[k]['std']:<6.3f}" for k in cols))
+    summary = summarise(results)
+    print_summary(summary)
 
     if args.export:
         os.makedirs(args.export, exist_ok=True)
