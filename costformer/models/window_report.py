@@ -13,8 +13,8 @@ not explain this: run in tiles of its training grid, the stage-3 RDACT does wors
 (42.8 mm). It learnt whole-image attention. Trained at 256x256 instead, where that grid is 8x8,
 two CostFormer seeds of three carried over to 512x512 and one did not, with no single plug-in to
 blame, while all three PatchmatchNet seeds did (``benchmarks/results/compare_models_256_3seeds_cpu-2cores.json``,
-``ablate_plugins_256_seed1_...``; with 192 training scenes one seed of two still did not,
-``compare_models_256_s192_...``): shifting windows are needed, not enough.
+``ablate_plugins_256_seed1_...``; with 192 training scenes one seed of three still did not,
+``compare_models_256_s192_3seeds_...``): shifting windows are needed, not enough.
 
 :func:`record_windows` records it per plug-in call; :func:`unshifted_axes` lists the plug-ins
 whose shifted layers cannot shift on an axis, and the image size at which they would.
