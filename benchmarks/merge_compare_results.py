@@ -23,13 +23,15 @@ sys.path.insert(0, HERE)
 
 from compare_models import print_summary, summarise  # noqa: E402
 
+from costformer.data.io import write_text  # noqa: E402
+
 # Settings that only say where things go or how a call ran, not what was trained and evaluated.
 PER_CALL_SETTINGS = {"out", "seeds", "name", "results", "skip_train", "export", "checkpoints", "workers",
                      "time_budget"}
 
 
-def merge(records: list[dict]) -> dict:
-    """The merged record of ``records`` (each as ``compare_models.py`` writes it). Raises ValueError
+def merge(records: list[dict], command: str) -> dict:
+    """The merged record of ``records`` (each as ``compare_models.py`` writes it), made by ``command``. Raises ValueError
     on records of different experiments or cards, or a (model, seed) in two of them."""
     if not records:
         raise ValueError("nothing to merge")
@@ -56,7 +58,7 @@ def merge(records: list[dict]) -> dict:
     per_seed = {m: dict(sorted(v.items(), key=lambda kv: int(kv[0]))) for m, v in per_seed.items()}
     seeds = sorted({int(s) for v in per_seed.values() for s in v})
     return {
-        "command": " ".join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:]),
+        "command": command,
         "card": first["card"], "processor": first.get("processor"), "torch": first.get("torch"),
         "settings": {**first["settings"], "seeds": seeds},
         "merged_from": [{"command": r["command"], "card": r["card"], "seeds": r["settings"]["seeds"]} for r in records],
@@ -74,14 +76,11 @@ def main() -> int:
         with open(path) as f:
             records.append(json.load(f))
     try:
-        merged = merge(records)
+        merged = merge(records, " ".join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:]))
     except ValueError as e:
         raise SystemExit(f"merge_compare_results: {e}")
     print_summary(merged["summary"])
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out + ".tmp", "w") as f:
-        json.dump(merged, f, indent=1)
-    os.replace(args.out + ".tmp", args.out)
+    write_text(args.out, json.dumps(merged, indent=1))
     print("wrote", args.out)
     return 0
 

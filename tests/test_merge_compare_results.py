@@ -32,8 +32,8 @@ def _record(seeds, rng, steps=632, card="cpu-2cores"):
 def test_merge_pools_every_seed_and_recomputes_the_summary():
     rng = np.random.default_rng(7)
     a, b = _record([1, 2], rng), _record([0], rng)
-    merged = merge([a, b])
-    assert merged["settings"]["seeds"] == [0, 1, 2]
+    merged = merge([a, b], "merge")
+    assert merged["command"] == "merge" and merged["settings"]["seeds"] == [0, 1, 2]
     assert [r["seeds"] for r in merged["merged_from"]] == [[1, 2], [0]]
     assert sorted(merged["train_seconds"]) == sorted(list(a["train_seconds"]) + list(b["train_seconds"]))
     for m in MODELS:
@@ -55,13 +55,13 @@ def test_merge_refuses_files_of_another_experiment(change, message):
     a, b = _record([0], rng), _record([1], rng)
     change(b)
     with pytest.raises(ValueError, match=message):
-        merge([a, b])
+        merge([a, b], "merge")
 
 
 def test_merge_refuses_a_seed_twice():
     rng = np.random.default_rng(9)
     with pytest.raises(ValueError, match="seed 1 is in more than one file"):
-        merge([_record([0, 1], rng), _record([1], rng)])
+        merge([_record([0, 1], rng), _record([1], rng)], "merge")
 
 
 def test_merge_command_writes_the_file_and_fails_clearly(tmp_path):
