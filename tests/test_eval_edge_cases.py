@@ -71,3 +71,99 @@ def test_convention_flags_list_their_choices():
         action = next(a for a in sub.choices[name]._actions if a.dest == "convention")
         assert list(action.choices) == ["mvsnet", "min_max"], name
         assert "mvsnet" in action.help and "min_max" in action.help, name
+
+
+def test_no_valid_ground_truth_pixel_is_nan_not_a_perfect_score(scene, tmp_path, capsys):
+    from costformer.eval.metrics import depth_metrics
+
+    rng = np.random.default_rng(5)
+    gt, est = rng.uniform(400, 600, (6, 7)), rng.uniform(400, 600, (6, 7))
+    empty = depth_metrics(est, gt, mask=np.zeros(gt.shape, bool), interval=2.0)
+    assert empty["pixels"] == 0 and set(empty) >= {"abs_error", "rmse", "within_2_%", "epe", "e1_%", "e3_%"}
+    assert all(np.isnan(v) for k, v in empty.items() if k != "pixels")
+    assert np.isnan(depth_metrics(est, np.zeros_like(gt))["abs_error"])  # an empty BlendedMVS map
+    full = depth_metrics(est, gt, interval=2.0)
+    assert full["abs_error"] == pytest.approx(np.abs(est - gt).mean()) and "interval_pixels" not in full
+    # through the CLI: every ground-truth pixel masked out -> a warning and null in --json
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    import cv2
+
+    for f in (scene / "depths").iterdir():
+        cv2.imwrite(str(masks / (f.stem + ".png")), np.zeros(read_pfm(f).shape, np.uint8))
+    js = tmp_path / "r.json"
+    capsys.readouterr()
+    assert cli.main(["evaluate", "--scene", str(scene), "--depth-dir", str(scene / "depths"),
+                     "--mask-dir", str(masks), "--json", str(js)]) == 0
+    assert "no valid ground-truth pixel" in capsys.readouterr().err
+    res = _strict_json(js)["depth"]
+    assert res["pixels"] == 0 and res["abs_error"] is None and res["epe"] is None
+
+
+def _cam_text(depth_line):
+    e = "\n".join(" ".join(map(str, r)) for r in np.eye(4))
+    return f"extrinsic\n{e}\n\nintrinsic\n50 0 4\n0 50 4\n0 0 1\n\n{depth_line}\n"
+
+
+def test_depth_intervals_blendedmvs_cameras_and_views_without_one(tmp_path, recwarn):
+    from costformer.eval.evaluate import evaluate_depths
+
+    rng = np.random.default_rng(6)
+    for d in ("est", "gt", "cams"):
+        (tmp_path / d).mkdir()
+    gts = [rng.uniform(4, 6, (8, 9)).astype(np.float32) for _ in range(2)]
+    errs = [rng.uniform(-0.3, 0.3, (8, 9)).astype(np.float32) for _ in range(2)]
+    for v in range(2):
+        write_pfm(tmp_path / f"gt/{v:08d}.pfm", gts[v])
+        write_pfm(tmp_path / f"est/{v:08d}.pfm", gts[v] + errs[v])
+    # BlendedMVS: MIN INTERVAL NUM MAX with a non-positive minimum; only the interval is used
+    (tmp_path / "cams/00000000_cam.txt").write_text(_cam_text("-0.05 0.1 128 12.65"))
+    (tmp_path / "cams/00000001_cam.txt").write_text(_cam_text("0.5 0.2 128 25.9"))
+    r = evaluate_depths(tmp_path / "est", tmp_path / "gt", None, tmp_path / "cams")
+    expect = np.concatenate([np.abs(errs[0]).ravel() / 0.1, np.abs(errs[1]).ravel() / 0.2])
+    assert r["epe"] == pytest.approx(expect.mean(), rel=1e-5) and "interval_views" not in r
+    assert not [w for w in recwarn if "interval" in str(w.message)]
+    # view 1 without its camera: EPE covers view 0 only, and says so
+    (tmp_path / "cams/00000001_cam.txt").unlink()
+    with pytest.warns(UserWarning, match=r"no depth interval .* for 1 of the 2 views: 00000001.pfm"):
+        r = evaluate_depths(tmp_path / "est", tmp_path / "gt", None, tmp_path / "cams")
+    assert r["epe"] == pytest.approx(np.abs(errs[0]).mean() / 0.1, rel=1e-5)
+    assert r["interval_views"] == 1 and r["interval_pixels"] == 72 and r["pixels"] == 144
+
+
+def test_infer_over_a_folder_of_scenes_writes_each_scene_apart(scene, tmp_path):
+    import torch
+
+    from costformer.data import MVSSceneDataset
+    from costformer.eval.infer import infer_scene
+
+    root = tmp_path / "scans"
+    for name in ("scan1", "scan4"):
+        shutil.copytree(scene, root / name, ignore=shutil.ignore_patterns("depths", "masks", "*.ply"))
+    for v in range(4):  # scan4's range moved: each scene's maps are recognisable
+        p = root / "scan4" / "cams" / f"{v:08d}_cam.txt"
+        lines = p.read_text().rstrip("\n").split("\n")
+        lo, step, num, hi = lines[-1].split()  # MIN INTERVAL NUM MAX
+        p.write_text("\n".join(lines[:-1] + [f"{float(lo) + 100} {step} {num} {float(hi) + 100}"]) + "\n")
+
+    class RangeMiddle(torch.nn.Module):
+        def forward(self, images, intrinsics, extrinsics, depth_min, depth_max):
+            b, _, _, h, w = images.shape
+            return {"depth": ((depth_min + depth_max) / 2).view(b, 1, 1, 1).expand(b, 1, h, w)}
+
+    ds = MVSSceneDataset(root, convention="mvsnet", num_views=2, load_depth=False)
+    assert infer_scene(RangeMiddle(), ds, root, write_png=False, fold_bn=False) == [0, 1, 2, 3] * 2
+    a = read_pfm(root / "scan1" / "depth" / "00000000.pfm")
+    b = read_pfm(root / "scan4" / "depth" / "00000000.pfm")
+    assert np.allclose(b - a, 100.0)  # (min + max) / 2 moved by 100
+    assert not (root / "depth").exists()
+
+    class Twice(torch.utils.data.Dataset):  # a dataset without scenes whose samples share a view id
+        def __len__(self):
+            return 2
+
+        def __getitem__(self, i):
+            return ds[0]
+
+    with pytest.raises(ValueError, match="would overwrite .*00000000.pfm, written for sample 0"):
+        infer_scene(RangeMiddle(), Twice(), tmp_path / "out", write_png=False, fold_bn=False)

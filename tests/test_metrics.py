@@ -90,6 +90,22 @@ def test_dtu_observation_mask_and_matlab_rounding(tmp_path):
     assert m["points_evaluated"] == len(data) - 1 - len(data) // 2
 
 
+def test_dtu_completeness_scores_the_blocks_matlab_visits_past_the_box():
+    """MATLAB's MaxDistCP scores points in 20 mm blocks from BB's minimum corner, floor((BB1 - BB0) / 20) + 1
+    of them per axis: with a 30 mm box that reaches 40 mm, so ground truth at x = 33 and 36 is scored
+    and ground truth at x = 41 is left out (it keeps the distance 20)."""
+    rng = np.random.default_rng(3)
+    obs = ObsMask(np.ones((31, 31, 31), bool), np.array([[0.0, 0, 0], [30, 30, 30]]), 1.0)
+    assert obs.in_blocks(np.array([[33.0, 1, 1], [39.9, 1, 1], [40.0, 1, 1], [-0.1, 1, 1]]), 20.0).tolist() == [
+        True, True, False, False]
+    data = np.column_stack([rng.uniform(25, 29.5, 40), rng.uniform(5, 25, 40), rng.uniform(5, 25, 40)])
+    gt = np.concatenate([data[:20] + rng.normal(0, 0.3, (20, 3)), [[33.0, 10, 10], [36.0, 12, 12], [41.0, 10, 10]]])
+    m = dtu_metrics(data, gt, obs_mask=obs, downsample=0)
+    d = cKDTree(data).query(gt)[0]
+    assert m["gt_points_evaluated"] == 22 and m["completeness"] == pytest.approx(d[:22].mean())
+    assert m["points_evaluated"] == 40
+
+
 def test_mat_file_errors(tmp_path):
     savemat(tmp_path / "x.mat", {"Q": np.zeros(4)})
     with pytest.raises(FormatError, match="expected the variable 'P'"):

@@ -3,14 +3,15 @@
 Depth: every ``DEPTH_DIR/%08d.pfm`` with a ground truth ``GT_DEPTH_DIR/%08d.pfm`` (default
 ``SCENE/depths``, masks ``SCENE/masks`` when present); an estimate at another resolution is resized
 to the ground truth's with nearest neighbour; EPE / e1 / e3 use each view's depth interval from its
-``cam.txt``. Points: ``--ply`` against ``--gt-ply`` with the DTU protocol (optionally the official
-``ObsMask*.mat`` / ``Plane*.mat``) or precision / recall / F-score at ``--tau``.
+``cam.txt`` (a view without one is left out of those three, with a warning). Points: ``--ply``
+against ``--gt-ply`` with the DTU protocol (optionally the official ``ObsMask*.mat`` /
+``Plane*.mat``) or precision / recall / F-score at ``--tau``.
 See :mod:`costformer.eval.metrics` for the definitions.
 
 Estimated depth maps may mark invalid pixels NaN, inf or negative (as many MVS methods do): they
 count as no depth, and a warning says how many there were. A view with ground truth but no estimate
 (or the reverse) is skipped with a warning naming it. A metric with nothing to average (an empty or
-far-off cloud) is NaN with a warning; ``--json`` writes it as ``null`` (strict JSON).
+far-off cloud, no valid ground-truth pixel) is NaN with a warning; ``--json`` writes it as ``null`` (strict JSON).
 """
 from __future__ import annotations
 
@@ -50,6 +51,7 @@ def evaluate_depths(est_dir, gt_dir, mask_dir=None, cams_dir=None, convention="m
                           f"they are skipped", stacklevel=2)
     acc = DepthMetrics(thresholds)
     invalid = 0
+    no_interval: list[str] = []
     for name in names:
         gt = read_depth(os.path.join(gt_dir, name))
         est, n = read_estimated_depth(os.path.join(est_dir, name))
@@ -60,9 +62,9 @@ def evaluate_depths(est_dir, gt_dir, mask_dir=None, cams_dir=None, convention="m
         stem = os.path.splitext(name)[0]
         if mask_dir and os.path.isfile(os.path.join(mask_dir, stem + ".png")):
             mask = read_mask(os.path.join(mask_dir, stem + ".png"))
-        interval = None
-        if cams_dir and os.path.isfile(os.path.join(cams_dir, stem + "_cam.txt")):
-            interval = depth_interval(read_cam(os.path.join(cams_dir, stem + "_cam.txt"), convention))
+        interval = _view_interval(cams_dir, stem, convention)
+        if interval is None:
+            no_interval.append(name)
         acc.update(est, gt, mask, interval)
     out = acc.result()
     out["views"] = len(names)
@@ -70,7 +72,27 @@ def evaluate_depths(est_dir, gt_dir, mask_dir=None, cams_dir=None, convention="m
     if invalid:
         warnings.warn(f"{est_dir}: {invalid} estimated depth pixels were NaN, inf or negative; "
                       f"they count as no depth", stacklevel=2)
+    if no_interval and len(no_interval) < len(names):
+        out["interval_views"] = len(names) - len(no_interval)
+        warnings.warn(f"{cams_dir}: no depth interval (cam.txt or its depth line) for {len(no_interval)} of the "
+                      f"{len(names)} views: {_list(no_interval)}; EPE / e1 / e3 cover only the other views, "
+                      f"the other metrics every view", stacklevel=2)
+    if out["pixels"] == 0:
+        warnings.warn(f"{gt_dir}: no valid ground-truth pixel (positive, finite and inside the mask) in any of the "
+                      f"{len(names)} views; every depth metric is NaN (null in --json)", stacklevel=2)
     return out
+
+
+def _view_interval(cams_dir, stem: str, convention: str) -> float | None:
+    """The depth interval of ``cams_dir/<stem>_cam.txt``, or None without that file or its depth line.
+    A non-positive depth minimum is accepted (BlendedMVS has them): only the interval is used."""
+    path = os.path.join(cams_dir, stem + "_cam.txt") if cams_dir else None
+    if not path or not os.path.isfile(path):
+        return None
+    cam = read_cam(path, convention, require_depth=False, allow_nonpositive_min=True)
+    if cam.depth_interval is None and (cam.depth_min is None or cam.depth_max is None):
+        return None
+    return depth_interval(cam)
 
 
 def _list(names, n: int = 8) -> str:

@@ -4,7 +4,8 @@ Writes ``OUT/depth/%08d.pfm`` and ``OUT/confidence/%08d.pfm`` at the network's o
 (any padding cropped away; ``costformer fuse`` scales the cameras to that size), plus colour-mapped
 ``OUT/depth_png/%08d.png`` (turbo, the sample's depth range; black = no depth) and
 ``OUT/confidence_png/%08d.png``. ``OUT`` defaults to the scene folder itself, so ``costformer fuse SCENE``
-finds the maps. The model: ``--checkpoint`` (see :mod:`costformer.checkpoint`) or ``--model NAME``
+finds the maps. Given a folder of scenes, each scene's maps go to ``OUT/<scene name>/`` (by default
+each scene's own folder). The model: ``--checkpoint`` (see :mod:`costformer.checkpoint`) or ``--model NAME``
 (randomly initialised — for testing the pipeline).
 """
 from __future__ import annotations
@@ -55,7 +56,13 @@ def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png:
     ``fold_bn``: fold batch norm into the convolutions first (a copy; same outputs to rounding, faster).
     Every sample's inputs are checked first (:func:`~costformer.data.sample.check_inputs`: a NaN
     pixel or camera entry, or images outside [0, 1], is a ``ValueError``); a view whose depth comes
-    back with no finite pixel is warned about (it is written as 0, no depth)."""
+    back with no finite pixel is warned about (it is written as 0, no depth).
+
+    Maps go to ``out_dir/{depth,confidence}/%08d.pfm``; a dataset of several scenes (its ``scenes``
+    attribute, as :class:`~costformer.data.MVSSceneDataset` has) writes each scene's to
+    ``out_dir/<scene name>/…`` instead, so that ``out_dir`` = the dataset's root puts them in each
+    scene's folder. Two samples that would write the same file are a ``ValueError`` (nothing is
+    overwritten)."""
     import warnings
 
     from ..data.sample import check_inputs
@@ -65,12 +72,21 @@ def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png:
     if fold_bn:
         model = fold_batchnorm(model)
     done = []
+    per_scene = len(getattr(dataset, "scenes", ())) > 1
+    written: dict[str, int] = {}
     indices = range(len(dataset))
     for i in (progress(indices) if progress else indices):
         s = dataset[i]
         names = ("images", "intrinsics", "extrinsics", "depth_min", "depth_max")
         ref = int(s["view_ids"][0]) if "view_ids" in s else i
-        check_inputs(*(s[k] for k in names), where=f"sample {i} (scene {s.get('scene', '?')!r}, view {ref})")
+        where = f"sample {i} (scene {s.get('scene', '?')!r}, view {ref})"
+        view_dir = os.path.join(out_dir, s["scene"]) if per_scene else out_dir
+        depth_path = os.path.join(view_dir, "depth", f"{ref:08d}.pfm")
+        if depth_path in written:
+            raise ValueError(f"infer: {where} would overwrite {depth_path}, written for sample {written[depth_path]}; "
+                             f"give each scene its own output folder")
+        written[depth_path] = i
+        check_inputs(*(s[k] for k in names), where=where)
         args = [s[k].unsqueeze(0).to(device) for k in names]
         out = model(*args)
         if not isinstance(out, dict) or "depth" not in out:
@@ -90,18 +106,19 @@ def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png:
             warnings.warn(f"infer: view {ref}: the model returned no finite depth; written as 0 (no depth)", stacklevel=2)
         d = np.where(np.isfinite(d) & (d > 0), d, 0).astype(np.float32)  # 0 = no depth (the PFM convention here)
         c = np.where(np.isfinite(c), c, 0).astype(np.float32)
-        write_pfm(os.path.join(out_dir, "depth", f"{ref:08d}.pfm"), d)
-        write_pfm(os.path.join(out_dir, "confidence", f"{ref:08d}.pfm"), c)
+        write_pfm(depth_path, d)
+        write_pfm(os.path.join(view_dir, "confidence", f"{ref:08d}.pfm"), c)
         if write_png:
-            write_image(os.path.join(out_dir, "depth_png", f"{ref:08d}.png"),
+            write_image(os.path.join(view_dir, "depth_png", f"{ref:08d}.png"),
                         colorize_depth(d, float(s["depth_min"]), float(s["depth_max"])))
-            write_image(os.path.join(out_dir, "confidence_png", f"{ref:08d}.png"), colorize_confidence(c))
+            write_image(os.path.join(view_dir, "confidence_png", f"{ref:08d}.png"), colorize_confidence(c))
         done.append(ref)
     return done
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scene", help="scene folder in the evaluation layout: images/, cams/ (or --cams-dir), pair.txt")
+    p.add_argument("scene", help="scene folder in the evaluation layout: images/, cams/ (or --cams-dir), pair.txt; "
+                   "or a folder of such scenes (each scene's maps then go to OUT/<scene name>/)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="costformer checkpoint (.pt) to load (see costformer.checkpoint)")
     from ..models.registry import MODEL_NAMES
@@ -139,5 +156,6 @@ def run(args) -> int:
     t0 = time.time()
     views = infer_scene(model, ds, out, device, progress=lambda it: progress_bar(it, desc="infer", unit="view"),
                         write_png=not args.no_png)
-    print(f"wrote depth and confidence of {len(views)} views to {out} on {device} in {time.time() - t0:.1f} s")
+    where = out if len(ds.scenes) == 1 else f"{os.path.join(out, '<scene>')} for {len(ds.scenes)} scenes"
+    print(f"wrote depth and confidence of {len(views)} views to {where} on {device} in {time.time() - t0:.1f} s")
     return 0

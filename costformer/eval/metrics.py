@@ -4,6 +4,9 @@ Depth metrics (pooled over every valid ground-truth pixel of every view): mean a
 RMSE, % of pixels within absolute thresholds, and BlendedMVS's EPE / e1 / e3 in depth-interval units
 (mean ``|d̂ − d| / Δ`` and the % of pixels above 1 and 3 intervals). A pixel without a prediction
 (``d̂ <= 0`` or non-finite) counts with the error of predicting 0: a missing depth is an error.
+With no valid ground-truth pixel (an empty mask, an empty BlendedMVS map) every metric is NaN, not
+0; EPE / e1 / e3 are NaN when intervals were given but none of their views had a valid pixel, and
+``interval_pixels`` says how many pixels they cover when that is not every pixel.
 
 DTU point metrics follow the MATLAB protocol (BaseEvalMain / PointCompareMain):
 1. the reconstruction is reduced so no two points are closer than 0.2 mm (greedy over a random
@@ -12,7 +15,9 @@ DTU point metrics follow the MATLAB protocol (BaseEvalMain / PointCompareMain):
    observation mask (voxel grid ``ObsMask`` with bounding box ``BB`` and resolution ``Res``, MATLAB
    rounding) and < 20 mm,
 3. completeness = mean distance ground truth → (all reduced) reconstruction over ground-truth points
-   above the plane ``P`` (``[x y z 1]·P > 0``) and < 20 mm; points outside ``BB`` count as 20 mm,
+   above the plane ``P`` (``[x y z 1]·P > 0``) and < 20 mm; with an ``ObsMask``, points outside
+   the 20 mm blocks MATLAB's ``MaxDistCP`` visits from ``BB``'s minimum corner (which reach past
+   ``BB``'s maximum, :meth:`ObsMask.in_blocks`) count as 20 mm, so they are left out of both means,
 4. overall = (accuracy + completeness) / 2.
 Without mask / plane files every point counts (synthetic scenes).
 
@@ -44,6 +49,7 @@ class DepthMetrics:
         self.within = np.zeros(len(self.thresholds))
         self.e1 = self.e3 = 0
         self.n_interval = 0
+        self.interval_given = False
 
     def update(self, est, gt, mask=None, interval: float | None = None):
         est = np.asarray(est, np.float64)
@@ -62,6 +68,7 @@ class DepthMetrics:
         if interval is not None:
             if not interval > 0:
                 raise ValueError(f"depth interval must be positive, got {interval}")
+            self.interval_given = True
             r = err / interval
             self.epe_sum += r.sum()
             self.e1 += int((r > 1).sum())
@@ -70,14 +77,17 @@ class DepthMetrics:
         return self
 
     def result(self) -> dict:
-        n = max(self.n, 1)
+        """The metrics (module doc); NaN where there is nothing to average."""
+        n = self.n or math.nan
         out = {"pixels": self.n, "abs_error": self.abs_sum / n, "rmse": math.sqrt(self.sq_sum / n)}
         for t, w in zip(self.thresholds, self.within):
             out[f"within_{t:g}_%"] = 100.0 * w / n
-        if self.n_interval:
-            m = self.n_interval
+        if self.interval_given:
+            m = self.n_interval or math.nan
             out.update({"epe": self.epe_sum / m, "e1_%": 100.0 * self.e1 / m, "e3_%": 100.0 * self.e3 / m})
-        return out
+            if self.n_interval != self.n:
+                out["interval_pixels"] = self.n_interval
+        return {k: v if isinstance(v, int) else float(v) for k, v in out.items()}
 
 
 def depth_metrics(est, gt, mask=None, interval=None, thresholds=(1.0, 2.0, 4.0)) -> dict:
@@ -144,8 +154,13 @@ class ObsMask:
         out[ok] = self.mask[k[:, 0], k[:, 1], k[:, 2]]
         return out
 
-    def in_box(self, points: np.ndarray) -> np.ndarray:
-        return np.all((points >= self.bb[0]) & (points < self.bb[1]), axis=1)
+    def in_blocks(self, points: np.ndarray, block: float) -> np.ndarray:
+        """``[N]`` bool: inside the blocks MATLAB's ``MaxDistCP`` scores — cubes of side ``block``
+        (the outlier distance) from ``BB``'s minimum corner, ``floor((BB₁ − BB₀) / block) + 1`` per
+        axis, so past ``BB``'s maximum unless the box is a whole number of blocks; a point outside
+        keeps the distance ``block`` and so is left out of the mean."""
+        hi = self.bb[0] + (np.floor((self.bb[1] - self.bb[0]) / block) + 1) * block
+        return np.all((points >= self.bb[0]) & (points < hi), axis=1)
 
 
 def _loadmat(path, keys):
@@ -197,8 +212,8 @@ def dtu_metrics(data, gt, obs_mask: ObsMask | None = None, plane=None, downsampl
     data_ok = np.ones(len(data), bool)
     gt_ok = np.ones(len(gt), bool)
     if obs_mask is not None:
-        data_ok &= obs_mask.contains(data) & obs_mask.in_box(data)
-        gt_ok &= obs_mask.in_box(gt)
+        data_ok &= obs_mask.contains(data) & obs_mask.in_blocks(data, max_dist)
+        gt_ok &= obs_mask.in_blocks(gt, max_dist)
     if plane is not None:
         gt_ok &= np.concatenate([gt, np.ones((len(gt), 1))], 1) @ np.asarray(plane, np.float64) > 0
     acc_sel = data_ok & (d_data < max_dist)
