@@ -71,3 +71,50 @@ def test_colmap2mvs_refuses_missing_or_resized_images(tmp_path, capsys):
     write_image(images / "img_c.png", np.zeros((H, W + 8, 3), np.uint8))
     assert cli.main(["colmap2mvs", str(sparse), str(images), str(tmp_path / "b")]) == 2
     assert "image is 72x48, its COLMAP camera 64x48" in capsys.readouterr().err
+
+
+def _tree(root):
+    return {os.path.relpath(os.path.join(d, f), root): open(os.path.join(d, f), "rb").read()
+            for d, _, files in os.walk(root) for f in files}
+
+
+def test_colmap2mvs_reads_a_binary_model_as_its_text_model(tmp_path, capsys):
+    from test_formats import colmap_text_to_binary
+
+    sparse, images, _, _ = _model(tmp_path)
+    colmap_text_to_binary(sparse, tmp_path / "sparse_bin")
+    assert sorted(os.listdir(tmp_path / "sparse_bin")) == ["cameras.bin", "images.bin", "points3D.bin"]
+    assert cli.main(["colmap2mvs", str(sparse), str(images), str(tmp_path / "from_txt"), "--num-src", "2"]) == 0
+    assert "from the text model" in capsys.readouterr().out
+    assert cli.main(["colmap2mvs", str(tmp_path / "sparse_bin"), str(images), str(tmp_path / "from_bin"),
+                     "--num-src", "2"]) == 0
+    assert "wrote 4 views (200 sparse points)" in capsys.readouterr().out
+    txt, binary = _tree(tmp_path / "from_txt"), _tree(tmp_path / "from_bin")
+    assert len(txt) == 4 + 4 + 2 and txt == binary
+    os.remove(images / "img_a.png")  # the errors name the binary images file
+    assert cli.main(["colmap2mvs", str(tmp_path / "sparse_bin"), str(images), str(tmp_path / "c")]) == 2
+    assert "image 'img_a.png' of " + str(tmp_path / "sparse_bin" / "images.bin") + " not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("case, what", [
+    ("no points", "no 3D points"),
+    ("one image per track", "no two of its 4 images observe a common 3D point"),
+    ("one image", "the model has a single image"),
+])
+def test_colmap2mvs_refuses_a_model_without_view_pairs(tmp_path, capsys, case, what):
+    """pair.txt needs a reference with a source: refused before anything is written, not a pair.txt
+    that no reader takes."""
+    sparse, images, cams, points = _model(tmp_path)
+    names = list(cams)
+    vis = np.zeros((4, len(points)), bool)
+    if case == "one image per track":
+        vis[np.arange(len(points)) % 3, np.arange(len(points))] = True
+    if case == "one image":
+        write_colmap(sparse, names[:1], [cams[names[0]]], [(W, H)], points, visibility=vis[:1] | True)
+    else:
+        write_colmap(sparse, names, list(cams.values()), [(W, H)] * 4, None if case == "no points" else points,
+                     visibility=None if case == "no points" else vis)
+    assert cli.main(["colmap2mvs", str(sparse), str(images), str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert str(sparse / "points3D.txt") + ": no view would get a source view in pair.txt" in err and what in err
+    assert not (tmp_path / "out").exists()

@@ -101,6 +101,33 @@ def test_mismatched_image_sizes_and_missing_files(scene, tmp_path):
         MVSSceneDataset(tmp_path / "empty", convention="mvsnet")
 
 
+@pytest.mark.parametrize("fit", ["resize", "crop", "pad"])
+def test_mask_of_another_size_is_refused(scene, tmp_path, fit):
+    """A ground-truth mask must have its image's size: neither rescaled nor broadcast."""
+    bad = tmp_path / "bad"
+    shutil.copytree(scene, bad)
+    write_image(bad / "masks/00000000.png", np.full((38, 50), 255, np.uint8))
+    ds = MVSSceneDataset(bad, convention="mvsnet", num_views=2, multiple=8, fit=fit)
+    with pytest.raises(FormatError) as e:
+        ds[0]
+    assert e.value.path == str(bad / "masks/00000000.png")
+    assert f"mask is 50x38, the image {bad / 'images/00000000.png'} 100x76" in e.value.message
+    assert ds[1]["mask"].shape == (1, *ds[1]["images"].shape[-2:])  # the other views' masks are fine
+    os.remove(bad / "masks/00000000.png")  # no mask file: all valid where the depth is
+    s = MVSSceneDataset(bad, convention="mvsnet", num_views=2, multiple=1)[0]
+    assert torch.equal(s["mask"], (s["depth"] > 0).float())
+
+
+def test_build_sample_mask_size_without_a_mask_file(scene):
+    from costformer.data import build_sample
+
+    paths = [str(scene / f"images/{v:08d}.png") for v in (0, 1)]
+    cams = [read_cam(scene / f"cams/{v:08d}_cam.txt", convention="mvsnet") for v in (0, 1)]
+    depth = read_pfm(scene / "depths/00000000.pfm")
+    with pytest.raises(FormatError, match=r"00000000.png: mask is 99x76, the image .*00000000.png 100x76"):
+        build_sample(paths, cams, depth=depth, mask=np.ones((76, 99), bool))
+
+
 @pytest.fixture(scope="module")
 def dtu(tmp_path_factory):
     root = tmp_path_factory.mktemp("dtu")

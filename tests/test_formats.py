@@ -1,6 +1,7 @@
 """Round trips and bad-input behaviour of every reader/writer in costformer.data and costformer.eval.ply."""
 import math
 import os
+import struct
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ from costformer.data import (
     write_colmap, write_middlebury, write_pair, write_pfm,
 )
 from costformer.data.camera import format_cam, write_cam_mvsnet_short
+from costformer.data.errors import read_text_lines
+from costformer.data.pair import format_pair
 from costformer.data.pfm import read_depth
 from costformer.eval.ply import read_ply, read_points, write_ply
 
@@ -163,6 +166,21 @@ def test_missing_file_is_format_error(tmp_path):
             fn(tmp_path / "nope")
 
 
+def test_utf8_byte_order_mark_is_dropped(tmp_path):
+    """Editors on Windows write a BOM: every text reader ignores it."""
+    (tmp_path / "pair.txt").write_text("2\n0\n1 1 1.0\n1\n1 0 1.0\n", encoding="utf-8-sig")
+    assert read_pair(tmp_path / "pair.txt") == [(0, [1]), (1, [0])]
+    (tmp_path / "cam.txt").write_text(CAM_HEAD + "425 2.5\n", encoding="utf-8-sig")
+    assert read_cam(tmp_path / "cam.txt", convention="mvsnet").depth_min == 425
+    (tmp_path / "cameras.txt").write_text("1 PINHOLE 640 480 500 500 320 240\n", encoding="utf-8-sig")
+    (tmp_path / "images.txt").write_text("# c\n1 1 0 0 0 0 0 0 1 a.jpg\n\n", encoding="utf-8-sig")
+    (tmp_path / "points3D.txt").write_text("", encoding="utf-8-sig")
+    assert read_colmap(tmp_path).names == ["a.jpg"]
+    (tmp_path / "x.txt").write_bytes(b"\xef\xbb\xbfab\ncd\xff\n")  # the offset counts the BOM
+    with pytest.raises(FormatError, match=r"x.txt: not a UTF-8 text file \(invalid start byte at byte 8\)"):
+        read_text_lines(tmp_path / "x.txt")
+
+
 @HYP
 @given(data=st.data())
 def test_cam_corrupted_input_raises_format_error_only(tmp_path, data):
@@ -219,6 +237,7 @@ def test_pair_round_trip_property(tmp_path, lists):
         ("x\n", 1, "expected an integer"),
         ("2\n0\n1 1 inf\n1\n1 0 3\n", 3, "finite score"),
         ("1\n0\n0\n9\n", 4, "extra content"),
+        ("3\n0\n3 1 10.0 2 9.0 1 8.0\n1\n1 0 5.0\n2\n1 0 1.0\n", 3, "source view 1 listed twice"),
     ],
 )
 def test_pair_errors(tmp_path, text, line, what):
@@ -228,6 +247,31 @@ def test_pair_errors(tmp_path, text, line, what):
         read_pair(p)
     assert what in str(e.value)
     assert e.value.line == line
+
+
+@pytest.mark.parametrize("pairs, num_views, what", [
+    ([(0, [1, 2]), (1, [0]), (5, [0, 1])], 3, "reference view id 5 out of range [0, 3)"),
+    ([(0, [1, 5])], 3, "source view id 5 of reference 0 out of range [0, 3)"),
+    ([(0, [(1, 2.0), (-1, 1.0)])], None, "source view id -1 of reference 0 out of range"),
+    ([(0, [0, 1])], None, "view 0 listed as its own source"),
+    ([(0, [1]), (1, [0]), (0, [2])], None, "reference view 0 listed twice"),
+    ([(0, [(1, 3.0), (2, 2.0), (1, 1.0)])], None, "source view 1 listed twice for reference 0"),
+    ([(0, [(1, math.inf)])], None, "has score inf, expected a finite one"),
+    ([(0, [1.0])], None, "must be an integer"),
+    ([(0, []), (1, [])], None, "no view has any source view"),
+    ([], None, "positive number of views"),
+])
+def test_pair_writer_refuses_what_the_reader_rejects(tmp_path, pairs, num_views, what):
+    with pytest.raises(ValueError) as e:
+        write_pair(tmp_path / "pair.txt", pairs, num_views)
+    assert what in str(e.value) and not isinstance(e.value, FormatError)
+    assert not (tmp_path / "pair.txt").exists()
+
+
+def test_pair_writer_accepts_numpy_ids_and_empty_entries(tmp_path):
+    write_pair(tmp_path / "pair.txt", [(np.int64(1), [np.int32(0)]), (0, [])], num_views=np.int64(3))
+    assert (tmp_path / "pair.txt").read_text() == format_pair([(1, [0])], 3) == "3\n0\n0\n1\n1 0 0\n2\n0\n"
+    assert read_pair(tmp_path / "pair.txt") == [(1, [0])]
 
 
 @HYP
@@ -425,6 +469,239 @@ def test_colmap_reference_errors(tmp_path):
     (tmp_path / "points3D.txt").write_text("1 0 0 1 1 2 3 0.1 7 0\n")
     with pytest.raises(FormatError, match=r"points3D.txt:1: track refers to image 7"):
         read_colmap(tmp_path)
+
+
+def _colmap_text(tmp_path, cameras, images, points=""):
+    os.makedirs(tmp_path, exist_ok=True)
+    (tmp_path / "cameras.txt").write_text(cameras)
+    (tmp_path / "images.txt").write_text(images)
+    (tmp_path / "points3D.txt").write_text(points)
+    return tmp_path
+
+
+def _image_lines(n):
+    return [f"{i} 1 0 0 0 {0.1 * i} 0 0 1 img{i}.png" for i in range(1, n + 1)]
+
+
+def test_colmap_images_without_points2d_lines(tmp_path):
+    """Image lines written without their POINTS2D lines (hand-made known poses) are refused, not read
+    as every other image."""
+    _colmap_text(tmp_path, "1 PINHOLE 640 480 500 500 320 240\n", "\n".join(_image_lines(4)) + "\n")
+    with pytest.raises(FormatError) as e:
+        read_colmap(tmp_path)
+    assert e.value.line == 2 and "images.txt" in e.value.path
+    assert "missing the POINTS2D line of image 1 (line 1)" in str(e.value)
+    lines = _image_lines(3)  # the second image lacks its POINTS2D line
+    (tmp_path / "images.txt").write_text(f"# h\n{lines[0]}\n10 20 -1\n{lines[1]}\n{lines[2]}\n\n")
+    with pytest.raises(FormatError, match=r"images.txt:5: missing the POINTS2D line of image 2 \(line 4\)"):
+        read_colmap(tmp_path)
+
+
+@pytest.mark.parametrize("points2d", ["1 2", "1 2 x", "1 2 3.5", "1 nan 3", "a b c d"])
+def test_colmap_malformed_points2d_line(tmp_path, points2d):
+    _colmap_text(tmp_path, "1 PINHOLE 640 480 500 500 320 240\n", f"{_image_lines(1)[0]}\n{points2d}\n")
+    with pytest.raises(FormatError) as e:
+        read_colmap(tmp_path)
+    assert e.value.line == 2 and "expected the POINTS2D line of image 1" in str(e.value)
+
+
+def test_colmap_last_image_may_lack_its_points2d_line(tmp_path):
+    """Decision: where the file ends after an image line, that image has no 2D points (nothing else
+    could follow); every earlier image line needs its POINTS2D line."""
+    lines = _image_lines(3)
+    cams = "1 PINHOLE 640 480 500 500 320 240\n"
+    full = read_colmap(_colmap_text(tmp_path, cams, f"{lines[0]}\n10 20 1 30 40 -1\n{lines[1]}\n\n{lines[2]}\n\n"))
+    for ending in ("\n", "", "\n# trailing comment\n"):
+        (tmp_path / "images.txt").write_text(f"{lines[0]}\n10 20 1 30 40 -1\n{lines[1]}\n\n{lines[2]}{ending}")
+        m = read_colmap(tmp_path)
+        assert m.names == full.names == ["img1.png", "img2.png", "img3.png"]
+        assert all(np.array_equal(a.extrinsics, b.extrinsics) for a, b in zip(m.cameras, full.cameras))
+    (tmp_path / "images.txt").write_text(lines[0])
+    assert read_colmap(tmp_path).names == ["img1.png"]
+
+
+CAM1 = "1 PINHOLE 640 480 500 500 320 240\n"
+IMG1 = "1 1 0 0 0 0 0 0 1 a.png\n\n"
+
+
+@pytest.mark.parametrize("cams, imgs, pts, file, line, what", [
+    (CAM1 + "# c\n1 PINHOLE 320 240 250 250 160 120\n", IMG1, "", "cameras.txt", 3,
+     "camera 1 defined twice (first on line 1)"),
+    (CAM1, IMG1 + "1 1 0 0 0 1 0 0 1 b.png\n\n", "", "images.txt", 3, "image 1 defined twice (first on line 1)"),
+    (CAM1, IMG1 + "2 1 0 0 0 1 0 0 1 a.png\n\n", "", "images.txt", 3,
+     "image name 'a.png' used twice (first on line 1)"),
+    (CAM1, IMG1, "7 0 0 5 1 2 3 0.5 1 0\n7 0 1 5 1 2 3 0.5 1 1\n", "points3D.txt", 2,
+     "3D point 7 defined twice (first on line 1)"),
+    (CAM1, IMG1, "1 0 0 5 300 0 0 0.5 1 0\n", "points3D.txt", 1, "expected R G B in 0-255, found 300 0 0"),
+    (CAM1, IMG1, "1 0 0 5 0 -1 0 0.5 1 0\n", "points3D.txt", 1, "expected R G B in 0-255"),
+    (CAM1, IMG1, "p1 0 0 5 0 0 0 0.5 1 0\n", "points3D.txt", 1, "POINT3D_ID"),
+    (CAM1, IMG1, "1 0 0 5 0 0 0 x 1 0\n", "points3D.txt", 1, "ERROR"),
+])
+def test_colmap_duplicate_ids_and_bad_values(tmp_path, cams, imgs, pts, file, line, what):
+    _colmap_text(tmp_path, cams, imgs, pts)
+    with pytest.raises(FormatError) as e:
+        read_colmap(tmp_path)
+    assert what in str(e.value), str(e.value)
+    assert e.value.path == str(tmp_path / file) and e.value.line == line
+
+
+# COLMAP's binary layout, written here independently of the reader (what `colmap model_converter
+# --output_type BIN` writes for a text model)
+COLMAP_MODEL_IDS = {
+    "SIMPLE_PINHOLE": (0, 3), "PINHOLE": (1, 4), "SIMPLE_RADIAL": (2, 4), "RADIAL": (3, 5), "OPENCV": (4, 8),
+    "OPENCV_FISHEYE": (5, 8), "FULL_OPENCV": (6, 12), "FOV": (7, 5), "SIMPLE_RADIAL_FISHEYE": (8, 4),
+    "RADIAL_FISHEYE": (9, 5), "THIN_PRISM_FISHEYE": (10, 12),
+}
+
+
+def colmap_text_to_binary(src, dst):
+    """Write ``dst/{cameras,images,points3D}.bin`` holding the text model in ``src``."""
+    def rows(name, keep_blank=False):
+        lines = [ln for ln in (src / name).read_text().splitlines() if not ln.startswith("#")]
+        return [ln.split() for ln in lines if keep_blank or ln.strip()]
+
+    cams = rows("cameras.txt")
+    out = struct.pack("<Q", len(cams))
+    for cid, model, w, h, *params in cams:
+        mid, n = COLMAP_MODEL_IDS[model]
+        out += struct.pack("<iiQQ", int(cid), mid, int(w), int(h)) + struct.pack(f"<{n}d", *map(float, params))
+    os.makedirs(dst, exist_ok=True)
+    (dst / "cameras.bin").write_bytes(out)
+    img = rows("images.txt", keep_blank=True)
+    while img and not img[-1]:
+        img.pop()
+    heads, pts2d = img[0::2], img[1::2] + [[]]
+    out = struct.pack("<Q", len(heads))
+    for head, p2 in zip(heads, pts2d):
+        out += struct.pack("<i4d3di", int(head[0]), *map(float, head[1:8]), int(head[8]))
+        out += " ".join(head[9:]).encode() + b"\0" + struct.pack("<Q", len(p2) // 3)
+        for x, y, pid in zip(p2[0::3], p2[1::3], p2[2::3]):
+            out += struct.pack("<ddq", float(x), float(y), int(pid))
+    (dst / "images.bin").write_bytes(out)
+    pts = rows("points3D.txt")
+    out = struct.pack("<Q", len(pts))
+    for pid, x, y, z, r, g, b, err, *track in pts:
+        out += struct.pack("<Q3d3BdQ", int(pid), float(x), float(y), float(z), int(r), int(g), int(b), float(err),
+                           len(track) // 2)
+        out += struct.pack(f"<{len(track)}i", *map(int, track))
+    (dst / "points3D.bin").write_bytes(out)
+
+
+def assert_same_colmap_model(a, b):
+    assert a.names == b.names and a.sizes == b.sizes and a.pairs == b.pairs
+    for ca, cb in zip(a.cameras, b.cameras):
+        np.testing.assert_array_equal(ca.intrinsics, cb.intrinsics)
+        np.testing.assert_array_equal(ca.extrinsics, cb.extrinsics)
+        assert (ca.depth_min, ca.depth_max, ca.depth_interval, ca.depth_num) == (
+            cb.depth_min, cb.depth_max, cb.depth_interval, cb.depth_num)
+    for field in ("points", "colors", "visibility"):
+        x, y = getattr(a, field), getattr(b, field)
+        assert x.dtype == y.dtype and x.shape == y.shape
+        np.testing.assert_array_equal(x, y)
+
+
+def test_colmap_binary_model_equals_text_model(tmp_path):
+    names, cams, pts, vis = _colmap_scene()
+    colors = np.random.default_rng(1).integers(0, 256, (len(pts), 3)).astype(np.uint8)
+    write_colmap(tmp_path / "txt", names, cams, [(320, 240)] * len(cams), pts, colors, vis)
+    colmap_text_to_binary(tmp_path / "txt", tmp_path / "bin")
+    text, binary = read_colmap(tmp_path / "txt"), read_colmap(tmp_path / "bin")
+    assert len(text.names) == 4 and len(text.points) == 300 and text.pairs[0][1]
+    assert_same_colmap_model(text, binary)
+    np.testing.assert_array_equal(binary.colors, colors)
+
+
+def test_colmap_text_preferred_over_binary(tmp_path):
+    """Decision: a folder with all three .txt files is read as text, even beside a binary model."""
+    names, cams, pts, vis = _colmap_scene()
+    write_colmap(tmp_path / "a", names[:3], cams[:3], [(320, 240)] * 3, pts, visibility=vis[:3])
+    colmap_text_to_binary(tmp_path / "a", tmp_path / "both")
+    write_colmap(tmp_path / "both", names, cams, [(320, 240)] * 4, pts, visibility=vis)
+    assert len(read_colmap(tmp_path / "both").names) == 4  # the text model
+    os.remove(tmp_path / "both" / "images.txt")  # an incomplete text model: the binary one
+    assert_same_colmap_model(read_colmap(tmp_path / "both"), read_colmap(tmp_path / "a"))
+    for f in ("cameras.txt", "points3D.txt"):
+        os.remove(tmp_path / "both" / f)
+    os.remove(tmp_path / "both" / "points3D.bin")
+    with pytest.raises(FormatError, match=r"points3D.bin: file not found \(a COLMAP model is cameras, images and"):
+        read_colmap(tmp_path / "both")
+    os.makedirs(tmp_path / "none")
+    with pytest.raises(FormatError, match="none: no COLMAP model: expected cameras.txt, images.txt, points3D.txt or"):
+        read_colmap(tmp_path / "none")
+    with pytest.raises(FormatError, match="nowhere: COLMAP model folder not found"):
+        read_colmap(tmp_path / "nowhere")
+
+
+@pytest.mark.parametrize("cams_txt", [
+    "1 SIMPLE_PINHOLE 640 480 500 320 240\n",
+    "3 SIMPLE_RADIAL 640 480 500 320 240 0\n",
+    "2 RADIAL 640 480 500 320 240 0 0\n",
+    "9 OPENCV 640 480 500 510 320 240 0 0 0 0\n",
+    "5 FULL_OPENCV 640 480 500 510 320 240 0 0 0 0 0 0 0 0\n",
+])
+def test_colmap_binary_undistorted_camera_models(tmp_path, cams_txt):
+    cid = cams_txt.split()[0]
+    _colmap_text(tmp_path / "t", cams_txt, f"4 1 0 0 0 0 0 0 {cid} a.png\n1 2 1\n", "1 0 0 100 1 2 3 0.1 4 0\n")
+    colmap_text_to_binary(tmp_path / "t", tmp_path / "b")
+    assert_same_colmap_model(read_colmap(tmp_path / "t"), read_colmap(tmp_path / "b"))
+    assert read_colmap(tmp_path / "b").cameras[0].intrinsics[0, 2] == 319.5
+
+
+@pytest.mark.parametrize("cams, imgs, pts, file, what", [
+    ("1 OPENCV 640 480 500 500 320 240 0.1 0 0 0\n", IMG1, "", "cameras", "camera 1 (OPENCV) has non-zero distortion"),
+    ("1 OPENCV_FISHEYE 640 480 500 500 320 240 0 0 0 0\n", IMG1, "", "cameras", "OPENCV_FISHEYE is not a pinhole"),
+    ("1 FOV 640 480 500 500 320 240 0\n", IMG1, "", "cameras", "FOV is not a pinhole model"),
+    ("1 THIN_PRISM_FISHEYE 640 480 500 500 320 240 0 0 0 0 0 0 0 0\n", IMG1, "", "cameras", "not a pinhole model"),
+    ("1 PINHOLE 640 0 500 500 320 240\n", IMG1, "", "cameras", "positive focal lengths and image size"),
+    (CAM1 + "1 PINHOLE 320 240 250 250 160 120\n", IMG1, "", "cameras", "camera 1 defined twice"),
+    (CAM1, "1 1 0 0 0 0 0 0 2 a.png\n\n", "", "images", "image 1 refers to camera 2, which cameras"),
+    (CAM1, "1 0 0 0 0 0 0 0 1 a.png\n\n", "", "images", "non-zero quaternion"),
+    (CAM1, "1 1 0 0 0 nan 0 0 1 a.png\n\n", "", "images", "finite"),
+    (CAM1, IMG1 + "1 1 0 0 0 1 0 0 1 b.png\n\n", "", "images", "image 1 defined twice"),
+    (CAM1, IMG1 + "2 1 0 0 0 1 0 0 1 a.png\n\n", "", "images", "image name 'a.png' used twice"),
+    (CAM1, IMG1, "7 0 0 5 1 2 3 0.5 1 0\n7 0 1 5 1 2 3 0.5 1 1\n", "points3D", "3D point 7 defined twice"),
+    (CAM1, IMG1, "1 0 0 5 1 2 3 0.5 2 0\n", "points3D", "refers to image 2, which images"),
+    (CAM1, IMG1, "1 0 inf 5 1 2 3 0.5 1 0\n", "points3D", "finite"),
+])
+def test_colmap_binary_follows_the_text_rules(tmp_path, cams, imgs, pts, file, what):
+    """The same malformed model, as text and as binary, fails with the same message (a line only in text)."""
+    _colmap_text(tmp_path / "t", cams, imgs, pts)
+    colmap_text_to_binary(tmp_path / "t", tmp_path / "b")
+    for kind, line in (("txt", True), ("bin", False)):
+        with pytest.raises(FormatError) as e:
+            read_colmap(tmp_path / kind[0])
+        assert what in str(e.value), str(e.value)
+        assert e.value.path == str(tmp_path / kind[0] / f"{file}.{kind}") and (e.value.line is not None) == line
+
+
+def test_colmap_binary_unknown_model_id(tmp_path):
+    _colmap_text(tmp_path / "t", CAM1, IMG1)
+    colmap_text_to_binary(tmp_path / "t", tmp_path / "b")
+    raw = bytearray((tmp_path / "b" / "cameras.bin").read_bytes())
+    raw[12:16] = struct.pack("<i", 11)  # model_id of the first camera
+    (tmp_path / "b" / "cameras.bin").write_bytes(bytes(raw))
+    with pytest.raises(FormatError, match=r"cameras.bin: camera 1: unknown camera model id 11 \(COLMAP's are 0-10\)"):
+        read_colmap(tmp_path / "b")
+
+
+@pytest.mark.parametrize("name", ["cameras.bin", "images.bin", "points3D.bin"])
+def test_colmap_binary_truncated_or_trailing_bytes(tmp_path, name):
+    names, cams, pts, vis = _colmap_scene(n_views=2)
+    write_colmap(tmp_path / "t", names, cams, [(320, 240)] * 2, pts[:3], visibility=vis[:, :3])
+    colmap_text_to_binary(tmp_path / "t", tmp_path / "b")
+    raw = (tmp_path / "b" / name).read_bytes()
+    read_colmap(tmp_path / "b")
+    for cut in range(len(raw)):
+        (tmp_path / "b" / name).write_bytes(raw[:cut])
+        with pytest.raises(FormatError) as e:
+            read_colmap(tmp_path / "b")
+        assert e.value.path == str(tmp_path / "b" / name) and "truncated" in e.value.message, (cut, str(e.value))
+    (tmp_path / "b" / name).write_bytes(raw + b"\0")
+    with pytest.raises(FormatError, match=f"{name}: 1 unexpected bytes after the last of the"):
+        read_colmap(tmp_path / "b")
+    (tmp_path / "b" / name).write_bytes(struct.pack("<Q", 2**40) + raw[8:])  # a count far beyond the file
+    with pytest.raises(FormatError, match="truncated"):
+        read_colmap(tmp_path / "b")
 
 
 # ------------------------------------------------------------------------------------- PLY

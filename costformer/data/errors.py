@@ -1,6 +1,7 @@
 """The one error type of the readers: :class:`FormatError`, naming the file, the line and what was expected."""
 from __future__ import annotations
 
+import codecs
 import os
 
 
@@ -29,10 +30,14 @@ def require_file(path) -> str:
 
 
 def read_text_lines(path) -> list[str]:
-    """The lines of a text file (no newlines); :class:`FormatError` if missing or not UTF-8 text."""
+    """The lines of a UTF-8 text file (no newlines; a leading byte-order mark is dropped);
+    :class:`FormatError` if missing or not UTF-8 text."""
     p = require_file(path)
+    with open(p, "rb") as f:
+        data = f.read()
     try:
-        with open(p, "r", encoding="utf-8") as f:
-            return f.read().splitlines()
+        text = data.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        raise FormatError(p, f"not a UTF-8 text file ({e.reason} at byte {e.start})") from None
+        at = e.start + (len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0)  # e.start: after the BOM
+        raise FormatError(p, f"not a UTF-8 text file ({e.reason} at byte {at})") from None
+    return text.splitlines()

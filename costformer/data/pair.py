@@ -2,12 +2,13 @@
 ``n src score src score ...``.
 
 Decisions: entries with 0 sources are skipped (as every MVSNet reader does) but a file with no
-usable entry is an error; ids must lie in ``[0, count)``; a view may not be its own source nor be
-listed twice as a reference.
+usable entry is an error; ids must lie in ``[0, count)``; a view may not be its own source, nor be
+listed twice as a reference or twice among one reference's sources. The writer refuses the same.
 """
 from __future__ import annotations
 
 import math
+import operator
 
 from .errors import FormatError, read_text_lines
 from .io import write_text
@@ -69,6 +70,8 @@ def read_pair_scores(path) -> list[tuple[int, list[tuple[int, float]]]]:
                 raise FormatError(path, f"source view id {s} out of range [0, {count})", ln_src)
             if s == ref:
                 raise FormatError(path, f"view {ref} listed as its own source", ln_src)
+            if any(s == t for t, _ in srcs):
+                raise FormatError(path, f"source view {s} listed twice", ln_src)
             try:
                 score = float(toks[2 + 2 * k])
             except ValueError:
@@ -88,17 +91,51 @@ def read_pair(path) -> list[tuple[int, list[int]]]:
     return [(ref, [s for s, _ in srcs]) for ref, srcs in read_pair_scores(path)]
 
 
+def _view_id(x, what) -> int:
+    try:
+        return operator.index(x)
+    except TypeError:
+        raise ValueError(f"pair.txt: {what} must be an integer, got {x!r}") from None
+
+
 def format_pair(pairs, num_views: int | None = None) -> str:
     """``pair.txt`` text. ``pairs``: ``[(ref, [src, ...] or [(src, score), ...]), ...]``;
     missing scores are written as ``0``. ``num_views`` defaults to ``max id + 1`` and every view
-    id below it without an entry gets an empty entry."""
+    id below it without an entry gets an empty entry.
+
+    ``ValueError`` for what :func:`read_pair` rejects: an id outside ``[0, num_views)``, a view as
+    its own source, a reference or one reference's source listed twice, a non-finite score, no
+    entry with a source."""
     entries = {}
     top = -1
     for ref, srcs in pairs:
-        items = [(s, 0.0) if not isinstance(s, (tuple, list)) else (int(s[0]), float(s[1])) for s in srcs]
-        entries[int(ref)] = items
-        top = max([top, int(ref)] + [s for s, _ in items])
-    n = top + 1 if num_views is None else int(num_views)
+        ref = _view_id(ref, "a reference view id")
+        if ref in entries:
+            raise ValueError(f"pair.txt: reference view {ref} listed twice")
+        items = []
+        for s in srcs:
+            s, sc = (s, 0.0) if not isinstance(s, (tuple, list)) else s
+            s, sc = _view_id(s, f"a source view id (reference {ref})"), float(sc)
+            if s == ref:
+                raise ValueError(f"pair.txt: view {ref} listed as its own source")
+            if any(s == t for t, _ in items):
+                raise ValueError(f"pair.txt: source view {s} listed twice for reference {ref}")
+            if not math.isfinite(sc):
+                raise ValueError(f"pair.txt: source view {s} of reference {ref} has score {sc}, expected a finite one")
+            items.append((s, sc))
+        entries[ref] = items
+        top = max([top, ref] + [s for s, _ in items])
+    n = top + 1 if num_views is None else _view_id(num_views, "num_views")
+    if n <= 0:
+        raise ValueError(f"pair.txt: expected a positive number of views, got {n}")
+    for ref, items in entries.items():
+        if not 0 <= ref < n:
+            raise ValueError(f"pair.txt: reference view id {ref} out of range [0, {n})")
+        for s, _ in items:
+            if not 0 <= s < n:
+                raise ValueError(f"pair.txt: source view id {s} of reference {ref} out of range [0, {n})")
+    if not any(entries.values()):
+        raise ValueError("pair.txt: no view has any source view (a reader rejects such a file)")
     lines = [str(n)]
     for v in range(n):
         items = entries.get(v, [])
@@ -108,5 +145,5 @@ def format_pair(pairs, num_views: int | None = None) -> str:
 
 
 def write_pair(path, pairs, num_views: int | None = None) -> None:
-    """Write ``pair.txt`` atomically (see :func:`format_pair`)."""
+    """Write ``pair.txt`` atomically (see :func:`format_pair`; nothing is written on ``ValueError``)."""
     write_text(path, format_pair(pairs, num_views))

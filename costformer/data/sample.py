@@ -113,10 +113,12 @@ def build_sample(
     fit: str = "resize",
     scene: str = "",
     view_ids=None,
+    mask_path: str | None = None,
 ) -> dict:
     """Load, check and transform the views (see module doc). ``images`` replaces loading from
     ``image_paths`` (which then only name the files in errors). All views must share one size.
-    ``depth``/``mask`` (reference view, at image resolution) are transformed alongside."""
+    ``depth``/``mask`` (reference view) must have the image's size (:class:`FormatError`, naming
+    ``mask_path`` if given) and are transformed alongside."""
     ref = cams[0]
     if ref.depth_min is None or ref.depth_max is None:
         raise FormatError(image_paths[0], "the reference camera has no depth range")
@@ -138,6 +140,9 @@ def build_sample(
         m = mask if v == 0 else None
         if v == 0 and d is not None and d.shape != img.shape[:2]:
             raise FormatError(path, f"depth map is {d.shape[1]}x{d.shape[0]}, the image {img.shape[1]}x{img.shape[0]}")
+        if v == 0 and m is not None and np.shape(m) != img.shape[:2]:
+            mh, mw = (tuple(np.shape(m)) + (0, 0))[:2]
+            raise FormatError(mask_path or path, f"mask is {mw}x{mh}, the image {path} {img.shape[1]}x{img.shape[0]}")
         h, w = img.shape[:2]
         tw, th = target_size(w, h, size, max_size)
         if (tw, th) != (w, h):

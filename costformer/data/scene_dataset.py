@@ -2,7 +2,8 @@
 synthetic scenes, COLMAP conversions): one sample per reference view of ``pair.txt``.
 
 Optional ground truth: ``scene/depths/%08d.pfm`` and ``scene/masks/%08d.png`` (what
-``costformer render`` writes) are loaded when present and ``load_depth`` is true.
+``costformer render`` writes) are loaded when present and ``load_depth`` is true; both must have
+the image's size.
 """
 from __future__ import annotations
 
@@ -81,13 +82,17 @@ class MVSSceneDataset(Dataset):
         views = [ref] + source_views(srcs, self.num_views - 1)
         paths = [find_image(os.path.join(scene, "images"), f"{v:08d}") for v in views]
         cams = [read_cam(self.cam_path(scene, v), self.convention, self.depth_num) for v in views]
-        depth = mask = None
+        depth = mask = mpath = None
         dpath = self.depth_path(scene, ref)
         if self.load_depth and os.path.isfile(dpath):
             depth = read_depth(dpath)
             mpath = os.path.join(scene, "masks", f"{ref:08d}.png")
-            mask = read_mask(mpath) if os.path.isfile(mpath) else np.ones(depth.shape, bool)
+            if os.path.isfile(mpath):
+                mask = read_mask(mpath)
+            else:
+                mask, mpath = np.ones(depth.shape, bool), None
         return build_sample(
             paths, cams, depth=depth, mask=mask, size=self.size, max_size=self.max_size, multiple=self.multiple,
             fit=self.fit, scene=os.path.basename(os.path.normpath(scene)), view_ids=views,
+            mask_path=mpath,
         )
