@@ -30,7 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("costformer.eval.evaluate", "depth-map and point-cloud metrics (DTU, F-score)"),
     "demo": ("costformer.demo", "render an unseen synthetic scene, run the shipped weights, fuse and score it"),
     "train": ("costformer.train", "train a model (one GPU, several through torchrun, or the CPU); resumable"),
-    "colmap2mvs": ("costformer.data.colmap", "turn a COLMAP text model and its images into a scene folder (images, cams, pair.txt)"),
+    "colmap2mvs": ("costformer.data.colmap", "turn a COLMAP model (text or binary) and its images into a scene folder (images, cams, pair.txt)"),
 }
 
 
