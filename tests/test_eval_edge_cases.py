@@ -167,3 +167,32 @@ def test_infer_over_a_folder_of_scenes_writes_each_scene_apart(scene, tmp_path):
 
     with pytest.raises(ValueError, match="would overwrite .*00000000.pfm, written for sample 0"):
         infer_scene(RangeMiddle(), Twice(), tmp_path / "out", write_png=False, fold_bn=False)
+
+
+def test_per_view_average_weighs_each_view_the_same(tmp_path):
+    import cv2
+
+    from costformer.eval.evaluate import evaluate_depths
+
+    rng = np.random.default_rng(8)
+    for d in ("est", "gt", "masks", "cams"):
+        (tmp_path / d).mkdir()
+    keep = [np.ones((6, 8), bool), rng.random((6, 8)) < 0.25, np.zeros((6, 8), bool)]  # view 2: nothing valid
+    errs = []
+    for v, m in enumerate(keep):
+        gt = rng.uniform(4, 6, (6, 8)).astype(np.float32)
+        est = gt + rng.uniform(-(v + 1) * 0.2, (v + 1) * 0.2, gt.shape).astype(np.float32)
+        write_pfm(tmp_path / f"gt/{v:08d}.pfm", gt)
+        write_pfm(tmp_path / f"est/{v:08d}.pfm", est)
+        cv2.imwrite(str(tmp_path / f"masks/{v:08d}.png"), m.astype(np.uint8) * 255)
+        (tmp_path / f"cams/{v:08d}_cam.txt").write_text(_cam_text(f"0.5 {0.1 * (v + 1)} 128 20"))
+        errs.append(np.abs(est - gt)[m].astype(np.float64))
+    args = (tmp_path / "est", tmp_path / "gt", tmp_path / "masks", tmp_path / "cams")
+    pooled = evaluate_depths(*args)
+    per = evaluate_depths(*args, average="per-view")
+    assert pooled["abs_error"] == pytest.approx(np.concatenate(errs).mean(), rel=1e-5)
+    assert per["abs_error"] == pytest.approx((errs[0].mean() + errs[1].mean()) / 2, rel=1e-5)
+    assert per["epe"] == pytest.approx((errs[0].mean() / 0.1 + errs[1].mean() / 0.2) / 2, rel=1e-5)
+    assert per["views_averaged"] == 2 and per["pixels"] == pooled["pixels"] == keep[0].sum() + keep[1].sum()
+    with pytest.raises(ValueError, match="average must be"):
+        evaluate_depths(*args, average="median")

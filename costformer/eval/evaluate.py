@@ -35,9 +35,17 @@ from .metrics import DepthMetrics, dtu_metrics, fscore, load_obs_mask, load_plan
 from .ply import read_ply
 
 
-def evaluate_depths(est_dir, gt_dir, mask_dir=None, cams_dir=None, convention="mvsnet", thresholds=(1.0, 2.0, 4.0)) -> dict:
-    """Pooled depth metrics over the views present in both folders (a view in only one is skipped
-    with a warning; invalid estimated pixels, see the module doc, count as no depth)."""
+def evaluate_depths(est_dir, gt_dir, mask_dir=None, cams_dir=None, convention="mvsnet", thresholds=(1.0, 2.0, 4.0),
+                    average: str = "pooled") -> dict:
+    """Depth metrics over the views present in both folders (a view in only one is skipped with a
+    warning; invalid estimated pixels, see the module doc, count as no depth).
+
+    ``average``: ``"pooled"`` over every valid pixel of every view (each pixel weighs the same), or
+    ``"per-view"``: each view's metrics, then their mean over the views with a valid pixel (each view
+    weighs the same, as the MVSNet-family BlendedMVS / DTU depth validations average per image);
+    ``pixels`` stays the pooled count and ``views_averaged`` says how many views the mean covers."""
+    if average not in ("pooled", "per-view"):
+        raise ValueError(f"average must be 'pooled' or 'per-view', got {average!r}")
     if not os.path.isdir(est_dir):
         raise FormatError(est_dir, "depth folder not found")
     estimated = {f for f in os.listdir(est_dir) if f.endswith(".pfm")}
@@ -50,6 +58,7 @@ def evaluate_depths(est_dir, gt_dir, mask_dir=None, cams_dir=None, convention="m
             warnings.warn(f"{where} has no depth map for {len(missing)} of the views: {_list(missing)}; "
                           f"they are skipped", stacklevel=2)
     acc = DepthMetrics(thresholds)
+    per_view: list[dict] = []
     invalid = 0
     no_interval: list[str] = []
     for name in names:
@@ -66,7 +75,11 @@ def evaluate_depths(est_dir, gt_dir, mask_dir=None, cams_dir=None, convention="m
         if interval is None:
             no_interval.append(name)
         acc.update(est, gt, mask, interval)
+        if average == "per-view":
+            per_view.append(DepthMetrics(thresholds).update(est, gt, mask, interval).result())
     out = acc.result()
+    if average == "per-view":
+        out.update(_mean_over_views(per_view))
     out["views"] = len(names)
     out["invalid_estimate_pixels"] = invalid
     if invalid:
@@ -80,6 +93,17 @@ def evaluate_depths(est_dir, gt_dir, mask_dir=None, cams_dir=None, convention="m
     if out["pixels"] == 0:
         warnings.warn(f"{gt_dir}: no valid ground-truth pixel (positive, finite and inside the mask) in any of the "
                       f"{len(names)} views; every depth metric is NaN (null in --json)", stacklevel=2)
+    return out
+
+
+def _mean_over_views(results: list[dict]) -> dict:
+    """Each metric's mean over the views where it is defined (NaN where none is)."""
+    out = {}
+    for k in ("abs_error", "rmse", *[k for k in results[0] if k.startswith("within_")], "epe", "e1_%", "e3_%"):
+        vals = [r[k] for r in results if k in r and math.isfinite(r[k])]
+        if k in results[0] or vals:
+            out[k] = float(np.mean(vals)) if vals else math.nan
+    out["views_averaged"] = sum(r["pixels"] > 0 for r in results)
     return out
 
 
@@ -144,6 +168,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "or min_max (MIN MAX) (default mvsnet)")
     p.add_argument("--thresholds", type=float, nargs="+", default=[1.0, 2.0, 4.0],
                    help="absolute depth-error thresholds for the 'within' percentages (default 1 2 4, scene units)")
+    p.add_argument("--average", choices=["pooled", "per-view"], default="pooled",
+                   help="depth metrics pooled over every valid pixel (default), or each view's then their mean over "
+                   "the views (as MVSNet-family BlendedMVS / DTU depth validations report)")
     p.add_argument("--ply", help="reconstructed point cloud to score (e.g. the output of fuse)")
     p.add_argument("--gt-ply", help="ground-truth point cloud (default SCENE/gt_points.ply; DTU: stlNNN_total.ply)")
     p.add_argument("--gt-min-views", type=int,
@@ -170,7 +197,8 @@ def run(args) -> int:
             raise ValueError("--depth-dir needs --gt-depth-dir or --scene")
         mask_dir = args.mask_dir or (scene and os.path.join(scene, "masks"))
         cams_dir = args.cams_dir or (scene and os.path.join(scene, "cams"))
-        results["depth"] = evaluate_depths(args.depth_dir, gt_dir, mask_dir, cams_dir, args.convention, args.thresholds)
+        results["depth"] = evaluate_depths(args.depth_dir, gt_dir, mask_dir, cams_dir, args.convention, args.thresholds,
+                                           args.average)
     if args.ply:
         gt_ply = args.gt_ply or (scene and os.path.join(scene, "gt_points.ply"))
         if not gt_ply:
