@@ -242,3 +242,31 @@ def test_forward_rejects_bad_inputs():
         model(images, k, e, dmax, dmin)
     with pytest.raises(ValueError, match="at least one source"):
         model(images[:, :1], k[:, :1], e[:, :1], dmin, dmax)
+
+
+def test_patchmatch_geometry_stays_float32_under_bf16_autocast():
+    """The adaptive propagation / evaluation grid and the random initial hypotheses are computed in
+    float32 even where autocast makes the features and offsets bf16 (bf16 holds no integer above 256
+    and would leave 5 positions per stratum)."""
+    from costformer.models.patchmatchnet import PatchMatchStage, neighbour_grid, sample_neighbours
+
+    torch.manual_seed(0)
+    st = PatchMatchStage(stage=3, channels=16, groups=4, iterations=1, num_samples=8, propagate_neighbors=0,
+                         evaluate_neighbors=9, patchmatch_range=6, interval_scale=0.005)
+    torch.nn.init.normal_(st.eval_conv.weight, std=0.05)
+    h, w = 256, 320  # a 1/2-scale map of 640x512: pixel coordinates above bf16's integers
+    feat = torch.randn(1, 16, h, w)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        off = st.eval_conv(feat)
+        grid = neighbour_grid(st.evaluation_base, off)
+        sampled = sample_neighbours(feat.to(torch.bfloat16), grid)
+        st.train()
+        samples = st.initial_samples(torch.tensor([425.0]), torch.tensor([935.0]), 8, 8, off)
+    assert off.dtype == torch.bfloat16 and grid.dtype == torch.float32
+    assert torch.equal(grid, neighbour_grid(st.evaluation_base, off.float()))
+    ref = sample_neighbours(feat.to(torch.bfloat16).float(), grid)
+    assert sampled.dtype == torch.float32 and torch.equal(sampled, ref)
+    assert samples.dtype == torch.float32
+    inv = 1.0 / samples
+    u = (inv - 1 / 935.0) / (1 / 425.0 - 1 / 935.0) * 48 - torch.arange(48).view(1, 48, 1, 1)
+    assert u.min() > -1e-3 and u.max() < 1 + 1e-3 and len(torch.unique((u[:, 40:] * 1e4).round())) > 100

@@ -264,11 +264,27 @@ def test_weight_casts_are_kept_until_the_weight_changes():
         b = _weight_as(w, torch.bfloat16)
         assert b is not a and torch.equal(b, w.to(torch.bfloat16))
         assert _weight_as(w, torch.float32) is w  # already the dtype: no copy
+        # a new storage behind the same Parameter (Module.to, vector_to_parameters): same version, new copy
+        w.data = torch.randn(24, 8)
+        c = _weight_as(w, torch.bfloat16)
+        assert c is not b and torch.equal(c, w.to(torch.bfloat16))
+        lin = torch.nn.Linear(8, 24)
+        _weight_as(lin.weight, torch.bfloat16)
+        vec = torch.randn(24 * 8 + 24)
+        torch.nn.utils.vector_to_parameters(vec, lin.parameters())
+        assert torch.equal(_weight_as(lin.weight, torch.bfloat16), vec[:192].view(24, 8).to(torch.bfloat16))
+        # an in-place write through .data is invisible to the cache: clear_weight_cache is the way
+        from costformer.ops.transformer_block import clear_weight_cache
+
+        w.data.mul_(3.0)
+        clear_weight_cache()
+        assert torch.equal(_weight_as(w, torch.bfloat16), w.to(torch.bfloat16))
+        b = c
     tracked = _weight_as(w, torch.bfloat16)  # grad enabled, w requires grad: a differentiable cast
     assert tracked.requires_grad and tracked is not b
     key = (id(w), torch.bfloat16)
     assert key in _CAST_CACHE
-    del w, a, b, tracked
+    del w, a, b, c, tracked
     gc.collect()
     assert key not in _CAST_CACHE  # the entry goes with its weight
 

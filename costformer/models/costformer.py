@@ -30,6 +30,11 @@ Decisions where the paper is silent (paper-reading.md, "open"):
      identity start holds in every configuration.
   9. DA-MSA2 uses the depth extent of the 3D window (``(ds, 1, 1)``, bias B2 of ``2·ds - 1``
      entries), shifted by ``ds / 2`` in the DASTL.
+ 10. DA-MSA2 has its own qkv and output projections. The paper says Q2, K2, V2 are "reshaped from
+     Q, K and V", as Q1, K1, V1 are, yet eq. 12 applies DA-MSA1 to DA-MSA2's output: one set of
+     projections cannot serve both, so each attention projects its own input.
+ 11. "Depth number" (§4: 4, 2, 2 for RDACT at stages 3, 2, 1; 2 for RRT) counts layers, as Swin's
+     depths do: 4 = DATL, DASTL, DATL, DASTL (eq. 5's ``k`` runs over 2 pairs), not 4 pairs.
 """
 from __future__ import annotations
 

@@ -156,10 +156,13 @@ def neighbour_grid(base: list[tuple[int, int]], learned: torch.Tensor) -> torch.
     """Sampling grid of adaptive propagation / evaluation.
 
     ``learned`` ``[B, 2K, H, W]`` holds per-pixel (x, y) offsets added to the ``K`` base offsets.
-    Returns ``[B, K·H, W, 2]`` normalised for ``grid_sample(..., align_corners=True)``.
+    Returns ``[B, K·H, W, 2]`` normalised for ``grid_sample(..., align_corners=True)``, in float32 at
+    least whatever ``learned``'s dtype (under bf16 autocast the offsets come from a bf16 conv, and
+    bf16 holds no integer above 256 nor sub-pixel steps at 1/2 scale: the geometry stays fp32).
     """
     b, _, h, w = learned.shape
     k = len(base)
+    learned = learned.to(torch.promote_types(learned.dtype, torch.float32))
     ys, xs = torch.meshgrid(
         torch.arange(h, device=learned.device, dtype=learned.dtype),
         torch.arange(w, device=learned.device, dtype=learned.dtype),
@@ -175,9 +178,11 @@ def neighbour_grid(base: list[tuple[int, int]], learned: torch.Tensor) -> torch.
 
 
 def sample_neighbours(x: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
-    """``x`` ``[B, C, H, W]`` at a :func:`neighbour_grid` → ``[B, C, K, H, W]`` (bilinear, border)."""
+    """``x`` ``[B, C, H, W]`` at a :func:`neighbour_grid` → ``[B, C, K, H, W]`` (bilinear, border),
+    sampled in the wider of the two dtypes (a 16-bit ``x`` in float32, as autocast runs grid_sample)."""
     b, c, h, w = x.shape
-    out = F.grid_sample(x, grid.to(x.dtype), mode="bilinear", padding_mode="border", align_corners=True)
+    dt = torch.promote_types(x.dtype, grid.dtype)
+    out = F.grid_sample(x.to(dt), grid.to(dt), mode="bilinear", padding_mode="border", align_corners=True)
     return out.view(b, c, -1, h, w)
 
 
@@ -267,13 +272,16 @@ class PatchMatchStage(nn.Module):
 
     # ----- hypotheses -----
     def initial_samples(self, depth_min, depth_max, h, w, like: torch.Tensor) -> torch.Tensor:
-        """48 stratified samples in inverse depth, ``[B, 48, h, w]`` (stratum centres in eval mode)."""
+        """48 stratified samples in inverse depth, ``[B, 48, h, w]`` (stratum centres in eval mode), in
+        the depth range's dtype (float32 at least), never the features' (bf16 under autocast would
+        leave 5 positions per stratum and depths 2 mm apart at 500 mm)."""
         b, n = depth_min.shape[0], INITIAL_SAMPLES
+        dt = torch.promote_types(depth_min.dtype, torch.float32)
         if self.training:
-            u = torch.rand(b, n, h, w, device=like.device, dtype=like.dtype)
+            u = torch.rand(b, n, h, w, device=like.device, dtype=dt)
         else:
-            u = torch.full((b, n, h, w), 0.5, device=like.device, dtype=like.dtype)
-        u = (u + torch.arange(n, device=like.device, dtype=like.dtype).view(1, n, 1, 1)) / n
+            u = torch.full((b, n, h, w), 0.5, device=like.device, dtype=dt)
+        u = (u + torch.arange(n, device=like.device, dtype=dt).view(1, n, 1, 1)) / n
         inv_lo = 1.0 / depth_max.view(b, 1, 1, 1)
         inv_hi = 1.0 / depth_min.view(b, 1, 1, 1)
         return 1.0 / (inv_lo + u * (inv_hi - inv_lo))
