@@ -2,16 +2,21 @@
 
 A checkpoint is a dict ``{"format": "costformer-checkpoint", "version": 1, "model_name": str,
 "config": {build_model overrides}, "model": state_dict, ...extra}`` saved with ``torch.save`` to a
-temporary name and renamed (an interrupted save never leaves a truncated file under the name).
+temporary name beside it (``.NAME.XXXX.tmp``), flushed and ``fsync``-ed, renamed over the name, and the
+directory ``fsync``-ed: an interrupted save never leaves a truncated file under the name, and a
+power loss after the save returned cannot undo it. (A process killed mid-save leaves its temporary
+file behind; :func:`checkpoint_temp_files` finds them, ``costformer train`` removes those of its run.)
 Loading uses ``torch.load(weights_only=True)``: only tensors and plain containers, no pickled code.
 """
 from __future__ import annotations
 
+import contextlib
+import glob
 import os
 
 import torch
 
-from .data.io import temporary_sibling
+from .data.io import atomic_open
 
 FORMAT = "costformer-checkpoint"
 VERSION = 1
@@ -31,15 +36,34 @@ def save_checkpoint(path, model, model_name: str, config: dict | None = None, **
     payload = {"format": FORMAT, "version": VERSION, "model_name": str(model_name), "config": dict(config or {}),
                "model": state, **extra}
     path = os.fspath(path)
-    fd, tmp = temporary_sibling(path)  # mode 0o666 & ~umask, as any ordinary file
-    os.close(fd)
+    # a temporary sibling (mode 0o666 & ~umask, as any ordinary file), flushed and fsync-ed, then renamed;
+    # removed on any exception, Ctrl-C included
+    with atomic_open(path, "wb") as f:
+        torch.save(payload, f)
+    fsync_directory(os.path.dirname(os.path.abspath(path)))  # the rename itself survives a power loss
+
+
+def fsync_directory(directory) -> None:
+    """``fsync`` a directory, so that a rename into it is on disk; a no-op where directories cannot
+    be opened or synced (Windows, some network file systems)."""
     try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        fd = os.open(os.fspath(directory), os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        with contextlib.suppress(OSError):
+            os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def checkpoint_temp_files(path) -> list[str]:
+    """The temporary files :func:`save_checkpoint` leaves beside ``path`` when its process is killed
+    mid-save (``.NAME.*.tmp``), sorted."""
+    path = os.fspath(path)
+    directory, name = os.path.split(os.path.abspath(path))
+    pattern = os.path.join(glob.escape(directory), "." + glob.escape(name) + ".*.tmp")
+    return sorted(p for p in glob.glob(pattern) if os.path.isfile(p))
 
 
 def load_checkpoint(path, map_location="cpu") -> dict:

@@ -2,17 +2,46 @@
 
 * Data: synthetic scenes by default (rendered once into a cache folder, deterministic by seed,
   every other scene with deliberately repetitive textures), or any dataset on disk by path
-  (``--data PATH --format eval|dtu|blendedmvs``).
+  (``--data PATH --format eval|dtu|blendedmvs``). ``--split`` picks DTU scans (default ``train``: the
+  79 training scans of the standard split, never its evaluation or validation scans) or BlendedMVS
+  scenes (default ``train``: its ``training_list.txt``). A global batch (``--batch-size`` times the
+  processes) larger than the training set is refused: it would repeat samples within a step.
 * Loss: the model's own ``loss`` (paper §4.1, eq. 20 for PatchmatchNet).
 * Optimiser: Adam, lr 1e-3, halved at 10/16, 12/16 and 14/16 of the steps — PatchmatchNet's
   schedule (milestones at epochs 10, 12, 14 of 16) expressed in steps. Optional bf16 autocast
   (projections and homographies stay fp32 inside the ops), gradient-norm clipping.
 * Reproducible and resumable: the data order is a pure function of (seed, step), checkpoints
-  hold model, optimiser, scheduler, step and every rank's RNG states, written atomically every
-  ``--checkpoint-every`` steps and at the end; ``--resume`` continues a killed run exactly where
-  its last checkpoint stopped, on the same loss curve. It refuses any changed setting of the run
-  (:data:`RESUME_MAY_CHANGE` lists the few that may change), ``--steps`` included: the learning-rate
-  schedule is given in fractions of the steps, so a longer run is another run.
+  hold model, optimiser, scheduler, step and every rank's RNG states, written atomically and
+  durably (fsync) every ``--checkpoint-every`` steps and at the end; ``--resume`` continues a killed
+  run exactly where its last checkpoint stopped, on the same loss curve. It refuses any changed
+  setting of the run (:data:`RESUME_MAY_CHANGE` lists the few that may change), ``--steps``
+  included: the learning-rate schedule is given in fractions of the steps, so a longer run is
+  another run. The run config holds ``--data`` as an absolute path, and the checkpoint the training
+  set's size and a fingerprint of its samples (scenes and views): other data under the same or
+  another path is refused too (checkpoints from before keep the old, literal comparison of
+  ``--data``). ``--resume`` drops log lines past the checkpoint (and torn ones, with a warning),
+  hides the killed run's TensorBoard points past it (``purge_step``), and it and ``--overwrite``
+  delete temporary files of a save that was killed.
+* Non-finite numbers (a diverging run, an overflow): a non-finite loss stops the run before its
+  backward pass (:class:`NonFiniteLossError`, naming the 1-based step; ``last.pt`` keeps the last
+  good checkpoint). Non-finite gradients with a finite loss skip the update: no optimiser step, the
+  weights and Adam's moments stay as they were, the step and the learning-rate schedule move on
+  (as a GradScaler does for fp16), with a warning and ``skipped_steps`` in the log and the
+  checkpoint; :data:`MAX_SKIPPED_IN_A_ROW` skips in a row stop the run
+  (:class:`NonFiniteGradientError`). Under DDP every rank takes the same decision (all-reduced).
+  A checkpoint is never written with non-finite weights (:class:`NonFiniteWeightsError`). bf16
+  autocast needs no GradScaler (bf16 has float32's exponent range) and none is used: the master
+  weights and gradients are float32 and go through the same checks.
+* Ctrl-C (one process): a final checkpoint of the last completed step is written (atomically)
+  before exiting 130, when the interrupt comes between updates (data loading, forward, backward:
+  the weights, optimiser and scheduler are still those of that step, and the batch-norm statistics
+  and RNG states kept at its end replace what the interrupted forward changed), so ``--resume``
+  continues on the same loss curve. During an optimiser update, a log write or a checkpoint write
+  nothing more is written (``last.pt`` keeps the last whole checkpoint); under torchrun neither
+  (the ranks cannot agree on a step once interrupted).
+* Devices: ``--device`` is ``cpu``, ``cuda`` or ``cuda:N`` (anything else, or CUDA on a torch
+  without it, is an error); one process uses ``cuda:N`` as given, torchrun's processes
+  ``cuda:LOCAL_RANK``.
 * Fine-tuning: ``--init PATH`` starts from the weights of a weights file or training checkpoint of
   this package (not its optimiser or step), e.g. a backbone's weights into the CostFormer build of
   that backbone (:func:`init_weights`).
@@ -27,11 +56,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import json
+import math
 import os
 import random
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from typing import Optional
 
@@ -39,7 +71,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, checkpoint_temp_files, load_checkpoint, save_checkpoint
 from .models import build_model
 from .models.window_report import record_windows, unshifted_warning
 
@@ -49,7 +81,26 @@ LR_GAMMA = 0.5
 # synthetic scenes are a pure function of their settings, so another --cache renders the same ones).
 RESUME_MAY_CHANGE = ("log_every", "checkpoint_every", "workers", "cache")
 FORMATS = ("eval", "dtu", "blendedmvs")
+SPLIT_FORMATS = ("dtu", "blendedmvs")  # the formats --split applies to (default "train")
 CONVENTIONS = ("mvsnet", "min_max")
+MAX_SKIPPED_IN_A_ROW = 10  # non-finite-gradient steps in a row that stop a run
+
+
+class NonFiniteError(ValueError):
+    """Training stopped on a non-finite loss, gradient or weight; ``last.pt`` keeps the last good
+    checkpoint. (A ``ValueError``: the CLI prints one line and exits with 2.)"""
+
+
+class NonFiniteLossError(NonFiniteError):
+    """The loss of a step is NaN or infinite (checked before its backward pass, on every rank)."""
+
+
+class NonFiniteGradientError(NonFiniteError):
+    """:data:`MAX_SKIPPED_IN_A_ROW` steps in a row had non-finite gradients (each one skipped)."""
+
+
+class NonFiniteWeightsError(NonFiniteError):
+    """The model holds a non-finite tensor at a checkpoint: it is not written."""
 
 
 @dataclass
@@ -62,8 +113,9 @@ class TrainConfig:
 
     model: str = "costformer-patchmatchnet"
     model_overrides: dict = field(default_factory=dict)
-    data: str = "synthetic"
+    data: str = "synthetic"  # "synthetic", or a folder (stored as an absolute path)
     format: str = "eval"
+    split: str = ""  # --format dtu: scans; blendedmvs: scenes ("" = "train"; see add_arguments)
     convention: str = "mvsnet"
     scenes: int = 16
     scene_seed: int = 0
@@ -109,6 +161,45 @@ class TrainConfig:
         if self.data != "synthetic" and self.format == "dtu" and (self.width, self.height) != DTU_SIZE:
             raise ValueError(f"--format dtu has the fixed image size {DTU_SIZE[0]}x{DTU_SIZE[1]} (MVSNet's DTU "
                              f"training set, cameras for it); --width/--height {self.width}x{self.height} cannot change it")
+        if self.split:
+            normalised_split(self)  # ValueError for a --split this data cannot have
+
+    def normalised(self) -> "TrainConfig":
+        """A copy with the defaults made explicit, as a run stores them: ``--split train`` for DTU and
+        BlendedMVS data, the split in one spelling, the model name as the registry reads it."""
+        return replace(self, model=self.model.strip().lower(), split=normalised_split(self))
+
+
+def normalised_split(cfg: TrainConfig) -> str:
+    """``cfg.split`` in one spelling (``""`` where no split applies, ``"train"`` by default); ``ValueError``
+    for a split on synthetic or eval-layout data, or DTU scans that are not a split or numbers."""
+    from .data.dtu import parse_scans
+
+    applies = cfg.data != "synthetic" and cfg.format in SPLIT_FORMATS
+    split = str(cfg.split).strip()
+    if not applies:
+        if split:
+            what = "synthetic data" if cfg.data == "synthetic" else f"--format {cfg.format}"
+            raise ValueError(f"--split chooses the scans of --format dtu or the scenes of --format blendedmvs; "
+                             f"{what} has none to choose (got --split {cfg.split!r})")
+        return ""
+    if not split:
+        return "train"
+    if cfg.format == "dtu":
+        try:
+            choice = parse_scans(split)
+        except ValueError:
+            raise ValueError(f"--split {cfg.split!r}: for --format dtu give train, val, eval, all or scan numbers "
+                             f"(e.g. 2,6,7)") from None
+        return choice if isinstance(choice, str) else ",".join(map(str, choice))
+    from .data.blendedmvs import SPLIT_NAMES as BLENDED_SPLITS
+
+    if split.lower() in BLENDED_SPLITS:
+        return split.lower()
+    scenes = [p.strip() for p in split.split(",") if p.strip()]
+    if not scenes:
+        raise ValueError(f"--split {cfg.split!r}: for --format blendedmvs give train, val, all or scene ids (PIDs)")
+    return ",".join(scenes)
 
 
 # ---------------------------------------------------------------- distributed
@@ -124,19 +215,46 @@ class Dist:
         return self.rank == 0
 
 
+def parse_device(device: Optional[str], flag: str = "--device") -> torch.device:
+    """The ``torch.device`` of a ``--device`` value: ``None`` is cuda when available, else cpu; ``cpu``,
+    ``cuda`` and ``cuda:N`` are taken as given. ``ValueError`` for any other value (``gpu``, ``CUDA``,
+    ``mps``: this package runs on CPUs and CUDA GPUs), for CUDA on a torch or machine without it, and
+    for a CUDA index past the last GPU."""
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(str(device).strip())
+    except (RuntimeError, ValueError, TypeError):
+        raise ValueError(f"{flag} {device!r} is not a device: give cpu, cuda or cuda:N") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"{flag} {device!r}: costformer runs on cpu or cuda (cuda:N), not {dev.type}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{flag} {device!r}: CUDA is not available here (torch {torch.__version__}, "
+                             f"torch.cuda.is_available() is False); give --device cpu")
+        count = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= count:
+            raise ValueError(f"{flag} {device!r}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+    return dev
+
+
 def init_distributed(device: Optional[str] = None) -> Dist:
-    """Start the process group when launched by torchrun (``WORLD_SIZE`` > 1)."""
+    """Start the process group when launched by torchrun (``WORLD_SIZE`` > 1). ``device``: see
+    :func:`parse_device`; one process keeps a given ``cuda:N``, torchrun's take ``cuda:LOCAL_RANK``
+    (a given index is then an error)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
-    use_cuda = torch.cuda.is_available() if device is None else device.startswith("cuda")
-    if use_cuda:
-        torch.cuda.set_device(local)
-        dev = torch.device("cuda", local)
-    else:
-        dev = torch.device("cpu")
+    dev = parse_device(device)
+    if dev.type == "cuda":
+        if world > 1 and dev.index is not None:
+            raise ValueError(f"--device {device!r} under torchrun: each of its {world} processes takes "
+                             f"cuda:LOCAL_RANK; give --device cuda (and CUDA_VISIBLE_DEVICES to choose GPUs)")
+        if dev.index is None:
+            dev = torch.device("cuda", local)
+        torch.cuda.set_device(dev)
     if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if use_cuda else "gloo")
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
     return Dist(rank, world, local, dev)
 
 
@@ -200,11 +318,47 @@ def build_dataset(cfg: TrainConfig, main_process: bool = True):
                              f"{len(ds)} reference views have none (e.g. {os.path.join(scene, 'depths', f'{ref:08d}.pfm')}); "
                              f"a scene of the evaluation layout without depths/ can be inferred on, not trained on")
         return ds
+    split = normalised_split(cfg)
     if cfg.format == "dtu":
-        return DTUTrainDataset(cfg.data, num_views=cfg.views)
+        return DTUTrainDataset(cfg.data, scans=split, num_views=cfg.views)
     if cfg.format == "blendedmvs":
-        return BlendedMVSDataset(cfg.data, num_views=cfg.views, size=size)
+        from .data.blendedmvs import SPLIT_NAMES as BLENDED_SPLITS
+
+        scenes = split if split in BLENDED_SPLITS else split.split(",")
+        return BlendedMVSDataset(cfg.data, scenes=scenes, num_views=cfg.views, size=size)
     raise ValueError(f"unknown --format {cfg.format!r} (eval, dtu, blendedmvs)")
+
+
+def _portable(x):
+    """An item field without the folder it lies in (scene paths by name), for :func:`dataset_identity`."""
+    if isinstance(x, str) and (os.sep in x or (os.altsep and os.altsep in x)):
+        return os.path.basename(os.path.normpath(x))
+    if isinstance(x, (list, tuple)):
+        return [_portable(y) for y in x]
+    return x if isinstance(x, (int, float, str)) or x is None else str(x)
+
+
+def dataset_identity(dataset) -> dict:
+    """``{"size", "fingerprint"}`` of a training set: its length and a hash of its samples (scene
+    names, reference and source views, DTU scans and lights), independent of where it lies (a
+    synthetic cache may move). Stored in every checkpoint; ``--resume`` compares it."""
+    h = hashlib.sha256()
+    for item in getattr(dataset, "items", []):
+        h.update(json.dumps(_portable(item)).encode())
+        h.update(b"\n")
+    return {"size": len(dataset), "fingerprint": h.hexdigest()[:16]}
+
+
+def check_dataset(saved: dict, now: dict, data: str, path: str) -> None:
+    """``ValueError`` unless training set identity ``now`` is the run's (``saved``, from its checkpoint)."""
+    if saved.get("size") != now["size"]:
+        raise ValueError(f"--resume: the run in {path} trained on {saved.get('size')} samples, the training set at "
+                         f"--data {data} now has {now['size']}: other data (other scenes, scans or views); restore "
+                         f"the run's data, or start a new run in another --out")
+    if saved.get("fingerprint") not in (None, now["fingerprint"]):
+        raise ValueError(f"--resume: the training set at --data {data} has the run's {now['size']} samples, but "
+                         f"other ones (other scenes, scans or views than the run in {path} trained on); restore "
+                         f"the run's data, or start a new run in another --out")
 
 
 def batch_indices(step: int, n: int, batch: int, world: int, rank: int, seed: int) -> list[int]:
@@ -212,7 +366,11 @@ def batch_indices(step: int, n: int, batch: int, world: int, rank: int, seed: in
     arguments, so a resumed run reads exactly what the killed one would have read.
 
     The index stream is the concatenation of per-epoch permutations ``randperm(n, seed + epoch)``.
+    ``ValueError`` when a global batch (``batch * world``) is larger than the ``n`` samples.
     """
+    if batch * world > n:
+        raise ValueError(f"a global batch of {batch * world} samples ({batch} per process x {world}) is larger "
+                         f"than the {n} samples of the training set")
     out = []
     start = step * batch * world + rank * batch
     for p in range(start, start + batch):
@@ -279,8 +437,11 @@ def float_outputs(outputs: dict) -> dict:
 
 
 def make_optimizer(model, cfg: TrainConfig):
+    """Adam and its schedule: halved at each of :data:`LR_MILESTONES` of the steps. The milestones
+    are a list, not a set: where two fall on the same step (few ``--steps``) MultiStepLR, which
+    counts repeated milestones, halves twice there, so the rate still ends at 1/8."""
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    milestones = sorted({max(1, int(round(f * cfg.steps))) for f in LR_MILESTONES})
+    milestones = [max(1, int(round(f * cfg.steps))) for f in LR_MILESTONES]
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=milestones, gamma=LR_GAMMA)
     return opt, sched
 
@@ -299,18 +460,27 @@ def _gather_rng(d: Dist) -> list:
     return states
 
 
+def temp_files(out: str) -> list[str]:
+    """Temporary files of ``last.pt`` and ``metrics.jsonl`` writes in ``out`` that were killed
+    (``.last.pt.*.tmp``, ``.metrics.jsonl.*.tmp``): nothing ever reads them."""
+    return [f for n in ("last.pt", "metrics.jsonl") for f in checkpoint_temp_files(os.path.join(out, n))]
+
+
 def run_files(out: str) -> list[str]:
-    """The files of a previous run in ``out``: ``last.pt``, ``metrics.jsonl``, TensorBoard event files."""
+    """The files of a previous run in ``out``: ``last.pt``, ``metrics.jsonl``, TensorBoard event files,
+    and :func:`temp_files`."""
     files = [os.path.join(out, n) for n in ("last.pt", "metrics.jsonl") if os.path.isfile(os.path.join(out, n))]
     tb = os.path.join(out, "tensorboard")
     if os.path.isdir(tb):
         files += sorted(os.path.join(tb, n) for n in os.listdir(tb) if n.startswith("events.out.tfevents."))
-    return files
+    return files + temp_files(out)
 
 
 def _refuse_previous_run(out: str, files: list[str]) -> None:
     last = os.path.join(out, "last.pt")
     what = "logs (no checkpoint yet)"
+    if set(files) <= set(temp_files(out)):
+        what = "temporary files of a checkpoint or log write that was killed"
     if last in files:
         try:
             ckpt = load_checkpoint(last)
@@ -329,7 +499,17 @@ def check_resume(saved: dict, cfg: TrainConfig, path: str) -> None:
     saved = {"rig": "fixed", **saved}  # runs from before --rig had the fixed rig
     if saved.get("format") == "dtu" and saved.get("data") != "synthetic":  # the size was ignored before it was checked
         saved["width"], saved["height"] = DTU_SIZE
-    new = asdict(cfg)
+    no_split = "split" not in saved
+    if no_split:  # runs from before --split trained on every DTU scan / BlendedMVS scene
+        saved["split"] = "all" if saved.get("data") != "synthetic" and saved.get("format") in SPLIT_FORMATS else ""
+    new = asdict(cfg.normalised())
+    data = str(saved.get("data", ""))
+    if data != "synthetic" and os.path.isabs(data) and new["data"] != "synthetic":
+        new["data"] = os.path.abspath(new["data"])  # runs of this version store the absolute path
+    # (a relative saved --data is a run from before, compared as the string it was given as)
+    for k in ("model",):  # the registry reads names in any case and spacing
+        if isinstance(saved.get(k), str):
+            saved[k] = saved[k].strip().lower()
     if "steps" in saved and saved["steps"] != cfg.steps:
         raise ValueError(f"--resume: {path} is a run of {saved['steps']} steps, this one asks for --steps {cfg.steps}; "
                          f"the learning-rate schedule is set in fractions of the steps (halved at 10/16, 12/16, 14/16), "
@@ -337,6 +517,9 @@ def check_resume(saved: dict, cfg: TrainConfig, path: str) -> None:
                          f"{saved['steps']}, or start a new run in another --out")
     changed = [f"{k}: saved {saved[k]!r}, now {new[k]!r}" for k in new
                if k in saved and k not in RESUME_MAY_CHANGE and saved[k] != new[k]]
+    if no_split and saved["split"] != new["split"]:
+        changed = [c + " (the run is from before --split, when every scan or scene was trained on: --split all "
+                       "continues it)" if c.startswith("split:") else c for c in changed]
     if changed:
         raise ValueError(f"--resume: this run's settings differ from those of {path}: {'; '.join(changed)} "
                          f"(only {', '.join('--' + k.replace('_', '-') for k in RESUME_MAY_CHANGE)} may change)")
@@ -409,17 +592,37 @@ def build_train_model(cfg: TrainConfig):
 
 
 def _truncate_metrics(path: str, step: int) -> None:
-    """Drop log lines past ``step`` (written by a run killed after its last checkpoint)."""
+    """Drop log lines past ``step`` (written by a run killed after its last checkpoint) and lines that
+    do not parse (torn by a kill while appending them; with a warning); rewritten atomically."""
+    from .data.io import write_text
+
     if not os.path.isfile(path):
         return
-    with open(path) as f:
-        keep = [line for line in f if line.strip() and json.loads(line)["step"] <= step]
-    with open(path, "w") as f:
-        f.writelines(keep)
+    keep, torn = [], []
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for number, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                at = json.loads(line)["step"]
+                ok = isinstance(at, int)
+            except (ValueError, KeyError, TypeError, IndexError):
+                ok = False
+            if not ok:
+                torn.append(number)
+            elif at <= step:
+                keep.append(line if line.endswith("\n") else line + "\n")
+    if torn:
+        warnings.warn(f"{path}: skipped {len(torn)} line(s) that do not parse as a log record (line "
+                      f"{', '.join(map(str, torn[:3]))}{', ...' if len(torn) > 3 else ''}; torn by a kill while written?)")
+    write_text(path, "".join(keep))
 
 
 class _Logger:
-    def __init__(self, out: str, enabled: bool):
+    """``metrics.jsonl`` and TensorBoard. ``purge_step``: a resumed run's first step; TensorBoard hides
+    the killed run's points from it on (they are logged again)."""
+
+    def __init__(self, out: str, enabled: bool, purge_step: Optional[int] = None):
         self.enabled = enabled
         self.path = os.path.join(out, "metrics.jsonl")
         self.tb = None
@@ -427,7 +630,7 @@ class _Logger:
             try:
                 from torch.utils.tensorboard import SummaryWriter
 
-                self.tb = SummaryWriter(os.path.join(out, "tensorboard"))
+                self.tb = SummaryWriter(os.path.join(out, "tensorboard"), purge_step=purge_step)
             except Exception:  # tensorboard is optional
                 self.tb = None
 
@@ -438,7 +641,8 @@ class _Logger:
             f.write(json.dumps({"step": step, **values}) + "\n")
         if self.tb is not None:
             for k, v in values.items():
-                self.tb.add_scalar(k, v, step)
+                if v is not None:
+                    self.tb.add_scalar(k, v, step)
 
     def depth_images(self, step: int, pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> None:
         if not self.enabled or self.tb is None:
@@ -454,15 +658,31 @@ class _Logger:
             self.tb.close()
 
 
+def _nonfinite(state: dict) -> list[str]:
+    """Names of the floating-point tensors of ``state`` holding NaN or inf."""
+    return [k for k, v in state.items() if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+
+
+def _ranks_with(flag: bool, d: Dist) -> int:
+    """How many ranks have ``flag`` (all-reduced, so every rank decides alike)."""
+    if d.world == 1:
+        return int(flag)
+    t = torch.tensor([float(flag)], device=d.device)
+    dist.all_reduce(t)
+    return int(round(t.item()))
+
+
 def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str] = None, progress: bool = True,
           overwrite: bool = False) -> dict:
-    """Run (or continue) training; returns ``{"step", "loss"}`` of the last step.
+    """Run (or continue) training; returns ``{"step", "loss", "skipped"}`` of the last step.
 
-    ``resume``: continue ``out/last.pt`` (same settings, see :func:`check_resume`). Otherwise a folder
-    holding a previous run is refused unless ``overwrite``, which deletes that run's files first.
-    Every check runs before anything in ``out`` is changed."""
+    ``resume``: continue ``out/last.pt`` (same settings and data, see :func:`check_resume`). Otherwise
+    a folder holding a previous run is refused unless ``overwrite``, which deletes that run's files
+    first. Every check runs before anything in ``out`` is changed. Non-finite numbers and Ctrl-C:
+    see the module doc."""
     cfg = replace(cfg)  # a copy: the stored run config gets the --init it was started from
     cfg.validate()
+    cfg = cfg.normalised()
     if resume and overwrite:
         raise ValueError("--resume continues the run in --out, --overwrite deletes it: give one of them")
     if resume and cfg.init:
@@ -476,38 +696,75 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     opt, sched = make_optimizer(model, cfg)
     step = 0
     ckpt = _load_training_checkpoint(last_path, cfg) if resume and os.path.isfile(last_path) else None
-    stale = run_files(out) if ckpt is None else []  # a previous run's files, to delete before starting afresh
-    if stale and not resume and not overwrite:
+    if ckpt is not None and len(ckpt["rng"]) != d.world:
+        raise ValueError(f"--resume: checkpoint has {len(ckpt['rng'])} ranks, this run has {d.world}")
+    if cfg.data != "synthetic":
+        cfg.data = os.path.abspath(cfg.data)  # the run config names the data wherever the run is resumed
+    # a previous run's files, to delete before starting afresh; a resumed run's leftover temporary files
+    stale = run_files(out) if ckpt is None else temp_files(out)
+    if stale and ckpt is None and not resume and not overwrite:
         _refuse_previous_run(out, stale)
     if cfg.init and ckpt is None:  # (a resumed run has its weights in last.pt)
         report = init_weights(model, cfg.model, cfg.init)
         cfg.init = os.path.abspath(cfg.init)  # the run config names the file wherever the run is resumed
         if d.main:
             print(report, flush=True)
-    dataset = build_dataset(cfg, d.main)
+    with warnings.catch_warnings():
+        if not d.main:
+            warnings.simplefilter("ignore")  # a warning about the data once, from rank 0
+        dataset = build_dataset(cfg, d.main)
     if len(dataset) == 0:
         raise ValueError(f"the training set at {cfg.data!r} is empty")
+    if cfg.batch_size * d.world > len(dataset):
+        per = f"--batch-size {cfg.batch_size} x {d.world} processes = {cfg.batch_size * d.world}" if d.world > 1 \
+            else f"--batch-size {cfg.batch_size}"
+        fix = (f"give a --batch-size of at most {len(dataset) // d.world}" if len(dataset) >= d.world
+               else "use fewer processes")
+        raise ValueError(f"{per} samples a step, but the training set at {cfg.data!r} has only {len(dataset)}: every "
+                         f"batch would repeat samples; {fix}")
+    identity = dataset_identity(dataset)
+    if ckpt is not None and isinstance(ckpt.get("dataset"), dict):  # (checkpoints from before have none)
+        check_dataset(ckpt["dataset"], identity, cfg.data, last_path)
     os.makedirs(out, exist_ok=True)
-    if stale and d.main:  # --overwrite, or --resume of a run killed before its first checkpoint
+    if stale and d.main:  # --overwrite, --resume of a run killed before its first checkpoint, temporary files
         for f in stale:
             os.remove(f)
-        print(f"deleted the previous run's {', '.join(os.path.relpath(f, out) for f in stale)} in {out}", flush=True)
+        names = ", ".join(os.path.relpath(f, out) for f in stale)
+        print(f"deleted the previous run's {names} in {out}" if ckpt is None else
+              f"deleted {names} in {out} (temporary files of a write that was killed)", flush=True)
     if d.world > 1:
         dist.barrier()  # nobody logs before the old files are gone
+    skipped = 0  # steps whose update was skipped (non-finite gradients), over the whole run
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
         step = int(ckpt["step"])
-        states = ckpt["rng"]
-        if len(states) != d.world:
-            raise ValueError(f"--resume: checkpoint has {len(states)} ranks, this run has {d.world}")
-        set_rng_state(states[d.rank])
+        skipped = int(ckpt.get("skipped_steps", 0))
+        set_rng_state(ckpt["rng"][d.rank])
         if d.main:
             _truncate_metrics(os.path.join(out, "metrics.jsonl"), step)
             print(f"resumed from {last_path} at step {step}", flush=True)
     elif resume and d.main:
         print(f"--resume: no checkpoint at {last_path}; starting from step 0", flush=True)
+    saved_step = step  # the step last.pt holds (0: none)
+
+    def kept() -> str:
+        return (f"{last_path} keeps the last good checkpoint (step {saved_step})" if saved_step
+                else f"no checkpoint had been written ({last_path})")
+
+    config_blob = {"train_config": asdict(cfg), "dataset": identity}
+
+    def save(at: int, rng: list, state: Optional[dict] = None, skipped_then: Optional[int] = None) -> None:
+        state = model.state_dict() if state is None else state
+        bad = _nonfinite(state)  # every rank alike: DDP keeps the weights equal
+        if bad:
+            raise NonFiniteWeightsError(f"step {at}: {len(bad)} tensor(s) of the model are not finite (e.g. {bad[0]}), "
+                                        f"so no checkpoint is written: {kept()}")
+        if d.main:
+            save_checkpoint(last_path, state, cfg.model, cfg.model_overrides, optimizer=opt.state_dict(),
+                            scheduler=sched.state_dict(), step=at, rng=rng,
+                            skipped_steps=skipped if skipped_then is None else skipped_then, **config_blob)
 
     net = model
     if d.world > 1:
@@ -521,7 +778,7 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
         pin_memory=d.device.type == "cuda",
         generator=torch.Generator().manual_seed(cfg.seed),  # the iterator's seed draw must not touch the global RNG
     )
-    log = _Logger(out, d.main)
+    log = _Logger(out, d.main, purge_step=step + 1 if ckpt is not None else None)
     bar = None
     if progress and d.main:
         from tqdm import tqdm
@@ -529,54 +786,118 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
         bar = tqdm(total=cfg.steps, initial=step, desc=cfg.model, dynamic_ncols=True, file=sys.stderr)
     autocast = torch.autocast(device_type=d.device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
     model.train()
-    last = {"step": step, "loss": None}  # loss None: no step left to run
+    last = {"step": step, "loss": None, "skipped": skipped}  # loss None: no step left to run
     t0, seen = time.time(), 0
-    config_blob = {"train_config": asdict(cfg)}
     first = True
-    for batch in loader:
-        batch = _to(batch, d.device)
-        with autocast, (record_windows(model) if first and d.main else contextlib.nullcontext()) as windows:
-            outputs = net(batch["images"], batch["intrinsics"], batch["extrinsics"], batch["depth_min"], batch["depth_max"])
-        if first and d.main:
-            message = unshifted_warning(windows)
-            if message:
-                print("warning: " + message, flush=True)
-        first = False
-        outputs = float_outputs(outputs)
-        loss, terms = model.loss(outputs, batch["depth"], batch["mask"] > 0.5)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"step {step}: non-finite loss {loss.item()} ({ {k: v.item() for k, v in terms.items()} })")
-        opt.step()
-        sched.step()
-        step += 1
-        seen += cfg.batch_size * d.world
-        loss_value = loss.detach()
-        if d.world > 1:
-            dist.all_reduce(loss_value)
-            loss_value /= d.world
-        last = {"step": step, "loss": float(loss_value)}
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            rate = seen / max(time.time() - t0, 1e-9)
-            log.scalars(step, {"loss": float(loss_value), "lr": opt.param_groups[0]["lr"], "grad_norm": float(grad_norm),
-                               "samples_per_s": rate, **{f"loss/{k}": float(v.detach()) for k, v in terms.items()}})
-            log.depth_images(step, outputs["depth"], batch["depth"], batch["mask"])
+    in_a_row = 0  # skipped steps in a row
+    buffer_keys = {k for k, _ in model.named_buffers()} & set(model.state_dict())
+    done = None  # one process: the step last completed, its RNG states and batch-norm statistics
+    updating = False  # between an update's start and its step's end (logs, checkpoint): no state to save
+    try:
+        for batch in loader:
+            k = step + 1  # the step being run, 1-based as in the logs and checkpoints
+            batch = _to(batch, d.device)
+            with autocast, (record_windows(model) if first and d.main else contextlib.nullcontext()) as windows:
+                outputs = net(batch["images"], batch["intrinsics"], batch["extrinsics"], batch["depth_min"], batch["depth_max"])
+            if first and d.main:
+                message = unshifted_warning(windows)
+                if message:
+                    print("warning: " + message, flush=True)
+            first = False
+            outputs = float_outputs(outputs)
+            loss, terms = model.loss(outputs, batch["depth"], batch["mask"] > 0.5)
+            # before backward: a NaN there can crash (grid_sample's CPU backward) and gives nothing to update with
+            bad = _ranks_with(not bool(torch.isfinite(loss.detach()).all()), d)
+            if bad:
+                where = f" on {bad} of {d.world} ranks" if d.world > 1 else ""
+                values = ", ".join(f"{n} {v.detach().item():.4g}" for n, v in [("loss", loss), *terms.items()])
+                raise NonFiniteLossError(f"step {k}: the loss is not finite{where} ({values}); stopped before its "
+                                         f"backward pass and update: {kept()}. A diverging run? Try a lower --lr")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
+            # one all-reduce: the loss and its terms (averaged over the ranks) and the gradients' finiteness
+            stats = torch.stack([loss.detach().float().reshape(()), *(v.detach().float().reshape(()) for v in terms.values()),
+                                 (~torch.isfinite(grad_norm.detach())).float().reshape(()).to(loss.device)])
+            if d.world > 1:
+                dist.all_reduce(stats)
+            stats = stats.cpu()
+            loss_value = float(stats[0]) / d.world
+            term_values = {n: float(v) / d.world for n, v in zip(terms, stats[1:-1])}
+            skip = bool(stats[-1] > 0)
+            lr = opt.param_groups[0]["lr"]  # the rate of this step's update (sched.step() sets the next step's)
+            updating = True
+            if skip:  # no update: the weights and Adam's moments stay; the step and the schedule move on
+                skipped += 1
+                in_a_row += 1
+                opt.zero_grad(set_to_none=True)
+                if in_a_row >= MAX_SKIPPED_IN_A_ROW:
+                    raise NonFiniteGradientError(
+                        f"steps {k - in_a_row + 1}-{k}: the gradients were not finite {in_a_row} times in a row (with "
+                        f"a finite loss), each update skipped; stopped: {kept()}")
+                if d.main:
+                    warnings.warn(f"step {k}: the gradients are not finite (norm {float(grad_norm)}) with a finite loss "
+                                  f"{loss_value:.4g}: update skipped, weights unchanged ({skipped} skipped so far)")
+                with warnings.catch_warnings():  # (the step before any optimizer.step() is a skipped one)
+                    warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler\.step\(\)`")
+                    sched.step()
+            else:
+                in_a_row = 0
+                opt.step()
+                sched.step()
+            step += 1
+            seen += cfg.batch_size * d.world
+            last = {"step": step, "loss": loss_value, "skipped": skipped}
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                rate = seen / max(time.time() - t0, 1e-9)
+                norm = float(grad_norm)
+                log.scalars(step, {"loss": loss_value, "lr": lr, "grad_norm": norm if math.isfinite(norm) else None,
+                                   "skipped_steps": skipped, "samples_per_s": rate,
+                                   **{f"loss/{n}": v for n, v in term_values.items()}})
+                log.depth_images(step, outputs["depth"], batch["depth"], batch["mask"])
+            if bar is not None:
+                bar.set_postfix(loss=f"{loss_value:.3f}", samples_s=f"{seen / max(time.time() - t0, 1e-9):.1f}")
+                bar.update(1)
+            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                save(step, _gather_rng(d))
+                saved_step = step
+            if d.world == 1:  # what a final checkpoint needs if Ctrl-C comes before the next update
+                done = {"step": step, "rng": rng_state(), "skipped": skipped,
+                        "buffers": {n: v.detach().clone() for n, v in model.state_dict().items() if n in buffer_keys}}
+            del outputs, loss, terms, batch
+            updating = False
+    except KeyboardInterrupt:
+        if d.main:
+            _final_checkpoint(done, updating, d, saved_step, last_path, model, save)
+        raise
+    finally:
         if bar is not None:
-            bar.set_postfix(loss=f"{float(loss_value):.3f}", samples_s=f"{seen / max(time.time() - t0, 1e-9):.1f}")
-            bar.update(1)
-        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            states = _gather_rng(d)
-            if d.main:
-                save_checkpoint(last_path, model, cfg.model, cfg.model_overrides, optimizer=opt.state_dict(),
-                                scheduler=sched.state_dict(), step=step, rng=states, **config_blob)
-    if bar is not None:
-        bar.close()
-    log.close()
+            bar.close()
+        log.close()
     if d.world > 1:
         dist.barrier()
     return last
+
+
+def _final_checkpoint(done, updating, d: Dist, saved_step: int, path: str, model, save) -> None:
+    """On Ctrl-C: write the last completed step when that is safe (module doc); say what ``path`` holds."""
+    where = f"{path} is at step {saved_step}" if saved_step else f"no checkpoint was written ({path})"
+    if d.world > 1:
+        print(f"interrupted: no final checkpoint under torchrun; {where}", file=sys.stderr, flush=True)
+    elif updating:
+        print(f"interrupted during an update, a log or a checkpoint write: no final checkpoint; {where}",
+              file=sys.stderr, flush=True)
+    elif done is None or done["step"] <= saved_step:
+        print(f"interrupted: {where}, the last completed step", file=sys.stderr, flush=True)
+    else:
+        state = {**model.state_dict(), **done["buffers"]}  # the statistics before the interrupted forward
+        try:
+            save(done["step"], [done["rng"]], state, done["skipped"])
+        except NonFiniteWeightsError as e:
+            print(f"interrupted: {e}", file=sys.stderr, flush=True)
+            return
+        print(f"interrupted: wrote {path} at step {done['step']}, the last completed step (--resume continues it)",
+              file=sys.stderr, flush=True)
 
 
 # ---------------------------------------------------------------- CLI
@@ -589,6 +910,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", default=c.format, choices=FORMATS,
                    help="layout of --data: eval (scene/{images,cams,pair.txt} + depths/), dtu (DTU training, fixed "
                         "640x512 images), blendedmvs")
+    p.add_argument("--split", default=c.split, metavar="SPLIT",
+                   help="--format dtu: train (default: the 79 training scans of the standard split), val (its 18 "
+                        "validation scans), eval (the 22 evaluation scans), all (every Rectified/scan*_train) or "
+                        "scan numbers, e.g. 2,6,7; --format blendedmvs: train (default: training_list.txt at --data; "
+                        "every scene, with a warning, without it), val (validation_list.txt), all, or scene ids "
+                        "(PIDs) separated by commas. Part of the run config (--resume compares it)")
     p.add_argument("--convention", default=c.convention, choices=CONVENTIONS,
                    help="cam.txt depth-line convention of eval-layout data: mvsnet (MIN INTERVAL) or min_max "
                         "(MIN MAX) for a 2-field depth line (default mvsnet)")
@@ -614,14 +941,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-every", type=int, default=c.checkpoint_every, help=f"steps between checkpoints (default {c.checkpoint_every})")
     p.add_argument("--log-every", type=int, default=c.log_every, help=f"steps between log lines (default {c.log_every})")
     p.add_argument("--workers", type=int, default=c.workers, help="data-loading worker processes (default 0)")
-    p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when available); under torchrun "
+                   "each process takes cuda:LOCAL_RANK")
     again = p.add_mutually_exclusive_group()
     again.add_argument("--resume", action="store_true",
                        help="continue the run in --out from its last.pt: every setting must be the one it was started "
-                            f"with, --steps included, except {', '.join('--' + k.replace('_', '-') for k in RESUME_MAY_CHANGE)}")
+                            f"with, --steps included, except {', '.join('--' + k.replace('_', '-') for k in RESUME_MAY_CHANGE)}; "
+                            "the data too (the same folder, --data compared as an absolute path, with the same samples)")
     again.add_argument("--overwrite", action="store_true",
-                       help="start afresh in an --out that holds a previous run, deleting its last.pt, metrics.jsonl "
-                            "and TensorBoard events (without --resume or --overwrite such a folder is refused)")
+                       help="start afresh in an --out that holds a previous run, deleting its last.pt, metrics.jsonl, "
+                            "TensorBoard events and temporary files of a killed write (without --resume or --overwrite "
+                            "such a folder is refused)")
     p.add_argument("--init", default="", metavar="PATH",
                    help="fine-tune: start from the model weights of PATH, a weights file (e.g. costformer/weights/*.pt) "
                         "or training checkpoint of this package (its optimiser and step are not used); a backbone's "
@@ -640,7 +970,8 @@ def config_from_args(args) -> TrainConfig:
     c = TrainConfig()
     width, height = (c.width, c.height) if args.data == "synthetic" or args.format != "dtu" else DTU_SIZE
     return TrainConfig(
-        model=args.model, model_overrides=overrides, data=args.data, format=args.format, convention=args.convention,
+        model=args.model, model_overrides=overrides, data=args.data, format=args.format, split=args.split,
+        convention=args.convention,
         scenes=args.scenes, scene_seed=args.scene_seed, scene_views=args.scene_views, rig=args.rig, views=args.views,
         width=width if args.width is None else args.width, height=height if args.height is None else args.height,
         batch_size=args.batch_size, steps=args.steps, lr=args.lr, grad_clip=args.grad_clip, bf16=args.bf16,
@@ -657,7 +988,8 @@ def run(args) -> int:
         if result["loss"] is None:
             print(f"nothing to do: {args.out} is at step {result['step']} of {cfg.steps}")
         else:
-            print(f"step {result['step']}: loss {result['loss']:.4f}; checkpoint {os.path.join(args.out, 'last.pt')}")
+            skipped = f" ({result['skipped']} step(s) skipped: non-finite gradients)" if result.get("skipped") else ""
+            print(f"step {result['step']}: loss {result['loss']:.4f}; checkpoint {os.path.join(args.out, 'last.pt')}{skipped}")
     if dist.is_initialized():
         dist.destroy_process_group()
     return 0

@@ -1,6 +1,8 @@
-"""Datasets: the sample contract, camera/pixel consistency after every transform, DTU training and BlendedMVS layouts."""
+"""Datasets: the sample contract, camera/pixel consistency after every transform, DTU training and BlendedMVS
+layouts and their splits."""
 import os
 import shutil
+import warnings
 
 import numpy as np
 import pytest
@@ -136,7 +138,7 @@ def dtu(tmp_path_factory):
 
 
 def test_dtu_train_lighting_intrinsics_and_depth(dtu):
-    ds = DTUTrainDataset(dtu, num_views=3, lighting="all", multiple=8)
+    ds = DTUTrainDataset(dtu, scans="all", num_views=3, lighting="all", multiple=8)
     assert len(ds) == 3 * 7
     s0, s6 = ds[0], ds[6]
     assert (s0["light"], s6["light"]) == (0, 6) and not torch.equal(s0["images"], s6["images"])
@@ -152,15 +154,15 @@ def test_dtu_train_lighting_intrinsics_and_depth(dtu):
 
 
 def test_dtu_train_crop_and_fixed_light(dtu):
-    ds = DTUTrainDataset(dtu, num_views=2, lighting=3, crop_size=(48, 32))
+    ds = DTUTrainDataset(dtu, scans=[2], num_views=2, lighting=3, crop_size=(48, 32))
     assert len(ds) == 3
     s = ds[0]
-    full = DTUTrainDataset(dtu, num_views=2, lighting=3)[0]
+    full = DTUTrainDataset(dtu, scans=[2], num_views=2, lighting=3)[0]
     assert s["images"].shape == (2, 3, 32, 48) and s["light"] == 3
     assert s["intrinsics"][0, 0, 2] == pytest.approx(full["intrinsics"][0, 0, 2].item() - 8)
     assert torch.equal(s["images"][0], full["images"][0][:, 8:40, 8:56])
     with pytest.raises(ValueError):
-        DTUTrainDataset(dtu, lighting=9)
+        DTUTrainDataset(dtu, scans=[2], lighting=9)
 
 
 def test_dtu_raw_depth_crop_convention(dtu, tmp_path):
@@ -187,8 +189,67 @@ def test_blendedmvs_layout_and_nonpositive_min(scene, tmp_path):
         os.makedirs(pid / "rendered_depth_maps", exist_ok=True)
         shutil.copy(scene / f"depths/{v:08d}.pfm", pid / "rendered_depth_maps" / f"{v:08d}.pfm")
     shutil.copy(scene / "pair.txt", pid / "cams/pair.txt")
-    ds = BlendedMVSDataset(root, num_views=3, multiple=1)
+    ds = BlendedMVSDataset(root, scenes="all", num_views=3, multiple=1)
     assert len(ds) == 4
     s = ds[0]
     assert s["depth_min"] > 0 and s["depth_min"] == pytest.approx(s["depth_max"].item() / 100)
     assert s["depth"].shape == (1, 76, 100) and s["scene"] == pid.name
+
+
+PAIR = "2\n0\n1 1 10.0\n1\n1 0 10.0\n"
+
+
+def test_dtu_splits_keep_the_evaluation_and_validation_scans_out_of_training(tmp_path):
+    from costformer.data.dtu import EVAL_SCANS, TRAIN_SCANS, VAL_SCANS
+    from costformer.train import TrainConfig, build_dataset
+
+    assert (len(TRAIN_SCANS), len(VAL_SCANS), len(EVAL_SCANS)) == (79, 18, 22)
+    assert not (set(TRAIN_SCANS) & set(VAL_SCANS) or set(TRAIN_SCANS) & set(EVAL_SCANS) or set(VAL_SCANS) & set(EVAL_SCANS))
+    assert set(range(1, 129)) - set(TRAIN_SCANS + VAL_SCANS + EVAL_SCANS) == {25, 26, 27, 54, 73, 78, 79, 80, 81}
+    for scan in (1, 2, 3, 4, 6, 25):  # 1, 4: evaluation; 3: validation; 2, 6: training; 25: in no list
+        os.makedirs(tmp_path / "Rectified" / f"scan{scan}_train")
+    os.makedirs(tmp_path / "Cameras" / "train")
+    (tmp_path / "Cameras" / "pair.txt").write_text(PAIR)
+    with pytest.warns(UserWarning, match="77 of the 79 scans of the DTU 'train' split are missing"):
+        assert DTUTrainDataset(tmp_path).scans == [2, 6]  # the default
+    with pytest.warns(UserWarning):
+        assert DTUTrainDataset(tmp_path, scans="eval").scans == [1, 4]
+        assert DTUTrainDataset(tmp_path, scans="val").scans == [3]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert DTUTrainDataset(tmp_path, scans="all").scans == DTUTrainDataset(tmp_path, scans=None).scans == [1, 2, 3, 4, 6, 25]
+        assert DTUTrainDataset(tmp_path, scans="4,1").scans == [1, 4] and DTUTrainDataset(tmp_path, scans=[25]).scans == [25]
+    with pytest.raises(FormatError, match="scan5_train: scan folder not found"):
+        DTUTrainDataset(tmp_path, scans=[5])
+    with pytest.raises(ValueError, match="DTU scans: expected train, val, eval, all or scan numbers"):
+        DTUTrainDataset(tmp_path, scans="test")
+    cfg = TrainConfig(data=str(tmp_path), format="dtu", width=640, height=512, views=2)
+    with pytest.warns(UserWarning):
+        assert build_dataset(cfg).scans == [2, 6]  # costformer train's default: the training scans only
+    assert build_dataset(TrainConfig(**{**cfg.__dict__, "split": "1,25"})).scans == [1, 25]
+
+
+def test_blendedmvs_trains_on_its_training_list(tmp_path):
+    from costformer.train import TrainConfig, build_dataset
+
+    for pid in ("a", "b", "c"):
+        os.makedirs(tmp_path / pid / "cams")
+        (tmp_path / pid / "cams" / "pair.txt").write_text(PAIR)
+    scenes = lambda ds: sorted({item[0] for item in ds.items})  # noqa: E731
+    with pytest.warns(UserWarning, match="training_list.txt not found: using every scene"):
+        assert scenes(BlendedMVSDataset(tmp_path)) == ["a", "b", "c"]
+    with pytest.raises(FormatError, match="validation_list.txt: file not found"):
+        BlendedMVSDataset(tmp_path, scenes="val")
+    (tmp_path / "training_list.txt").write_text("a\nb\n")
+    (tmp_path / "validation_list.txt").write_text("c\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert scenes(BlendedMVSDataset(tmp_path)) == ["a", "b"]
+        assert scenes(BlendedMVSDataset(tmp_path, scenes="val")) == ["c"]
+        assert scenes(BlendedMVSDataset(tmp_path, scenes="all")) == ["a", "b", "c"]
+        assert scenes(BlendedMVSDataset(tmp_path, scenes=["b"])) == ["b"]
+        cfg = TrainConfig(data=str(tmp_path), format="blendedmvs", views=2)
+        assert scenes(build_dataset(cfg)) == ["a", "b"]
+        assert scenes(build_dataset(TrainConfig(**{**cfg.__dict__, "split": "c, a"}))) == ["a", "c"]
+    with pytest.raises(FormatError, match="BlendedMVS scene folder not found"):
+        BlendedMVSDataset(tmp_path, scenes=["d"])

@@ -1,10 +1,12 @@
-"""Training: exact resume after a kill, a 2-process gloo run, checkpoints, the data order."""
+"""Training: exact resume after a kill, 2-process gloo runs, checkpoints, the data order."""
 import json
 import os
 import signal
 import socket
+import stat
 import subprocess
 import sys
+import textwrap
 import time
 
 import pytest
@@ -97,6 +99,38 @@ def test_two_process_gloo_run(tmp_path, cache):
     assert ckpt["step"] == 2 and len(ckpt["rng"]) == 2  # both ranks' RNG states
     losses = _losses(out)
     assert len(losses) == 2 and all(torch.isfinite(torch.tensor(v)) for _, v in losses)
+    with open(out / "metrics.jsonl") as f:
+        for r in map(json.loads, f):  # the loss is the sum of its terms: both averaged over the ranks
+            terms = [v for k, v in r.items() if k.startswith("loss/")]
+            assert len(terms) > 1 and abs(sum(terms) - r["loss"]) <= 1e-4 * r["loss"], r
+
+
+def test_a_nonfinite_loss_on_one_rank_stops_every_rank(tmp_path, cache):
+    script = tmp_path / "nan_on_rank_1.py"
+    script.write_text(textwrap.dedent("""
+        import os, sys, time
+        from costformer import cli
+        from costformer.models.patchmatchnet import PatchmatchNet
+        real, calls = PatchmatchNet.loss, []
+        def loss(self, *args):
+            value, terms = real(self, *args)
+            calls.append(1)
+            return (value + float("nan"), terms) if len(calls) == 2 and os.environ["RANK"] == "1" else (value, terms)
+        PatchmatchNet.loss = loss
+        rc = cli.main(sys.argv[1:])
+        if os.environ["RANK"] != "0":
+            time.sleep(3)  # torchrun ends the other ranks once one exits: let rank 0 say why it stopped first
+        sys.exit(rc)
+    """))
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), str(script), "train", "--device", "cpu", "--model", "patchmatchnet",
+           "--out", str(out), "--cache", str(cache), "--steps", "3", "--checkpoint-every", "1", *TINY]
+    res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
+    errors = [line for line in res.stderr.splitlines() if line.startswith("costformer train: error: ")]
+    assert res.returncode != 0 and len(errors) == 2, res.stderr[-3000:]  # both ranks stop, neither waits for the other
+    assert all("step 2: the loss is not finite on 1 of 2 ranks" in e and "(step 1)" in e for e in errors), errors
+    assert load_checkpoint(out / "last.pt")["step"] == 1
 
 
 def test_batch_indices_are_deterministic_and_cover_each_epoch():
@@ -105,6 +139,9 @@ def test_batch_indices_are_deterministic_and_cover_each_epoch():
     assert sorted(seen[:10]) == list(range(10))  # 5 steps x 2 ranks x 2 = one epoch, each index once
     assert batch_indices(7, n, b, world, 1, seed=3) == batch_indices(7, n, b, world, 1, seed=3)
     assert batch_indices(0, n, b, world, 0, seed=3) != batch_indices(0, n, b, world, 0, seed=4)
+    assert sorted(batch_indices(0, 8, 4, 2, 0, 0) + batch_indices(0, 8, 4, 2, 1, 0)) == list(range(8))
+    with pytest.raises(ValueError, match="global batch of 10 samples .* larger than the 8 samples"):
+        batch_indices(0, 8, 5, 2, 0, 0)  # a batch that would hold a sample twice
 
 
 def test_checkpoint_round_trip_and_rejections(tmp_path, monkeypatch):
@@ -139,3 +176,28 @@ def test_checkpoint_round_trip_and_rejections(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert load_checkpoint(path)["step"] == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["foreign.pt", "m.pt", "truncated.pt"]
+
+
+def test_checkpoint_writes_are_durable_and_leftovers_are_found(tmp_path, monkeypatch):
+    events, real_fsync, real_replace = [], os.fsync, os.replace
+
+    def fsync(fd):
+        events.append("fsync directory" if stat.S_ISDIR(os.fstat(fd).st_mode) else "fsync file")
+        real_fsync(fd)
+
+    def replace(src, dst):
+        events.append("rename")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    path = tmp_path / "last.pt"
+    save_checkpoint(path, torch.nn.Linear(2, 2), "patchmatchnet", step=1)
+    monkeypatch.undo()
+    assert events == ["fsync file", "rename", "fsync directory"]  # data, then name, both on disk
+    from costformer.checkpoint import checkpoint_temp_files
+
+    assert load_checkpoint(path)["step"] == 1 and checkpoint_temp_files(path) == []
+    (tmp_path / ".last.pt.abc.tmp").write_bytes(b"x")
+    (tmp_path / ".other.pt.abc.tmp").write_bytes(b"x")
+    assert checkpoint_temp_files(path) == [str(tmp_path / ".last.pt.abc.tmp")]

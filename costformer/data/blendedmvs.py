@@ -4,11 +4,18 @@
 Decisions: a ``depth_min <= 0`` (some cams have it) is clamped to ``depth_max / 100`` so inverse-depth
 sampling stays finite; an empty depth map gives an all-zero mask (the sample is kept — the loss sees
 no valid pixel); masked images (``*_masked.jpg``) are never used.
+
+Scenes: BlendedMVS ships ``training_list.txt`` and ``validation_list.txt`` at its root (one PID a
+line). ``scenes="train"`` (the default) reads the first — without it, every scene is used, with a
+warning (the validation scenes are then trained on); ``"val"`` the second (an error without it);
+``"all"`` (or None) every sub-folder with ``cams/pair.txt``; any other string or path names a list
+file; a list gives the PIDs. Every scene named must be there.
 """
 from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 
 from torch.utils.data import Dataset
 
@@ -20,6 +27,8 @@ from .pfm import read_depth
 from .sample import build_sample, check_num_views, source_views
 
 MIN_DEPTH_FRACTION = 0.01
+SPLIT_LISTS = {"train": "training_list.txt", "val": "validation_list.txt"}
+SPLIT_NAMES = ("train", "val", "all")
 
 
 def read_scene_list(path) -> list[str]:
@@ -28,24 +37,56 @@ def read_scene_list(path) -> list[str]:
     return [ln.strip() for ln in read_text_lines(path) if ln.strip()]
 
 
-class BlendedMVSDataset(Dataset):
-    """One sample per (scene, reference view). ``scenes``: PIDs, a list-file path, or None (all
-    sub-folders of ``root`` with ``cams/pair.txt``)."""
+def all_scenes(root) -> list[str]:
+    """Every sub-folder of ``root`` with ``cams/pair.txt`` (sorted); :class:`FormatError` when there is none."""
+    root = os.fspath(root)
+    if not os.path.isdir(root):
+        raise FormatError(root, "BlendedMVS root not found")
+    scenes = sorted(d for d in os.listdir(root) if os.path.isfile(os.path.join(root, d, "cams", "pair.txt")))
+    if not scenes:
+        raise FormatError(os.path.join(root, "*/cams/pair.txt"), "no BlendedMVS scene found")
+    return scenes
 
-    def __init__(self, root, scenes=None, num_views: int = 5, size=None, max_size=None, multiple: int = 8, fit="resize"):
+
+def select_scenes(root, scenes="train") -> list[str]:
+    """The PIDs of selection ``scenes`` (module doc)."""
+    root = os.fspath(root)
+    if scenes is None or (isinstance(scenes, str) and scenes.strip().lower() == "all"):
+        return all_scenes(root)
+    if isinstance(scenes, str) and scenes.strip().lower() in SPLIT_LISTS:
+        name = scenes.strip().lower()
+        if not os.path.isdir(root):
+            raise FormatError(root, "BlendedMVS root not found")
+        path = os.path.join(root, SPLIT_LISTS[name])
+        if os.path.isfile(path):
+            return read_scene_list(path)
+        if name == "val":
+            raise FormatError(path, "file not found: the 'val' split is BlendedMVS's validation_list.txt")
+        found = all_scenes(root)
+        warnings.warn(f"{path} not found: using every scene of {root} ({len(found)}), the validation scenes "
+                      f"included (BlendedMVS ships training_list.txt and validation_list.txt at its root)", stacklevel=3)
+        return found
+    if isinstance(scenes, (str, os.PathLike)):
+        return read_scene_list(scenes)
+    return [str(s) for s in scenes]
+
+
+class BlendedMVSDataset(Dataset):
+    """One sample per (scene, reference view). ``scenes``: ``"train"`` (default), ``"val"``, ``"all"``
+    or None, PIDs, or a list-file path (module doc)."""
+
+    def __init__(self, root, scenes="train", num_views: int = 5, size=None, max_size=None, multiple: int = 8, fit="resize"):
         check_num_views(num_views)
         self.root = os.fspath(root)
-        if isinstance(scenes, (str, os.PathLike)):
-            scenes = read_scene_list(scenes)
-        if scenes is None:
-            if not os.path.isdir(self.root):
-                raise FormatError(self.root, "BlendedMVS root not found")
-            scenes = sorted(d for d in os.listdir(self.root) if os.path.isfile(os.path.join(self.root, d, "cams", "pair.txt")))
-            if not scenes:
-                raise FormatError(os.path.join(self.root, "*/cams/pair.txt"), "no BlendedMVS scene found")
+        scenes = select_scenes(self.root, scenes)
+        if not scenes:
+            raise FormatError(self.root, "no BlendedMVS scene selected (an empty scene list)")
+        self.scenes = list(scenes)
         self.num_views, self.size, self.max_size, self.multiple, self.fit = num_views, size, max_size, multiple, fit
         self.items = []
         for pid in scenes:
+            if not os.path.isdir(os.path.join(self.root, pid)):
+                raise FormatError(os.path.join(self.root, pid), "BlendedMVS scene folder not found (a scene of the selection)")
             for ref, srcs in read_pair(os.path.join(self.root, pid, "cams", "pair.txt")):
                 self.items.append((pid, ref, srcs))
 

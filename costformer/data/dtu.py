@@ -15,11 +15,19 @@ Decisions:
 * ``lighting``: an int 0-6, ``"all"`` (one sample per light, MVSNet's training set) or ``"random"``
   (drawn from torch's RNG per item, so DataLoader seeding makes it reproducible).
 * ``crop_size=(W, H)`` crops every view alike, at the centre or at a random offset.
+* ``scans``: the standard split of the MVSNet family (``train``: the 79 scans of its training list,
+  the default; ``val``: 18 validation scans; ``eval``: the 22 evaluation scans of the DTU benchmark;
+  ``all``: every ``Rectified/scan*_train`` folder), or scan numbers. MVSNet's preprocessed training
+  set holds all 128 scans, so ``all`` trains on the evaluation scans; scans 25-27, 54, 73 and 78-81
+  are in none of the three lists. A named split uses the scans of it that are on disk (a warning
+  names the missing ones); listed scan numbers must all be there.
 """
 from __future__ import annotations
 
+import operator
 import os
 import re
+import warnings
 
 import numpy as np
 import torch
@@ -34,6 +42,45 @@ from .sample import build_sample, check_num_views, source_views
 
 NUM_LIGHTS = 7
 IMAGE_SIZE = (640, 512)  # (W, H) of the rectified images the cameras (x intrinsics_scale) are for
+
+# The standard DTU split of MVSNet and its successors (scan numbers): the evaluation scans of the
+# benchmark, the validation scans, and the training scans (lists/dtu/{test,val,train}.txt there).
+EVAL_SCANS = (1, 4, 9, 10, 11, 12, 13, 15, 23, 24, 29, 32, 33, 34, 48, 49, 62, 75, 77, 110, 114, 118)
+VAL_SCANS = (3, 5, 17, 21, 28, 35, 37, 38, 40, 43, 56, 59, 66, 67, 82, 86, 106, 117)
+TRAIN_SCANS = (2, 6, 7, 8, 14, 16, 18, 19, 20, 22, 30, 31, 36, 39, 41, 42, 44, 45, 46, 47, 50, 51, 52, 53, 55, 57, 58,
+               60, 61, 63, 64, 65, 68, 69, 70, 71, 72, 74, 76, 83, 84, 85, 87, 88, 89, 90, 91, 92, 93, 94, 95, 96, 97,
+               98, 99, 100, 101, 102, 103, 104, 105, 107, 108, 109, 111, 112, 113, 115, 116, 119, 120, 121, 122, 123,
+               124, 125, 126, 127, 128)
+SPLITS = {"train": TRAIN_SCANS, "val": VAL_SCANS, "eval": EVAL_SCANS}
+SPLIT_NAMES = ("train", "val", "eval", "all")
+
+
+def parse_scans(spec):
+    """A DTU scan selection: a split name (:data:`SPLIT_NAMES`; ``None`` = ``"all"``), or scan numbers as
+    a comma list (``"1,4,9"``) or an iterable of ints, returned as a sorted list without repeats.
+    ``ValueError`` for anything else."""
+    if spec is None:
+        return "all"
+    if isinstance(spec, str):
+        name = spec.strip().lower()
+        if name in SPLIT_NAMES:
+            return name
+        parts = [p.strip() for p in spec.split(",") if p.strip()]
+    else:
+        parts = list(spec)
+    scans = []
+    for p in parts:
+        try:
+            n = int(p) if isinstance(p, str) else operator.index(p)
+        except (TypeError, ValueError):
+            n = None
+        if n is None or n < 1:
+            raise ValueError(f"DTU scans: expected {', '.join(SPLIT_NAMES)} or scan numbers (positive integers, "
+                             f"e.g. '2,6,7'), got {spec!r}")
+        scans.append(n)
+    if not scans:
+        raise ValueError(f"DTU scans: no scan in {spec!r} (give {', '.join(SPLIT_NAMES)} or scan numbers)")
+    return sorted(set(scans))
 
 
 def rectified_path(root, scan: int, view: int, light: int) -> str:
@@ -57,22 +104,56 @@ def align_depth(depth: np.ndarray, h: int, w: int, path: str) -> np.ndarray:
     raise FormatError(path, f"depth map is {dw}x{dh}; expected {w}x{h}, {w // 4}x{h // 4}, or 1600x1200 for 640x512 images")
 
 
+def present_scans(root) -> list[int]:
+    """The scan numbers of the ``Rectified/scan*_train`` folders under ``root`` (sorted)."""
+    rect = os.path.join(os.fspath(root), "Rectified")
+    if not os.path.isdir(rect):
+        raise FormatError(rect, "DTU 'Rectified' folder not found")
+    return sorted(int(m.group(1)) for d in os.listdir(rect)
+                  if (m := re.fullmatch(r"scan(\d+)_train", d)) and os.path.isdir(os.path.join(rect, d)))
+
+
+def select_scans(root, spec) -> list[int]:
+    """The scans of selection ``spec`` (:func:`parse_scans`) under ``root`` (module doc)."""
+    choice = parse_scans(spec)
+    rect = os.path.join(os.fspath(root), "Rectified")
+    present = present_scans(root)
+    if choice == "all":
+        if not present:
+            raise FormatError(rect, "no scan*_train folder")
+        return present
+    if isinstance(choice, str):
+        wanted = SPLITS[choice]
+        scans = [s for s in wanted if s in set(present)]
+        missing = [s for s in wanted if s not in set(present)]
+        if not scans:
+            raise FormatError(rect, f"none of the {len(wanted)} scans of the DTU {choice!r} split is there (found "
+                                    f"{len(present)} scan*_train folders: {', '.join(map(str, present[:8])) or 'none'}"
+                                    f"{', ...' if len(present) > 8 else ''}); choose another split or scan numbers")
+        if missing:
+            warnings.warn(f"{rect}: {len(missing)} of the {len(wanted)} scans of the DTU {choice!r} split are missing "
+                          f"(e.g. scan{missing[0]}_train); using the {len(scans)} there", stacklevel=3)
+        return scans
+    missing = [s for s in choice if s not in set(present)]
+    if missing:
+        raise FormatError(os.path.join(rect, f"scan{missing[0]}_train"),
+                          f"scan folder not found ({len(missing)} of the {len(choice)} scans asked for are missing)")
+    return choice
+
+
 class DTUTrainDataset(Dataset):
-    """DTU training samples (module doc). ``scans``: ints, or None for every ``Rectified/scan*_train``."""
+    """DTU training samples (module doc). ``scans``: a split name (``"train"``, the default; ``"val"``,
+    ``"eval"``, ``"all"`` or None for every ``Rectified/scan*_train``) or scan numbers."""
 
     def __init__(
-        self, root, scans=None, num_views: int = 5, lighting="all", depth_num: int = 192, intrinsics_scale: float = 4.0,
+        self, root, scans="train", num_views: int = 5, lighting="all", depth_num: int = 192, intrinsics_scale: float = 4.0,
         crop_size=None, crop_mode: str = "center", multiple: int = 8,
     ):
         check_num_views(num_views)
         self.root = os.fspath(root)
-        if scans is None:
-            rect = os.path.join(self.root, "Rectified")
-            if not os.path.isdir(rect):
-                raise FormatError(rect, "DTU 'Rectified' folder not found")
-            scans = sorted(int(m.group(1)) for d in os.listdir(rect) if (m := re.fullmatch(r"scan(\d+)_train", d)))
-            if not scans:
-                raise FormatError(rect, "no scan*_train folder")
+        choice = parse_scans(scans)
+        self.split = choice if isinstance(choice, str) else "scans"  # the split name, or "scans" for listed numbers
+        scans = select_scans(self.root, choice)
         if lighting not in ("all", "random") and not (isinstance(lighting, int) and 0 <= lighting < NUM_LIGHTS):
             raise ValueError(f"lighting must be 0-{NUM_LIGHTS - 1}, 'all' or 'random', got {lighting!r}")
         if crop_mode not in ("center", "random"):
