@@ -8,28 +8,75 @@
 4. print depth metrics against the ground-truth depth maps and point-cloud metrics (DTU
    accuracy / completeness / overall, precision / recall / F-score) against the ground-truth
    cloud, and write them to ``OUT/results.json``.
+
+A demo owns ``OUT/scene/``, ``OUT/fused.ply`` and ``OUT/results.json`` and marks ``OUT`` with a
+``.costformer-demo`` file: a later demo into the same ``OUT`` deletes those three first (so it never
+scores a depth map or ground truth left by the first); anything else in ``OUT`` is left alone. An
+``OUT`` holding any of the three without the marker (nor the ``results.json`` of an older demo) is
+refused rather than deleted.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import shutil
 import time
 
 import numpy as np
-import torch
 
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
 DEMO_SEED = 4_242_424  # far from the training (seed * 100003 + i) and held-out (900000 + i) seeds
+MARKER = ".costformer-demo"  # in OUT: the demo wrote OUT's scene/, fused.ply and results.json
+OUTPUTS = ("scene", "fused.ply", "results.json")
+_RESULT_KEYS = {"checkpoint", "device", "scene", "depth", "points", "fusion", "seconds"}
 
 
 def shipped_weights(model: str) -> str:
+    """The shipped weights file of ``model``; ``ValueError`` (the CLI's error line) when there is none."""
     path = os.path.join(WEIGHTS_DIR, f"{model}.pt")
     if not os.path.isfile(path):
         have = sorted(f[:-3] for f in os.listdir(WEIGHTS_DIR) if f.endswith(".pt")) if os.path.isdir(WEIGHTS_DIR) else []
-        raise SystemExit(f"demo: no shipped weights for {model!r} at {path} (shipped: {have or 'none'}); "
+        raise ValueError(f"no shipped weights for {model!r} at {path} (shipped: {', '.join(have) or 'none'}); "
                          f"pass --checkpoint, or train some with `costformer train`")
     return path
+
+
+def _written_by_demo(out: str) -> bool:
+    """``out`` holds a demo's outputs: its marker, or the ``results.json`` of a demo from before the marker."""
+    if os.path.isfile(os.path.join(out, MARKER)):
+        return True
+    try:
+        with open(os.path.join(out, "results.json"), encoding="utf-8") as f:
+            result = json.load(f)
+    except (OSError, ValueError):
+        return False
+    return isinstance(result, dict) and _RESULT_KEYS <= set(result)
+
+
+def prepare_out(out: str) -> list[str]:
+    """Make ``out`` ready for a demo (module doc): delete a previous demo's outputs, refuse anyone else's.
+    Returns the names deleted."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out} is a file, not a folder")
+    present = [n for n in OUTPUTS if os.path.lexists(os.path.join(out, n))]
+    scene = os.path.join(out, "scene")
+    if present == ["scene"] and os.path.isdir(scene) and not os.path.islink(scene) and not os.listdir(scene):
+        present = []  # an empty folder holds nothing to score
+    if present and not _written_by_demo(out):
+        raise ValueError(f"--out {out} holds {', '.join(present)} but no {MARKER} file: not the output of a demo, so "
+                         f"the demo neither deletes nor mixes into it; give another --out (or delete them)")
+    for name in present:
+        path = os.path.join(out, name)
+        if os.path.isdir(path) and not os.path.islink(path):
+            shutil.rmtree(path)
+        else:
+            os.remove(path)
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, MARKER), "w", encoding="utf-8") as f:
+        f.write("written by costformer demo: its scene/, fused.ply and results.json are deleted by the next demo "
+                "into this folder\n")
+    return present
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,7 +92,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rig", choices=["fixed", "random"],
                    help="scene cameras (costformer render --rig; default: the rig the weights were trained on)")
     p.add_argument("--tau", type=float, nargs="+", default=[1.0, 2.0], help="F-score thresholds in mm (default 1 2)")
-    p.add_argument("--device", help="torch device (default cuda when available, else cpu)")
+    p.add_argument("--device", help="cpu, cuda or cuda:N (default cuda when available, else cpu)")
 
 
 def run(args) -> int:
@@ -59,7 +106,9 @@ def run(args) -> int:
     from .eval.metrics import dtu_metrics, fscore
     from .eval.ply import read_points
 
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    from .train import parse_device
+
+    device = str(parse_device(args.device))  # a bad --device fails before anything is rendered
     ckpt = args.checkpoint or shipped_weights(args.model)
     blob = load_checkpoint(ckpt)
     trained = (blob.get("trained") or {}).get("train_config") or blob.get("train_config") or {}
@@ -68,6 +117,9 @@ def run(args) -> int:
     args.rig = args.rig or trained.get("rig", "fixed")  # runs from before --rig trained on the fixed rig
     scene = os.path.join(args.out, "scene")
     times = {}
+    deleted = prepare_out(args.out)
+    if deleted:
+        print(f"deleted the previous demo's {', '.join(deleted)} in {args.out}")
 
     t = time.time()
     info = write_scene(scene, seed=args.seed, num_views=args.views, width=args.width, height=args.height, kind=args.kind,

@@ -42,9 +42,36 @@ def test_demo_pipeline_with_a_given_checkpoint(tmp_path):
     assert (out / "fused.ply").is_file()
 
 
-def test_demo_without_weights_says_what_to_do(tmp_path):
-    with pytest.raises(SystemExit, match="no shipped weights for 'no-such-model'"):
-        cli.main(["demo", "--out", str(tmp_path), "--model", "no-such-model"])
+def test_demo_without_weights_or_with_a_bad_device_says_what_to_do(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert cli.main(["demo", "--out", str(out), "--model", "no-such-model"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("costformer demo: error: no shipped weights for 'no-such-model'") and "--checkpoint" in err
+    for device, needle in (("gpu", "'gpu' is not a device"), ("mps", "not mps")):
+        assert cli.main(["demo", "--out", str(out), "--device", device]) == 2
+        assert needle in capsys.readouterr().err
+    assert not out.exists()  # refused before rendering anything
+
+
+def test_a_second_demo_replaces_the_first_and_a_foreign_folder_is_refused(tmp_path, capsys):
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, build_model("patchmatchnet"), "patchmatchnet", {}, train_config={"width": 64, "height": 48})
+    out = tmp_path / "demo"
+    run = ["demo", "--out", str(out), "--checkpoint", str(ckpt), "--num-views", "3"]
+    assert cli.main([*run, "--views", "5"]) == 0
+    (out / "notes.txt").write_text("mine")
+    assert cli.main([*run, "--views", "3"]) == 0
+    assert "deleted the previous demo's scene, fused.ply, results.json" in capsys.readouterr().out
+    res = json.loads((out / "results.json").read_text())
+    assert res["depth"]["views"] == 3 and res["scene"]["num_views"] == 3  # not the first demo's 5 depth maps
+    assert sorted(os.listdir(out / "scene" / "depth")) == [f"{v:08d}.pfm" for v in range(3)]
+    assert (out / "notes.txt").read_text() == "mine"  # only the demo's own outputs go
+    foreign = tmp_path / "project"
+    (foreign / "scene").mkdir(parents=True)
+    (foreign / "scene" / "pair.txt").write_text("mine")
+    assert cli.main(["demo", "--out", str(foreign), "--checkpoint", str(ckpt), "--views", "3"]) == 2
+    assert "holds scene but no .costformer-demo file" in capsys.readouterr().err
+    assert (foreign / "scene" / "pair.txt").read_text() == "mine"
 
 
 SHIPPED = [m for m in ("patchmatchnet", "costformer-patchmatchnet") if os.path.isfile(os.path.join(WEIGHTS_DIR, f"{m}.pt"))]
