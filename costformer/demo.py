@@ -106,7 +106,7 @@ def run(args) -> int:
     from .eval.metrics import dtu_metrics, fscore
     from .eval.ply import read_points
 
-    from .train import parse_device
+    from .devices import parse_device
 
     device = str(parse_device(args.device))  # a bad --device fails before anything is rendered
     ckpt = args.checkpoint or shipped_weights(args.model)

@@ -72,6 +72,7 @@ import torch
 import torch.distributed as dist
 
 from .checkpoint import CheckpointError, checkpoint_temp_files, load_checkpoint, save_checkpoint
+from .devices import parse_device
 from .models import build_model
 from .models.window_report import record_windows, unshifted_warning
 
@@ -213,29 +214,6 @@ class Dist:
     @property
     def main(self) -> bool:
         return self.rank == 0
-
-
-def parse_device(device: Optional[str], flag: str = "--device") -> torch.device:
-    """The ``torch.device`` of a ``--device`` value: ``None`` is cuda when available, else cpu; ``cpu``,
-    ``cuda`` and ``cuda:N`` are taken as given. ``ValueError`` for any other value (``gpu``, ``CUDA``,
-    ``mps``: this package runs on CPUs and CUDA GPUs), for CUDA on a torch or machine without it, and
-    for a CUDA index past the last GPU."""
-    if device is None:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(str(device).strip())
-    except (RuntimeError, ValueError, TypeError):
-        raise ValueError(f"{flag} {device!r} is not a device: give cpu, cuda or cuda:N") from None
-    if dev.type not in ("cpu", "cuda"):
-        raise ValueError(f"{flag} {device!r}: costformer runs on cpu or cuda (cuda:N), not {dev.type}")
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"{flag} {device!r}: CUDA is not available here (torch {torch.__version__}, "
-                             f"torch.cuda.is_available() is False); give --device cpu")
-        count = torch.cuda.device_count()
-        if dev.index is not None and dev.index >= count:
-            raise ValueError(f"{flag} {device!r}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
-    return dev
 
 
 def init_distributed(device: Optional[str] = None) -> Dist:

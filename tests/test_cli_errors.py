@@ -82,3 +82,11 @@ def test_interrupt_debug_and_internal_bugs(capsys, monkeypatch):
     monkeypatch.setattr(summary, "run", bug)
     with pytest.raises(IndexError):
         cli.main(["params"])
+
+
+def test_bad_devices_of_infer(capsys, scene, tmp_path):
+    base = ["infer", str(scene), "--model", "patchmatchnet", "--convention", "mvsnet", "--out", str(tmp_path)]
+    user_error(capsys, base + ["--device", "gpu"], "'gpu'", "cpu, cuda or cuda:N")
+    if not __import__("torch").cuda.is_available():
+        user_error(capsys, base + ["--device", "cuda"], "CUDA is not available")
+    assert not (tmp_path / "depth").exists()  # refused before any work

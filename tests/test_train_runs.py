@@ -260,7 +260,8 @@ def test_nonfinite_gradients_skip_the_update_and_never_reach_a_checkpoint(tmp_pa
 
 
 def test_device_index_is_kept_in_one_process(monkeypatch):
-    from costformer.train import init_distributed, parse_device
+    from costformer.devices import parse_device
+    from costformer.train import init_distributed
 
     monkeypatch.delenv("WORLD_SIZE", raising=False)
     monkeypatch.delenv("LOCAL_RANK", raising=False)

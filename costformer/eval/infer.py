@@ -143,7 +143,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from ..checkpoint import load_model
 
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    from ..devices import parse_device
+
+    device = str(parse_device(args.device))  # a bad --device fails before the model is loaded
     if args.checkpoint:
         model = load_model(args.checkpoint, map_location="cpu")
     else:
