@@ -21,8 +21,8 @@ one-time warning), so one switch serves a whole model whose ops have different f
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import os
-import threading
 import warnings
 from dataclasses import dataclass
 from typing import Callable, Optional
@@ -30,7 +30,9 @@ from typing import Callable, Optional
 BACKENDS = ("auto", "reference", "triton", "cuda")
 ENV_VAR = "COSTFORMER_BACKEND"
 
-_state = threading.local()
+# The backend set in code: a context variable, so each thread (which starts without one) and each
+# asyncio task (which starts with a copy of its creator's) has its own.
+_override: contextvars.ContextVar[Optional[str]] = contextvars.ContextVar("costformer_backend", default=None)
 
 
 class BackendUnavailable(RuntimeError):
@@ -61,7 +63,7 @@ def _check(name: str) -> str:
 
 def get_backend() -> str:
     """The backend requested now (``auto`` unless code or the environment says otherwise)."""
-    override = getattr(_state, "backend", None)
+    override = _override.get()
     if override is not None:
         return override
     env = os.environ.get(ENV_VAR)
@@ -74,32 +76,38 @@ def get_backend() -> str:
 
 
 def set_backend(name: Optional[str]) -> None:
-    """Set the backend for this thread; ``None`` returns to the environment / ``auto``."""
-    _state.backend = None if name is None else _check(name)
+    """Set the backend for this thread (or asyncio task); ``None`` returns to the environment / ``auto``."""
+    _override.set(None if name is None else _check(name))
 
 
 class use_backend(contextlib.ContextDecorator):
     """Context manager: run the enclosed ops with backend ``name`` (``with use_backend("triton"): ...``).
 
     Called without ``with`` it does nothing, so an object dropped without ever being entered warns
-    (``set_backend(name)`` is the statement form)."""
+    (``set_backend(name)`` is the statement form). The backend it sets is its thread's (or asyncio
+    task's) alone; as a decorator each call enters a fresh copy, so calls in several threads at
+    once each restore their own backend."""
 
     def __init__(self, name: str):
         self.name = _check(name)  # (a refused name leaves no _entered: nothing to warn about)
-        self._previous: list = []
+        self._tokens: list = []
         self._entered = False
 
     def __enter__(self) -> None:
         self._entered = True
-        self._previous.append(getattr(_state, "backend", None))
-        set_backend(self.name)
+        self._tokens.append(_override.set(self.name))
 
     def __exit__(self, *exc) -> None:
-        _state.backend = self._previous.pop()
+        _override.reset(self._tokens.pop())
 
-    def __call__(self, func):  # as a decorator: each call of ``func`` enters it
+    def __call__(self, func):  # as a decorator: each call of ``func`` enters a fresh copy
         self._entered = True
         return super().__call__(func)
+
+    def _recreate_cm(self):
+        fresh = use_backend(self.name)
+        fresh._entered = True
+        return fresh
 
     def __del__(self):
         if not getattr(self, "_entered", True):

@@ -33,3 +33,49 @@ def test_with_nesting_reuse_and_decorator_do_not_warn():
         del cm, inside
     with pytest.raises(ValueError, match="unknown costformer backend"):
         use_backend("bogus")
+
+
+def test_use_backend_is_per_thread_and_per_task_even_as_a_shared_decorator():
+    """One decorated function called from two threads at once: each thread sees and restores its own
+    backend. An asyncio task that sets none does not see another task's ``with use_backend``."""
+    import asyncio
+    import threading
+
+    from costformer.backend import get_backend, set_backend, use_backend
+
+    inside = threading.Barrier(2)
+    seen, after = {}, {}
+
+    @use_backend("reference")
+    def work(name):
+        seen[name] = get_backend()
+        inside.wait(timeout=10)  # both threads inside the decorated call at once
+
+    def thread(name, own):
+        set_backend(own)
+        work(name)
+        after[name] = get_backend()
+
+    a = threading.Thread(target=thread, args=("a", "triton"))
+    b = threading.Thread(target=thread, args=("b", None))
+    a.start(), b.start()
+    a.join(), b.join()
+    assert seen == {"a": "reference", "b": "reference"} and after == {"a": "triton", "b": "auto"}
+
+    async def holder(ready, done):
+        with use_backend("cuda"):
+            ready.set()
+            await done.wait()
+            return get_backend()
+
+    async def other(ready, done):
+        await ready.wait()
+        got = get_backend()
+        done.set()
+        return got
+
+    async def main():
+        ready, done = asyncio.Event(), asyncio.Event()
+        return await asyncio.gather(holder(ready, done), other(ready, done))
+
+    assert asyncio.run(main()) == ["cuda", "auto"] and get_backend() == "auto"
