@@ -40,7 +40,7 @@ sys.path.insert(0, ROOT)
 
 from costformer.checkpoint import load_checkpoint, load_model, save_checkpoint  # noqa: E402
 from costformer.data import MVSSceneDataset  # noqa: E402
-from costformer.data.synthetic import write_scene  # noqa: E402
+from costformer.data.synthetic import is_current_scene, write_scene  # noqa: E402
 from costformer.eval.metrics import DepthMetrics  # noqa: E402
 
 HELD_OUT_SEED = 900_000  # training scenes use seeds seed * 100003 + i; these never collide
@@ -52,7 +52,7 @@ def held_out_scenes(root: str, count: int, views: int, width: int, height: int, 
     for i in range(count):
         kind = "repetitive" if i % 2 else "mixed"
         d = os.path.join(root, f"heldout{i:03d}_{kind}_{width}x{height}{tag}")
-        if not os.path.isfile(os.path.join(d, "scene.json")):
+        if not is_current_scene(d):
             write_scene(d, seed=HELD_OUT_SEED + i, num_views=views, width=width, height=height, kind=kind, rig=rig)
         out.append((d, kind))
     return out

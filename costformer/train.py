@@ -252,12 +252,14 @@ def synthetic_scene_dirs(cache: str, count: int, seed: int, views: int, width: i
     that seed (:func:`~costformer.data.synthetic.random_rig`), ``"fixed"`` puts every scene on the
     rig of ``costformer render``; ``workers`` > 1 renders in parallel processes.
     """
+    from .data.synthetic import is_current_scene
+
     dirs, jobs = [], []
     tag = "" if rig == "fixed" else f"_{rig}rig"
     for i in range(count):
         kind = "repetitive" if i % 2 else "mixed"
         d = os.path.join(cache, f"scene{seed:04d}_{i:04d}_{kind}_{views}v_{width}x{height}{tag}")
-        if not os.path.isfile(os.path.join(d, "scene.json")):  # scene.json is written last
+        if not is_current_scene(d):  # complete (scene.json is written last) and of this generator version
             jobs.append((d, seed * 100003 + i, views, width, height, kind, rig))
         dirs.append(d)
     if workers > 1 and len(jobs) > 1:

@@ -105,7 +105,7 @@ def test_scene_files_deterministic_and_consistent(tmp_path):
 
 
 def test_gt_visibility_matches_ray_casting():
-    """A GT sample is marked visible in a view exactly when it faces it and is the first hit of the ray."""
+    """A GT sample is marked visible in a view exactly when it is not edge-on and is the first hit of the ray."""
     scene = S.random_scene(2)
     cams = S.ring_cameras(3, 160, 128, scene.center)
     pts, nrm, _ = S.surface_samples(scene, 0.05, 2)
@@ -115,7 +115,7 @@ def test_gt_visibility_matches_ray_casting():
         inside = (uv[:, 0] > 1) & (uv[:, 0] < 158) & (uv[:, 1] > 1) & (uv[:, 1] < 126) & (z > 0)
         t, _ = S.cast(scene, cam.center, pts - cam.center)  # t = 1 at the sample itself
         unoccluded = t > 1 - 1e-6
-        facing = np.einsum("ij,ij->i", nrm, cam.center - pts) > 0
+        facing = np.einsum("ij,ij->i", nrm, cam.center - pts) != 0  # either side: surfaces are two-sided
         assert unoccluded[vis[v]].all()
         assert not (unoccluded & inside & facing & ~vis[v]).any()
         # and the depth map agrees: visible samples sit on the rendered surface at their pixel
@@ -123,6 +123,34 @@ def test_gt_visibility_matches_ray_casting():
         x, y = np.rint(uv[vis[v], 0]).astype(int), np.rint(uv[vis[v], 1]).astype(int)
         assert np.median(np.abs(dep[y, x] - z[vis[v]]) / z[vis[v]]) < 5e-3
     assert vis.any(1).all() and not vis.all()
+
+
+def test_a_panel_seen_from_behind_is_seen_and_old_caches_are_stale(tmp_path):
+    """The renderer draws a standing panel from both sides, so its samples count as seen from behind
+    too (generator version 2); a cached scene of another version is not current."""
+    import json
+
+    base = S.random_scene(0)
+    panel = S.Rect([0.0, 0, 0], [1, 0, 0], [0, 0, 1], 40, 30, base.shapes[0].material)  # normal a1 x a2 = -y
+    scene = S.Scene([panel], base.light, base.sky, np.zeros(3), 100.0)
+    cams = [S.look_at([0.0, y, 20.0], np.zeros(3), 160, 128, 50.0) for y in (-300.0, 300.0)]  # front, behind
+    pts, nrm = panel.sample(np.random.default_rng(0), 0.05)
+    sides = [np.sign(np.einsum("ij,ij->i", nrm, c.center - pts)).mean() for c in cams]
+    assert min(sides) < 0 < max(sides)  # one camera in front of the panel, one behind it
+    vis = S.visibility(scene, pts, nrm, cams, [(160, 128)] * 2)
+    for v, cam in enumerate(cams):
+        dep = S.render(scene, cam, 160, 128, shadows=False)["depth"]
+        uv, z = cam.project(pts)
+        assert vis[v].mean() > 0.5 and (dep > 0).any()
+        x, y = np.rint(uv[vis[v], 0]).astype(int), np.rint(uv[vis[v], 1]).astype(int)
+        assert np.median(np.abs(dep[y, x] - z[vis[v]]) / z[vis[v]]) < 5e-3
+    d = tmp_path / "s"
+    S.write_scene(d, seed=1, num_views=3, width=48, height=40)
+    assert json.loads((d / "scene.json").read_text())["generator"] == S.GENERATOR_VERSION and S.is_current_scene(d)
+    meta = json.loads((d / "scene.json").read_text())
+    del meta["generator"]  # a scene of version 1
+    (d / "scene.json").write_text(json.dumps(meta))
+    assert not S.is_current_scene(d) and not S.is_current_scene(tmp_path / "missing")
 
 
 def test_textures_varied_and_repetitive_ones_periodic():

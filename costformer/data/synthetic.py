@@ -11,7 +11,12 @@ per-view gain/offset (the brightness change between views) and sensor noise, see
 ``supersample`` averages colour over sub-pixel rays (depth stays the centre ray's).
 The depth range written to the cams is the scene's: min/max rendered depth over all views × 0.95 / 1.05
 (one range for every view, as DTU has). ``pair.txt`` uses the colmap2mvsnet view-selection score on the
-ground-truth surface samples. Everything is deterministic given the seed.
+ground-truth surface samples. Surfaces are two-sided, as the renderer shades them (a standing
+panel seen from behind is in the depth maps, so its samples count as seen in the ground-truth cloud
+and in the view selection). Everything is deterministic given the seed and :data:`GENERATOR_VERSION`
+(recorded in ``scene.json``): version 1, before 2026-12-18, counted a panel's samples as seen only
+from its front, with other ``pair.txt`` scores and a sparser ``gt_points.ply`` (images, depth maps,
+masks and cameras are the same in both).
 
 Layouts: :func:`write_scene` (evaluation layout ``images/ cams/ pair.txt`` + ``depths/*.pfm``,
 ``masks/*.png``, ``gt_points.ply``, ``scene.json``) and :func:`write_dtu_train` (the DTU training layout
@@ -36,6 +41,20 @@ from .view_selection import pair_scores, select_views
 
 EPS = 1e-6
 NUM_DEPTH = 192
+GENERATOR_VERSION = 2  # what a scene.json of this code records; caches of another version are re-rendered
+
+
+def is_current_scene(scene_dir) -> bool:
+    """Whether ``scene_dir`` holds a complete scene (``scene.json`` is written last) of this
+    :data:`GENERATOR_VERSION` (a ``scene.json`` without the field is version 1)."""
+    path = os.path.join(os.fspath(scene_dir), "scene.json")
+    if not os.path.isfile(path):
+        return False
+    try:
+        with open(path) as f:
+            return json.load(f).get("generator", 1) == GENERATOR_VERSION
+    except (OSError, ValueError):
+        return False
 
 
 def _dot(a, b):
@@ -479,11 +498,13 @@ def surface_samples(scene: Scene, density: float, seed: int):
 
 
 def visibility(scene: Scene, points, normals, cams, sizes) -> np.ndarray:
-    """``[V, P]`` bool: the point faces camera v, projects inside its ``(W, H)`` image, and the ray
-    from the camera centre to it hits nothing before it (exact, by ray casting)."""
+    """``[V, P]`` bool: the point's surface is not seen edge-on from camera v, the point projects
+    inside its ``(W, H)`` image, and the ray from the camera centre to it hits nothing before it
+    (exact, by ray casting). Either side of a surface counts, as the renderer draws both: a closed
+    shape hides its far side by the ray cast, a standing panel seen from behind is seen."""
     vis = np.zeros((len(cams), len(points)), bool)
     for v, (cam, (w, h)) in enumerate(zip(cams, sizes)):
-        facing = _dot(normals, cam.center - points) > 0
+        facing = _dot(normals, cam.center - points) != 0
         uv, z = cam.project(points)
         cand = np.flatnonzero(facing & (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5))
         t, _ = cast(scene, cam.center, points[cand] - cam.center)  # t = 1 at the point itself
@@ -594,6 +615,7 @@ def write_scene(
         "layout": "eval", "seed": seed, "num_views": num_views, "width": width, "height": height, "cameras": rig.cameras,
         "rig": rig.describe(),
         "depth_min": dmin, "depth_max": dmax, "depth_num": NUM_DEPTH, "gt_points": int(keep.sum()), "gt_density": gt_density,
+        "generator": GENERATOR_VERSION,
         "scene": scene.describe(),
     }
     write_text(os.path.join(out_dir, "scene.json"), json.dumps(summary, indent=1))
