@@ -76,7 +76,8 @@ def view_weighted_correlation_reference(ref_feat, src_feats, src_projs, ref_proj
 
     Args: ``ref_feat`` ``[B, C, H, W]``; ``src_feats`` ``[B, V, C, Hs, Ws]``; ``src_projs``
     ``[B, V, 4, 4]``; ``ref_proj`` ``[B, 4, 4]``; ``depth`` ``[B, D, H, W]``; ``view_weights``
-    ``[B, V, H, W]``. Returns ``[B, G, D, H, W]``.
+    ``[B, V, H, W]``. Returns ``[B, G, D, H, W]`` in the features' dtype; the sums are accumulated
+    in float32 for 16-bit features, as :func:`variance_cost_reference` does.
     """
     if src_feats.dim() != 5 or src_projs.dim() != 4 or view_weights.dim() != 4:
         raise ValueError("src_feats [B,V,C,Hs,Ws], src_projs [B,V,4,4] and view_weights [B,V,H,W] expected")
@@ -85,14 +86,15 @@ def view_weighted_correlation_reference(ref_feat, src_feats, src_projs, ref_proj
         raise ValueError(
             f"{n_views} source views but {src_projs.shape[1]} projections and {view_weights.shape[1]} view weights"
         )
+    acc = torch.float32 if ref_feat.dtype in (torch.float16, torch.bfloat16) else ref_feat.dtype
     total = 0.0
     weight_sum = 0.0
     for i in range(n_views):
         sim = group_correlation_reference(ref_feat, src_feats[:, i], src_projs[:, i], ref_proj, depth, groups)
-        wgt = view_weights[:, i].unsqueeze(1).unsqueeze(1).to(sim.dtype)  # [B, 1, 1, H, W]
-        total = total + sim * wgt
+        wgt = view_weights[:, i].unsqueeze(1).unsqueeze(1).to(acc)  # [B, 1, 1, H, W]
+        total = total + sim.to(acc) * wgt
         weight_sum = weight_sum + wgt
-    return total / (weight_sum + VIEW_WEIGHT_EPS)
+    return (total / (weight_sum + VIEW_WEIGHT_EPS)).to(ref_feat.dtype)
 
 
 
