@@ -21,8 +21,8 @@ one-time warning), so one switch serves a whole model whose ops have different f
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import os
+import threading
 import warnings
 from dataclasses import dataclass
 from typing import Callable, Optional
@@ -30,9 +30,9 @@ from typing import Callable, Optional
 BACKENDS = ("auto", "reference", "triton", "cuda")
 ENV_VAR = "COSTFORMER_BACKEND"
 
-# The backend set in code: a context variable, so each thread (which starts without one) and each
-# asyncio task (which starts with a copy of its creator's) has its own.
-_override: contextvars.ContextVar[Optional[str]] = contextvars.ContextVar("costformer_backend", default=None)
+# The backend set in code, per thread. (A thread-local rather than a contextvars.ContextVar, which
+# torch.compile cannot trace: asyncio tasks of one thread share it.)
+_state = threading.local()
 
 
 class BackendUnavailable(RuntimeError):
@@ -63,7 +63,7 @@ def _check(name: str) -> str:
 
 def get_backend() -> str:
     """The backend requested now (``auto`` unless code or the environment says otherwise)."""
-    override = _override.get()
+    override = getattr(_state, "backend", None)
     if override is not None:
         return override
     env = os.environ.get(ENV_VAR)
@@ -76,29 +76,30 @@ def get_backend() -> str:
 
 
 def set_backend(name: Optional[str]) -> None:
-    """Set the backend for this thread (or asyncio task); ``None`` returns to the environment / ``auto``."""
-    _override.set(None if name is None else _check(name))
+    """Set the backend for this thread; ``None`` returns to the environment / ``auto``."""
+    _state.backend = None if name is None else _check(name)
 
 
 class use_backend(contextlib.ContextDecorator):
     """Context manager: run the enclosed ops with backend ``name`` (``with use_backend("triton"): ...``).
 
     Called without ``with`` it does nothing, so an object dropped without ever being entered warns
-    (``set_backend(name)`` is the statement form). The backend it sets is its thread's (or asyncio
-    task's) alone; as a decorator each call enters a fresh copy, so calls in several threads at
-    once each restore their own backend."""
+    (``set_backend(name)`` is the statement form). The backend it sets is its thread's alone (asyncio
+    tasks of one thread share it); as a decorator each call enters a fresh copy, so calls in several
+    threads at once each restore their own backend."""
 
     def __init__(self, name: str):
         self.name = _check(name)  # (a refused name leaves no _entered: nothing to warn about)
-        self._tokens: list = []
+        self._previous: list = []
         self._entered = False
 
     def __enter__(self) -> None:
         self._entered = True
-        self._tokens.append(_override.set(self.name))
+        self._previous.append(getattr(_state, "backend", None))
+        set_backend(self.name)
 
     def __exit__(self, *exc) -> None:
-        _override.reset(self._tokens.pop())
+        _state.backend = self._previous.pop()
 
     def __call__(self, func):  # as a decorator: each call of ``func`` enters a fresh copy
         self._entered = True

@@ -35,10 +35,9 @@ def test_with_nesting_reuse_and_decorator_do_not_warn():
         use_backend("bogus")
 
 
-def test_use_backend_is_per_thread_and_per_task_even_as_a_shared_decorator():
+def test_use_backend_is_per_thread_even_as_a_shared_decorator():
     """One decorated function called from two threads at once: each thread sees and restores its own
-    backend. An asyncio task that sets none does not see another task's ``with use_backend``."""
-    import asyncio
+    backend."""
     import threading
 
     from costformer.backend import get_backend, set_backend, use_backend
@@ -61,21 +60,3 @@ def test_use_backend_is_per_thread_and_per_task_even_as_a_shared_decorator():
     a.start(), b.start()
     a.join(), b.join()
     assert seen == {"a": "reference", "b": "reference"} and after == {"a": "triton", "b": "auto"}
-
-    async def holder(ready, done):
-        with use_backend("cuda"):
-            ready.set()
-            await done.wait()
-            return get_backend()
-
-    async def other(ready, done):
-        await ready.wait()
-        got = get_backend()
-        done.set()
-        return got
-
-    async def main():
-        ready, done = asyncio.Event(), asyncio.Event()
-        return await asyncio.gather(holder(ready, done), other(ready, done))
-
-    assert asyncio.run(main()) == ["cuda", "auto"] and get_backend() == "auto"
