@@ -127,7 +127,8 @@ def test_a_nonfinite_loss_on_one_rank_stops_every_rank(tmp_path, cache):
            "--master_port", str(_free_port()), str(script), "train", "--device", "cpu", "--model", "patchmatchnet",
            "--out", str(out), "--cache", str(cache), "--steps", "3", "--checkpoint-every", "1", *TINY]
     res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
-    errors = [line for line in res.stderr.splitlines() if line.startswith("costformer train: error: ")]
+    # one error per rank; the two processes share stderr, so their lines may run into each other
+    errors = res.stderr.split("costformer train: error: ")[1:]
     assert res.returncode != 0 and len(errors) == 2, res.stderr[-3000:]  # both ranks stop, neither waits for the other
     assert all("step 2: the loss is not finite on 1 of 2 ranks" in e and "(step 1)" in e for e in errors), errors
     assert load_checkpoint(out / "last.pt")["step"] == 1
