@@ -229,7 +229,7 @@ def main():
                          "(output included); err_* are relative L2 errors vs a float64 reference; "
                          "floor = what the op reads (ref, the source views it uses, depth, the weights where "
                          "it weights views) once + output written once over copy bandwidth; fwd+bwd adds those "
-                         "reads again, the incoming gradient (and the output for view_weighted) and the gradients",
+                         "reads again, the incoming gradient and the gradients written (the output is not needed)",
                    results=results)
         out_path.write_text(json.dumps(doc, indent=1))
         if os.environ.get("OUT"):
@@ -266,7 +266,7 @@ def main():
             reads = nbytes(base["ref"]) + srcs_used + nbytes(base["depth"]) + weights_used
             grads_written = nbytes(base["ref"]) + srcs_used + weights_used
             floor_fwd = (reads + out_bytes) / bw
-            floor_bwd = floor_fwd + (reads + out_bytes * (2 if op == "view_weighted" else 1) + grads_written) / bw
+            floor_bwd = floor_fwd + (reads + out_bytes + grads_written) / bw  # the backward needs no output
             gout = torch.randn(out_shape, device=device, dtype=dtype)
             entry = dict(case=name, op=op, dtype=dname, shape=dict(zip("CGD", case[3:6])),
                          hw=[IMG_H // case[2], IMG_W // case[2]], views=N_VIEWS,

@@ -90,13 +90,12 @@ void corr_forward(const at::Tensor& ref, const at::Tensor& src, const at::Tensor
            "corr_forward");
 }
 
-void corr_backward(const at::Tensor& gout, const at::Tensor& out, const at::Tensor& ref,
-                   const at::Tensor& src, const at::Tensor& proj, const at::Tensor& depth,
+void corr_backward(const at::Tensor& gout, const at::Tensor& ref, const at::Tensor& src,
+                   const at::Tensor& proj, const at::Tensor& depth,
                    const c10::optional<at::Tensor>& weights, at::Tensor& gref, at::Tensor& gsrc,
                    const c10::optional<at::Tensor>& gw, int64_t groups, int64_t vsplit,
                    int64_t dchunk, bool channels_last_grad, int64_t stream) {
   check(gout, "grad_out", ref, true);
-  check(out, "out", ref, true);
   check(ref, "ref_feat", ref, true);
   check(src, "src_feats", ref, true);
   check_grad_ref(gref, ref, is_split(vsplit, dchunk, src.size(1), depth.size(1)));
@@ -114,7 +113,7 @@ void corr_backward(const at::Tensor& gout, const at::Tensor& out, const at::Tens
     w = weights->data_ptr<float>();
     gwp = gw->data_ptr<float>();
   }
-  check_rc(costformer::corr_backward(dtype_code(ref), gout.data_ptr(), out.data_ptr(), ref.data_ptr(),
+  check_rc(costformer::corr_backward(dtype_code(ref), gout.data_ptr(), ref.data_ptr(),
                                      src.data_ptr(), proj.data_ptr<float>(), depth.data_ptr<float>(), w,
                                      gref.data_ptr(), gsrc.data_ptr<float>(), gwp, ref.size(0), ref.size(1),
                                      ref.size(2), ref.size(3), src.size(3), src.size(4), depth.size(1),

@@ -6,7 +6,8 @@
 // float32 (rows of (src_proj @ inv(ref_proj))[:3,:4]), 16-byte aligned; depth [B,D,H,W], weights [B,V,H,W]
 // float32; out [B,G,D,H,W] (correlation) or [B,C,D,H,W] (variance) in the feature dtype.
 // Gradients: gsrc float32 (zero-initialised by the caller, accumulated with atomicAdd), gw
-// partials float32 [G,B,V,H,W]. The backward passes run in splits (grid.y): the views one by one
+// partials float32 [G,B,V,H,W]: Σ_d ∂L/∂out·S_v / (Σ w + ε), from which the caller forms ∂L/∂w
+// (correlation_kernels.cu). The backward passes run in splits (grid.y): the views one by one
 // (vsplit, correlation only) and chunks of dchunk hypotheses. With one split gref is in the
 // feature dtype and stored (deterministic); with more, gref is float32, zero-initialised by the
 // caller and accumulated with atomicAdd, and so is gw when there is more than one chunk. With cl
@@ -26,7 +27,7 @@ int corr_forward(int dtype, const void* ref, const void* src, const float* proj,
                  const float* weights, void* out, int B, int C, int H, int W, int Hs, int Ws, int D,
                  int V, int G, int all_groups, void* stream);
 
-int corr_backward(int dtype, const void* gout, const void* out, const void* ref, const void* src,
+int corr_backward(int dtype, const void* gout, const void* ref, const void* src,
                   const float* proj, const float* depth, const float* weights, void* gref,
                   float* gsrc, float* gw, int B, int C, int H, int W, int Hs, int Ws, int D,
                   int V, int G, int vsplit, int dchunk, int cl, void* stream);

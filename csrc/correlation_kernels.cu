@@ -342,12 +342,16 @@ __global__ void __launch_bounds__(kThreads, 1) corr_fwd_allg_kernel(
 // a chunk of dchunk hypotheses. Unsplit (gridDim.y == 1) the thread owns its reference-feature
 // gradient and stores it in T (deterministic); split, the splits of a pixel add theirs into a
 // zero-initialised float32 buffer with atomicAdd, and so do the view-weight partials when the
-// hypotheses are chunked (more than one chunk). CL: the source-feature gradient is channels-last,
-// [B, V, Hs, Ws, C], scattered four channels per atomic (needs C / G a multiple of 4).
+// hypotheses are chunked (more than one chunk). The view-weight partial is
+// A_v = Σ_d ∂L/∂out_d · S_v,d / (Σ_u w_u + ε); the caller forms ∂L/∂w_v = A_v − Σ_u w̃_u A_u
+// (w̃_u = w_u / (Σ w + ε)), which is exact and never subtracts the rounded 16-bit output (where
+// the views agree, that subtraction left an error of the output's rounding; the output is not read).
+// CL: the source-feature gradient is channels-last, [B, V, Hs, Ws, C], scattered four channels
+// per atomic (needs C / G a multiple of 4).
 template <typename T, bool WEIGHTED, bool CL, int kMaxK>
 __global__ void __launch_bounds__(kThreads, 1) corr_bwd_kernel(
-    const T* __restrict__ gout, const T* __restrict__ out, const T* __restrict__ ref,
-    const T* __restrict__ src, const float* __restrict__ proj, const float* __restrict__ depth,
+    const T* __restrict__ gout, const T* __restrict__ ref, const T* __restrict__ src,
+    const float* __restrict__ proj, const float* __restrict__ depth,
     const float* __restrict__ weights, void* __restrict__ gref_out, float* __restrict__ gsrc,
     float* __restrict__ gw, int B, int C, int H, int W, int Hs, int Ws, int D, int V, int G,
     int vsplit, int dchunk) {
@@ -414,12 +418,12 @@ __global__ void __launch_bounds__(kThreads, 1) corr_bwd_kernel(
           scatter_cl(gp, cr, Ws, C, tk, cpg);
         }
       }
-      if (WEIGHTED) gwacc += go * (dot * inv_cpg - ld(out + oidx));
+      if (WEIGHTED) gwacc += go * dot;
     }
     if (WEIGHTED) {
       float* gwp = gw + (((long long)g * B + b) * V + v) * HW + p;
-      if (atomic_gw) atomicAdd(gwp, gwacc * inv_den);
-      else *gwp = gwacc * inv_den;
+      if (atomic_gw) atomicAdd(gwp, gwacc * (inv_cpg * inv_den));
+      else *gwp = gwacc * (inv_cpg * inv_den);
     }
   }
   if (atomic_gref) {
@@ -650,7 +654,7 @@ int corr_forward_t(const void* ref, const void* src, const float* proj, const fl
 }
 
 template <typename T>
-int corr_backward_t(const void* gout, const void* out, const void* ref, const void* src,
+int corr_backward_t(const void* gout, const void* ref, const void* src,
                     const float* proj, const float* depth, const float* weights, void* gref,
                     float* gsrc, float* gw, int B, int C, int H, int W, int Hs, int Ws, int D,
                     int V, int G, int vsplit, int dchunk, int cl, cudaStream_t s) {
@@ -658,8 +662,8 @@ int corr_backward_t(const void* gout, const void* out, const void* ref, const vo
   if (n == 0) return 0;
   const dim3 grid(blocks(n), (vsplit ? V : 1) * max(1, (D + dchunk - 1) / dchunk));
 #define COSTFORMER_CORR_BWD_ARGS                                                               \
-  (const T*)gout, (const T*)out, (const T*)ref, (const T*)src, proj, depth, weights, gref, gsrc, \
-      gw, B, C, H, W, Hs, Ws, D, V, G, vsplit, dchunk
+  (const T*)gout, (const T*)ref, (const T*)src, proj, depth, weights, gref, gsrc, gw, B, C, H, W, \
+      Hs, Ws, D, V, G, vsplit, dchunk
   const int cpg = C / G;
   if (weights && cl) launch_corr_bwd<T, true, true>(cpg, grid, s, COSTFORMER_CORR_BWD_ARGS);
   else if (weights) launch_corr_bwd<T, true, false>(cpg, grid, s, COSTFORMER_CORR_BWD_ARGS);
@@ -719,14 +723,14 @@ int corr_forward(int dtype, const void* ref, const void* src, const float* proj,
                       Ws, D, V, G, all_groups, (cudaStream_t)stream)
 }
 
-int corr_backward(int dtype, const void* gout, const void* out, const void* ref, const void* src,
+int corr_backward(int dtype, const void* gout, const void* ref, const void* src,
                   const float* proj, const float* depth, const float* weights, void* gref,
                   float* gsrc, float* gw, int B, int C, int H, int W, int Hs, int Ws, int D,
                   int V, int G, int vsplit, int dchunk, int cl, void* stream) {
   if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup || dchunk <= 0 || bad_geometry(proj, Hs, Ws))
     return (int)cudaErrorInvalidValue;
   if (cl && (C / G) % 4) return (int)cudaErrorInvalidValue;
-  COSTFORMER_DISPATCH(dtype, corr_backward_t, gout, out, ref, src, proj, depth, weights, gref,
+  COSTFORMER_DISPATCH(dtype, corr_backward_t, gout, ref, src, proj, depth, weights, gref,
                       gsrc, gw, B, C, H, W, Hs, Ws, D, V, G, vsplit, dchunk, cl, (cudaStream_t)stream)
 }
 

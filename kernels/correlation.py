@@ -128,12 +128,13 @@ def corr_fwd_kernel(ref_ptr, src_ptr, proj_ptr, depth_ptr, w_ptr, out_ptr,
 # backward: one program per (pixel block, group, batch), loops over views and hypotheses
 # --------------------------------------------------------------------------------------------
 @triton.jit
-def corr_bwd_kernel(gout_ptr, out_ptr, ref_ptr, src_ptr, proj_ptr, depth_ptr, w_ptr,
+def corr_bwd_kernel(gout_ptr, ref_ptr, src_ptr, proj_ptr, depth_ptr, w_ptr,
                     gref_ptr, gsrc_ptr, gw_ptr,
                     B, C, H, W, Hs, Ws, CPG, inv_cpg,
                     D: tl.constexpr, V: tl.constexpr, G: tl.constexpr, BLOCK_P: tl.constexpr,
                     BLOCK_K: tl.constexpr, WEIGHTED: tl.constexpr):
-    """gref (gather, deterministic), gsrc (float32 atomics), gw partials [G, B, V, HW]."""
+    """gref (gather, deterministic), gsrc (float32 atomics), gw partials [G, B, V, HW]:
+    Σ_d ∂L/∂out_d · S_v,d / (Σ w + ε), from which the caller forms ∂L/∂w (the output is not read)."""
     pid_p = tl.program_id(0)
     g = tl.program_id(1)
     b = tl.program_id(2).to(tl.int64)
@@ -181,9 +182,7 @@ def corr_bwd_kernel(gout_ptr, out_ptr, ref_ptr, src_ptr, proj_ptr, depth_ptr, w_
             s += w10[None, :] * tl.load(sb + a + Ws, mask=k10, other=0.0).to(tl.float32)
             s += w11[None, :] * tl.load(sb + a + Ws + 1, mask=k11, other=0.0).to(tl.float32)
             if WEIGHTED:
-                o = tl.load(out_ptr + oidx, mask=pm, other=0.0).to(tl.float32)
-                sim = tl.sum(ref * s, axis=0) * inv_cpg
-                gw += go * (sim - o)
+                gw += go * (tl.sum(ref * s, axis=0) * inv_cpg)
             gs = go * scale
             gref += gs[None, :] * s
             t = gs[None, :] * ref
@@ -325,9 +324,11 @@ def corr_forward(ref, srcs, proj, depth, weights, groups: int, block_p: int | No
     return out
 
 
-def corr_backward(gout, out, ref, srcs, proj, depth, weights, groups: int,
+def corr_backward(gout, ref, srcs, proj, depth, weights, groups: int,
                   block_p: int | None = None, num_warps: int = 4):
-    """-> (grad_ref [B,C,H,W] ref dtype, grad_srcs [B,V,C,Hs,Ws] f32, grad_w [B,V,H,W] f32 or None)."""
+    """-> (grad_ref [B,C,H,W] ref dtype, grad_srcs [B,V,C,Hs,Ws] f32, the view-weight partials
+    [B,V,H,W] f32 summed over groups, or None): ∂L/∂w is ``view_weight_grad(partials, weights)``
+    of ``costformer.ops.correlation``."""
     b, c, h, w = ref.shape
     v, hs, ws = srcs.shape[1], srcs.shape[3], srcs.shape[4]
     d = depth.shape[1]
@@ -339,7 +340,7 @@ def corr_backward(gout, out, ref, srcs, proj, depth, weights, groups: int,
     bk = _p2(cpg)
     bp = block_p or _block_p(bk, 1024)
     grid = (triton.cdiv(h * w, bp), groups, b)
-    corr_bwd_kernel[grid](gout, out, ref, srcs, proj, depth, weights if weighted else depth,
+    corr_bwd_kernel[grid](gout, ref, srcs, proj, depth, weights if weighted else depth,
                           gref, gsrc, gw,
                           b, c, h, w, hs, ws, cpg, 1.0 / cpg,
                           D=d, V=v, G=groups, BLOCK_P=bp, BLOCK_K=bk, WEIGHTED=weighted, num_warps=num_warps)

@@ -22,7 +22,7 @@ import torch
 
 from costformer import backend as bk
 from costformer.ops import correlation as corr
-from test_correlation_fused import check_against_reference, make_case, rel
+from test_correlation_fused import agreeing_views_weight_grad_error, check_against_reference, make_case, rel
 
 REPO = Path(__file__).resolve().parents[1]
 HOST = REPO / "tests" / "cuda_host"
@@ -32,7 +32,7 @@ _DTYPES = {torch.float32: 0, torch.bfloat16: 1, torch.float16: 2}
 _P, _I = ctypes.c_void_p, ctypes.c_int
 _SIGNATURES = {  # the C interface of tests/cuda_host/harness.cpp
     "cf_corr_forward": [_I] + [_P] * 6 + [_I] * 10,
-    "cf_corr_backward": [_I] + [_P] * 10 + [_I] * 12,
+    "cf_corr_backward": [_I] + [_P] * 9 + [_I] * 12,
     "cf_var_forward": [_I] + [_P] * 5 + [_I] * 8,
     "cf_var_backward": [_I] + [_P] * 7 + [_I] * 10,
 }
@@ -88,9 +88,9 @@ class HostExtension:
                                           _ptr(weights), _ptr(out), b, c, h, w, hs, ws, depth.shape[1], src.shape[1],
                                           groups, all_groups), "corr_forward")
 
-    def corr_backward(self, gout, out, ref, src, proj, depth, weights, gref, gsrc, gw, groups, vsplit, dchunk, cl,
+    def corr_backward(self, gout, ref, src, proj, depth, weights, gref, gsrc, gw, groups, vsplit, dchunk, cl,
                       stream):
-        self._check(proj, src.shape[3], src.shape[4], gout, out, ref, src, depth, weights, gref, gsrc, gw)
+        self._check(proj, src.shape[3], src.shape[4], gout, ref, src, depth, weights, gref, gsrc, gw)
         assert gsrc.dtype == torch.float32 and gsrc.numel() == src.numel()
         chunks = -(-depth.shape[1] // dchunk)
         if (src.shape[1] if vsplit else 1) * chunks == 1:  # unsplit: stored, not accumulated
@@ -98,7 +98,7 @@ class HostExtension:
         if gw is not None and chunks == 1:
             gw.fill_(float("nan"))
         b, c, h, w = ref.shape
-        self._rc(self.lib.cf_corr_backward(_DTYPES[ref.dtype], _ptr(gout), _ptr(out), _ptr(ref), _ptr(src),
+        self._rc(self.lib.cf_corr_backward(_DTYPES[ref.dtype], _ptr(gout), _ptr(ref), _ptr(src),
                                            _ptr(proj), _ptr(depth), _ptr(weights), _ptr(gref), _ptr(gsrc), _ptr(gw),
                                            b, c, h, w, src.shape[3], src.shape[4], depth.shape[1], src.shape[1],
                                            groups, vsplit, dchunk, int(cl)), "corr_backward")
@@ -185,6 +185,17 @@ def test_16bit_features(host_cuda, op, fwd, dtype):
     host_cuda.setenv("COSTFORMER_CORR_FWD", fwd)
     t, ref_t, g = _case((1, 2, 16, 2, 5, 6, 6, 5, 3), dtype)
     check_against_reference(op, t, g, "cuda", *TOL[dtype], ref_t=ref_t)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=str)
+@pytest.mark.parametrize("bwd", ["plain", "split"])
+def test_view_weight_gradient_where_views_agree(host_cuda, bwd, dtype):
+    """Where the views nearly agree the view-weight gradient keeps float32's accuracy in 16 bits
+    too, split or not: it is formed from the kernels' float32 partials, not from the stored
+    output (whose rounding gave a relative error of order 1 here)."""
+    host_cuda.setenv("COSTFORMER_CORR_BWD", bwd)
+    host_cuda.setattr(corr, "_BWD_TARGET_THREADS", 1 << 12)
+    assert agreeing_views_weight_grad_error("cuda", dtype, shape=(1, 3, 16, 4, 5, 6, 6, 5, 12)) < 1e-3
 
 
 def test_launchers_reject_what_the_kernels_cannot_take(host_lib):

@@ -109,6 +109,28 @@ def check_against_reference(op, t, groups, backend, tol_fwd, tol_bwd, ref_t=None
     return err
 
 
+def agreeing_views_weight_grad_error(backend, dtype, shape=(1, 3, 16, 4, 5, 6, 6, 5, 4)):
+    """Relative error of ``backend``'s view-weight gradient where the source views nearly agree (one
+    view plus 1 % noise, the same camera): the true gradient is small beside each view's term, so
+    an error of the output's 16-bit rounding (which a backward subtracting the stored output
+    makes) shows; the float64 reference runs on the same ``dtype``-valued inputs."""
+    b, v, c, g, h, w, hs, ws, d = shape
+    t = make_case(b, v, c, h, w, hs, ws, d)
+    t["srcs"] = t["srcs"][:, :1] + 0.01 * torch.randn_like(t["srcs"])
+    t["src_projs"] = t["src_projs"][:, :1].expand_as(t["src_projs"]).contiguous()
+    t["ref"], t["srcs"] = t["ref"].to(dtype), t["srcs"].to(dtype)
+    t["weights"].requires_grad_(True)
+    out = run_op("view_weighted", t, g, backend)
+    gout = torch.randn(out.shape).to(out.dtype)  # the reference gets the same rounded values
+    (gw,) = torch.autograd.grad(out, [t["weights"]], gout)
+    t64 = {k: x.detach().double() for k, x in t.items()}
+    t64["weights"].requires_grad_(True)
+    expect = run_op("view_weighted", t64, g, "reference")
+    (gw64,) = torch.autograd.grad(expect, [t64["weights"]], gout.double())
+    assert torch.isfinite(gw).all()
+    return rel(gw, gw64)
+
+
 CPU_SHAPES = [
     # b, v, c, g, h, w, hs, ws, d
     (2, 3, 8, 4, 5, 7, 6, 9, 3),   # odd sizes, batch 2, source larger than reference
@@ -127,6 +149,26 @@ def test_triton_interpreter_matches_reference(op, shape):
     inside = valid & (x > -1) & (x < ws) & (y > -1) & (y < hs)
     assert 0 < (~valid).sum() and 0 < (valid & ~inside).sum() and 0 < inside.sum()
     check_against_reference(op, t, g, "triton", 1e-5, 1e-5)
+
+
+@interp
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
+def test_triton_view_weight_gradient_where_views_agree(dtype):
+    """The view-weight gradient comes from float32 sums only (``corr.view_weight_grad``), never
+    from the stored 16-bit output: where the views nearly agree its error stays near float32's."""
+    assert agreeing_views_weight_grad_error("triton", dtype) < 1e-3
+
+
+def test_view_weight_grad_is_the_quotient_rule():
+    """``view_weight_grad`` of the kernels' partials is autograd's gradient of Σ w S / (Σ w + ε)."""
+    sims = torch.randn(2, 3, 4, 5, 6, 7, dtype=torch.float64)  # [B, V, G, D, H, W]
+    w = (torch.rand(2, 3, 6, 7, dtype=torch.float64) + 0.05).requires_grad_(True)
+    gout = torch.randn(2, 4, 5, 6, 7, dtype=torch.float64)
+    out = (sims * w[:, :, None, None]).sum(1) / (w.sum(1) + corr.VIEW_WEIGHT_EPS)[:, None, None]
+    (expect,) = torch.autograd.grad(out, [w], gout)
+    inv_den = 1 / (w.detach().sum(1, keepdim=True) + corr.VIEW_WEIGHT_EPS)
+    partials = (gout[:, None] * sims).sum((2, 3)) * inv_den
+    assert rel(corr.view_weight_grad(partials, w.detach()), expect) < 1e-12
 
 
 @interp
@@ -190,7 +232,7 @@ def test_registered_ops_refuse_inputs_that_disagree_in_shape():
         bwd = getattr(torch.ops.costformer, f"corr_bwd_{backend}")
         gout = torch.randn(2, 4, dep.shape[1], 4, 5)
         with pytest.raises(ValueError, match="gout"):
-            bwd(gout[:, :2], gout[:, :2], ref, srcs, proj, dep, w, 4)
+            bwd(gout[:, :2], ref, srcs, proj, dep, w, 4)
         with pytest.raises(ValueError, match="gout"):
             getattr(torch.ops.costformer, f"var_bwd_{backend}")(gout, ref, srcs, proj, dep)  # C = 8 channels, not 4
 

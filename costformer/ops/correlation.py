@@ -404,6 +404,18 @@ def _source_grad_out(gsrc, plan):
     return gsrc.permute(0, 1, 4, 2, 3).contiguous() if plan["cl"] else gsrc
 
 
+def view_weight_grad(partials: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """∂L/∂w ``[B, V, H, W]`` of ``out = Σ_v w_v S_v / (Σ_v w_v + ε)`` from the kernels' partials
+    ``A_v = Σ_{g,d} ∂L/∂out · S_v / (Σ w + ε)``: ``∂L/∂w_v = A_v − Σ_u w̃_u A_u``, ``w̃ = w / (Σ w + ε)``.
+
+    Exact, and formed from float32 sums only: the kernels used to subtract the stored output from
+    each ``S_v``, which in 16 bits left the output's rounding error where the views agree (true
+    gradient near 0). It also spares the backward a read of the output.
+    """
+    normed = weights / (weights.sum(1, keepdim=True) + VIEW_WEIGHT_EPS)
+    return partials - (normed * partials).sum(1, keepdim=True)
+
+
 def _kernel_impls(backend: str):
     """Launchers ``(corr_fwd, corr_bwd, var_fwd, var_bwd)`` of one backend, tensors in/out."""
     if backend == "triton":
@@ -425,8 +437,8 @@ def _kernel_impls(backend: str):
             ext.corr_forward(ref, srcs, proj, depth, weights, out, groups, code, _stream(ref))
         return out
 
-    def corr_bwd(gout, out, ref, srcs, proj, depth, weights, groups):
-        ref, srcs, proj, depth, weights, gout, out = _cuda_inputs(ref, srcs, proj, depth, weights, gout, out)
+    def corr_bwd(gout, ref, srcs, proj, depth, weights, groups):
+        ref, srcs, proj, depth, weights, gout = _cuda_inputs(ref, srcs, proj, depth, weights, gout)
         b, c, h, w = ref.shape
         v, d = srcs.shape[1], depth.shape[1]
         plan = cuda_backward_plan(b * groups * h * w, v, d, (c // groups) % 4 == 0)
@@ -437,7 +449,7 @@ def _kernel_impls(backend: str):
             alloc = torch.zeros if plan["dchunk"] < d else torch.empty
             gw = alloc((groups,) + tuple(weights.shape), device=ref.device, dtype=torch.float32)
         with torch.cuda.device(ref.device):
-            ext.corr_backward(gout, out, ref, srcs, proj, depth, weights, gref, gsrc, gw, groups,
+            ext.corr_backward(gout, ref, srcs, proj, depth, weights, gref, gsrc, gw, groups,
                               plan["vsplit"], plan["dchunk"], plan["cl"], _stream(ref))
         gref = gref.to(ref.dtype) if split else gref
         return gref, _source_grad_out(gsrc, plan), (gw.sum(0) if gw is not None else None)
@@ -511,18 +523,16 @@ def _define_ops(backend: str):
         return ref.new_empty((b, groups, depth.shape[1], h, w))
 
     @torch.library.custom_op(f"{lib}::corr_bwd_{backend}", mutates_args=())
-    def corr_bwd(gout: torch.Tensor, out: torch.Tensor, ref: torch.Tensor, srcs: torch.Tensor,
+    def corr_bwd(gout: torch.Tensor, ref: torch.Tensor, srcs: torch.Tensor,
                  proj: torch.Tensor, depth: torch.Tensor, weights: Optional[torch.Tensor],
                  groups: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         _check_kernel_inputs(ref, srcs, proj, depth, weights, groups, gout, groups)
-        if out.shape != gout.shape:
-            raise ValueError(f"kernel inputs: out {tuple(out.shape)} and gout {tuple(gout.shape)} differ")
-        gref, gsrc, gw = _kernel_impls(backend)[1](gout, out, ref, srcs, proj, depth, weights, groups)
-        gw = gw if gw is not None else ref.new_empty((0,), dtype=torch.float32)
+        gref, gsrc, partials = _kernel_impls(backend)[1](gout, ref, srcs, proj, depth, weights, groups)
+        gw = view_weight_grad(partials, weights) if weights is not None else ref.new_empty((0,), dtype=torch.float32)
         return gref, gsrc.to(srcs.dtype), gw
 
     @corr_bwd.register_fake
-    def _(gout, out, ref, srcs, proj, depth, weights, groups):
+    def _(gout, ref, srcs, proj, depth, weights, groups):
         gw = torch.empty_like(weights) if weights is not None else ref.new_empty((0,), dtype=torch.float32)
         return torch.empty_like(ref), torch.empty_like(srcs), gw
 
@@ -530,11 +540,11 @@ def _define_ops(backend: str):
         ref, srcs, proj, depth, weights, groups = inputs
         ctx.groups = groups
         ctx.weighted = weights is not None
-        ctx.save_for_backward(ref, srcs, proj, depth, weights, output)
+        ctx.save_for_backward(ref, srcs, proj, depth, weights)
 
     def corr_backward(ctx, gout):
-        ref, srcs, proj, depth, weights, out = ctx.saved_tensors
-        gref, gsrc, gw = corr_bwd(gout.contiguous(), out, ref, srcs, proj, depth, weights, ctx.groups)
+        ref, srcs, proj, depth, weights = ctx.saved_tensors
+        gref, gsrc, gw = corr_bwd(gout.contiguous(), ref, srcs, proj, depth, weights, ctx.groups)
         return gref, gsrc, None, None, (gw if ctx.weighted else None), None
 
     corr_fwd.register_autograd(corr_backward, setup_context=corr_setup)

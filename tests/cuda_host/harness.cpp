@@ -12,11 +12,11 @@ int cf_corr_forward(int dtype, const void* ref, const void* src, const float* pr
   return costformer::corr_forward(dtype, ref, src, proj, depth, weights, out, B, C, H, W, Hs, Ws, D, V, G,
                                   all_groups, nullptr);
 }
-int cf_corr_backward(int dtype, const void* gout, const void* out, const void* ref, const void* src,
+int cf_corr_backward(int dtype, const void* gout, const void* ref, const void* src,
                      const float* proj, const float* depth, const float* weights, void* gref, float* gsrc,
                      float* gw, int B, int C, int H, int W, int Hs, int Ws, int D, int V, int G, int vsplit,
                      int dchunk, int cl) {
-  return costformer::corr_backward(dtype, gout, out, ref, src, proj, depth, weights, gref, gsrc, gw, B, C, H, W,
+  return costformer::corr_backward(dtype, gout, ref, src, proj, depth, weights, gref, gsrc, gw, B, C, H, W,
                                    Hs, Ws, D, V, G, vsplit, dchunk, cl, nullptr);
 }
 int cf_var_forward(int dtype, const void* ref, const void* src, const float* proj, const float* depth, void* out,
