@@ -35,7 +35,7 @@ if pip install --no-deps --no-build-isolation -q -e . > "$OUT/setup.log" 2>&1; t
 else echo "pip install -e . failed:"; tail -20 "$OUT/setup.log"; fi
 pack_logs() {  # more than 8 files in $OUT: the logs go into one archive so that the JSON all comes back
   [ "$(find "$OUT" -maxdepth 1 -type f | wc -l)" -le 8 ] && return
-  (cd "$OUT" && tar czf logs.tar.gz ./*.log ./*.txt 2>/dev/null && rm -f ./*.log ./*.txt)
+  (cd "$OUT" && shopt -s nullglob && logs=(./*.log ./*.txt) && tar czf logs.tar.gz "${logs[@]}" && rm -f "${logs[@]}")
 }
 trap pack_logs EXIT
 step() {  # step LIMIT CMD...: CMD under a time limit of LIMIT seconds (0: skipped)
@@ -65,12 +65,13 @@ e2e_backbones() {  # e2e_backbones LIMIT: PatchmatchNet and CostFormer-Patchmatc
     --variants eager,eager+fold,fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
   grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -12
 }
-e2e_rows() {  # e2e_rows LIMIT LIMIT_PACKED: CostFormer-PatchmatchNet with the row-wise attention kernels, padded then packed tiles
-  local name limit pack
+e2e_rows() {  # e2e_rows LIMIT LIMIT_PACKED [VARIANTS]: CostFormer-PatchmatchNet with the row-wise attention kernels,
+  # padded then packed tiles
+  local name limit pack variants=${3:-eager,eager+fold,fused+fold,fused+fold/bf16}
   for name in rows packed; do
     if [ "$name" = rows ]; then limit=$1 pack=0; else limit=$2 pack=1; fi
     step "$limit" env COSTFORMER_WA_BLOCK=rows COSTFORMER_WA_FWD=rows COSTFORMER_WA_ROWS_PACK=$pack python benchmarks/bench_e2e.py \
-      --bf16 --reps 10 --models costformer-patchmatchnet --train-models "" --variants eager,eager+fold,fused+fold,fused+fold/bf16 \
+      --bf16 --reps 10 --models costformer-patchmatchnet --train-models "" --variants "$variants" \
       --out "$OUT/e2e_$name.json" > "$OUT/e2e_$name.log" 2>&1
     echo "$name:"; grep -E " ms|rc=|Error" "$OUT/e2e_$name.log" | tail -8
   done
@@ -262,6 +263,19 @@ case "$part" in
       --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
     rows_summary
     e2e_rows "${7:-45}" "${8:-45}"
+    ;;
+  wa2)  # after close: the window attention against the fixed eager reference (its JSON), the row-wise sweep with the
+    # large problem first, CostFormer-PatchmatchNet with the row-wise kernels, fused variants only (graphed too)
+    # limits: bash gpu_session.sh wa2 [wa sweep e2e-rows e2e-packed] (default 90 150 50 50)
+    wa=infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift
+    step "${2:-90}" python benchmarks/bench_window_attention.py --only "$wa" --compile-cases infer1152x864/rdact_s3_D48/damsa1_shift \
+      --flex-cases infer1152x864/rrt_s3_D32_E64_shift --budget-s $(( ${2:-90} * 2 / 3 )) --out "$OUT/window_attention.json" > "$OUT/wa.log" 2>&1
+    grep -E "^(infer|large)|FAILED|rc=" "$OUT/wa.log" | cut -c1-330 | tail -10
+    rc=large/20000win_2x7x7_1x8,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s1_D8_E8_shift,infer1152x864/rdact_s3_D48/damsa2_shift
+    step "${3:-150}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
+      --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
+    rows_summary
+    e2e_rows "${4:-50}" "${5:-50}" fused+fold,fused+fold/bf16
     ;;
   rows)  # the row-wise forward / backward against the default launch (sweep, errors against it), PatchmatchNet and
     # CostFormer e2e, CostFormer with the row-wise kernels (padded, then packed tiles); the blocks' variants if asked
