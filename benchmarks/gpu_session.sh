@@ -266,12 +266,12 @@ case "$part" in
     ;;
   wa2)  # after close: the window attention against the fixed eager reference (its JSON), the row-wise sweep with the
     # large problem first, CostFormer-PatchmatchNet with the row-wise kernels, fused variants only (graphed too)
-    # limits: bash gpu_session.sh wa2 [wa sweep e2e-rows e2e-packed] (default 90 150 50 50)
-    wa=infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift
-    step "${2:-90}" python benchmarks/bench_window_attention.py --only "$wa" --compile-cases infer1152x864/rdact_s3_D48/damsa1_shift \
-      --flex-cases infer1152x864/rrt_s3_D32_E64_shift --budget-s $(( ${2:-90} * 2 / 3 )) --out "$OUT/window_attention.json" > "$OUT/wa.log" 2>&1
+    # limits: bash gpu_session.sh wa2 [wa sweep e2e-rows e2e-packed] (default 110 150 50 50)
+    wa=infer1152x864/rdact_s3_D48/damsa1_shift,infer1152x864/rdact_s1_D8/damsa1_shift,large/20000win_2x7x7_1x8,infer1152x864/rrt_s3_D32_E64_shift,large/20000win_2x7x7_2x32
+    step "${2:-110}" python benchmarks/bench_window_attention.py --only "$wa" --compile-cases infer1152x864/rdact_s3_D48/damsa1_shift \
+      --flex-cases infer1152x864/rrt_s3_D32_E64_shift --budget-s $(( ${2:-110} * 2 / 3 )) --out "$OUT/window_attention.json" > "$OUT/wa.log" 2>&1
     grep -E "^(infer|large)|FAILED|rc=" "$OUT/wa.log" | cut -c1-330 | tail -10
-    rc=large/20000win_2x7x7_1x8,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s1_D8_E8_shift,infer1152x864/rdact_s3_D48/damsa2_shift
+    rc=large/20000win_2x7x7_1x8,large/20000win_2x7x7_2x32,infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s1_D8_E8_shift
     step "${3:-150}" python benchmarks/bench_window_attention.py --sweep-only --sweep-rows-only --sweep-cases "$rc" \
       --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
     rows_summary
