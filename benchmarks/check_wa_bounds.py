@@ -50,29 +50,35 @@ for name in ("create_masked_load", "create_masked_store", "create_load", "create
         return g
     setattr(B, name, wrap())
 
-from bench_window_attention import paper_cases, make_inputs
-from costformer.ops.window_attention import _triton_kernels
-cases = {c["name"]: c for c in paper_cases(include_large=False)}
-names = sys.argv[1:]
-K = _triton_kernels("cpu")
-if names[:1] == ["--sms"]:
-    sms, names = int(names[1]), names[2:]
-    cpu_programs = K._bwd_programs
-    def gpu_programs(pl, n_tiles, num_heads, need_dbias, _sms):
-        iters, n_prog = cpu_programs(pl, n_tiles, num_heads, need_dbias, sms)
-        print(f"backward: {n_prog} programs x {iters} tiles for {n_tiles} tiles ({sms} SMs)", flush=True)
-        return iters, n_prog
-    K._bwd_programs = gpu_programs
-for nm in names:
-    c = dict(cases[nm])
-    torch.manual_seed(0)
-    base, q, k, v, table = make_inputs(c, torch.float32, device="cpu")
-    from costformer.ops import effective_window
-    win, shift = effective_window(tuple(q.shape[1:4]), c["window"], c["shift"])
-    hd = c["head_dim"]
-    variant = (("bm", 32), ("bn", 32), ("fwd_bm", 64), ("block_bm", 32))  # the GPU's chunks
-    out = K.forward(q, k, v, table, c["heads"], list(win), list(shift), list(c["window"]), hd ** -0.5, variant)
-    print(nm, "forward ok", flush=True)
-    g = torch.randn_like(out)
-    K.backward(g, q, k, v, table, c["heads"], list(win), list(shift), list(c["window"]), hd ** -0.5, True, variant)
-    print(nm, "backward ok", flush=True)
+
+def main():
+    from bench_window_attention import paper_cases, make_inputs
+    from costformer.ops.window_attention import _triton_kernels
+    cases = {c["name"]: c for c in paper_cases(include_large=False)}
+    names = sys.argv[1:]
+    K = _triton_kernels("cpu")
+    if names[:1] == ["--sms"]:
+        sms, names = int(names[1]), names[2:]
+        cpu_programs = K._bwd_programs
+        def gpu_programs(pl, n_tiles, num_heads, need_dbias, _sms):
+            iters, n_prog = cpu_programs(pl, n_tiles, num_heads, need_dbias, sms)
+            print(f"backward: {n_prog} programs x {iters} tiles for {n_tiles} tiles ({sms} SMs)", flush=True)
+            return iters, n_prog
+        K._bwd_programs = gpu_programs
+    for nm in names:
+        c = dict(cases[nm])
+        torch.manual_seed(0)
+        base, q, k, v, table = make_inputs(c, torch.float32, device="cpu")
+        from costformer.ops import effective_window
+        win, shift = effective_window(tuple(q.shape[1:4]), c["window"], c["shift"])
+        hd = c["head_dim"]
+        variant = (("bm", 32), ("bn", 32), ("fwd_bm", 64), ("block_bm", 32))  # the GPU's chunks
+        out = K.forward(q, k, v, table, c["heads"], list(win), list(shift), list(c["window"]), hd ** -0.5, variant)
+        print(nm, "forward ok", flush=True)
+        g = torch.randn_like(out)
+        K.backward(g, q, k, v, table, c["heads"], list(win), list(shift), list(c["window"]), hd ** -0.5, True, variant)
+        print(nm, "backward ok", flush=True)
+
+
+if __name__ == "__main__":  # importing this module installs the checks only (check_block_variant.py --bounds)
+    main()
