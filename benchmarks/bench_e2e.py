@@ -145,7 +145,11 @@ def _sync():
 def _empty_cache():
     """Free what earlier variants / models left: a CUDA graph's private pool only goes with the
     graph object, which a reference cycle can keep alive until a collection (run 1 on the H100
-    counted ~100 MiB of PatchmatchNet's leftovers in CostFormer's peak)."""
+    counted ~100 MiB of PatchmatchNet's leftovers in CostFormer's peak), nor the eager reference's
+    cached masks (another ~100 MiB in every later CostFormer variant's peak, the twenty-third session)."""
+    from costformer.ops import clear_reference_caches
+
+    clear_reference_caches()
     gc.collect()
     if DEVICE == "cuda":
         clear = getattr(torch._C, "_cuda_clearCublasWorkspaces", None)

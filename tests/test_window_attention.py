@@ -7,6 +7,7 @@ import torch.nn.functional as F
 
 from costformer.models import WindowAttention3D
 from costformer.ops import (
+    clear_reference_caches,
     bias_table_size,
     effective_window,
     relative_position_index,
@@ -256,3 +257,19 @@ def test_module_returns_what_video_swin_returns(shift):
     y = torch.roll(y, shift, (1, 2, 3)) if any(shift) else y
     ours = m(x, shift)
     assert torch.linalg.norm(ours - y) / torch.linalg.norm(y) < 1e-12
+
+
+def test_clear_reference_caches_frees_the_masks_and_index():
+    """The reference keeps its masks and index per device between calls; ``clear_reference_caches``
+    drops them (benchmarks call it so that one variant's cache is not counted in the next one's peak)."""
+    import importlib
+
+    wa = importlib.import_module("costformer.ops.window_attention")  # the module (the package exports the op)
+    q, k, v = (torch.randn(1, 3, 5, 6, 8) for _ in range(3))
+    table = torch.randn(bias_table_size((2, 3, 3)), 2)
+    wa.window_attention_reference(q, k, v, table, 2, (2, 3, 3), (1, 1, 1))
+    assert wa._window_masks_cached.cache_info().currsize > 0
+    assert wa._relative_position_index_cached.cache_info().currsize > 0
+    clear_reference_caches()
+    assert wa._window_masks_cached.cache_info().currsize == 0
+    assert wa._relative_position_index_cached.cache_info().currsize == 0

@@ -21,6 +21,7 @@ from .transformer_block import attention_block, attention_block_reference, mlp_b
 from .warp import homography_warp, homography_warp_reference, source_pixel_coords
 from .window_attention import (
     bias_table_size,
+    clear_reference_caches,
     effective_window,
     relative_position_index,
     window_attention,
@@ -43,6 +44,7 @@ __all__ = [
     "window_attention",
     "window_attention_reference",
     "bias_table_size",
+    "clear_reference_caches",
     "effective_window",
     "relative_position_index",
     "window_masks",

@@ -166,6 +166,14 @@ def _window_masks_cached(size: Triple, window: Triple, shift: Triple, device=Non
     return masked, masked.all(-1)
 
 
+def clear_reference_caches() -> None:
+    """Free the reference path's per-device masks and relative-position indices (kept between calls,
+    as Video Swin keeps its attention mask): about 100 MiB on the GPU after an eager fp32
+    CostFormer-PatchmatchNet forward at 1152x864 (H100, the twenty-third session). The fused kernels keep none."""
+    _window_masks_cached.cache_clear()
+    _relative_position_index_cached.cache_clear()
+
+
 def window_masks(size: Sequence[int], window: Sequence[int], shift: Sequence[int], device=None):
     """Key masks of every window of a ``(D, H, W)`` volume (after shrinking), on ``device``.
 
