@@ -38,6 +38,7 @@ import torch.nn.functional as F
 
 from ..backend import get_backend
 from .block_launch_table import block_variant
+from .launch_defaults import block_default
 from .window_attention import (
     _check_attention_inputs,
     _triple,
@@ -148,13 +149,16 @@ def _attention_block_op(
     """Fused ``[residual +] proj(WA(qkv(LN(x))))``; weights in the products' dtype, x channel-contiguous."""
     win, shift = effective_window(tuple(x.shape[1:4]), window_size, shift_size)
     kernels = _triton_kernels(x.device.type)
+    head_dim = x.shape[-1] // num_heads
     if _upcast_for_interpreter(kernels, qkv_weight) or _upcast_for_interpreter(kernels, x):
         f = (lambda t: None if t is None else t.float())
         out = kernels.attention_block_forward(
             f(x), f(residual), f(ln_weight), f(ln_bias), eps, f(qkv_weight), f(qkv_bias), f(proj_weight), f(proj_bias),
-            bias_table, num_heads, list(win), list(shift), list(window_size), scale, torch.float32)
+            bias_table, num_heads, list(win), list(shift), list(window_size), scale, torch.float32,
+            block_default(win, head_dim))
         return out.to(out_dtype)
-    variant = block_variant(x, win, num_heads, x.shape[-1] // num_heads, qkv_weight.dtype)
+    # a measured table entry for this shape and card, else the measured rule (launch_defaults.py)
+    variant = block_variant(x, win, num_heads, head_dim, qkv_weight.dtype) or block_default(win, head_dim)
     return kernels.attention_block_forward(
         x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table,
         num_heads, list(win), list(shift), list(window_size), scale, out_dtype, variant)

@@ -33,6 +33,7 @@ from typing import Optional, Sequence
 import torch
 
 from ..backend import always, register, resolve, set_auto_order
+from .launch_defaults import attention_variant
 
 Triple = tuple[int, int, int]
 
@@ -363,10 +364,12 @@ def _window_attention_op(
     """Fused forward (eqs. 9, 11): ``[B, D, H, W, C]`` q, k, v (any strides) → contiguous out."""
     win, shift = _shrunk(q.shape, window_size, shift_size)
     kernels = _triton_kernels(q.device.type)
+    variant = attention_variant(win, q.shape[-1] // num_heads)
     if _upcast_for_interpreter(kernels, q):
-        out = kernels.forward(q.float(), k.float(), v.float(), bias_table, num_heads, win, shift, list(window_size), scale)
+        out = kernels.forward(q.float(), k.float(), v.float(), bias_table, num_heads, win, shift, list(window_size),
+                              scale, variant)
         return out.to(q.dtype)
-    return kernels.forward(q, k, v, bias_table, num_heads, win, shift, list(window_size), scale)
+    return kernels.forward(q, k, v, bias_table, num_heads, win, shift, list(window_size), scale, variant)
 
 
 @_window_attention_op.register_fake
@@ -382,11 +385,13 @@ def _window_attention_backward_op(
     """Fused backward: ``(dq, dk, dv, dbias_table)``; the table gradient is deterministic (no atomics)."""
     win, shift = _shrunk(q.shape, window_size, shift_size)
     kernels = _triton_kernels(q.device.type)
+    variant = attention_variant(win, q.shape[-1] // num_heads)
     if _upcast_for_interpreter(kernels, q):
         dq, dk, dv, dtable = kernels.backward(grad_out.float(), q.float(), k.float(), v.float(), bias_table, num_heads,
-                                              win, shift, list(window_size), scale, need_bias_grad)
+                                              win, shift, list(window_size), scale, need_bias_grad, variant)
         return dq.to(q.dtype), dk.to(q.dtype), dv.to(q.dtype), dtable.to(bias_table.dtype)
-    return kernels.backward(grad_out, q, k, v, bias_table, num_heads, win, shift, list(window_size), scale, need_bias_grad)
+    return kernels.backward(grad_out, q, k, v, bias_table, num_heads, win, shift, list(window_size), scale,
+                            need_bias_grad, variant)
 
 
 @_window_attention_backward_op.register_fake

@@ -1,0 +1,83 @@
+"""Which window-attention kernel the fused ops launch, per window shape, from the H100 measurements.
+
+``kernels/window_attention.py`` has two families: the tile kernels (tensor-core products over
+padded window tiles; the kernels' own default) and the row-wise kernels (one query per thread,
+the keys walked on the CUDA cores). Neither wins everywhere. The twenty-third session's sweep
+(``benchmarks/results/window_attention_rows_s23_NVIDIA_H100_80GB_HBM3.json``, the row-wise
+variants against the tile kernels' default launch, fp32 / bf16) measured:
+
+==========================================  ================  ================
+window (heads x head dim)                    row-wise forward  row-wise backward
+==========================================  ================  ================
+RDACT DA-MSA1, 2x7x7 (2 x 4), stages 1, 3    2.8-6.1x faster   1.4-2.0x faster
+RDACT DA-MSA2, 2x1x1 (2 x 4), stage 1        4.7-5.3x faster   1.04x / 0.72x (bf16)
+20,000 windows of 2x7x7 (1 x 8)              2.0-3.0x faster   1.2-1.5x faster
+RRT, 1x8x8 (E = 8)                           1.08x / 0.75x     0.70x / 0.46x
+==========================================  ================  ================
+
+So the row-wise forward (and the row-wise fused attention block, its inference twin) is the
+default for windows with depth (``wd > 1``: RDACT's two attentions) and the row-wise backward for
+windows with depth *and* extent (``wd > 1`` and ``wh·ww > 1``: DA-MSA1); the RRT's flat windows
+and DA-MSA2's backward keep the tile kernels, and so does every head dim above 16 (the row-wise
+kernels hold at most 16 channels a row). End to end (``bench_e2e.py``, H100, graphed fp32
+CostFormer-PatchmatchNet at 1152x864) the row-wise kernels on every layer took 19.7 ms against the
+tile kernels' 22.2 (two H100 machines, whose PatchmatchNet times agreed within 0.3 %); per-layer
+block times are not measured yet (``bench_blocks.py --variants`` faulted in that session).
+
+The same rule runs on the CPU (Triton's interpreter), so the CPU tests exercise what the GPU
+launches. Any ``COSTFORMER_WA_FWD*`` / ``COSTFORMER_WA_BWD*`` / ``COSTFORMER_WA_BLOCK*`` variable
+(a kernel choice or a launch knob of that kernel) and a measured block launch table entry
+(``block_launch_table.py``) take precedence;
+``COSTFORMER_WA_DEFAULTS=tiles`` turns the rule off (the tile kernels everywhere, as before).
+"""
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+ROWS_MAX_HEAD_DIM = 16  # the row-wise kernels hold at most 4 chunks of 4 channels per row
+
+
+def _rule_on() -> bool:
+    mode = os.environ.get("COSTFORMER_WA_DEFAULTS", "measured")
+    if mode not in ("measured", "tiles"):
+        raise ValueError(f"COSTFORMER_WA_DEFAULTS must be 'measured' or 'tiles', got {mode!r}")
+    return mode == "measured"
+
+
+def rows_forward(window: Sequence[int], head_dim: int) -> bool:
+    """Whether the row-wise forward is the measured choice for a (shrunken) ``window``."""
+    return window[0] > 1 and head_dim <= ROWS_MAX_HEAD_DIM
+
+
+def rows_backward(window: Sequence[int], head_dim: int) -> bool:
+    """Whether the row-wise backward is the measured choice for a (shrunken) ``window``."""
+    return window[0] > 1 and window[1] * window[2] > 1 and head_dim <= ROWS_MAX_HEAD_DIM
+
+
+def _set(prefix: str) -> bool:
+    """Whether any ``prefix*`` variable is set: an explicit choice or launch knob of that kernel
+    (``COSTFORMER_WA_FWD_QSPLIT`` tunes the tile forward, so it keeps the tile forward)."""
+    return any(k.startswith(prefix) for k in os.environ)
+
+
+def attention_variant(window: Sequence[int], head_dim: int) -> tuple:
+    """The kernels' ``variant`` items for the window-attention op (forward and backward), or ``()``:
+    the choice of the table above for each kernel whose ``COSTFORMER_WA_FWD*`` / ``COSTFORMER_WA_BWD*``
+    variables are unset."""
+    if not _rule_on():
+        return ()
+    out = []
+    if not _set("COSTFORMER_WA_BWD") and rows_backward(window, head_dim):
+        out.append(("bwd", "rows"))
+    if not _set("COSTFORMER_WA_FWD") and rows_forward(window, head_dim):
+        out.append(("fwd", "rows"))
+    return tuple(out)
+
+
+def block_default(window: Sequence[int], head_dim: int) -> tuple:
+    """The fused attention block's ``variant`` items where the launch table has no entry, or ``()``
+    (also while a ``COSTFORMER_WA_BLOCK*`` variable is set)."""
+    if not _rule_on() or _set("COSTFORMER_WA_BLOCK"):
+        return ()
+    return (("block", "rows"),) if rows_forward(window, head_dim) else ()
