@@ -15,6 +15,9 @@
 #   bash benchmarks/gpu_session.sh blocks   # the fused attention / MLP blocks per layer shape and launch variant
 #   bash benchmarks/gpu_session.sh ncu      # Nsight Compute: occupancy and stalls of the attention kernels
 #   bash benchmarks/gpu_session.sh close    # issues 5 and 6: the GPU tests in fp32 + bf16, correlation, e2e, the row-wise kernels
+#   bash benchmarks/gpu_session.sh e2e-defaults  # the measured kernel mix end to end (vs tile kernels), the whole-model
+#                                           # GPU check, the attention GPU tests, each block variant alone (the fault)
+#   bash benchmarks/gpu_session.sh wa2      # window attention vs the fixed eager, the row-wise sweep, e2e with rows
 #   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
 #   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
 #   bash benchmarks/gpu_session.sh e2e      # end-to-end inference / training-step benchmark
@@ -263,6 +266,31 @@ case "$part" in
       --out "$OUT/window_attention_rows.json" > "$OUT/rows.log" 2>&1
     rows_summary
     e2e_rows "${7:-45}" "${8:-45}"
+    ;;
+  e2e-defaults)  # after the twenty-third session: PatchmatchNet and CostFormer-PatchmatchNet with the measured kernel mix
+    # (costformer/ops/launch_defaults.py) against the tile kernels everywhere, the whole-model GPU check in fp32 and bf16,
+    # the window-attention GPU tests with the row-wise defaults, then each block-kernel launch variant alone on a 2x7x7
+    # layer with blocking launches (run 5's bench_blocks.py fault)
+    # limits: bash gpu_session.sh e2e-defaults [e2e e2e-tiles check tests variants] (default 60 50 100 120 120)
+    step "${2:-60}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
+      --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_defaults.json" > "$OUT/e2e_defaults.log" 2>&1
+    grep -E " ms|over_pmn_time|rc=|Error" "$OUT/e2e_defaults.log" | tail -12
+    step "${3:-50}" env COSTFORMER_WA_DEFAULTS=tiles python benchmarks/bench_e2e.py --bf16 --reps 10 --models costformer-patchmatchnet \
+      --train-models "" --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_tiles.json" > "$OUT/e2e_tiles.log" 2>&1
+    grep -E " ms|rc=|Error" "$OUT/e2e_tiles.log" | tail -6
+    { step "${4:-100}" python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320
+      step "${4:-100}" python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320 --bf16
+    } > "$OUT/check_model.log" 2>&1
+    tail -6 "$OUT/check_model.log"
+    step "${5:-120}" python -m pytest -q -rf --tb=line -m gpu tests/test_window_attention_triton.py -k "paper_shapes or 16bit" \
+      > "$OUT/check_wa.log" 2>&1
+    grep -E "passed|failed|FAILED|rc=" "$OUT/check_wa.log" | tail -6
+    nv=$(python benchmarks/check_block_variant.py --list | wc -l)
+    ( for v in $(seq 0 $((nv - 1))); do for d in float32 bfloat16; do echo "$d $v"; done; done ) | \
+      CUDA_LAUNCH_BLOCKING=1 timeout "${6:-120}" xargs -P 8 -L 1 sh -c 'timeout 60 python benchmarks/check_block_variant.py \
+        --case infer1152x864/rdact_s1_D8/damsa1_shift --dtype $0 --variant $1 2>&1 | grep -E "^(OK|FAULT)" | head -1' \
+      > "$OUT/block_variants.txt"
+    sort "$OUT/block_variants.txt" | cut -c1-200
     ;;
   wa2)  # after close: the window attention against the fixed eager reference (its JSON), the row-wise sweep with the
     # large problem first, CostFormer-PatchmatchNet with the row-wise kernels, fused variants only (graphed too)
