@@ -4,13 +4,13 @@
 padded window tiles; the kernels' own default) and the row-wise kernels (one query per thread,
 the keys walked on the CUDA cores). Neither wins everywhere. The twenty-third session's sweep
 (``benchmarks/results/window_attention_rows_s23_NVIDIA_H100_80GB_HBM3.json``, the row-wise
-variants against the tile kernels' default launch, fp32 / bf16) measured:
+variants against the tile kernels' default launch; ranges over fp32 and bf16, pairs fp32 / bf16):
 
 ==========================================  ================  ================
 window (heads x head dim)                    row-wise forward  row-wise backward
 ==========================================  ================  ================
 RDACT DA-MSA1, 2x7x7 (2 x 4), stages 1, 3    2.8-6.1x faster   1.4-2.0x faster
-RDACT DA-MSA2, 2x1x1 (2 x 4), stage 1        4.7-5.3x faster   1.04x / 0.72x (bf16)
+RDACT DA-MSA2, 2x1x1 (2 x 4), stage 1        4.7-5.3x faster   1.04x / 0.72x
 20,000 windows of 2x7x7 (1 x 8)              2.0-3.0x faster   1.2-1.5x faster
 RRT, 1x8x8 (E = 8)                           1.08x / 0.75x     0.70x / 0.46x
 ==========================================  ================  ================
@@ -27,8 +27,8 @@ block times are not measured yet (``bench_blocks.py --variants`` faulted in that
 The same rule runs on the CPU (Triton's interpreter), so the CPU tests exercise what the GPU
 launches. Any ``COSTFORMER_WA_FWD*`` / ``COSTFORMER_WA_BWD*`` / ``COSTFORMER_WA_BLOCK*`` variable
 (a kernel choice or a launch knob of that kernel) and a measured block launch table entry
-(``block_launch_table.py``) take precedence;
-``COSTFORMER_WA_DEFAULTS=tiles`` turns the rule off (the tile kernels everywhere, as before).
+(``block_launch_table.py``) take precedence; ``COSTFORMER_WA_DEFAULTS=tiles`` turns the rule off
+(the tile kernels everywhere, as before).
 """
 from __future__ import annotations
 
