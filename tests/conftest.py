@@ -32,8 +32,14 @@ def _seed():
 
 @pytest.fixture
 def interpret_triton(monkeypatch):
-    """Run Triton kernels through the interpreter on the CPU (set before the kernels compile)."""
+    """Run Triton kernels through the interpreter on the CPU (set before the kernels compile).
+
+    The fused ops launch the tile kernels here (``COSTFORMER_WA_DEFAULTS=tiles``): the per-op tests
+    are sized for them, and the interpreter walks the row-wise kernels' keys one at a time (7x
+    slower at a 2x7x7 op test). The row-wise kernels have their own tests at smaller shapes, and the
+    measured mix runs in ``test_op_with_the_measured_kernel_mix`` and the whole-model test."""
     monkeypatch.setenv("TRITON_INTERPRET", "1")
+    monkeypatch.setenv("COSTFORMER_WA_DEFAULTS", "tiles")
     yield
 
 

@@ -84,6 +84,21 @@ def test_interpreter_matches_reference(interpret_triton, shape, heads, head_dim,
     assert max(errs.values()) < FP32_TOL, errs
 
 
+@pytest.mark.parametrize("shape,heads,head_dim,window,shift", [
+    pytest.param((1, 2, 8, 9), 2, 4, (2, 7, 7), (1, 3, 3), id="damsa1-rows-fwd-bwd"),
+    pytest.param((2, 5, 3, 4), 2, 4, (2, 1, 1), (1, 0, 0), id="damsa2-rows-fwd-tile-bwd"),
+])
+def test_op_with_the_measured_kernel_mix(interpret_triton, monkeypatch, shape, heads, head_dim, window, shift):
+    """The op as the GPU launches it (``launch_defaults.py``: the row-wise forward on windows with
+    depth, the row-wise backward on DA-MSA1's), forward and every gradient against the reference."""
+    from costformer.ops import launch_defaults
+
+    monkeypatch.delenv("COSTFORMER_WA_DEFAULTS")
+    assert launch_defaults.attention_variant(window, head_dim)  # the row-wise kernels run here
+    errs = fused_vs_reference(shape, heads, head_dim, window, shift)
+    assert max(errs.values()) < FP32_TOL, errs
+
+
 # (16, 16) chunks run once, with splits: 64 chunk pairs per 2x7x7 window make it the slowest case
 # under the interpreter (about a minute), and the splits leave each program's key loop unchanged.
 @pytest.mark.parametrize("fwd_bm,bn,qsplit,hsplit", [(32, 64, 1, 1), (128, 32, 1, 1), (128, 128, 1, 1),

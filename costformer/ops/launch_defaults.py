@@ -24,8 +24,9 @@ CostFormer-PatchmatchNet at 1152x864) the row-wise kernels on every layer took 1
 tile kernels' 22.2 (two H100 machines, whose PatchmatchNet times agreed within 0.3 %); per-layer
 block times are not measured yet (``bench_blocks.py --variants`` faulted in that session).
 
-The same rule runs on the CPU (Triton's interpreter), so the CPU tests exercise what the GPU
-launches. Any ``COSTFORMER_WA_FWD*`` / ``COSTFORMER_WA_BWD*`` / ``COSTFORMER_WA_BLOCK*`` variable
+The same rule runs on the CPU (Triton's interpreter), so a whole model run there takes the GPU's
+kernels (the test suite's per-op interpreter tests pin the tile kernels, which they are sized for,
+and test the row-wise ones at smaller shapes: the interpreter walks their keys one at a time). Any ``COSTFORMER_WA_FWD*`` / ``COSTFORMER_WA_BWD*`` / ``COSTFORMER_WA_BLOCK*`` variable
 (a kernel choice or a launch knob of that kernel) and a measured block launch table entry
 (``block_launch_table.py``) take precedence; ``COSTFORMER_WA_DEFAULTS=tiles`` turns the rule off
 (the tile kernels everywhere, as before).
