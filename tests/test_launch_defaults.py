@@ -20,7 +20,9 @@ def test_row_wise_where_the_sweep_measured_it_faster():
     assert ld.attention_variant(RDACT_DAMSA1, 4) == (("bwd", "rows"), ("fwd", "rows"))
     assert ld.attention_variant(RDACT_DAMSA2, 4) == (("fwd", "rows"),)  # its row-wise backward lost in bf16
     assert ld.attention_variant(RRT, 8) == ()
-    assert ld.attention_variant(RDACT_DAMSA1, 32) == ()  # the row-wise kernels hold 16 channels a row
+    # the row-wise kernels hold 16 channels a row; at head dim 32 the tile kernels read a dense bias tile
+    assert ld.attention_variant(RDACT_DAMSA1, 32) == (("bias", "dense"),)
+    assert ld.attention_variant(RRT, 16) == ()
     assert ld.block_default(RDACT_DAMSA1, 4) == (("block", "rows"),)
     assert ld.block_default(RDACT_DAMSA2, 4) == (("block", "rows"),)
     assert ld.block_default(RRT, 16) == ()
@@ -31,6 +33,9 @@ def test_environment_and_switch_take_precedence(monkeypatch):
     assert ld.attention_variant(RDACT_DAMSA1, 4) == (("bwd", "rows"),)
     monkeypatch.setenv("COSTFORMER_WA_BWD", "tiles")
     assert ld.attention_variant(RDACT_DAMSA1, 4) == ()
+    monkeypatch.setenv("COSTFORMER_WA_BIAS", "table")
+    assert ld.attention_variant(RDACT_DAMSA1, 32) == ()
+    monkeypatch.delenv("COSTFORMER_WA_BIAS")
     monkeypatch.setenv("COSTFORMER_WA_BLOCK_KV", "window")
     assert ld.block_default(RDACT_DAMSA1, 4) == ()
     for k in ("COSTFORMER_WA_FWD_QSPLIT", "COSTFORMER_WA_BWD", "COSTFORMER_WA_BLOCK_KV"):

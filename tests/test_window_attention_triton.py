@@ -87,14 +87,16 @@ def test_interpreter_matches_reference(interpret_triton, shape, heads, head_dim,
 @pytest.mark.parametrize("shape,heads,head_dim,window,shift", [
     pytest.param((1, 2, 8, 9), 2, 4, (2, 7, 7), (1, 3, 3), id="damsa1-rows-fwd-bwd"),
     pytest.param((2, 5, 3, 4), 2, 4, (2, 1, 1), (1, 0, 0), id="damsa2-rows-fwd-tile-bwd"),
+    pytest.param((1, 2, 4, 5), 1, 32, (2, 3, 3), (1, 1, 1), id="hd32-tiles-dense-bias"),
 ])
 def test_op_with_the_measured_kernel_mix(interpret_triton, monkeypatch, shape, heads, head_dim, window, shift):
     """The op as the GPU launches it (``launch_defaults.py``: the row-wise forward on windows with
-    depth, the row-wise backward on DA-MSA1's), forward and every gradient against the reference."""
+    depth, the row-wise backward on DA-MSA1's, the dense bias tile at head dim 32), forward and
+    every gradient against the reference."""
     from costformer.ops import launch_defaults
 
     monkeypatch.delenv("COSTFORMER_WA_DEFAULTS")
-    assert launch_defaults.attention_variant(window, head_dim)  # the row-wise kernels run here
+    assert launch_defaults.attention_variant(window, head_dim)  # not the kernels' own default launch
     errs = fused_vs_reference(shape, heads, head_dim, window, shift)
     assert max(errs.values()) < FP32_TOL, errs
 

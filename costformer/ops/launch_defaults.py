@@ -19,7 +19,8 @@ So the row-wise forward (and the row-wise fused attention block, its inference t
 default for windows with depth (``wd > 1``: RDACT's two attentions) and the row-wise backward for
 windows with depth *and* extent (``wd > 1`` and ``wh·ww > 1``: DA-MSA1); the RRT's flat windows
 and DA-MSA2's backward keep the tile kernels, and so does every head dim above 16 (the row-wise
-kernels hold at most 16 channels a row). End to end (``bench_e2e.py``, H100, graphed fp32
+kernels hold at most 16 channels a row; at head dim 32 the tile kernels read the bias as a dense
+tile, :func:`dense_bias`). End to end (``bench_e2e.py``, H100, graphed fp32
 CostFormer-PatchmatchNet at 1152x864) the row-wise kernels on every layer took 19.7 ms against the
 tile kernels' 22.2 (two H100 machines, whose PatchmatchNet times agreed within 0.3 %); per-layer
 block times are not measured yet (``bench_blocks.py --variants`` faulted in that session).
@@ -62,13 +63,23 @@ def _set(prefix: str) -> bool:
     return any(k.startswith(prefix) for k in os.environ)
 
 
+def dense_bias(head_dim: int) -> bool:
+    """Whether the tile kernels read the bias as a dense per-call tile (``bias="dense"``) rather than
+    gathering it from the table per pair: measured faster only at head dim 32 (20,000 windows of
+    2x7x7, 2 heads: forward 1.37x / 1.69x, backward 1.81x / 1.61x, fp32 / bf16); at RDACT's and the
+    RRT's head dims it lost or was not tried."""
+    return head_dim >= 32
+
+
 def attention_variant(window: Sequence[int], head_dim: int) -> tuple:
     """The kernels' ``variant`` items for the window-attention op (forward and backward), or ``()``:
     the choice of the table above for each kernel whose ``COSTFORMER_WA_FWD*`` / ``COSTFORMER_WA_BWD*``
-    variables are unset."""
+    variables are unset, and the dense bias tile (:func:`dense_bias`) unless ``COSTFORMER_WA_BIAS`` is set."""
     if not _rule_on():
         return ()
     out = []
+    if not _set("COSTFORMER_WA_BIAS") and dense_bias(head_dim):
+        out.append(("bias", "dense"))
     if not _set("COSTFORMER_WA_BWD") and rows_backward(window, head_dim):
         out.append(("bwd", "rows"))
     if not _set("COSTFORMER_WA_FWD") and rows_forward(window, head_dim):
