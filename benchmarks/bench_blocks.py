@@ -119,6 +119,22 @@ def make_block(case, dtype, device, seed=0):
     return p, m
 
 
+BLOCK_ARGS = ("x", "residual", "ln_weight", "ln_bias", "eps", "qkv_weight", "qkv_bias", "proj_weight",
+              "proj_bias", "bias_table", "num_heads", "window_size", "shift_size")  # attention_block's, in order
+
+
+def variant_call(kernels, p, case, dtype, var, device):
+    """The fused block kernel on :func:`make_block`'s inputs ``p`` with the launch settings ``var``
+    (a dict; ``{}``: the kernel's defaults, no launch table)."""
+    from costformer.ops.window_attention import effective_window
+
+    win, shift = effective_window(tuple(case["shape"][1:]), case["window"], case["shift"])
+    return kernels.attention_block_forward(
+        p["x"], p["residual"], p["ln_weight"], p["ln_bias"], p["eps"], p["qkv_weight"], p["qkv_bias"],
+        p["proj_weight"], p["proj_bias"], p["bias_table"], case["heads"], list(win), list(shift),
+        list(case["window"]), case["head_dim"] ** -0.5, dtype, kernels._freeze(var, device))
+
+
 def block_floor_bytes(case, esz):
     b, d, h, w = case["shape"]
     c = case["heads"] * case["head_dim"]
@@ -224,9 +240,7 @@ def main():
                        heads=case["heads"], window=case["window"], shift=case["shift"], residual=case["residual"],
                        calls_per_forward=case["calls"], floor_ms=block_floor_bytes(case, esz) / bw * 1e3,
                        gflop=block_flops(case) / 1e9, ms={}, err={})
-            names = ("x", "residual", "ln_weight", "ln_bias", "eps", "qkv_weight", "qkv_bias", "proj_weight",
-                     "proj_bias", "bias_table", "num_heads", "window_size", "shift_size")
-            a = tuple(p[k] for k in names)
+            a = tuple(p[k] for k in BLOCK_ARGS)
             f32 = tuple(t.float() if isinstance(t, torch.Tensor) else t for t in a)
             with torch.no_grad():
                 with use_backend("reference"):
@@ -250,17 +264,12 @@ def main():
                         row["ms"]["graph"] = bench(graphed(lambda: attention_block(*a)))
                 if (args.variants and time.time() - t_start < args.budget_s
                         and (not variant_cases or case["name"] in variant_cases)):
-                    win, shift = effective_window(tuple(case["shape"][1:]), case["window"], case["shift"])
-                    hd = case["head_dim"]
-                    row["window_eff"], row["head_dim"], row["variants"] = list(win), hd, {}
+                    win, _ = effective_window(tuple(case["shape"][1:]), case["window"], case["shift"])
+                    row["window_eff"], row["head_dim"], row["variants"] = list(win), case["head_dim"], {}
                     for var in BLOCK_VARIANTS:
                         label = ",".join(f"{k}={v}" for k, v in var.items()) or "default"
                         row["variants"][label] = var
-                        call = (lambda var=var: kernels.attention_block_forward(
-                            p["x"], p["residual"], p["ln_weight"], p["ln_bias"], p["eps"], p["qkv_weight"],
-                            p["qkv_bias"], p["proj_weight"], p["proj_bias"], p["bias_table"], case["heads"],
-                            list(win), list(shift), list(case["window"]), hd ** -0.5, dtype,
-                            kernels._freeze(var, dev)))
+                        call = (lambda var=var: variant_call(kernels, p, case, dtype, var, dev))
                         try:
                             row["err"][label] = rel(call(), ref)
                             row["ms"][label] = bench(graphed(call) if cuda else call)

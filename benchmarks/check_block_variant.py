@@ -16,7 +16,7 @@ import sys
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
 
-from bench_blocks import BLOCK_VARIANTS, block_cases, make_block  # noqa: E402
+from bench_blocks import BLOCK_ARGS, BLOCK_VARIANTS, block_cases, make_block, variant_call  # noqa: E402
 
 
 def main():
@@ -40,7 +40,7 @@ def main():
 
     from costformer.backend import use_backend
     from costformer.ops.transformer_block import attention_block_reference
-    from costformer.ops.window_attention import _triton_kernels, effective_window
+    from costformer.ops.window_attention import _triton_kernels
 
     case = {c["name"]: c for c in block_cases(args.tiny)}[args.case]
     dev, dtype = torch.device(args.device), getattr(torch, args.dtype)
@@ -48,18 +48,12 @@ def main():
     label = ",".join(f"{k}={v}" for k, v in var.items()) or "default"
     torch.manual_seed(0)
     p, _ = make_block(case, dtype, dev)
-    names = ("x", "residual", "ln_weight", "ln_bias", "eps", "qkv_weight", "qkv_bias", "proj_weight",
-             "proj_bias", "bias_table", "num_heads", "window_size", "shift_size")
-    a = tuple(p[k] for k in names)
+    a = tuple(p[k] for k in BLOCK_ARGS)
     with torch.no_grad(), use_backend("reference"):
         ref = attention_block_reference(*(t.float() if isinstance(t, torch.Tensor) else t for t in a))
     kernels = _triton_kernels(dev.type)
-    win, shift = effective_window(tuple(case["shape"][1:]), case["window"], case["shift"])
     try:
-        out = kernels.attention_block_forward(
-            p["x"], p["residual"], p["ln_weight"], p["ln_bias"], p["eps"], p["qkv_weight"], p["qkv_bias"],
-            p["proj_weight"], p["proj_bias"], p["bias_table"], case["heads"], list(win), list(shift),
-            list(case["window"]), case["head_dim"] ** -0.5, dtype, kernels._freeze(var, dev))
+        out = variant_call(kernels, p, case, dtype, var, dev)
         if dev.type == "cuda":
             torch.cuda.synchronize()
         err = ((out.float() - ref).norm() / ref.norm()).item()

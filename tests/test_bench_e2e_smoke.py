@@ -127,3 +127,19 @@ def test_bench_blocks_cpu_smoke(tmp_path):
     assert all(isinstance(v, float) for v in row["ms"].values()), row["ms"]
     assert max(row["err"].values()) < 1e-5, row["err"]
     assert doc["per_forward_ms"]["float32"]["fused"] > 0
+
+
+def test_check_block_variant_cpu_smoke():
+    """``check_block_variant.py`` (one block-kernel variant per process: the next GPU call's fault
+    finder) runs a variant under the interpreter's bounds checks and reports it against the reference;
+    an index past the list is refused."""
+    base = [sys.executable, str(ROOT / "benchmarks" / "check_block_variant.py"), "--tiny"]
+    listing = subprocess.run(base + ["--list"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    n = len(listing.stdout.splitlines())
+    assert listing.returncode == 0 and n > 15
+    r = subprocess.run(base + ["--bounds", "--variant", str(n - 1)], capture_output=True, text=True, timeout=300,
+                       cwd=ROOT)
+    assert r.returncode == 0 and r.stdout.startswith("OK "), r.stdout + r.stderr
+    assert float(r.stdout.rsplit("rel err", 1)[1]) < 1e-5
+    r = subprocess.run(base + ["--variant", str(n)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode != 0

@@ -29,19 +29,24 @@ def test_row_wise_where_the_sweep_measured_it_faster():
 
 
 def test_environment_and_switch_take_precedence(monkeypatch):
-    monkeypatch.setenv("COSTFORMER_WA_FWD_QSPLIT", "2")  # a tile-forward knob keeps the tile forward
-    assert ld.attention_variant(RDACT_DAMSA1, 4) == (("bwd", "rows"),)
+    """An explicit kernel choice wins and reaches the kernels in the variant (their plan is cached
+    per shape and variant, so a choice read only there would stick at a shape's first call)."""
+    monkeypatch.setenv("COSTFORMER_WA_FWD", "tiles")
+    assert ld.attention_variant(RDACT_DAMSA1, 4) == (("bwd", "rows"), ("fwd", "tiles"))
     monkeypatch.setenv("COSTFORMER_WA_BWD", "tiles")
-    assert ld.attention_variant(RDACT_DAMSA1, 4) == ()
+    assert ld.attention_variant(RDACT_DAMSA1, 4) == (("bwd", "tiles"), ("fwd", "tiles"))
     monkeypatch.setenv("COSTFORMER_WA_BIAS", "table")
-    assert ld.attention_variant(RDACT_DAMSA1, 32) == ()
-    monkeypatch.delenv("COSTFORMER_WA_BIAS")
-    monkeypatch.setenv("COSTFORMER_WA_BLOCK_KV", "window")
-    assert ld.block_default(RDACT_DAMSA1, 4) == ()
-    for k in ("COSTFORMER_WA_FWD_QSPLIT", "COSTFORMER_WA_BWD", "COSTFORMER_WA_BLOCK_KV"):
+    assert ld.attention_variant(RDACT_DAMSA1, 32) == (("bias", "table"), ("bwd", "tiles"), ("fwd", "tiles"))
+    monkeypatch.setenv("COSTFORMER_WA_FWD", "rows")
+    assert ld.attention_variant(RRT, 8)[-1] == ("fwd", "rows")  # rows where the rule says tiles
+    monkeypatch.setenv("COSTFORMER_WA_BLOCK", "tiles")
+    assert ld.block_default(RDACT_DAMSA1, 4) == (("block", "tiles"),)
+    for k in ("COSTFORMER_WA_FWD", "COSTFORMER_WA_BWD", "COSTFORMER_WA_BIAS", "COSTFORMER_WA_BLOCK"):
         monkeypatch.delenv(k)
     monkeypatch.setenv("COSTFORMER_WA_DEFAULTS", "tiles")
     assert ld.attention_variant(RDACT_DAMSA1, 4) == () and ld.block_default(RDACT_DAMSA1, 4) == ()
+    monkeypatch.setenv("COSTFORMER_WA_BLOCK", "rows")  # an explicit choice still holds
+    assert ld.block_default(RRT, 8) == (("block", "rows"),)
     monkeypatch.setenv("COSTFORMER_WA_DEFAULTS", "rows")
     with pytest.raises(ValueError, match="COSTFORMER_WA_DEFAULTS"):
         ld.attention_variant(RDACT_DAMSA1, 4)

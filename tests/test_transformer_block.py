@@ -463,12 +463,15 @@ def test_block_launch_table(tmp_path, monkeypatch):
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("impl", ["default", "rows"])
+@pytest.mark.parametrize("impl", ["default", "tiles", "rows"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 def test_gpu_paper_shapes(dtype, impl, paper_attention_cases, monkeypatch):
     """Every RDACT / RRT attention of the paper's shapes as a fused block, against the composition
     (fp32: the reference; bf16: the composition under autocast, against an fp32 reference), under
-    the default block kernel and the row-wise one (``COSTFORMER_WA_BLOCK=rows``)."""
+    the default mix (``launch_defaults.py``), the tile block everywhere (``COSTFORMER_WA_DEFAULTS=tiles``)
+    and the row-wise one everywhere (``COSTFORMER_WA_BLOCK=rows``)."""
+    if impl == "tiles":
+        monkeypatch.setenv("COSTFORMER_WA_DEFAULTS", "tiles")
     if impl == "rows":
         monkeypatch.setenv("COSTFORMER_WA_BLOCK", "rows")
     failures = []

@@ -375,11 +375,14 @@ GPU_TOL = {torch.float32: 2e-5, torch.bfloat16: 2e-2}
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("impl", ["default", "rows"])
+@pytest.mark.parametrize("impl", ["default", "tiles", "rows"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 def test_gpu_paper_shapes(dtype, impl, paper_attention_cases, monkeypatch):
-    """Every paper shape, forward and backward, under the default kernels and the row-wise ones
+    """Every paper shape, forward and backward, under the default mix (``launch_defaults.py``), the
+    tile kernels everywhere (``COSTFORMER_WA_DEFAULTS=tiles``) and the row-wise ones everywhere
     (``COSTFORMER_WA_FWD`` / ``_BWD=rows``; head dims above 16 fall back to the tiles)."""
+    if impl == "tiles":
+        monkeypatch.setenv("COSTFORMER_WA_DEFAULTS", "tiles")
     if impl == "rows":
         monkeypatch.setenv("COSTFORMER_WA_FWD", "rows")
         monkeypatch.setenv("COSTFORMER_WA_BWD", "rows")

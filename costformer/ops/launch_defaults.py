@@ -3,8 +3,10 @@
 ``kernels/window_attention.py`` has two families: the tile kernels (tensor-core products over
 padded window tiles; the kernels' own default) and the row-wise kernels (one query per thread,
 the keys walked on the CUDA cores). Neither wins everywhere. The twenty-third session's sweep
-(``benchmarks/results/window_attention_rows_s23_NVIDIA_H100_80GB_HBM3.json``, the row-wise
-variants against the tile kernels' default launch; ranges over fp32 and bf16, pairs fp32 / bf16):
+(``benchmarks/results/window_attention_rows_s23_NVIDIA_H100_80GB_HBM3.json``; RDACT stage 3, DA-MSA2
+and the RRT's E64 in ``benchmarks/results/logs/s23/call1_console.txt``, whose JSON did not come
+back from the device; the row-wise variants against the tile kernels' default launch; ranges over
+fp32 and bf16, pairs fp32 / bf16):
 
 ==========================================  ================  ================
 window (heads x head dim)                    row-wise forward  row-wise backward
@@ -27,10 +29,16 @@ block times are not measured yet (``bench_blocks.py --variants`` faulted in that
 
 The same rule runs on the CPU (Triton's interpreter), so a whole model run there takes the GPU's
 kernels (the test suite's per-op interpreter tests pin the tile kernels, which they are sized for,
-and test the row-wise ones at smaller shapes: the interpreter walks their keys one at a time). Any ``COSTFORMER_WA_FWD*`` / ``COSTFORMER_WA_BWD*`` / ``COSTFORMER_WA_BLOCK*`` variable
-(a kernel choice or a launch knob of that kernel) and a measured block launch table entry
-(``block_launch_table.py``) take precedence; ``COSTFORMER_WA_DEFAULTS=tiles`` turns the rule off
-(the tile kernels everywhere, as before).
+and test the row-wise ones at smaller shapes: the interpreter walks their keys one at a time).
+
+The kernel choices ``COSTFORMER_WA_FWD``, ``COSTFORMER_WA_BWD``, ``COSTFORMER_WA_BLOCK`` and
+``COSTFORMER_WA_BIAS`` win over the rule, and are read here at every call and handed to the kernels
+in their variant: the kernels' plan is cached per shape and variant, so a choice read only there
+would be fixed at a shape's first call. A measured block launch table entry
+(``block_launch_table.py``) also wins; ``COSTFORMER_WA_DEFAULTS=tiles`` turns the rule off (the
+tile kernels everywhere, as before). The tile kernels' launch knobs (``COSTFORMER_WA_FWD_QSPLIT``
+and the like) tune the tile kernels only: with them, set ``COSTFORMER_WA_FWD=tiles`` too. Four
+dictionary lookups a call (about 5 µs): the ops' host cost matters where the kernels take tens of µs.
 """
 from __future__ import annotations
 
@@ -57,12 +65,6 @@ def rows_backward(window: Sequence[int], head_dim: int) -> bool:
     return window[0] > 1 and window[1] * window[2] > 1 and head_dim <= ROWS_MAX_HEAD_DIM
 
 
-def _set(prefix: str) -> bool:
-    """Whether any ``prefix*`` variable is set: an explicit choice or launch knob of that kernel
-    (``COSTFORMER_WA_FWD_QSPLIT`` tunes the tile forward, so it keeps the tile forward)."""
-    return any(k.startswith(prefix) for k in os.environ)
-
-
 def dense_bias(head_dim: int) -> bool:
     """Whether the tile kernels read the bias as a dense per-call tile (``bias="dense"``) rather than
     gathering it from the table per pair: measured faster only at head dim 32 (20,000 windows of
@@ -71,25 +73,29 @@ def dense_bias(head_dim: int) -> bool:
     return head_dim >= 32
 
 
-def attention_variant(window: Sequence[int], head_dim: int) -> tuple:
-    """The kernels' ``variant`` items for the window-attention op (forward and backward), or ``()``:
-    the choice of the table above for each kernel whose ``COSTFORMER_WA_FWD*`` / ``COSTFORMER_WA_BWD*``
-    variables are unset, and the dense bias tile (:func:`dense_bias`) unless ``COSTFORMER_WA_BIAS`` is set."""
-    if not _rule_on():
-        return ()
+def _items(choices) -> tuple:
+    """``(key, value)`` items of ``choices`` = ``(key, environment variable, measured value or None)``:
+    the variable where set, else the measured value while the rule is on (the kernels check values)."""
+    measured = _rule_on()
     out = []
-    if not _set("COSTFORMER_WA_BIAS") and dense_bias(head_dim):
-        out.append(("bias", "dense"))
-    if not _set("COSTFORMER_WA_BWD") and rows_backward(window, head_dim):
-        out.append(("bwd", "rows"))
-    if not _set("COSTFORMER_WA_FWD") and rows_forward(window, head_dim):
-        out.append(("fwd", "rows"))
+    for key, env, rule in choices:
+        value = os.environ.get(env) or (rule if measured else None)
+        if value:
+            out.append((key, value))
     return tuple(out)
 
 
+def attention_variant(window: Sequence[int], head_dim: int) -> tuple:
+    """The kernels' ``variant`` items for the window-attention op (forward and backward): the bias
+    layout, the backward and the forward, each from its variable or the measured rule."""
+    return _items((
+        ("bias", "COSTFORMER_WA_BIAS", "dense" if dense_bias(head_dim) else None),
+        ("bwd", "COSTFORMER_WA_BWD", "rows" if rows_backward(window, head_dim) else None),
+        ("fwd", "COSTFORMER_WA_FWD", "rows" if rows_forward(window, head_dim) else None),
+    ))
+
+
 def block_default(window: Sequence[int], head_dim: int) -> tuple:
-    """The fused attention block's ``variant`` items where the launch table has no entry, or ``()``
-    (also while a ``COSTFORMER_WA_BLOCK*`` variable is set)."""
-    if not _rule_on() or _set("COSTFORMER_WA_BLOCK"):
-        return ()
-    return (("block", "rows"),) if rows_forward(window, head_dim) else ()
+    """The fused attention block's ``variant`` items where the launch table has no entry:
+    ``COSTFORMER_WA_BLOCK`` or the measured rule."""
+    return _items((("block", "COSTFORMER_WA_BLOCK", "rows" if rows_forward(window, head_dim) else None),))
