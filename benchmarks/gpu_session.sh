@@ -17,6 +17,7 @@
 #   bash benchmarks/gpu_session.sh close    # issues 5 and 6: the GPU tests in fp32 + bf16, correlation, e2e, the row-wise kernels
 #   bash benchmarks/gpu_session.sh e2e-defaults  # the measured kernel mix end to end (vs tile kernels), the whole-model
 #                                           # GPU check, the attention GPU tests, each block variant alone (the fault)
+#   bash benchmarks/gpu_session.sh wa-fault # session 24's bf16 fault of the GPU paper-shape tests: every case alone, sanitizer
 #   bash benchmarks/gpu_session.sh wa2      # window attention vs the fixed eager, the row-wise sweep, e2e with rows
 #   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
 #   bash benchmarks/gpu_session.sh last     # the headline cases only, for a call of about 4 minutes
@@ -291,6 +292,30 @@ case "$part" in
         --case infer1152x864/rdact_s1_D8/damsa1_shift --dtype $0 --variant $1 2>&1 | grep -E "^(OK|FAULT)" | head -1' \
       > "$OUT/block_variants.txt"
     sort "$OUT/block_variants.txt" | cut -c1-200
+    ;;
+  wa-fault)  # session 24: test_gpu_paper_shapes[bf16-rows] and [bf16-default] hit an illegal address (fp32 passed):
+    # every paper case alone in bf16 under blocking launches (row-wise kernels everywhere, the default mix; the test's
+    # transposed incoming gradient and a contiguous one), then the test itself in one process, then compute-sanitizer
+    # on the first faulting case. limits: bash gpu_session.sh wa-fault [cases test sanitizer] (default 240 150 150)
+    lim_san=${4:-150}
+    names=$(python -c "import sys; sys.path.insert(0, 'benchmarks'); from bench_window_attention import paper_cases
+print(' '.join(c['name'] for c in paper_cases(include_large=False)))")
+    ( for c in $names; do for i in "rows transposed" "default transposed" "rows contiguous"; do echo "$c $i"; done; done ) | \
+      CUDA_LAUNCH_BLOCKING=1 timeout "${2:-240}" xargs -P 12 -L 1 sh -c 'timeout 100 python benchmarks/check_wa_case.py \
+        --case $0 --dtype bfloat16 --impl $1 --grad-layout $2 --verdict 2>&1 | grep -E "^(OK|BAD|FAULT)" | head -1' \
+      > "$OUT/wa_fault.txt"
+    echo "cases run: $(wc -l < "$OUT/wa_fault.txt") of $(( $(echo $names | wc -w) * 3 ))"
+    grep -vE "^OK" "$OUT/wa_fault.txt" | sort | cut -c1-300
+    step "${3:-150}" env CUDA_LAUNCH_BLOCKING=1 python -m pytest -q -x -rf --tb=short -m gpu tests/test_window_attention_triton.py \
+      -k "paper_shapes and bf16 and rows" > "$OUT/test_rows.log" 2>&1
+    grep -E "passed|failed|Error|error|rdact|rrt" "$OUT/test_rows.log" | head -12 | cut -c1-300
+    first=$(grep -E "^FAULT" "$OUT/wa_fault.txt" | sort | head -1)
+    if [ -n "$first" ]; then
+      set -- $first
+      step "$lim_san" compute-sanitizer --print-limit 4 --show-backtrace device python benchmarks/check_wa_case.py --case "$2" \
+        --dtype bfloat16 --impl "$4" --grad-layout "$5" --verdict > "$OUT/sanitizer.log" 2>&1
+      grep -E "Invalid|at |by thread|Address|OK|FAULT|ERROR SUMMARY|rc=" "$OUT/sanitizer.log" | head -30 | cut -c1-300
+    fi
     ;;
   wa2)  # after close: the window attention against the fixed eager reference (its JSON), the row-wise sweep with the
     # large problem first, CostFormer-PatchmatchNet with the row-wise kernels, fused variants only (graphed too)

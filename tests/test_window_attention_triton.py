@@ -388,8 +388,11 @@ def test_gpu_paper_shapes(dtype, impl, paper_attention_cases, monkeypatch):
         monkeypatch.setenv("COSTFORMER_WA_BWD", "rows")
     failures = []
     for case in paper_attention_cases:
-        errs = fused_vs_reference(case["shape"], case["heads"], case["head_dim"], case["window"], case["shift"],
-                                  dtype=dtype, device="cuda")
+        try:
+            errs = fused_vs_reference(case["shape"], case["heads"], case["head_dim"], case["window"], case["shift"],
+                                      dtype=dtype, device="cuda")
+        except Exception as e:  # a fault poisons the context: name the case it came from
+            raise AssertionError(f"{case['name']} ({impl}, {dtype}) raised {e!r}; earlier failures: {failures}") from e
         if not max(errs.values()) < GPU_TOL[dtype]:
             failures.append((case["name"], errs))
     assert not failures, failures
