@@ -1245,8 +1245,19 @@ def _rows_grid(pl, n_windows: int, device: torch.device, forward: bool = False) 
     return g, block, n_tiles, max(1, min(n_tiles, per_sm))
 
 
+def _channels_contiguous(x: torch.Tensor) -> torch.Tensor:
+    """``x`` itself where its channel stride is 1, else a contiguous copy. The row-wise kernels
+    read a token's channels as one vector; with a strided channel axis (bf16, run 5, session 24:
+    the incoming gradient of ``test_gpu_paper_shapes``, reversed strides) the row-wise backward
+    gave wrong gradients at RDACT stage 1 (training, E 4: error 1.5) and an illegal address in
+    another run of the same case, while fp32 and channel-contiguous bf16 matched the reference.
+    The models' tensors are channel-contiguous (linear outputs, their gradients, split views)."""
+    return x if x.stride(-1) == 1 else x.contiguous()
+
+
 def _fwd_rows(pl, q, k, v, out, bias_arg, bias_kind, n_windows, args, geom, num_heads):
     """Launch :func:`_fwd_rows_kernel` for :func:`forward` (its plan, geometry and bias operand)."""
+    q, k, v = (_channels_contiguous(t) for t in (q, k, v))
     c = q.shape[-1]
     hd = c // num_heads
     g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, q.device, forward=True)
@@ -1267,6 +1278,7 @@ def _bwd_rows(pl, q, k, v, grad_out, dq, dk, dv, bias_arg, bias_kind, n_windows,
     gradient: each program adds ``dS`` of its tiles into its own ``[NH, BLOCK, BLOCK]`` partial
     ([query, key]; no atomics), the programs capped so that the partials stay within
     ``_BWD_PARTIAL_BYTES``; the caller sums them and gathers the table rows: deterministic."""
+    q, k, v, grad_out = (_channels_contiguous(t) for t in (q, k, v, grad_out))
     c = q.shape[-1]
     hd = c // num_heads
     g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, q.device)
@@ -1527,6 +1539,11 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
             num_warps=pl["rows_fwd_warps"], num_stages=1, maxnreg=pl["rows_maxnreg"],
         )
         return out
+    if x.device.type == "cuda" and pl["block_warps"] >= 8 and pl["block_bm"] >= 64:
+        # run 5 (H100, Triton 3.6, session 24): the tile block at 8 warps and 64-row query chunks stopped
+        # with an illegal address at RDACT stage 1 (fp32, shifted 2x7x7, E 4); each knob alone ran clean
+        raise ValueError(f"the attention block's tile kernel at {pl['block_warps']} warps with {pl['block_bm']}-row "
+                         "query chunks faulted on the H100 (Triton 3.6); use fewer warps or smaller chunks")
     n_tiles = -(-n_windows // pl["g"])
     _attn_block_kernel[(n_tiles, pl["block_qsplit"])](
         x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias,

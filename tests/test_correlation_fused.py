@@ -428,9 +428,18 @@ def test_cuda_backward_plan(monkeypatch):
 def test_cuda_forward_mode(monkeypatch):
     """``COSTFORMER_CORR_FWD`` picks the CUDA forward (host logic: no GPU needed)."""
     monkeypatch.delenv("COSTFORMER_CORR_FWD", raising=False)
-    assert corr.cuda_forward_mode() == "group"  # the default until a GPU run times them
+    assert corr.cuda_forward_mode() == "group"  # no shape given
+    # the measured rule: all groups per thread at PatchmatchNet's stages 2 and 3 (G 8, C/G 4 or 8, 4 sources)
+    assert corr.cuda_forward_mode(groups=8, channels_per_group=8, source_views=4) == "all_groups"
+    assert corr.cuda_forward_mode(groups=8, channels_per_group=4, source_views=4) == "all_groups"
+    assert corr.cuda_forward_mode(groups=4, channels_per_group=4, source_views=4) == "group"  # stage 1
+    assert corr.cuda_forward_mode(groups=8, channels_per_group=8, source_views=1) == "group"  # one source view
+    assert corr.cuda_forward_mode(groups=8, channels_per_group=16, source_views=4) == "group"  # untimed C/G
     monkeypatch.setenv("COSTFORMER_CORR_FWD", "all_groups_cl")
     assert corr.cuda_forward_mode() == "all_groups_cl"
+    assert corr.cuda_forward_mode(groups=8, channels_per_group=8, source_views=4) == "all_groups_cl"  # env wins
+    monkeypatch.setenv("COSTFORMER_CORR_FWD", "group")
+    assert corr.cuda_forward_mode(groups=8, channels_per_group=8, source_views=4) == "group"
     assert corr.cuda_forward_mode("all_groups") == "all_groups"
     with pytest.raises(ValueError, match="COSTFORMER_CORR_FWD"):
         corr.cuda_forward_mode("fast")

@@ -346,15 +346,34 @@ def cuda_backward_plan(threads: int, views: int, depth: int, vector_ok: bool, vi
 # thread per pixel and hypothesis, 4 groups per pass: the projection G / 4 times; C / G of 4 or 8,
 # else "group") or "all_groups_cl" (the same on the source features made channels-last first,
 # [B, V, Hs, Ws, C]: a corner's C / G channels are one 16-byte load instead of C / G scalar
-# ones; C / G of 4 or 8, else "group"). COSTFORMER_CORR_FWD picks it; "group" stays the default
-# until a GPU run times them.
+# ones; C / G of 4 or 8, else "group"). COSTFORMER_CORR_FWD picks it; without it the measured
+# rule of :func:`default_forward_mode`.
 _FWD_DEFAULT = "group"
 _FWD_MODES = ("group", "all_groups", "all_groups_cl")
 
 
-def cuda_forward_mode(mode: Optional[str] = None) -> str:
-    """The CUDA correlation forward (``COSTFORMER_CORR_FWD``): one of :data:`_FWD_MODES`."""
-    mode = (mode if mode is not None else os.environ.get("COSTFORMER_CORR_FWD", _FWD_DEFAULT)).strip()
+def default_forward_mode(groups: int, channels_per_group: int, source_views: int) -> str:
+    """The CUDA forward a shape gets without ``COSTFORMER_CORR_FWD``: "all_groups" at 8 groups or
+    more of 4 or 8 channels with two source views or more, else "group".
+
+    Measured (H100, ``bench_correlation.py``, view-weighted, 4 source views; fp32 session 23, bf16
+    session 24), forward ms group → all_groups: PatchmatchNet stage 3 (C 64, G 8, D 32) 0.376 →
+    0.249 fp32, 0.379 → 0.239 bf16; D 48 0.533 → 0.318 bf16; stage 2 (C 32, G 8, D 16) 0.426 →
+    0.305 bf16; but stage 1 (C 16, G 4, D 8) 0.455 → 0.512 fp32, 0.439 → 0.474 bf16, and stage 3
+    with one source view 0.249 → 0.256 bf16. "all_groups_cl" (fastest at stage 1 in bf16, 0.349)
+    allocates a channels-last copy of the sources (3x the output's memory there): not a default."""
+    if groups >= 8 and channels_per_group in (4, 8) and source_views >= 2:
+        return "all_groups"
+    return _FWD_DEFAULT
+
+
+def cuda_forward_mode(mode: Optional[str] = None, groups: int = 0, channels_per_group: int = 0,
+                      source_views: int = 0) -> str:
+    """The CUDA correlation forward: ``mode``, else ``COSTFORMER_CORR_FWD``, else
+    :func:`default_forward_mode` of the shape (``group`` where no shape is given); one of :data:`_FWD_MODES`."""
+    if mode is None:
+        mode = os.environ.get("COSTFORMER_CORR_FWD") or default_forward_mode(groups, channels_per_group, source_views)
+    mode = mode.strip()
     if mode not in _FWD_MODES:
         raise ValueError(f"COSTFORMER_CORR_FWD must be one of {_FWD_MODES}, got {mode!r}")
     return mode
@@ -427,7 +446,8 @@ def _kernel_impls(backend: str):
         raise RuntimeError(f"costformer cuda backend unavailable: {_CUDA['error']}")
 
     def corr_fwd(ref, srcs, proj, depth, weights, groups):
-        code = cuda_forward_code(cuda_forward_mode(), ref.shape[1] // groups)
+        cpg = ref.shape[1] // groups
+        code = cuda_forward_code(cuda_forward_mode(groups=groups, channels_per_group=cpg, source_views=srcs.shape[1]), cpg)
         if code == 2:  # one copy into the kernel's layout (none to channel-first before it)
             srcs = _channels_last_sources(srcs)
         ref, srcs, proj, depth, weights = _cuda_inputs(ref, srcs, proj, depth, weights)

@@ -1,0 +1,187 @@
+"""The plug-ins' embeddings and heads (``embed_norm``, ``norm_head``) at the calls of one model forward.
+
+One inference forward of the model records every call of the two ops (shapes, strides, weights,
+residual); each distinct call is then replayed: the eager reference (``F.linear`` + ``F.layer_norm``),
+``torch.compile`` of it, the fused kernel with its flat grid (one program per ``BM`` rows of
+``B·P``) and with its per-batch grid (``COSTFORMER_LN_GRID=batch``: programs over one batch
+entry's pixels, so that a pixel-contiguous operand, RRT's ``[B, D, H·W]`` cost read as
+``[B, H·W, D]``, is read and written along its contiguous axis), the memory floor (x read, out
+written, residual read, at the card's measured copy bandwidth) and the error against the
+reference on the recorded inputs. In session 24's profile (H100, fp32) these launches took
+0.98 ms of CostFormer-PatchmatchNet's 3.5 ms over PatchmatchNet.
+
+    python benchmarks/bench_linear_norm.py --out benchmarks/results/linear_norm_<card>.json
+    python benchmarks/bench_linear_norm.py --device cpu --height 64 --width 80   # smoke run (interpreter)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+
+def record_calls(model_name: str, height: int, width: int, views: int, device, bf16: bool):
+    """Every ``embed_norm`` / ``norm_head`` call of one no-grad forward: a list of dicts with the
+    op's name, its positional arguments (tensors cloned with their strides) and keyword arguments."""
+    import torch
+
+    from costformer import build_model, use_backend
+    from costformer.models import costformer as cf
+    from costformer.models.inference import fold_batchnorm
+    from costformer.testing import toy_batch
+
+    calls, seen = [], {}
+    originals = {"embed_norm": cf.embed_norm, "norm_head": cf.norm_head}
+
+    def keep(t):
+        if not isinstance(t, torch.Tensor):
+            return t
+        c = torch.empty_strided(t.shape, t.stride(), dtype=t.dtype, device=t.device)
+        c.copy_(t)
+        return c
+
+    def recorder(name):
+        def call(*args, **kwargs):
+            key = (name,) + tuple((tuple(a.shape), a.stride(), str(a.dtype)) if isinstance(a, torch.Tensor) else a
+                                  for a in list(args) + [kwargs.get("residual")])
+            if key in seen:
+                seen[key]["count"] += 1
+            else:
+                seen[key] = dict(op=name, args=[keep(a) for a in args], kwargs={k: keep(v) for k, v in kwargs.items()},
+                                 count=1)
+                calls.append(seen[key])
+            return originals[name](*args, **kwargs)
+        return call
+
+    torch.manual_seed(0)
+    model = fold_batchnorm(build_model(model_name).to(device).eval())
+    inputs = toy_batch(1, views, height, width, device, seed=0)
+    cf.embed_norm, cf.norm_head = recorder("embed_norm"), recorder("norm_head")
+    try:
+        with torch.no_grad(), use_backend("auto" if device.type == "cuda" else "triton"), \
+                torch.autocast(device.type, torch.bfloat16, enabled=bf16):
+            model(*inputs)
+    finally:
+        cf.embed_norm, cf.norm_head = originals["embed_norm"], originals["norm_head"]
+    return calls
+
+
+def describe(call) -> dict:
+    a = call["args"]
+    x = a[0]
+    weight = a[1] if call["op"] == "embed_norm" else a[4]
+    res = call["kwargs"].get("residual")
+    return dict(op=call["op"], calls_per_forward=call["count"], x_shape=list(x.shape), x_strides=list(x.stride()), dtype=str(x.dtype).replace("torch.", ""),
+                weight=list(weight.shape), residual_strides=list(res.stride()) if res is not None else None)
+
+
+def floor_bytes(call) -> int:
+    a = call["args"]
+    x = a[0]
+    n = (a[1] if call["op"] == "embed_norm" else a[4]).shape[0]
+    out_elems = x.shape[0] * x.shape[1] * n
+    res = call["kwargs"].get("residual")
+    return x.numel() * x.element_size() + out_elems * 4 + (res.numel() * res.element_size() if res is not None else 0)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="costformer-patchmatchnet")
+    ap.add_argument("--height", type=int, default=864)
+    ap.add_argument("--width", type=int, default=1152)
+    ap.add_argument("--views", type=int, default=5)
+    ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
+    ap.add_argument("--bf16", action="store_true", help="record the calls under bf16 autocast")
+    ap.add_argument("--compile", action="store_true", help="also torch.compile of the reference (slow to compile)")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args()
+    if args.device == "cpu":
+        os.environ.setdefault("TRITON_INTERPRET", "1")
+    import torch
+
+    from costformer.ops import transformer_block as tb
+    from run_info import run_metadata
+
+    dev = torch.device(args.device)
+    cuda = dev.type == "cuda"
+    if cuda:
+        from triton.testing import do_bench
+
+        from bench_window_attention import copy_bandwidth, graphed
+
+        card, bw = torch.cuda.get_device_name(0), copy_bandwidth()
+
+        def bench(fn):
+            return do_bench(graphed(fn), warmup=5, rep=30, return_mode="median")
+    else:
+        card, bw = "cpu", float("nan")
+
+        def bench(fn):
+            fn()
+            t0 = time.perf_counter()
+            fn()
+            return (time.perf_counter() - t0) * 1e3
+
+    calls = record_calls(args.model, args.height, args.width, args.views, dev, args.bf16)
+    result = dict(card=card, command=" ".join([sys.executable] + sys.argv), **run_metadata(),
+                  settings=vars(args), copy_bandwidth_GBps=bw / 1e9 if cuda else None, rows=[])
+    refs = {"embed_norm": tb.embed_norm_reference, "norm_head": tb.norm_head_reference}
+    fused = {"embed_norm": tb.embed_norm, "norm_head": tb.norm_head}
+    totals = {}
+    for call in calls:
+        row = describe(call)
+        a, kw = call["args"], call["kwargs"]
+        ref_fn = refs[call["op"]]
+        with torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
+            ref = ref_fn(*[t.float() if isinstance(t, torch.Tensor) else t for t in a],
+                         **{k: v.float() if isinstance(v, torch.Tensor) else v for k, v in kw.items()})
+        row["floor_ms"] = floor_bytes(call) / bw * 1e3 if cuda else None
+        row["ms"], row["err"] = {}, {}
+
+        def run_eager():
+            with torch.no_grad(), torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
+                return ref_fn(*a, **kw)
+        row["ms"]["eager"] = bench(run_eager)
+        if args.compile and cuda:
+            comp = torch.compile(ref_fn)
+
+            def run_compiled():
+                with torch.no_grad(), torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
+                    return comp(*a, **kw)
+            row["ms"]["compile"] = bench(run_compiled)
+        for grid in ("flat", "batch"):
+            os.environ["COSTFORMER_LN_GRID"] = grid
+
+            def run_fused():
+                with torch.no_grad(), torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
+                    return fused[call["op"]](*a, **kw)
+            out = run_fused()
+            row["err"][f"fused_{grid}"] = ((out.float() - ref.float()).norm() / ref.float().norm().clamp_min(1e-30)).item()
+            row["ms"][f"fused_{grid}"] = bench(run_fused)
+        os.environ.pop("COSTFORMER_LN_GRID", None)
+        for k, v in row["ms"].items():
+            totals[k] = totals.get(k, 0.0) + v * call["count"]
+        result["rows"].append(row)
+        ms = "  ".join(f"{k} {v:.4f}" for k, v in row["ms"].items())
+        floor = f"floor {row['floor_ms']:.4f}" if row["floor_ms"] is not None else ""
+        errs = " ".join(f"{v:.1e}" for v in row["err"].values())
+        print(f"{row['op']:<10} x{call['count']} {row['x_shape']} strides {row['x_strides']} -> {row['weight'][0]} {row['dtype']:<8} "
+              f"{floor}  {ms}  err {errs}", flush=True)
+    result["totals_ms"] = totals
+    print(f"{card}: {len(calls)} distinct calls of one forward ({args.model}, {args.width}x{args.height}); "
+          "per forward (time x calls), ms: " + "  ".join(f"{k} {v:.3f}" for k, v in totals.items()), flush=True)
+    if args.out:
+        pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        pathlib.Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
