@@ -7,7 +7,7 @@ residual); each distinct call is then replayed: the eager reference (``F.linear`
 entry's pixels, so that a pixel-contiguous operand, RRT's ``[B, D, H·W]`` cost read as
 ``[B, H·W, D]``, is read and written along its contiguous axis), the memory floor (x read, out
 written, residual read, at the card's measured copy bandwidth) and the error against the
-reference on the recorded inputs. In session 24's profile (H100, fp32) these launches took
+reference on the recorded inputs (a zero-initialised REC / RER weight replaced by a random one). In session 24's profile (H100, fp32) these launches took
 0.98 ms of CostFormer-PatchmatchNet's 3.5 ms over PatchmatchNet.
 
     python benchmarks/bench_linear_norm.py --out benchmarks/results/linear_norm_<card>.json
@@ -65,7 +65,7 @@ def record_calls(model_name: str, height: int, width: int, views: int, device, b
     inputs = toy_batch(1, views, height, width, device, seed=0)
     cf.embed_norm, cf.norm_head = recorder("embed_norm"), recorder("norm_head")
     try:
-        with torch.no_grad(), use_backend("auto" if device.type == "cuda" else "triton"), \
+        with torch.no_grad(), use_backend("auto" if device.type == "cuda" else "reference"), \
                 torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             model(*inputs)
     finally:
@@ -91,6 +91,14 @@ def floor_bytes(call) -> int:
     return x.numel() * x.element_size() + out_elems * 4 + (res.numel() * res.element_size() if res is not None else 0)
 
 
+def _reason(tb, op, a, res):
+    """Why the fused kernel would not run for this call (``None``: it runs)."""
+    if op == "embed_norm":  # (x, weight, bias, ln_weight, ln_bias, eps)
+        return tb._linear_reason(a[0], a[1], a[2], a[3], a[4], norm_input=False)
+    # norm_head: (x, ln_weight, ln_bias, eps, weight, bias)
+    return tb._linear_reason(a[0], a[4], a[5], a[1], a[2], *(() if res is None else (res,)), norm_input=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="costformer-patchmatchnet")
@@ -100,17 +108,20 @@ def main() -> int:
     ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
     ap.add_argument("--bf16", action="store_true", help="record the calls under bf16 autocast")
     ap.add_argument("--compile", action="store_true", help="also torch.compile of the reference (slow to compile)")
+    ap.add_argument("--max-calls", type=int, default=0, help="replay only the first N distinct calls (smoke runs)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     if args.device == "cpu":
         os.environ.setdefault("TRITON_INTERPRET", "1")
     import torch
 
+    from costformer import use_backend
     from costformer.ops import transformer_block as tb
     from run_info import run_metadata
 
     dev = torch.device(args.device)
     cuda = dev.type == "cuda"
+    backend = "auto" if cuda else "triton"
     if cuda:
         from triton.testing import do_bench
 
@@ -130,6 +141,8 @@ def main() -> int:
             return (time.perf_counter() - t0) * 1e3
 
     calls = record_calls(args.model, args.height, args.width, args.views, dev, args.bf16)
+    if args.max_calls:
+        calls = calls[:args.max_calls]
     result = dict(card=card, command=" ".join([sys.executable] + sys.argv), **run_metadata(),
                   settings=vars(args), copy_bandwidth_GBps=bw / 1e9 if cuda else None, rows=[])
     refs = {"embed_norm": tb.embed_norm_reference, "norm_head": tb.norm_head_reference}
@@ -138,11 +151,21 @@ def main() -> int:
     for call in calls:
         row = describe(call)
         a, kw = call["args"], call["kwargs"]
+        w_at = 1 if call["op"] == "embed_norm" else 4
+        if not a[w_at].any():  # REC / RER start at zero: their output would be the bias, hiding LN and the product
+            g = torch.Generator(device="cpu").manual_seed(len(result["rows"]))
+            a[w_at] = (torch.randn(a[w_at].shape, generator=g) / a[w_at].shape[1] ** 0.5).to(a[w_at])
+            row["weight_randomised"] = True
         ref_fn = refs[call["op"]]
         with torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
             ref = ref_fn(*[t.float() if isinstance(t, torch.Tensor) else t for t in a],
                          **{k: v.float() if isinstance(v, torch.Tensor) else v for k, v in kw.items()})
         row["floor_ms"] = floor_bytes(call) / bw * 1e3 if cuda else None
+        res = kw.get("residual")
+        with torch.no_grad(), use_backend(backend):
+            reason = _reason(tb, call["op"], a, res)
+        if reason is not None:  # the "fused" times would be the reference's
+            raise SystemExit(f"{row['op']} {row['x_shape']}: the fused kernel would not run ({reason})")
         row["ms"], row["err"] = {}, {}
 
         def run_eager():
@@ -160,7 +183,7 @@ def main() -> int:
             os.environ["COSTFORMER_LN_GRID"] = grid
 
             def run_fused():
-                with torch.no_grad(), torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
+                with torch.no_grad(), use_backend(backend), torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
                     return fused[call["op"]](*a, **kw)
             out = run_fused()
             row["err"][f"fused_{grid}"] = ((out.float() - ref.float()).norm() / ref.float().norm().clamp_min(1e-30)).item()
@@ -173,7 +196,7 @@ def main() -> int:
         floor = f"floor {row['floor_ms']:.4f}" if row["floor_ms"] is not None else ""
         errs = " ".join(f"{v:.1e}" for v in row["err"].values())
         print(f"{row['op']:<10} x{call['count']} {row['x_shape']} strides {row['x_strides']} -> {row['weight'][0]} {row['dtype']:<8} "
-              f"{floor}  {ms}  err {errs}", flush=True)
+              f"res {row['residual_strides']} {floor}  {ms}  err {errs}", flush=True)
     result["totals_ms"] = totals
     print(f"{card}: {len(calls)} distinct calls of one forward ({args.model}, {args.width}x{args.height}); "
           "per forward (time x calls), ms: " + "  ".join(f"{k} {v:.3f}" for k, v in totals.items()), flush=True)

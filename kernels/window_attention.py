@@ -1581,18 +1581,29 @@ def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weig
     return out
 
 
-@triton.jit(do_not_specialize=["M", "P", "sxb", "sxp", "sxk", "sob", "sop", "son", "eps"])
+# the pixel and channel strides are specialised (a stride of 1 becomes a constant), so that with the
+# per-batch grid the compiler sees which axis of a tile is contiguous and reads / writes along it
+@triton.jit(do_not_specialize=["M", "P", "sxb", "sob", "eps"])
 def _linear_norm_kernel(x_ptr, o_ptr, res_ptr, w_ptr, b_ptr, lnw_ptr, lnb_ptr, M, P, sxb, sxp, sxk, sob, sop, son, eps,
                         K: tl.constexpr, KP: tl.constexpr, N: tl.constexpr, NP: tl.constexpr, BM: tl.constexpr,
-                        NORM_IN: tl.constexpr, HAS_RES: tl.constexpr, PREC: tl.constexpr):
+                        NORM_IN: tl.constexpr, HAS_RES: tl.constexpr, PREC: tl.constexpr,
+                        PER_BATCH: tl.constexpr = False):
     """A plug-in's embedding or re-embedding on BM token rows: ``LN(x Wᵀ + b)`` (NORM_IN False) or
     ``[res +] LN(x) Wᵀ + b`` (NORM_IN True). Row ``m`` is (``m // P``, ``m % P``) with strides
     (``sxb``, ``sxp``) and channel stride ``sxk`` (so a ``[B, D, H, W]`` cost read as ``[B·H·W, D]``
-    needs no copy); the output (and residual) use (``sob``, ``sop``, ``son``)."""
-    rows = tl.program_id(0) * BM + tl.arange(0, BM)
-    valid = rows < M
-    rb = (rows // P).to(tl.int64)
-    rp = (rows % P).to(tl.int64)
+    needs no copy); the output (and residual) use (``sob``, ``sop``, ``son``). Flat grid: program
+    ``i`` takes rows ``i·BM …``; PER_BATCH: program ``(i, b)`` takes pixels ``i·BM …`` of batch
+    entry ``b`` (affine in the program's pixels, so a pixel stride of 1 is seen as contiguous)."""
+    if PER_BATCH:
+        rb = tl.program_id(1).to(tl.int64)
+        pix = tl.program_id(0) * BM + tl.arange(0, BM)
+        valid = pix < P
+        rp = pix.to(tl.int64)
+    else:
+        rows = tl.program_id(0) * BM + tl.arange(0, BM)
+        valid = rows < M
+        rb = (rows // P).to(tl.int64)
+        rp = (rows % P).to(tl.int64)
     kk = tl.arange(0, KP)
     x = tl.load(x_ptr + (rb * sxb + rp * sxp)[:, None] + kk[None, :].to(tl.int64) * sxk,
                 mask=valid[:, None] & (kk < K)[None, :], other=0.0).to(tl.float32)
@@ -1622,10 +1633,25 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
     prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if weight.dtype == torch.float32 else "tf32"
-    _linear_norm_kernel[(-(-m // bm),)](
+    per_batch = _linear_norm_grid() == "batch"
+    batches = m // rows_per_batch
+    if per_batch and batches > 65535:  # the grid's second axis
+        per_batch = False
+    grid = (-(-rows_per_batch // bm), batches) if per_batch else (-(-m // bm),)
+    _linear_norm_kernel[grid](
         x, out, residual if residual is not None else out, weight, bias, ln_weight, ln_bias, m, rows_per_batch,
         *x_strides, *out_strides, float(eps),
         K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), HAS_RES=residual is not None, PREC=prec,
-        num_warps=4,
+        PER_BATCH=per_batch, num_warps=4,
     )
     return out
+
+
+def _linear_norm_grid() -> str:
+    """``COSTFORMER_LN_GRID``: "flat" (the default: programs over all ``B·P`` rows) or "batch"
+    (programs over each batch entry's pixels, :func:`_linear_norm_kernel`'s PER_BATCH). Untimed:
+    ``benchmarks/bench_linear_norm.py`` times both at the model's calls."""
+    grid = os.environ.get("COSTFORMER_LN_GRID", "flat")
+    if grid not in ("flat", "batch"):
+        raise ValueError(f"COSTFORMER_LN_GRID must be 'flat' or 'batch', got {grid!r}")
+    return grid

@@ -129,6 +129,26 @@ def test_bench_blocks_cpu_smoke(tmp_path):
     assert doc["per_forward_ms"]["float32"]["fused"] > 0
 
 
+def test_bench_linear_norm_cpu_smoke(tmp_path):
+    """``bench_linear_norm.py`` records a forward's embeddings and heads (RDACT's patch embedding
+    and REC, RRT's with its pixel-contiguous cost) and replays them on both launch grids in the
+    interpreter, matching the reference (not trivially: the zero-initialised heads are replaced)."""
+    out = tmp_path / "ln.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_linear_norm.py"), "--device", "cpu",
+           "--height", "64", "--width", "80", "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads(out.read_text())
+    rows = doc["rows"]
+    assert {r["op"] for r in rows} == {"embed_norm", "norm_head"}
+    assert any(r["x_strides"][1] == 1 for r in rows)  # RRT's tokens: the pixel axis is the contiguous one
+    assert any(r["residual_strides"] for r in rows)  # RRT's head, with its residual in the cost's layout
+    assert any(r.get("weight_randomised") for r in rows)
+    for row in rows:
+        assert set(row["ms"]) == {"eager", "fused_flat", "fused_batch"}
+        assert 0 < max(row["err"].values()) < 1e-5, row["err"]
+
+
 def test_check_block_variant_cpu_smoke():
     """``check_block_variant.py`` (one block-kernel variant per process: the next GPU call's fault
     finder) runs a variant under the interpreter's bounds checks and reports it against the reference;

@@ -180,9 +180,12 @@ def test_attention_block_16bit_keys(interpret_triton):
             assert rel(out, ref) < 2e-3, (shape, kv)
 
 
-def test_embed_norm_and_norm_head(interpret_triton):
+@pytest.mark.parametrize("grid", ["flat", "batch"])
+def test_embed_norm_and_norm_head(interpret_triton, monkeypatch, grid):
     """RDACT's and RRT's (re-)embeddings with their LayerNorms: strided input (the cost read as
-    [B, H·W, D]), K up to 128, and the residual written in the cost's layout."""
+    [B, H·W, D]), K up to 128, and the residual written in the cost's layout; both launch grids
+    (``COSTFORMER_LN_GRID``: all rows, or per batch entry)."""
+    monkeypatch.setenv("COSTFORMER_LN_GRID", grid)
     torch.manual_seed(3)
     cost = torch.randn(2, 48, 5, 7)  # [B, D, H, W]
     tokens = cost.flatten(2).transpose(1, 2)  # [B, H·W, D], strided
@@ -207,8 +210,10 @@ def test_embed_norm_and_norm_head(interpret_triton):
     torch.library.opcheck(torch.ops.costformer.norm_head.default, (x, lw, lb, 1e-5, w, b, tokens.clone().transpose(1, 2).contiguous().transpose(1, 2), torch.float32))
 
 
-def test_norm_head_with_an_expanded_residual(interpret_triton):
+@pytest.mark.parametrize("grid", ["flat", "batch"])
+def test_norm_head_with_an_expanded_residual(interpret_triton, monkeypatch, grid):
     """A residual broadcast over the batch (stride 0) must not make the output's rows alias."""
+    monkeypatch.setenv("COSTFORMER_LN_GRID", grid)
     torch.manual_seed(5)
     x = torch.randn(2, 6, 8)
     w, b = torch.randn(5, 8) / 8 ** 0.5, torch.randn(5) * 0.1
@@ -218,6 +223,13 @@ def test_norm_head_with_an_expanded_residual(interpret_triton):
         out = norm_head(x, lw, lb, 1e-5, w, b, residual=residual)
     assert rel(out, norm_head_reference(x, lw, lb, 1e-5, w, b, residual)) < 2e-6
     torch.library.opcheck(torch.ops.costformer.norm_head.default, (x, lw, lb, 1e-5, w, b, residual, torch.float32))
+
+
+def test_linear_norm_grid_is_checked(interpret_triton, monkeypatch):
+    monkeypatch.setenv("COSTFORMER_LN_GRID", "rows")
+    x = torch.randn(1, 6, 8)
+    with torch.no_grad(), use_backend("triton"), pytest.raises(ValueError, match="COSTFORMER_LN_GRID"):
+        embed_norm(x, torch.randn(4, 8), torch.randn(4), torch.ones(4), torch.zeros(4), 1e-5)
 
 
 def test_fused_blocks_check_the_shapes_as_the_reference_does(interpret_triton):
