@@ -2,7 +2,7 @@
 
 One inference forward of the model records every call of the two ops (shapes, strides, weights,
 residual); each distinct call is then replayed: the eager reference (``F.linear`` + ``F.layer_norm``),
-``torch.compile`` of it, the fused kernel with its flat grid (one program per ``BM`` rows of
+``torch.compile`` of it, the fused kernel (``LAUNCHES``) with its flat grid (one program per ``BM`` rows of
 ``B·P``) and with its per-batch grid (``COSTFORMER_LN_GRID=batch``: programs over one batch
 entry's pixels, so that a pixel-contiguous operand, RRT's ``[B, D, H·W]`` cost read as
 ``[B, H·W, D]``, is read and written along its contiguous axis), the memory floor (x read, out
@@ -89,6 +89,16 @@ def floor_bytes(call) -> int:
     out_elems = x.shape[0] * x.shape[1] * n
     res = call["kwargs"].get("residual")
     return x.numel() * x.element_size() + out_elems * 4 + (res.numel() * res.element_size() if res is not None else 0)
+
+
+# the fused launches timed: the grid (COSTFORMER_LN_GRID), rows per program and warps
+LAUNCHES = [
+    ("fused_flat", {"COSTFORMER_LN_GRID": "flat"}),
+    ("fused_batch", {"COSTFORMER_LN_GRID": "batch"}),
+    ("batch_bm64", {"COSTFORMER_LN_GRID": "batch", "COSTFORMER_LN_BM": "64"}),
+    ("batch_bm128_w8", {"COSTFORMER_LN_GRID": "batch", "COSTFORMER_LN_BM": "128", "COSTFORMER_LN_WARPS": "8"}),
+    ("flat_bm64", {"COSTFORMER_LN_GRID": "flat", "COSTFORMER_LN_BM": "64"}),
+]
 
 
 def _reason(tb, op, a, res):
@@ -179,20 +189,25 @@ def main() -> int:
                 with torch.no_grad(), torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
                     return comp(*a, **kw)
             row["ms"]["compile"] = bench(run_compiled)
-        for grid in ("flat", "batch"):
-            os.environ["COSTFORMER_LN_GRID"] = grid
+        for label, env in LAUNCHES if cuda else LAUNCHES[:2]:  # the interpreter ignores rows and warps
+            os.environ.update(env)
 
             def run_fused():
                 with torch.no_grad(), use_backend(backend), torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
                     return fused[call["op"]](*a, **kw)
-            out = run_fused()
-            row["err"][f"fused_{grid}"] = ((out.float() - ref.float()).norm() / ref.float().norm().clamp_min(1e-30)).item()
-            row["ms"][f"fused_{grid}"] = bench(run_fused)
-        os.environ.pop("COSTFORMER_LN_GRID", None)
+            try:
+                out = run_fused()
+                row["err"][label] = ((out.float() - ref.float()).norm() / ref.float().norm().clamp_min(1e-30)).item()
+                row["ms"][label] = bench(run_fused)
+            except Exception as e:  # noqa: BLE001 - a launch that fails (registers, shared memory) is reported
+                row["ms"][label] = f"FAILED {e!r}"[:200]
+            for key in env:
+                os.environ.pop(key, None)
         for k, v in row["ms"].items():
-            totals[k] = totals.get(k, 0.0) + v * call["count"]
+            if isinstance(v, float):
+                totals[k] = totals.get(k, 0.0) + v * call["count"]
         result["rows"].append(row)
-        ms = "  ".join(f"{k} {v:.4f}" for k, v in row["ms"].items())
+        ms = "  ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in row["ms"].items())
         floor = f"floor {row['floor_ms']:.4f}" if row["floor_ms"] is not None else ""
         errs = " ".join(f"{v:.1e}" for v in row["err"].values())
         print(f"{row['op']:<10} x{call['count']} {row['x_shape']} strides {row['x_strides']} -> {row['weight'][0]} {row['dtype']:<8} "

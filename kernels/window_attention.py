@@ -1629,7 +1629,12 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
     if m == 0:
         return out
     kp, np_ = _dot_pad(k, weight.dtype), _dot_pad(n, weight.dtype)
-    bm = 32 if kp * np_ <= 64 * 64 else 16
+    # rows per program and warps: COSTFORMER_LN_BM / COSTFORMER_LN_WARPS (power-of-two rows; for
+    # bench_linear_norm.py's sweep), else 32 rows (16 above a 64 x 64 product) and 4 warps
+    bm = int(os.environ.get("COSTFORMER_LN_BM", 0)) or (32 if kp * np_ <= 64 * 64 else 16)
+    if bm & (bm - 1):
+        raise ValueError(f"COSTFORMER_LN_BM must be a power of two, got {bm}")
+    warps = int(os.environ.get("COSTFORMER_LN_WARPS", 0)) or 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
     prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if weight.dtype == torch.float32 else "tf32"
@@ -1642,7 +1647,7 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
         x, out, residual if residual is not None else out, weight, bias, ln_weight, ln_bias, m, rows_per_batch,
         *x_strides, *out_strides, float(eps),
         K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), HAS_RES=residual is not None, PREC=prec,
-        PER_BATCH=per_batch, num_warps=4,
+        PER_BATCH=per_batch, num_warps=warps,
     )
     return out
 

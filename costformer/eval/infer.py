@@ -50,10 +50,12 @@ def _crop_valid(t: torch.Tensor, valid_hw, in_hw) -> torch.Tensor:
 
 @torch.no_grad()
 def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png: bool = True,
-                fold_bn: bool = True, per_scene: bool | None = None) -> list[int]:
+                fold_bn: bool = True, per_scene: bool | None = None, cuda_graphs: bool = True) -> list[int]:
     """Run ``model`` over every sample of ``dataset`` (batch 1) and write the maps; returns the view ids.
 
     ``fold_bn``: fold batch norm into the convolutions first (a copy; same outputs to rounding, faster).
+    ``cuda_graphs``: on a CUDA device, replay each input size's forward from a CUDA graph
+    (:class:`~costformer.models.graphed.GraphedInference`; the first sample of a size runs op by op).
     Every sample's inputs are checked first (:func:`~costformer.data.sample.check_inputs`: a NaN
     pixel or camera entry, or images outside [0, 1], is a ``ValueError``); a view whose depth comes
     back with no finite pixel is warned about (it is written as 0, no depth).
@@ -73,8 +75,12 @@ def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png:
         restore = (model.training, first.device if first is not None else None)
     try:
         model = model.to(device).eval()
-        return _infer_samples(fold_batchnorm(model) if fold_bn else model, dataset, out_dir, device, progress,
-                              write_png, per_scene)
+        run = fold_batchnorm(model) if fold_bn else model
+        if cuda_graphs and torch.device(device).type == "cuda":
+            from ..models.graphed import GraphedInference
+
+            run = GraphedInference(run)
+        return _infer_samples(run, dataset, out_dir, device, progress, write_png, per_scene)
     finally:  # a validation pass inside training must not leave the model in eval mode
         if restore is not None:
             model.train(restore[0])
@@ -159,6 +165,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="how to reach the multiple: resize (intrinsics scaled) or pad right/bottom (default resize)")
     p.add_argument("--device", help="torch device (default cuda when available, else cpu)")
     p.add_argument("--no-png", action="store_true", help="skip the colour-mapped PNGs")
+    p.add_argument("--no-cuda-graphs", action="store_true",
+                   help="on a GPU, launch every op of every forward instead of replaying a CUDA graph per image size")
 
 
 def run(args) -> int:
@@ -180,7 +188,7 @@ def run(args) -> int:
     per_scene = not os.path.isfile(os.path.join(args.scene, "pair.txt"))  # a folder of scenes, even of one
     t0 = time.time()
     views = infer_scene(model, ds, out, device, progress=lambda it: progress_bar(it, desc="infer", unit="view"),
-                        write_png=not args.no_png, per_scene=per_scene)
+                        write_png=not args.no_png, per_scene=per_scene, cuda_graphs=not args.no_cuda_graphs)
     where = f"{os.path.join(out, '<scene>')} for {len(ds.scenes)} scene(s)" if per_scene else out
     print(f"wrote depth and confidence of {len(views)} views to {where} on {device} in {time.time() - t0:.1f} s")
     return 0
