@@ -1,4 +1,4 @@
-"""The plug-ins' embeddings and heads (``embed_norm``, ``norm_head``) at the calls of one model forward.
+"""The plug-ins' embeddings and heads (``embed_norm``, ``norm_head``, ``patch_*``) at the calls of one model forward.
 
 One inference forward of the model records every call of the two ops (shapes, strides, weights,
 residual); each distinct call is then replayed: the eager reference (``F.linear`` + ``F.layer_norm``),
@@ -38,7 +38,7 @@ def record_calls(model_name: str, height: int, width: int, views: int, device, b
     from costformer.testing import toy_batch
 
     calls, seen = [], {}
-    originals = {"embed_norm": cf.embed_norm, "norm_head": cf.norm_head}
+    originals = {name: getattr(cf, name) for name in OPS}
 
     def keep(t):
         if not isinstance(t, torch.Tensor):
@@ -63,21 +63,32 @@ def record_calls(model_name: str, height: int, width: int, views: int, device, b
     torch.manual_seed(0)
     model = fold_batchnorm(build_model(model_name).to(device).eval())
     inputs = toy_batch(1, views, height, width, device, seed=0)
-    cf.embed_norm, cf.norm_head = recorder("embed_norm"), recorder("norm_head")
+    for name in OPS:
+        setattr(cf, name, recorder(name))
     try:
         with torch.no_grad(), use_backend("auto" if device.type == "cuda" else "reference"), \
                 torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             model(*inputs)
     finally:
-        cf.embed_norm, cf.norm_head = originals["embed_norm"], originals["norm_head"]
+        for name in OPS:
+            setattr(cf, name, originals[name])
     return calls
+
+
+# the recorded ops (the model's names in costformer/models/costformer.py): the position of the
+# weight among their arguments and of the residual (a keyword, or the patch head's cost)
+OPS = {"embed_norm": 1, "norm_head": 4, "patch_embed_norm": 1, "patch_norm_head": 4}
+
+
+def _residual(call):
+    return call["args"][6] if call["op"] == "patch_norm_head" else call["kwargs"].get("residual")
 
 
 def describe(call) -> dict:
     a = call["args"]
     x = a[0]
-    weight = a[1] if call["op"] == "embed_norm" else a[4]
-    res = call["kwargs"].get("residual")
+    weight = a[OPS[call["op"]]]
+    res = _residual(call)
     return dict(op=call["op"], calls_per_forward=call["count"], x_shape=list(x.shape), x_strides=list(x.stride()), dtype=str(x.dtype).replace("torch.", ""),
                 weight=list(weight.shape), residual_strides=list(res.stride()) if res is not None else None)
 
@@ -85,9 +96,9 @@ def describe(call) -> dict:
 def floor_bytes(call) -> int:
     a = call["args"]
     x = a[0]
-    n = (a[1] if call["op"] == "embed_norm" else a[4]).shape[0]
-    out_elems = x.shape[0] * x.shape[1] * n
-    res = call["kwargs"].get("residual")
+    weight = a[OPS[call["op"]]]
+    out_elems = x.numel() // weight.shape[1] * weight.shape[0]
+    res = _residual(call)
     return x.numel() * x.element_size() + out_elems * 4 + (res.numel() * res.element_size() if res is not None else 0)
 
 
@@ -103,6 +114,10 @@ LAUNCHES = [
 
 def _reason(tb, op, a, res):
     """Why the fused kernel would not run for this call (``None``: it runs)."""
+    if op == "patch_embed_norm":  # (cost, weight, bias, ln_weight, ln_bias, eps, patch)
+        return tb._patch_reason(a[0], a[6], a[1], a[2], a[3], a[4], a[1].shape[1])
+    if op == "patch_norm_head":  # (x, ln_weight, ln_bias, eps, weight, bias, cost, patch)
+        return tb._patch_reason(a[6], a[7], a[4], a[5], a[1], a[2], a[4].shape[0], a[0])
     if op == "embed_norm":  # (x, weight, bias, ln_weight, ln_bias, eps)
         return tb._linear_reason(a[0], a[1], a[2], a[3], a[4], norm_input=False)
     # norm_head: (x, ln_weight, ln_bias, eps, weight, bias)
@@ -155,13 +170,13 @@ def main() -> int:
         calls = calls[:args.max_calls]
     result = dict(card=card, command=" ".join([sys.executable] + sys.argv), **run_metadata(),
                   settings=vars(args), copy_bandwidth_GBps=bw / 1e9 if cuda else None, rows=[])
-    refs = {"embed_norm": tb.embed_norm_reference, "norm_head": tb.norm_head_reference}
-    fused = {"embed_norm": tb.embed_norm, "norm_head": tb.norm_head}
+    refs = {name: getattr(tb, name + "_reference") for name in OPS}
+    fused = {name: getattr(tb, name) for name in OPS}
     totals = {}
     for call in calls:
         row = describe(call)
         a, kw = call["args"], call["kwargs"]
-        w_at = 1 if call["op"] == "embed_norm" else 4
+        w_at = OPS[call["op"]]
         if not a[w_at].any():  # REC / RER start at zero: their output would be the bias, hiding LN and the product
             g = torch.Generator(device="cpu").manual_seed(len(result["rows"]))
             a[w_at] = (torch.randn(a[w_at].shape, generator=g) / a[w_at].shape[1] ** 0.5).to(a[w_at])
@@ -171,7 +186,7 @@ def main() -> int:
             ref = ref_fn(*[t.float() if isinstance(t, torch.Tensor) else t for t in a],
                          **{k: v.float() if isinstance(v, torch.Tensor) else v for k, v in kw.items()})
         row["floor_ms"] = floor_bytes(call) / bw * 1e3 if cuda else None
-        res = kw.get("residual")
+        res = _residual(call)
         with torch.no_grad(), use_backend(backend):
             reason = _reason(tb, call["op"], a, res)
         if reason is not None:  # the "fused" times would be the reference's
@@ -189,7 +204,9 @@ def main() -> int:
                 with torch.no_grad(), torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
                     return comp(*a, **kw)
             row["ms"]["compile"] = bench(run_compiled)
-        for label, env in LAUNCHES if cuda else LAUNCHES[:2]:  # the interpreter ignores rows and warps
+        # the interpreter ignores rows and warps; the patch ops have one grid (COSTFORMER_LN_GRID does not
+        # apply: their "batch" columns time the same launch), so the per-forward sums compare like for like
+        for label, env in LAUNCHES if cuda else LAUNCHES[:2]:
             os.environ.update(env)
 
             def run_fused():

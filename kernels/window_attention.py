@@ -1620,6 +1620,90 @@ def _linear_norm_kernel(x_ptr, o_ptr, res_ptr, w_ptr, b_ptr, lnw_ptr, lnb_ptr, M
     tl.store(o_ptr + ooff, y.to(o_ptr.dtype.element_ty), mask=omask)
 
 
+@triton.jit
+def _patch_offsets(rows, kk, D, HQ, WQ, cb, cg, cd, ch, cw, PH: tl.constexpr, PW: tl.constexpr):
+    """Element offsets ``[rows, kk]`` into a ``[B, G, D, H, W]`` volume (strides ``cb … cw``) of
+    token ``rows`` = (b, d, h', w') (``[B, D, H/PH, W/PW]`` order) and patch value ``kk`` = (g, a, c)
+    (``G·PH·PW`` order): the value at (b, g, d, h'·PH + a, w'·PW + c)."""
+    r = rows.to(tl.int64)
+    wq = r % WQ
+    t = r // WQ
+    hq = t % HQ
+    t = t // HQ
+    dd = t % D
+    bb = t // D
+    k = kk.to(tl.int64)
+    g = k // (PH * PW)
+    a = (k // PW) % PH
+    c = k % PW
+    row = bb * cb + dd * cd + hq * (PH * ch) + wq * (PW * cw)
+    return row[:, None] + (g * cg + a * ch + c * cw)[None, :]
+
+
+@triton.jit(do_not_specialize=["M", "D", "HQ", "WQ", "cb", "cg", "cd", "eps"])
+def _patch_linear_norm_kernel(x_ptr, o_ptr, res_ptr, w_ptr, b_ptr, lnw_ptr, lnb_ptr, M, D, HQ, WQ, cb, cg, cd, ch, cw,
+                              eps, PH: tl.constexpr, PW: tl.constexpr, K: tl.constexpr, KP: tl.constexpr,
+                              N: tl.constexpr, NP: tl.constexpr, BM: tl.constexpr, NORM_IN: tl.constexpr,
+                              PREC: tl.constexpr):
+    """RDACT's patch embedding and REC on the cost volume in place (eqs. 5 and 6): NORM_IN False,
+    ``LN(x Wᵀ + b)`` with ``x`` the ``[B, G, D, H, W]`` cost read patch by patch (K = G·PH·PW) and
+    the tokens written ``[M, N]``; NORM_IN True, ``cost + LN(x) Wᵀ + b`` with ``x`` the ``[M, K]``
+    tokens and the sum written patch by patch into the output volume (N = G·PH·PW; the cost ``res``
+    and the output share the strides ``cb … cw``). No patch-major copy of the volume, no separate add."""
+    rows = tl.program_id(0) * BM + tl.arange(0, BM)
+    valid = rows < M
+    kk = tl.arange(0, KP)
+    xmask = valid[:, None] & (kk < K)[None, :]
+    if NORM_IN:
+        x = tl.load(x_ptr + rows.to(tl.int64)[:, None] * K + kk[None, :], mask=xmask, other=0.0).to(tl.float32)
+        x = _layer_norm_rows(x, lnw_ptr, lnb_ptr, eps, K, KP)
+    else:
+        x = tl.load(x_ptr + _patch_offsets(rows, kk, D, HQ, WQ, cb, cg, cd, ch, cw, PH, PW), mask=xmask,
+                    other=0.0).to(tl.float32)
+    y = _mm(x.to(w_ptr.dtype.element_ty), _weight_t(w_ptr, 0, N, NP, K, KP), PREC) + _vec(b_ptr, 0, N, NP)[None, :]
+    nn_ = tl.arange(0, NP)
+    omask = valid[:, None] & (nn_ < N)[None, :]
+    if NORM_IN:
+        ooff = _patch_offsets(rows, nn_, D, HQ, WQ, cb, cg, cd, ch, cw, PH, PW)
+        y += tl.load(res_ptr + ooff, mask=omask, other=0.0).to(tl.float32)
+    else:
+        y = _layer_norm_rows(y, lnw_ptr, lnb_ptr, eps, N, NP)
+        ooff = rows.to(tl.int64)[:, None] * N + nn_[None, :]
+    tl.store(o_ptr + ooff, y.to(o_ptr.dtype.element_ty), mask=omask)
+
+
+def patch_linear_norm_forward(x, out, cost, patch, weight, bias, ln_weight, ln_bias, eps, norm_input):
+    """Launch :func:`_patch_linear_norm_kernel`. Embedding (``norm_input`` False): ``x`` is the
+    ``[B, G, D, H, W]`` cost, ``out`` contiguous ``[B·D·H'·W', E]``. Head: ``x`` contiguous
+    ``[B·D·H'·W', E]``, ``out`` and ``cost`` ``[B, G, D, H, W]`` with equal strides. H and W are
+    multiples of the patch ``(PH, PW)``."""
+    n, k = weight.shape
+    b, g, d, h, w = cost.shape
+    ph, pw = patch
+    if h % ph or w % pw:
+        raise ValueError(f"the cost's H x W {h} x {w} must be multiples of the patch {ph} x {pw}")
+    hq, wq = h // ph, w // pw
+    m = b * d * hq * wq
+    if (g * ph * pw) != (n if norm_input else k):
+        raise ValueError(f"weight {tuple(weight.shape)} does not match G·PH·PW = {g * ph * pw}")
+    if m == 0:
+        return out
+    strides = cost.stride() if not norm_input else out.stride()
+    if norm_input and any(so != sc for so, sc, size in zip(out.stride(), cost.stride(), cost.shape) if size > 1):
+        raise ValueError("the head's output and the cost must share their strides")
+    kp, np_ = _dot_pad(k, weight.dtype), _dot_pad(n, weight.dtype)
+    bm = int(os.environ.get("COSTFORMER_LN_BM", 0)) or (32 if kp * np_ <= 64 * 64 else 16)
+    warps = int(os.environ.get("COSTFORMER_LN_WARPS", 0)) or 4
+    if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
+        bm = 256
+    prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if weight.dtype == torch.float32 else "tf32"
+    _patch_linear_norm_kernel[(-(-m // bm),)](
+        x, out, cost, weight, bias, ln_weight, ln_bias, m, d, hq, wq, *strides, float(eps),
+        PH=ph, PW=pw, K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), PREC=prec, num_warps=warps,
+    )
+    return out
+
+
 def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, bias, ln_weight, ln_bias, eps,
                         norm_input, residual=None):
     """Launch :func:`_linear_norm_kernel` over ``M = out rows``; ``x_strides`` / ``out_strides`` are

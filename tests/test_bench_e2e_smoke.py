@@ -131,7 +131,8 @@ def test_bench_blocks_cpu_smoke(tmp_path):
 
 def test_bench_linear_norm_cpu_smoke(tmp_path):
     """``bench_linear_norm.py`` records a forward's embeddings and heads (RDACT's patch embedding
-    and REC, RRT's with its pixel-contiguous cost) and replays them on both launch grids in the
+    and REC on the volume, and on the padded copy where H or W is not a multiple of the patch;
+    RRT's with its pixel-contiguous cost) and replays them on both launch grids in the
     interpreter, matching the reference (not trivially: the zero-initialised heads are replaced)."""
     out = tmp_path / "ln.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_linear_norm.py"), "--device", "cpu",
@@ -140,7 +141,7 @@ def test_bench_linear_norm_cpu_smoke(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     doc = json.loads(out.read_text())
     rows = doc["rows"]
-    assert {r["op"] for r in rows} == {"embed_norm", "norm_head"}
+    assert {r["op"] for r in rows} == {"embed_norm", "norm_head", "patch_embed_norm", "patch_norm_head"}
     assert any(r["x_strides"][1] == 1 for r in rows)  # RRT's tokens: the pixel axis is the contiguous one
     assert any(r["residual_strides"] for r in rows)  # RRT's head, with its residual in the cost's layout
     assert any(r.get("weight_randomised") for r in rows)

@@ -225,6 +225,57 @@ def test_norm_head_with_an_expanded_residual(interpret_triton, monkeypatch, grid
     torch.library.opcheck(torch.ops.costformer.norm_head.default, (x, lw, lb, 1e-5, w, b, residual, torch.float32))
 
 
+@pytest.mark.parametrize("shape,patch", [((2, 4, 3, 8, 12), (4, 4)), ((1, 8, 2, 6, 8), (2, 4)), ((1, 2, 1, 4, 4), (1, 1))])
+def test_patch_embed_and_head_on_the_volume(interpret_triton, shape, patch):
+    """RDACT's patch embedding and REC read and write the ``[B, G, D, H, W]`` volume in place (eqs. 5,
+    6): the fused kernels against the reference (the patch-major copy, linear, LayerNorm, the add),
+    a non-contiguous cost included; opcheck of both ops."""
+    from costformer.ops.transformer_block import (
+        patch_embed_norm, patch_embed_norm_reference, patch_norm_head, patch_norm_head_reference)
+
+    torch.manual_seed(11)
+    b, g, d, h, w = shape
+    k, e = g * patch[0] * patch[1], 8
+    cost = torch.randn(b, d, g, h, w).transpose(1, 2)  # [B, G, D, H, W], not contiguous
+    we, be = torch.randn(e, k) / k ** 0.5, torch.randn(e) * 0.1
+    lw, lb = 1 + torch.randn(e) * 0.3, torch.randn(e) * 0.1
+    wr, br = torch.randn(k, e) / e ** 0.5, torch.randn(k) * 0.1
+    with torch.no_grad(), use_backend("triton"):
+        tokens = patch_embed_norm(cost, we, be, lw, lb, 1e-5, patch)
+        out = patch_norm_head(tokens, lw, lb, 1e-5, wr, br, cost, patch)
+    ref_tokens = patch_embed_norm_reference(cost, we, be, lw, lb, 1e-5, patch)
+    assert tokens.shape == (b, d, h // patch[0], w // patch[1], e)
+    assert rel(tokens, ref_tokens) < 2e-6
+    ref = patch_norm_head_reference(ref_tokens, lw, lb, 1e-5, wr, br, cost, patch)
+    assert out.shape == cost.shape and rel(out, ref) < 2e-6 and rel(out - cost, ref - cost) < 2e-6
+    torch.library.opcheck(torch.ops.costformer.patch_embed_norm.default,
+                          (cost, we, be, lw, lb, 1e-5, list(patch), torch.float32))
+    torch.library.opcheck(torch.ops.costformer.patch_norm_head.default,
+                          (ref_tokens, lw, lb, 1e-5, wr, br, cost, list(patch), torch.float32))
+
+
+def test_patch_ops_fall_back_where_the_kernel_cannot_run(interpret_triton):
+    """H not a multiple of the patch, a weight of the wrong size, or a gradient: the reference's
+    result (or its error)."""
+    from costformer.ops.transformer_block import patch_embed_norm, patch_embed_norm_reference, patch_norm_head
+
+    torch.manual_seed(12)
+    cost = torch.randn(1, 2, 2, 8, 8)
+    we, be, lw, lb = torch.randn(4, 32), torch.randn(4), torch.ones(4), torch.zeros(4)
+    with torch.no_grad(), use_backend("triton"), pytest.raises(RuntimeError):
+        patch_embed_norm(cost[..., :6, :], we, be, lw, lb, 1e-5, (4, 4))  # 6 rows: the reference's reshape fails
+    with torch.no_grad(), use_backend("triton"), pytest.raises(RuntimeError):
+        patch_embed_norm(cost, torch.randn(4, 30), be, lw, lb, 1e-5, (4, 4))  # K 30 for 32 patch values
+    we.requires_grad_()
+    with use_backend("triton"):
+        tokens = patch_embed_norm(cost, we, be, lw, lb, 1e-5, (4, 4))
+    assert tokens.requires_grad  # the reference ran, with autograd
+    assert rel(tokens, patch_embed_norm_reference(cost, we, be, lw, lb, 1e-5, (4, 4))) == 0
+    with torch.no_grad(), use_backend("triton"):
+        out = patch_norm_head(tokens.detach(), lw, lb, 1e-5, torch.randn(32, 4), torch.randn(32), cost, (4, 4))
+    assert out.shape == cost.shape
+
+
 def test_linear_norm_grid_is_checked(interpret_triton, monkeypatch):
     monkeypatch.setenv("COSTFORMER_LN_GRID", "rows")
     x = torch.randn(1, 6, 8)

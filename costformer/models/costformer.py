@@ -44,7 +44,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..ops.transformer_block import attention_block, embed_norm, mlp_block, norm_head
+from ..ops.transformer_block import attention_block, embed_norm, mlp_block, norm_head, patch_embed_norm, patch_norm_head
 from .attention import WindowAttention3D
 
 
@@ -146,12 +146,20 @@ class RDACT(nn.Module):
         b, g, d, h, w = cost.shape
         _, ph, pw = self.patch_size
         pad_h, pad_w = (-h) % ph, (-w) % pw
-        x = F.pad(cost, (0, pad_w, 0, pad_h)) if (pad_h or pad_w) else cost
-        hq, wq = x.shape[3] // ph, x.shape[4] // pw
         e = self.embed.out_channels
+        en = self.embed_norm
+        if not (pad_h or pad_w):  # the patches as index arithmetic on the volume (fused where it can be)
+            x = patch_embed_norm(cost, self.embed.weight.reshape(e, -1), self.embed.bias, en.weight, en.bias, en.eps,
+                                 (ph, pw))  # [B, D, h', w', E]
+            for layer in self.layers:
+                x = layer(x)
+            rec_bias = self.rec.bias.repeat_interleave(ph * pw)
+            return patch_norm_head(x, self.norm.weight, self.norm.bias, self.norm.eps,
+                                   self.rec.weight.reshape(e, -1).t(), rec_bias, cost, (ph, pw))
+        x = F.pad(cost, (0, pad_w, 0, pad_h))
+        hq, wq = x.shape[3] // ph, x.shape[4] // pw
         x = x.reshape(b, g, d, hq, ph, wq, pw).permute(0, 2, 3, 5, 1, 4, 6).reshape(b, d, hq, wq, g * ph * pw)
         k = g * ph * pw
-        en = self.embed_norm
         x = embed_norm(x.reshape(1, -1, k), self.embed.weight.reshape(e, k), self.embed.bias, en.weight, en.bias,
                        en.eps).view(b, d, hq, wq, e)  # [B, D, h', w', E]
         for layer in self.layers:
@@ -160,10 +168,7 @@ class RDACT(nn.Module):
         y = norm_head(x.reshape(1, -1, e), self.norm.weight, self.norm.bias, self.norm.eps,
                       self.rec.weight.reshape(e, k).t(), rec_bias)  # [1, B·D·h'·w', G·ph·pw]
         y = y.view(b, d, hq, wq, g, ph, pw).permute(0, 4, 1, 2, 5, 3, 6)  # [B, G, D, h', ph, w', pw], a view
-        if pad_h or pad_w:
-            return y.reshape(b, g, d, hq * ph, wq * pw)[..., :h, :w] + cost
-        # cost first: the sum takes its (contiguous) layout, so the 5-D reshape is a view
-        return (cost.reshape(b, g, d, hq, ph, wq, pw) + y).reshape(b, g, d, h, w)
+        return y.reshape(b, g, d, hq * ph, wq * pw)[..., :h, :w] + cost
 
 
 class RRT(nn.Module):

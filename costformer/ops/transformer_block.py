@@ -5,7 +5,9 @@ residual, eq. 12's inner term), DA-MSA1 and the RRT's MSA (with the residual, eq
 ``mlp_block`` — ``out = x + fc2(gelu(fc1(LN(x))))`` (eqs. 14 and 17).
 ``embed_norm`` — ``LN(x Wᵀ + b)``: RDACT's patch embedding (eq. 5) and RRT's 1x1 embedding with
 their LayerNorms; ``norm_head`` — ``[residual +] LN(x) Wᵀ + b``: the final LayerNorm with REC / RER
-(eqs. 6, 18), RRT's residual included, written straight into the cost's layout.
+(eqs. 6, 18), RRT's residual included, written straight into the cost's layout;
+``patch_embed_norm`` / ``patch_norm_head`` — RDACT's two on the ``[B, G, D, H, W]`` volume itself
+(the patches as index arithmetic, the cost added in the kernel) where H and W are multiples of the patch.
 
 The reference is the composition the modules always computed (``F.layer_norm``, ``F.linear``,
 :func:`~costformer.ops.window_attention` through its own backend switch, ``F.linear``, ``+``),
@@ -341,6 +343,135 @@ def _linear_reason(x, weight, bias, ln_weight, ln_bias, *residual, norm_input: b
     if reason is None and not x.is_cuda and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
         reason = "not CUDA and TRITON_INTERPRET is not set"
     return reason
+
+
+# RDACT's patch embedding and REC straight on the cost volume (eqs. 5, 6): the patches are index
+# arithmetic in the kernel instead of a patch-major copy of the volume, and the head adds the cost.
+
+
+def _patch_tokens(cost: torch.Tensor, patch: Sequence[int]) -> torch.Tensor:
+    """``[B, G, D, H, W]`` (H, W multiples of the patch) → ``[B, D, H/ph, W/pw, G·ph·pw]`` (a copy)."""
+    b, g, d, h, w = cost.shape
+    ph, pw = patch
+    x = cost.reshape(b, g, d, h // ph, ph, w // pw, pw).permute(0, 2, 3, 5, 1, 4, 6)
+    return x.reshape(b, d, h // ph, w // pw, g * ph * pw)
+
+
+def patch_embed_norm_reference(cost, weight, bias, ln_weight, ln_bias, eps, patch):
+    """``[B, G, D, H, W]`` → tokens ``LN(patches · Wᵀ + b)`` ``[B, D, H/ph, W/pw, E]`` (eq. 5);
+    ``weight`` ``[E, G·ph·pw]`` (the embedding convolution's, flattened)."""
+    return embed_norm_reference(_patch_tokens(cost, patch), weight, bias, ln_weight, ln_bias, eps)
+
+
+def patch_norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, cost, patch):
+    """Tokens ``[B, D, H/ph, W/pw, E]`` → ``cost + REC(LN(x))`` ``[B, G, D, H, W]`` (eq. 6);
+    ``weight`` ``[G·ph·pw, E]`` (the REC's transposed convolution, flattened and transposed)."""
+    b, g, d, h, w = cost.shape
+    ph, pw = patch
+    y = norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias)  # [B, D, h', w', G·ph·pw]
+    y = y.reshape(b, d, h // ph, w // pw, g, ph, pw).permute(0, 4, 1, 2, 5, 3, 6).reshape(b, g, d, h, w)
+    return cost + y
+
+
+@torch.library.custom_op("costformer::patch_embed_norm", mutates_args=())
+def _patch_embed_norm_op(cost: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, ln_weight: torch.Tensor,
+                         ln_bias: torch.Tensor, eps: float, patch: list[int], out_dtype: torch.dtype) -> torch.Tensor:
+    """Fused eq. 5 on ``[B, G, D, H, W]`` (any strides) → contiguous ``[B, D, H/ph, W/pw, E]``."""
+    kernels = _triton_kernels(cost.device.type)
+    up = _upcast_for_interpreter(kernels, weight) or _upcast_for_interpreter(kernels, cost)
+    f = (lambda t: t.float()) if up else (lambda t: t)
+    b, g, d, h, w = cost.shape
+    ph, pw = patch
+    out = torch.empty((b, d, h // ph, w // pw, weight.shape[0]), dtype=torch.float32 if up else out_dtype,
+                      device=cost.device)
+    kernels.patch_linear_norm_forward(f(cost), out, f(cost), (ph, pw), f(weight), f(bias), f(ln_weight), f(ln_bias),
+                                      eps, norm_input=False)
+    return out.to(out_dtype) if up else out
+
+
+@_patch_embed_norm_op.register_fake
+def _(cost, weight, bias, ln_weight, ln_bias, eps, patch, out_dtype):
+    b, g, d, h, w = cost.shape
+    return cost.new_empty((b, d, h // patch[0], w // patch[1], weight.shape[0]), dtype=out_dtype)
+
+
+@torch.library.custom_op("costformer::patch_norm_head", mutates_args=())
+def _patch_norm_head_op(x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float,
+                        weight: torch.Tensor, bias: torch.Tensor, cost: torch.Tensor, patch: list[int],
+                        out_dtype: torch.dtype) -> torch.Tensor:
+    """Fused eq. 6: tokens ``[B, D, H/ph, W/pw, E]`` → contiguous ``cost + REC(LN(x))`` ``[B, G, D, H, W]``."""
+    kernels = _triton_kernels(x.device.type)
+    up = _upcast_for_interpreter(kernels, weight) or _upcast_for_interpreter(kernels, x)
+    f = (lambda t: t.float()) if up else (lambda t: t)
+    res = cost.contiguous()
+    out = torch.empty(cost.shape, dtype=torch.float32 if up else out_dtype, device=cost.device)
+    kernels.patch_linear_norm_forward(f(x.contiguous()), out, f(res), tuple(patch), f(weight), f(bias), f(ln_weight),
+                                      f(ln_bias), eps, norm_input=True)
+    return out.to(out_dtype) if up else out
+
+
+@_patch_norm_head_op.register_fake
+def _(x, ln_weight, ln_bias, eps, weight, bias, cost, patch, out_dtype):
+    return cost.new_empty(cost.shape, dtype=out_dtype)
+
+
+def _patch_reason(cost, patch, weight, bias, ln_weight, ln_bias, k_tokens, *others) -> Optional[str]:
+    """Why the fused patch ops cannot run (``None``: they can): the checks of :func:`_linear_reason`
+    on the token view, a 5-D cost whose H and W are multiples of the patch, ``weight`` of the
+    right shape (``k_tokens`` its K), and the fused linear's size limit."""
+    if cost.dim() != 5 or len(patch) != 2:
+        return f"cost must be [B, G, D, H, W] with a 2-D patch, got {tuple(cost.shape)}, {tuple(patch)}"
+    b, g, d, h, w = cost.shape
+    if h % patch[0] or w % patch[1]:
+        return f"H x W {h} x {w} not multiples of the patch {tuple(patch)} (the padded path)"
+    reason = _fused_blocks_reason(cost, weight, bias, ln_weight, ln_bias, *others, max_channels=MAX_FUSED_LINEAR)
+    if reason is None and any(t is None for t in (bias, ln_weight, ln_bias)):
+        reason = "missing LayerNorm affine parameters or bias"
+    if reason is None and max(weight.shape) > MAX_FUSED_LINEAR:
+        reason = f"weight {tuple(weight.shape)} (> {MAX_FUSED_LINEAR})"
+    if reason is None and (weight.dim() != 2 or k_tokens not in weight.shape):
+        reason = f"weight {tuple(weight.shape)} does not match G·ph·pw = {g * patch[0] * patch[1]}"
+    if reason is None and cost.dtype not in (torch.float32, torch.bfloat16, torch.float16):
+        reason = f"dtype {cost.dtype}"
+    if reason is None and not cost.is_cuda and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
+        reason = "not CUDA and TRITON_INTERPRET is not set"
+    return reason
+
+
+def patch_embed_norm(cost: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float, patch) -> torch.Tensor:
+    """``[B, G, D, H, W]`` → ``LN(patches · Wᵀ + b)`` ``[B, D, H/ph, W/pw, E]`` (eq. 5; ``weight``
+    ``[E, G·ph·pw]``): one fused kernel reading the volume in place where it can be, else the reference."""
+    patch = [int(p) for p in patch]
+    g = cost.shape[1] if cost.dim() == 5 else 0
+    k = g * patch[0] * patch[1] if len(patch) == 2 else 0
+    if (_patch_reason(cost, patch, weight, bias, ln_weight, ln_bias, k) is not None
+            or tuple(weight.shape)[1:] != (k,) or tuple(ln_weight.shape) != (weight.shape[0],)
+            or tuple(bias.shape) != (weight.shape[0],) or tuple(ln_bias.shape) != (weight.shape[0],)):
+        return patch_embed_norm_reference(cost, weight, bias, ln_weight, ln_bias, eps, patch)
+    dt = _compute_dtype(cost)
+    out_dtype = torch.float32 if torch.is_autocast_enabled(cost.device.type) else cost.dtype
+    return torch.ops.costformer.patch_embed_norm(cost, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight,
+                                                 ln_bias, float(eps), patch, out_dtype)
+
+
+def patch_norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, cost: torch.Tensor,
+                    patch) -> torch.Tensor:
+    """Tokens ``[B, D, H/ph, W/pw, E]`` → ``cost + REC(LN(x))`` ``[B, G, D, H, W]`` (eq. 6; ``weight``
+    ``[G·ph·pw, E]``): one fused kernel writing the volume where it can be, else the reference."""
+    patch = [int(p) for p in patch]
+    g = cost.shape[1] if cost.dim() == 5 else 0
+    k = g * patch[0] * patch[1] if len(patch) == 2 else 0
+    e = x.shape[-1]
+    b, d, h, w = (cost.shape[0], cost.shape[2], cost.shape[3], cost.shape[4]) if cost.dim() == 5 else (0, 0, 0, 0)
+    if (_patch_reason(cost, patch, weight, bias, ln_weight, ln_bias, k, x) is not None
+            or tuple(weight.shape) != (k, e) or tuple(bias.shape) != (k,)
+            or tuple(ln_weight.shape) != (e,) or tuple(ln_bias.shape) != (e,)
+            or tuple(x.shape) != (b, d, h // max(patch[0], 1), w // max(patch[1], 1), e) or e > MAX_FUSED_LINEAR):
+        return patch_norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, cost, patch)
+    dt = _compute_dtype(x)
+    out_dtype = dt if cost.dtype == dt else torch.promote_types(cost.dtype, dt)
+    return torch.ops.costformer.patch_norm_head(x, ln_weight, ln_bias, float(eps), _weight_as(weight, dt),
+                                                _weight_as(bias, dt), cost, patch, out_dtype)
 
 
 def embed_norm(x: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float) -> torch.Tensor:
