@@ -298,8 +298,8 @@ case "$part" in
   next)  # after the twenty-fourth session: the embeddings' and heads' launch grids (bench_linear_norm.py, fp32 and bf16),
     # then PatchmatchNet and CostFormer-PatchmatchNet end to end with the measured all-groups correlation rule, the same
     # with the per-group forward everywhere (COSTFORMER_CORR_FWD=group) and with the per-batch embedding grid
-    # limits: bash gpu_session.sh next [ln e2e e2e-group e2e-lngrid graphed-tests] (default 90 150 80 80 90); then the
-    # GPU tests of GraphedInference (costformer infer's CUDA graphs)
+    # limits: bash gpu_session.sh next [ln e2e e2e-group e2e-lngrid graphed-tests blocks-mlp] (default 90 150 80 80 90
+    # 150); then the GPU tests of GraphedInference (costformer infer's CUDA graphs), then the blocks with the row-wise MLP
     { step "${2:-90}" python benchmarks/bench_linear_norm.py --compile --out "$OUT/linear_norm.json"
       step "${2:-90}" python benchmarks/bench_linear_norm.py --bf16 --out "$OUT/linear_norm_bf16.json"
     } > "$OUT/ln.log" 2>&1
@@ -315,6 +315,9 @@ case "$part" in
     grep -E " ms|rc=|Error" "$OUT/e2e_ln_batch.log" | tail -6
     step "${6:-90}" python -m pytest -q -rf --tb=short -m gpu tests/test_graphed.py > "$OUT/check_graphed.log" 2>&1
     grep -E "passed|failed|FAILED|rc=" "$OUT/check_graphed.log" | tail -4
+    # the fused blocks per layer with the row-wise MLP beside the tile one (mlp_fused_graph / mlp_rows_graph)
+    step "${7:-150}" python benchmarks/bench_blocks.py --mlp --compile-cases "" --out "$OUT/blocks_mlp.json" > "$OUT/blocks_mlp.log" 2>&1
+    grep -E "^(infer|per forward)|Error|rc=" "$OUT/blocks_mlp.log" | cut -c1-300 | tail -40
     ;;
   wa-fault)  # session 24: test_gpu_paper_shapes[bf16-rows] and [bf16-default] hit an illegal address (fp32 passed):
     # every paper case alone in bf16 under blocking launches (row-wise kernels everywhere, the default mix; the test's

@@ -319,6 +319,23 @@ def test_mlp_block_matches_reference(interpret_triton, shape):
     assert out.shape == ref.shape and rel(out, ref) < 2e-6
 
 
+@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 4), (1, 2, 3, 5, 8), (3, 11, 16), (2, 5, 3), (1, 7, 32)])
+def test_mlp_rows_kernel_matches_reference(interpret_triton, monkeypatch, shape):
+    """``COSTFORMER_MLP=rows``: one token row per thread on the CUDA cores (C 3, 4, 8, 16; hidden 4·C;
+    C = 32 falls back to the tile kernel), against the reference."""
+    monkeypatch.setenv("COSTFORMER_MLP", "rows")
+    torch.manual_seed(21)
+    _, mlp_p = block_params(shape[-1], 1, (1, 1, 1))
+    x = torch.randn(shape)
+    with torch.no_grad(), use_backend("triton"):
+        out = run_mlp(mlp_block, x, mlp_p)
+    ref = run_mlp(mlp_block_reference, x, mlp_p)
+    assert out.shape == ref.shape and rel(out, ref) < 2e-6
+    monkeypatch.setenv("COSTFORMER_MLP", "fast")
+    with torch.no_grad(), use_backend("triton"), pytest.raises(ValueError, match="COSTFORMER_MLP"):
+        run_mlp(mlp_block, x, mlp_p)
+
+
 def test_non_contiguous_inputs(interpret_triton):
     """x as a permuted view (channel stride 1 but others not) and a non-contiguous residual."""
     attn_p, mlp_p = block_params(8, 2, (2, 7, 7))
