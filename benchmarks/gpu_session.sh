@@ -17,8 +17,8 @@
 #   bash benchmarks/gpu_session.sh close    # issues 5 and 6: the GPU tests in fp32 + bf16, correlation, e2e, the row-wise kernels
 #   bash benchmarks/gpu_session.sh e2e-defaults  # the measured kernel mix end to end (vs tile kernels), the whole-model
 #                                           # GPU check, the attention GPU tests, each block variant alone (the fault)
-#   bash benchmarks/gpu_session.sh next     # after session 24: embedding grids, e2e with the correlation rule and without,
-#                                           # the CUDA-graph inference tests
+#   bash benchmarks/gpu_session.sh next     # after session 24: embedding grids, e2e with the correlation rule and without
+#   bash benchmarks/gpu_session.sh next2    # then: the CUDA-graph inference and block GPU tests, the row-wise MLP per layer
 #   bash benchmarks/gpu_session.sh wa-fault # session 24's bf16 fault of the GPU paper-shape tests: every case alone, sanitizer
 #   bash benchmarks/gpu_session.sh wa2      # window attention vs the fixed eager, the row-wise sweep, e2e with rows
 #   bash benchmarks/gpu_session.sh corr     # the correlation benchmark + the measured auto table
@@ -298,8 +298,7 @@ case "$part" in
   next)  # after the twenty-fourth session: the embeddings' and heads' launch grids (bench_linear_norm.py, fp32 and bf16),
     # then PatchmatchNet and CostFormer-PatchmatchNet end to end with the measured all-groups correlation rule, the same
     # with the per-group forward everywhere (COSTFORMER_CORR_FWD=group) and with the per-batch embedding grid
-    # limits: bash gpu_session.sh next [ln e2e e2e-group e2e-lngrid graphed-tests blocks-mlp] (default 90 150 80 80 90
-    # 150); then the GPU tests of GraphedInference (costformer infer's CUDA graphs), then the blocks with the row-wise MLP
+    # limits: bash gpu_session.sh next [ln e2e e2e-group e2e-lngrid] (default 90 150 80 80); next2 follows
     { step "${2:-90}" python benchmarks/bench_linear_norm.py --compile --out "$OUT/linear_norm.json"
       step "${2:-90}" python benchmarks/bench_linear_norm.py --bf16 --out "$OUT/linear_norm_bf16.json"
     } > "$OUT/ln.log" 2>&1
@@ -313,10 +312,14 @@ case "$part" in
     step "${5:-80}" env COSTFORMER_LN_GRID=batch python benchmarks/bench_e2e.py --bf16 --reps 10 --models costformer-patchmatchnet \
       --train-models "" --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_ln_batch.json" > "$OUT/e2e_ln_batch.log" 2>&1
     grep -E " ms|rc=|Error" "$OUT/e2e_ln_batch.log" | tail -6
-    step "${6:-90}" python -m pytest -q -rf --tb=short -m gpu tests/test_graphed.py > "$OUT/check_graphed.log" 2>&1
-    grep -E "passed|failed|FAILED|rc=" "$OUT/check_graphed.log" | tail -4
-    # the fused blocks per layer with the row-wise MLP beside the tile one (mlp_fused_graph / mlp_rows_graph)
-    step "${7:-150}" python benchmarks/bench_blocks.py --mlp --compile-cases "" --out "$OUT/blocks_mlp.json" > "$OUT/blocks_mlp.log" 2>&1
+    ;;
+  next2)  # after next: the GPU tests of GraphedInference (costformer infer's CUDA graphs) and of the patch embedding /
+    # head, then the fused blocks per layer with the row-wise MLP beside the tile one (mlp_fused_graph / mlp_rows_graph)
+    # limits: bash gpu_session.sh next2 [tests blocks-mlp] (default 120 200)
+    step "${2:-120}" python -m pytest -q -rf --tb=short -m gpu tests/test_graphed.py tests/test_transformer_block.py \
+      > "$OUT/check_graphed.log" 2>&1
+    grep -E "passed|failed|FAILED|rc=" "$OUT/check_graphed.log" | tail -6
+    step "${3:-200}" python benchmarks/bench_blocks.py --mlp --compile-cases "" --out "$OUT/blocks_mlp.json" > "$OUT/blocks_mlp.log" 2>&1
     grep -E "^(infer|per forward)|Error|rc=" "$OUT/blocks_mlp.log" | cut -c1-300 | tail -40
     ;;
   wa-fault)  # session 24: test_gpu_paper_shapes[bf16-rows] and [bf16-default] hit an illegal address (fp32 passed):

@@ -591,3 +591,35 @@ def test_gpu_block_launch_table_changes_the_launch_only(tmp_path, monkeypatch):
             out = run_attention(attention_block, x, x, attn_p, heads, window, shift)
             assert rel(out, base) < 1e-5, variant
 
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_gpu_patch_embed_head_and_mlp_rows(dtype, monkeypatch):
+    """RDACT's patch embedding and REC on the volume at PatchmatchNet's stage-3 and stage-1 volumes
+    (1152x864), and the row-wise MLP at E = 4, 8 and 16, against the fp32 reference (bf16: autocast)."""
+    from costformer.ops.transformer_block import (
+        patch_embed_norm, patch_embed_norm_reference, patch_norm_head, patch_norm_head_reference)
+
+    torch.manual_seed(31)
+    tol = 2e-5 if dtype == torch.float32 else 2e-2
+    for (b, g, d, h, w), e in (((1, 8, 48, 108, 144), 8), ((1, 4, 8, 432, 576), 4)):
+        k = g * 16
+        cost = torch.randn(b, g, d, h, w, device="cuda")
+        we, be = torch.randn(e, k, device="cuda") / k ** 0.5, torch.randn(e, device="cuda") * 0.1
+        lw, lb = 1 + torch.randn(e, device="cuda") * 0.3, torch.randn(e, device="cuda") * 0.1
+        wr, br = torch.randn(k, e, device="cuda") / e ** 0.5, torch.randn(k, device="cuda") * 0.1
+        ref_tokens = patch_embed_norm_reference(cost, we, be, lw, lb, 1e-5, (4, 4))
+        ref = patch_norm_head_reference(ref_tokens, lw, lb, 1e-5, wr, br, cost, (4, 4))
+        with torch.no_grad(), use_backend("auto"), torch.autocast("cuda", torch.bfloat16, enabled=dtype == torch.bfloat16):
+            tokens = patch_embed_norm(cost, we, be, lw, lb, 1e-5, (4, 4))
+            out = patch_norm_head(ref_tokens, lw, lb, 1e-5, wr, br, cost, (4, 4))
+        assert rel(tokens, ref_tokens) < tol and rel(out - cost, ref - cost) < tol, (g, d, h, w)
+    monkeypatch.setenv("COSTFORMER_MLP", "rows")
+    for shape in ((1, 8, 108, 144, 4), (1, 48, 27, 36, 8), (1, 1, 216, 288, 16)):
+        _, mlp_p = block_params(shape[-1], 1, (1, 1, 1), device="cuda")
+        x = torch.randn(shape, device="cuda")
+        ref = run_mlp(mlp_block_reference, x, mlp_p)
+        with torch.no_grad(), use_backend("auto"), torch.autocast("cuda", torch.bfloat16, enabled=dtype == torch.bfloat16):
+            out = run_mlp(mlp_block, x, mlp_p)
+        assert rel(out - x, ref - x) < tol, shape
