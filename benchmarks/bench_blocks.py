@@ -60,7 +60,7 @@ BLOCK_VARIANTS = [
     {"block_warps": 8},
     {"block_maxnreg": 168},
     {"block_maxnreg": 128},
-    # {"block_warps": 8, "block_bm": 64} faulted at RDACT stage 1 (run 5, session 24): _plan refuses it
+    # {"block_warps": 8, "block_bm": 64} faulted at RDACT stage 1 (runs 5 and 6): the launcher refuses it
     # the row-wise block (one query per thread, CUDA cores; the eleventh session)
     {"block": "rows"},
     {"block": "rows", "rows_pack": 1},  # G windows of N rows end to end (2x7x7: 5 in 512 rows)

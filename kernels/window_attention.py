@@ -1247,7 +1247,7 @@ def _rows_grid(pl, n_windows: int, device: torch.device, forward: bool = False) 
 
 def _channels_contiguous(x: torch.Tensor) -> torch.Tensor:
     """``x`` itself where its channel stride is 1, else a contiguous copy. The row-wise kernels
-    read a token's channels as one vector; with a strided channel axis (bf16, run 5, session 24:
+    read a token's channels as one vector; with a strided channel axis (bf16, run 6, session 24:
     the incoming gradient of ``test_gpu_paper_shapes``, reversed strides) the row-wise backward
     gave wrong gradients at RDACT stage 1 (training, E 4: error 1.5) and an illegal address in
     another run of the same case, while fp32 and channel-contiguous bf16 matched the reference.
@@ -1645,8 +1645,9 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
         )
         return out
     if x.device.type == "cuda" and pl["block_warps"] >= 8 and pl["block_bm"] >= 64:
-        # run 5 (H100, Triton 3.6, session 24): the tile block at 8 warps and 64-row query chunks stopped
-        # with an illegal address at RDACT stage 1 (fp32, shifted 2x7x7, E 4); each knob alone ran clean
+        # run 5's block-sweep fault, named in run 6 (H100, Triton 3.6, session 24): the tile block at 8 warps and
+        # 64-row query chunks stopped with an illegal address at RDACT stage 1 (fp32, shifted 2x7x7, E 4); each
+        # knob alone ran clean
         raise ValueError(f"the attention block's tile kernel at {pl['block_warps']} warps with {pl['block_bm']}-row "
                          "query chunks faulted on the H100 (Triton 3.6); use fewer warps or smaller chunks")
     n_tiles = -(-n_windows // pl["g"])
