@@ -254,6 +254,21 @@ def test_patch_embed_and_head_on_the_volume(interpret_triton, shape, patch):
                           (ref_tokens, lw, lb, 1e-5, wr, br, cost, list(patch), torch.float32))
 
 
+def test_patch_ops_fuse_at_the_paper_volumes(interpret_triton):
+    """The fused patch ops are chosen at PatchmatchNet's 1152x864 volumes (W = 144 and 576 are not
+    channels: no channel limit applies to them), checked without running the kernels."""
+    tb = importlib.import_module("costformer.ops.transformer_block")
+    for g, d, h, w, e in ((8, 48, 108, 144, 8), (4, 8, 432, 576, 4)):
+        cost = torch.empty(1, g, d, h, w)
+        k = g * 16
+        we, be, lw, lb = torch.empty(e, k), torch.empty(e), torch.empty(e), torch.empty(e)
+        tokens = torch.empty(1, d, h // 4, w // 4, e)
+        with torch.no_grad(), use_backend("triton"):
+            assert tb._patch_reason(cost, [4, 4], we, be, lw, lb, k) is None
+            assert tb._patch_reason(cost, [4, 4], torch.empty(k, e), torch.empty(k), lw, lb, k, tokens) is None
+            assert tb._patch_reason(cost[..., :w - 1], [4, 4], we, be, lw, lb, k) is not None  # W not a multiple
+
+
 def test_patch_ops_fall_back_where_the_kernel_cannot_run(interpret_triton):
     """H not a multiple of the patch, a weight of the wrong size, or a gradient: the reference's
     result (or its error)."""
@@ -611,6 +626,10 @@ def test_gpu_patch_embed_head_and_mlp_rows(dtype, monkeypatch):
         wr, br = torch.randn(k, e, device="cuda") / e ** 0.5, torch.randn(k, device="cuda") * 0.1
         ref_tokens = patch_embed_norm_reference(cost, we, be, lw, lb, 1e-5, (4, 4))
         ref = patch_norm_head_reference(ref_tokens, lw, lb, 1e-5, wr, br, cost, (4, 4))
+        tb = importlib.import_module("costformer.ops.transformer_block")
+        with torch.no_grad(), use_backend("auto"):  # the kernels run, not the reference
+            assert tb._patch_reason(cost, [4, 4], we, be, lw, lb, k) is None
+            assert tb._patch_reason(cost, [4, 4], wr, br, lw, lb, k, ref_tokens) is None
         with torch.no_grad(), use_backend("auto"), torch.autocast("cuda", torch.bfloat16, enabled=dtype == torch.bfloat16):
             tokens = patch_embed_norm(cost, we, be, lw, lb, 1e-5, (4, 4))
             out = patch_norm_head(ref_tokens, lw, lb, 1e-5, wr, br, cost, (4, 4))

@@ -424,7 +424,8 @@ def _patch_reason(cost, patch, weight, bias, ln_weight, ln_bias, k_tokens, *othe
     b, g, d, h, w = cost.shape
     if h % patch[0] or w % patch[1]:
         return f"H x W {h} x {w} not multiples of the patch {tuple(patch)} (the padded path)"
-    reason = _fused_blocks_reason(cost, weight, bias, ln_weight, ln_bias, *others, max_channels=MAX_FUSED_LINEAR)
+    # the volume's last axis is W, not channels: the channel limit applies to the weight (below)
+    reason = _fused_blocks_reason(cost, weight, bias, ln_weight, ln_bias, *others, max_channels=cost.shape[-1])
     if reason is None and any(t is None for t in (bias, ln_weight, ln_bias)):
         reason = "missing LayerNorm affine parameters or bias"
     if reason is None and max(weight.shape) > MAX_FUSED_LINEAR:
