@@ -642,3 +642,6 @@ def test_gpu_patch_embed_head_and_mlp_rows(dtype, monkeypatch):
         with torch.no_grad(), use_backend("auto"), torch.autocast("cuda", torch.bfloat16, enabled=dtype == torch.bfloat16):
             out = run_mlp(mlp_block, x, mlp_p)
         assert rel(out - x, ref - x) < tol, shape
+    monkeypatch.setenv("COSTFORMER_MLP", "fast")  # the kernels' launcher read the choice: the fused path ran
+    with torch.no_grad(), use_backend("auto"), pytest.raises(ValueError, match="COSTFORMER_MLP"):
+        run_mlp(mlp_block, x, mlp_p)
