@@ -230,6 +230,8 @@ def configurations(kern, bench) -> list[tuple]:
                 hidp = pad(hid, dtype)
                 cfgs.append(("_mlp_block_kernel", dict(C=c, CP=cp, HID=hid, HIDP=hidp, BM=32 if hidp <= 64 else 16,
                                                        PREC=pl["prec"]), 8 if hidp >= 256 else 4, 3))
+                if c <= 16 and hasattr(kern, "_mlp_rows_kernel"):  # COSTFORMER_MLP=rows
+                    cfgs.append(("_mlp_rows_kernel", dict(C=c, HID=hid, CW=kern._rows_chunk_width(c), BLOCK=128), 4, 3))
             for kname, consts, warps, stages in cfgs + _embedding_cfgs(kern, pl["prec"], dtype):
                 key = (kname, tuple(sorted(consts.items())), ptr, warps, stages)
                 if key not in seen:
@@ -248,6 +250,8 @@ def _embedding_shapes() -> tuple:
     for m in model.cost_transformers.values():
         e, k = m.embed.out_channels, m.embed.weight[0].numel()
         shapes += [(k, e, False, False), (e, k, True, False)]
+        g = m.embed.in_channels
+        shapes += [("patch", (g,) + tuple(m.patch_size[1:]), k, e, False), ("patch", (g,) + tuple(m.patch_size[1:]), e, k, True)]
     for m in model.regression_transformers.values():
         e, d = m.embed.out_channels, m.depth
         shapes += [(d, e, False, False), (e, d, True, True)]
@@ -259,10 +263,23 @@ def _embedding_cfgs(kern, prec: str, dtype=torch.float32) -> list[tuple]:
     if not hasattr(kern, "_linear_norm_kernel"):
         return []
     out = []
-    for k, n, norm_in, has_res in _embedding_shapes():
+    for shape in _embedding_shapes():
+        if shape[0] == "patch":  # RDACT's embedding / REC on the volume (_patch_linear_norm_kernel)
+            _, (g, ph, pw), k, n, norm_in = shape
+            if hasattr(kern, "_patch_linear_norm_kernel"):
+                kp, np_ = _dot_pad(kern)(k, dtype), _dot_pad(kern)(n, dtype)
+                out.append(("_patch_linear_norm_kernel", dict(G=g, PH=ph, PW=pw, K=k, KP=kp, N=n, NP=np_, cw=1, I64=False,
+                                                              BM=32 if kp * np_ <= 64 * 64 else 16, NORM_IN=norm_in,
+                                                              PREC=prec), 4, 3))
+            continue
+        k, n, norm_in, has_res = shape
         kp, np_ = _dot_pad(kern)(k, dtype), _dot_pad(kern)(n, dtype)
-        out.append(("_linear_norm_kernel", dict(K=k, KP=kp, N=n, NP=np_, BM=32 if kp * np_ <= 64 * 64 else 16,
-                                                     NORM_IN=norm_in, HAS_RES=has_res, PREC=prec), 4, 3))
+        base = dict(K=k, KP=kp, N=n, NP=np_, BM=32 if kp * np_ <= 64 * 64 else 16, NORM_IN=norm_in, HAS_RES=has_res,
+                    PREC=prec, PER_BATCH=False)  # (dropped for a kernel file without the knob)
+        out.append(("_linear_norm_kernel", base, 4, 3))
+        if "PER_BATCH" in inspect.signature(kern._linear_norm_kernel.fn).parameters and not norm_in:
+            # COSTFORMER_LN_GRID=batch on RRT's pixel-contiguous cost (pixel stride 1 specialised)
+            out.append(("_linear_norm_kernel", dict(base, PER_BATCH=True, sxp=1), 4, 3))
     return out
 
 

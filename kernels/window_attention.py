@@ -1744,55 +1744,63 @@ def _linear_norm_kernel(x_ptr, o_ptr, res_ptr, w_ptr, b_ptr, lnw_ptr, lnb_ptr, M
 
 
 @triton.jit
-def _patch_offsets(rows, kk, D, HQ, WQ, cb, cg, cd, ch, cw, PH: tl.constexpr, PW: tl.constexpr):
-    """Element offsets ``[rows, kk]`` into a ``[B, G, D, H, W]`` volume (strides ``cb … cw``) of
-    token ``rows`` = (b, d, h', w') (``[B, D, H/PH, W/PW]`` order) and patch value ``kk`` = (g, a, c)
-    (``G·PH·PW`` order): the value at (b, g, d, h'·PH + a, w'·PW + c)."""
-    r = rows.to(tl.int64)
+def _patch_offsets(rows, D, HQ, WQ, cb, cg, cd, ch, cw, G: tl.constexpr, PH: tl.constexpr, PW: tl.constexpr,
+                   I64: tl.constexpr):
+    """``[rows, G, PH, PW]`` element offsets into a ``[B, G, D, H, W]`` volume (strides ``cb … cw``)
+    of token ``rows`` = (b, d, h', w') (``[B, D, H/PH, W/PW]`` order) and patch value (g, a, c): the
+    value at (b, g, d, h'·PH + a, w'·PW + c). The last axis is the volume's W, so with ``cw`` = 1
+    (specialised) a token's PW values are one vector load. 32-bit unless I64 (an offset may pass
+    2**31 - 1): the 64-bit divisions took the embedding to 255 registers and 1.8 KB of spills
+    (compile_check.py, sm_90a), 167 and none in 32 bits."""
+    r = rows.to(tl.int64) if I64 else rows
     wq = r % WQ
     t = r // WQ
     hq = t % HQ
     t = t // HQ
     dd = t % D
     bb = t // D
-    k = kk.to(tl.int64)
-    g = k // (PH * PW)
-    a = (k // PW) % PH
-    c = k % PW
     row = bb * cb + dd * cd + hq * (PH * ch) + wq * (PW * cw)
-    return row[:, None] + (g * cg + a * ch + c * cw)[None, :]
+    g = tl.arange(0, G)
+    a = tl.arange(0, PH)
+    c = tl.arange(0, PW)
+    col = (g * cg)[:, None, None] + (a * ch)[None, :, None] + (c * cw)[None, None, :]
+    return row[:, None, None, None] + col[None, :, :, :]
 
 
 @triton.jit(do_not_specialize=["M", "D", "HQ", "WQ", "cb", "cg", "cd", "eps"])
 def _patch_linear_norm_kernel(x_ptr, o_ptr, res_ptr, w_ptr, b_ptr, lnw_ptr, lnb_ptr, M, D, HQ, WQ, cb, cg, cd, ch, cw,
-                              eps, PH: tl.constexpr, PW: tl.constexpr, K: tl.constexpr, KP: tl.constexpr,
-                              N: tl.constexpr, NP: tl.constexpr, BM: tl.constexpr, NORM_IN: tl.constexpr,
-                              PREC: tl.constexpr):
+                              eps, G: tl.constexpr, PH: tl.constexpr, PW: tl.constexpr, K: tl.constexpr,
+                              KP: tl.constexpr, N: tl.constexpr, NP: tl.constexpr, BM: tl.constexpr,
+                              NORM_IN: tl.constexpr, PREC: tl.constexpr, I64: tl.constexpr = True):
     """RDACT's patch embedding and REC on the cost volume in place (eqs. 5 and 6): NORM_IN False,
     ``LN(x Wᵀ + b)`` with ``x`` the ``[B, G, D, H, W]`` cost read patch by patch (K = G·PH·PW) and
     the tokens written ``[M, N]``; NORM_IN True, ``cost + LN(x) Wᵀ + b`` with ``x`` the ``[M, K]``
     tokens and the sum written patch by patch into the output volume (N = G·PH·PW; the cost ``res``
-    and the output share the strides ``cb … cw``). No patch-major copy of the volume, no separate add."""
+    and the output share the strides ``cb … cw``). G, PH, PW are powers of two: a patch is a
+    ``[G, PH, PW]`` tile (reshaped to G·PH·PW columns for the product). No patch-major copy of the
+    volume, no separate add."""
     rows = tl.program_id(0) * BM + tl.arange(0, BM)
     valid = rows < M
-    kk = tl.arange(0, KP)
-    xmask = valid[:, None] & (kk < K)[None, :]
+    vmask = valid[:, None, None, None]
+    trow = rows.to(tl.int64) if I64 else rows
     if NORM_IN:
-        x = tl.load(x_ptr + rows.to(tl.int64)[:, None] * K + kk[None, :], mask=xmask, other=0.0).to(tl.float32)
+        kk = tl.arange(0, KP)
+        x = tl.load(x_ptr + trow[:, None] * K + kk[None, :], mask=valid[:, None] & (kk < K)[None, :],
+                    other=0.0).to(tl.float32)
         x = _layer_norm_rows(x, lnw_ptr, lnb_ptr, eps, K, KP)
     else:
-        x = tl.load(x_ptr + _patch_offsets(rows, kk, D, HQ, WQ, cb, cg, cd, ch, cw, PH, PW), mask=xmask,
-                    other=0.0).to(tl.float32)
+        x4 = tl.load(x_ptr + _patch_offsets(rows, D, HQ, WQ, cb, cg, cd, ch, cw, G, PH, PW, I64), mask=vmask, other=0.0)
+        x = tl.reshape(x4.to(tl.float32), [BM, K])
     y = _mm(x.to(w_ptr.dtype.element_ty), _weight_t(w_ptr, 0, N, NP, K, KP), PREC) + _vec(b_ptr, 0, N, NP)[None, :]
-    nn_ = tl.arange(0, NP)
-    omask = valid[:, None] & (nn_ < N)[None, :]
     if NORM_IN:
-        ooff = _patch_offsets(rows, nn_, D, HQ, WQ, cb, cg, cd, ch, cw, PH, PW)
-        y += tl.load(res_ptr + ooff, mask=omask, other=0.0).to(tl.float32)
+        ooff = _patch_offsets(rows, D, HQ, WQ, cb, cg, cd, ch, cw, G, PH, PW, I64)
+        y4 = tl.reshape(y, [BM, G, PH, PW]) + tl.load(res_ptr + ooff, mask=vmask, other=0.0).to(tl.float32)
+        tl.store(o_ptr + ooff, y4.to(o_ptr.dtype.element_ty), mask=vmask)
     else:
         y = _layer_norm_rows(y, lnw_ptr, lnb_ptr, eps, N, NP)
-        ooff = rows.to(tl.int64)[:, None] * N + nn_[None, :]
-    tl.store(o_ptr + ooff, y.to(o_ptr.dtype.element_ty), mask=omask)
+        nn_ = tl.arange(0, NP)
+        tl.store(o_ptr + trow[:, None] * N + nn_[None, :], y.to(o_ptr.dtype.element_ty),
+                 mask=valid[:, None] & (nn_ < N)[None, :])
 
 
 def patch_linear_norm_forward(x, out, cost, patch, weight, bias, ln_weight, ln_bias, eps, norm_input):
@@ -1815,6 +1823,8 @@ def patch_linear_norm_forward(x, out, cost, patch, weight, bias, ln_weight, ln_b
     if norm_input and any(so != sc for so, sc, size in zip(out.stride(), cost.stride(), cost.shape) if size > 1):
         raise ValueError("the head's output and the cost must share their strides")
     kp, np_ = _dot_pad(k, weight.dtype), _dot_pad(n, weight.dtype)
+    if any(v & (v - 1) for v in (g, ph, pw)) or (k if not norm_input else n) != (kp if not norm_input else np_):
+        raise ValueError(f"G, PH and PW must be powers of two with G·PH·PW a dot size, got {g}, {ph}, {pw}")
     bm = int(os.environ.get("COSTFORMER_LN_BM", 0)) or (32 if kp * np_ <= 64 * 64 else 16)
     warps = int(os.environ.get("COSTFORMER_LN_WARPS", 0)) or 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
@@ -1822,7 +1832,9 @@ def patch_linear_norm_forward(x, out, cost, patch, weight, bias, ln_weight, ln_b
     prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if weight.dtype == torch.float32 else "tf32"
     _patch_linear_norm_kernel[(-(-m // bm),)](
         x, out, cost, weight, bias, ln_weight, ln_bias, m, d, hq, wq, *strides, float(eps),
-        PH=ph, PW=pw, K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), PREC=prec, num_warps=warps,
+        G=g, PH=ph, PW=pw, K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), PREC=prec,
+        I64=max(sum((s - 1) * st for s, st in zip(t.shape, t.stride())) + 1 for t in (x, out, cost)) >= 2 ** 31 - 1,
+        num_warps=warps,
     )
     return out
 

@@ -225,7 +225,7 @@ def test_norm_head_with_an_expanded_residual(interpret_triton, monkeypatch, grid
     torch.library.opcheck(torch.ops.costformer.norm_head.default, (x, lw, lb, 1e-5, w, b, residual, torch.float32))
 
 
-@pytest.mark.parametrize("shape,patch", [((2, 4, 3, 8, 12), (4, 4)), ((1, 8, 2, 6, 8), (2, 4)), ((1, 2, 1, 4, 4), (1, 1))])
+@pytest.mark.parametrize("shape,patch", [((2, 4, 3, 8, 12), (4, 4)), ((1, 8, 2, 6, 8), (2, 4)), ((1, 2, 1, 8, 8), (2, 4))])
 def test_patch_embed_and_head_on_the_volume(interpret_triton, shape, patch):
     """RDACT's patch embedding and REC read and write the ``[B, G, D, H, W]`` volume in place (eqs. 5,
     6): the fused kernels against the reference (the patch-major copy, linear, LayerNorm, the add),
@@ -240,7 +240,9 @@ def test_patch_embed_and_head_on_the_volume(interpret_triton, shape, patch):
     we, be = torch.randn(e, k) / k ** 0.5, torch.randn(e) * 0.1
     lw, lb = 1 + torch.randn(e) * 0.3, torch.randn(e) * 0.1
     wr, br = torch.randn(k, e) / e ** 0.5, torch.randn(k) * 0.1
+    tb = importlib.import_module("costformer.ops.transformer_block")
     with torch.no_grad(), use_backend("triton"):
+        assert tb._patch_reason(cost, list(patch), we, be, lw, lb, k) is None  # the kernels run
         tokens = patch_embed_norm(cost, we, be, lw, lb, 1e-5, patch)
         out = patch_norm_head(tokens, lw, lb, 1e-5, wr, br, cost, patch)
     ref_tokens = patch_embed_norm_reference(cost, we, be, lw, lb, 1e-5, patch)
@@ -267,6 +269,11 @@ def test_patch_ops_fuse_at_the_paper_volumes(interpret_triton):
             assert tb._patch_reason(cost, [4, 4], we, be, lw, lb, k) is None
             assert tb._patch_reason(cost, [4, 4], torch.empty(k, e), torch.empty(k), lw, lb, k, tokens) is None
             assert tb._patch_reason(cost[..., :w - 1], [4, 4], we, be, lw, lb, k) is not None  # W not a multiple
+    small = torch.empty(1, 2, 1, 4, 4)  # G·ph·pw = 2 < 16: the reference
+    with torch.no_grad(), use_backend("triton"):
+        assert tb._patch_reason(small, [1, 1], torch.empty(4, 2), torch.empty(4), torch.empty(4), torch.empty(4), 2)
+        assert tb._patch_reason(torch.empty(1, 3, 1, 4, 4), [2, 4], torch.empty(4, 24), torch.empty(4), torch.empty(4),
+                                torch.empty(4), 24)  # G = 3: not a power of two
 
 
 def test_patch_ops_fall_back_where_the_kernel_cannot_run(interpret_triton):

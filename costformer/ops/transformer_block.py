@@ -424,6 +424,9 @@ def _patch_reason(cost, patch, weight, bias, ln_weight, ln_bias, k_tokens, *othe
     b, g, d, h, w = cost.shape
     if h % patch[0] or w % patch[1]:
         return f"H x W {h} x {w} not multiples of the patch {tuple(patch)} (the padded path)"
+    if any(v < 1 or v & (v - 1) for v in (g, patch[0], patch[1])) or g * patch[0] * patch[1] < 16:
+        return (f"G {g} and the patch {tuple(patch)} must be powers of two with G·ph·pw >= 16 (the kernel's "
+                "[G, ph, pw] tile is the product's unpadded K)")
     # the volume's last axis is W, not channels: the channel limit applies to the weight (below)
     reason = _fused_blocks_reason(cost, weight, bias, ln_weight, ln_bias, *others, max_channels=cost.shape[-1])
     if reason is None and any(t is None for t in (bias, ln_weight, ln_bias)):
