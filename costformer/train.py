@@ -629,6 +629,26 @@ def _truncate_metrics(path: str, step: int) -> None:
     write_text(path, "".join(keep))
 
 
+def _after_newest_event_file(tb_dir: str, limit_s: float = 2.0) -> None:
+    """Wait (at most ``limit_s``) until the clock's second is past the newest TensorBoard event
+    file's in ``tb_dir``. Readers take the files in name order, ``events.out.tfevents.<second>.
+    <host>.<pid>.<counter>``: a resumed run's file written in the killed run's second could sort
+    before it (counter 10 before 9), and then the killed run's points, read last, would not be
+    hidden by the resumed run's ``purge_step``."""
+    import re
+
+    try:
+        names = os.listdir(tb_dir)
+    except OSError:
+        return
+    stamps = [int(m.group(1)) for n in names if (m := re.match(r"events\.out\.tfevents\.(\d+)\.", n))]
+    if not stamps:
+        return
+    deadline = time.time() + limit_s
+    while int(time.time()) <= max(stamps) and time.time() < deadline:
+        time.sleep(0.05)
+
+
 class _Logger:
     """``metrics.jsonl`` and TensorBoard. ``purge_step``: a resumed run's first step; TensorBoard hides
     the killed run's points from it on (they are logged again)."""
@@ -641,7 +661,10 @@ class _Logger:
             try:
                 from torch.utils.tensorboard import SummaryWriter
 
-                self.tb = SummaryWriter(os.path.join(out, "tensorboard"), purge_step=purge_step)
+                tb_dir = os.path.join(out, "tensorboard")
+                if purge_step is not None:
+                    _after_newest_event_file(tb_dir)
+                self.tb = SummaryWriter(tb_dir, purge_step=purge_step)
             except Exception:  # tensorboard is optional
                 self.tb = None
 

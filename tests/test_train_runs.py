@@ -394,6 +394,20 @@ def test_resume_after_a_kill_in_the_middle_of_a_log_line(tmp_path, cache, capsys
     assert [e.step for e in acc.Scalars("loss")] == [1, 2, 3, 4]  # the killed run's step 3 is hidden (purge_step)
 
 
+def test_resumed_event_file_sorts_after_the_killed_runs(tmp_path):
+    """A resumed run's TensorBoard file is named in a later second than the newest one there, so it
+    sorts after it (in one second, counter 10 would sort before 9 and undo the purge)."""
+    import time
+
+    from costformer.train import _after_newest_event_file
+
+    now = int(time.time())
+    (tmp_path / f"events.out.tfevents.{now:010d}.host.1.9").write_bytes(b"")
+    _after_newest_event_file(str(tmp_path))
+    assert int(time.time()) > now
+    _after_newest_event_file(str(tmp_path / "missing"))  # no folder yet: nothing to wait for
+
+
 def test_logged_lr_is_the_rate_of_the_step(tmp_path, cache, capsys, monkeypatch):
     used, real = [], torch.optim.Adam.step
 
