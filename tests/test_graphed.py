@@ -70,8 +70,10 @@ def test_gpu_replay_matches_eager_for_new_values_and_shapes(monkeypatch):
                 assert torch.allclose(out["depth"], ref["depth"], rtol=1e-5, atol=1e-6) and out["n"] == 3
         assert g.captures == 2 and len(g._graphs) == 1  # the first shape's graph evicted
         first = g(x, s, b)["depth"]
-        second = g(x, s, b)["depth"]
-        assert first.data_ptr() != second.data_ptr()  # copies, not the graph's buffers
+        (entry,) = g._graphs.values()
+        assert first.data_ptr() != entry[2]["depth"].data_ptr()  # a copy, not the graph's buffer
+        g(x * 2, s, b)  # the next replay overwrites the graph's buffer, not the caller's result
+        assert torch.allclose(first, m(x, s, b)["depth"], rtol=1e-5, atol=1e-6)
         monkeypatch.setenv("COSTFORMER_CUDA_GRAPHS", "0")
         calls = m.calls
         g(x, s, b)

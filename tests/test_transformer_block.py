@@ -331,21 +331,14 @@ def test_fused_blocks_check_the_shapes_as_the_reference_does(interpret_triton):
     assert tb_mod._shapes_reason(("w", torch.ones(2, 3), (3, 2))) == "w is (2, 3), expected (3, 2)"
 
 
-@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 8), (1, 1, 6, 9, 64), (3, 11, 4)])
-def test_mlp_block_matches_reference(interpret_triton, shape):
-    _, mlp_p = block_params(shape[-1], 1, (1, 1, 1))
-    x = torch.randn(shape)
-    with torch.no_grad(), use_backend("triton"):
-        out = run_mlp(mlp_block, x, mlp_p)
-    ref = run_mlp(mlp_block_reference, x, mlp_p)
-    assert out.shape == ref.shape and rel(out, ref) < 2e-6
-
-
-@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 4), (1, 2, 3, 5, 8), (3, 11, 16), (2, 5, 3), (1, 7, 32)])
-def test_mlp_rows_kernel_matches_reference(interpret_triton, monkeypatch, shape):
-    """``COSTFORMER_MLP=rows``: one token row per thread on the CUDA cores (C 3, 4, 8, 16; hidden 4·C;
-    C = 32 falls back to the tile kernel), against the reference."""
-    monkeypatch.setenv("COSTFORMER_MLP", "rows")
+@pytest.mark.parametrize("impl,shape", [("tiles", (2, 3, 5, 7, 8)), ("tiles", (1, 1, 6, 9, 64)), ("tiles", (3, 11, 4)),
+                                        ("rows", (2, 3, 5, 7, 4)), ("rows", (1, 2, 3, 5, 8)), ("rows", (3, 11, 16)),
+                                        ("rows", (2, 5, 3)), ("rows", (1, 7, 32))])
+def test_mlp_block_matches_reference(interpret_triton, monkeypatch, impl, shape):
+    """The fused MLP block against the reference: the tile kernel, and ``COSTFORMER_MLP=rows`` (one
+    token row per thread on the CUDA cores; C 3, 4, 8, 16, hidden 4·C; C = 32 falls back to the tiles).
+    A bad ``COSTFORMER_MLP`` is refused by the kernels' launcher, so the fused path ran."""
+    monkeypatch.setenv("COSTFORMER_MLP", impl)
     torch.manual_seed(21)
     _, mlp_p = block_params(shape[-1], 1, (1, 1, 1))
     x = torch.randn(shape)

@@ -336,13 +336,19 @@ def _linear_reason(x, weight, bias, ln_weight, ln_bias, *residual, norm_input: b
         reason = _shapes_reason(("weight", weight, (n, k)), ("bias", bias, (n,)),
                                 ("ln_weight", ln_weight, (k,) if norm_input else (n,)),
                                 ("ln_bias", ln_bias, (k,) if norm_input else (n,)))
-    if reason is None and max(weight.shape) > MAX_FUSED_LINEAR:
-        reason = f"weight {tuple(weight.shape)} (> {MAX_FUSED_LINEAR})"
-    if reason is None and x.dtype not in (torch.float32, torch.bfloat16, torch.float16):
-        reason = f"dtype {x.dtype}"
-    if reason is None and not x.is_cuda and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
-        reason = "not CUDA and TRITON_INTERPRET is not set"
-    return reason
+    return reason or _linear_kernel_reason(x, weight)
+
+
+def _linear_kernel_reason(x, weight) -> Optional[str]:
+    """The embedding kernels' own limits (shared by the token and the patch forms): the weight's
+    sides, the dtype, a device the kernels run on."""
+    if max(weight.shape) > MAX_FUSED_LINEAR:
+        return f"weight {tuple(weight.shape)} (> {MAX_FUSED_LINEAR})"
+    if x.dtype not in (torch.float32, torch.bfloat16, torch.float16):
+        return f"dtype {x.dtype}"
+    if not x.is_cuda and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
+        return "not CUDA and TRITON_INTERPRET is not set"
+    return None
 
 
 # RDACT's patch embedding and REC straight on the cost volume (eqs. 5, 6): the patches are index
@@ -431,15 +437,9 @@ def _patch_reason(cost, patch, weight, bias, ln_weight, ln_bias, k_tokens, *othe
     reason = _fused_blocks_reason(cost, weight, bias, ln_weight, ln_bias, *others, max_channels=cost.shape[-1])
     if reason is None and any(t is None for t in (bias, ln_weight, ln_bias)):
         reason = "missing LayerNorm affine parameters or bias"
-    if reason is None and max(weight.shape) > MAX_FUSED_LINEAR:
-        reason = f"weight {tuple(weight.shape)} (> {MAX_FUSED_LINEAR})"
     if reason is None and (weight.dim() != 2 or k_tokens not in weight.shape):
         reason = f"weight {tuple(weight.shape)} does not match G·ph·pw = {g * patch[0] * patch[1]}"
-    if reason is None and cost.dtype not in (torch.float32, torch.bfloat16, torch.float16):
-        reason = f"dtype {cost.dtype}"
-    if reason is None and not cost.is_cuda and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
-        reason = "not CUDA and TRITON_INTERPRET is not set"
-    return reason
+    return reason or _linear_kernel_reason(cost, weight)
 
 
 def patch_embed_norm(cost: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float, patch) -> torch.Tensor:
