@@ -1223,6 +1223,9 @@ def _bwd_rows_kernel(
         tl.debug_barrier()
 
 
+ROWS_HEAD_DIM_MAX = 16  # the row-wise kernels hold a head's channels in at most 4 chunks of 4
+
+
 def _rows_chunk_width(head_dim: int) -> int:
     """Channels per chunk of the row-wise kernels (at most 4 chunks, so head dims up to 16)."""
     if head_dim > 16:
@@ -1494,6 +1497,139 @@ def _attn_block_rows_kernel(
             _rows_put(o_ptr + j * HD, ooff, 1, valid, out, HD, HDP)
 
 
+@triton.jit
+def _rows_depth_head(qs, os_, r, qvalid, qkey, t, gbase, ks, vs, tags, biasd_ptr, h, qscale,
+                     WIN: tl.constexpr, TWD: tl.constexpr, NH: tl.constexpr, C: tl.constexpr, HD: tl.constexpr,
+                     BLOCK: tl.constexpr, CW: tl.constexpr):
+    """DA-MSA2 (eq. 11) of one head for every row of a DA-MSA1 tile: a row's keys are the WD tokens
+    of its own (h, w) column in its window (the depth-only window of the same depth partition and
+    shift), admissible where their tag has the row's window slot and depth region (``tag >> 2``;
+    a padded key's tag is -1); the bias is row ``d_q - d_k + TWD - 1`` of the ``[2·TWD-1, NH]``
+    table. Online softmax in base 2 as :func:`_rows_head`; q, k, v at channels ``h·HD`` of the
+    staged ``[BLOCK, C]`` slots, o written to ``os_``."""
+    WD: tl.constexpr = WIN[1]
+    HW: tl.constexpr = WIN[2] * WIN[3]
+    NC: tl.constexpr = (HD + CW - 1) // CW
+    q0, q1, q2, q3 = _rows_chunks(qs + h * HD, r, qscale, HD, C, CW)
+    col = gbase + t % HW
+    td = t // HW
+    dkey = qkey >> 2
+    m = tl.full([BLOCK], -1.0e30, dtype=tl.float32)
+    l = tl.full([BLOCK], 0.0, dtype=tl.float32)
+    acc0 = tl.full([BLOCK, CW], 0.0, dtype=tl.float32)
+    acc1 = acc0
+    acc2 = acc0
+    acc3 = acc0
+    kh_ptr = ks + h * HD
+    vh_ptr = vs + h * HD
+    for kd in tl.static_range(WD):
+        krow = col + kd * HW
+        s = _rows_dot(q0, q1, q2, q3, kh_ptr, krow, HD, C, CW)
+        s += tl.load(biasd_ptr + (td - kd + (TWD - 1)) * NH + h).to(tl.float32) * 1.4426950408889634
+        ktag = tl.load(tags + krow)
+        s = tl.where((ktag >= 0) & ((ktag >> 2) == dkey), s, float("-inf"))
+        m_new = tl.maximum(m, s)
+        alpha = tl.exp2(m - m_new)
+        p = tl.exp2(s - m_new)
+        l = l * alpha + p
+        alpha = alpha[:, None]
+        p = p[:, None]
+        acc0 = acc0 * alpha + p * _rows_key(vh_ptr, krow, 0, HD, C, CW)
+        if NC > 1:
+            acc1 = acc1 * alpha + p * _rows_key(vh_ptr, krow, CW, HD, C, CW)
+        if NC > 2:
+            acc2 = acc2 * alpha + p * _rows_key(vh_ptr, krow, 2 * CW, HD, C, CW)
+        if NC > 3:
+            acc3 = acc3 * alpha + p * _rows_key(vh_ptr, krow, 3 * CW, HD, C, CW)
+        m = m_new
+    inv = tl.where(l > 0.0, 1.0 / tl.where(l > 0.0, l, 1.0), 0.0)[:, None]
+    _rows_put_chunks(os_ + h * HD, r * C, 1, qvalid, acc0 * inv, acc1 * inv, acc2 * inv, acc3 * inv, HD, CW)
+
+
+@triton.jit
+def _rows_stage_qkv(slot, r, xn, wqkv_ptr, bqkv_ptr, NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr,
+                    C: tl.constexpr, CP: tl.constexpr, BLOCK: tl.constexpr, PREC: tl.constexpr):
+    """q, k, v of the normalised rows ``xn`` ``[BLOCK, CP]`` into the slot's ``[3, BLOCK, C]``, one
+    head at a time (``[BLOCK, HD]`` accumulators), rounded to the weights' dtype as the unfused layer rounds them."""
+    everyone = r >= 0
+    for j in range(3 * NH):
+        y = _head_proj(xn, wqkv_ptr, bqkv_ptr, j * HD, HD, HDP, C, CP, PREC)
+        _rows_put(slot + (j // NH) * (BLOCK * C) + (j % NH) * HD, r * C, 1, everyone,
+                  y.to(wqkv_ptr.dtype.element_ty), HD, HDP)
+
+
+@triton.jit(do_not_specialize=_GEOM + ["sxb", "sxd", "sxh", "sxw", "scale_d", "eps_d", "eps1", "eps2", "n_tiles"])
+def _depth_layer_rows_kernel(
+    x_ptr, o_ptr,
+    lnd_w, lnd_b, wqkv_d, bqkv_d, wp_d, bp_d, biasd_ptr,
+    ln1_w, ln1_b, wqkv_ptr, bqkv_ptr, wp_ptr, bp_ptr, bias_ptr,
+    ln2_w, ln2_b, w1_ptr, b1_ptr, w2_ptr, b2_ptr,
+    scr_ptr, tag_ptr,
+    sxb, sxd, sxh, sxw,
+    n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, scale_d, eps_d, eps1, eps2, n_tiles,
+    WIN: tl.constexpr, BIAS: tl.constexpr, TWD: tl.constexpr,
+    NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, CW: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
+    HID: tl.constexpr, HC: tl.constexpr,
+    N_PAD: tl.constexpr, G: tl.constexpr, RS: tl.constexpr, BLOCK: tl.constexpr, PREC: tl.constexpr,
+):
+    """A whole DATL / DASTL layer (eqs. 12–15) per tile of G DA-MSA1 windows, rows as
+    :func:`_attn_block_rows_kernel`: ``y = proj₂(DA-MSA2(qkv₂(LN₂(x))))`` with each row's depth
+    partners, which lie in its own DA-MSA1 window (same depth partition and shift); then
+    ``x̂ = x + proj₁(DA-MSA1(qkv₁(LN₁(y))))``; then ``out = x̂ + fc2(gelu(fc1(LN(x̂))))`` in hidden
+    chunks of HC. x is read once and out written once (contiguous ``[B, D, H, W, C]``); y and x̂
+    never leave the chip but are rounded to the dtypes the three ops would give them (the
+    weights' and the output's). Four barriers per tile (after each staging, after each attention)."""
+    pid = tl.program_id(0)
+    r = tl.arange(0, BLOCK)
+    slot = scr_ptr + pid.to(tl.int64) * (4 * BLOCK * C)
+    qs = slot
+    ks = slot + BLOCK * C
+    vs = slot + 2 * BLOCK * C
+    os_ = slot + 3 * BLOCK * C
+    tags = tag_ptr + pid.to(tl.int64) * BLOCK
+    gbase = _rows_window_base(r, G, RS, BLOCK)
+    everyone = r >= 0
+    cc = tl.arange(0, CP)
+    geo = (n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP)
+    for tile in range(pid, n_tiles, tl.num_programs(0)):
+        key, t, b, od, oh, ow, valid = _rows_tokens(r, tile, geo, WIN, G, RS, BLOCK)
+        x = _load_rows(x_ptr, b * sxb + od * sxd + oh * sxh + ow * sxw, 1, valid, C, CP)
+        # DA-MSA2: the depth-only attention of each (h, w) column
+        xn = _layer_norm_rows(x, lnd_w, lnd_b, eps_d, C, CP).to(wqkv_d.dtype.element_ty)
+        _rows_stage_qkv(slot, r, xn, wqkv_d, bqkv_d, NH, HD, HDP, C, CP, BLOCK, PREC)
+        tl.store(tags + r, tl.where(valid, key, -1))
+        tl.debug_barrier()
+        for h in range(NH):
+            _rows_depth_head(qs, os_, r, everyone, key, t, gbase, ks, vs, tags, biasd_ptr, h,
+                             scale_d * 1.4426950408889634, WIN, TWD, NH, C, HD, BLOCK, CW)
+        tl.debug_barrier()
+        o = _rows_load(os_, r * C, 1, everyone, C, CP).to(wqkv_d.dtype.element_ty)
+        y = _mm(o, _weight_t(wp_d, 0, C, CP, C, CP), PREC) + _vec(bp_d, 0, C, CP)[None, :]
+        y = y.to(wqkv_d.dtype.element_ty).to(tl.float32)
+        # DA-MSA1 on y, with x as the residual (the q, k, v slots are free: the walk above is done)
+        yn = _layer_norm_rows(y, ln1_w, ln1_b, eps1, C, CP).to(wqkv_ptr.dtype.element_ty)
+        _rows_stage_qkv(slot, r, yn, wqkv_ptr, bqkv_ptr, NH, HD, HDP, C, CP, BLOCK, PREC)
+        tl.debug_barrier()
+        qlin = _rows_lin(t, WIN[0], BIAS)
+        for h in range(NH):
+            _rows_head(qs, r * C, 1, os_, r * C, 1, everyone, key, qlin, gbase, ks, vs, tags, bias_ptr, h,
+                       scale * 1.4426950408889634, WIN, BIAS, C, HD, N_PAD, BLOCK, CW)
+        tl.debug_barrier()
+        o = _rows_load(os_, r * C, 1, everyone, C, CP).to(wqkv_ptr.dtype.element_ty)
+        xh = _mm(o, _weight_t(wp_ptr, 0, C, CP, C, CP), PREC) + _vec(bp_ptr, 0, C, CP)[None, :] + x
+        xh = xh.to(o_ptr.dtype.element_ty).to(tl.float32)
+        # the MLP, its hidden units in chunks of HC
+        xn = _layer_norm_rows(xh, ln2_w, ln2_b, eps2, C, CP).to(w1_ptr.dtype.element_ty)
+        out = xh + _vec(b2_ptr, 0, C, CP)[None, :]
+        for c0 in tl.static_range(0, HID, HC):
+            hid = _mm(xn, _weight_t(w1_ptr, c0, HC, HC, C, CP), PREC) + _vec(b1_ptr, c0, HC, HC)[None, :]
+            hid = 0.5 * hid * (1.0 + tl.erf(hid * 0.7071067811865476))
+            out += _mm(hid.to(w2_ptr.dtype.element_ty), _weight_cols_t(w2_ptr, c0, C, CP, HID, HC, HC), PREC)
+        ooff = (((b * D + od) * H + oh) * W + ow) * C
+        tl.store(o_ptr + ooff[:, None] + cc[None, :], out.to(o_ptr.dtype.element_ty),
+                 mask=valid[:, None] & (cc < C)[None, :])
+
+
 @triton.jit(do_not_specialize=["M", "eps"])
 def _mlp_block_kernel(x_ptr, o_ptr, lnw_ptr, lnb_ptr, w1_ptr, b1_ptr, w2_ptr, b2_ptr, M, eps,
                       C: tl.constexpr, CP: tl.constexpr, HID: tl.constexpr, HIDP: tl.constexpr, BM: tl.constexpr,
@@ -1661,6 +1797,48 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
         BM=pl["block_bm"], BN=pl["bn"], PREC=pl["prec"], HAS_RES=residual is not None, QS=pl["block_qsplit"],
         KVW=pl["block_kv"] == "window", num_warps=pl["block_warps"],
         num_stages=pl["fwd_stages"], maxnreg=pl["block_maxnreg"],
+    )
+    return out
+
+
+def depth_layer_forward(x, depth, attn, mlp, num_heads, window, shift, table_window, depth_table_window, out_dtype,
+                        variant=()):
+    """A whole DATL / DASTL layer (:func:`_depth_layer_rows_kernel`): ``[B, D, H, W, C]`` x (channel
+    stride 1) → contiguous ``[B, D, H, W, C]`` of ``out_dtype``. ``depth`` = (LN weight, LN bias, eps,
+    qkv weight, qkv bias, proj weight, proj bias, ``[2·TWD-1, NH]`` table, scale) of DA-MSA2, ``attn``
+    the same of DA-MSA1 (its table in DA-MSA1's layout), ``mlp`` = (LN weight, LN bias, eps, fc1 weight,
+    fc1 bias, fc2 weight, fc2 bias); ``window`` / ``shift`` DA-MSA1's, already shrunk (DA-MSA2's are
+    ``(window[0], 1, 1)`` / ``(shift[0], 0, 0)``); the products in the weights' dtype."""
+    b, d, h, w, c = x.shape
+    hd = c // num_heads
+    lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d, scale_d = depth
+    ln1_w, ln1_b, eps1, wqkv, bqkv, wp, bp, table, scale = attn
+    ln2_w, ln2_b, eps2, w1, b1, w2, b2 = mlp
+    hid = w1.shape[0]
+    hc = 16
+    if hd > ROWS_HEAD_DIM_MAX or hid % hc or table_d.shape != (2 * depth_table_window - 1, num_heads) \
+            or window[0] > depth_table_window:
+        raise ValueError(f"the fused layer takes head dims up to {ROWS_HEAD_DIM_MAX}, hidden sizes in multiples of "
+                         f"{hc} and a depth table of {2 * depth_table_window - 1} rows: head dim {hd}, hidden {hid}, "
+                         f"table {tuple(table_d.shape)}, window {tuple(window)}")
+    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, wqkv.dtype,
+               _freeze(tuple(variant) + (("block", "rows"),), x.device))
+    out = torch.empty((b, d, h, w, c), dtype=out_dtype, device=x.device)
+    if out.numel() == 0:
+        return out
+    n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (x, out))
+    bias_arg, bias_kind = _bias_operand(pl, table, window, table_window)
+    g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, x.device, forward=True)
+    scr = torch.empty((n_prog, 4, block, c), dtype=torch.float32, device=x.device)
+    tags = torch.empty((n_prog, block), dtype=torch.int32, device=x.device)
+    _depth_layer_rows_kernel[(n_prog,)](
+        x, out, lnd_w, lnd_b, wqkv_d, bqkv_d, wp_d, bp_d, table_d.contiguous(),
+        ln1_w, ln1_b, wqkv, bqkv, wp, bp, bias_arg, ln2_w, ln2_b, w1, b1, w2, b2, scr, tags,
+        *x.stride()[:4], *args, float(scale_d), float(eps_d), float(eps1), float(eps2), n_tiles, **geom,
+        BIAS=bias_kind, TWD=int(depth_table_window), NH=num_heads, HD=hd, HDP=pl["hdp"], CW=_rows_chunk_width(hd),
+        C=c, CP=_dot_pad(c, wqkv.dtype, dict(variant).get("min_k", 0)), HID=hid, HC=hc,
+        N_PAD=pl["n_pad"], G=g, RS=pl["rows_rs"], BLOCK=block, PREC=pl["prec"],
+        num_warps=pl["rows_fwd_warps"], num_stages=1, maxnreg=pl["rows_maxnreg"],
     )
     return out
 

@@ -44,7 +44,17 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..ops.transformer_block import attention_block, embed_norm, mlp_block, norm_head, patch_embed_norm, patch_norm_head
+from ..ops.transformer_block import (
+    AttentionParams,
+    MlpParams,
+    attention_block,
+    depth_aware_layer,
+    embed_norm,
+    mlp_block,
+    norm_head,
+    patch_embed_norm,
+    patch_norm_head,
+)
 from .attention import WindowAttention3D
 
 
@@ -85,12 +95,20 @@ class CostTransformerLayer(nn.Module):
         """Three sub-layers, each one op (:mod:`costformer.ops.transformer_block`): fused into one
         kernel each where no gradient is needed and the Triton attention runs, else the modules'
         composition ``attn(norm(x))`` exactly."""
-        y = x
-        if self.depth_attention:
-            y = _attention_block(y, self.norm_depth, self.depth_attn, (self.shift_size[0], 0, 0))
-        x = _attention_block(y, self.norm1, self.attn, self.shift_size, residual=x)
         mlp, norm = self.mlp, self.norm2
+        if self.depth_attention:  # one op for the three (one kernel where it can be: depth_aware_layer)
+            return depth_aware_layer(x, _attention_params(self.norm_depth, self.depth_attn),
+                                     _attention_params(self.norm1, self.attn),
+                                     MlpParams(norm.weight, norm.bias, norm.eps, mlp.fc1.weight, mlp.fc1.bias,
+                                               mlp.fc2.weight, mlp.fc2.bias), self.shift_size)
+        x = _attention_block(x, self.norm1, self.attn, self.shift_size, residual=x)
         return mlp_block(x, norm.weight, norm.bias, norm.eps, mlp.fc1.weight, mlp.fc1.bias, mlp.fc2.weight, mlp.fc2.bias)
+
+
+def _attention_params(norm: nn.LayerNorm, attn: WindowAttention3D) -> AttentionParams:
+    return AttentionParams(norm.weight, norm.bias, norm.eps, attn.qkv.weight, attn.qkv.bias, attn.proj.weight,
+                           attn.proj.bias, attn.relative_position_bias_table, attn.num_heads, attn.window_size,
+                           attn.scale)
 
 
 def _attention_block(x: torch.Tensor, norm: nn.LayerNorm, attn: WindowAttention3D, shift, residual=None) -> torch.Tensor:
