@@ -17,7 +17,8 @@
 #   bash benchmarks/gpu_session.sh close    # issues 5 and 6: the GPU tests in fp32 + bf16, correlation, e2e, the row-wise kernels
 #   bash benchmarks/gpu_session.sh e2e-defaults  # the measured kernel mix end to end (vs tile kernels), the whole-model
 #                                           # GPU check, the attention GPU tests, each block variant alone (the fault)
-#   bash benchmarks/gpu_session.sh first    # session 25, one call: the untested GPU paths' tests, e2e, embedding grids
+#   bash benchmarks/gpu_session.sh first    # session 25, one call: the untested GPU paths' tests, e2e (+ the one-kernel
+#                                           # depth-aware layer), embedding grids
 #   bash benchmarks/gpu_session.sh next     # after session 24: embedding grids, e2e with the correlation rule and without
 #   bash benchmarks/gpu_session.sh next2    # then: the CUDA-graph inference and block GPU tests, the row-wise MLP per layer
 #   bash benchmarks/gpu_session.sh wa-fault # session 24's bf16 fault of the GPU paper-shape tests: every case alone, sanitizer
@@ -297,20 +298,21 @@ case "$part" in
     sort "$OUT/block_variants.txt" | cut -c1-200
     ;;
   first)  # session 25, for one call when machines are scarce: the GPU tests of the code no GPU has run yet (the CUDA-graph
-    # inference, the patch embedding / head, the row-wise MLP), then PatchmatchNet and CostFormer-PatchmatchNet end to
-    # end with the defaults, the embeddings' launch grids in fp32, and the per-batch embedding grid end to end
-    # limits: bash gpu_session.sh first [tests e2e ln e2e-lngrid] (default 120 150 90 80)
-    step "${2:-120}" python -m pytest -q -rf --tb=short -m gpu tests/test_graphed.py tests/test_transformer_block.py \
-      > "$OUT/check_graphed.log" 2>&1
+    # inference, the patch embedding / head, the row-wise MLP, the one-kernel depth-aware layer), then PatchmatchNet and
+    # CostFormer-PatchmatchNet end to end with the defaults, CostFormer-PatchmatchNet with the one-kernel layer
+    # (COSTFORMER_FUSED_LAYER=1), and the embeddings' launch grids in fp32
+    # limits: bash gpu_session.sh first [tests e2e e2e-layer ln] (default 150 150 90 90)
+    step "${2:-150}" python -m pytest -q -rf --tb=short -m gpu tests/test_graphed.py tests/test_transformer_block.py \
+      tests/test_depth_aware_layer.py > "$OUT/check_graphed.log" 2>&1
     grep -E "passed|failed|FAILED|rc=" "$OUT/check_graphed.log" | tail -6
     step "${3:-150}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
       --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
     grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -10
-    step "${4:-90}" python benchmarks/bench_linear_norm.py --out "$OUT/linear_norm.json" > "$OUT/ln.log" 2>&1
+    step "${4:-90}" env COSTFORMER_FUSED_LAYER=1 python benchmarks/bench_e2e.py --bf16 --reps 10 --models costformer-patchmatchnet \
+      --train-models "" --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_layer.json" > "$OUT/e2e_layer.log" 2>&1
+    grep -E " ms|rc=|Error" "$OUT/e2e_layer.log" | tail -6
+    step "${5:-90}" python benchmarks/bench_linear_norm.py --out "$OUT/linear_norm.json" > "$OUT/ln.log" 2>&1
     grep -E "^(embed|norm|patch)|per forward|Error|rc=" "$OUT/ln.log" | cut -c1-250 | tail -30
-    step "${5:-80}" env COSTFORMER_LN_GRID=batch python benchmarks/bench_e2e.py --bf16 --reps 10 --models costformer-patchmatchnet \
-      --train-models "" --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_ln_batch.json" > "$OUT/e2e_ln_batch.log" 2>&1
-    grep -E " ms|rc=|Error" "$OUT/e2e_ln_batch.log" | tail -6
     ;;
   next)  # after the twenty-fourth session: the embeddings' and heads' launch grids (bench_linear_norm.py, fp32 and bf16),
     # then PatchmatchNet and CostFormer-PatchmatchNet end to end with the measured all-groups correlation rule, the same
