@@ -58,7 +58,8 @@ def _dot_pad(kern):
 
 _CHANNEL_STRIDES = ("sqc", "skc", "svc", "soc", "sgc", "sxc")
 # fp32 whatever the activations: the bias table, the partials, LayerNorm's parameters, the row-wise scratch
-_FP32_POINTERS = ("bias_ptr", "part_ptr", "lnw_ptr", "lnb_ptr", "ks_ptr", "vs_ptr", "scr_ptr", "stat_ptr")
+_FP32_POINTERS = ("bias_ptr", "part_ptr", "lnw_ptr", "lnb_ptr", "ks_ptr", "vs_ptr", "scr_ptr", "stat_ptr", "biasd_ptr",
+                  "lndw_ptr", "lndb_ptr", "ln1w_ptr", "ln1b_ptr", "ln2w_ptr", "ln2b_ptr")
 
 
 def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_stages: int, arch: int,
@@ -85,7 +86,7 @@ def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_st
             sig[p] = "*i32"
         elif p.endswith("_ptr"):
             sig[p] = "*fp32" if p in _FP32_POINTERS else ptr
-        elif p in ("scale", "eps"):
+        elif p in ("scale", "eps", "scale_d", "eps_d", "eps1", "eps2"):
             sig[p] = "fp32"
         else:
             sig[p] = "i32"
@@ -216,6 +217,11 @@ def configurations(kern, bench) -> list[tuple]:
                     if c <= 64:
                         cfgs.append(("_attn_block_rows_kernel", dict(rows_common, HDP=pl["hdp"], CP=_dot_pad(kern)(c, dtype),
                                                                      PREC=pl["prec"], HAS_RES=True, **tile), warps, 1))
+                    if win[0] > 1 and win[1] * win[2] > 1 and hasattr(kern, "_depth_layer_rows_kernel"):
+                        # COSTFORMER_FUSED_LAYER=1: the whole depth-aware layer at DA-MSA1's tiles
+                        cfgs.append(("_depth_layer_rows_kernel", dict(
+                            rows_common, HDP=pl["hdp"], CP=_dot_pad(kern)(c, dtype), PREC=pl["prec"], TWD=2,
+                            HID=4 * c, HC=16, **tile), warps, 1))
             if c <= 64 and hasattr(kern, "_attn_block_kernel"):
                 pad = _dot_pad(kern)
                 cp = pad(c, dtype)

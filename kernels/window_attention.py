@@ -1561,9 +1561,9 @@ def _rows_stage_qkv(slot, r, xn, wqkv_ptr, bqkv_ptr, NH: tl.constexpr, HD: tl.co
 @triton.jit(do_not_specialize=_GEOM + ["sxb", "sxd", "sxh", "sxw", "scale_d", "eps_d", "eps1", "eps2", "n_tiles"])
 def _depth_layer_rows_kernel(
     x_ptr, o_ptr,
-    lnd_w, lnd_b, wqkv_d, bqkv_d, wp_d, bp_d, biasd_ptr,
-    ln1_w, ln1_b, wqkv_ptr, bqkv_ptr, wp_ptr, bp_ptr, bias_ptr,
-    ln2_w, ln2_b, w1_ptr, b1_ptr, w2_ptr, b2_ptr,
+    lndw_ptr, lndb_ptr, wqkvd_ptr, bqkvd_ptr, wpd_ptr, bpd_ptr, biasd_ptr,
+    ln1w_ptr, ln1b_ptr, wqkv_ptr, bqkv_ptr, wp_ptr, bp_ptr, bias_ptr,
+    ln2w_ptr, ln2b_ptr, w1_ptr, b1_ptr, w2_ptr, b2_ptr,
     scr_ptr, tag_ptr,
     sxb, sxd, sxh, sxw,
     n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, scale_d, eps_d, eps1, eps2, n_tiles,
@@ -1595,19 +1595,19 @@ def _depth_layer_rows_kernel(
         key, t, b, od, oh, ow, valid = _rows_tokens(r, tile, geo, WIN, G, RS, BLOCK)
         x = _load_rows(x_ptr, b * sxb + od * sxd + oh * sxh + ow * sxw, 1, valid, C, CP)
         # DA-MSA2: the depth-only attention of each (h, w) column
-        xn = _layer_norm_rows(x, lnd_w, lnd_b, eps_d, C, CP).to(wqkv_d.dtype.element_ty)
-        _rows_stage_qkv(slot, r, xn, wqkv_d, bqkv_d, NH, HD, HDP, C, CP, BLOCK, PREC)
+        xn = _layer_norm_rows(x, lndw_ptr, lndb_ptr, eps_d, C, CP).to(wqkvd_ptr.dtype.element_ty)
+        _rows_stage_qkv(slot, r, xn, wqkvd_ptr, bqkvd_ptr, NH, HD, HDP, C, CP, BLOCK, PREC)
         tl.store(tags + r, tl.where(valid, key, -1))
         tl.debug_barrier()
         for h in range(NH):
             _rows_depth_head(qs, os_, r, everyone, key, t, gbase, ks, vs, tags, biasd_ptr, h,
                              scale_d * 1.4426950408889634, WIN, TWD, NH, C, HD, BLOCK, CW)
         tl.debug_barrier()
-        o = _rows_load(os_, r * C, 1, everyone, C, CP).to(wqkv_d.dtype.element_ty)
-        y = _mm(o, _weight_t(wp_d, 0, C, CP, C, CP), PREC) + _vec(bp_d, 0, C, CP)[None, :]
-        y = y.to(wqkv_d.dtype.element_ty).to(tl.float32)
+        o = _rows_load(os_, r * C, 1, everyone, C, CP).to(wqkvd_ptr.dtype.element_ty)
+        y = _mm(o, _weight_t(wpd_ptr, 0, C, CP, C, CP), PREC) + _vec(bpd_ptr, 0, C, CP)[None, :]
+        y = y.to(wqkvd_ptr.dtype.element_ty).to(tl.float32)
         # DA-MSA1 on y, with x as the residual (the q, k, v slots are free: the walk above is done)
-        yn = _layer_norm_rows(y, ln1_w, ln1_b, eps1, C, CP).to(wqkv_ptr.dtype.element_ty)
+        yn = _layer_norm_rows(y, ln1w_ptr, ln1b_ptr, eps1, C, CP).to(wqkv_ptr.dtype.element_ty)
         _rows_stage_qkv(slot, r, yn, wqkv_ptr, bqkv_ptr, NH, HD, HDP, C, CP, BLOCK, PREC)
         tl.debug_barrier()
         qlin = _rows_lin(t, WIN[0], BIAS)
@@ -1619,7 +1619,7 @@ def _depth_layer_rows_kernel(
         xh = _mm(o, _weight_t(wp_ptr, 0, C, CP, C, CP), PREC) + _vec(bp_ptr, 0, C, CP)[None, :] + x
         xh = xh.to(o_ptr.dtype.element_ty).to(tl.float32)
         # the MLP, its hidden units in chunks of HC
-        xn = _layer_norm_rows(xh, ln2_w, ln2_b, eps2, C, CP).to(w1_ptr.dtype.element_ty)
+        xn = _layer_norm_rows(xh, ln2w_ptr, ln2b_ptr, eps2, C, CP).to(w1_ptr.dtype.element_ty)
         out = xh + _vec(b2_ptr, 0, C, CP)[None, :]
         for c0 in tl.static_range(0, HID, HC):
             hid = _mm(xn, _weight_t(w1_ptr, c0, HC, HC, C, CP), PREC) + _vec(b1_ptr, c0, HC, HC)[None, :]
