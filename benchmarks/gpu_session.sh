@@ -299,19 +299,21 @@ case "$part" in
     ;;
   first)  # session 25, for one call when machines are scarce: the GPU tests of the code no GPU has run yet (the CUDA-graph
     # inference, the patch embedding / head, the row-wise MLP, the one-kernel depth-aware layer), then PatchmatchNet and
-    # CostFormer-PatchmatchNet end to end with the defaults, CostFormer-PatchmatchNet with the one-kernel layer
-    # (COSTFORMER_FUSED_LAYER=1), and the embeddings' launch grids in fp32
-    # limits: bash gpu_session.sh first [tests e2e e2e-layer ln] (default 150 150 90 90)
+    # CostFormer-PatchmatchNet end to end with the defaults, CostFormer-PatchmatchNet with the one-kernel layers
+    # (COSTFORMER_FUSED_LAYER=depth: RDACT's; =1: the RRT's of up to 16 channels too), the embeddings' grids in fp32
+    # limits: bash gpu_session.sh first [tests e2e e2e-layer(each) ln] (default 150 150 80 60)
     step "${2:-150}" python -m pytest -q -rf --tb=short -m gpu tests/test_graphed.py tests/test_transformer_block.py \
-      tests/test_depth_aware_layer.py > "$OUT/check_graphed.log" 2>&1
+      tests/test_transformer_layer.py > "$OUT/check_graphed.log" 2>&1
     grep -E "passed|failed|FAILED|rc=" "$OUT/check_graphed.log" | tail -6
     step "${3:-150}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
       --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
     grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -10
-    step "${4:-90}" env COSTFORMER_FUSED_LAYER=1 python benchmarks/bench_e2e.py --bf16 --reps 10 --models costformer-patchmatchnet \
-      --train-models "" --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_layer.json" > "$OUT/e2e_layer.log" 2>&1
-    grep -E " ms|rc=|Error" "$OUT/e2e_layer.log" | tail -6
-    step "${5:-90}" python benchmarks/bench_linear_norm.py --out "$OUT/linear_norm.json" > "$OUT/ln.log" 2>&1
+    for mode in depth 1; do
+      step "${4:-80}" env COSTFORMER_FUSED_LAYER=$mode python benchmarks/bench_e2e.py --bf16 --reps 10 --models costformer-patchmatchnet \
+        --train-models "" --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_layer_$mode.json" > "$OUT/e2e_layer_$mode.log" 2>&1
+      echo "COSTFORMER_FUSED_LAYER=$mode:"; grep -E " ms|rc=|Error" "$OUT/e2e_layer_$mode.log" | tail -6
+    done
+    step "${5:-60}" python benchmarks/bench_linear_norm.py --out "$OUT/linear_norm.json" > "$OUT/ln.log" 2>&1
     grep -E "^(embed|norm|patch)|per forward|Error|rc=" "$OUT/ln.log" | cut -c1-250 | tail -30
     ;;
   next)  # after the twenty-fourth session: the embeddings' and heads' launch grids (bench_linear_norm.py, fp32 and bf16),

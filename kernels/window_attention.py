@@ -1559,7 +1559,7 @@ def _rows_stage_qkv(slot, r, xn, wqkv_ptr, bqkv_ptr, NH: tl.constexpr, HD: tl.co
 
 
 @triton.jit(do_not_specialize=_GEOM + ["sxb", "sxd", "sxh", "sxw", "scale_d", "eps_d", "eps1", "eps2", "n_tiles"])
-def _depth_layer_rows_kernel(
+def _transformer_layer_rows_kernel(
     x_ptr, o_ptr,
     lndw_ptr, lndb_ptr, wqkvd_ptr, bqkvd_ptr, wpd_ptr, bpd_ptr, biasd_ptr,
     ln1w_ptr, ln1b_ptr, wqkv_ptr, bqkv_ptr, wp_ptr, bp_ptr, bias_ptr,
@@ -1567,18 +1567,19 @@ def _depth_layer_rows_kernel(
     scr_ptr, tag_ptr,
     sxb, sxd, sxh, sxw,
     n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP, scale, scale_d, eps_d, eps1, eps2, n_tiles,
-    WIN: tl.constexpr, BIAS: tl.constexpr, TWD: tl.constexpr,
+    WIN: tl.constexpr, BIAS: tl.constexpr, DEPTH: tl.constexpr, TWD: tl.constexpr,
     NH: tl.constexpr, HD: tl.constexpr, HDP: tl.constexpr, CW: tl.constexpr, C: tl.constexpr, CP: tl.constexpr,
     HID: tl.constexpr, HC: tl.constexpr,
     N_PAD: tl.constexpr, G: tl.constexpr, RS: tl.constexpr, BLOCK: tl.constexpr, PREC: tl.constexpr,
 ):
-    """A whole DATL / DASTL layer (eqs. 12–15) per tile of G DA-MSA1 windows, rows as
-    :func:`_attn_block_rows_kernel`: ``y = proj₂(DA-MSA2(qkv₂(LN₂(x))))`` with each row's depth
-    partners, which lie in its own DA-MSA1 window (same depth partition and shift); then
-    ``x̂ = x + proj₁(DA-MSA1(qkv₁(LN₁(y))))``; then ``out = x̂ + fc2(gelu(fc1(LN(x̂))))`` in hidden
-    chunks of HC. x is read once and out written once (contiguous ``[B, D, H, W, C]``); y and x̂
-    never leave the chip but are rounded to the dtypes the three ops would give them (the
-    weights' and the output's). Four barriers per tile (after each staging, after each attention)."""
+    """A whole transformer layer per tile of G windows, rows as :func:`_attn_block_rows_kernel`.
+    DEPTH (DATL / DASTL, eqs. 12–15): ``y = proj₂(DA-MSA2(qkv₂(LN₂(x))))`` with each row's depth
+    partners, which lie in its own DA-MSA1 window (same depth partition and shift); else (the RRT's
+    RT / RST, eq. 17) ``y = x``. Then ``x̂ = x + proj₁(MSA(qkv₁(LN₁(y))))`` and
+    ``out = x̂ + fc2(gelu(fc1(LN(x̂))))`` in hidden chunks of HC. x is read once and out written
+    once (contiguous ``[B, D, H, W, C]``); y and x̂ never leave the chip but are rounded to the
+    dtypes the separate ops would give them (the weights' and the output's). Two barriers per
+    attention (after its staging, after its key walk)."""
     pid = tl.program_id(0)
     r = tl.arange(0, BLOCK)
     slot = scr_ptr + pid.to(tl.int64) * (4 * BLOCK * C)
@@ -1594,18 +1595,19 @@ def _depth_layer_rows_kernel(
     for tile in range(pid, n_tiles, tl.num_programs(0)):
         key, t, b, od, oh, ow, valid = _rows_tokens(r, tile, geo, WIN, G, RS, BLOCK)
         x = _load_rows(x_ptr, b * sxb + od * sxd + oh * sxh + ow * sxw, 1, valid, C, CP)
-        # DA-MSA2: the depth-only attention of each (h, w) column
-        xn = _layer_norm_rows(x, lndw_ptr, lndb_ptr, eps_d, C, CP).to(wqkvd_ptr.dtype.element_ty)
-        _rows_stage_qkv(slot, r, xn, wqkvd_ptr, bqkvd_ptr, NH, HD, HDP, C, CP, BLOCK, PREC)
         tl.store(tags + r, tl.where(valid, key, -1))
-        tl.debug_barrier()
-        for h in range(NH):
-            _rows_depth_head(qs, os_, r, everyone, key, t, gbase, ks, vs, tags, biasd_ptr, h,
-                             scale_d * 1.4426950408889634, WIN, TWD, NH, C, HD, BLOCK, CW)
-        tl.debug_barrier()
-        o = _rows_load(os_, r * C, 1, everyone, C, CP).to(wqkvd_ptr.dtype.element_ty)
-        y = _mm(o, _weight_t(wpd_ptr, 0, C, CP, C, CP), PREC) + _vec(bpd_ptr, 0, C, CP)[None, :]
-        y = y.to(wqkvd_ptr.dtype.element_ty).to(tl.float32)
+        y = x
+        if DEPTH:  # DA-MSA2: the depth-only attention of each (h, w) column
+            xn = _layer_norm_rows(x, lndw_ptr, lndb_ptr, eps_d, C, CP).to(wqkvd_ptr.dtype.element_ty)
+            _rows_stage_qkv(slot, r, xn, wqkvd_ptr, bqkvd_ptr, NH, HD, HDP, C, CP, BLOCK, PREC)
+            tl.debug_barrier()
+            for h in range(NH):
+                _rows_depth_head(qs, os_, r, everyone, key, t, gbase, ks, vs, tags, biasd_ptr, h,
+                                 scale_d * 1.4426950408889634, WIN, TWD, NH, C, HD, BLOCK, CW)
+            tl.debug_barrier()
+            o = _rows_load(os_, r * C, 1, everyone, C, CP).to(wqkvd_ptr.dtype.element_ty)
+            y = _mm(o, _weight_t(wpd_ptr, 0, C, CP, C, CP), PREC) + _vec(bpd_ptr, 0, C, CP)[None, :]
+            y = y.to(wqkvd_ptr.dtype.element_ty).to(tl.float32)
         # DA-MSA1 on y, with x as the residual (the q, k, v slots are free: the walk above is done)
         yn = _layer_norm_rows(y, ln1w_ptr, ln1b_ptr, eps1, C, CP).to(wqkv_ptr.dtype.element_ty)
         _rows_stage_qkv(slot, r, yn, wqkv_ptr, bqkv_ptr, NH, HD, HDP, C, CP, BLOCK, PREC)
@@ -1801,23 +1803,27 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
     return out
 
 
-def depth_layer_forward(x, depth, attn, mlp, num_heads, window, shift, table_window, depth_table_window, out_dtype,
-                        variant=()):
-    """A whole DATL / DASTL layer (:func:`_depth_layer_rows_kernel`): ``[B, D, H, W, C]`` x (channel
-    stride 1) → contiguous ``[B, D, H, W, C]`` of ``out_dtype``. ``depth`` = (LN weight, LN bias, eps,
-    qkv weight, qkv bias, proj weight, proj bias, ``[2·TWD-1, NH]`` table, scale) of DA-MSA2, ``attn``
-    the same of DA-MSA1 (its table in DA-MSA1's layout), ``mlp`` = (LN weight, LN bias, eps, fc1 weight,
-    fc1 bias, fc2 weight, fc2 bias); ``window`` / ``shift`` DA-MSA1's, already shrunk (DA-MSA2's are
+def transformer_layer_forward(x, depth, attn, mlp, num_heads, window, shift, table_window, depth_table_window,
+                              out_dtype, variant=()):
+    """A whole transformer layer (:func:`_transformer_layer_rows_kernel`): ``[B, D, H, W, C]`` x
+    (channel stride 1) → contiguous ``[B, D, H, W, C]`` of ``out_dtype``. ``attn`` = (LN weight, LN
+    bias, eps, qkv weight, qkv bias, proj weight, proj bias, table, scale) of DA-MSA1 or the RRT's
+    MSA; ``depth`` the same of DA-MSA2 (its table ``[2·TWD-1, NH]``, TWD = ``depth_table_window``)
+    or None (no depth attention); ``mlp`` = (LN weight, LN bias, eps, fc1 weight, fc1 bias, fc2
+    weight, fc2 bias); ``window`` / ``shift`` the main attention's, already shrunk (DA-MSA2's are
     ``(window[0], 1, 1)`` / ``(shift[0], 0, 0)``); the products in the weights' dtype."""
     b, d, h, w, c = x.shape
     hd = c // num_heads
-    lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d, scale_d = depth
     ln1_w, ln1_b, eps1, wqkv, bqkv, wp, bp, table, scale = attn
     ln2_w, ln2_b, eps2, w1, b1, w2, b2 = mlp
+    has_depth = depth is not None
+    if not has_depth:  # DA-MSA2's operands unused: any valid pointers
+        depth, depth_table_window = (ln1_w, ln1_b, eps1, wqkv, bqkv, wp, bp, ln1_w.new_zeros(1, num_heads), scale), 1
+    lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d, scale_d = depth
     hid = w1.shape[0]
     hc = 16
-    if hd > ROWS_HEAD_DIM_MAX or hid % hc or table_d.shape != (2 * depth_table_window - 1, num_heads) \
-            or window[0] > depth_table_window:
+    if hd > ROWS_HEAD_DIM_MAX or hid % hc or (has_depth and (
+            tuple(table_d.shape) != (2 * depth_table_window - 1, num_heads) or window[0] > depth_table_window)):
         raise ValueError(f"the fused layer takes head dims up to {ROWS_HEAD_DIM_MAX}, hidden sizes in multiples of "
                          f"{hc} and a depth table of {2 * depth_table_window - 1} rows: head dim {hd}, hidden {hid}, "
                          f"table {tuple(table_d.shape)}, window {tuple(window)}")
@@ -1831,17 +1837,16 @@ def depth_layer_forward(x, depth, attn, mlp, num_heads, window, shift, table_win
     g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, x.device, forward=True)
     scr = torch.empty((n_prog, 4, block, c), dtype=torch.float32, device=x.device)
     tags = torch.empty((n_prog, block), dtype=torch.int32, device=x.device)
-    _depth_layer_rows_kernel[(n_prog,)](
+    _transformer_layer_rows_kernel[(n_prog,)](
         x, out, lnd_w, lnd_b, wqkv_d, bqkv_d, wp_d, bp_d, table_d.contiguous(),
         ln1_w, ln1_b, wqkv, bqkv, wp, bp, bias_arg, ln2_w, ln2_b, w1, b1, w2, b2, scr, tags,
         *x.stride()[:4], *args, float(scale_d), float(eps_d), float(eps1), float(eps2), n_tiles, **geom,
-        BIAS=bias_kind, TWD=int(depth_table_window), NH=num_heads, HD=hd, HDP=pl["hdp"], CW=_rows_chunk_width(hd),
-        C=c, CP=_dot_pad(c, wqkv.dtype, dict(variant).get("min_k", 0)), HID=hid, HC=hc,
+        BIAS=bias_kind, DEPTH=has_depth, TWD=int(depth_table_window), NH=num_heads, HD=hd, HDP=pl["hdp"],
+        CW=_rows_chunk_width(hd), C=c, CP=_dot_pad(c, wqkv.dtype, dict(variant).get("min_k", 0)), HID=hid, HC=hc,
         N_PAD=pl["n_pad"], G=g, RS=pl["rows_rs"], BLOCK=block, PREC=pl["prec"],
         num_warps=pl["rows_fwd_warps"], num_stages=1, maxnreg=pl["rows_maxnreg"],
     )
     return out
-
 
 def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype):
     """Contiguous ``[..., C]`` x → ``x + fc2(gelu(fc1(LN(x))))`` of ``out_dtype``."""

@@ -48,12 +48,12 @@ from ..ops.transformer_block import (
     AttentionParams,
     MlpParams,
     attention_block,
-    depth_aware_layer,
     embed_norm,
     mlp_block,
     norm_head,
     patch_embed_norm,
     patch_norm_head,
+    transformer_layer,
 )
 from .attention import WindowAttention3D
 
@@ -92,17 +92,13 @@ class CostTransformerLayer(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Three sub-layers, each one op (:mod:`costformer.ops.transformer_block`): fused into one
-        kernel each where no gradient is needed and the Triton attention runs, else the modules'
-        composition ``attn(norm(x))`` exactly."""
+        """One op, :func:`~costformer.ops.transformer_layer`: one fused kernel for the layer where it
+        can be (``COSTFORMER_FUSED_LAYER``), else its sub-layers as ops, each one fused kernel where no
+        gradient is needed and the Triton attention runs, else the modules' composition exactly."""
         mlp, norm = self.mlp, self.norm2
-        if self.depth_attention:  # one op for the three (one kernel where it can be: depth_aware_layer)
-            return depth_aware_layer(x, _attention_params(self.norm_depth, self.depth_attn),
-                                     _attention_params(self.norm1, self.attn),
-                                     MlpParams(norm.weight, norm.bias, norm.eps, mlp.fc1.weight, mlp.fc1.bias,
-                                               mlp.fc2.weight, mlp.fc2.bias), self.shift_size)
-        x = _attention_block(x, self.norm1, self.attn, self.shift_size, residual=x)
-        return mlp_block(x, norm.weight, norm.bias, norm.eps, mlp.fc1.weight, mlp.fc1.bias, mlp.fc2.weight, mlp.fc2.bias)
+        depth = _attention_params(self.norm_depth, self.depth_attn) if self.depth_attention else None
+        return transformer_layer(x, depth, _attention_params(self.norm1, self.attn), MlpParams(
+            norm.weight, norm.bias, norm.eps, mlp.fc1.weight, mlp.fc1.bias, mlp.fc2.weight, mlp.fc2.bias), self.shift_size)
 
 
 def _attention_params(norm: nn.LayerNorm, attn: WindowAttention3D) -> AttentionParams:

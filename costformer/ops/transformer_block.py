@@ -502,12 +502,12 @@ def norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, res
 
 
 # ----------------------------------------------------------------------------------------------
-# A whole depth-aware layer (DATL / DASTL, eqs. 12–15) as one kernel at inference: DA-MSA2, DA-MSA1
-# and the MLP per tile of DA-MSA1 windows. DA-MSA2's depth-only windows share DA-MSA1's depth
-# partition and shift, so each token's depth partners lie in its own DA-MSA1 window and the three
-# sub-layers need nothing from another tile: x is read once and the layer's output written once,
-# where the three ops read and write the token volume three times each (RDACT: 46,656 tokens of
-# 8 channels at stage 3 of 1152x864, so every one of those launches is latency, not bandwidth).
+# A whole transformer layer as one kernel at inference: DATL / DASTL (DA-MSA2, DA-MSA1 and the MLP;
+# eqs. 12–15) and the RRT's RT / RST (MSA and the MLP; eq. 17). DA-MSA2's depth-only windows share
+# DA-MSA1's depth partition and shift, so each token's depth partners lie in its own DA-MSA1 window
+# and the sub-layers need nothing from another tile: x is read once and the layer's output written
+# once, where the separate ops read and write the token volume once each (RDACT: 46,656 tokens of 8
+# channels at stage 3 of 1152x864, so each of those launches is latency, not bandwidth).
 
 
 class AttentionParams(NamedTuple):
@@ -536,31 +536,37 @@ class MlpParams(NamedTuple):
     fc2_bias: torch.Tensor
 
 
-def depth_aware_layer_reference(x, depth: AttentionParams, attn: AttentionParams, mlp: MlpParams,
+def transformer_layer_reference(x, depth: Optional[AttentionParams], attn: AttentionParams, mlp: MlpParams,
                                 shift_size=(0, 0, 0)) -> torch.Tensor:
-    """``[B, D, H, W, C]`` → ``[B, D, H, W, C]``: ``x̂ = x + DA-MSA1(LN(DA-MSA2(LN(x))))``, then
-    ``x̂ + MLP(LN(x̂))`` (eqs. 12–15); DA-MSA2 shifted by ``(shift_size[0], 0, 0)``."""
+    """``[B, D, H, W, C]`` → ``[B, D, H, W, C]``: ``y = DA-MSA2(LN(x))`` (``depth``, shifted by
+    ``(shift_size[0], 0, 0)``) or ``y = x`` (``depth`` None); ``x̂ = x + MSA(LN(y))``; then
+    ``x̂ + MLP(LN(x̂))`` (eqs. 12–15, 17)."""
     shift_size = _triple(shift_size, "shift_size")
-    y = attention_block_reference(x, None, *depth[:8], depth.num_heads, depth.window_size, (shift_size[0], 0, 0),
-                                  depth.scale)
+    y = x
+    if depth is not None:
+        y = attention_block_reference(x, None, *depth[:8], depth.num_heads, depth.window_size, (shift_size[0], 0, 0),
+                                      depth.scale)
     x = attention_block_reference(y, x, *attn[:8], attn.num_heads, attn.window_size, shift_size, attn.scale)
     return mlp_block_reference(x, *mlp)
 
 
-def _fused_layer_on() -> bool:
-    """``COSTFORMER_FUSED_LAYER``: "1" runs :func:`depth_aware_layer`'s one-kernel layer where it can,
-    "0" (the default until a GPU has timed it) the three sub-layer ops."""
+def _fused_layer_mode() -> str:
+    """``COSTFORMER_FUSED_LAYER``: "0" (the default until a GPU has timed it) runs the separate
+    sub-layer ops, "depth" the one-kernel layer for the depth-aware layers only, "1" for every
+    layer it serves (the RRT's up to 16 channels too)."""
     mode = os.environ.get("COSTFORMER_FUSED_LAYER", "0")
-    if mode not in ("0", "1"):
-        raise ValueError(f"COSTFORMER_FUSED_LAYER must be '0' or '1', got {mode!r}")
-    return mode == "1"
+    if mode not in ("0", "depth", "1"):
+        raise ValueError(f"COSTFORMER_FUSED_LAYER must be '0', 'depth' or '1', got {mode!r}")
+    return mode
 
 
-def _depth_layer_reason(x, depth: AttentionParams, attn: AttentionParams, mlp: MlpParams, shift) -> Optional[str]:
+def _layer_reason(x, depth: Optional[AttentionParams], attn: AttentionParams, mlp: MlpParams, shift) -> Optional[str]:
     """``None`` when the one-kernel layer serves these inputs, else why not."""
-    if not _fused_layer_on():
-        return "COSTFORMER_FUSED_LAYER is not 1"
-    tensors = [t for p in (depth, attn, mlp) for t in p if isinstance(t, torch.Tensor)]
+    mode = _fused_layer_mode()
+    if mode == "0" or (mode == "depth" and depth is None):
+        return f"COSTFORMER_FUSED_LAYER={mode}"
+    params = (attn, mlp) if depth is None else (depth, attn, mlp)
+    tensors = [t for p in params for t in p if isinstance(t, torch.Tensor)]
     reason = _fused_blocks_reason(x, *tensors, max_channels=16)
     if reason is not None:
         return reason
@@ -568,14 +574,14 @@ def _depth_layer_reason(x, depth: AttentionParams, attn: AttentionParams, mlp: M
         return f"x must be a float [B, D, H, W, C], got {tuple(x.shape)} {x.dtype}"
     c = x.shape[-1]
     nh = attn.num_heads
-    if depth.num_heads != nh or c % nh or c // nh > 16:
-        return f"heads {depth.num_heads} / {nh} for {c} channels (equal, head dim <= 16)"
-    if any(t is None for p in (depth, attn) for t in (p.ln_weight, p.ln_bias)) or any(t is None for t in mlp):
+    if (depth is not None and depth.num_heads != nh) or c % nh or c // nh > 16:
+        return f"{nh} heads for {c} channels (the same for both attentions, head dim <= 16)"
+    if any(t is None for p in params[:-1] for t in (p.ln_weight, p.ln_bias)) or any(t is None for t in mlp):
         return "missing LayerNorm affine parameters or linear biases"
     hid = mlp.fc1_weight.shape[0]
     if hid % 16 or hid > MAX_FUSED_HIDDEN:
         return f"hidden size {hid} (a multiple of 16, <= {MAX_FUSED_HIDDEN})"
-    for p in (depth, attn):
+    for p in params[:-1]:
         reason = _shapes_reason(("ln_weight", p.ln_weight, (c,)), ("ln_bias", p.ln_bias, (c,)),
                                 ("qkv_weight", p.qkv_weight, (3 * c, c)), ("qkv_bias", p.qkv_bias, (3 * c,)),
                                 ("proj_weight", p.proj_weight, (c, c)), ("proj_bias", p.proj_bias, (c,)))
@@ -586,21 +592,23 @@ def _depth_layer_reason(x, depth: AttentionParams, attn: AttentionParams, mlp: M
                             ("fc2_weight", mlp.fc2_weight, (c, hid)), ("fc2_bias", mlp.fc2_bias, (c,)))
     if reason is not None:
         return reason
-    twd, twh, tww = _triple(depth.window_size, "window_size")
-    if (twh, tww) != (1, 1) or tuple(depth.bias_table.shape) != (2 * twd - 1, nh):
-        return f"DA-MSA2 window {depth.window_size} / table {tuple(depth.bias_table.shape)} (depth-only, [2·wd-1, NH])"
     size = tuple(x.shape[1:4])
     win, sh = effective_window(size, attn.window_size, shift)
-    win2, sh2 = effective_window(size, depth.window_size, (shift[0], 0, 0))
-    if win2 != (win[0], 1, 1) or sh2 != (sh[0], 0, 0):
-        return f"DA-MSA2 window {win2} / shift {sh2} do not share DA-MSA1's depth partition {win} / {sh}"
+    if depth is not None:
+        twd, twh, tww = _triple(depth.window_size, "window_size")
+        if (twh, tww) != (1, 1) or tuple(depth.bias_table.shape) != (2 * twd - 1, nh):
+            return (f"DA-MSA2 window {depth.window_size} / table {tuple(depth.bias_table.shape)} "
+                    "(depth-only, [2·wd-1, NH])")
+        win2, sh2 = effective_window(size, depth.window_size, (shift[0], 0, 0))
+        if win2 != (win[0], 1, 1) or sh2 != (sh[0], 0, 0):
+            return f"DA-MSA2 window {win2} / shift {sh2} do not share DA-MSA1's depth partition {win} / {sh}"
     _check_attention_inputs(x, x, x, attn.bias_table, nh, attn.window_size)  # the reference's errors
     return _triton_can_run(x, x, x, attn.bias_table, nh, attn.window_size, shift)
 
 
-@torch.library.custom_op("costformer::depth_aware_layer", mutates_args=())
-def _depth_aware_layer_op(
-    x: torch.Tensor,
+@torch.library.custom_op("costformer::transformer_layer", mutates_args=())
+def _transformer_layer_op(
+    x: torch.Tensor, has_depth: bool,
     lnd_weight: torch.Tensor, lnd_bias: torch.Tensor, eps_d: float, qkvd_weight: torch.Tensor, qkvd_bias: torch.Tensor,
     projd_weight: torch.Tensor, projd_bias: torch.Tensor, table_d: torch.Tensor, window_d: int, scale_d: float,
     ln1_weight: torch.Tensor, ln1_bias: torch.Tensor, eps1: float, qkv_weight: torch.Tensor, qkv_bias: torch.Tensor,
@@ -608,7 +616,8 @@ def _depth_aware_layer_op(
     ln2_weight: torch.Tensor, ln2_bias: torch.Tensor, eps2: float, fc1_weight: torch.Tensor, fc1_bias: torch.Tensor,
     fc2_weight: torch.Tensor, fc2_bias: torch.Tensor, num_heads: int, shift_size: list[int], out_dtype: torch.dtype,
 ) -> torch.Tensor:
-    """Fused DATL / DASTL: x channel-contiguous ``[B, D, H, W, C]``, products in the weights' dtype."""
+    """Fused layer: x channel-contiguous ``[B, D, H, W, C]``, products in the weights' dtype; the
+    DA-MSA2 operands (``*d*``) are read only with ``has_depth``."""
     win, shift = effective_window(tuple(x.shape[1:4]), window_size, shift_size)
     kernels = _triton_kernels(x.device.type)
     tensors = [x, lnd_weight, lnd_bias, qkvd_weight, qkvd_bias, projd_weight, projd_bias, ln1_weight, ln1_bias,
@@ -621,8 +630,9 @@ def _depth_aware_layer_op(
      qkv_bias, proj_weight, proj_bias, ln2_weight, ln2_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias) = tensors
     head_dim = x.shape[-1] // num_heads
     variant = tuple(i for i in block_default(win, head_dim) if i[0] != "block")
-    out = kernels.depth_layer_forward(
-        x, (lnd_weight, lnd_bias, eps_d, qkvd_weight, qkvd_bias, projd_weight, projd_bias, table_d, scale_d),
+    depth = (lnd_weight, lnd_bias, eps_d, qkvd_weight, qkvd_bias, projd_weight, projd_bias, table_d, scale_d)
+    out = kernels.transformer_layer_forward(
+        x, depth if has_depth else None,
         (ln1_weight, ln1_bias, eps1, qkv_weight, qkv_bias, proj_weight, proj_bias, table, scale),
         (ln2_weight, ln2_bias, eps2, fc1_weight, fc1_bias, fc2_weight, fc2_bias),
         num_heads, list(win), list(shift), list(window_size), int(window_d), torch.float32 if up else out_dtype,
@@ -630,23 +640,28 @@ def _depth_aware_layer_op(
     return out.to(out_dtype) if up else out
 
 
-@_depth_aware_layer_op.register_fake
-def _(x, lnd_weight, lnd_bias, eps_d, qkvd_weight, qkvd_bias, projd_weight, projd_bias, table_d, window_d, scale_d,
-      ln1_weight, ln1_bias, eps1, qkv_weight, qkv_bias, proj_weight, proj_bias, table, window_size, scale,
+@_transformer_layer_op.register_fake
+def _(x, has_depth, lnd_weight, lnd_bias, eps_d, qkvd_weight, qkvd_bias, projd_weight, projd_bias, table_d, window_d,
+      scale_d, ln1_weight, ln1_bias, eps1, qkv_weight, qkv_bias, proj_weight, proj_bias, table, window_size, scale,
       ln2_weight, ln2_bias, eps2, fc1_weight, fc1_bias, fc2_weight, fc2_bias, num_heads, shift_size, out_dtype):
     return x.new_empty(x.shape, dtype=out_dtype)
 
 
-def depth_aware_layer(x: torch.Tensor, depth: AttentionParams, attn: AttentionParams, mlp: MlpParams,
+def transformer_layer(x: torch.Tensor, depth: Optional[AttentionParams], attn: AttentionParams, mlp: MlpParams,
                       shift_size: Sequence[int] = (0, 0, 0)) -> torch.Tensor:
-    """A DATL (``shift_size`` 0) or DASTL layer ``[B, D, H, W, C]`` → ``[B, D, H, W, C]`` (eqs. 12–15):
-    one fused kernel where it can be (``COSTFORMER_FUSED_LAYER=1``, the fused blocks' conditions,
-    head dim <= 16, hidden size a multiple of 16, DA-MSA2 depth-only with DA-MSA1's depth window
-    and shift), else the three sub-layer ops (:func:`attention_block` twice, :func:`mlp_block`),
-    each fused where it can be: the same values either way, within rounding."""
+    """A transformer layer ``[B, D, H, W, C]`` → ``[B, D, H, W, C]``: DATL / DASTL with ``depth``
+    (DA-MSA2's parameters; eqs. 12–15), the RRT's RT / RST without (eq. 17); shifted by
+    ``shift_size``. One fused kernel where it can be (``COSTFORMER_FUSED_LAYER``, the fused blocks'
+    conditions, up to 16 channels with head dims <= 16, a hidden size that is a multiple of 16,
+    DA-MSA2 depth-only with DA-MSA1's depth window and shift), else the sub-layer ops
+    (:func:`attention_block`, :func:`mlp_block`), each fused where it can be: the same values
+    either way, within rounding."""
     shift_size = _triple(shift_size, "shift_size")
-    if _depth_layer_reason(x, depth, attn, mlp, shift_size) is not None:
-        y = attention_block(x, None, *depth[:8], depth.num_heads, depth.window_size, (shift_size[0], 0, 0), depth.scale)
+    if _layer_reason(x, depth, attn, mlp, shift_size) is not None:
+        y = x
+        if depth is not None:
+            y = attention_block(x, None, *depth[:8], depth.num_heads, depth.window_size, (shift_size[0], 0, 0),
+                                depth.scale)
         x = attention_block(y, x, *attn[:8], attn.num_heads, attn.window_size, shift_size, attn.scale)
         return mlp_block(x, *mlp)
     c = x.shape[-1]
@@ -661,11 +676,17 @@ def depth_aware_layer(x: torch.Tensor, depth: AttentionParams, attn: AttentionPa
         return (p.ln_weight, p.ln_bias, float(p.eps), _weight_as(p.qkv_weight, dt), _weight_as(qkv_bias, dt),
                 _weight_as(p.proj_weight, dt), _weight_as(p.proj_bias, dt), p.bias_table), scale
 
-    (lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d), scale_d = weights(depth)
     (ln1_w, ln1_b, eps1, wqkv, bqkv, wp, bp, table), scale = weights(attn)
-    return torch.ops.costformer.depth_aware_layer(
-        x, lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d, int(_triple(depth.window_size, "window_size")[0]),
-        scale_d, ln1_w, ln1_b, eps1, wqkv, bqkv, wp, bp, table, list(_triple(attn.window_size, "window_size")), scale,
+    if depth is not None:
+        (lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d), scale_d = weights(depth)
+        window_d = int(_triple(depth.window_size, "window_size")[0])
+    else:  # unused by the kernel
+        (lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d), scale_d = (ln1_w, ln1_b, eps1, wqkv, bqkv, wp, bp,
+                                                                                table), scale
+        window_d = 1
+    return torch.ops.costformer.transformer_layer(
+        x, depth is not None, lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d, window_d, scale_d,
+        ln1_w, ln1_b, eps1, wqkv, bqkv, wp, bp, table, list(_triple(attn.window_size, "window_size")), scale,
         mlp.ln_weight, mlp.ln_bias, float(mlp.eps), _weight_as(mlp.fc1_weight, dt), _weight_as(mlp.fc1_bias, dt),
         _weight_as(mlp.fc2_weight, dt), _weight_as(mlp.fc2_bias, dt), int(attn.num_heads), list(shift_size),
         out_dtype)
