@@ -19,6 +19,7 @@
 #                                           # GPU check, the attention GPU tests, each block variant alone (the fault)
 #   bash benchmarks/gpu_session.sh first    # session 25, one call: the untested GPU paths' tests, e2e (+ the one-kernel
 #                                           # depth-aware layer), embedding grids
+#   bash benchmarks/gpu_session.sh second   # then: the rest of first's tests, e2e with the measured embedding launches, MLP rows
 #   bash benchmarks/gpu_session.sh next     # after session 24: embedding grids, e2e with the correlation rule and without
 #   bash benchmarks/gpu_session.sh next2    # then: the CUDA-graph inference and block GPU tests, the row-wise MLP per layer
 #   bash benchmarks/gpu_session.sh wa-fault # session 24's bf16 fault of the GPU paper-shape tests: every case alone, sanitizer
@@ -315,6 +316,24 @@ case "$part" in
     done
     step "${5:-60}" python benchmarks/bench_linear_norm.py --out "$OUT/linear_norm.json" > "$OUT/ln.log" 2>&1
     grep -E "^(embed|norm|patch)|per forward|Error|rc=" "$OUT/ln.log" | cut -c1-250 | tail -30
+    ;;
+  second)  # session 25's second call: the GPU tests first cut by first's time limit (the one-kernel layers, the patch
+    # ops and the row-wise MLP), then end to end with the measured embedding launches (64 rows, per-batch grid) against
+    # the old ones (32 rows, flat grid) and with the row-wise MLP (COSTFORMER_MLP=rows)
+    # limits: bash gpu_session.sh second [tests e2e e2e-old-ln e2e-mlp-rows] (default 150 150 60 60)
+    step "${2:-150}" python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_layer.py \
+      "tests/test_transformer_block.py::test_gpu_patch_embed_head_and_mlp_rows" > "$OUT/check_layer.log" 2>&1
+    grep -E "passed|failed|FAILED|rc=" "$OUT/check_layer.log" | tail -6
+    step "${3:-150}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
+      --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    grep -E " ms|rc=|Error" "$OUT/e2e.log" | tail -10
+    step "${4:-60}" env COSTFORMER_LN_BM=32 COSTFORMER_LN_GRID=flat python benchmarks/bench_e2e.py --bf16 --reps 10 \
+      --models costformer-patchmatchnet --train-models "" --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_old_ln.json" \
+      > "$OUT/e2e_old_ln.log" 2>&1
+    echo "old embedding launches:"; grep -E " ms|rc=|Error" "$OUT/e2e_old_ln.log" | tail -6
+    step "${5:-60}" env COSTFORMER_MLP=rows python benchmarks/bench_e2e.py --bf16 --reps 10 --models costformer-patchmatchnet \
+      --train-models "" --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_mlp_rows.json" > "$OUT/e2e_mlp_rows.log" 2>&1
+    echo "COSTFORMER_MLP=rows:"; grep -E " ms|rc=|Error" "$OUT/e2e_mlp_rows.log" | tail -6
     ;;
   next)  # after the twenty-fourth session: the embeddings' and heads' launch grids (bench_linear_norm.py, fp32 and bf16),
     # then PatchmatchNet and CostFormer-PatchmatchNet end to end with the measured all-groups correlation rule, the same

@@ -2008,7 +2008,7 @@ def patch_linear_norm_forward(x, out, cost, patch, weight, bias, ln_weight, ln_b
     kp, np_ = _dot_pad(k, weight.dtype), _dot_pad(n, weight.dtype)
     if any(v & (v - 1) for v in (g, ph, pw)) or (k if not norm_input else n) != (kp if not norm_input else np_):
         raise ValueError(f"G, PH and PW must be powers of two with G·PH·PW a dot size, got {g}, {ph}, {pw}")
-    bm = int(os.environ.get("COSTFORMER_LN_BM", 0)) or (32 if kp * np_ <= 64 * 64 else 16)
+    bm = _linear_norm_rows(kp, np_, patch_head=bool(norm_input))
     warps = int(os.environ.get("COSTFORMER_LN_WARPS", 0)) or 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
@@ -2031,11 +2031,7 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
     if m == 0:
         return out
     kp, np_ = _dot_pad(k, weight.dtype), _dot_pad(n, weight.dtype)
-    # rows per program and warps: COSTFORMER_LN_BM / COSTFORMER_LN_WARPS (power-of-two rows; for
-    # bench_linear_norm.py's sweep), else 32 rows (16 above a 64 x 64 product) and 4 warps
-    bm = int(os.environ.get("COSTFORMER_LN_BM", 0)) or (32 if kp * np_ <= 64 * 64 else 16)
-    if bm & (bm - 1):
-        raise ValueError(f"COSTFORMER_LN_BM must be a power of two, got {bm}")
+    bm = _linear_norm_rows(kp, np_)
     warps = int(os.environ.get("COSTFORMER_LN_WARPS", 0)) or 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
@@ -2054,11 +2050,34 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
     return out
 
 
+# The embeddings' and heads' launches, from bench_linear_norm.py on an H200 (session 25, fp32, the 16
+# distinct calls of CostFormer-PatchmatchNet at 1152x864; benchmarks/results/linear_norm_s25_NVIDIA_H200.json):
+# 64 rows a program were 1.3-1.6x faster than 32 for the patch embedding and 1.0-1.6x for the token
+# embeddings and heads, the per-batch grid as fast or faster than the flat one at 6 of the 8 token
+# calls; the patch head lost with 64 rows (0.026 against 0.022 ms). Per forward 0.406 -> 0.351 ms.
+LN_ROWS = 64
+LN_PATCH_HEAD_ROWS = 32
+
+
+def _linear_norm_rows(kp: int, np_: int, patch_head: bool = False) -> int:
+    """Rows per program of the embedding kernels: ``COSTFORMER_LN_BM`` (a power of two) where set,
+    else the measured 64 (32 for the patch head), halved while the padded product passes 64 x 64
+    (none of the model's does: its largest is 128 x 8)."""
+    bm = int(os.environ.get("COSTFORMER_LN_BM", 0))
+    if bm:
+        if bm & (bm - 1):
+            raise ValueError(f"COSTFORMER_LN_BM must be a power of two, got {bm}")
+        return bm
+    bm = LN_PATCH_HEAD_ROWS if patch_head else LN_ROWS
+    while bm > 16 and bm * kp * np_ > 32 * 64 * 64:
+        bm //= 2
+    return bm
+
+
 def _linear_norm_grid() -> str:
-    """``COSTFORMER_LN_GRID``: "flat" (the default: programs over all ``B·P`` rows) or "batch"
-    (programs over each batch entry's pixels, :func:`_linear_norm_kernel`'s PER_BATCH). Untimed:
-    ``benchmarks/bench_linear_norm.py`` times both at the model's calls."""
-    grid = os.environ.get("COSTFORMER_LN_GRID", "flat")
+    """``COSTFORMER_LN_GRID``: "batch" (the default, measured: programs over each batch entry's
+    pixels, :func:`_linear_norm_kernel`'s PER_BATCH) or "flat" (programs over all ``B·P`` rows)."""
+    grid = os.environ.get("COSTFORMER_LN_GRID", "batch")
     if grid not in ("flat", "batch"):
         raise ValueError(f"COSTFORMER_LN_GRID must be 'flat' or 'batch', got {grid!r}")
     return grid

@@ -305,6 +305,20 @@ def test_linear_norm_grid_is_checked(interpret_triton, monkeypatch):
         embed_norm(x, torch.randn(4, 8), torch.randn(4), torch.ones(4), torch.zeros(4), 1e-5)
 
 
+def test_linear_norm_rows_rule(monkeypatch):
+    """The embeddings' rows per program: the measured 64 (32 for the patch head), fewer for big
+    products, ``COSTFORMER_LN_BM`` wins and must be a power of two."""
+    kern = importlib.import_module("costformer._kernels.window_attention")
+    monkeypatch.delenv("COSTFORMER_LN_BM", raising=False)
+    assert kern._linear_norm_rows(128, 8) == 64 and kern._linear_norm_rows(8, 128, patch_head=True) == 32
+    assert kern._linear_norm_rows(64, 64) == 32 and kern._linear_norm_rows(128, 128) == 16
+    monkeypatch.setenv("COSTFORMER_LN_BM", "128")
+    assert kern._linear_norm_rows(128, 8) == 128
+    monkeypatch.setenv("COSTFORMER_LN_BM", "48")
+    with pytest.raises(ValueError, match="power of two"):
+        kern._linear_norm_rows(128, 8)
+
+
 def test_fused_blocks_check_the_shapes_as_the_reference_does(interpret_triton):
     """A weight or table of the wrong shape: the reference's error (or result), never a kernel
     reading past a buffer or an output with rows left unwritten."""
