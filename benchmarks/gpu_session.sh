@@ -20,6 +20,7 @@
 #   bash benchmarks/gpu_session.sh first    # session 25, one call: the untested GPU paths' tests, e2e (+ the one-kernel
 #                                           # depth-aware layer), embedding grids
 #   bash benchmarks/gpu_session.sh second   # then: the rest of first's tests, e2e with the measured embedding launches, MLP rows
+#   bash benchmarks/gpu_session.sh third    # then: e2e with the correlation rule off, packed row tiles, one-kernel layers
 #   bash benchmarks/gpu_session.sh next     # after session 24: embedding grids, e2e with the correlation rule and without
 #   bash benchmarks/gpu_session.sh next2    # then: the CUDA-graph inference and block GPU tests, the row-wise MLP per layer
 #   bash benchmarks/gpu_session.sh wa-fault # session 24's bf16 fault of the GPU paper-shape tests: every case alone, sanitizer
@@ -334,6 +335,20 @@ case "$part" in
     step "${5:-60}" env COSTFORMER_MLP=rows python benchmarks/bench_e2e.py --bf16 --reps 10 --models costformer-patchmatchnet \
       --train-models "" --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_mlp_rows.json" > "$OUT/e2e_mlp_rows.log" 2>&1
     echo "COSTFORMER_MLP=rows:"; grep -E " ms|rc=|Error" "$OUT/e2e_mlp_rows.log" | tail -6
+    ;;
+  third)  # session 25's third call: PatchmatchNet and CostFormer-PatchmatchNet with the defaults, then CostFormer-PatchmatchNet
+    # with the per-group correlation forward everywhere (COSTFORMER_CORR_FWD=group: the all-groups rule untimed end to
+    # end), with packed row-wise tiles (COSTFORMER_WA_ROWS_PACK=1) and with the one-kernel layers (COSTFORMER_FUSED_LAYER=1)
+    # limits: bash gpu_session.sh third [e2e each-variant] (default 150 45)
+    step "${2:-150}" python benchmarks/bench_e2e.py --bf16 --reps 10 --models patchmatchnet,costformer-patchmatchnet --train-models "" \
+      --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e.json" > "$OUT/e2e.log" 2>&1
+    grep -E "graph|rc=|Error" "$OUT/e2e.log" | tail -6
+    for var in COSTFORMER_CORR_FWD=group COSTFORMER_WA_ROWS_PACK=1 COSTFORMER_FUSED_LAYER=1; do
+      name=$(echo "$var" | tr 'A-Z=' 'a-z_')
+      step "${3:-45}" env "$var" python benchmarks/bench_e2e.py --bf16 --reps 10 --models costformer-patchmatchnet --train-models "" \
+        --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_$name.json" > "$OUT/e2e_$name.log" 2>&1
+      echo "$var:"; grep -E "graph|rc=|Error" "$OUT/e2e_$name.log" | tail -3
+    done
     ;;
   next)  # after the twenty-fourth session: the embeddings' and heads' launch grids (bench_linear_norm.py, fp32 and bf16),
     # then PatchmatchNet and CostFormer-PatchmatchNet end to end with the measured all-groups correlation rule, the same
