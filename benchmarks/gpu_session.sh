@@ -21,6 +21,7 @@
 #                                           # depth-aware layer), embedding grids
 #   bash benchmarks/gpu_session.sh second   # then: the rest of first's tests, e2e with the measured embedding launches, MLP rows
 #   bash benchmarks/gpu_session.sh third    # then: e2e with the correlation rule off, packed row tiles, one-kernel layers
+#   bash benchmarks/gpu_session.sh fourth   # then: e2e with whole-window keys in bf16, 4 / 16 row programs per SM
 #   bash benchmarks/gpu_session.sh next     # after session 24: embedding grids, e2e with the correlation rule and without
 #   bash benchmarks/gpu_session.sh next2    # then: the CUDA-graph inference and block GPU tests, the row-wise MLP per layer
 #   bash benchmarks/gpu_session.sh wa-fault # session 24's bf16 fault of the GPU paper-shape tests: every case alone, sanitizer
@@ -346,6 +347,17 @@ case "$part" in
     for var in COSTFORMER_CORR_FWD=group COSTFORMER_WA_ROWS_PACK=1 COSTFORMER_FUSED_LAYER=1; do
       name=$(echo "$var" | tr 'A-Z=' 'a-z_')
       step "${3:-45}" env "$var" python benchmarks/bench_e2e.py --bf16 --reps 10 --models costformer-patchmatchnet --train-models "" \
+        --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_$name.json" > "$OUT/e2e_$name.log" 2>&1
+      echo "$var:"; grep -E "graph|rc=|Error" "$OUT/e2e_$name.log" | tail -3
+    done
+    ;;
+  fourth)  # session 25's fourth call (warm machine): CostFormer-PatchmatchNet with the defaults, then with the tile block's
+    # whole-window keys in bf16 too (COSTFORMER_WA_BLOCK_KV=window: fp32's default, 16-bit untimed) and with 4 and 16
+    # persistent row-wise programs per SM (COSTFORMER_WA_ROWS_PER_SM; default 8)
+    # limits: bash gpu_session.sh fourth [each-variant] (default 45)
+    for var in COSTFORMER_FUSED_LAYER=0 COSTFORMER_WA_BLOCK_KV=window COSTFORMER_WA_ROWS_PER_SM=4 COSTFORMER_WA_ROWS_PER_SM=16; do
+      name=$(echo "$var" | tr 'A-Z=' 'a-z_')
+      step "${2:-45}" env "$var" python benchmarks/bench_e2e.py --bf16 --reps 10 --models costformer-patchmatchnet --train-models "" \
         --variants fused+fold,fused+fold/bf16 --out "$OUT/e2e_$name.json" > "$OUT/e2e_$name.log" 2>&1
       echo "$var:"; grep -E "graph|rc=|Error" "$OUT/e2e_$name.log" | tail -3
     done
