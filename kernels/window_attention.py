@@ -1880,7 +1880,8 @@ def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weig
 def _mlp_impl(channels: int) -> str:
     """``COSTFORMER_MLP``: "tiles" (the default: :func:`_mlp_block_kernel`, tensor-core products) or
     "rows" (:func:`_mlp_rows_kernel`, one row per thread; up to 16 channels, else the tiles).
-    Untimed: ``bench_blocks.py --mlp`` times both."""
+    End to end (session 25, H100, CostFormer-PatchmatchNet 1152x864 graphed) "rows" gave 18.82 /
+    16.64 ms (fp32 / bf16) against the tiles' 18.89 / 16.44: no gain, so the tiles stay."""
     impl = os.environ.get("COSTFORMER_MLP", "tiles")
     if impl not in ("tiles", "rows"):
         raise ValueError(f"COSTFORMER_MLP must be 'tiles' or 'rows', got {impl!r}")

@@ -361,7 +361,9 @@ def default_forward_mode(groups: int, channels_per_group: int, source_views: int
     0.249 fp32, 0.379 → 0.239 bf16; D 48 0.533 → 0.318 bf16; stage 2 (C 32, G 8, D 16) 0.426 →
     0.305 bf16; but stage 1 (C 16, G 4, D 8) 0.455 → 0.512 fp32, 0.439 → 0.474 bf16, and stage 3
     with one source view 0.249 → 0.256 bf16. "all_groups_cl" (fastest at stage 1 in bf16, 0.349)
-    allocates a channels-last copy of the sources (3x the output's memory there): not a default."""
+    allocates a channels-last copy of the sources (3x the output's memory there): not a default.
+    End to end (session 25, H100, CostFormer-PatchmatchNet 1152x864 graphed, fp32 / bf16): 18.76 /
+    16.46 ms with this rule, 18.97 / 16.84 with "group" everywhere."""
     if groups >= 8 and channels_per_group in (4, 8) and source_views >= 2:
         return "all_groups"
     return _FWD_DEFAULT

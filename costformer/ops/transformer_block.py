@@ -551,9 +551,14 @@ def transformer_layer_reference(x, depth: Optional[AttentionParams], attn: Atten
 
 
 def _fused_layer_mode() -> str:
-    """``COSTFORMER_FUSED_LAYER``: "0" (the default until a GPU has timed it) runs the separate
-    sub-layer ops, "depth" the one-kernel layer for the depth-aware layers only, "1" for every
-    layer it serves (the RRT's up to 16 channels too)."""
+    """``COSTFORMER_FUSED_LAYER``: "0" (the default) runs the separate sub-layer ops, "depth" the
+    one-kernel layer for the depth-aware layers only, "1" for every layer it serves (the RRT's up
+    to 16 channels too). Measured end to end (session 25, CostFormer-PatchmatchNet 1152x864,
+    graphed, fp32 / bf16 ms): H200 default 17.50 / 15.53, "depth" 17.69 / 15.65, "1" 17.40 / 15.67;
+    H100 default 18.76 / 16.46, "1" 18.69 / 16.58 — no gain beyond noise, so it stays opt-in. The
+    layer kernel holds 128-180 registers (sm_90a, compile_check.py) against the row-wise block's
+    80-116, and runs the two attentions of a tile one after the other in one program: what it
+    saves in launches and passes over the tokens it loses in occupancy."""
     mode = os.environ.get("COSTFORMER_FUSED_LAYER", "0")
     if mode not in ("0", "depth", "1"):
         raise ValueError(f"COSTFORMER_FUSED_LAYER must be '0', 'depth' or '1', got {mode!r}")
