@@ -1848,6 +1848,7 @@ def transformer_layer_forward(x, depth, attn, mlp, num_heads, window, shift, tab
     )
     return out
 
+
 def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype):
     """Contiguous ``[..., C]`` x → ``x + fc2(gelu(fc1(LN(x))))`` of ``out_dtype``."""
     c = x.shape[-1]
@@ -2062,8 +2063,8 @@ LN_PATCH_HEAD_ROWS = 32
 
 def _linear_norm_rows(kp: int, np_: int, patch_head: bool = False) -> int:
     """Rows per program of the embedding kernels: ``COSTFORMER_LN_BM`` (a power of two) where set,
-    else the measured 64 (32 for the patch head), halved while the padded product passes 64 x 64
-    (none of the model's does: its largest is 128 x 8)."""
+    else the measured 64 (32 for the patch head), halved while a program's ``BM·K·N`` passes
+    32·64·64, the old rule's largest (none of the model's does: its largest product is 128 x 8)."""
     bm = int(os.environ.get("COSTFORMER_LN_BM", 0))
     if bm:
         if bm & (bm - 1):

@@ -47,9 +47,7 @@ import torch.nn.functional as F
 from ..ops.transformer_block import (
     AttentionParams,
     MlpParams,
-    attention_block,
     embed_norm,
-    mlp_block,
     norm_head,
     patch_embed_norm,
     patch_norm_head,
@@ -105,13 +103,6 @@ def _attention_params(norm: nn.LayerNorm, attn: WindowAttention3D) -> AttentionP
     return AttentionParams(norm.weight, norm.bias, norm.eps, attn.qkv.weight, attn.qkv.bias, attn.proj.weight,
                            attn.proj.bias, attn.relative_position_bias_table, attn.num_heads, attn.window_size,
                            attn.scale)
-
-
-def _attention_block(x: torch.Tensor, norm: nn.LayerNorm, attn: WindowAttention3D, shift, residual=None) -> torch.Tensor:
-    """``[residual +] attn(norm(x), shift)`` as one :func:`~costformer.ops.attention_block`."""
-    return attention_block(
-        x, residual, norm.weight, norm.bias, norm.eps, attn.qkv.weight, attn.qkv.bias, attn.proj.weight,
-        attn.proj.bias, attn.relative_position_bias_table, attn.num_heads, attn.window_size, shift, attn.scale)
 
 
 class RDACT(nn.Module):

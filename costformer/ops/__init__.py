@@ -8,6 +8,8 @@
 * :func:`window_attention` — (shifted) 3D window attention with relative-position bias, eqs. (9), (11)
 * :func:`attention_block`, :func:`mlp_block` — a transformer layer's sub-layers around it (LayerNorm,
   projections, residual; eqs. 12–17), one fused kernel each at inference
+* :func:`transformer_layer` — a whole layer (DATL / DASTL, eqs. 12–15, or the RRT's, eq. 17) of
+  those sub-layers, one kernel for all of them where ``COSTFORMER_FUSED_LAYER`` asks for it
 """
 from .correlation import (
     group_correlation,
@@ -17,7 +19,16 @@ from .correlation import (
     view_weighted_correlation,
     view_weighted_correlation_reference,
 )
-from .transformer_block import attention_block, attention_block_reference, mlp_block, mlp_block_reference
+from .transformer_block import (
+    AttentionParams,
+    MlpParams,
+    attention_block,
+    attention_block_reference,
+    mlp_block,
+    mlp_block_reference,
+    transformer_layer,
+    transformer_layer_reference,
+)
 from .warp import homography_warp, homography_warp_reference, source_pixel_coords
 from .window_attention import (
     bias_table_size,
@@ -54,4 +65,8 @@ __all__ = [
     "attention_block_reference",
     "mlp_block",
     "mlp_block_reference",
+    "transformer_layer",
+    "transformer_layer_reference",
+    "AttentionParams",
+    "MlpParams",
 ]
