@@ -79,8 +79,8 @@ def test_fused_layer_matches_reference(fused_layer, shape, c, heads, shifted, rr
 
 
 def test_the_model_layer_takes_it_and_agrees_with_the_three_ops(fused_layer, monkeypatch):
-    layer = random_layer(8, 2, True, seed=3)
-    x = torch.randn(1, 4, 8, 9, 8)
+    layer = random_layer(4, 1, True, seed=3)  # (two heads: test_fused_layer_matches_reference)
+    x = torch.randn(1, 4, 8, 9, 4)
     with torch.no_grad(), use_backend("triton"):
         fused = layer(x)
         monkeypatch.setenv("COSTFORMER_FUSED_LAYER", "0")
@@ -92,8 +92,8 @@ def test_the_model_layer_takes_it_and_agrees_with_the_three_ops(fused_layer, mon
 
 def test_bf16_autocast(fused_layer):
     """Under CPU autocast the fused layer rounds as the composition does (its products in bf16)."""
-    layer = random_layer(8, 2, True, seed=5)
-    x = torch.randn(1, 3, 8, 9, 8)
+    layer = random_layer(4, 1, True, seed=5)
+    x = torch.randn(1, 3, 8, 9, 4)
     args = layer_args(layer)
     ref = transformer_layer_reference(x, *args)
     with torch.no_grad(), use_backend("triton"), torch.autocast("cpu", torch.bfloat16):
