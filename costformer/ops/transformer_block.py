@@ -7,7 +7,9 @@ residual, eq. 12's inner term), DA-MSA1 and the RRT's MSA (with the residual, eq
 their LayerNorms; ``norm_head`` — ``[residual +] LN(x) Wᵀ + b``: the final LayerNorm with REC / RER
 (eqs. 6, 18), RRT's residual included, written straight into the cost's layout;
 ``patch_embed_norm`` / ``patch_norm_head`` — RDACT's two on the ``[B, G, D, H, W]`` volume itself
-(the patches as index arithmetic, the cost added in the kernel) where H and W are multiples of the patch.
+(the patches as index arithmetic, the cost added in the kernel) where H and W are multiples of the patch;
+``transformer_layer`` — a whole layer of those sub-layers (DATL / DASTL, eqs. 12–15; the RRT's, eq. 17),
+one kernel for all of them where ``COSTFORMER_FUSED_LAYER`` asks for it (opt-in: no gain measured).
 
 The reference is the composition the modules always computed (``F.layer_norm``, ``F.linear``,
 :func:`~costformer.ops.window_attention` through its own backend switch, ``F.linear``, ``+``),
