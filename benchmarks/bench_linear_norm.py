@@ -2,10 +2,11 @@
 
 One inference forward of the model records every call of the two ops (shapes, strides, weights,
 residual); each distinct call is then replayed: the eager reference (``F.linear`` + ``F.layer_norm``),
-``torch.compile`` of it, the fused kernel (``LAUNCHES``) with its flat grid (one program per ``BM`` rows of
-``B·P``) and with its per-batch grid (``COSTFORMER_LN_GRID=batch``: programs over one batch
-entry's pixels, so that a pixel-contiguous operand, RRT's ``[B, D, H·W]`` cost read as
-``[B, H·W, D]``, is read and written along its contiguous axis), the memory floor (x read, out
+``torch.compile`` of it, the fused kernel (``LAUNCHES``) with its default launch and with other rows
+per program and grids: flat (one program per ``BM`` rows of ``B·P``) or per batch entry
+(``COSTFORMER_LN_GRID=batch``: programs over one batch entry's pixels, so that a pixel-contiguous
+operand, RRT's ``[B, D, H·W]`` cost read as ``[B, H·W, D]``, is read and written along its
+contiguous axis; the default since session 25, with 64 rows), the memory floor (x read, out
 written, residual read, at the card's measured copy bandwidth) and the error against the
 reference on the recorded inputs (a zero-initialised REC / RER weight replaced by a random one). In session 24's profile (H100, fp32) these launches took
 0.98 ms of CostFormer-PatchmatchNet's 3.5 ms over PatchmatchNet.
@@ -103,10 +104,11 @@ def floor_bytes(call) -> int:
 
 
 # the fused launches timed: the grid (COSTFORMER_LN_GRID), rows per program and warps
+# ("default": the package's launch, session 25's measured one; "flat_bm32": the launch before it)
 LAUNCHES = [
-    ("fused_flat", {"COSTFORMER_LN_GRID": "flat"}),
-    ("fused_batch", {"COSTFORMER_LN_GRID": "batch"}),
-    ("batch_bm64", {"COSTFORMER_LN_GRID": "batch", "COSTFORMER_LN_BM": "64"}),
+    ("default", {}),
+    ("flat_bm32", {"COSTFORMER_LN_GRID": "flat", "COSTFORMER_LN_BM": "32"}),
+    ("batch_bm32", {"COSTFORMER_LN_GRID": "batch", "COSTFORMER_LN_BM": "32"}),
     ("batch_bm128_w8", {"COSTFORMER_LN_GRID": "batch", "COSTFORMER_LN_BM": "128", "COSTFORMER_LN_WARPS": "8"}),
     ("flat_bm64", {"COSTFORMER_LN_GRID": "flat", "COSTFORMER_LN_BM": "64"}),
 ]

@@ -871,29 +871,39 @@ def _rows_head(q_ptr, qoff, sqc, o_ptr, ooff, soc, qvalid, qkey, qlin, gbase, ks
                 s = _rows_logit(_rows_dot(q0, q1, q2, q3, kh_ptr, krow, HD, C, CW), bias_ptr, h, qlin,
                                 _rows_tlin(kd, kh, kw, BIAS), qlin, j, BIAS, N_PAD)
                 s = tl.where(tl.load(tag_ptr + krow) == qkey, s, float("-inf"))
-                m_new = tl.maximum(m, s)
-                alpha = tl.exp2(m - m_new)
-                p = tl.exp2(s - m_new)
-                l = l * alpha + p
-                alpha = alpha[:, None]
-                p = p[:, None]
-                acc0 = acc0 * alpha + p * _rows_key(vh_ptr, krow, 0, HD, C, CW)
-                if NC > 1:
-                    acc1 = acc1 * alpha + p * _rows_key(vh_ptr, krow, CW, HD, C, CW)
-                if NC > 2:
-                    acc2 = acc2 * alpha + p * _rows_key(vh_ptr, krow, 2 * CW, HD, C, CW)
-                if NC > 3:
-                    acc3 = acc3 * alpha + p * _rows_key(vh_ptr, krow, 3 * CW, HD, C, CW)
-                m = m_new
-    inv = tl.where(l > 0.0, 1.0 / tl.where(l > 0.0, l, 1.0), 0.0)[:, None]
-    o_ptr = o_ptr + h * HD * soc
-    _rows_chunk_put(o_ptr, ooff, soc, qvalid, acc0 * inv, 0, HD, CW)
+                m, l, acc0, acc1, acc2, acc3 = _rows_online(s, m, l, acc0, acc1, acc2, acc3, vh_ptr, krow, HD, C, CW)
+    _rows_normalised_put(o_ptr + h * HD * soc, ooff, soc, qvalid, l, acc0, acc1, acc2, acc3, HD, CW)
+
+
+@triton.jit
+def _rows_online(s, m, l, acc0, acc1, acc2, acc3, vh_ptr, krow, HD: tl.constexpr, C: tl.constexpr,
+                 CW: tl.constexpr):
+    """One key of the online softmax (base 2): logits ``s`` ``[rows]`` (``-inf`` where masked),
+    running max ``m`` and sum ``l``, the head's value accumulators in chunks; the value is the
+    staged row ``krow`` at ``vh_ptr``. Returns the updated ``(m, l, acc0, acc1, acc2, acc3)``."""
+    NC: tl.constexpr = (HD + CW - 1) // CW
+    m_new = tl.maximum(m, s)
+    alpha = tl.exp2(m - m_new)
+    p = tl.exp2(s - m_new)
+    l = l * alpha + p
+    alpha = alpha[:, None]
+    p = p[:, None]
+    acc0 = acc0 * alpha + p * _rows_key(vh_ptr, krow, 0, HD, C, CW)
     if NC > 1:
-        _rows_chunk_put(o_ptr, ooff, soc, qvalid, acc1 * inv, CW, HD, CW)
+        acc1 = acc1 * alpha + p * _rows_key(vh_ptr, krow, CW, HD, C, CW)
     if NC > 2:
-        _rows_chunk_put(o_ptr, ooff, soc, qvalid, acc2 * inv, 2 * CW, HD, CW)
+        acc2 = acc2 * alpha + p * _rows_key(vh_ptr, krow, 2 * CW, HD, C, CW)
     if NC > 3:
-        _rows_chunk_put(o_ptr, ooff, soc, qvalid, acc3 * inv, 3 * CW, HD, CW)
+        acc3 = acc3 * alpha + p * _rows_key(vh_ptr, krow, 3 * CW, HD, C, CW)
+    return m_new, l, acc0, acc1, acc2, acc3
+
+
+@triton.jit
+def _rows_normalised_put(o_ptr, ooff, soc, valid, l, acc0, acc1, acc2, acc3, HD: tl.constexpr, CW: tl.constexpr):
+    """``acc / l`` written at ``o_ptr + ooff`` (channel stride ``soc``) for valid rows; 0 where ``l`` is 0
+    (a row whose every key was masked), never NaN."""
+    inv = tl.where(l > 0.0, 1.0 / tl.where(l > 0.0, l, 1.0), 0.0)[:, None]
+    _rows_put_chunks(o_ptr, ooff, soc, valid, acc0 * inv, acc1 * inv, acc2 * inv, acc3 * inv, HD, CW)
 
 
 @triton.jit
@@ -1509,7 +1519,6 @@ def _rows_depth_head(qs, os_, r, qvalid, qkey, t, gbase, ks, vs, tags, biasd_ptr
     staged ``[BLOCK, C]`` slots, o written to ``os_``."""
     WD: tl.constexpr = WIN[1]
     HW: tl.constexpr = WIN[2] * WIN[3]
-    NC: tl.constexpr = (HD + CW - 1) // CW
     q0, q1, q2, q3 = _rows_chunks(qs + h * HD, r, qscale, HD, C, CW)
     col = gbase + t % HW
     td = t // HW
@@ -1528,22 +1537,8 @@ def _rows_depth_head(qs, os_, r, qvalid, qkey, t, gbase, ks, vs, tags, biasd_ptr
         s += tl.load(biasd_ptr + (td - kd + (TWD - 1)) * NH + h).to(tl.float32) * 1.4426950408889634
         ktag = tl.load(tags + krow)
         s = tl.where((ktag >= 0) & ((ktag >> 2) == dkey), s, float("-inf"))
-        m_new = tl.maximum(m, s)
-        alpha = tl.exp2(m - m_new)
-        p = tl.exp2(s - m_new)
-        l = l * alpha + p
-        alpha = alpha[:, None]
-        p = p[:, None]
-        acc0 = acc0 * alpha + p * _rows_key(vh_ptr, krow, 0, HD, C, CW)
-        if NC > 1:
-            acc1 = acc1 * alpha + p * _rows_key(vh_ptr, krow, CW, HD, C, CW)
-        if NC > 2:
-            acc2 = acc2 * alpha + p * _rows_key(vh_ptr, krow, 2 * CW, HD, C, CW)
-        if NC > 3:
-            acc3 = acc3 * alpha + p * _rows_key(vh_ptr, krow, 3 * CW, HD, C, CW)
-        m = m_new
-    inv = tl.where(l > 0.0, 1.0 / tl.where(l > 0.0, l, 1.0), 0.0)[:, None]
-    _rows_put_chunks(os_ + h * HD, r * C, 1, qvalid, acc0 * inv, acc1 * inv, acc2 * inv, acc3 * inv, HD, CW)
+        m, l, acc0, acc1, acc2, acc3 = _rows_online(s, m, l, acc0, acc1, acc2, acc3, vh_ptr, krow, HD, C, CW)
+    _rows_normalised_put(os_ + h * HD, r * C, 1, qvalid, l, acc0, acc1, acc2, acc3, HD, CW)
 
 
 @triton.jit
@@ -1818,7 +1813,7 @@ def transformer_layer_forward(x, depth, attn, mlp, num_heads, window, shift, tab
     ln2_w, ln2_b, eps2, w1, b1, w2, b2 = mlp
     has_depth = depth is not None
     if not has_depth:  # DA-MSA2's operands unused: any valid pointers
-        depth, depth_table_window = (ln1_w, ln1_b, eps1, wqkv, bqkv, wp, bp, ln1_w.new_zeros(1, num_heads), scale), 1
+        depth, depth_table_window = attn, 1
     lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d, scale_d = depth
     hid = w1.shape[0]
     hc = 16
@@ -2054,7 +2049,7 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
 
 # The embeddings' and heads' launches, from bench_linear_norm.py on an H200 (session 25, fp32, the 16
 # distinct calls of CostFormer-PatchmatchNet at 1152x864; benchmarks/results/linear_norm_s25_NVIDIA_H200.json):
-# 64 rows a program were 1.3-1.6x faster than 32 for the patch embedding and 1.0-1.6x for the token
+# 64 rows a program were 1.3-1.45x faster than 32 for the patch embedding and 1.0-1.65x for the token
 # embeddings and heads, the per-batch grid as fast or faster than the flat one at 6 of the 8 token
 # calls; the patch head lost with 64 rows (0.026 against 0.022 ms). Per forward 0.406 -> 0.351 ms.
 LN_ROWS = 64

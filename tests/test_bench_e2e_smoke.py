@@ -146,7 +146,7 @@ def test_bench_linear_norm_cpu_smoke(tmp_path):
     assert any(r["residual_strides"] for r in rows)  # RRT's head, with its residual in the cost's layout
     assert any(r.get("weight_randomised") for r in rows)
     for row in rows:
-        assert set(row["ms"]) == {"eager", "fused_flat", "fused_batch"}
+        assert set(row["ms"]) == {"eager", "default", "flat_bm32"}
         assert 0 < max(row["err"].values()) < 1e-5, row["err"]
 
 

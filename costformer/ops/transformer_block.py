@@ -543,13 +543,16 @@ def transformer_layer_reference(x, depth: Optional[AttentionParams], attn: Atten
     """``[B, D, H, W, C]`` → ``[B, D, H, W, C]``: ``y = DA-MSA2(LN(x))`` (``depth``, shifted by
     ``(shift_size[0], 0, 0)``) or ``y = x`` (``depth`` None); ``x̂ = x + MSA(LN(y))``; then
     ``x̂ + MLP(LN(x̂))`` (eqs. 12–15, 17)."""
-    shift_size = _triple(shift_size, "shift_size")
+    return _layer_composition(x, depth, attn, mlp, _triple(shift_size, "shift_size"), attention_block_reference,
+                              mlp_block_reference)
+
+
+def _layer_composition(x, depth, attn, mlp, shift_size, attention, mlp_fn) -> torch.Tensor:
+    """The layer as its sub-layers: ``attention`` / ``mlp_fn`` the references or the (fused) ops."""
     y = x
     if depth is not None:
-        y = attention_block_reference(x, None, *depth[:8], depth.num_heads, depth.window_size, (shift_size[0], 0, 0),
-                                      depth.scale)
-    x = attention_block_reference(y, x, *attn[:8], attn.num_heads, attn.window_size, shift_size, attn.scale)
-    return mlp_block_reference(x, *mlp)
+        y = attention(x, None, *depth[:8], depth.num_heads, depth.window_size, (shift_size[0], 0, 0), depth.scale)
+    return mlp_fn(attention(y, x, *attn[:8], attn.num_heads, attn.window_size, shift_size, attn.scale), *mlp)
 
 
 def _fused_layer_mode() -> str:
@@ -635,15 +638,12 @@ def _transformer_layer_op(
         tensors = [t.float() for t in tensors]
     (x, lnd_weight, lnd_bias, qkvd_weight, qkvd_bias, projd_weight, projd_bias, ln1_weight, ln1_bias, qkv_weight,
      qkv_bias, proj_weight, proj_bias, ln2_weight, ln2_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias) = tensors
-    head_dim = x.shape[-1] // num_heads
-    variant = tuple(i for i in block_default(win, head_dim) if i[0] != "block")
     depth = (lnd_weight, lnd_bias, eps_d, qkvd_weight, qkvd_bias, projd_weight, projd_bias, table_d, scale_d)
     out = kernels.transformer_layer_forward(
         x, depth if has_depth else None,
         (ln1_weight, ln1_bias, eps1, qkv_weight, qkv_bias, proj_weight, proj_bias, table, scale),
         (ln2_weight, ln2_bias, eps2, fc1_weight, fc1_bias, fc2_weight, fc2_bias),
-        num_heads, list(win), list(shift), list(window_size), int(window_d), torch.float32 if up else out_dtype,
-        variant)
+        num_heads, list(win), list(shift), list(window_size), int(window_d), torch.float32 if up else out_dtype)
     return out.to(out_dtype) if up else out
 
 
@@ -665,12 +665,7 @@ def transformer_layer(x: torch.Tensor, depth: Optional[AttentionParams], attn: A
     either way, within rounding."""
     shift_size = _triple(shift_size, "shift_size")
     if _layer_reason(x, depth, attn, mlp, shift_size) is not None:
-        y = x
-        if depth is not None:
-            y = attention_block(x, None, *depth[:8], depth.num_heads, depth.window_size, (shift_size[0], 0, 0),
-                                depth.scale)
-        x = attention_block(y, x, *attn[:8], attn.num_heads, attn.window_size, shift_size, attn.scale)
-        return mlp_block(x, *mlp)
+        return _layer_composition(x, depth, attn, mlp, shift_size, attention_block, mlp_block)
     c = x.shape[-1]
     dt = _compute_dtype(x)
     out_dtype = dt if x.dtype == dt else torch.promote_types(x.dtype, dt)
