@@ -3,9 +3,11 @@
     Loss = Σ_stages Σ_iterations L_i^k + L_ref
 
 each term a smooth-L1 between a predicted depth map and the ground truth over valid pixels
-(PatchmatchNet's choice, ``beta = 1`` in depth units). The ground truth of a stage is taken by
-nearest-neighbour subsampling of the full-resolution map, which is first zero-padded (mask 0)
-to the padded grid the network ran on, so every stage map lines up with its pixels.
+(PatchmatchNet's choice, ``beta = 1`` in depth units). The ground truth of a PatchmatchNet stage is
+the full-resolution map resized to the stage map with nearest neighbour (PatchmatchNet runs on the
+image resized to multiples of 8: on sides that are multiples already, this is every ``2**s``-th
+pixel). The cascades pad instead: :func:`_ground_truth_at` zero-pads (mask 0) the map to the padded
+grid they ran on, then subsamples it, so every stage map lines up with its pixels.
 """
 from __future__ import annotations
 
@@ -21,6 +23,13 @@ def _ground_truth_at(depth_gt: torch.Tensor, mask: torch.Tensor, h: int, w: int,
         raise ValueError(f"stage map {h}x{w} (x{factor}) is smaller than the ground truth {tuple(depth_gt.shape[-2:])}")
     gt = F.pad(depth_gt, (0, pw, 0, ph))[..., ::factor, ::factor]
     m = F.pad(mask.to(torch.bool), (0, pw, 0, ph))[..., ::factor, ::factor]
+    return gt, m
+
+
+def _ground_truth_resized(depth_gt: torch.Tensor, mask: torch.Tensor, h: int, w: int):
+    """GT depth and mask ``[B, 1, H, W]`` resized to a stage map of ``h x w`` (nearest neighbour)."""
+    gt = F.interpolate(depth_gt, size=(h, w), mode="nearest")
+    m = F.interpolate(mask.to(depth_gt.dtype), size=(h, w), mode="nearest") > 0.5
     return gt, m
 
 
@@ -48,7 +57,7 @@ def patchmatchnet_loss(outputs: dict, depth_gt: torch.Tensor, mask: torch.Tensor
     terms = {}
     for stage, depths in outputs["stage_depths"].items():
         for i, pred in enumerate(depths, 1):
-            gt, m = _ground_truth_at(depth_gt, mask, pred.shape[-2], pred.shape[-1], 2**stage)
+            gt, m = _ground_truth_resized(depth_gt, mask, pred.shape[-2], pred.shape[-1])
             terms[f"stage{stage}_iter{i}"] = smooth_l1_masked(pred, gt, m, beta)
     terms["refined"] = smooth_l1_masked(outputs["depth"], depth_gt, mask, beta)
     return sum(terms.values()), terms

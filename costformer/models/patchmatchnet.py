@@ -1,13 +1,16 @@
-"""PatchmatchNet (Wang et al., CVPR 2021), the main CostFormer backbone.
+"""PatchmatchNet (Wang et al., CVPR 2021), the main CostFormer backbone, compatible with the official
+network: the same modules under the same names (its published state dict loads as it is, 242
+tensors, 222,632 values) and the same computation, so that the official weights give the official
+output (tested against the published TorchScript module, ``tests/test_official_patchmatchnet.py``).
 
-Pipeline (paper §3.1 of CostFormer, PatchmatchNet's defaults): a feature pyramid at 1/8, 1/4 and
+Pipeline (CostFormer §3.1, PatchmatchNet's evaluation defaults): a feature pyramid at 1/8, 1/4 and
 1/2 resolution (64/32/16 channels, stages 3/2/1), then per stage a few learned PatchMatch
-iterations — initialisation (48 stratified inverse-depth samples at the start of stage 3, local
-inverse-depth perturbation later), adaptive propagation (depths of learned-offset neighbours),
-adaptive evaluation (group-wise correlation, eq. 2, aggregated over views with pixel-wise view
-weights; a 1x1x1 similarity net; adaptive spatial aggregation over learned-offset neighbours,
-eq. 3) and regression — and finally a refinement to full resolution and the photometric
-confidence.
+iterations — initialisation (48 random samples stratified in inverse depth at the start of stage 3,
+local inverse-depth perturbation later), adaptive propagation (the middle hypothesis sampled at
+learned-offset neighbours, appended, and all sorted by depth), adaptive evaluation (group-wise
+correlation, eq. 2, aggregated over views with pixel-wise view weights; a 1x1x1 similarity net;
+adaptive spatial aggregation over learned-offset neighbours, eq. 3) and regression — and finally a
+refinement to full resolution and the photometric confidence.
 
 CostFormer's plug-ins go into two hooks, both empty here:
 ``cost_transformers[f"stage{s}"]`` maps the view-aggregated cost ``[B, G, D, H, W]`` to a cost of
@@ -15,27 +18,29 @@ the same shape before the similarity net (RDACT), and
 ``regression_transformers[f"stage{s}_iter{i}"]`` maps the aggregated cost ``[B, D, H, W]`` before
 the softmax (RRT). :meth:`PatchmatchNet.plugin_slots` lists their shapes.
 
-Decisions where PatchmatchNet's code and this implementation differ, and why:
-  * Hypotheses are always sorted by increasing depth (PatchmatchNet sorts only after
-    propagation): RDACT's relative-position bias along depth only means something in order.
-  * The first iteration of stage 3 has no propagation (48 hypotheses, as the CostFormer paper's
-    shapes assume; PatchmatchNet's later code propagates there too, 64). ``propagate_first``
-    switches it on.
-  * Neighbour grids are normalised and sampled with ``align_corners=True`` everywhere
-    (PatchmatchNet normalises the propagation / evaluation grids for align_corners=True but
-    samples them with align_corners=False, a half-pixel shift).
-  * In eval mode the stratified initial samples take the stratum centres, so inference is
-    deterministic; training draws them at random as PatchmatchNet does.
-  * Images of any size are padded (replicate) at the bottom/right to a multiple of 8, which
-    leaves the intrinsics unchanged, and outputs are cropped back (PatchmatchNet resizes). The
-    source views' features are 0 in the padding, so a warp into it reads what a warp outside an
-    unpadded image reads (0), not the replicated border.
-  * Images are expected in [0, 1] (PatchmatchNet's loaders divide by 255; no mean/std).
+The official behaviour, kept where it is odd (each point is what the published weights were trained
+with, and changing it changes their output):
+  * Images whose sides are not multiples of 8 are resized (bilinear, ``align_corners=False``) to
+    ``round(side / 8) * 8`` with the intrinsics scaled, and the refined depth is resized back
+    (bilinear), the confidence with nearest neighbour.
+  * The 48 initial hypotheses are drawn with ``torch.rand`` in eval mode too (one ``[B, 48, h, w]``
+    draw on the inputs' device, the forward's first random numbers): seed with
+    ``torch.manual_seed`` for repeatable output.
+  * Stage 3 propagates in its first iteration too (48 + 16 = 64 hypotheses), the last iteration of
+    stage 1 never does; hypotheses are sorted by depth only where propagation appended some
+    (stage 1's perturbed samples run from far to near, and its photometric confidence and inverse
+    regression follow that order).
+  * The propagation / evaluation grids are normalised for ``align_corners=True`` and sampled with
+    ``align_corners=False`` (a half-pixel shift the offsets were learned with).
+  * Every stage has a pixel-wise view-weight net and a propagation conv, as the official network
+    does, though only stage 3 computes view weights and stage 1 (no propagation neighbours) never
+    propagates; those tensors exist so that the official state dict loads 1:1, and are frozen
+    (``requires_grad=False``) so that training (DDP included) sees no unused parameter.
+  * Images are expected in [0, 1] (the official loaders divide by 255; no mean/std).
 """
 from __future__ import annotations
 
 import functools
-
 from typing import Optional, Sequence
 
 import torch
@@ -48,7 +53,8 @@ from .layers import ConvBnReLU, ConvBnReLU3D
 from .loss import patchmatchnet_loss
 
 STAGES = (3, 2, 1)  # coarse to fine; stage s runs at 1 / 2**s of the image
-INITIAL_SAMPLES = 48  # stratified hypotheses of the very first iteration (PatchmatchNet's constant)
+RANDOM_SAMPLES = 48  # stratified random hypotheses of the very first iteration (the official constant)
+SIZE_MULTIPLE = 8  # the network runs on sides that are multiples of this (images are resized to them)
 
 
 def _per_stage(values: Sequence, name: str) -> dict[int, object]:
@@ -93,17 +99,31 @@ class FeatureNet(nn.Module):
         return out
 
 
-class CostHead(nn.Module):
-    """1x1x1 3D convs G→16→8→1: ``[B, G, D, H, W]`` → ``[B, 1, D, H, W]`` (bias-free BN-ReLU blocks, a plain last conv)."""
+class PointwiseNet3D(nn.Module):
+    """1x1x1 3D convs G→16→8→1: ``[B, G, D, H, W]`` → ``[B, D, H, W]`` (two bias-free conv-BN-ReLU
+    blocks, a plain last conv). ``last`` names the last conv as the official net of that role does:
+    ``"similarity"`` (similarity and feature-weight nets) or ``"conv2"`` (pixel-wise view-weight net)."""
 
-    def __init__(self, groups: int):
+    def __init__(self, groups: int, last: str = "similarity"):
         super().__init__()
         self.conv0 = ConvBnReLU3D(groups, 16, 1, 1, 0)
         self.conv1 = ConvBnReLU3D(16, 8, 1, 1, 0)
-        self.conv2 = nn.Conv3d(8, 1, kernel_size=1)
+        self.last = last
+        self.add_module(last, nn.Conv3d(8, 1, kernel_size=1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.conv2(self.conv1(self.conv0(x)))
+        return getattr(self, self.last)(self.conv1(self.conv0(x))).squeeze(1)
+
+
+class Evaluation(nn.Module):
+    """The adaptive evaluation's two nets (PatchmatchNet §3.3): ``pixel_wise_net`` (view weights)
+    and ``similarity_net`` (the matching cost's 1x1x1 net); the computation is in
+    :meth:`PatchMatchStage.forward`."""
+
+    def __init__(self, groups: int):
+        super().__init__()
+        self.pixel_wise_net = PointwiseNet3D(groups, last="conv2")
+        self.similarity_net = PointwiseNet3D(groups, last="similarity")
 
 
 class Refinement(nn.Module):
@@ -133,7 +153,8 @@ class Refinement(nn.Module):
 
 
 def neighbour_offsets(kind: str, count: int, spacing: int) -> list[tuple[int, int]]:
-    """Base ``(dy, dx)`` offsets of the propagation (4/8/16) or evaluation (9/17) neighbourhoods."""
+    """Base ``(dy, dx)`` offsets of the propagation (4/8/16) or evaluation (9/17) neighbourhoods,
+    in the official order (the learned offsets' channels follow it)."""
     ring = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
     if kind == "propagation":
         table = {4: [(-1, 0), (0, -1), (0, 1), (1, 0)], 8: ring, 16: ring + [(2 * y, 2 * x) for y, x in ring]}
@@ -158,9 +179,10 @@ def neighbour_grid(base: list[tuple[int, int]], learned: torch.Tensor) -> torch.
     """Sampling grid of adaptive propagation / evaluation.
 
     ``learned`` ``[B, 2K, H, W]`` holds per-pixel (x, y) offsets added to the ``K`` base offsets.
-    Returns ``[B, K·H, W, 2]`` normalised for ``grid_sample(..., align_corners=True)``, in float32 at
-    least whatever ``learned``'s dtype (under bf16 autocast the offsets come from a bf16 conv, and
-    bf16 holds no integer above 256 nor sub-pixel steps at 1/2 scale: the geometry stays fp32).
+    Returns ``[B, K·H, W, 2]`` normalised as ``x / ((W - 1) / 2) - 1`` (the official grid; it is
+    sampled with ``align_corners=False``, :func:`sample_neighbours`), in float32 at least whatever
+    ``learned``'s dtype (under bf16 autocast the offsets come from a bf16 conv, and bf16 holds no
+    integer above 256 nor sub-pixel steps at 1/2 scale: the geometry stays fp32).
     """
     b, _, h, w = learned.shape
     k = len(base)
@@ -172,19 +194,20 @@ def neighbour_grid(base: list[tuple[int, int]], learned: torch.Tensor) -> torch.
     )
     base_t = _base_offsets(tuple(map(tuple, base)), learned.device, learned.dtype)  # [K, 2] as (dy, dx)
     off = learned.view(b, k, 2, h, w)
-    x = xs + base_t[:, 1].view(1, k, 1, 1) + off[:, :, 0]
-    y = ys + base_t[:, 0].view(1, k, 1, 1) + off[:, :, 1]
+    x = xs + (off[:, :, 0] + base_t[:, 1].view(1, k, 1, 1))  # the official order of the additions
+    y = ys + (off[:, :, 1] + base_t[:, 0].view(1, k, 1, 1))
     gx = x / max((w - 1) / 2, 1e-6) - 1
     gy = y / max((h - 1) / 2, 1e-6) - 1
     return torch.stack((gx, gy), -1).view(b, k * h, w, 2)
 
 
 def sample_neighbours(x: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
-    """``x`` ``[B, C, H, W]`` at a :func:`neighbour_grid` → ``[B, C, K, H, W]`` (bilinear, border),
-    sampled in the wider of the two dtypes (a 16-bit ``x`` in float32, as autocast runs grid_sample)."""
+    """``x`` ``[B, C, H, W]`` at a :func:`neighbour_grid` → ``[B, C, K, H, W]`` (bilinear, border,
+    ``align_corners=False`` as the official network samples), in the wider of the two dtypes (a
+    16-bit ``x`` in float32, as autocast runs grid_sample)."""
     b, c, h, w = x.shape
     dt = torch.promote_types(x.dtype, grid.dtype)
-    out = F.grid_sample(x.to(dt), grid.to(dt), mode="bilinear", padding_mode="border", align_corners=True)
+    out = F.grid_sample(x.to(dt), grid.to(dt), mode="bilinear", padding_mode="border", align_corners=False)
     return out.view(b, c, -1, h, w)
 
 
@@ -196,7 +219,7 @@ def normalised_inverse_depth(depth, depth_min, depth_max):
 
 
 class PatchMatchStage(nn.Module):
-    """The learned PatchMatch of one stage (PatchmatchNet §3.2–3.4).
+    """The learned PatchMatch of one stage (PatchmatchNet §3.2–3.4), the official ``PatchMatch``.
 
     Forward: reference features ``[B, C, h, w]``, source features ``[B, V, C, h, w]``,
     projections ``[B, 4, 4]`` / ``[B, V, 4, 4]`` at this resolution, depth range ``[B]``, the
@@ -216,13 +239,14 @@ class PatchMatchStage(nn.Module):
         evaluate_neighbors: int,
         patchmatch_range: int,
         interval_scale: float,
-        propagate_first: bool = False,
     ):
         super().__init__()
         if channels % groups:
             raise ValueError(f"stage {stage}: groups={groups} must divide channels={channels}")
         if patchmatch_range < 2:
             raise ValueError(f"stage {stage}: patchmatch_range must be >= 2 (evaluation spacing is range - 1)")
+        if iterations < 1 or num_samples < 1:
+            raise ValueError(f"stage {stage}: patchmatch_iteration and patchmatch_num_sample must be >= 1")
         self.stage = stage
         self.groups = groups
         self.iterations = iterations
@@ -230,22 +254,22 @@ class PatchMatchStage(nn.Module):
         self.propagate_neighbors = propagate_neighbors
         self.evaluate_neighbors = evaluate_neighbors
         self.interval_scale = interval_scale
-        self.propagate_first = propagate_first
         self.propagation_base = (
             neighbour_offsets("propagation", propagate_neighbors, patchmatch_range) if propagate_neighbors > 0 else []
         )
         self.evaluation_base = neighbour_offsets("evaluation", evaluate_neighbors, patchmatch_range - 1)
-        if self.uses_propagation():
-            self.propa_conv = nn.Conv2d(channels, 2 * propagate_neighbors, 3, padding=patchmatch_range, dilation=patchmatch_range)
-            nn.init.zeros_(self.propa_conv.weight)
-            nn.init.zeros_(self.propa_conv.bias)
-        self.eval_conv = nn.Conv2d(channels, 2 * evaluate_neighbors, 3, padding=patchmatch_range, dilation=patchmatch_range)
-        nn.init.zeros_(self.eval_conv.weight)
-        nn.init.zeros_(self.eval_conv.bias)
-        self.feature_weight_net = CostHead(groups)  # feature weights of the evaluation neighbours
-        if self.first_is_random():  # pixel-wise view weights, computed once, at stage 3's first iteration
-            self.pixel_wise_net = CostHead(groups)
-        self.similarity_net = CostHead(groups)  # the 1x1x1 similarity net before spatial aggregation
+        conv = functools.partial(nn.Conv2d, channels, kernel_size=3, padding=patchmatch_range, dilation=patchmatch_range)
+        self.propa_conv = conv(max(2 * propagate_neighbors, 1))
+        self.eval_conv = conv(2 * evaluate_neighbors)
+        for c in (self.propa_conv, self.eval_conv):  # offsets start at 0: the base neighbourhood
+            nn.init.zeros_(c.weight)
+            nn.init.zeros_(c.bias)
+        self.feature_weight_net = PointwiseNet3D(groups)  # feature weights of the evaluation neighbours
+        self.evaluation = Evaluation(groups)
+        if not self.uses_propagation():
+            self.propa_conv.requires_grad_(False)
+        if not self.first_is_random():  # view weights come from stage 3
+            self.evaluation.pixel_wise_net.requires_grad_(False)
 
     # ----- structure -----
     def first_is_random(self) -> bool:
@@ -255,48 +279,46 @@ class PatchMatchStage(nn.Module):
         """Whether iteration ``iteration`` (1-based) appends propagated hypotheses."""
         if self.propagate_neighbors <= 0:
             return False
-        if self.stage == min(STAGES) and iteration == self.iterations:
-            return False  # the last iteration of stage 1 only refines (PatchmatchNet)
-        if self.first_is_random() and iteration == 1 and not self.propagate_first:
-            return False
-        return True
+        return not (self.stage == min(STAGES) and iteration == self.iterations)  # stage 1's last only refines
 
     def uses_propagation(self) -> bool:
         return any(self.propagates(i) for i in range(1, self.iterations + 1))
 
     def hypotheses(self, iteration: int) -> int:
         """Depth hypotheses D evaluated at ``iteration`` (1-based)."""
-        base = INITIAL_SAMPLES if (self.first_is_random() and iteration == 1) else self.num_samples
+        base = RANDOM_SAMPLES if (self.first_is_random() and iteration == 1) else self.num_samples
         return base + (self.propagate_neighbors if self.propagates(iteration) else 0)
 
     def inverse_regression(self, iteration: int) -> bool:
         return self.stage == min(STAGES) and iteration == self.iterations
 
     # ----- hypotheses -----
-    def initial_samples(self, depth_min, depth_max, h, w, like: torch.Tensor) -> torch.Tensor:
-        """48 stratified samples in inverse depth, ``[B, 48, h, w]`` (stratum centres in eval mode), in
-        the depth range's dtype (float32 at least), never the features' (bf16 under autocast would
-        leave 5 positions per stratum and depths 2 mm apart at 500 mm)."""
-        b, n = depth_min.shape[0], INITIAL_SAMPLES
+    def random_samples(self, depth_min, depth_max, h, w, like: torch.Tensor) -> torch.Tensor:
+        """48 random samples stratified in inverse depth, ``[B, 48, h, w]``, from far to near: one
+        ``torch.rand`` draw in float32 (the official draw: its random numbers are the same for the
+        same seed), then computed in the depth range's dtype (float32 at least; never bf16)."""
+        b, n = depth_min.shape[0], RANDOM_SAMPLES
         dt = torch.promote_types(depth_min.dtype, torch.float32)
-        if self.training:
-            u = torch.rand(b, n, h, w, device=like.device, dtype=dt)
-        else:
-            u = torch.full((b, n, h, w), 0.5, device=like.device, dtype=dt)
+        u = torch.rand(b, n, h, w, device=like.device).to(dt)
         u = (u + torch.arange(n, device=like.device, dtype=dt).view(1, n, 1, 1)) / n
         inv_lo = 1.0 / depth_max.view(b, 1, 1, 1)
         inv_hi = 1.0 / depth_min.view(b, 1, 1, 1)
         return 1.0 / (inv_lo + u * (inv_hi - inv_lo))
 
     def perturbed_samples(self, depth, depth_min, depth_max) -> torch.Tensor:
-        """``num_samples`` hypotheses evenly spaced in inverse depth around ``depth`` ``[B,1,h,w]``."""
-        b = depth.shape[0]
+        """``num_samples`` hypotheses at ``k · interval_scale`` steps of the inverse depth range around
+        ``depth`` ``[B,1,h,w]`` (``k`` from ``-n//2`` up, far to near), clamped to the range; with one
+        sample, ``depth`` itself."""
+        depth = depth.detach()
         n = self.num_samples
-        steps = torch.arange(-(n // 2), n - n // 2, device=depth.device, dtype=depth.dtype).view(1, n, 1, 1)
+        if n == 1:
+            return depth
+        b = depth.shape[0]
+        steps = torch.arange(-n // 2, n // 2, device=depth.device, dtype=depth.dtype).view(1, n, 1, 1)
         inv_lo = 1.0 / depth_max.view(b, 1, 1, 1)
         inv_hi = 1.0 / depth_min.view(b, 1, 1, 1)
-        inv = 1.0 / depth.detach() + steps * (inv_hi - inv_lo) * self.interval_scale
-        return 1.0 / torch.maximum(torch.minimum(inv, inv_hi), inv_lo)
+        inv = 1.0 / depth + (inv_hi - inv_lo) * self.interval_scale * steps
+        return 1.0 / torch.minimum(torch.maximum(inv, inv_lo), inv_hi)
 
     # ----- forward -----
     def forward(
@@ -322,22 +344,22 @@ class PatchMatchStage(nn.Module):
         ref_d = ref_feat.detach()
         neigh = sample_neighbours(ref_d, eval_grid).view(b, self.groups, c // self.groups, -1, h, w)
         centre = ref_d.view(b, self.groups, c // self.groups, 1, h, w)
-        feature_weight = torch.sigmoid(self.feature_weight_net((neigh * centre).mean(2))).squeeze(1)
+        feature_weight = torch.sigmoid(self.feature_weight_net((neigh * centre).mean(2)))
+        evaluation = self.evaluation
 
         depths, score = [], None
         for it in range(1, self.iterations + 1):
             if depth is None:
-                samples = self.initial_samples(depth_min, depth_max, h, w, ref_feat)
+                samples = self.random_samples(depth_min, depth_max, h, w, ref_feat)
             else:
                 samples = self.perturbed_samples(depth, depth_min, depth_max)
             if self.propagates(it):
                 middle = samples[:, samples.shape[1] // 2 : samples.shape[1] // 2 + 1]
                 propagated = sample_neighbours(middle, propa_grid).squeeze(1)  # [B, K, h, w]
-                samples = torch.cat((samples, propagated), 1)
-            # Sorted by depth. The hypotheses carry gradient only into the regression below (which
-            # trains propa_conv, as in PatchmatchNet); warping and weights see them detached, so
-            # every correlation backend computes the same gradients.
-            samples = torch.sort(samples, dim=1)[0]
+                samples = torch.sort(torch.cat((samples, propagated), 1), dim=1)[0]
+            # The hypotheses carry gradient only into the regression below (which trains propa_conv,
+            # as in PatchmatchNet); warping and weights see them detached, so every correlation
+            # backend computes the same gradients.
             fixed = samples.detach()
 
             # adaptive spatial aggregation weights: depth similarity x feature similarity, eq. 3
@@ -354,20 +376,20 @@ class PatchMatchStage(nn.Module):
                     group_correlation(ref_feat, src_feats[:, i], src_projs[:, i], ref_proj, fixed, self.groups)
                     for i in range(src_feats.shape[1])
                 ]
-                vw = [torch.sigmoid(self.pixel_wise_net(s)).squeeze(1).amax(1, keepdim=True) for s in sims]
-                weight_sum = VIEW_WEIGHT_EPS + sum(x.unsqueeze(1) for x in vw)
+                vw = [torch.sigmoid(evaluation.pixel_wise_net(s)).amax(1, keepdim=True) for s in sims]
+                weight_sum = functools.reduce(torch.add, (x.unsqueeze(1) for x in vw), VIEW_WEIGHT_EPS)  # ε first
                 cost = sum(s * x.unsqueeze(1) for s, x in zip(sims, vw)) / weight_sum
                 view_weights = torch.cat(vw, 1).detach()
             else:
                 cost = view_weighted_correlation(ref_feat, src_feats, src_projs, ref_proj, fixed, self.groups, view_weights)
             if cost_transformer is not None:
                 cost = cost_transformer(cost)  # RDACT, [B, G, D, h, w]
-            sim = self.similarity_net(cost).squeeze(1)  # [B, D, h, w]
+            sim = evaluation.similarity_net(cost)  # [B, D, h, w]
             aggregated = (sample_neighbours(sim, eval_grid) * weight).sum(2)  # [B, D, h, w]
             rrt = regression_transformers[it - 1] if regression_transformers is not None else None
             if rrt is not None:
                 aggregated = rrt(aggregated)  # RRT, [B, D, h, w]
-            score = torch.softmax(aggregated, dim=1)
+            score = torch.log_softmax(aggregated, dim=1).exp()  # the official softmax, to the last bit
 
             if self.inverse_regression(it):
                 n = samples.shape[1]
@@ -423,6 +445,30 @@ def check_inputs(images, intrinsics, extrinsics, depth_min, depth_max) -> None:
         raise ValueError("depth ranges must satisfy 0 < depth_min < depth_max")
 
 
+def network_size(h: int, w: int, multiple: int = SIZE_MULTIPLE) -> tuple[int, int]:
+    """The official ``round(side / multiple) · multiple`` of each side (round half to even, as
+    TorchScript's and Python's ``round``); ``ValueError`` below 2 multiples (stage 3 needs 2x2)."""
+    nh, nw = round(h / multiple) * multiple, round(w / multiple) * multiple
+    if min(nh, nw) < 2 * multiple:
+        raise ValueError(f"images of {w}x{h} are too small: PatchmatchNet needs sides of at least {2 * multiple - multiple // 2} pixels")
+    return nh, nw
+
+
+def resize_to_network(images: torch.Tensor, intrinsics: torch.Tensor, multiple: int = SIZE_MULTIPLE):
+    """``[B, N, 3, H, W]`` images and their ``[B, N, 3, 3]`` intrinsics at :func:`network_size`
+    (bilinear, ``align_corners=False``; K's first row times ``W'/W``, second times ``H'/H``); the
+    same tensors when the sides are multiples already."""
+    b, n, _, h, w = images.shape
+    nh, nw = network_size(h, w, multiple)
+    if (nh, nw) == (h, w):
+        return images, intrinsics
+    flat = F.interpolate(images.flatten(0, 1), size=(nh, nw), mode="bilinear", align_corners=False)
+    k = intrinsics.clone()
+    k[..., 0, :] = k[..., 0, :] * (nw / w)
+    k[..., 1, :] = k[..., 1, :] * (nh / h)
+    return flat.view(b, n, 3, nh, nw), k
+
+
 def pad_to_multiple(images: torch.Tensor, multiple: int) -> torch.Tensor:
     """Replicate-pad ``[B, N, 3, H, W]`` at the bottom/right to multiples of ``multiple`` (K unchanged)."""
     h, w = images.shape[-2:]
@@ -464,21 +510,20 @@ def zero_source_padding(feat: torch.Tensor, h: int, w: int, hp: int, wp: int) ->
 
 
 class PatchmatchNet(nn.Module):
-    """PatchmatchNet with CostFormer's plug-in hooks (empty here; see module docstring).
+    """PatchmatchNet, official-compatible, with CostFormer's plug-in hooks (empty here; see module
+    docstring).
 
     Per-stage lists are in PatchmatchNet's order (stage 1, stage 2, stage 3); defaults are the
-    paper's evaluation settings.
+    official evaluation settings (those of the published weights).
 
     Forward: ``images`` ``[B, N, 3, H, W]`` in [0, 1] (view 0 the reference), ``intrinsics``
     ``[B, N, 3, 3]`` at image resolution, ``extrinsics`` ``[B, N, 4, 4]`` world→camera,
     ``depth_min`` / ``depth_max`` ``[B]``. Returns a dict:
       ``depth`` ``[B, 1, H, W]`` (refined), ``confidence`` ``[B, 1, H, W]`` (photometric, from
-      stage 1), ``stage_depths`` ``{3: [...], 2: [...], 1: [...]}`` with one ``[B, 1, Hp/2**s, Wp/2**s]``
-      map per iteration on the padded grid (``Hp``, ``Wp`` = H, W rounded up to multiples of 8;
-      top-left aligned with the image), and ``view_weights`` ``[B, N-1, Hp/2, Wp/2]``.
+      stage 1), ``stage_depths`` ``{3: [...], 2: [...], 1: [...]}`` with one ``[B, 1, H'/2**s, W'/2**s]``
+      map per iteration on the network's grid (``H'``, ``W'`` = :func:`network_size`, the image
+      resized), and ``view_weights`` ``[B, N-1, H'/2, W'/2]``.
     """
-
-    pad_multiple = 8
 
     def __init__(
         self,
@@ -489,7 +534,6 @@ class PatchmatchNet(nn.Module):
         propagate_neighbors: Sequence[int] = (0, 8, 16),
         evaluate_neighbors: Sequence[int] = (9, 9, 9),
         groups: Sequence[int] = (4, 8, 8),
-        propagate_first: bool = False,
     ):
         super().__init__()
         self.config = dict(
@@ -500,31 +544,29 @@ class PatchmatchNet(nn.Module):
             propagate_neighbors=tuple(propagate_neighbors),
             evaluate_neighbors=tuple(evaluate_neighbors),
             groups=tuple(groups),
-            propagate_first=propagate_first,
         )
-        cfg = {k: _per_stage(v, k) for k, v in self.config.items() if k != "propagate_first"}
+        cfg = {k: _per_stage(v, k) for k, v in self.config.items()}
         channels = {3: 64, 2: 32, 1: 16}
         self.feature = FeatureNet()
-        self.patchmatch = nn.ModuleDict(
-            {
-                f"stage{s}": PatchMatchStage(
-                    stage=s,
-                    channels=channels[s],
-                    groups=cfg["groups"][s],
-                    iterations=cfg["patchmatch_iteration"][s],
-                    num_samples=cfg["patchmatch_num_sample"][s],
-                    propagate_neighbors=cfg["propagate_neighbors"][s],
-                    evaluate_neighbors=cfg["evaluate_neighbors"][s],
-                    patchmatch_range=cfg["propagation_range"][s],
-                    interval_scale=cfg["patchmatch_interval_scale"][s],
-                    propagate_first=propagate_first,
-                )
-                for s in STAGES
-            }
-        )
-        self.refinement = Refinement()
+        for s in STAGES:
+            self.add_module(f"patchmatch_{s}", PatchMatchStage(
+                stage=s,
+                channels=channels[s],
+                groups=cfg["groups"][s],
+                iterations=cfg["patchmatch_iteration"][s],
+                num_samples=cfg["patchmatch_num_sample"][s],
+                propagate_neighbors=cfg["propagate_neighbors"][s],
+                evaluate_neighbors=cfg["evaluate_neighbors"][s],
+                patchmatch_range=cfg["propagation_range"][s],
+                interval_scale=cfg["patchmatch_interval_scale"][s],
+            ))
+        self.upsample_net = Refinement()
         self.cost_transformers = nn.ModuleDict()
         self.regression_transformers = nn.ModuleDict()
+
+    def stage(self, s: int) -> PatchMatchStage:
+        """The PatchMatch module of stage ``s`` (3, 2 or 1)."""
+        return getattr(self, f"patchmatch_{s}")
 
     def plugin_slots(self) -> dict:
         """Shapes the CostFormer plug-ins must accept.
@@ -533,7 +575,7 @@ class PatchmatchNet(nn.Module):
         """
         cost, regression = {}, {}
         for s in STAGES:
-            st = self.patchmatch[f"stage{s}"]
+            st = self.stage(s)
             cost[s] = st.groups
             for it in range(1, st.iterations + 1):
                 regression[(s, it)] = st.hypotheses(it)
@@ -553,16 +595,17 @@ class PatchmatchNet(nn.Module):
         b, n, _, h, w = images.shape
         depth_min = depth_min.float()
         depth_max = depth_max.float()
-        padded, feats = pyramid_features(self.feature, images, self.pad_multiple)
+        images, intrinsics = resize_to_network(images, intrinsics.float())
+        per_view = [self.feature(images[:, i]) for i in range(n)]  # one view a call, as the official network:
+        feats = {s: torch.stack([f[s] for f in per_view], 1) for s in STAGES}  # its batch statistics in training too
 
         depth, view_weights, score = None, None, None
         stage_depths: dict[int, list[torch.Tensor]] = {}
         for s in STAGES:
-            proj = projection_matrices(intrinsics.float(), extrinsics.float(), 0.5**s)
-            stage = self.patchmatch[f"stage{s}"]
+            proj = projection_matrices(intrinsics, extrinsics.float(), 0.5**s)
             rrts = [self.regression_transformers[f"stage{s}_iter{i}"] if f"stage{s}_iter{i}" in self.regression_transformers else None
-                    for i in range(1, stage.iterations + 1)]
-            depths, score, view_weights = stage(
+                    for i in range(1, self.stage(s).iterations + 1)]
+            depths, score, view_weights = self.stage(s)(
                 feats[s][:, 0],
                 feats[s][:, 1:],
                 proj[:, 0],
@@ -580,12 +623,9 @@ class PatchmatchNet(nn.Module):
                 depth = F.interpolate(depth, scale_factor=2.0, mode="nearest")
                 view_weights = F.interpolate(view_weights, scale_factor=2.0, mode="nearest")
 
-        refined = self.refinement(padded[:, 0], depth, depth_min, depth_max)
+        refined = self.upsample_net(images[:, 0], depth, depth_min, depth_max)
+        if refined.shape[-2:] != (h, w):
+            refined = F.interpolate(refined, size=(h, w), mode="bilinear", align_corners=False)
         with torch.no_grad():
-            confidence = F.interpolate(photometric_confidence(score), scale_factor=2.0, mode="nearest")
-        return {
-            "depth": refined[..., :h, :w],
-            "confidence": confidence[..., :h, :w],
-            "stage_depths": stage_depths,
-            "view_weights": view_weights,
-        }
+            confidence = F.interpolate(photometric_confidence(score), size=(h, w), mode="nearest")
+        return {"depth": refined, "confidence": confidence, "stage_depths": stage_depths, "view_weights": view_weights}

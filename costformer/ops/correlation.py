@@ -94,13 +94,13 @@ def view_weighted_correlation_reference(ref_feat, src_feats, src_projs, ref_proj
     n_views = src_feats.shape[1]
     acc = torch.float32 if ref_feat.dtype in (torch.float16, torch.bfloat16) else ref_feat.dtype
     total = 0.0
-    weight_sum = 0.0
+    weight_sum = VIEW_WEIGHT_EPS  # ε first, then the views in order: PatchmatchNet's sums, to the last bit
     for i in range(n_views):
         sim = group_correlation_reference(ref_feat, src_feats[:, i], src_projs[:, i], ref_proj, depth, groups)
         wgt = view_weights[:, i].unsqueeze(1).unsqueeze(1).to(acc)  # [B, 1, 1, H, W]
         total = total + sim.to(acc) * wgt
         weight_sum = weight_sum + wgt
-    return (total / (weight_sum + VIEW_WEIGHT_EPS)).to(ref_feat.dtype)
+    return (total / weight_sum).to(ref_feat.dtype)
 
 
 
