@@ -24,7 +24,7 @@ setup(
         "costformer._csrc",
     ],
     package_dir={"costformer._kernels": "kernels", "costformer._csrc": "csrc"},
-    package_data={"costformer._csrc": ["*.cu", "*.cpp", "*.h", "*.cuh"], "costformer": ["weights/*.pt", "ops/*.json"]},
+    package_data={"costformer._csrc": ["*.cu", "*.cpp", "*.h", "*.cuh"], "costformer": ["weights/*.pt", "weights/LICENSE-*", "ops/*.json"]},
     install_requires=[
         "torch>=2.4",
         "numpy>=1.23",

@@ -134,27 +134,45 @@ def checkpoint_temp_files(path) -> list[str]:
 
 
 def load_checkpoint(path, map_location="cpu") -> dict:
-    """Read and validate a checkpoint (see module doc); :class:`CheckpointError` for anything else."""
+    """Read and validate a checkpoint (see module doc), or a backbone's published weights file
+    (:mod:`costformer.published`, converted in memory); :class:`CheckpointError` for anything else."""
+    from . import published
+
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise CheckpointError(f"{path}: checkpoint file not found")
+    if published.is_torchscript(path):
+        return published.from_torchscript(path, map_location)
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
         raise CheckpointError(f"{path}: holds a type that torch.load(weights_only=True) refuses to load "
                               f"({_refused_global(e)}); costformer reads only tensors and plain containers") from None
     except Exception as e:
-        raise CheckpointError(f"{path}: not a costformer checkpoint (torch.load with weights_only=True failed: "
-                              f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
+        raise CheckpointError(f"{path}: not a checkpoint costformer reads (torch.load with weights_only=True failed: "
+                              f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); expected "
+                              f"{published.EXPECTED}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        found = type(ckpt).__name__ if not isinstance(ckpt, dict) else f"a dict with keys {sorted(map(str, ckpt))[:8]}"
-        raise CheckpointError(f"{path}: not a costformer checkpoint (expected a dict with format={FORMAT!r}, found {found})")
+        return published.from_saved(path, ckpt)
     if ckpt.get("version") != VERSION:
         raise CheckpointError(f"{path}: unsupported checkpoint version {ckpt.get('version')!r} (this costformer reads {VERSION})")
     for key, typ in (("model_name", str), ("config", dict), ("model", dict)):
         if not isinstance(ckpt.get(key), typ):
             raise CheckpointError(f"{path}: checkpoint field {key!r} missing or not a {typ.__name__}")
+    _refuse_unofficial_patchmatchnet(path, ckpt)
     return ckpt
+
+
+def _refuse_unofficial_patchmatchnet(path, ckpt: dict) -> None:
+    """costformer's PatchmatchNet before it became the official network (``patchmatch.stageN.*``,
+    ``refinement.*``) computed something else with other tensors: no conversion gives its output."""
+    if str(ckpt["model_name"]).strip().lower().endswith("patchmatchnet") and any(
+            k.startswith(("patchmatch.stage", "backbone.patchmatch.stage", "refinement.", "backbone.refinement."))
+            for k in ckpt["model"]):
+        raise CheckpointError(f"{path}: a {ckpt['model_name']} checkpoint of costformer 0.1, whose PatchmatchNet was not "
+                              f"the official network (keys patchmatch.stageN.*, refinement.*; 48 first hypotheses, other "
+                              f"sampling): its weights cannot be converted. Use the shipped weights (the official DTU "
+                              f"weights, and CostFormer built on them) or train again from them (costformer train --init)")
 
 
 def state_mismatch(expected: dict, given: dict) -> tuple[list, list, list]:

@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("costformer.eval.evaluate", "depth-map and point-cloud metrics (DTU, F-score)"),
     "demo": ("costformer.demo", "render an unseen synthetic scene, run the shipped weights, fuse and score it"),
     "train": ("costformer.train", "train a model (one GPU, several through torchrun, or the CPU); resumable"),
+    "convert": ("costformer.published", "write a costformer checkpoint from a backbone's published weights (PatchmatchNet's params or TorchScript file)"),
     "colmap2mvs": ("costformer.data.colmap", "turn a COLMAP model (text or binary) and its images into a scene folder (images, cams, pair.txt)"),
 }
 
