@@ -99,7 +99,8 @@ def evaluate_depths(est_dir, gt_dir, mask_dir=None, cams_dir=None, convention="m
 def _mean_over_views(results: list[dict]) -> dict:
     """Each metric's mean over the views where it is defined (NaN where none is)."""
     out = {}
-    for k in ("abs_error", "rmse", *[k for k in results[0] if k.startswith("within_")], "epe", "e1_%", "e3_%"):
+    for k in ("abs_error", "rmse", *[k for k in results[0] if k.startswith("within_")], "median_rel_error_%", "epe",
+              "e1_%", "e3_%"):
         vals = [r[k] for r in results if k in r and math.isfinite(r[k])]
         if k in results[0] or vals:
             out[k] = float(np.mean(vals)) if vals else math.nan

@@ -50,8 +50,13 @@ def _crop_valid(t: torch.Tensor, valid_hw, in_hw) -> torch.Tensor:
 
 @torch.no_grad()
 def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png: bool = True,
-                fold_bn: bool = True, per_scene: bool | None = None, cuda_graphs: bool = True) -> list[int]:
+                fold_bn: bool = True, per_scene: bool | None = None, cuda_graphs: bool = True,
+                seed: int | None = 0) -> list[int]:
     """Run ``model`` over every sample of ``dataset`` (batch 1) and write the maps; returns the view ids.
+
+    ``seed``: ``torch.manual_seed(seed)`` before each sample, so that a model that draws random
+    hypotheses (PatchmatchNet's first iteration, as the official network does in eval mode too)
+    gives each view the same maps in any order and on any run (None: the global generator as it is).
 
     ``fold_bn``: fold batch norm into the convolutions first (a copy; same outputs to rounding, faster).
     ``cuda_graphs``: on a CUDA device, replay each input size's forward from a CUDA graph
@@ -80,7 +85,7 @@ def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png:
             from ..models.graphed import GraphedInference
 
             run = GraphedInference(run)
-        return _infer_samples(run, dataset, out_dir, device, progress, write_png, per_scene)
+        return _infer_samples(run, dataset, out_dir, device, progress, write_png, per_scene, seed)
     finally:  # a validation pass inside training must not leave the model in eval mode
         if restore is not None:
             model.train(restore[0])
@@ -88,7 +93,7 @@ def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png:
                 model.to(restore[1])
 
 
-def _infer_samples(model, dataset, out_dir, device, progress, write_png, per_scene) -> list[int]:
+def _infer_samples(model, dataset, out_dir, device, progress, write_png, per_scene, seed) -> list[int]:
     """The loop of :func:`infer_scene` on a model already on ``device`` in eval mode."""
     import warnings
 
@@ -112,6 +117,8 @@ def _infer_samples(model, dataset, out_dir, device, progress, write_png, per_sce
         written[depth_path] = i
         check_inputs(*(s[k] for k in names), where=where)
         args = [s[k].unsqueeze(0).to(device) for k in names]
+        if seed is not None:
+            torch.manual_seed(seed)
         out = model(*args)
         if not isinstance(out, dict) or "depth" not in out:
             raise TypeError("the model must return a dict with 'depth' [B, 1, H, W] (and 'confidence')")
@@ -160,9 +167,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-views", type=int, default=5, help="views per sample: reference + N-1 sources (default 5)")
     p.add_argument("--max-size", type=int, help="shrink images so the longer side is at most this many pixels")
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="resize images to exactly W x H first")
-    p.add_argument("--multiple", type=int, default=8, help="network input sides are made multiples of this (default 8)")
+    p.add_argument("--multiple", type=int, default=1,
+                   help="make the images' sides multiples of this before the network (default 1: as they are; every "
+                        "model takes any size, PatchmatchNet resizing to multiples of 8 inside as the official network "
+                        "does and returning maps at the image's size)")
     p.add_argument("--fit", choices=["resize", "pad"], default="resize",
-                   help="how to reach the multiple: resize (intrinsics scaled) or pad right/bottom (default resize)")
+                   help="how to reach --multiple: resize (intrinsics scaled) or pad right/bottom (default resize)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="torch.manual_seed before each view (default 0): PatchmatchNet draws its first hypotheses at random")
     p.add_argument("--device", help="torch device (default cuda when available, else cpu)")
     p.add_argument("--no-png", action="store_true", help="skip the colour-mapped PNGs")
     p.add_argument("--no-cuda-graphs", action="store_true",
@@ -188,7 +200,8 @@ def run(args) -> int:
     per_scene = not os.path.isfile(os.path.join(args.scene, "pair.txt"))  # a folder of scenes, even of one
     t0 = time.time()
     views = infer_scene(model, ds, out, device, progress=lambda it: progress_bar(it, desc="infer", unit="view"),
-                        write_png=not args.no_png, per_scene=per_scene, cuda_graphs=not args.no_cuda_graphs)
+                        write_png=not args.no_png, per_scene=per_scene, cuda_graphs=not args.no_cuda_graphs,
+                        seed=args.seed)
     where = f"{os.path.join(out, '<scene>')} for {len(ds.scenes)} scene(s)" if per_scene else out
     print(f"wrote depth and confidence of {len(views)} views to {where} on {device} in {time.time() - t0:.1f} s")
     return 0

@@ -1,8 +1,10 @@
 """Depth-map and point-cloud metrics.
 
 Depth metrics (pooled over every valid ground-truth pixel of every view): mean absolute error,
-RMSE, % of pixels within absolute thresholds, and BlendedMVS's EPE / e1 / e3 in depth-interval units
-(mean ``|d̂ − d| / Δ`` and the % of pixels above 1 and 3 intervals). A pixel without a prediction
+RMSE, % of pixels within absolute thresholds, % within relative thresholds (``|d̂ − d| / d`` within
+1, 2, 5 %) and the median relative error (%, from a histogram of 10,000 log-spaced bins from 1e-6
+to 100, interpolated within its bin: about 0.2 % of the value), and BlendedMVS's EPE / e1 / e3 in
+depth-interval units (mean ``|d̂ − d| / Δ`` and the % of pixels above 1 and 3 intervals). A pixel without a prediction
 (``d̂ <= 0`` or non-finite) counts with the error of predicting 0: a missing depth is an error.
 With no valid ground-truth pixel (an empty mask, an empty BlendedMVS map) every metric is NaN, not
 0; EPE / e1 / e3 are NaN when intervals were given but none of their views had a valid pixel, and
@@ -42,8 +44,11 @@ from ..data.errors import FormatError, require_file
 class DepthMetrics:
     """Accumulate depth errors over views: ``update(est, gt, mask, interval)`` then ``result()``."""
 
-    def __init__(self, thresholds=(1.0, 2.0, 4.0)):
+    def __init__(self, thresholds=(1.0, 2.0, 4.0), relative_thresholds=(1.0, 2.0, 5.0)):
         self.thresholds = tuple(float(t) for t in thresholds)
+        self.relative_thresholds = tuple(float(t) for t in relative_thresholds)  # in %
+        self.within_rel = np.zeros(len(self.relative_thresholds))
+        self.rel_hist = np.zeros(len(REL_BINS) + 1, np.int64)  # bin 0: below REL_BINS[0]; last: above
         self.n = 0
         self.abs_sum = self.sq_sum = self.epe_sum = 0.0
         self.within = np.zeros(len(self.thresholds))
@@ -65,6 +70,9 @@ class DepthMetrics:
         self.abs_sum += err.sum()
         self.sq_sum += (err**2).sum()
         self.within += np.array([(err <= t).sum() for t in self.thresholds])
+        rel = err / gt[valid]
+        self.within_rel += np.array([(rel <= t / 100.0).sum() for t in self.relative_thresholds])
+        self.rel_hist += np.bincount(np.searchsorted(REL_BINS, rel, side="right"), minlength=len(self.rel_hist))
         if interval is not None:
             if not interval > 0:
                 raise ValueError(f"depth interval must be positive, got {interval}")
@@ -82,12 +90,32 @@ class DepthMetrics:
         out = {"pixels": self.n, "abs_error": self.abs_sum / n, "rmse": math.sqrt(self.sq_sum / n)}
         for t, w in zip(self.thresholds, self.within):
             out[f"within_{t:g}_%"] = 100.0 * w / n
+        for t, w in zip(self.relative_thresholds, self.within_rel):
+            out[f"within_{t:g}%_rel_%"] = 100.0 * w / n
+        out["median_rel_error_%"] = 100.0 * _histogram_median(self.rel_hist) if self.n else math.nan
         if self.interval_given:
             m = self.n_interval or math.nan
             out.update({"epe": self.epe_sum / m, "e1_%": 100.0 * self.e1 / m, "e3_%": 100.0 * self.e3 / m})
             if self.n_interval != self.n:
                 out["interval_pixels"] = self.n_interval
         return {k: v if isinstance(v, int) else float(v) for k, v in out.items()}
+
+
+REL_BINS = np.logspace(-6, 2, 10_001)  # edges of the relative-error histogram (module doc)
+
+
+def _histogram_median(hist: np.ndarray) -> float:
+    """The median of values counted in ``hist`` over :data:`REL_BINS`, interpolated in log within its bin."""
+    half = hist.sum() / 2.0
+    cum = np.cumsum(hist)
+    i = int(np.searchsorted(cum, half))
+    if i == 0:
+        return float(REL_BINS[0])
+    if i >= len(REL_BINS):
+        return float(REL_BINS[-1])
+    lo, hi = np.log(REL_BINS[i - 1]), np.log(REL_BINS[i])
+    frac = (half - (cum[i - 1] if i else 0)) / max(hist[i], 1)
+    return float(np.exp(lo + frac * (hi - lo)))
 
 
 def depth_metrics(est, gt, mask=None, interval=None, thresholds=(1.0, 2.0, 4.0)) -> dict:
