@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import warnings
 import zipfile
 
 import torch
@@ -130,7 +131,9 @@ def from_torchscript(path, map_location="cpu") -> dict:
 
     path = os.fspath(path)
     try:
-        module = torch.jit.load(path, map_location="cpu")
+        with warnings.catch_warnings():  # torch >= 2.10 calls torch.jit deprecated; it reads the archive all the same
+            warnings.simplefilter("ignore", DeprecationWarning)
+            module = torch.jit.load(path, map_location="cpu")
     except Exception as e:  # a damaged archive, or another program's TorchScript
         raise CheckpointError(f"{path}: a TorchScript archive torch.jit.load cannot read "
                               f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
