@@ -33,11 +33,21 @@ Training step (``--train-height 512 --train-width 640 --train-batch 4``, 5 views
 training mode, the model's own loss, backward, Adam step — eager vs fused, fp32 and bf16
 autocast; median time and peak memory.
 
-Weights: the trained ones shipped in ``costformer/weights/<model>.pt`` where there are some (with
+The official PatchmatchNet (``--official``, default its published TorchScript module in
+``../shared/peers/patchmatchnet/``) is timed on the same card and inputs as a row of its own
+(``official-patchmatchnet``: the module as published, fp32, eager, the same ``torch.manual_seed``
+before each call); every variant of our ``patchmatchnet`` reports ``err_depth_vs_official``, the
+relative L2 of its depth against the module's (the shipped ``patchmatchnet`` weights are the
+official ones, so this is the drop-in's error on the GPU).
+
+Weights: the ones shipped in ``costformer/weights/<model>.pt`` where there are some (with
 random weights the depth hardly depends on the correlation, so the error could not show a wrong
-kernel), else a random initialisation with the
-zero-initialised plug-in projections REC/RER moved off zero so the attention's numerics show in
-the error; the JSON says which. Images are random (never zeros), cameras a short-baseline rig
+kernel), else a random initialisation; where the plug-in projections REC/RER are at their zero
+(identity) start they are moved off zero (std 0.02) so the attention's numerics show in the error;
+the JSON says which. Untrained plug-ins make the iterations expansive: a rounding difference of
+1e-7 (batch norm folded, another summation order) grows to ~1e-4 of the depth over the five
+iterations, so a CostFormer row's error bounds its kernels' rounding from above; a wrong kernel
+shows as an error of order 1. Images are random (never zeros), cameras a short-baseline rig
 (:func:`costformer.testing.toy_batch`).
 
     python benchmarks/bench_e2e.py --out benchmarks/results/e2e_<card>.json
@@ -82,9 +92,9 @@ def perturb_plugins(model) -> None:
     g = torch.Generator().manual_seed(1)
     with torch.no_grad():
         for m in getattr(backbone, "cost_transformers", {}).values():
-            m.rec.weight.copy_(torch.randn(m.rec.weight.shape, generator=g) * 0.2)
+            m.rec.weight.copy_(torch.randn(m.rec.weight.shape, generator=g) * 0.02)
         for m in getattr(backbone, "regression_transformers", {}).values():
-            m.rer.weight.copy_(torch.randn(m.rer.weight.shape, generator=g) * 0.2)
+            m.rer.weight.copy_(torch.randn(m.rer.weight.shape, generator=g) * 0.02)
 
 
 def benchmark_model(name: str):
@@ -94,7 +104,14 @@ def benchmark_model(name: str):
     if path.is_file():
         from costformer.checkpoint import load_model
 
-        return load_model(path, map_location="cpu"), str(path.relative_to(ROOT))
+        model = load_model(path, map_location="cpu")
+        backbone = getattr(model, "backbone", model)
+        heads = [m.rec for m in getattr(backbone, "cost_transformers", {}).values()]
+        heads += [m.rer for m in getattr(backbone, "regression_transformers", {}).values()]
+        if heads and all(not h.weight.any() for h in heads):  # plug-ins at their identity start: make them count
+            perturb_plugins(model)
+            return model, str(path.relative_to(ROOT)) + " (plug-ins at the identity, perturbed)"
+        return model, str(path.relative_to(ROOT))
     torch.manual_seed(0)
     model = build_model(name)
     perturb_plugins(model)
@@ -199,6 +216,50 @@ def graphed(fn):
     return g.replay, out
 
 
+SEED = 0  # torch.manual_seed before every first call: PatchmatchNet draws its first hypotheses at random
+
+
+def official_module(path):
+    """The official PatchmatchNet as published (its TorchScript module) as a callable of our inputs."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        module = torch.jit.load(str(path), map_location=DEVICE).eval()
+
+    def forward(images, intrinsics, extrinsics, depth_min, depth_max):
+        views = [images[:, i] for i in range(images.shape[1])]
+        depth, _, _ = module(views, intrinsics.clone(), extrinsics, depth_min, depth_max)  # K scaled in place: a clone
+        return depth
+    return forward
+
+
+def bench_official(args, log) -> dict:
+    """The official module's row (module doc); its depth goes to ``OFFICIAL_DEPTH`` for the errors."""
+    _empty_cache()
+    run = official_module(args.official)
+    inputs = toy_batch(1, args.views, args.height, args.width, DEVICE, seed=0)
+
+    def f():
+        with torch.no_grad():
+            return run(*inputs)
+
+    rec = {}
+    torch.manual_seed(SEED)
+    t0 = time.time()
+    OFFICIAL_DEPTH[0] = f().float()
+    _sync()
+    rec["first_call_s"] = time.time() - t0
+    rec.update(peak_memory(f))
+    rec.update(time_cuda(f, args.reps, args.warmup))
+    log(f"  {'official-patchmatchnet':26s} {'torchscript':18s} {rec['median_ms']:8.2f} ms  {rec['peak_MiB']:8.0f} MiB")
+    _empty_cache()
+    return {"model": "official-patchmatchnet", "weights": str(args.official), "variants": {"torchscript": rec}}
+
+
+OFFICIAL_DEPTH: dict = {}
+
+
 def bench_inference(name, args, log) -> dict:
     from costformer.models.inference import fold_batchnorm
 
@@ -238,6 +299,7 @@ def bench_inference(name, args, log) -> dict:
         rec = {}
         try:
             f = forward(m, backend, bf16, blocks=not label.endswith("no-blocks"))
+            torch.manual_seed(SEED)
             t0 = time.time()
             depth = f().float()
             _sync()
@@ -245,6 +307,8 @@ def bench_inference(name, args, log) -> dict:
             if ref_depth is None:
                 ref_depth = depth
             rec["err_depth_vs_eager"] = rel(depth, ref_depth)
+            if name == "patchmatchnet" and 0 in OFFICIAL_DEPTH:
+                rec["err_depth_vs_official"] = rel(depth, OFFICIAL_DEPTH[0])
             rec["finite"] = bool(torch.isfinite(depth).all())
             del depth
             rec.update(peak_memory(f))
@@ -265,9 +329,12 @@ def bench_inference(name, args, log) -> dict:
             rec = {}
             try:
                 replay, out = graphed(forward(folded, backend, bf16))
+                torch.manual_seed(SEED)  # a replay draws from the generator's state as an eager call does
                 replay()
                 torch.cuda.synchronize()
                 rec["err_depth_vs_eager"] = rel(out.float(), ref_depth)
+                if name == "patchmatchnet" and 0 in OFFICIAL_DEPTH:
+                    rec["err_depth_vs_official"] = rel(out.float(), OFFICIAL_DEPTH[0])
                 rec.update(time_cuda(replay, args.reps, args.warmup))
                 del replay, out
             except Exception as e:
@@ -338,6 +405,10 @@ def summarise(doc) -> dict:
     best = "fused+fold+graph"
     for v in ("eager", "eager+fold", "eager+fold+graph", "eager+compile", "fused", "fused+fold", "fused+fold+compiled",
               best):
+        official = get("official-patchmatchnet", "torchscript")
+        for m in ("patchmatchnet", "costformer-patchmatchnet"):
+            if official and get(m, v):
+                s[f"speedup_vs_official/{m}/{v}"] = official / get(m, v)
         a, b = get("patchmatchnet", v), get("costformer-patchmatchnet", v)
         if a and b:
             s[f"costformer_over_pmn_time/{v}"] = b / a
@@ -384,6 +455,9 @@ def main() -> int:
     ap.add_argument("--compile", action="store_true", help="also torch.compile of the eager model (slow to compile) "
                     "and the fused model with compiled transformer layers")
     ap.add_argument("--compile-layers", action="store_true", help="also the fused model with compiled transformer layers")
+    ap.add_argument("--official", default=str(ROOT.parent / "shared" / "peers" / "patchmatchnet" / "module_000007.pt"),
+                    help="the official PatchmatchNet's TorchScript module, timed as a row of its own ('' or a missing "
+                         "file: no such row)")
     ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
     ap.add_argument("--out", default="")
     args = ap.parse_args()
@@ -418,6 +492,9 @@ def main() -> int:
         out_path.write_text(json.dumps(doc, indent=1))
 
     log(f"{card}: inference {args.width}x{args.height}, {args.views} views")
+    if args.official and Path(args.official).is_file():
+        doc["inference"].append(bench_official(args, log))
+        save()
     for name in filter(None, args.models.split(",")):
         doc["inference"].append(bench_inference(name, args, log))
         save()

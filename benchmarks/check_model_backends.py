@@ -33,6 +33,7 @@ def run_model(model, inputs, backend, dtype, seed=0):
     with use_backend(backend), torch.autocast(inputs[0].device.type, dtype=dtype, enabled=dtype != torch.float32):
         with torch.no_grad():
             model.eval()
+            torch.manual_seed(seed)  # the same random first hypotheses as the reference run
             o = model(*inputs)
         outs["depth"] = o["depth"].float()
         outs["confidence"] = o["confidence"].float()

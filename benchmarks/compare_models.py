@@ -75,6 +75,7 @@ def evaluate_model(model: torch.nn.Module, scene_sets: dict, views: int, device)
     acc = {}
 
     def run(s, images, keys):
+        torch.manual_seed(0)  # PatchmatchNet draws its first hypotheses at random: the same draws for every variant
         out = model(images[None].to(device), s["intrinsics"][None].to(device), s["extrinsics"][None].to(device),
                     s["depth_min"][None].to(device), s["depth_max"][None].to(device))
         args = (out["depth"][0, 0].cpu().numpy(), s["depth"][0].numpy(), s["mask"][0].numpy() > 0.5, float(s["depth_interval"]))

@@ -36,6 +36,7 @@ def _sample(size, seed=1):
 
 
 def _depth(model, s):
+    torch.manual_seed(0)  # the same random first hypotheses for every variant
     with torch.no_grad():
         return model(s["images"][None], s["intrinsics"][None], s["extrinsics"][None], s["depth_min"][None],
                      s["depth_max"][None])["depth"]

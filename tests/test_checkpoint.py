@@ -70,7 +70,7 @@ def test_non_strict_loading_refuses_a_file_with_nothing_of_the_model(tmp_path):
 
 def test_settings_of_the_wrong_kind_are_value_errors():
     for name, kw, needle in (("costformer-patchmatchnet", {"use_rdact": "false"}, "use_rdact takes true or false"),
-                             ("patchmatchnet", {"propagate_first": 1}, "propagate_first takes true or false"),
+                             ("costformer-patchmatchnet", {"use_rrt": 1}, "use_rrt takes true or false"),
                              ("costformer-patchmatchnet", {"mlp_ratio": "4"}, "mlp_ratio takes a number"),
                              ("costformer-patchmatchnet", {"groups": 4}, "cannot use the settings"),
                              ("costformer-patchmatchnet", {"groups": (0, 8, 8)}, "cannot use the settings")):

@@ -118,7 +118,7 @@ def test_checkpoint_round_trip_and_rejection(tmp_path):
     assert ck["config"] == {"x": 1} and ck["epoch"] == 7 and ck["model"]["w"].item() == 2.5
     assert [f for f in os.listdir(tmp_path) if f != "a.pt"] == []  # no temporary file left
     torch.save({"state_dict": {}}, tmp_path / "other.pt")
-    with pytest.raises(CheckpointError, match="not a costformer checkpoint"):
+    with pytest.raises(CheckpointError, match="not a checkpoint costformer reads"):
         load_checkpoint(tmp_path / "other.pt")
     (tmp_path / "junk.pt").write_bytes(b"\x00garbage")
     with pytest.raises(CheckpointError, match="weights_only"):

@@ -11,10 +11,10 @@ from costformer.testing import toy_batch
 # Every BatchNorm in these models directly follows a convolution (ConvBnReLU, ConvBnReLU3D,
 # DeconvBnReLU3D, Refinement.deconv -> bn), so all of them fold and none is left over.
 EXPECTED_PAIRS = {
-    "patchmatchnet": 30,  # FeatureNet 11 + PatchMatchStage 6/4/4 + Refinement 5
+    "patchmatchnet": 34,  # FeatureNet 11 + 3 stages x (feature-weight, view-weight, similarity nets) 6 + Refinement 5
     "casmvsnet": 38,
     "unimvsnet": 38,
-    "costformer-patchmatchnet": 30,  # the plug-ins use LayerNorm only
+    "costformer-patchmatchnet": 34,  # the plug-ins use LayerNorm only
     "costformer-casmvsnet": 38,
     "costformer-unimvsnet": 38,
 }
@@ -55,8 +55,10 @@ def test_fold_matches_unfolded(name):
     batch = toy_batch(1, 3, 64, 80)
     before = {k: v.clone() for k, v in model.state_dict().items()}
     with torch.no_grad():
+        torch.manual_seed(0)  # the same random first hypotheses (PatchmatchNet) for both
         ref = model(*batch)
         folded = fold_batchnorm(model)
+        torch.manual_seed(0)
         out = folded(*batch)
     assert bn_modules(folded) == [] and folded_pairs(folded) == []
     for key in ("depth", "confidence"):
@@ -83,7 +85,7 @@ def test_inplace_folds_the_given_model():
     model = randomise_bn(build_model("patchmatchnet")).eval()
     assert fold_batchnorm(model, inplace=True) is model
     assert bn_modules(model) == []
-    assert isinstance(model.refinement.bn, nn.Identity) and model.refinement.deconv.bias is not None
+    assert isinstance(model.upsample_net.bn, nn.Identity) and model.upsample_net.deconv.bias is not None
 
 
 @pytest.mark.parametrize("cls, dims", [(nn.Conv2d, 2), (nn.ConvTranspose2d, 2), (nn.Conv3d, 3), (nn.ConvTranspose3d, 3)])

@@ -55,20 +55,53 @@ def test_forward_shapes_and_finite(name, n_views, h, w):
     assert out["confidence"].shape == (2, 1, h, w)
     assert torch.isfinite(out["depth"]).all() and torch.isfinite(out["confidence"]).all()
     assert (out["confidence"] >= 0).all() and (out["confidence"] <= 1 + 1e-6).all()
-    hp, wp = -(-h // 8) * 8, -(-w // 8) * 8
+    hn, wn = round(h / 8) * 8, round(w / 8) * 8  # the network's grid: the image resized to multiples of 8
     assert [len(out["stage_depths"][s]) for s in (3, 2, 1)] == [2, 2, 1]
     for s, maps in out["stage_depths"].items():
         for m in maps:
-            assert m.shape == (2, 1, hp >> s, wp >> s)
+            assert m.shape == (2, 1, hn >> s, wn >> s)
             assert (m >= 2.0 - 1e-4).all() and (m <= 6.0 + 1e-4).all()  # regression stays in the range
-    assert out["view_weights"].shape == (2, n_views - 1, hp // 2, wp // 2)
+    assert out["view_weights"].shape == (2, n_views - 1, hn // 2, wn // 2)
 
 
-def test_hypotheses_per_iteration_match_the_paper():
+def test_network_size_rounds_as_the_official_network():
+    from costformer.models.patchmatchnet import network_size
+
+    assert network_size(500, 741) == (496, 744)  # 62.5 -> 62 (half to even), 92.6 -> 93
+    assert network_size(76, 100) == (80, 96) and network_size(864, 1152) == (864, 1152)
+    with pytest.raises(ValueError, match="too small"):
+        network_size(11, 64)
+
+
+def test_eval_draws_its_first_hypotheses_at_random_as_the_official_network():
+    """The same seed gives the same output, another seed another (eval mode included)."""
+    model = build_model("patchmatchnet").eval()
+    inputs = scene(1, 3)
+
+    def run(seed):
+        torch.manual_seed(seed)
+        with torch.no_grad():
+            return model(*inputs)["depth"]
+
+    assert torch.equal(run(1), run(1)) and not torch.equal(run(1), run(2))
+
+
+def test_hypotheses_per_iteration_are_the_official_networks():
+    """Stage 3 propagates in its first iteration too (48 + 16), stage 1 never (no neighbours)."""
     slots = PatchmatchNet().plugin_slots()
-    assert slots["regression"] == {(3, 1): 48, (3, 2): 32, (2, 1): 16, (2, 2): 16, (1, 1): 8}
+    assert slots["regression"] == {(3, 1): 64, (3, 2): 32, (2, 1): 16, (2, 2): 16, (1, 1): 8}
     assert slots["cost"] == {3: 8, 2: 8, 1: 4}
-    assert PatchmatchNet(propagate_first=True).plugin_slots()["regression"][(3, 1)] == 64
+
+
+def test_only_the_official_networks_unused_tensors_are_frozen():
+    """Stage 1 has a propagation conv and stages 2 and 1 a view-weight net that never run (as in the
+    official network, so its state dict loads 1:1): frozen; every other parameter trains."""
+    model = PatchmatchNet()
+    names = [n for n, p in model.named_parameters() if not p.requires_grad]
+    unused = ("patchmatch_1.propa_conv.", "patchmatch_1.evaluation.pixel_wise_net.", "patchmatch_2.evaluation.pixel_wise_net.")
+    assert all(n.startswith(unused) for n in names)
+    assert all(any(n.startswith(u) for n in names) for u in unused)
+    assert sum(p.numel() for p in model.parameters() if not p.requires_grad) == 707  # 222,632 - 221,925
 
 
 def test_parameter_counts_and_the_params_command():
@@ -121,17 +154,18 @@ def test_backward_reaches_every_parameter():
             m.rec.weight.normal_(0, 0.1)
         for m in model.backbone.regression_transformers.values():
             m.rer.weight.normal_(0, 0.1)
-        for st in model.backbone.patchmatch.values():  # and the zero-initialised offset convs
-            for conv in (getattr(st, "propa_conv", None), st.eval_conv):
-                if conv is not None:
-                    conv.weight.normal_(0, 1e-3)
+        for s in (3, 2, 1):  # and the zero-initialised offset convs
+            st = model.backbone.stage(s)
+            for conv in (st.propa_conv, st.eval_conv):
+                conv.weight.normal_(0, 1e-3)
     images, k, e, dmin, dmax = scene(2, 3)
     out = model(images, k, e, dmin, dmax)
     gt = 2.5 + 3 * torch.rand(2, 1, 64, 80)
     loss, terms = patchmatchnet_loss(out, gt, torch.ones_like(gt, dtype=torch.bool))
     assert set(terms) == {"stage3_iter1", "stage3_iter2", "stage2_iter1", "stage2_iter2", "stage1_iter1", "refined"}
     loss.backward()
-    no_grad = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0]
+    no_grad = [n for n, p in model.named_parameters()
+               if p.requires_grad and (p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0)]
     # the view-weight net acts only through stage 3's first iteration; everything must get a gradient
     assert not no_grad, no_grad
 
@@ -213,13 +247,13 @@ def test_rdact_mixes_across_windows_and_depth():
 
 
 def test_loss_on_a_hand_built_case():
-    h, w = 60, 76  # not a multiple of 8: stage maps live on the padded 64 x 80 grid
+    h, w = 60, 76  # not a multiple of 8: stage maps live on the image resized to 64 x 72
     gt = torch.full((1, 1, h, w), 4.0)
     mask = torch.ones(1, 1, h, w, dtype=torch.bool)
     mask[..., :10, :] = False
     outputs = {
         "depth": gt + 2.0,  # smooth-L1: |2| - 0.5 = 1.5
-        "stage_depths": {s: [torch.full((1, 1, 64 >> s, 80 >> s), 4.5)] * n for s, n in ((3, 2), (2, 2), (1, 1))},
+        "stage_depths": {s: [torch.full((1, 1, 64 >> s, 72 >> s), 4.5)] * n for s, n in ((3, 2), (2, 2), (1, 1))},
     }
     loss, terms = patchmatchnet_loss(outputs, gt, mask)
     assert math.isclose(terms["refined"].item(), 1.5, rel_tol=1e-6)
@@ -227,10 +261,12 @@ def test_loss_on_a_hand_built_case():
         if name != "refined":
             assert math.isclose(value.item(), 0.125, rel_tol=1e-6), name  # 0.5 * 0.5**2
     assert math.isclose(loss.item(), 5 * 0.125 + 1.5, rel_tol=1e-6)
-    # padded pixels never count: a wrong prediction there changes nothing
+    # masked pixels never count: a wrong prediction on rows that the resized mask leaves out changes nothing
     outputs["stage_depths"][1][0] = outputs["stage_depths"][1][0].clone()
-    outputs["stage_depths"][1][0][..., 30:, :] = 100.0  # rows 60..63 of the padded grid at 1/2
+    outputs["stage_depths"][1][0][..., :6, :] = 100.0  # stage-1 rows 0..5 take image rows floor(1.875 i) <= 9
     assert math.isclose(patchmatchnet_loss(outputs, gt, mask)[1]["stage1_iter1"].item(), 0.125, rel_tol=1e-6)
+    outputs["stage_depths"][1][0][..., 6, :] = 100.0  # row 6 takes image row 11: valid, so it counts
+    assert patchmatchnet_loss(outputs, gt, mask)[1]["stage1_iter1"].item() > 1
 
 
 def test_forward_rejects_bad_inputs():
@@ -260,8 +296,7 @@ def test_patchmatch_geometry_stays_float32_under_bf16_autocast():
         off = st.eval_conv(feat)
         grid = neighbour_grid(st.evaluation_base, off)
         sampled = sample_neighbours(feat.to(torch.bfloat16), grid)
-        st.train()
-        samples = st.initial_samples(torch.tensor([425.0]), torch.tensor([935.0]), 8, 8, off)
+        samples = st.random_samples(torch.tensor([425.0]), torch.tensor([935.0]), 8, 8, off)
     assert off.dtype == torch.bfloat16 and grid.dtype == torch.float32
     assert torch.equal(grid, neighbour_grid(st.evaluation_base, off.float()))
     ref = sample_neighbours(feat.to(torch.bfloat16).float(), grid)

@@ -174,3 +174,32 @@ def test_motorcycle_pair_infer_and_evaluate_give_the_official_figures(tmp_path):
     assert m["pixels"] == 343_274
     assert abs(m["within_1%_rel_%"] - 67.1) < 0.5 and abs(m["within_2%_rel_%"] - 80.7) < 0.5
     assert abs(m["within_5%_rel_%"] - 89.0) < 0.5 and abs(m["median_rel_error_%"] - 0.61) < 0.03
+
+
+@needs_peers
+@pytest.mark.gpu
+@pytest.mark.parametrize("size,n_views", [((324, 244), 5), ((640, 512), 3)])
+def test_fused_build_on_the_gpu_matches_the_official_module_on_the_gpu(tmp_path, size, n_views):
+    """The fused build (Triton / CUDA warp + correlation, batch norm folded, and replayed from a CUDA
+    graph) with the official weights against the TorchScript module on the same GPU, the same seed:
+    depth within 1e-3 relative (L2 over the map), and 99 % of its pixels within 1e-3 relative."""
+    from costformer.data import synthetic as S
+    from costformer.models.graphed import GraphedInference
+    from costformer.models.inference import fold_batchnorm
+
+    S.write_scene(tmp_path, seed=5, num_views=n_views + 1, width=size[0], height=size[1], gt_density=0.01)
+    inputs = [t.cuda() for t in _sample(tmp_path, n_views)]
+    module = torch.jit.load(str(MODULE), map_location="cuda").eval()
+    depth, _ = _official_output(module, *inputs, seed=2)
+    model = fold_batchnorm(load_model(PARAMS, map_location="cuda"))
+    graphed = GraphedInference(model)
+    runs = {}
+    for label, run in (("fused+fold", model), ("graph: eager first call", graphed), ("graph: replay", graphed)):
+        torch.manual_seed(2)
+        with torch.no_grad():
+            runs[label] = run(*inputs)["depth"]
+    assert graphed.captures == 1
+    for label, ours in runs.items():
+        rel_l2 = float((ours - depth).norm() / depth.norm())
+        share = float(((ours - depth).abs() / depth <= 1e-3).float().mean())
+        assert rel_l2 <= 1e-3 and share >= 0.99, (label, rel_l2, share)

@@ -156,11 +156,11 @@ def test_checkpoint_round_trip_and_rejections(tmp_path, monkeypatch):
 
     foreign = tmp_path / "foreign.pt"
     torch.save({"state_dict": model.state_dict()}, foreign)
-    with pytest.raises(CheckpointError, match="not a costformer checkpoint"):
+    with pytest.raises(CheckpointError, match="not a checkpoint costformer reads"):
         load_checkpoint(foreign)
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(path.read_bytes()[:1000])
-    with pytest.raises(CheckpointError, match="not a costformer checkpoint"):
+    with pytest.raises(CheckpointError, match="not a checkpoint costformer reads"):
         load_checkpoint(truncated)
     with pytest.raises(CheckpointError, match="not found"):
         load_checkpoint(tmp_path / "missing.pt")

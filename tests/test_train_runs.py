@@ -159,7 +159,7 @@ def test_init_fine_tunes_from_weights_and_checkpoints(tmp_path, cache, capsys):
     out = tmp_path / "fine"
     rc, stdout, err = train(capsys, out, cache, "--model", "costformer-patchmatchnet", "--init",
                             os.path.join(weights, "patchmatchnet.pt"), steps=1)
-    assert rc == 0 and "initialised 212 of 592 tensors" in stdout, err
+    assert rc == 0 and "initialised 242 of 622 tensors" in stdout, err
     # at 32x32 every RDACT's grid is within its window: said once, before the first step's line
     assert stdout.count("warning: CostFormer plug-ins attend in windows no smaller than their token grid at 32x32") == 1
     assert stdout.index("warning: CostFormer") < stdout.index("step 1:")
@@ -172,7 +172,7 @@ def test_init_fine_tunes_from_weights_and_checkpoints(tmp_path, cache, capsys):
     # a training checkpoint initialises too (its model only)
     rc, stdout, _ = train(capsys, tmp_path / "again", cache, "--model", "costformer-patchmatchnet", "--init",
                           str(out / "last.pt"), steps=1)
-    assert rc == 0 and "initialised 592 of 592 tensors" in stdout and "left at" not in stdout
+    assert rc == 0 and "initialised 622 of 622 tensors" in stdout and "left at" not in stdout
 
     bad = tmp_path / "bad"
     refused(train(capsys, bad, cache, "--init", os.path.join(weights, "casmvsnet.pt")), "another backbone")

@@ -29,7 +29,7 @@ def test_records_every_plugin_call_with_the_windows_it_uses(model):
     assert names == ["stage3", "stage3_iter1", "stage3", "stage3_iter2", "stage2", "stage2_iter1", "stage2",
                      "stage2_iter2", "stage1", "stage1_iter1"]
     stage3 = rows[0]
-    assert stage3["kind"] == "RDACT" and stage3["tokens"] == [48, 4, 5] and stage3["pixels"] == [128, 160]
+    assert stage3["kind"] == "RDACT" and stage3["tokens"] == [64, 4, 5] and stage3["pixels"] == [128, 160]
     assert [la["window"] for la in stage3["layers"]] == [[2, 4, 5]] * 4  # 7x7 shrunk to the 4x5 grid
     assert [la["shift"] for la in stage3["layers"]] == [[0, 0, 0], [1, 0, 0]] * 2  # shifted in D only
     assert [la["depth_window"] for la in stage3["layers"]] == [2] * 4
@@ -42,7 +42,7 @@ def test_unshifted_axes_and_the_size_that_cures_them(model):
     found = unshifted_axes(_forward_rows(model, 128, 160))
     assert [(f["plugin"], f["axes"], f["min_pixels"]) for f in found] == [("stage3", ["H", "W"], [256, 256])]
     message = unshifted_warning(_forward_rows(model, 128, 160))
-    assert "RDACT stage3 sees a 48x4x5 token grid against its 2x7x7 window (never shifted in H, W)" in message
+    assert "RDACT stage3 sees a 64x4x5 token grid against its 2x7x7 window (never shifted in H, W)" in message
     assert "at 256x256 (width x height) or larger every plug-in shifts in H and W" in message
     assert "depth axis" not in message
     # at the size it names, nothing is left to warn about; one token less on H and stage 3 is back
