@@ -97,7 +97,9 @@ def test_gpu_graphed_costformer_matches_eager():
     with torch.no_grad(), use_backend("auto"):
         for seed in (0, 1, 2):
             inputs = toy_batch(1, 3, 128, 160, "cuda", seed=seed)
+            torch.manual_seed(seed)  # a replay's random first hypotheses are the eager call's for the same seed
             out = g(*inputs)["depth"]
+            torch.manual_seed(seed)
             ref = model(*inputs)["depth"]
             assert ((out - ref).norm() / ref.norm()).item() < 1e-5
     assert g.captures == 1
