@@ -167,8 +167,12 @@ def from_saved(path, blob) -> dict:
     return _fitted(path, state, patchmatchnet_settings_from_state(state), "PatchmatchNet params file", origin)
 
 
+PATCHMATCHNET_TRAINING = {"data": "DTU (MVSNet's training set)", "width": 640, "height": 512}  # the official training
+
+
 def _origin(path, layout: str) -> dict:
-    return {"layout": layout, "file": os.path.basename(path), "sha256": sha256(path), "licence": PATCHMATCHNET_LICENCE}
+    return {"layout": layout, "file": os.path.basename(path), "sha256": sha256(path), "licence": PATCHMATCHNET_LICENCE,
+            "trained_on": dict(PATCHMATCHNET_TRAINING)}
 
 
 def _mapped(t, map_location):

@@ -97,23 +97,51 @@ def test_both_models_ship_weights():
 
 
 @pytest.mark.parametrize("model", SHIPPED)
-def test_shipped_weights_are_trained(model, tmp_path):
-    """The shipped weights reconstruct an unseen scene far better than an untrained net (~70 mm)."""
-    info = load_checkpoint(os.path.join(WEIGHTS_DIR, f"{model}.pt"))["trained"]
-    assert info["steps"] > 0 and "command" in info
+def test_shipped_weights_reconstruct_an_unseen_scene_without_stripes(model, tmp_path):
+    """The shipped weights (the official DTU ones; CostFormer on them at its identity start) on an
+    unseen synthetic scene: several times more pixels within 2 mm than an untrained net (1.4 %), a fused cloud.
+    Their confidence maps follow the scene: the mean confidence of one stage-1 row (2 image rows)
+    and the next differ by 0.02 on average (the weights shipped before, trained on the CPU, put
+    every other stage-1 row's probability at the edge of its hypotheses: 0.21, full-width stripes)."""
+    from costformer.data.pfm import read_pfm
+
     out = tmp_path / model
-    assert cli.main(["demo", "--out", str(out), "--model", model, "--views", "5", "--num-views", "3"]) == 0
+    assert cli.main(["demo", "--out", str(out), "--model", model, "--width", "320", "--height", "256"]) == 0
     res = json.loads((out / "results.json").read_text())
-    assert res["depth"]["abs_error"] < 25.0, res["depth"]
+    assert res["depth"]["within_2_%"] > 5.0 and res["fusion"]["points"] > 1000, res["depth"]
+    for v in range(8):
+        conf = read_pfm(out / "scene" / "confidence" / f"{v:08d}.pfm")
+        stage1_rows = conf.mean(1).reshape(-1, 2).mean(1)
+        assert abs(stage1_rows[1:] - stage1_rows[:-1]).mean() < 0.05, v
+
+
+def test_demo_real_shows_the_motorcycle_pair(tmp_path, capsys):
+    pytest.importorskip("skimage")
+    out = tmp_path / "real"
+    assert cli.main(["demo", "--real", "--out", str(out), "--model", "patchmatchnet"]) == 0
+    printed = capsys.readouterr().out
+    assert "official PatchmatchNet" in printed and "motorcycle.png" in printed
+    res = json.loads((out / "results.json").read_text())
+    assert abs(res["depth"]["within_1%_rel_%"] - 67.1) < 0.5 and res["official_patchmatchnet"]["within_1%_rel_%"] == 67.1
+    import cv2
+
+    panel = cv2.imread(str(out / "motorcycle.png"))
+    assert panel.shape[1] == 4 * 741 and panel.shape[0] > 500
 
 
 @pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(WEIGHTS_DIR, "*.pt"))))
 def test_every_shipped_checkpoint_loads_and_says_how_it_was_made(path):
+    """Trained here (the command and steps) or converted from published weights (layout, checksum, licence)."""
     from costformer.checkpoint import load_model
 
     blob = load_checkpoint(path)
     assert os.path.basename(path) == f"{blob['model_name']}.pt"
-    info = blob["trained"]
-    assert info["command"].startswith("benchmarks/compare_models.py") and info["steps"] > 0
+    if "source" in blob:
+        src = blob["source"]
+        assert src["layout"].startswith("patchmatchnet-") and len(src["sha256"]) == 64 and "MIT" in src["licence"]
+        assert os.path.isfile(os.path.join(WEIGHTS_DIR, "LICENSE-PatchmatchNet"))
+    else:
+        info = blob["trained"]
+        assert info["command"].startswith("benchmarks/compare_models.py") and info["steps"] > 0
     model = load_model(path)
     assert sum(p.numel() for p in model.parameters()) > 0
