@@ -159,20 +159,30 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     for key, typ in (("model_name", str), ("config", dict), ("model", dict)):
         if not isinstance(ckpt.get(key), typ):
             raise CheckpointError(f"{path}: checkpoint field {key!r} missing or not a {typ.__name__}")
-    _refuse_unofficial_patchmatchnet(path, ckpt)
+    _refuse_unofficial_backbone(path, ckpt)
     return ckpt
 
 
-def _refuse_unofficial_patchmatchnet(path, ckpt: dict) -> None:
-    """costformer's PatchmatchNet before it became the official network (``patchmatch.stageN.*``,
-    ``refinement.*``) computed something else with other tensors: no conversion gives its output."""
-    if str(ckpt["model_name"]).strip().lower().endswith("patchmatchnet") and any(
-            k.startswith(("patchmatch.stage", "backbone.patchmatch.stage", "refinement.", "backbone.refinement."))
-            for k in ckpt["model"]):
-        raise CheckpointError(f"{path}: a {ckpt['model_name']} checkpoint of costformer 0.1, whose PatchmatchNet was not "
-                              f"the official network (keys patchmatch.stageN.*, refinement.*; 48 first hypotheses, other "
-                              f"sampling): its weights cannot be converted. Use the shipped weights (the official DTU "
-                              f"weights, and CostFormer built on them) or train again from them (costformer train --init)")
+# key prefixes of costformer 0.1's backbones, which were not the original networks (module doc of each model)
+_UNOFFICIAL_PREFIXES = {"patchmatchnet": ("patchmatch.stage", "refinement."),
+                        "casmvsnet": ("regularization.stage", "feature.conv_full."),
+                        "unimvsnet": ("regularization.stage", "feature.conv_full.")}
+
+
+def _refuse_unofficial_backbone(path, ckpt: dict) -> None:
+    """costformer 0.1's backbones were not the original networks (PatchmatchNet: other tensors, 48
+    first hypotheses, other sampling; the cascades: other names, a warp half a pixel apart, other
+    hypothesis windows): their weights give neither their own output nor the originals' in these
+    models, and are refused with a line saying so."""
+    name = str(ckpt["model_name"]).strip().lower()
+    backbone = name[len("costformer-"):] if name.startswith("costformer-") else name
+    prefixes = _UNOFFICIAL_PREFIXES.get(backbone, ())
+    prefixes = prefixes + tuple("backbone." + p for p in prefixes)
+    if prefixes and any(k.startswith(prefixes) for k in ckpt["model"]):
+        raise CheckpointError(f"{path}: a {ckpt['model_name']} checkpoint of costformer 0.1, whose {backbone} was not the "
+                              f"original network (keys {', '.join(_UNOFFICIAL_PREFIXES[backbone])}...): its weights cannot "
+                              f"be converted. Use published weights of the original (they load as they are), the shipped "
+                              f"ones, or train again (costformer train --init)")
 
 
 def state_mismatch(expected: dict, given: dict) -> tuple[list, list, list]:

@@ -9,35 +9,93 @@ Layouts recognised (by the file's content, never its name):
   * **PatchmatchNet TorchScript** (``checkpoints/module_*.pt``): the ``torch.jit.save`` of that
     network; its state dict and its settings (iterations, samples, ranges, interval scales, read
     from the module's attributes) are taken, nothing of it is run.
-:mod:`costformer.models.patchmatchnet` has the official module names, so a recognised state dict
-is the model's state dict; settings the tensors' shapes fix (propagation / evaluation neighbours,
-groups) are read from them, and a params file's other settings are the official evaluation
-defaults (those of the published DTU weights).
+  * **CasMVSNet** (alibaba/cascade-stereo ``train.py``: ``{"epoch", "model", "optimizer"}``) and
+    **UniMVSNet** (prstrive/UniMVSNet ``model.py``: the same and ``"lr_scheduler"``): ``"model"`` is
+    the state dict of their network class (``CascadeMVSNet(arch_mode="fpn")`` / ``MVSNet(fea_mode="fpn")``).
+    UniMVSNet's adaptive aggregation has tensors of its own (``cost_aggregation.weight_net.*``); a
+    UniMVSNet trained with ``agg_mode="variance"`` has CasMVSNet's tensors and is told apart by its
+    trainer's ``lr_scheduler`` entry (``costformer convert --model`` names it otherwise).
+The models of :mod:`costformer.models` have the official module names, so a recognised state dict
+is the model's state dict; settings the tensors' shapes fix (PatchmatchNet's propagation /
+evaluation neighbours and groups, the cascades' U-Net channels) are read from them, the others are
+the originals' defaults (those of their published DTU configurations).
 
-``costformer convert IN OUT`` writes the checkpoint (``--model costformer-patchmatchnet``: CostFormer on
-those weights, its plug-ins at their identity start).
+``costformer convert IN OUT`` writes the checkpoint (``--model costformer-<backbone>``: CostFormer
+on those weights, its plug-ins at their identity start).
 
 A file of another layout is a :class:`~costformer.checkpoint.CheckpointError` of one line naming the
 layouts expected and the first keys that match none. The checkpoint records where it came from
-(``source``: layout, file name, SHA-256, licence note).
+(``source``: layout, file name, SHA-256, the repository and its licence).
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import warnings
 import zipfile
+from typing import Callable
 
 import torch
 
 PATCHMATCHNET_LICENCE = ("PatchmatchNet (FangjinhuaWang/PatchmatchNet), MIT licence, "
                          "Copyright (c) 2020 Fangjinhua Wang; see costformer/weights/LICENSE-PatchmatchNet")
-# keys that every official PatchmatchNet state dict holds (with any settings)
-_PATCHMATCHNET_KEYS = ("feature.conv0.conv.weight", "patchmatch_3.eval_conv.weight",
-                       "patchmatch_1.evaluation.similarity_net.similarity.weight", "upsample_net.res.weight")
-EXPECTED = ("a costformer checkpoint, PatchmatchNet's published params file (a dict whose 'model' is the official "
-            "state dict: feature.*, patchmatch_1/2/3.*, upsample_net.*, optionally prefixed 'module.') or its "
-            "TorchScript module")
+PATCHMATCHNET_TRAINING = {"data": "DTU (MVSNet's training set)", "width": 640, "height": 512}  # the official training
+EXPECTED = ("a costformer checkpoint, PatchmatchNet's published params file or TorchScript module, or a CasMVSNet / "
+            "UniMVSNet training checkpoint (a dict whose 'model' is the original network's state dict, optionally "
+            "prefixed 'module.')")
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """One original network's state-dict layout: ``keys`` every such state dict holds, the model it
+    is, the settings its shapes fix, and where it comes from."""
+
+    name: str
+    model_name: str
+    keys: tuple[str, ...]
+    settings_from_state: Callable[[dict], dict]
+    repository: str
+    licence: str
+
+
+def patchmatchnet_settings_from_state(state: dict) -> dict:
+    """PatchmatchNet constructor settings that the tensors' shapes fix: ``propagate_neighbors``
+    (``propa_conv``: 2 channels a neighbour, 1 for none), ``evaluate_neighbors`` (``eval_conv``) and
+    ``groups`` (the feature-weight net's input channels), each in the official order (stage 1, 2, 3)."""
+    settings: dict[str, list] = {"propagate_neighbors": [], "evaluate_neighbors": [], "groups": []}
+    for s in (1, 2, 3):
+        p = f"patchmatch_{s}."
+        propa = state[p + "propa_conv.weight"].shape[0]
+        settings["propagate_neighbors"].append(0 if propa == 1 else propa // 2)
+        settings["evaluate_neighbors"].append(state[p + "eval_conv.weight"].shape[0] // 2)
+        settings["groups"].append(state[p + "feature_weight_net.conv0.conv.weight"].shape[1])
+    return {k: tuple(v) for k, v in settings.items()}
+
+
+def cascade_settings_from_state(state: dict) -> dict:
+    """The cascades' U-Net base channels (``regularization_channels``), from each stage's first conv."""
+    return {"regularization_channels": tuple(int(state[f"cost_regularization.{i}.conv0.conv.weight"].shape[0])
+                                             for i in range(3))}
+
+
+def unimvsnet_settings_from_state(state: dict) -> dict:
+    adaptive = any(k.startswith("cost_aggregation.weight_net.") for k in state)
+    return {**cascade_settings_from_state(state), "aggregation": "adaptive" if adaptive else "variance"}
+
+
+_CASCADE_KEYS = ("feature.conv0.0.conv.weight", "feature.out3.weight", "cost_regularization.2.prob.weight")
+LAYOUTS = (
+    Layout("PatchmatchNet", "patchmatchnet",
+           ("feature.conv0.conv.weight", "patchmatch_3.eval_conv.weight",
+            "patchmatch_1.evaluation.similarity_net.similarity.weight", "upsample_net.res.weight"),
+           patchmatchnet_settings_from_state, "FangjinhuaWang/PatchmatchNet", PATCHMATCHNET_LICENCE),
+    Layout("UniMVSNet", "unimvsnet", _CASCADE_KEYS + ("cost_aggregation.weight_net.0.w_net.0.conv.weight",),
+           unimvsnet_settings_from_state, "prstrive/UniMVSNet", "MIT licence, Copyright (c) 2022 Rui Peng"),
+    Layout("CasMVSNet", "casmvsnet", _CASCADE_KEYS, cascade_settings_from_state, "alibaba/cascade-stereo",
+           "MIT licence, Copyright (c) 2019 Alibaba"),
+)
+_BY_MODEL = {layout.model_name: layout for layout in LAYOUTS}
 
 
 def is_torchscript(path) -> bool:
@@ -64,21 +122,19 @@ def strip_prefix(state: dict, prefix: str = "module.") -> dict:
     return dict(state)
 
 
-def patchmatchnet_settings_from_state(state: dict) -> dict:
-    """PatchmatchNet constructor settings that the tensors' shapes fix: ``propagate_neighbors``
-    (``propa_conv``: 2 channels a neighbour, 1 for none), ``evaluate_neighbors`` (``eval_conv``) and
-    ``groups`` (the feature-weight net's input channels), each in the official order (stage 1, 2, 3)."""
-    settings: dict[str, list] = {"propagate_neighbors": [], "evaluate_neighbors": [], "groups": []}
-    for s in (1, 2, 3):
-        p = f"patchmatch_{s}."
-        try:
-            propa = state[p + "propa_conv.weight"].shape[0]
-            settings["propagate_neighbors"].append(0 if propa == 1 else propa // 2)
-            settings["evaluate_neighbors"].append(state[p + "eval_conv.weight"].shape[0] // 2)
-            settings["groups"].append(state[p + "feature_weight_net.conv0.conv.weight"].shape[1])
-        except (KeyError, AttributeError, IndexError):
-            return {}
-    return {k: tuple(v) for k, v in settings.items()}
+def recognise(state: dict, blob: dict | None = None, model_name: str | None = None) -> Layout | None:
+    """The layout of ``state`` (the first whose keys it holds; a CasMVSNet-shaped state dict is
+    UniMVSNet's when its file has UniMVSNet's ``lr_scheduler`` entry), or the layout of
+    ``model_name`` when given and its keys are there; None when none fits."""
+    if model_name is not None:
+        layout = _BY_MODEL.get(model_name)
+        return layout if layout is not None and all(k in state for k in layout.keys if "weight_net" not in k) else None
+    for layout in LAYOUTS:
+        if all(k in state for k in layout.keys):
+            if layout.model_name == "casmvsnet" and isinstance(blob, dict) and "lr_scheduler" in blob:
+                return _BY_MODEL["unimvsnet"]
+            return layout
+    return None
 
 
 def torchscript_patchmatchnet_settings(module) -> dict:
@@ -95,7 +151,7 @@ def torchscript_patchmatchnet_settings(module) -> dict:
     }
 
 
-def _not_recognised(path, keys) -> "Exception":
+def _not_recognised(path, keys) -> Exception:
     from .checkpoint import CheckpointError
 
     shown = ", ".join(map(str, list(keys)[:4])) or "none"
@@ -103,26 +159,38 @@ def _not_recognised(path, keys) -> "Exception":
                            f"({shown}) match none of these")
 
 
-def _fitted(path, state: dict, settings: dict, layout: str, origin: dict) -> dict:
-    """A costformer checkpoint dict of ``patchmatchnet`` with ``settings`` holding ``state``, after
+def _fitted(path, state: dict, settings: dict, layout: Layout, origin: dict) -> dict:
+    """A costformer checkpoint dict of ``layout``'s model with ``settings`` holding ``state``, after
     checking that every tensor's name and shape is the model's (else one :class:`CheckpointError`)."""
     from .checkpoint import FORMAT, VERSION, CheckpointError, _mismatch_text, state_mismatch
     from .models import build_model
-    from .models.patchmatchnet import PatchmatchNet
 
-    defaults = PatchmatchNet().config
-    config = {k: v for k, v in settings.items() if defaults.get(k) != tuple(v)}
+    with torch.device("meta"):
+        defaults = getattr(build_model(layout.model_name), "config", {})
+    config = {k: v for k, v in settings.items() if defaults.get(k) != v}
     try:
         with torch.device("meta"):
-            expected = build_model("patchmatchnet", **config).state_dict()
+            expected = build_model(layout.model_name, **config).state_dict()
     except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: a {layout} with settings costformer's PatchmatchNet cannot build ({e})") from None
+        raise CheckpointError(f"{path}: a {layout.name} checkpoint with settings costformer cannot build ({e})") from None
     mismatch = state_mismatch(expected, state)
     if any(mismatch):
-        raise CheckpointError(f"{path}: a {layout} whose tensors are not the official PatchmatchNet's "
+        raise CheckpointError(f"{path}: a {origin['layout']} whose tensors are not the original {layout.name}'s "
                               f"({_mismatch_text(*mismatch)})")
-    return {"format": FORMAT, "version": VERSION, "model_name": "patchmatchnet", "config": config,
+    return {"format": FORMAT, "version": VERSION, "model_name": layout.model_name, "config": config,
             "model": {k: state[k] for k in expected}, "source": origin}
+
+
+def _origin(path, layout: Layout, kind: str) -> dict:
+    origin = {"layout": f"{layout.model_name}-{kind}", "file": os.path.basename(path), "sha256": sha256(path),
+              "repository": layout.repository, "licence": layout.licence}
+    if layout.model_name == "patchmatchnet":
+        origin["trained_on"] = dict(PATCHMATCHNET_TRAINING)
+    return origin
+
+
+def _mapped(t, map_location):
+    return t.to(map_location) if isinstance(map_location, (str, torch.device)) else t
 
 
 def from_torchscript(path, map_location="cpu") -> dict:
@@ -138,19 +206,21 @@ def from_torchscript(path, map_location="cpu") -> dict:
         raise CheckpointError(f"{path}: a TorchScript archive torch.jit.load cannot read "
                               f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
     state = {k: _mapped(v, map_location) for k, v in module.state_dict().items()}
-    if not all(k in state for k in _PATCHMATCHNET_KEYS):
+    layout = recognise(state)
+    if layout is None or layout.model_name != "patchmatchnet":
         raise _not_recognised(path, state)
     try:
         settings = torchscript_patchmatchnet_settings(module)
     except (AttributeError, RuntimeError):
         raise CheckpointError(f"{path}: a TorchScript module with PatchmatchNet's tensors but not the official "
                               f"PatchmatchNet's settings (patchmatch_N.dilation, .patchmatch_iteration, ...)") from None
-    return _fitted(path, state, settings, "PatchmatchNet TorchScript module", _origin(path, "patchmatchnet-torchscript"))
+    return _fitted(path, state, settings, layout, _origin(path, layout, "torchscript"))
 
 
-def from_saved(path, blob) -> dict:
-    """The costformer checkpoint dict of ``blob``, what ``torch.load`` read from a published params
-    file at ``path`` (a dict with ``"model"``, or the state dict itself)."""
+def from_saved(path, blob, model_name: str | None = None) -> dict:
+    """The costformer checkpoint dict of ``blob``, what ``torch.load`` read from a published weights
+    file at ``path`` (a dict with ``"model"``, or the state dict itself); ``model_name`` picks the
+    network where the layout alone cannot tell (module doc)."""
     from .checkpoint import FORMAT, CheckpointError
 
     path = os.fspath(path)
@@ -159,37 +229,47 @@ def from_saved(path, blob) -> dict:
     if blob.get("format") == FORMAT:
         raise CheckpointError(f"{path}: a costformer checkpoint already, not a published weights file")
     state = strip_prefix(blob["model"] if isinstance(blob.get("model"), dict) else blob)
-    if not all(k in state for k in _PATCHMATCHNET_KEYS):
+    layout = recognise(state, blob, model_name)
+    if layout is None:
+        if model_name is not None:
+            raise CheckpointError(f"{path}: not a {model_name} checkpoint of the original code (its first keys: "
+                                  f"{', '.join(map(str, list(state)[:4]))})")
         raise _not_recognised(path, state)
-    origin = _origin(path, "patchmatchnet-params")
+    origin = _origin(path, layout, "params" if layout.model_name == "patchmatchnet" else "checkpoint")
     if isinstance(blob.get("epoch"), int):
         origin["epoch"] = blob["epoch"]
-    return _fitted(path, state, patchmatchnet_settings_from_state(state), "PatchmatchNet params file", origin)
+    return _fitted(path, state, layout.settings_from_state(state), layout, origin)
 
 
-PATCHMATCHNET_TRAINING = {"data": "DTU (MVSNet's training set)", "width": 640, "height": 512}  # the official training
+def read_published(path, map_location="cpu", model_name: str | None = None) -> dict:
+    """The costformer checkpoint dict of a published weights file (module doc)."""
+    if is_torchscript(path):
+        return from_torchscript(path, map_location)
+    from .checkpoint import CheckpointError
 
-
-def _origin(path, layout: str) -> dict:
-    return {"layout": layout, "file": os.path.basename(path), "sha256": sha256(path), "licence": PATCHMATCHNET_LICENCE,
-            "trained_on": dict(PATCHMATCHNET_TRAINING)}
-
-
-def _mapped(t, map_location):
-    return t.to(map_location) if isinstance(map_location, (str, torch.device)) else t
+    try:
+        blob = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"{path}: not a checkpoint costformer reads (torch.load with weights_only=True failed: "
+                              f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); expected {EXPECTED}") from None
+    return from_saved(path, blob, model_name)
 
 
 # ------------------------------------------------------------------------------- costformer convert
 def add_arguments(p) -> None:
-    p.add_argument("input", help="a published weights file: PatchmatchNet's params_*.ckpt or its TorchScript module_*.pt")
+    names = [layout.model_name for layout in LAYOUTS]
+    p.add_argument("input", help="a published weights file: PatchmatchNet's params_*.ckpt or TorchScript module_*.pt, "
+                   "or a CasMVSNet / UniMVSNet training checkpoint")
     p.add_argument("output", help="the costformer checkpoint to write (.pt)")
-    p.add_argument("--model", default="patchmatchnet", choices=["patchmatchnet", "costformer-patchmatchnet"],
-                   help="what to write: the backbone itself (default), or CostFormer on it, its RDACT / RRT at their "
-                        "identity start (REC / RER zero: it computes the backbone's output until trained)")
+    p.add_argument("--model", choices=names + [f"costformer-{n}" for n in names],
+                   help="what to write (default: the backbone the file holds): a backbone, or CostFormer on it "
+                        "(costformer-<backbone>), its RDACT / RRT at their identity start (REC / RER zero: it computes "
+                        "the backbone's output until trained); also names the backbone of a file whose layout two "
+                        "networks share (a UniMVSNet trained with agg_mode=variance, as CasMVSNet)")
     p.add_argument("--seed", type=int, default=0, help="seed of the transformers' initialisation (--model costformer-*)")
 
 
-def convert(input_path, output_path, model_name: str = "patchmatchnet", seed: int = 0) -> dict:
+def convert(input_path, output_path, model_name: str | None = None, seed: int = 0) -> dict:
     """Write ``output_path``, the costformer checkpoint of a published weights file; returns its
     ``source`` record. ``model_name`` ``costformer-<backbone>`` wraps the weights as CostFormer's
     backbone (the plug-ins seeded with ``seed``, REC / RER zero)."""
@@ -199,12 +279,12 @@ def convert(input_path, output_path, model_name: str = "patchmatchnet", seed: in
     input_path = os.fspath(input_path)
     if not os.path.isfile(input_path):
         raise CheckpointError(f"{input_path}: file not found")
-    ckpt = read_published(input_path)
+    name = model_name.strip().lower() if model_name else None
+    backbone = name[len("costformer-"):] if name and name.startswith("costformer-") else name
+    ckpt = read_published(input_path, model_name=backbone)
     if os.path.abspath(input_path) == os.path.abspath(output_path):
         raise ValueError("the output would overwrite the input: give another OUT")
-    name = model_name.strip().lower()
-    if name not in (ckpt["model_name"], "costformer-" + ckpt["model_name"]):
-        raise ValueError(f"{input_path} holds {ckpt['model_name']} weights, not {model_name}")
+    name = name or ckpt["model_name"]
     torch.manual_seed(seed)
     model = build_model(name, **ckpt["config"])
     if name.startswith("costformer-"):  # the plug-ins keep their (identity) initialisation
@@ -217,21 +297,8 @@ def convert(input_path, output_path, model_name: str = "patchmatchnet", seed: in
     return source
 
 
-def read_published(path, map_location="cpu") -> dict:
-    """The costformer checkpoint dict of a published weights file (module doc)."""
-    if is_torchscript(path):
-        return from_torchscript(path, map_location)
-    from .checkpoint import CheckpointError
-
-    try:
-        blob = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:
-        raise CheckpointError(f"{path}: not a checkpoint costformer reads (torch.load with weights_only=True failed: "
-                              f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); expected {EXPECTED}") from None
-    return from_saved(path, blob)
-
-
 def run(args) -> int:
     source = convert(args.input, args.output, args.model, args.seed)
-    print(f"wrote {args.output}: {args.model} from {source['file']} ({source['layout']}, sha256 {source['sha256'][:12]}…)")
+    print(f"wrote {args.output}: {args.model or source['layout'].split('-')[0]} from {source['file']} "
+          f"({source['layout']}, sha256 {source['sha256'][:12]}…)")
     return 0

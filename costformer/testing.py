@@ -18,3 +18,32 @@ def toy_batch(b: int = 2, n: int = 3, h: int = 64, w: int = 80, device="cpu", se
         e[:, i, 1, 3] = 0.05 * (i % 2)
     images = torch.rand(b, n, 3, h, w, generator=g)
     return tuple(t.to(device) for t in (images, k, e, torch.full((b,), 2.0), torch.full((b,), 6.0)))
+
+
+def random_state(shapes: dict, seed: int, gains: dict | None = None) -> dict:
+    """Random weights for a state dict of these ``{name: shape}`` (sorted by name, one generator):
+    convolution / linear weights N(0, 1 / fan_in), biases N(0, 0.1), batch norms' weight U(0.5, 1.5),
+    bias N(0, 0.1), running mean N(0, 0.1), running variance U(0.5, 1.5), ``num_batches_tracked`` 0;
+    ``gains`` multiplies the tensors whose names end with a key (e.g. a last layer, so that a
+    softmax is not flat). A recipe two programs can share: the official networks' fixtures are
+    made and checked with it."""
+    g = torch.Generator().manual_seed(seed)
+    gains = gains or {}
+    out = {}
+    for name in sorted(shapes):
+        shape = tuple(shapes[name])
+        leaf = name.rsplit(".", 1)[-1]
+        is_bn = ".bn." in name or name.rsplit(".", 2)[-2] == "bn"
+        if leaf == "num_batches_tracked":
+            out[name] = torch.zeros(shape, dtype=torch.long)
+        elif leaf in ("running_var",) or (is_bn and leaf == "weight"):
+            out[name] = 0.5 + torch.rand(shape, generator=g)
+        elif leaf in ("running_mean", "bias"):
+            out[name] = 0.1 * torch.randn(shape, generator=g)
+        else:
+            fan_in = max(1, int(torch.tensor(shape[1:]).prod())) if len(shape) > 1 else 1
+            out[name] = torch.randn(shape, generator=g) / fan_in**0.5
+        for suffix, gain in gains.items():
+            if name.endswith(suffix):
+                out[name] = out[name] * gain
+    return out

@@ -15,7 +15,7 @@ from costformer import cli
 from costformer.checkpoint import load_model, save_checkpoint
 from costformer.testing import toy_batch
 from costformer.models import MODEL_NAMES, RDACT, RRT, CasMVSNet, CostFormer, UniMVSNet, build_model
-from costformer.models.cascade import local_hypotheses, uniform_hypotheses, upsample_depth
+from costformer.models.cascade import half_pixel_shifted, local_hypotheses, uniform_hypotheses, zero_source_padding
 from costformer.models.unimvsnet import unification_target, unified_focal_loss, unity_regression
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -175,53 +175,49 @@ def test_stage1_hypotheses_are_uniform_over_the_range():
     assert torch.allclose(hyps[1, :, 0, 0], torch.linspace(425.0, 935.0, 48), atol=1e-3)
 
 
-def test_stage2_and_3_hypotheses_centre_on_the_previous_depth():
-    model = CasMVSNet()
+@pytest.mark.parametrize("cls", [CasMVSNet, UniMVSNet])
+def test_stage2_and_3_hypotheses_centre_on_the_previous_depth(cls):
+    """Windows of ndepth/2 · ratio · Δ each side, around the previous depth resampled as each original
+    does: CasMVSNet bilinear up to the image and down to the stage, UniMVSNet bilinear to the stage
+    (both align_corners=False)."""
+    import torch.nn.functional as F
+
+    model = cls()
     dmin, dmax = torch.tensor([2.0]), torch.tensor([6.0])
     base = 4.0 / 192
     prev = torch.full((1, 1, 4, 5), 4.0)
-    prev[..., 1, 2] = 3.0
-    hyps, step = model.hypotheses(2, prev, dmin, dmax, 8, 10)  # 32 hypotheses, ratio 2
+    hyps, step = model.hypotheses(2, prev, dmin, dmax, (16, 20), (8, 10))  # 32 hypotheses, ratio 2
     assert hyps.shape == (1, 32, 8, 10)
     half = 16 * 2 * base  # ndepth / 2 * ratio * base interval
     assert math.isclose(step.item(), 32 * 2 * base / 31, rel_tol=1e-6)
-    assert torch.allclose(hyps[0, 0, 0, 0], torch.tensor(4.0 - half)) and torch.allclose(hyps[0, -1, 0, 0], torch.tensor(4.0 + half))
-    assert torch.allclose(hyps[0, :, 2, 4], torch.linspace(3.0 - half, 3.0 + half, 32), atol=1e-5)  # fine (2, 4) = coarse (1, 2)
-    # fine (2, 5) lies halfway between coarse (1, 2) = 3 and (1, 3) = 4
-    assert torch.allclose(hyps[0, :, 2, 5], torch.linspace(3.5 - half, 3.5 + half, 32), atol=1e-5)
-    hyps3, step3 = model.hypotheses(3, torch.full((1, 1, 8, 10), 4.0), dmin, dmax, 16, 20)  # 8, ratio 1
+    assert torch.allclose(hyps[0, :, 3, 7], torch.linspace(4.0 - half, 4.0 + half, 32), atol=1e-5)
+    prev[..., 1, 2] = 3.0
+    hyps, _ = model.hypotheses(2, prev, dmin, dmax, (16, 20), (8, 10))
+    if cls is CasMVSNet:
+        centre = F.interpolate(F.interpolate(prev, size=(16, 20), mode="bilinear"), size=(8, 10), mode="bilinear")
+    else:
+        centre = F.interpolate(prev, size=(8, 10), mode="bilinear")
+    assert torch.allclose(hyps, centre - half + torch.arange(32.0).view(1, 32, 1, 1) * step, atol=1e-5)
+    hyps3, step3 = model.hypotheses(3, torch.full((1, 1, 8, 10), 4.0), dmin, dmax, (16, 20), (16, 20))  # 8, ratio 1
     assert hyps3.shape == (1, 8, 16, 20)
     assert torch.allclose(hyps3[0, :, 7, 7], torch.linspace(4.0 - 4 * base, 4.0 + 4 * base, 8), atol=1e-6)
     assert math.isclose(step3.item(), 8 * base / 7, rel_tol=1e-6)
     assert not hyps.requires_grad
 
 
-def test_hypothesis_windows_stay_positive():
-    interval = torch.tensor([(50.0 - 0.5) / 192 * 2])  # a wide range, stage 2
-    depth = torch.tensor([1.0, 20.0]).view(1, 1, 1, 2)
-    hyps, step = local_hypotheses(depth, 32, interval)
-    assert (hyps > 0).all()
-    assert torch.allclose(hyps[0, 0, 0, 0], step[0])  # slid up to one spacing above 0 ...
-    assert torch.allclose(hyps.diff(dim=1), step.view(1, 1, 1, 1).expand(1, 31, 1, 2))  # ... spacing kept
-    assert torch.allclose(hyps[0, :, 0, 1], torch.linspace(20.0 - 16 * interval.item(), 20.0 + 16 * interval.item(), 32))
-
-
-def test_hypothesis_windows_hold_the_previous_depth_of_a_wide_range():
-    """Range 0.5 to 100: one spacing (1.07 at stage 2) is above depth_min; a depth of 0.6 must stay
-    inside its window (floor min(spacing, depth_min) = 0.5)."""
-    dmin, dmax = torch.tensor([0.5]), torch.tensor([100.0])
-    for ndepth, ratio, d in ((32, 2, 0.6), (8, 1, 0.55)):
-        interval = ratio * (dmax - dmin) / 192
-        hyps, step = local_hypotheses(torch.full((1, 1, 1, 1), d), ndepth, interval, dmin)
-        assert hyps[0, 0, 0, 0].item() == pytest.approx(0.5) and hyps[0, -1, 0, 0].item() > d
-        assert torch.allclose(hyps.diff(dim=1), step.view(1, 1, 1, 1).expand(1, ndepth - 1, 1, 1))
-        old, _ = local_hypotheses(torch.full((1, 1, 1, 1), d), ndepth, interval)  # the floor of one spacing
-        assert old[0, 0, 0, 0].item() > d
+def test_hypothesis_windows_are_not_clamped_and_the_model_stays_finite():
+    """A wide range (0.5 to 50) puts stage 2's window below 0 near depth_min, as in the originals; the
+    warp samples nothing behind the camera, so the model stays finite."""
+    interval = torch.tensor([(50.0 - 0.5) / 192 * 2])
+    hyps, step = local_hypotheses(torch.tensor([1.0, 20.0]).view(1, 1, 1, 2), 32, interval)
+    assert hyps[0, 0, 0, 0] < 0 and torch.allclose(hyps.diff(dim=1), step.view(1, 1, 1, 1).expand(1, 31, 1, 2))
+    images, k, e, _, _ = scene(1, 3, 64, 64)
+    with torch.no_grad():
+        out = build_model("casmvsnet").eval()(images, k, e, torch.tensor([0.5]), torch.tensor([50.0]))
+    assert torch.isfinite(out["depth"]).all()
 
 
 def test_source_features_are_zero_in_the_padding():
-    from costformer.models.patchmatchnet import zero_source_padding
-
     feat = torch.randn(2, 3, 4, 8, 10)  # features at 1/4 of images padded to 32 x 40
     # 29 x 37: feature row 7 is image row 28 and column 9 image column 36, both in the image
     assert zero_source_padding(feat, 29, 37, 32, 40) is feat
@@ -232,19 +228,26 @@ def test_source_features_are_zero_in_the_padding():
     assert zero_source_padding(feat, 32, 40, 32, 40) is feat  # no padding: the same tensor
 
 
-def test_upsample_depth_follows_the_scaled_intrinsics():
-    """Fine pixel X sits at coarse X / 2 (K · 0.5 maps one to the other): a linear ramp stays exact."""
-    ys, xs = torch.meshgrid(torch.arange(4.0), torch.arange(5.0), indexing="ij")
-    coarse = (3.0 + 0.25 * xs - 0.5 * ys).view(1, 1, 4, 5)
-    fine = upsample_depth(coarse)
-    assert fine.shape == (1, 1, 8, 10)
-    fy, fx = torch.meshgrid(torch.arange(8.0), torch.arange(10.0), indexing="ij")
-    expected = 3.0 + 0.25 * (fx / 2).clamp(max=4) - 0.5 * (fy / 2).clamp(max=3)  # last row / column: border
-    assert torch.allclose(fine[0, 0], expected)
-    # the same as grid_sample with align_corners=True and border padding at coordinates X / 2
-    grid = torch.stack((fx / 2 / 2 - 1, fy / 2 / 1.5 - 1), -1).unsqueeze(0)
-    gs = torch.nn.functional.grid_sample(coarse, grid, mode="bilinear", padding_mode="border", align_corners=True)
-    assert torch.allclose(fine, gs, atol=1e-6)
+def test_the_half_pixel_shift_samples_where_the_originals_sample():
+    """The originals normalise x / ((W - 1) / 2) - 1 and sample with align_corners=False; our warp
+    (align_corners=True) with the shift in the source projection reads the same values."""
+    import torch.nn.functional as F
+
+    from costformer.ops import homography_warp
+    from costformer.ops.warp import source_pixel_coords
+
+    torch.manual_seed(3)
+    src = torch.randn(1, 4, 12, 16)
+    _, k, e, _, _ = scene(1, 2, 12, 16)
+    proj = torch.eye(4).repeat(1, 2, 1, 1)
+    proj[..., :3, :4] = k @ e[..., :3, :4]
+    depth = 2.0 + 4 * torch.rand(1, 5, 12, 16)
+    x, y, _ = source_pixel_coords(proj[:, 1], proj[:, 0], depth)
+    grid = torch.stack((x / 7.5 - 1, y / 5.5 - 1), -1).view(1, 5 * 12, 16, 2)
+    theirs = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=False).view(1, 4, 5, 12, 16)
+    ours = homography_warp(src, half_pixel_shifted(proj[:, 1], 12, 16), proj[:, 0], depth)
+    assert torch.allclose(ours, theirs, atol=1e-5)
+    assert not torch.allclose(homography_warp(src, proj[:, 1], proj[:, 0], depth), theirs, atol=1e-3)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -13,10 +13,10 @@ from costformer.testing import toy_batch
 EXPECTED_PAIRS = {
     "patchmatchnet": 34,  # FeatureNet 11 + 3 stages x (feature-weight, view-weight, similarity nets) 6 + Refinement 5
     "casmvsnet": 38,
-    "unimvsnet": 38,
+    "unimvsnet": 44,  # + the adaptive aggregation's weight nets, 2 a stage
     "costformer-patchmatchnet": 34,  # the plug-ins use LayerNorm only
     "costformer-casmvsnet": 38,
-    "costformer-unimvsnet": 38,
+    "costformer-unimvsnet": 44,
 }
 
 

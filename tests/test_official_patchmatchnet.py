@@ -145,7 +145,7 @@ def test_a_checkpoint_of_the_earlier_unofficial_patchmatchnet_is_refused(tmp_pat
     state = {"patchmatch.stage3.eval_conv.weight": torch.ones(1), "refinement.res.weight": torch.ones(1)}
     torch.save({"format": "costformer-checkpoint", "version": 1, "model_name": "patchmatchnet", "config": {},
                 "model": state}, tmp_path / "old.pt")
-    with pytest.raises(CheckpointError, match="not the official network.*cannot be converted"):
+    with pytest.raises(CheckpointError, match="was not the original network.*cannot be converted"):
         load_model(tmp_path / "old.pt")
 
 

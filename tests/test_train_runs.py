@@ -175,11 +175,13 @@ def test_init_fine_tunes_from_weights_and_checkpoints(tmp_path, cache, capsys):
     assert rc == 0 and "initialised 622 of 622 tensors" in stdout and "left at" not in stdout
 
     bad = tmp_path / "bad"
-    refused(train(capsys, bad, cache, "--init", os.path.join(weights, "casmvsnet.pt")), "another backbone")
+    from costformer.checkpoint import save_checkpoint
+    from costformer.models import build_model
+
+    save_checkpoint(tmp_path / "cas.pt", build_model("casmvsnet"), "casmvsnet")
+    refused(train(capsys, bad, cache, "--init", str(tmp_path / "cas.pt")), "another backbone")
     refused(train(capsys, bad, cache, "--init", os.path.join(weights, "patchmatchnet.pt"), "--model-overrides",
                   '{"groups": [4, 4, 4]}'), "other shapes")
-    from costformer.checkpoint import save_checkpoint
-
     save_checkpoint(tmp_path / "foreign.pt", torch.nn.Linear(2, 2).state_dict(), "patchmatchnet")
     refused(train(capsys, bad, cache, "--init", str(tmp_path / "foreign.pt")), "none of its 2 tensors matches")
     refused(train(capsys, bad, cache, "--init", str(tmp_path / "missing.pt")), "not found")

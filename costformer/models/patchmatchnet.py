@@ -469,46 +469,6 @@ def resize_to_network(images: torch.Tensor, intrinsics: torch.Tensor, multiple: 
     return flat.view(b, n, 3, nh, nw), k
 
 
-def pad_to_multiple(images: torch.Tensor, multiple: int) -> torch.Tensor:
-    """Replicate-pad ``[B, N, 3, H, W]`` at the bottom/right to multiples of ``multiple`` (K unchanged)."""
-    h, w = images.shape[-2:]
-    ph, pw = (-h) % multiple, (-w) % multiple
-    if ph == 0 and pw == 0:
-        return images
-    b, n = images.shape[:2]
-    flat = F.pad(images.flatten(0, 1), (0, pw, 0, ph), mode="replicate")
-    return flat.view(b, n, 3, h + ph, w + pw)
-
-
-def pyramid_features(feature_net: nn.Module, images: torch.Tensor, multiple: int):
-    """Pad ``[B, N, 3, H, W]`` to ``multiple`` and run ``feature_net`` on every view at once.
-
-    Returns ``(padded images, {stage: [B, N, C_s, h_s, w_s]})``; the source views' features are 0
-    where they lie in the padding (:func:`zero_source_padding`).
-    """
-    b, n, _, h, w = images.shape
-    padded = pad_to_multiple(images, multiple)
-    feats = feature_net(padded.flatten(0, 1))
-    hp, wp = padded.shape[-2:]
-    return padded, {s: zero_source_padding(f.view(b, n, *f.shape[1:]), h, w, hp, wp) for s, f in feats.items()}
-
-
-def zero_source_padding(feat: torch.Tensor, h: int, w: int, hp: int, wp: int) -> torch.Tensor:
-    """``[B, N, C, hs, ws]`` features of images padded from ``h x w`` to ``hp x wp`` → the same with the
-    source views (1..N−1) 0 at the rows / columns past the image (``ceil(h · hs / hp)`` on): a warp
-    that lands in the padding reads 0, as it does outside an image of a size that needs no padding
-    (the warp's zero padding), instead of the replicated border. The reference view keeps its
-    padded features (its outputs there are cropped)."""
-    hs, ws = feat.shape[-2:]
-    rows, cols = -(-h * hs // hp), -(-w * ws // wp)
-    if rows >= hs and cols >= ws or feat.shape[1] < 2:
-        return feat
-    keep = torch.zeros(1, feat.shape[1], 1, hs, ws, dtype=feat.dtype, device=feat.device)
-    keep[:, 0] = 1
-    keep[:, 1:, :, :rows, :cols] = 1
-    return feat * keep
-
-
 class PatchmatchNet(nn.Module):
     """PatchmatchNet, official-compatible, with CostFormer's plug-in hooks (empty here; see module
     docstring).

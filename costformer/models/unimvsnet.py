@@ -28,13 +28,16 @@ Decisions where UniMVSNet's code is silent, inconsistent, or differs from this i
   * BCE is computed from the logits (``q·softplus(−C) + (1 − q)·softplus(C)``, the same value as
     ``binary_cross_entropy(sigmoid(C), q)`` without its log clamp at −100) and in float32 under bf16
     autocast. The focal weights are not detached (UniMVSNet's are not either).
-  * UniMVSNet's released training config aggregates views with a learned "adaptive" weight net;
-    the representation and loss are the paper's contribution and the backbone here is the plain
-    cascade with the variance cost (``costformer.ops.variance_cost``, fused on a GPU), as issue 7 and
-    the CostFormer paper's ``UniMVSNet`` backbone describe.
+  * Views are aggregated as UniMVSNet's released DTU configuration does (``agg_mode="adaptive"``,
+    the default ``aggregation``): per source view the squared difference of the reference and the
+    warped source ``e_i`` ``[B, C, D, h, w]``, a learned weight ``w_i = weight_net(e_i)`` (two 1x1x1
+    conv-BN-ReLU, C → 1 → 1), and the cost ``Σ_i (1 + w_i) · e_i / (N − 1)``; ``aggregation="variance"``
+    takes the cascade's variance cost instead (UniMVSNet's ``agg_mode="variance"``, fused on a GPU).
+    The adaptive cost warps each source on its own (the reference warp, no fused kernel).
   * Hypothesis spacing ``Δ_s``: stage 1 ``(dmax − dmin) / (48 − 1)``, stage k > 1
-    ``n · ratio · Δ / (n − 1)`` — UniMVSNet's ``interval`` values; a window that would reach depth
-    ≤ 0 slides up with the spacing unchanged, so the target keeps its meaning.
+    ``n · ratio · Δ / (n − 1)`` — UniMVSNet's ``interval`` values. A later stage's window is built
+    around the previous depth resampled bilinearly (``align_corners=False``) to this stage's grid,
+    as UniMVSNet resamples the window itself.
 """
 from __future__ import annotations
 
@@ -44,7 +47,11 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
-from .cascade import BASE_DIVISIONS, STAGES, CascadeMVSNet, per_stage
+import torch.nn as nn
+
+from ..ops import homography_warp
+from .cascade import BASE_DIVISIONS, FEATURE_CHANNELS, STAGES, CascadeMVSNet, per_stage
+from .layers import ConvBnReLU3D
 from .casmvsnet import check_ground_truth, stage_ground_truth
 
 SIGMOID_BASE = 5.0  # UniMVSNet's S_b with b = 5
@@ -103,10 +110,39 @@ def unified_focal_loss(logits, target, q_plus, mask, gamma: float, alpha: float)
     return (bce * weight)[voxels].sum() / voxels.sum()
 
 
+class AggregationWeightNet(nn.Module):
+    """UniMVSNet's per-voxel view weight: ``[B, C, D, h, w]`` → ``[B, 1, D, h, w]`` (``w_net``: 1x1x1
+    conv-BN-ReLU C → 1, then 1 → 1; UniMVSNet's ``AggWeightNetVolume`` and its names)."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.w_net = nn.Sequential(ConvBnReLU3D(channels, 1, 1, 1, 0), ConvBnReLU3D(1, 1, 1, 1, 0))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.w_net(x)
+
+
+class AdaptiveAggregation(nn.Module):
+    """UniMVSNet's adaptive cost (module doc), one weight net per stage (``weight_net.{stage - 1}``)."""
+
+    def __init__(self):
+        super().__init__()
+        self.weight_net = nn.ModuleList(AggregationWeightNet(FEATURE_CHANNELS[s]) for s in STAGES)
+
+    def forward(self, stage: int, ref_feat, src_feats, ref_proj, src_projs, hypotheses) -> torch.Tensor:
+        ref = ref_feat.unsqueeze(2)  # [B, C, 1, h, w]
+        total = 0.0
+        for i in range(src_feats.shape[1]):
+            error = (ref - homography_warp(src_feats[:, i], src_projs[:, i], ref_proj, hypotheses)).pow(2)
+            total = total + (self.weight_net[stage - 1](error) + 1) * error
+        return total / src_feats.shape[1]
+
+
 class UniMVSNet(CascadeMVSNet):
     """UniMVSNet with CostFormer's plug-in hooks (empty here).
 
-    Args: those of :class:`~costformer.models.cascade.CascadeMVSNet`, plus ``focal_gamma``
+    Args: those of :class:`~costformer.models.cascade.CascadeMVSNet`, plus ``aggregation``
+    (``"adaptive"``, UniMVSNet's released configuration, or ``"variance"``), ``focal_gamma``
     (2, 1, 0) and ``focal_alpha`` (0.75, 0.5, 0.25), per stage coarse to fine.
     Outputs: :class:`~costformer.models.cascade.CascadeMVSNet`'s; ``logits`` hold the cost before
     the unity sigmoid.
@@ -119,14 +155,29 @@ class UniMVSNet(CascadeMVSNet):
         regularization_channels: Sequence[int] = (8, 8, 8),
         base_divisions: int = BASE_DIVISIONS,
         stage_weights: Sequence[float] = (0.5, 1.0, 2.0),
+        aggregation: str = "adaptive",
         focal_gamma: Sequence[float] = (2.0, 1.0, 0.0),
         focal_alpha: Sequence[float] = (0.75, 0.5, 0.25),
     ):
         super().__init__(ndepths, depth_interval_ratios, regularization_channels, base_divisions, stage_weights)
+        if aggregation not in ("adaptive", "variance"):
+            raise ValueError(f"aggregation must be 'adaptive' or 'variance', got {aggregation!r}")
+        self.config["aggregation"] = aggregation
+        if aggregation == "adaptive":
+            self.cost_aggregation = AdaptiveAggregation()
         self.config["focal_gamma"] = tuple(float(g) for g in focal_gamma)
         self.config["focal_alpha"] = tuple(float(a) for a in focal_alpha)
         self.focal_gamma = per_stage(self.config["focal_gamma"], "focal_gamma")
         self.focal_alpha = per_stage(self.config["focal_alpha"], "focal_alpha")
+
+    def previous_depth(self, depth, stage, image_hw, hw):
+        """UniMVSNet's way: the previous depth bilinear (``align_corners=False``) to this stage's grid."""
+        return F.interpolate(depth, size=hw, mode="bilinear", align_corners=False)
+
+    def cost_volume(self, stage, ref_feat, src_feats, ref_proj, src_projs, hypotheses):
+        if self.config["aggregation"] == "variance":
+            return super().cost_volume(stage, ref_feat, src_feats, ref_proj, src_projs, hypotheses)
+        return self.cost_aggregation(stage, ref_feat, src_feats, ref_proj, src_projs, hypotheses)
 
     def regress(self, logits, hypotheses, interval):
         depth = unity_regression(logits, hypotheses, interval)
