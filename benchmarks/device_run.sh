@@ -23,8 +23,9 @@ case "$part" in
   drop-in)
     step 240 python -m pytest -q -rf --tb=short -m gpu tests/test_official_patchmatchnet.py tests/test_graphed.py \
       > "$OUT/tests_drop_in.log" 2>&1; tail -5 "$OUT/tests_drop_in.log"
-    step 300 python benchmarks/bench_e2e.py --models patchmatchnet,costformer-patchmatchnet --train-models "" --bf16 \
-      --reps 10 --out "$OUT/e2e_drop_in_$card.json" 2>&1 | tee "$OUT/e2e_drop_in.log" | tail -40
+    step 330 python benchmarks/bench_e2e.py --models patchmatchnet,costformer-patchmatchnet --train-models "" --bf16 \
+      --variants eager,fused+fold,fused+fold/bf16 --reps 10 --out "$OUT/e2e_drop_in_$card.json" 2>&1 \
+      | tee "$OUT/e2e_drop_in.log" | grep -v "^  [a-z_/+-]* *[0-9.]*$" | tail -30
     ;;
   *) echo "unknown part $part"; exit 2 ;;
 esac
