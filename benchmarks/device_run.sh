@@ -25,7 +25,7 @@ case "$part" in
       > "$OUT/tests_drop_in.log" 2>&1; tail -5 "$OUT/tests_drop_in.log"
     step 330 python benchmarks/bench_e2e.py --models patchmatchnet,costformer-patchmatchnet --train-models "" --bf16 \
       --variants eager,fused+fold,fused+fold/bf16 --reps 10 --out "$OUT/e2e_drop_in_$card.json" 2>&1 \
-      | tee "$OUT/e2e_drop_in.log" | grep -v "^  [a-z_/+-]* *[0-9.]*$" | tail -30
+      | tee "$OUT/e2e_drop_in.log" | tail -45
     ;;
   *) echo "unknown part $part"; exit 2 ;;
 esac
