@@ -1,4 +1,4 @@
-"""Every ``COSTFORMER_*`` environment variable the package reads is in the README's switch list,
+"""Every ``COSTFORMER_*`` environment variable the package reads is in ``docs/switches.md``,
 and every one the list names is read somewhere: the documentation cannot drift from the code."""
 from __future__ import annotations
 
@@ -10,9 +10,7 @@ NAME = re.compile(r"COSTFORMER_[A-Z0-9_]*[A-Z0-9]")
 
 
 def _section() -> str:
-    text = (ROOT / "README.md").read_text()
-    start = text.index("## Environment switches")
-    return text[start:text.index("\n## ", start + 1)]
+    return (ROOT / "docs" / "switches.md").read_text()
 
 
 def _documented() -> set[str]:
@@ -40,9 +38,9 @@ def _read_in_code() -> set[str]:
 
 def test_every_variable_the_code_reads_is_documented():
     missing = sorted(_read_in_code() - _documented())
-    assert not missing, f"add these to the README's 'Environment switches': {missing}"
+    assert not missing, f"add these to docs/switches.md: {missing}"
 
 
 def test_every_documented_variable_is_read():
     stale = sorted(_documented() - _read_in_code())
-    assert not stale, f"the README lists variables no code reads: {stale}"
+    assert not stale, f"docs/switches.md lists variables no code reads: {stale}"
