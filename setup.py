@@ -35,7 +35,8 @@ setup(
     extras_require={
         "triton": ["triton>=3.0"],
         "train": ["tensorboard>=2.10"],
-        "dev": ["pytest>=7", "pytest-xdist>=3", "hypothesis>=6", "triton>=3.0", "tensorboard>=2.10"],
+        "real": ["scikit-image>=0.19"],  # ships the Middlebury motorcycle pair (costformer demo --real)
+        "dev": ["pytest>=7", "pytest-xdist>=3", "hypothesis>=6", "triton>=3.0", "tensorboard>=2.10", "scikit-image>=0.19"],
     },
     entry_points={"console_scripts": ["costformer=costformer.cli:main"]},
 )
