@@ -203,3 +203,27 @@ def test_fused_build_on_the_gpu_matches_the_official_module_on_the_gpu(tmp_path,
         rel_l2 = float((ours - depth).norm() / depth.norm())
         share = float(((ours - depth).abs() / depth <= 1e-3).float().mean())
         assert rel_l2 <= 1e-3 and share >= 0.99, (label, rel_l2, share)
+
+
+FOUNTAIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "fountain-P11"
+
+
+@pytest.mark.skipif(not (FOUNTAIN / "pair.txt").is_file(), reason=f"the fountain-P11 scene is not at {FOUNTAIN}")
+def test_a_real_scene_folder_of_jpegs_through_infer_and_fuse(tmp_path):
+    """fountain-P11 (real JPEG photographs, ground-truth cameras) shrunk to 250x167 (sides not multiples
+    of 8), 10 views a sample, through the commands with the shipped weights: a fused cloud."""
+    out = tmp_path / "fountain"
+    cli = [sys.executable, "-m", "costformer"]
+    r = subprocess.run(cli + ["infer", str(FOUNTAIN), "--checkpoint", str(SHIPPED / "patchmatchnet.pt"), "--convention",
+                              "mvsnet", "--out", str(out), "--max-size", "250", "--num-views", "10", "--no-png"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    from costformer.data.pfm import read_pfm
+
+    depth = read_pfm(out / "depth" / "00000005.pfm")
+    assert depth.shape == (167, 250) and (depth > 0).mean() > 0.99
+    r = subprocess.run(cli + ["fuse", str(FOUNTAIN), "--depth-dir", str(out / "depth"), "--out", str(out / "fused.ply")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    kept = float(r.stdout.split("% of pixels kept")[0].rsplit("(", 1)[1])
+    assert kept > 25, r.stdout  # 44.9 % at 1536x1024
