@@ -2,7 +2,7 @@
 PatchmatchNet (its published TorchScript module, run as it is) through the same fusion.
 
     python benchmarks/real_scene.py [--scene ../shared/data/fountain-P11] [--out runs/real] [--device cpu]
-        [--json benchmarks/results/real_scene_fountain-p11_<device>.json] [--png docs/images/fountain-p11.png]
+        [--json benchmarks/results/real_scene_fountain-p11_<device>.json] [--png docs/images/fountain-p11-clouds.jpg]
 
 Both run every view of the scene (5 views a sample, the images as they are, ``torch.manual_seed(0)``
 before each view); ours is ``costformer infer``'s path with the shipped ``patchmatchnet`` weights
