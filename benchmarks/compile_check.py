@@ -217,12 +217,6 @@ def configurations(kern, bench) -> list[tuple]:
                     if c <= 64:
                         cfgs.append(("_attn_block_rows_kernel", dict(rows_common, HDP=pl["hdp"], CP=_dot_pad(kern)(c, dtype),
                                                                      PREC=pl["prec"], HAS_RES=True, **tile), warps, 1))
-                    depth = win[0] > 1 and win[1] * win[2] > 1  # DA-MSA1 (the RRT's windows: no depth)
-                    if (depth or win[0] == 1) and c <= 16 and hasattr(kern, "_transformer_layer_rows_kernel"):
-                        # COSTFORMER_FUSED_LAYER: the whole layer at DA-MSA1's or the RRT's tiles
-                        cfgs.append(("_transformer_layer_rows_kernel", dict(
-                            rows_common, HDP=pl["hdp"], CP=_dot_pad(kern)(c, dtype), PREC=pl["prec"], DEPTH=depth,
-                            TWD=2 if depth else 1, HID=4 * c, HC=16, **tile), warps, 1))
             if c <= 64 and hasattr(kern, "_attn_block_kernel"):
                 pad = _dot_pad(kern)
                 cp = pad(c, dtype)

@@ -1,12 +1,18 @@
 #!/usr/bin/env bash
-# GPU checks and benchmarks on a lent machine, one part per device call (each well under 10 minutes):
+# GPU checks and benchmarks on a lent machine, one part per device call (each well under 10 minutes);
+# each part is named by what it measures:
 #   bash benchmarks/device_run.sh drop-in   # PatchmatchNet with the official weights: the GPU tests of the drop-in
-#                                           # (fused build and CUDA graphs against the official TorchScript module),
-#                                           # the CUDA-graph and model GPU tests, then bench_e2e of PatchmatchNet and
+#                                           # (fused build and CUDA graphs against the official TorchScript module,
+#                                           # CUDA-graph inference), then bench_e2e of PatchmatchNet and
 #                                           # CostFormer-PatchmatchNet beside the official module (fp32, bf16)
+#   bash benchmarks/device_run.sh tests     # every GPU test (pytest -m gpu), in three processes at once
+#   bash benchmarks/device_run.sh e2e       # bench_e2e: all six models' inference (fp32, bf16, graphs) and the
+#                                           # training step of PatchmatchNet and CostFormer-PatchmatchNet
+#   bash benchmarks/device_run.sh kernels   # the window-attention and correlation benchmarks (peers, floors, errors)
+#   bash benchmarks/device_run.sh profile   # one CostFormer-PatchmatchNet forward under the profiler (top kernels)
 # The published PatchmatchNet files live beside the checkout (../shared/peers/patchmatchnet); the device copy
 # has only the repository, so carry them: `cp -r ../shared/peers .carry/` here, `carry: [".carry"]` in the call.
-# Logs and JSON land in $OUT (8 files come back at most).
+# Logs and JSON land in $OUT (8 files come back at most); copy the JSON into benchmarks/results/.
 set -u
 part=${1:-drop-in}
 OUT=${OUT:-device-out}
@@ -27,5 +33,27 @@ case "$part" in
       --variants eager,fused+fold,fused+fold/bf16 --reps 10 --out "$OUT/e2e_drop_in_$card.json" 2>&1 \
       | tee "$OUT/e2e_drop_in.log" | tail -45
     ;;
-  *) echo "unknown part $part"; exit 2 ;;
+  tests)
+    ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_window_attention_triton.py > "$OUT/tests_attention.log" 2>&1 ) &
+    ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py tests/test_correlation_fused.py \
+      > "$OUT/tests_blocks_correlation.log" 2>&1 ) &
+    ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py tests/test_official_patchmatchnet.py \
+      tests/test_graphed.py > "$OUT/tests_models.log" 2>&1 ) &
+    wait
+    grep -hE "passed|failed|error|rc=" "$OUT"/tests_*.log
+    ;;
+  e2e)
+    step 560 python benchmarks/bench_e2e.py --bf16 --reps 10 --train-reps 5 --out "$OUT/e2e_$card.json" 2>&1 \
+      | tee "$OUT/e2e.log" | tail -60
+    ;;
+  kernels)
+    step 300 python benchmarks/bench_window_attention.py --quick --budget-s 200 --out "$OUT/window_attention_$card.json" 2>&1 \
+      | tail -40
+    step 220 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation_$card.json" 2>&1 | tail -30
+    ;;
+  profile)
+    step 120 python benchmarks/profile_model.py --model costformer-patchmatchnet --rows 40 --out "$OUT/profile_$card.txt" \
+      > /dev/null 2>&1; head -60 "$OUT/profile_$card.txt"
+    ;;
+  *) echo "unknown part $part (drop-in, tests, e2e, kernels, profile)"; exit 2 ;;
 esac

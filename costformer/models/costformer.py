@@ -90,9 +90,9 @@ class CostTransformerLayer(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """One op, :func:`~costformer.ops.transformer_layer`: one fused kernel for the layer where it
-        can be (``COSTFORMER_FUSED_LAYER``), else its sub-layers as ops, each one fused kernel where no
-        gradient is needed and the Triton attention runs, else the modules' composition exactly."""
+        """One op, :func:`~costformer.ops.transformer_layer`: its sub-layers as ops, each one fused
+        kernel where no gradient is needed and the Triton attention runs, else the modules'
+        composition exactly."""
         mlp, norm = self.mlp, self.norm2
         depth = _attention_params(self.norm_depth, self.depth_attn) if self.depth_attention else None
         return transformer_layer(x, depth, _attention_params(self.norm1, self.attn), MlpParams(

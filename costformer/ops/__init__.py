@@ -9,7 +9,7 @@
 * :func:`attention_block`, :func:`mlp_block` — a transformer layer's sub-layers around it (LayerNorm,
   projections, residual; eqs. 12–17), one fused kernel each at inference
 * :func:`transformer_layer` — a whole layer (DATL / DASTL, eqs. 12–15, or the RRT's, eq. 17) of
-  those sub-layers, one kernel for all of them where ``COSTFORMER_FUSED_LAYER`` asks for it
+  those sub-layers
 """
 from .correlation import (
     group_correlation,

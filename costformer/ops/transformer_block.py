@@ -8,8 +8,7 @@ their LayerNorms; ``norm_head`` — ``[residual +] LN(x) Wᵀ + b``: the final L
 (eqs. 6, 18), RRT's residual included, written straight into the cost's layout;
 ``patch_embed_norm`` / ``patch_norm_head`` — RDACT's two on the ``[B, G, D, H, W]`` volume itself
 (the patches as index arithmetic, the cost added in the kernel) where H and W are multiples of the patch;
-``transformer_layer`` — a whole layer of those sub-layers (DATL / DASTL, eqs. 12–15; the RRT's, eq. 17),
-one kernel for all of them where ``COSTFORMER_FUSED_LAYER`` asks for it (opt-in: no gain measured).
+``transformer_layer`` — a whole layer of those sub-layers (DATL / DASTL, eqs. 12–15; the RRT's, eq. 17).
 
 The reference is the composition the modules always computed (``F.layer_norm``, ``F.linear``,
 :func:`~costformer.ops.window_attention` through its own backend switch, ``F.linear``, ``+``),
@@ -555,140 +554,12 @@ def _layer_composition(x, depth, attn, mlp, shift_size, attention, mlp_fn) -> to
     return mlp_fn(attention(y, x, *attn[:8], attn.num_heads, attn.window_size, shift_size, attn.scale), *mlp)
 
 
-def _fused_layer_mode() -> str:
-    """``COSTFORMER_FUSED_LAYER``: "0" (the default) runs the separate sub-layer ops, "depth" the
-    one-kernel layer for the depth-aware layers only, "1" for every layer it serves (the RRT's up
-    to 16 channels too). Measured end to end (session 25, CostFormer-PatchmatchNet 1152x864,
-    graphed, fp32 / bf16 ms): H200 default 17.50 / 15.53, "depth" 17.69 / 15.65, "1" 17.40 / 15.67;
-    H100 default 18.76 / 16.46, "1" 18.69 / 16.58 — no gain beyond noise, so it stays opt-in. The
-    layer kernel holds 128-180 registers (sm_90a, compile_check.py) against the row-wise block's
-    80-116, and runs the two attentions of a tile one after the other in one program: what it
-    saves in launches and passes over the tokens it loses in occupancy."""
-    mode = os.environ.get("COSTFORMER_FUSED_LAYER", "0")
-    if mode not in ("0", "depth", "1"):
-        raise ValueError(f"COSTFORMER_FUSED_LAYER must be '0', 'depth' or '1', got {mode!r}")
-    return mode
-
-
-def _layer_reason(x, depth: Optional[AttentionParams], attn: AttentionParams, mlp: MlpParams, shift) -> Optional[str]:
-    """``None`` when the one-kernel layer serves these inputs, else why not."""
-    mode = _fused_layer_mode()
-    if mode == "0" or (mode == "depth" and depth is None):
-        return f"COSTFORMER_FUSED_LAYER={mode}"
-    params = (attn, mlp) if depth is None else (depth, attn, mlp)
-    tensors = [t for p in params for t in p if isinstance(t, torch.Tensor)]
-    reason = _fused_blocks_reason(x, *tensors, max_channels=16)
-    if reason is not None:
-        return reason
-    if x.dim() != 5 or x.dtype not in (torch.float32, torch.bfloat16, torch.float16):
-        return f"x must be a float [B, D, H, W, C], got {tuple(x.shape)} {x.dtype}"
-    c = x.shape[-1]
-    nh = attn.num_heads
-    if (depth is not None and depth.num_heads != nh) or c % nh or c // nh > 16:
-        return f"{nh} heads for {c} channels (the same for both attentions, head dim <= 16)"
-    if any(t is None for p in params[:-1] for t in (p.ln_weight, p.ln_bias)) or any(t is None for t in mlp):
-        return "missing LayerNorm affine parameters or linear biases"
-    hid = mlp.fc1_weight.shape[0]
-    if hid % 16 or hid > MAX_FUSED_HIDDEN:
-        return f"hidden size {hid} (a multiple of 16, <= {MAX_FUSED_HIDDEN})"
-    for p in params[:-1]:
-        reason = _shapes_reason(("ln_weight", p.ln_weight, (c,)), ("ln_bias", p.ln_bias, (c,)),
-                                ("qkv_weight", p.qkv_weight, (3 * c, c)), ("qkv_bias", p.qkv_bias, (3 * c,)),
-                                ("proj_weight", p.proj_weight, (c, c)), ("proj_bias", p.proj_bias, (c,)))
-        if reason is not None:
-            return reason
-    reason = _shapes_reason(("mlp ln_weight", mlp.ln_weight, (c,)), ("mlp ln_bias", mlp.ln_bias, (c,)),
-                            ("fc1_weight", mlp.fc1_weight, (hid, c)), ("fc1_bias", mlp.fc1_bias, (hid,)),
-                            ("fc2_weight", mlp.fc2_weight, (c, hid)), ("fc2_bias", mlp.fc2_bias, (c,)))
-    if reason is not None:
-        return reason
-    size = tuple(x.shape[1:4])
-    win, sh = effective_window(size, attn.window_size, shift)
-    if depth is not None:
-        twd, twh, tww = _triple(depth.window_size, "window_size")
-        if (twh, tww) != (1, 1) or tuple(depth.bias_table.shape) != (2 * twd - 1, nh):
-            return (f"DA-MSA2 window {depth.window_size} / table {tuple(depth.bias_table.shape)} "
-                    "(depth-only, [2·wd-1, NH])")
-        win2, sh2 = effective_window(size, depth.window_size, (shift[0], 0, 0))
-        if win2 != (win[0], 1, 1) or sh2 != (sh[0], 0, 0):
-            return f"DA-MSA2 window {win2} / shift {sh2} do not share DA-MSA1's depth partition {win} / {sh}"
-    _check_attention_inputs(x, x, x, attn.bias_table, nh, attn.window_size)  # the reference's errors
-    return _triton_can_run(x, x, x, attn.bias_table, nh, attn.window_size, shift)
-
-
-@torch.library.custom_op("costformer::transformer_layer", mutates_args=())
-def _transformer_layer_op(
-    x: torch.Tensor, has_depth: bool,
-    lnd_weight: torch.Tensor, lnd_bias: torch.Tensor, eps_d: float, qkvd_weight: torch.Tensor, qkvd_bias: torch.Tensor,
-    projd_weight: torch.Tensor, projd_bias: torch.Tensor, table_d: torch.Tensor, window_d: int, scale_d: float,
-    ln1_weight: torch.Tensor, ln1_bias: torch.Tensor, eps1: float, qkv_weight: torch.Tensor, qkv_bias: torch.Tensor,
-    proj_weight: torch.Tensor, proj_bias: torch.Tensor, table: torch.Tensor, window_size: list[int], scale: float,
-    ln2_weight: torch.Tensor, ln2_bias: torch.Tensor, eps2: float, fc1_weight: torch.Tensor, fc1_bias: torch.Tensor,
-    fc2_weight: torch.Tensor, fc2_bias: torch.Tensor, num_heads: int, shift_size: list[int], out_dtype: torch.dtype,
-) -> torch.Tensor:
-    """Fused layer: x channel-contiguous ``[B, D, H, W, C]``, products in the weights' dtype; the
-    DA-MSA2 operands (``*d*``) are read only with ``has_depth``."""
-    win, shift = effective_window(tuple(x.shape[1:4]), window_size, shift_size)
-    kernels = _triton_kernels(x.device.type)
-    tensors = [x, lnd_weight, lnd_bias, qkvd_weight, qkvd_bias, projd_weight, projd_bias, ln1_weight, ln1_bias,
-               qkv_weight, qkv_bias, proj_weight, proj_bias, ln2_weight, ln2_bias, fc1_weight, fc1_bias, fc2_weight,
-               fc2_bias]
-    up = _upcast_for_interpreter(kernels, qkv_weight) or _upcast_for_interpreter(kernels, x)
-    if up:
-        tensors = [t.float() for t in tensors]
-    (x, lnd_weight, lnd_bias, qkvd_weight, qkvd_bias, projd_weight, projd_bias, ln1_weight, ln1_bias, qkv_weight,
-     qkv_bias, proj_weight, proj_bias, ln2_weight, ln2_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias) = tensors
-    depth = (lnd_weight, lnd_bias, eps_d, qkvd_weight, qkvd_bias, projd_weight, projd_bias, table_d, scale_d)
-    out = kernels.transformer_layer_forward(
-        x, depth if has_depth else None,
-        (ln1_weight, ln1_bias, eps1, qkv_weight, qkv_bias, proj_weight, proj_bias, table, scale),
-        (ln2_weight, ln2_bias, eps2, fc1_weight, fc1_bias, fc2_weight, fc2_bias),
-        num_heads, list(win), list(shift), list(window_size), int(window_d), torch.float32 if up else out_dtype)
-    return out.to(out_dtype) if up else out
-
-
-@_transformer_layer_op.register_fake
-def _(x, has_depth, lnd_weight, lnd_bias, eps_d, qkvd_weight, qkvd_bias, projd_weight, projd_bias, table_d, window_d,
-      scale_d, ln1_weight, ln1_bias, eps1, qkv_weight, qkv_bias, proj_weight, proj_bias, table, window_size, scale,
-      ln2_weight, ln2_bias, eps2, fc1_weight, fc1_bias, fc2_weight, fc2_bias, num_heads, shift_size, out_dtype):
-    return x.new_empty(x.shape, dtype=out_dtype)
-
-
 def transformer_layer(x: torch.Tensor, depth: Optional[AttentionParams], attn: AttentionParams, mlp: MlpParams,
                       shift_size: Sequence[int] = (0, 0, 0)) -> torch.Tensor:
     """A transformer layer ``[B, D, H, W, C]`` → ``[B, D, H, W, C]``: DATL / DASTL with ``depth``
     (DA-MSA2's parameters; eqs. 12–15), the RRT's RT / RST without (eq. 17); shifted by
-    ``shift_size``. One fused kernel where it can be (``COSTFORMER_FUSED_LAYER``, the fused blocks'
-    conditions, up to 16 channels with head dims <= 16, a hidden size that is a multiple of 16,
-    DA-MSA2 depth-only with DA-MSA1's depth window and shift), else the sub-layer ops
-    (:func:`attention_block`, :func:`mlp_block`), each fused where it can be: the same values
-    either way, within rounding."""
-    shift_size = _triple(shift_size, "shift_size")
-    if _layer_reason(x, depth, attn, mlp, shift_size) is not None:
-        return _layer_composition(x, depth, attn, mlp, shift_size, attention_block, mlp_block)
-    c = x.shape[-1]
-    dt = _compute_dtype(x)
-    out_dtype = dt if x.dtype == dt else torch.promote_types(x.dtype, dt)
-    x = x if x.stride(-1) == 1 else x.contiguous()
-    hd = c // attn.num_heads
-
-    def weights(p: AttentionParams):
-        qkv_bias = p.qkv_bias if p.qkv_bias is not None else p.qkv_weight.new_zeros(3 * c)
-        scale = hd ** -0.5 if p.scale is None else float(p.scale)
-        return (p.ln_weight, p.ln_bias, float(p.eps), _weight_as(p.qkv_weight, dt), _weight_as(qkv_bias, dt),
-                _weight_as(p.proj_weight, dt), _weight_as(p.proj_bias, dt), p.bias_table), scale
-
-    (ln1_w, ln1_b, eps1, wqkv, bqkv, wp, bp, table), scale = weights(attn)
-    if depth is not None:
-        (lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d), scale_d = weights(depth)
-        window_d = int(_triple(depth.window_size, "window_size")[0])
-    else:  # unused by the kernel
-        (lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d), scale_d = (ln1_w, ln1_b, eps1, wqkv, bqkv, wp, bp,
-                                                                                table), scale
-        window_d = 1
-    return torch.ops.costformer.transformer_layer(
-        x, depth is not None, lnd_w, lnd_b, eps_d, wqkv_d, bqkv_d, wp_d, bp_d, table_d, window_d, scale_d,
-        ln1_w, ln1_b, eps1, wqkv, bqkv, wp, bp, table, list(_triple(attn.window_size, "window_size")), scale,
-        mlp.ln_weight, mlp.ln_bias, float(mlp.eps), _weight_as(mlp.fc1_weight, dt), _weight_as(mlp.fc1_bias, dt),
-        _weight_as(mlp.fc2_weight, dt), _weight_as(mlp.fc2_bias, dt), int(attn.num_heads), list(shift_size),
-        out_dtype)
+    ``shift_size``. Its sub-layer ops (:func:`attention_block`, :func:`mlp_block`), each one fused
+    kernel where it can be. (One kernel for the whole layer, DA-MSA2's depth windows inside
+    DA-MSA1's, was measured no faster end to end on an H100 and an H200: 128-180 registers against
+    the row-wise block's 80-116, the two attentions of a tile one after the other in one program.)"""
+    return _layer_composition(x, depth, attn, mlp, _triple(shift_size, "shift_size"), attention_block, mlp_block)

@@ -1,10 +1,10 @@
-"""``benchmarks/gpu_session.sh`` asks for nothing its scripts do not take.
+"""``benchmarks/device_run.sh`` asks for nothing its scripts do not take.
 
 Device time is scarce and a call comes rarely: a misspelt flag or a renamed test would cost the
 whole call. On the CPU, for every command line of the script (continuation lines joined):
 the shell parses it, every benchmark script and test file it names exists, every ``--flag`` it
-gives a benchmark script is in that script's ``--help``, and every pytest ``-k`` selection
-collects at least one GPU test.
+gives a benchmark script is in that script's ``--help``, and every pytest call collects at least
+one GPU test.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "benchmarks" / "gpu_session.sh"
+SCRIPT = ROOT / "benchmarks" / "device_run.sh"
 
 
 def _logical_lines() -> list[str]:
@@ -67,7 +67,7 @@ def _benchmark_invocations() -> list[tuple[str, list[str]]]:
 
 
 def test_the_script_runs_many_benchmarks():
-    assert len(_benchmark_invocations()) > 20, "too few benchmark calls found: the pattern is wrong"
+    assert len(_benchmark_invocations()) >= 5, "too few benchmark calls found: the pattern is wrong"
 
 
 def _unknown_flags(script: str, flags: list[str]) -> list[str]:
@@ -87,24 +87,17 @@ def test_a_misspelt_flag_would_be_caught():
     assert _unknown_flags("benchmarks/bench_correlation.py", ["--quick", "--quik", "--cases"]) == ["--quik"]
 
 
-def _pytest_selections() -> list[list[str]]:
-    sels = []
-    for seg in _commands("python -m pytest"):
-        args = shlex.split(seg.replace('"${', "'${").replace('}"', "}'"))
-        if "-k" in args:
-            sels.append(args)
-    return sels
+def _pytest_calls() -> list[list[str]]:
+    return [shlex.split(seg) for seg in _commands("python -m pytest")]
 
 
-@pytest.mark.parametrize("index", range(2))
-def test_every_k_selection_collects_tests(index):
-    sels = _pytest_selections()
-    assert len(sels) >= 2, "fewer -k selections than the script has: the pattern is wrong"
-    for args in sels[index::2]:
+def test_every_pytest_call_collects_gpu_tests():
+    calls = _pytest_calls()
+    assert len(calls) >= 3, "fewer pytest calls than the script has: the pattern is wrong"
+    for args in calls:
         files = [a for a in args if a.startswith("tests/")]
-        k = args[args.index("-k") + 1]
         marker = ["-m", args[args.index("-m") + 1]] if "-m" in args else []
-        run = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:xdist", *marker,
-                              "-k", k, *files], cwd=ROOT, capture_output=True, text=True, timeout=300)
+        run = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:xdist", *marker, *files],
+                             cwd=ROOT, capture_output=True, text=True, timeout=300)
         assert run.returncode == 0 and re.search(r"\b[1-9]\d*(/\d+)? tests? collected", run.stdout), \
-            (files, k, run.stdout[-1500:], run.stderr[-1500:])
+            (files, run.stdout[-1500:], run.stderr[-1500:])
