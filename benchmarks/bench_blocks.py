@@ -284,15 +284,8 @@ def main():
                     with use_backend("triton"):
                         row["err"]["mlp_fused"] = rel(mlp_block(*ma), mref)
                         row["ms"]["mlp_fused"] = bench(lambda: mlp_block(*ma))
-                        if case["shape"][-1] <= 16:  # the row-wise MLP kernel (COSTFORMER_MLP=rows), both graphed
-                            maybe_graphed = graphed if cuda else (lambda f: f)
-                            row["ms"]["mlp_fused_graph"] = bench(maybe_graphed(lambda: mlp_block(*ma)))
-                            os.environ["COSTFORMER_MLP"] = "rows"
-                            try:
-                                row["err"]["mlp_rows"] = rel(mlp_block(*ma), mref)
-                                row["ms"]["mlp_rows_graph"] = bench(maybe_graphed(lambda: mlp_block(*ma)))
-                            finally:
-                                os.environ.pop("COSTFORMER_MLP", None)
+                        maybe_graphed = graphed if cuda else (lambda f: f)
+                        row["ms"]["mlp_fused_graph"] = bench(maybe_graphed(lambda: mlp_block(*ma)))
             for k, v in row["err"].items():
                 if not math.isfinite(v):
                     raise SystemExit(f"{case['name']} {dtype}: non-finite error for {k}")
@@ -313,7 +306,7 @@ def main():
         print(f"per forward ({dtype}, time x calls, every layer shape): "
               + "  ".join(f"{k} {v:.3f}" for k, v in totals.items() if k in ("eager", "unfused", "fused", "graph",
                                                                                    "mlp_eager", "mlp_fused",
-                                                                                   "mlp_fused_graph", "mlp_rows_graph")),
+                                                                                   "mlp_fused_graph")),
               flush=True)
     if args.write_table and cuda and not args.once:
         from costformer.ops.block_launch_table import best_entries

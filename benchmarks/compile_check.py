@@ -231,8 +231,6 @@ def configurations(kern, bench) -> list[tuple]:
                 hidp = pad(hid, dtype)
                 cfgs.append(("_mlp_block_kernel", dict(C=c, CP=cp, HID=hid, HIDP=hidp, BM=32 if hidp <= 64 else 16,
                                                        PREC=pl["prec"]), 8 if hidp >= 256 else 4, 3))
-                if c <= 16 and hasattr(kern, "_mlp_rows_kernel"):  # COSTFORMER_MLP=rows
-                    cfgs.append(("_mlp_rows_kernel", dict(C=c, HID=hid, CW=kern._rows_chunk_width(c), BLOCK=128), 4, 3))
             for kname, consts, warps, stages in cfgs + _embedding_cfgs(kern, pl["prec"], dtype):
                 key = (kname, tuple(sorted(consts.items())), ptr, warps, stages)
                 if key not in seen:

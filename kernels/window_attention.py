@@ -1525,111 +1525,6 @@ def _mlp_block_kernel(x_ptr, o_ptr, lnw_ptr, lnb_ptr, w1_ptr, b1_ptr, w2_ptr, b2
     tl.store(o_ptr + off[:, None] + cc[None, :], y.to(o_ptr.dtype.element_ty), mask=valid[:, None] & (cc < C)[None, :])
 
 
-@triton.jit
-def _mlp_rows_wdot(x0, x1, x2, x3, w_ptr, C: tl.constexpr, CW: tl.constexpr):
-    """``Σ_c x[:, c] · w[c]`` over C channels held in up to four ``[rows, CW]`` chunks (fp32, ``[rows]``);
-    ``w`` one weight row, the same for every thread (a broadcast load)."""
-    NC: tl.constexpr = (C + CW - 1) // CW
-    c = tl.arange(0, CW)
-    s = tl.sum(x0 * tl.load(w_ptr + c, mask=c < C, other=0.0).to(tl.float32)[None, :], 1)
-    if NC > 1:
-        s += tl.sum(x1 * tl.load(w_ptr + CW + c, mask=CW + c < C, other=0.0).to(tl.float32)[None, :], 1)
-    if NC > 2:
-        s += tl.sum(x2 * tl.load(w_ptr + 2 * CW + c, mask=2 * CW + c < C, other=0.0).to(tl.float32)[None, :], 1)
-    if NC > 3:
-        s += tl.sum(x3 * tl.load(w_ptr + 3 * CW + c, mask=3 * CW + c < C, other=0.0).to(tl.float32)[None, :], 1)
-    return s
-
-
-@triton.jit
-def _mlp_rows_col(w_ptr, c0: tl.constexpr, j, HID: tl.constexpr, C: tl.constexpr, CW: tl.constexpr):
-    """``[1, CW]`` = ``w[c0 … c0+CW-1, j]`` of a row-major ``[C, HID]`` weight (fp32, zeros past C)."""
-    c = c0 + tl.arange(0, CW)
-    return tl.load(w_ptr + c * HID + j, mask=c < C, other=0.0).to(tl.float32)[None, :]
-
-
-@triton.jit(do_not_specialize=["M", "eps"])
-def _mlp_rows_kernel(x_ptr, o_ptr, lnw_ptr, lnb_ptr, w1_ptr, b1_ptr, w2_ptr, b2_ptr, M, eps,
-                     C: tl.constexpr, HID: tl.constexpr, CW: tl.constexpr, BLOCK: tl.constexpr):
-    """``out = x + fc2(gelu(fc1(LN(x))))`` one token row per thread (C ≤ 4·CW channels in four
-    ``[BLOCK, CW]`` chunks, a whole chunk in one thread): the hidden units one at a time on the CUDA
-    cores, ``2·HID·C`` multiply-adds a row, the weights broadcast from the cache, nothing padded to a
-    tensor-core shape (the tile kernel pads C and HID to 8 or 16 and runs three tf32 products for
-    fp32). Exact GELU; LayerNorm and the sums in fp32."""
-    NC: tl.constexpr = (C + CW - 1) // CW
-    rows = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
-    valid = rows < M
-    off = rows.to(tl.int64) * C
-    x0 = _rows_chunk(x_ptr, off, 1, valid, 0, C, CW)
-    x1 = x0
-    x2 = x0
-    x3 = x0
-    if NC > 1:
-        x1 = _rows_chunk(x_ptr, off, 1, valid, CW, C, CW)
-    if NC > 2:
-        x2 = _rows_chunk(x_ptr, off, 1, valid, 2 * CW, C, CW)
-    if NC > 3:
-        x3 = _rows_chunk(x_ptr, off, 1, valid, 3 * CW, C, CW)
-    c = tl.arange(0, CW)
-    tot = tl.sum(x0, 1)
-    if NC > 1:
-        tot += tl.sum(x1, 1)
-    if NC > 2:
-        tot += tl.sum(x2, 1)
-    if NC > 3:
-        tot += tl.sum(x3, 1)
-    mean = (tot / C)[:, None]
-    d0 = tl.where((c < C)[None, :], x0 - mean, 0.0)
-    d1 = tl.where((CW + c < C)[None, :], x1 - mean, 0.0)
-    d2 = tl.where((2 * CW + c < C)[None, :], x2 - mean, 0.0)
-    d3 = tl.where((3 * CW + c < C)[None, :], x3 - mean, 0.0)
-    sq = tl.sum(d0 * d0, 1)
-    if NC > 1:
-        sq += tl.sum(d1 * d1, 1)
-    if NC > 2:
-        sq += tl.sum(d2 * d2, 1)
-    if NC > 3:
-        sq += tl.sum(d3 * d3, 1)
-    rstd = (1.0 / tl.sqrt(sq / C + eps))[:, None]
-    n0 = d0 * rstd * _vec(lnw_ptr, 0, C, CW)[None, :] + _vec(lnb_ptr, 0, C, CW)[None, :]
-    n1 = n0
-    n2 = n0
-    n3 = n0
-    if NC > 1:
-        n1 = d1 * rstd * _vec(lnw_ptr, CW, C - CW, CW)[None, :] + _vec(lnb_ptr, CW, C - CW, CW)[None, :]
-    if NC > 2:
-        n2 = d2 * rstd * _vec(lnw_ptr, 2 * CW, C - 2 * CW, CW)[None, :] + _vec(lnb_ptr, 2 * CW, C - 2 * CW, CW)[None, :]
-    if NC > 3:
-        n3 = d3 * rstd * _vec(lnw_ptr, 3 * CW, C - 3 * CW, CW)[None, :] + _vec(lnb_ptr, 3 * CW, C - 3 * CW, CW)[None, :]
-    a0 = x0 + _vec(b2_ptr, 0, C, CW)[None, :]  # the residual and fc2's bias
-    a1 = x1
-    a2 = x2
-    a3 = x3
-    if NC > 1:
-        a1 = x1 + _vec(b2_ptr, CW, C - CW, CW)[None, :]
-    if NC > 2:
-        a2 = x2 + _vec(b2_ptr, 2 * CW, C - 2 * CW, CW)[None, :]
-    if NC > 3:
-        a3 = x3 + _vec(b2_ptr, 3 * CW, C - 3 * CW, CW)[None, :]
-    for j in range(HID):
-        hj = _mlp_rows_wdot(n0, n1, n2, n3, w1_ptr + j * C, C, CW) + tl.load(b1_ptr + j).to(tl.float32)
-        hj = (0.5 * hj * (1.0 + tl.erf(hj * 0.7071067811865476)))[:, None]
-        a0 += hj * _mlp_rows_col(w2_ptr, 0, j, HID, C, CW)
-        if NC > 1:
-            a1 += hj * _mlp_rows_col(w2_ptr, CW, j, HID, C, CW)
-        if NC > 2:
-            a2 += hj * _mlp_rows_col(w2_ptr, 2 * CW, j, HID, C, CW)
-        if NC > 3:
-            a3 += hj * _mlp_rows_col(w2_ptr, 3 * CW, j, HID, C, CW)
-    _rows_chunk_put(o_ptr, off, 1, valid, a0, 0, C, CW)
-    if NC > 1:
-        _rows_chunk_put(o_ptr, off, 1, valid, a1, CW, C, CW)
-    if NC > 2:
-        _rows_chunk_put(o_ptr, off, 1, valid, a2, 2 * CW, C, CW)
-    if NC > 3:
-        _rows_chunk_put(o_ptr, off, 1, valid, a3, 3 * CW, C, CW)
-
-
 def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias,
                             bias_table, num_heads, window, shift, table_window, scale, out_dtype, variant=()):
     """``[B, D, H, W, C]`` x (channel stride 1) → contiguous ``[B, D, H, W, C]`` of ``out_dtype``;
@@ -1692,30 +1587,12 @@ def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weig
     warps = 8 if hidp >= 256 else 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
-    if _mlp_impl(c) == "rows":
-        block = 128
-        _mlp_rows_kernel[(-(-m // block),)](
-            x, out, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, m, float(eps),
-            C=c, HID=hid, CW=_rows_chunk_width(c), BLOCK=block, num_warps=4,
-        )
-        return out
     prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if fc1_weight.dtype == torch.float32 else "tf32"
     _mlp_block_kernel[(-(-m // bm),)](
         x, out, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, m, float(eps),
         C=c, CP=_dot_pad(c, fc1_weight.dtype), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=warps,
     )
     return out
-
-
-def _mlp_impl(channels: int) -> str:
-    """``COSTFORMER_MLP``: "tiles" (the default: :func:`_mlp_block_kernel`, tensor-core products) or
-    "rows" (:func:`_mlp_rows_kernel`, one row per thread; up to 16 channels, else the tiles).
-    End to end (session 25, H100, CostFormer-PatchmatchNet 1152x864 graphed) "rows" gave 18.82 /
-    16.64 ms (fp32 / bf16) against the tiles' 18.89 / 16.44: no gain, so the tiles stay."""
-    impl = os.environ.get("COSTFORMER_MLP", "tiles")
-    if impl not in ("tiles", "rows"):
-        raise ValueError(f"COSTFORMER_MLP must be 'tiles' or 'rows', got {impl!r}")
-    return impl if channels <= 16 else "tiles"
 
 
 # the pixel and channel strides are specialised (a stride of 1 becomes a constant), so that with the

@@ -345,14 +345,9 @@ def test_fused_blocks_check_the_shapes_as_the_reference_does(interpret_triton):
     assert tb_mod._shapes_reason(("w", torch.ones(2, 3), (3, 2))) == "w is (2, 3), expected (3, 2)"
 
 
-@pytest.mark.parametrize("impl,shape", [("tiles", (2, 3, 5, 7, 8)), ("tiles", (1, 1, 6, 9, 64)), ("tiles", (3, 11, 4)),
-                                        ("rows", (2, 3, 5, 7, 4)), ("rows", (1, 2, 3, 5, 8)), ("rows", (3, 11, 16)),
-                                        ("rows", (2, 5, 3)), ("rows", (1, 7, 32))])
-def test_mlp_block_matches_reference(interpret_triton, monkeypatch, impl, shape):
-    """The fused MLP block against the reference: the tile kernel, and ``COSTFORMER_MLP=rows`` (one
-    token row per thread on the CUDA cores; C 3, 4, 8, 16, hidden 4·C; C = 32 falls back to the tiles).
-    A bad ``COSTFORMER_MLP`` is refused by the kernels' launcher, so the fused path ran."""
-    monkeypatch.setenv("COSTFORMER_MLP", impl)
+@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 8), (1, 1, 6, 9, 64), (3, 11, 4), (2, 5, 3)])
+def test_mlp_block_matches_reference(interpret_triton, shape):
+    """The fused MLP block (one tile kernel, tensor-core products) against the reference."""
     torch.manual_seed(21)
     _, mlp_p = block_params(shape[-1], 1, (1, 1, 1))
     x = torch.randn(shape)
@@ -360,9 +355,6 @@ def test_mlp_block_matches_reference(interpret_triton, monkeypatch, impl, shape)
         out = run_mlp(mlp_block, x, mlp_p)
     ref = run_mlp(mlp_block_reference, x, mlp_p)
     assert out.shape == ref.shape and rel(out, ref) < 2e-6
-    monkeypatch.setenv("COSTFORMER_MLP", "fast")
-    with torch.no_grad(), use_backend("triton"), pytest.raises(ValueError, match="COSTFORMER_MLP"):
-        run_mlp(mlp_block, x, mlp_p)
 
 
 def test_non_contiguous_inputs(interpret_triton):
@@ -624,9 +616,9 @@ def test_gpu_block_launch_table_changes_the_launch_only(tmp_path, monkeypatch):
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
-def test_gpu_patch_embed_head_and_mlp_rows(dtype, monkeypatch):
+def test_gpu_patch_embed_head_and_mlp(dtype):
     """RDACT's patch embedding and REC on the volume at PatchmatchNet's stage-3 and stage-1 volumes
-    (1152x864), and the row-wise MLP at E = 4, 8 and 16, against the fp32 reference (bf16: autocast)."""
+    (1152x864), and the MLP block at E = 4, 8 and 16, against the fp32 reference (bf16: autocast)."""
     from costformer.ops.transformer_block import (
         patch_embed_norm, patch_embed_norm_reference, patch_norm_head, patch_norm_head_reference)
 
@@ -648,7 +640,6 @@ def test_gpu_patch_embed_head_and_mlp_rows(dtype, monkeypatch):
             tokens = patch_embed_norm(cost, we, be, lw, lb, 1e-5, (4, 4))
             out = patch_norm_head(ref_tokens, lw, lb, 1e-5, wr, br, cost, (4, 4))
         assert rel(tokens, ref_tokens) < tol and rel(out - cost, ref - cost) < tol, (g, d, h, w)
-    monkeypatch.setenv("COSTFORMER_MLP", "rows")
     for shape in ((1, 8, 108, 144, 4), (1, 48, 27, 36, 8), (1, 1, 216, 288, 16)):
         _, mlp_p = block_params(shape[-1], 1, (1, 1, 1), device="cuda")
         x = torch.randn(shape, device="cuda")
@@ -656,6 +647,3 @@ def test_gpu_patch_embed_head_and_mlp_rows(dtype, monkeypatch):
         with torch.no_grad(), use_backend("auto"), torch.autocast("cuda", torch.bfloat16, enabled=dtype == torch.bfloat16):
             out = run_mlp(mlp_block, x, mlp_p)
         assert rel(out - x, ref - x) < tol, shape
-    monkeypatch.setenv("COSTFORMER_MLP", "fast")  # the kernels' launcher read the choice: the fused path ran
-    with torch.no_grad(), use_backend("auto"), pytest.raises(ValueError, match="COSTFORMER_MLP"):
-        run_mlp(mlp_block, x, mlp_p)
