@@ -63,8 +63,6 @@ BLOCK_VARIANTS = [
     # {"block_warps": 8, "block_bm": 64} faulted at RDACT stage 1 (runs 5 and 6): the launcher refuses it
     # the row-wise block (one query per thread, CUDA cores; the eleventh session)
     {"block": "rows"},
-    {"block": "rows", "rows_pack": 1},  # G windows of N rows end to end (2x7x7: 5 in 512 rows)
-    {"block": "rows", "rows_pack": 1, "rows_maxnreg": 64},
     {"block": "rows", "rows_per_sm": 4},
     {"block": "rows", "rows_per_sm": 16},
     {"block": "rows", "rows_block": 256, "rows_warps": 8},

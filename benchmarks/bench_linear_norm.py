@@ -2,14 +2,12 @@
 
 One inference forward of the model records every call of the two ops (shapes, strides, weights,
 residual); each distinct call is then replayed: the eager reference (``F.linear`` + ``F.layer_norm``),
-``torch.compile`` of it, the fused kernel (``LAUNCHES``) with its default launch and with other rows
-per program and grids: flat (one program per ``BM`` rows of ``B·P``) or per batch entry
-(``COSTFORMER_LN_GRID=batch``: programs over one batch entry's pixels, so that a pixel-contiguous
-operand, RRT's ``[B, D, H·W]`` cost read as ``[B, H·W, D]``, is read and written along its
-contiguous axis; the default since session 25, with 64 rows), the memory floor (x read, out
-written, residual read, at the card's measured copy bandwidth) and the error against the
-reference on the recorded inputs (a zero-initialised REC / RER weight replaced by a random one). In session 24's profile (H100, fp32) these launches took
-0.98 ms of CostFormer-PatchmatchNet's 3.5 ms over PatchmatchNet.
+``torch.compile`` of it (``--compile``), the fused kernel with the package's launch (64 rows a
+program, 32 for the patch head; programs over each batch entry's pixels, so that a
+pixel-contiguous operand, RRT's ``[B, D, H·W]`` cost read as ``[B, H·W, D]``, is read and written
+along its contiguous axis), the memory floor (x read, out written, residual read, at the card's
+measured copy bandwidth) and the error against the reference on the recorded inputs (a
+zero-initialised REC / RER weight replaced by a random one).
 
     python benchmarks/bench_linear_norm.py --out benchmarks/results/linear_norm_<card>.json
     python benchmarks/bench_linear_norm.py --device cpu --height 64 --width 80   # smoke run (interpreter)
@@ -101,17 +99,6 @@ def floor_bytes(call) -> int:
     out_elems = x.numel() // weight.shape[1] * weight.shape[0]
     res = _residual(call)
     return x.numel() * x.element_size() + out_elems * 4 + (res.numel() * res.element_size() if res is not None else 0)
-
-
-# the fused launches timed: the grid (COSTFORMER_LN_GRID), rows per program and warps
-# ("default": the package's launch, session 25's measured one; "flat_bm32": the launch before it)
-LAUNCHES = [
-    ("default", {}),
-    ("flat_bm32", {"COSTFORMER_LN_GRID": "flat", "COSTFORMER_LN_BM": "32"}),
-    ("batch_bm32", {"COSTFORMER_LN_GRID": "batch", "COSTFORMER_LN_BM": "32"}),
-    ("batch_bm128_w8", {"COSTFORMER_LN_GRID": "batch", "COSTFORMER_LN_BM": "128", "COSTFORMER_LN_WARPS": "8"}),
-    ("flat_bm64", {"COSTFORMER_LN_GRID": "flat", "COSTFORMER_LN_BM": "64"}),
-]
 
 
 def _reason(tb, op, a, res):
@@ -206,22 +193,12 @@ def main() -> int:
                 with torch.no_grad(), torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
                     return comp(*a, **kw)
             row["ms"]["compile"] = bench(run_compiled)
-        # the interpreter ignores rows and warps; the patch ops have one grid (COSTFORMER_LN_GRID does not
-        # apply: their "batch" columns time the same launch), so the per-forward sums compare like for like
-        for label, env in LAUNCHES if cuda else LAUNCHES[:2]:
-            os.environ.update(env)
-
-            def run_fused():
-                with torch.no_grad(), use_backend(backend), torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
-                    return fused[call["op"]](*a, **kw)
-            try:
-                out = run_fused()
-                row["err"][label] = ((out.float() - ref.float()).norm() / ref.float().norm().clamp_min(1e-30)).item()
-                row["ms"][label] = bench(run_fused)
-            except Exception as e:  # noqa: BLE001 - a launch that fails (registers, shared memory) is reported
-                row["ms"][label] = f"FAILED {e!r}"[:200]
-            for key in env:
-                os.environ.pop(key, None)
+        def run_fused():
+            with torch.no_grad(), use_backend(backend), torch.autocast(dev.type, torch.bfloat16, enabled=args.bf16):
+                return fused[call["op"]](*a, **kw)
+        out = run_fused()
+        row["err"]["fused"] = ((out.float() - ref.float()).norm() / ref.float().norm().clamp_min(1e-30)).item()
+        row["ms"]["fused"] = bench(run_fused)
         for k, v in row["ms"].items():
             if isinstance(v, float):
                 totals[k] = totals.get(k, 0.0) + v * call["count"]

@@ -45,12 +45,6 @@ if str(ROOT / "benchmarks") not in sys.path:
 from run_info import run_metadata  # noqa: E402
 
 
-# (case, dtype) that faulted on the GPU: a fault poisons the CUDA context and loses every later case,
-# so they are skipped unless asked (benchmarks/check_wa_case.py runs one in isolation). Run 3's
-# (rdact_s3_D48/damsa1_shift, bf16) ran clean in run 4 with the rewritten backward.
-KNOWN_FAULTS: set = set()
-
-
 def _ceil(a, b):
     return -(-a // b)
 
@@ -205,9 +199,8 @@ def flex_attention_fn(case, dtype):
 SWEEP_CASES = "infer1152x864/rdact_s1_D8/damsa1_shift,infer1152x864/rrt_s3_D32_E64_shift"
 
 
-ROWS_VARIANTS = [dict(fwd="rows"), dict(fwd="rows", rows_pack=1), dict(fwd="rows", rows_per_sm=4),
-                 dict(fwd="rows", rows_per_sm=16), dict(fwd="rows", bias="dense"),
-                 dict(fwd="rows", rows_pack=1, rows_maxnreg=64), dict(fwd="rows", rows_pack=1, rows_warps=8)]
+ROWS_VARIANTS = [dict(fwd="rows"), dict(fwd="rows", rows_per_sm=4), dict(fwd="rows", rows_per_sm=16),
+                 dict(fwd="rows", rows_maxnreg=64)]
 ROWS_BWD_VARIANTS = [dict(bwd="rows"), dict(bwd="rows", bias="dense")]
 
 
@@ -296,7 +289,6 @@ def main():
     ap.add_argument("--sweep", action="store_true", help="time kernel variants (query chunk, warps) first")
     ap.add_argument("--only", default="", help="comma-separated case names, run in this order (default: all)")
     ap.add_argument("--sweep-only", action="store_true", help="only the variant sweep")
-    ap.add_argument("--include-faults", action="store_true", help="also run the cases of KNOWN_FAULTS")
     ap.add_argument("--sweep-cases", default=SWEEP_CASES, help="comma-separated case names of the sweep")
     ap.add_argument("--sweep-fwd-only", action="store_true", help="the sweep's forward variants only")
     ap.add_argument("--sweep-rows-only", action="store_true", help="the sweep's row-wise forward and backward variants only")
@@ -493,11 +485,6 @@ def main():
 
     for case in cases:
         for dtype in dtypes:
-            if (case["name"], str(dtype)) in KNOWN_FAULTS and not args.include_faults:
-                print(f"{case['name']} {dtype}: skipped (run 3's illegal memory access; --include-faults runs it)", flush=True)
-                result["cases"].append(dict(name=case["name"], dtype=str(dtype).replace("torch.", ""),
-                                            error="skipped: run 3's illegal memory access (--include-faults)"))
-                continue
             try:
                 run_case(case, dtype)
             except Exception as e:  # one failing case must not lose the others

@@ -206,11 +206,6 @@ def configurations(kern, bench) -> list[tuple]:
                 rows_common.pop("HDP", None)
                 rows_common.pop("PREC", None)
                 tiles = [(dict(RS=pl["n_pad"], BLOCK=pl["rows_g"] * pl["n_pad"]), pl["rows_warps"])]
-                if hasattr(kern, "_rows_packing"):  # packed tiles (rows_pack): G windows of N rows end to end
-                    rs, g = kern._rows_packing(pl["n"], kern._ROWS_PACKED)
-                    block = kern._next_pow2(g * rs)
-                    if (rs, block) != (pl["n_pad"], pl["rows_g"] * pl["n_pad"]):
-                        tiles.append((dict(G=g, RS=rs, BLOCK=block), max(1, min(16, block // 32))))
                 cfgs.append(("_bwd_rows_kernel", dict(rows_common, CP=kern._next_pow2(c), DBIAS=True), pl["rows_warps"], 1))
                 for tile, warps in tiles:
                     cfgs.append(("_fwd_rows_kernel", dict(rows_common, CP=kern._next_pow2(c), **tile), warps, 1))

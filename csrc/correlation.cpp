@@ -75,13 +75,10 @@ void corr_forward(const at::Tensor& ref, const at::Tensor& src, const at::Tensor
     check(*weights, "view_weights", ref, false);
     w = weights->data_ptr<float>();
   }
-  TORCH_CHECK(all_groups >= 0 && all_groups <= 2, "costformer cuda correlation: all_groups must be 0, 1 or 2");
-  // all_groups 2: channels-last sources [B, V, Hs, Ws, C]; else [B, V, C, Hs, Ws]
-  const bool scl = all_groups == 2;
-  TORCH_CHECK(src.dim() == 5 && src.size(scl ? 4 : 2) == ref.size(1),
-              "costformer cuda correlation: src_feats must be ", scl ? "[B, V, Hs, Ws, C]" : "[B, V, C, Hs, Ws]",
-              " with ref_feat's C");
-  const int64_t hs = src.size(scl ? 2 : 3), ws = src.size(scl ? 3 : 4);
+  TORCH_CHECK(all_groups == 0 || all_groups == 1, "costformer cuda correlation: all_groups must be 0 or 1");
+  TORCH_CHECK(src.dim() == 5 && src.size(2) == ref.size(1),
+              "costformer cuda correlation: src_feats must be [B, V, C, Hs, Ws] with ref_feat's C");
+  const int64_t hs = src.size(3), ws = src.size(4);
   check_geometry(proj, hs, ws);
   check_rc(costformer::corr_forward(dtype_code(ref), ref.data_ptr(), src.data_ptr(), proj.data_ptr<float>(),
                                     depth.data_ptr<float>(), w, out.data_ptr(), ref.size(0), ref.size(1),

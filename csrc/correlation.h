@@ -21,8 +21,7 @@ namespace costformer {
 // dtype codes: 0 = float32, 1 = bfloat16, 2 = float16
 // all_groups: 1: one thread computes the groups of an output pixel and hypothesis, 4 at a time
 // (a view's projection G / 4 times instead of G), where an instance exists (C / G of 4 or 8); else
-// one thread per group. 2: the same kernel on channels-last sources, src [B,V,Hs,Ws,C] (16-byte
-// aligned; C / G of 4 or 8, else cudaErrorInvalidValue). 0: one thread per group.
+// one thread per group. 0: one thread per group.
 int corr_forward(int dtype, const void* ref, const void* src, const float* proj, const float* depth,
                  const float* weights, void* out, int B, int C, int H, int W, int Hs, int Ws, int D,
                  int V, int G, int all_groups, void* stream);

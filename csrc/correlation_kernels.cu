@@ -30,46 +30,6 @@ __device__ __forceinline__ void st(float* p, float v) { *p = v; }
 __device__ __forceinline__ void st(__nv_bfloat16* p, float v) { *p = __float2bfloat16(v); }
 __device__ __forceinline__ void st(__half* p, float v) { *p = __float2half(v); }
 
-// kN consecutive feature values from p, as float32, in vector loads of kN·sizeof(T) bytes (at
-// most 16: float32 takes kN / 4 of them); p aligned to that size, kN of 4 or 8.
-template <int kN>
-__device__ __forceinline__ void ld_vec(const float* __restrict__ p, float (&o)[kN]) {
-#pragma unroll
-  for (int i = 0; i < kN; i += 4) {
-    const float4 q = __ldg(reinterpret_cast<const float4*>(p + i));
-    o[i] = q.x;
-    o[i + 1] = q.y;
-    o[i + 2] = q.z;
-    o[i + 3] = q.w;
-  }
-}
-
-__device__ __forceinline__ float2 to_float2(__nv_bfloat162 h) { return __bfloat1622float2(h); }
-__device__ __forceinline__ float2 to_float2(__half2 h) { return __half22float2(h); }
-
-template <typename H2, int kN>
-__device__ __forceinline__ void ld_vec16(const void* __restrict__ p, float (&o)[kN]) {
-  static_assert(kN == 4 || kN == 8, "4 or 8 16-bit values");
-  using Vec = std::conditional_t<kN == 4, uint2, uint4>;  // 8 or 16 bytes
-  const Vec q = __ldg(reinterpret_cast<const Vec*>(p));
-  const H2* h = reinterpret_cast<const H2*>(&q);
-#pragma unroll
-  for (int i = 0; i < kN / 2; ++i) {
-    const float2 f = to_float2(h[i]);
-    o[2 * i] = f.x;
-    o[2 * i + 1] = f.y;
-  }
-}
-
-template <int kN>
-__device__ __forceinline__ void ld_vec(const __nv_bfloat16* __restrict__ p, float (&o)[kN]) {
-  ld_vec16<__nv_bfloat162, kN>(p, o);
-}
-template <int kN>
-__device__ __forceinline__ void ld_vec(const __half* __restrict__ p, float (&o)[kN]) {
-  ld_vec16<__half2, kN>(p, o);
-}
-
 // p, held in registers as it is: ptxas otherwise splits a loop-invariant pointer back into
 // its kernel-argument base and a 64-bit index and adds them again at every load (the backward's
 // bilinear samples: 5 instructions a load). Read-only pointers only: the loads through it are
@@ -249,12 +209,10 @@ __global__ void __launch_bounds__(kThreads, 1) corr_fwd_kernel(
 // The same output with the groups of a pixel and hypothesis in one thread, kGB groups per pass
 // (registers: kGB·kCpg reference channels stay live over the views): a view's projection and
 // corner weights are computed once per pass, G / kGB times, where the kernel above computes them
-// G times, and the pass's kGB dot products are independent work for the thread. SCL: the source
-// features are channels-last, [B, V, Hs, Ws, C], and a corner's kCpg channels of a group are one
-// or two 16-byte loads (8 bytes for 4 16-bit values) instead of kCpg scalar ones.
+// G times, and the pass's kGB dot products are independent work for the thread.
 // (A minimum of one block per SM in the launch bounds, as every kernel here has: without it ptxas
 // held some instances at 64-128 registers and spilled; with it, 94-158 and no spill.)
-template <typename T, bool WEIGHTED, bool SCL, int kCpg, int kGB>
+template <typename T, bool WEIGHTED, int kCpg, int kGB>
 __global__ void __launch_bounds__(kThreads, 1) corr_fwd_allg_kernel(
     const T* __restrict__ ref, const T* __restrict__ src, const float* __restrict__ proj,
     const float* __restrict__ depth, const float* __restrict__ weights, T* __restrict__ out,
@@ -280,10 +238,9 @@ __global__ void __launch_bounds__(kThreads, 1) corr_fwd_allg_kernel(
       for (int k = 0; k < kCpg; ++k) r[j * kCpg + k] = g0 + j < G ? ld(refp + (j * kCpg + k) * HW) : 0.f;
     }
     float wsum = 0.f;
-    // per view (SCL: channel g0·kCpg of source pixel 0, else the pass's first channel plane)
+    // per view: the pass's first channel plane
     const float* pv = proj + (long long)b * V * 12;
-    const T* sv = src + (SCL ? (long long)b * V * HWs * C + (long long)g0 * kCpg
-                             : ((long long)b * V * C + (long long)g0 * kCpg) * HWs);
+    const T* sv = src + ((long long)b * V * C + (long long)g0 * kCpg) * HWs;
     for (int v = 0; v < V; ++v, pv += 12, sv += C * HWs) {
       float P[12];
       load_proj(pv, P);
@@ -291,42 +248,14 @@ __global__ void __launch_bounds__(kThreads, 1) corr_fwd_allg_kernel(
       const float wv = WEIGHTED ? __ldg(weights + ((long long)b * V + v) * HW + p) : 1.f;
       wsum += wv;
       if (!cr.any) continue;
-      if constexpr (SCL) {
-        // the four corner pixels' channel g0·kCpg; group j of the pass at + j·kCpg
-        const T* c00 = in_registers(sv + (long long)cr.i00 * C);
-        const T* c10 = c00 + Ws * C;
-        const T* cp[4] = {c00, c00 + C, c10, c10 + C};
+      const T* sp = in_registers(sv);
 #pragma unroll
-        for (int j = 0; j < kGB; ++j) {
-          if (g0 + j < G) {
-            float smp[kCpg];
+      for (int j = 0; j < kGB; ++j) {
+        if (g0 + j < G) {
+          float dot = 0.f;
 #pragma unroll
-            for (int k = 0; k < kCpg; ++k) smp[k] = 0.f;
-#pragma unroll
-            for (int m = 0; m < 4; ++m) {
-              if (cr.m[m]) {
-                float f[kCpg];
-                ld_vec<kCpg>(cp[m] + j * kCpg, f);
-#pragma unroll
-                for (int k = 0; k < kCpg; ++k) smp[k] += cr.w[m] * f[k];
-              }
-            }
-            float dot = 0.f;
-#pragma unroll
-            for (int k = 0; k < kCpg; ++k) dot += r[j * kCpg + k] * smp[k];
-            acc[j] += wv * dot * inv_cpg;
-          }
-        }
-      } else {
-        const T* sp = in_registers(sv);
-#pragma unroll
-        for (int j = 0; j < kGB; ++j) {
-          if (g0 + j < G) {
-            float dot = 0.f;
-#pragma unroll
-            for (int k = 0; k < kCpg; ++k) dot += r[j * kCpg + k] * sample(sp, cr, (j * kCpg + k) * HWs32);
-            acc[j] += wv * dot * inv_cpg;
-          }
+          for (int k = 0; k < kCpg; ++k) dot += r[j * kCpg + k] * sample(sp, cr, (j * kCpg + k) * HWs32);
+          acc[j] += wv * dot * inv_cpg;
         }
       }
     }
@@ -608,17 +537,17 @@ void launch_corr_bwd(int cpg, dim3 grid, cudaStream_t s, Args... args) {
 }
 
 // The all-groups forward where it has an instance (C / G of 4 or 8: 4 groups per pass).
-template <typename T, bool WEIGHTED, bool SCL>
+template <typename T, bool WEIGHTED>
 bool launch_corr_fwd_allg(cudaStream_t s, const T* ref, const T* src, const float* proj,
                           const float* depth, const float* weights, T* out, int B, int C, int H,
                           int W, int Hs, int Ws, int D, int V, int G) {
   const int cpg = C / G;
   const unsigned grid = blocks((long long)B * D * H * W);
   if (cpg == 4)
-    launch(corr_fwd_allg_kernel<T, WEIGHTED, SCL, 4, 4>, grid, s, ref, src, proj, depth, weights, out, B, C, H, W,
+    launch(corr_fwd_allg_kernel<T, WEIGHTED, 4, 4>, grid, s, ref, src, proj, depth, weights, out, B, C, H, W,
            Hs, Ws, D, V, G);
   else if (cpg == 8)
-    launch(corr_fwd_allg_kernel<T, WEIGHTED, SCL, 8, 4>, grid, s, ref, src, proj, depth, weights, out, B, C, H, W,
+    launch(corr_fwd_allg_kernel<T, WEIGHTED, 8, 4>, grid, s, ref, src, proj, depth, weights, out, B, C, H, W,
            Hs, Ws, D, V, G);
   else
     return false;
@@ -634,11 +563,8 @@ int corr_forward_t(const void* ref, const void* src, const float* proj, const fl
   if (all_groups) {
 #define COSTFORMER_ALLG_ARGS \
   s, (const T*)ref, (const T*)src, proj, depth, weights, (T*)out, B, C, H, W, Hs, Ws, D, V, G
-    const bool scl = all_groups == 2;
-    const bool done = weights ? (scl ? launch_corr_fwd_allg<T, true, true>(COSTFORMER_ALLG_ARGS)
-                                     : launch_corr_fwd_allg<T, true, false>(COSTFORMER_ALLG_ARGS))
-                              : (scl ? launch_corr_fwd_allg<T, false, true>(COSTFORMER_ALLG_ARGS)
-                                     : launch_corr_fwd_allg<T, false, false>(COSTFORMER_ALLG_ARGS));
+    const bool done = weights ? launch_corr_fwd_allg<T, true>(COSTFORMER_ALLG_ARGS)
+                              : launch_corr_fwd_allg<T, false>(COSTFORMER_ALLG_ARGS);
 #undef COSTFORMER_ALLG_ARGS
     if (done) return (int)cudaGetLastError();
   }
@@ -713,11 +639,8 @@ int var_backward_t(const void* gout, const void* ref, const void* src, const flo
 int corr_forward(int dtype, const void* ref, const void* src, const float* proj, const float* depth,
                  const float* weights, void* out, int B, int C, int H, int W, int Hs, int Ws, int D,
                  int V, int G, int all_groups, void* stream) {
-  if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup || all_groups < 0 || all_groups > 2 ||
+  if (G <= 0 || C % G || C / G > kMaxChannelsPerGroup || all_groups < 0 || all_groups > 1 ||
       bad_geometry(proj, Hs, Ws))
-    return (int)cudaErrorInvalidValue;
-  // channels-last sources have only the all-groups kernel: C / G of 4 or 8, 16-byte aligned
-  if (all_groups == 2 && ((C / G != 4 && C / G != 8) || reinterpret_cast<uintptr_t>(src) % 16))
     return (int)cudaErrorInvalidValue;
   COSTFORMER_DISPATCH(dtype, corr_forward_t, ref, src, proj, depth, weights, out, B, C, H, W, Hs,
                       Ws, D, V, G, all_groups, (cudaStream_t)stream)

@@ -44,8 +44,9 @@ No atomics anywhere.
 Padded queries (and tile rows past ``N``) attend to nothing and are never written.
 Shapes: ``N = wd·wh·ww ≤ 128`` tokens per (shrunken) window, padded to ``N_PAD`` (power of 2).
 
-Row-wise kernels (``fwd="rows"``, ``bwd="rows"``, ``block="rows"``; ``COSTFORMER_WA_FWD`` /
-``_BWD`` / ``_BLOCK``; head dims up to 16, else the tile kernels): one query row per thread and
+Row-wise kernels (variant ``fwd="rows"``, ``bwd="rows"``, ``block="rows"``, which
+``costformer/ops/launch_defaults.py`` picks per window shape; head dims up to 16, else the tile
+kernels): one query row per thread and
 the window's keys walked one at a time on the CUDA cores, from a program-private scratch copy of
 the tile's keys and values (persistent programs, barriers between the copy and the walk). No
 tensor-core tile, no padding of the keys to ``N_PAD`` or of the head dim to a dot's K, no shuffles
@@ -55,7 +56,7 @@ per key and warp of 32 queries, at 52-72 registers, against the tile forward's 1
 (``compile_check.py --sass``; ``benchmarks/results/compile_check_sm90a_rows.json``).
 The backward: a queries' pass (the row's ``lse`` and ``δ`` online, then dq) and a keys' pass
 (dk, dv, and the bias gradient added into a program-private partial that each element's thread
-owns, so no atomics). Timing pending: the defaults stay the tile kernels until a GPU says.
+owns, so no atomics).
 """
 from __future__ import annotations
 
@@ -68,6 +69,9 @@ import triton.language as tl
 
 MAX_TOKENS = 128
 _MIN_BLOCK = 32
+# fp32 products on the tensor cores: "tf32x3" (three tf32 products: fp32 accuracy); the variant key
+# ``fp32`` takes "tf32" or "ieee" for comparisons
+FP32_PRECISION = "tf32x3"
 
 
 def is_interpreted() -> bool:
@@ -399,10 +403,7 @@ def _next_pow2(n: int) -> int:
 def _min_dot_k(bits: int) -> int:
     """The smallest inner size ``K`` of ``tl.dot`` on NVIDIA GPUs for inputs of ``bits`` bits, as
     this Triton's compiler states it (``min_dot_size``: 8 for fp32 / tf32 since Triton 3.2, 16 for
-    16-bit); 16 where it cannot be read. ``COSTFORMER_WA_MIN_K`` overrides it (e.g. 16 to compare)."""
-    env = int(os.environ.get("COSTFORMER_WA_MIN_K", 0))
-    if env:
-        return env
+    16-bit); 16 where it cannot be read (the variant key ``min_k`` overrides it, e.g. 16 to compare)."""
     try:
         from triton.backends.compiler import GPUTarget
         from triton.backends.nvidia.compiler import min_dot_size
@@ -446,43 +447,43 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     t0 = (td - 1) * tsd + (th - 1) * tsh + (tw - 1)
     hdp = _dot_pad(head_dim, dtype, variant.get("min_k", 0))  # tl.dot's smallest K: 8 (fp32), 16 (16-bit)
     block = g * n_pad
-    bm = min(block, variant.get("bm") or int(os.environ.get("COSTFORMER_WA_BM", 0)) or 32)
+    bm = min(block, variant.get("bm") or 32)
     # forward: query chunk and key chunk of the online softmax (registers: a [fwd_bm, bn] score tile)
-    fwd_bm = min(block, variant.get("fwd_bm") or int(os.environ.get("COSTFORMER_WA_FWD_BM", 0)) or 64)
+    fwd_bm = min(block, variant.get("fwd_bm") or 64)
     # the fused attention block holds LayerNorm'd rows and projections too: smaller query chunks
     # (compile_check.py, 2x7x7 windows, E = 8: 40 bytes of spills at 32 rows; a one-off check gave ~300 at 64)
-    block_bm = min(block, variant.get("block_bm") or int(os.environ.get("COSTFORMER_WA_BLOCK_BM", 0)) or 32)
-    bn = min(block, variant.get("bn") or int(os.environ.get("COSTFORMER_WA_BN", 0)) or 32)
+    block_bm = min(block, variant.get("block_bm") or 32)
+    bn = min(block, variant.get("bn") or 32)
     # one stage: Triton's default software pipelining of the key loop (3 stages) doubled the live
     # registers (a one-off ptxas check, sm_90a, 2x7x7 windows: 255 and spills at 3 stages, 172 and none at 1)
-    fwd_stages = variant.get("fwd_stages") or int(os.environ.get("COSTFORMER_WA_FWD_STAGES", 0)) or 1
+    fwd_stages = variant.get("fwd_stages") or 1
     num_warps = 4 if block >= 64 else 2
-    bwd_warps = variant.get("bwd_warps") or int(os.environ.get("COSTFORMER_WA_BWD_WARPS", 0)) or num_warps
-    num_warps = variant.get("fwd_warps") or int(os.environ.get("COSTFORMER_WA_FWD_WARPS", 0)) or num_warps
-    fp32 = variant.get("fp32") or os.environ.get("COSTFORMER_WA_FP32", "tf32x3")
+    bwd_warps = variant.get("bwd_warps") or num_warps
+    num_warps = variant.get("fwd_warps") or num_warps
+    fp32 = variant.get("fp32") or FP32_PRECISION
     # the bias read: "table" (gathered per pair inside the kernel from the L1-resident table) or
     # "dense" (a [NH, N_PAD, N_PAD] tile gathered once per call, read affinely). Offline
     # (compile_check.py --sass [--unroll], shifted 2x7x7 bf16 forward): table 128 registers and
     # 5296 instructions executed per thread, dense 193 and 4456; the GPU sweep decides, until then
     # the table (the issue's design)
-    bias = variant.get("bias") or os.environ.get("COSTFORMER_WA_BIAS", "table")
+    bias = variant.get("bias") or "table"
     if bias not in ("dense", "table"):
-        raise ValueError(f"COSTFORMER_WA_BIAS must be 'dense' or 'table', got {bias!r}")
+        raise ValueError(f"variant bias must be 'dense' or 'table', got {bias!r}")
     # register caps (ptxas --maxrregcount through Triton's maxnreg): occupancy against spills;
     # none by default until a GPU sweep says otherwise (compile_check: the 2x7x7 bf16 forward at
     # 193 registers fits 128 with 36 bytes of spills, or 120 and none at 8 warps)
-    fwd_maxnreg = variant.get("fwd_maxnreg") or int(os.environ.get("COSTFORMER_WA_FWD_MAXNREG", 0)) or None
+    fwd_maxnreg = variant.get("fwd_maxnreg") or None
     # the attention block's own warps and register cap (default: the forward's). Run 4's Nsight
     # Compute: the block at 230-236 registers holds 2 programs of 4 warps per SM (12.5 % occupancy)
-    block_warps = variant.get("block_warps") or int(os.environ.get("COSTFORMER_WA_BLOCK_WARPS", 0)) or num_warps
-    block_maxnreg = variant.get("block_maxnreg") or int(os.environ.get("COSTFORMER_WA_BLOCK_MAXNREG", 0)) or fwd_maxnreg
-    bwd_maxnreg = variant.get("bwd_maxnreg") or int(os.environ.get("COSTFORMER_WA_BWD_MAXNREG", 0)) or None
+    block_warps = variant.get("block_warps") or num_warps
+    block_maxnreg = variant.get("block_maxnreg") or fwd_maxnreg
+    bwd_maxnreg = variant.get("bwd_maxnreg") or None
     # backward programs per SM (persistent programs, each with a private bias-gradient partial):
     # run 2 capped the partials at 8 MB and rounded the tiles per program up to a power of two,
     # which left 79-88 programs of 4 warps for 132 SMs on the 2x7x7 cases (its fwd+bwd at 20,000
     # windows, 38.5 ms, was slower than eager's 31.3); now 4 per SM within _BWD_PARTIAL_BYTES
     # (at 255 registers the kernel holds 2 programs per SM). Untimed: the GPU sweep has 1, 2, 8
-    bwd_per_sm = variant.get("bwd_per_sm") or int(os.environ.get("COSTFORMER_WA_BWD_PER_SM", 0)) or 4
+    bwd_per_sm = variant.get("bwd_per_sm") or 4
     # programs per window tile along the query chunks (forward and attention block) and the heads
     # (forward): 1 keeps a tile's chunks and heads in one program; more give more programs where
     # the windows are few (RDACT stage 3: 576 windows for 132 SMs). Rounded down to a divisor.
@@ -491,9 +492,9 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
         while n % k:
             k -= 1
         return k
-    fwd_qsplit = divisor(variant.get("fwd_qsplit") or int(os.environ.get("COSTFORMER_WA_FWD_QSPLIT", 0)) or 1,
+    fwd_qsplit = divisor(variant.get("fwd_qsplit") or 1,
                          block // fwd_bm)
-    fwd_hsplit = divisor(variant.get("fwd_hsplit") or int(os.environ.get("COSTFORMER_WA_FWD_HSPLIT", 0)) or 1,
+    fwd_hsplit = divisor(variant.get("fwd_hsplit") or 1,
                          num_heads)
     # the attention block's keys: "chunk" (each key chunk normalised and projected where it is used,
     # online softmax), "window" (the tile's rows normalised once per program, full-row softmax) or
@@ -503,45 +504,43 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     # to 0.201 ms at RDACT stage 3 (D48) and from 0.357 to 0.220 at stage 1, and CostFormer-
     # PatchmatchNet's folded fp32 inference from 40.5 to 38.1 ms; 16-bit is untimed (more registers
     # offline at the 8x8 tiles), so it keeps "chunk"
-    block_kv = variant.get("block_kv") or os.environ.get("COSTFORMER_WA_BLOCK_KV") or (
+    block_kv = variant.get("block_kv") or (
         "window" if dtype == torch.float32 else "chunk")
     if block_kv not in ("chunk", "window", "small"):
-        raise ValueError(f"COSTFORMER_WA_BLOCK_KV must be 'chunk', 'window' or 'small', got {block_kv!r}")
+        raise ValueError(f"variant block_kv must be 'chunk', 'window' or 'small', got {block_kv!r}")
     if block_kv == "small":
         block_kv = "window" if block <= 64 else "chunk"
-    block_qsplit = divisor(variant.get("block_qsplit") or int(os.environ.get("COSTFORMER_WA_BLOCK_QSPLIT", 0)) or 1,
+    block_qsplit = divisor(variant.get("block_qsplit") or 1,
                            block // block_bm)
     # the row-wise kernels (_fwd_rows, _bwd_rows, the attention block's "rows" path): windows per program
     # (G · N_PAD = 128 query rows), persistent programs per SM, warps; "fwd" picks the forward
     # ("tiles": the tensor-core tile kernel above; "rows")
-    rows_max = variant.get("rows_block") or int(os.environ.get("COSTFORMER_WA_ROWS_BLOCK", 0))
+    rows_max = variant.get("rows_block")
     rows_g = max(1, (rows_max or _ROWS) // n_pad)
-    rows_per_sm = variant.get("rows_per_sm") or int(os.environ.get("COSTFORMER_WA_ROWS_PER_SM", 0)) or 8
-    warps_knob = variant.get("rows_warps") or int(os.environ.get("COSTFORMER_WA_ROWS_WARPS", 0))
+    rows_per_sm = variant.get("rows_per_sm") or 8
+    warps_knob = variant.get("rows_warps")
     rows_warps = warps_knob or max(1, min(4, rows_g * n_pad // 32))
-    # the forward's and the block's tiles: G windows of N_PAD rows each, or with rows_pack of N rows
-    # each (the windows packed end to end: a 2x7x7 window's 98 rows padded to 128 leave its fourth
-    # warp 2 real queries, 23 % of the key walk wasted; five packed windows fill 490 of 512 rows)
-    rows_pack = variant.get("rows_pack", int(os.environ.get("COSTFORMER_WA_ROWS_PACK", 0)))
-    rows_rs, rows_fwd_g = (_rows_packing(n, rows_max or _ROWS_PACKED) if rows_pack else (n_pad, rows_g))
+    # the forward's and the block's tiles: G windows of N_PAD rows each (packing the windows end to
+    # end, 5 of 98 rows in 512 where one pads to 128, was measured no faster end to end on an H100)
+    rows_rs, rows_fwd_g = n_pad, rows_g
     rows_fwd_block = _next_pow2(rows_fwd_g * rows_rs)
     rows_fwd_warps = warps_knob or max(1, min(16, rows_fwd_block // 32))
     # a register cap for the row-wise forward and block (compile_check.py, sm_90a, packed 2x7x7 tiles
     # of 512 rows at 16 warps: 64-128 registers; at 128 one program of 16 warps fills an SM)
-    rows_maxnreg = variant.get("rows_maxnreg") or int(os.environ.get("COSTFORMER_WA_ROWS_MAXNREG", 0)) or None
-    fwd_impl = variant.get("fwd") or os.environ.get("COSTFORMER_WA_FWD") or "tiles"
+    rows_maxnreg = variant.get("rows_maxnreg") or None
+    fwd_impl = variant.get("fwd") or "tiles"
     if fwd_impl not in ("tiles", "rows"):
-        raise ValueError(f"COSTFORMER_WA_FWD must be 'tiles' or 'rows', got {fwd_impl!r}")
+        raise ValueError(f"variant fwd must be 'tiles' or 'rows', got {fwd_impl!r}")
     if head_dim > 16:  # the row-wise kernels hold at most 4 chunks of 4 channels per row
         fwd_impl = "tiles"
-    bwd_impl = variant.get("bwd") or os.environ.get("COSTFORMER_WA_BWD") or "tiles"
+    bwd_impl = variant.get("bwd") or "tiles"
     if bwd_impl not in ("tiles", "rows"):
-        raise ValueError(f"COSTFORMER_WA_BWD must be 'tiles' or 'rows', got {bwd_impl!r}")
+        raise ValueError(f"variant bwd must be 'tiles' or 'rows', got {bwd_impl!r}")
     if head_dim > 16:
         bwd_impl = "tiles"
-    block_impl = variant.get("block") or os.environ.get("COSTFORMER_WA_BLOCK") or "tiles"
+    block_impl = variant.get("block") or "tiles"
     if block_impl not in ("tiles", "rows"):
-        raise ValueError(f"COSTFORMER_WA_BLOCK must be 'tiles' or 'rows', got {block_impl!r}")
+        raise ValueError(f"variant block must be 'tiles' or 'rows', got {block_impl!r}")
     if head_dim > 16:
         block_impl = "tiles"
     return dict(
@@ -768,21 +767,6 @@ def _dbias_warps(bt: int, block: int) -> int:
 # persistent (``P`` slots, tiles ``pid, pid + P, ...``), so the scratch is ``P × BLOCK × C``.
 
 _ROWS = 128  # query rows per program of the row-wise kernels: G = max(1, _ROWS // N_PAD) windows
-_ROWS_PACKED = 512  # the most rows of a packed tile (rows_pack)
-
-
-def _rows_packing(n: int, max_rows: int) -> tuple:
-    """``(RS, G)`` of a packed row-wise tile: G windows of N = RS rows end to end in
-    ``next_pow2(G·N)`` rows, at least ``min(128, max_rows)`` and at most ``max_rows`` of them where
-    a window fits, G the one that wastes the fewest rows (ties: the smaller); N = 98 (2x7x7): 5
-    windows in 512 rows (4 % padded, against 23 % for one window in 128)."""
-    lo = max(1, min(-(-min(_ROWS, max_rows) // n), max_rows // n))
-    hi = max(lo, max_rows // n)
-    best = lo
-    for g in range(lo, hi + 1):
-        if (_next_pow2(g * n) - g * n) * _next_pow2(best * n) < (_next_pow2(best * n) - best * n) * _next_pow2(g * n):
-            best = g
-    return n, best
 
 
 @triton.jit
@@ -1587,7 +1571,7 @@ def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weig
     warps = 8 if hidp >= 256 else 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
-    prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if fc1_weight.dtype == torch.float32 else "tf32"
+    prec = FP32_PRECISION if fc1_weight.dtype == torch.float32 else "tf32"
     _mlp_block_kernel[(-(-m // bm),)](
         x, out, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, m, float(eps),
         C=c, CP=_dot_pad(c, fc1_weight.dtype), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=warps,
@@ -1717,10 +1701,10 @@ def patch_linear_norm_forward(x, out, cost, patch, weight, bias, ln_weight, ln_b
     if any(v & (v - 1) for v in (g, ph, pw)) or (k if not norm_input else n) != (kp if not norm_input else np_):
         raise ValueError(f"G, PH and PW must be powers of two with G·PH·PW a dot size, got {g}, {ph}, {pw}")
     bm = _linear_norm_rows(kp, np_, patch_head=bool(norm_input))
-    warps = int(os.environ.get("COSTFORMER_LN_WARPS", 0)) or 4
+    warps = 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
-    prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if weight.dtype == torch.float32 else "tf32"
+    prec = FP32_PRECISION if weight.dtype == torch.float32 else "tf32"
     _patch_linear_norm_kernel[(-(-m // bm),)](
         x, out, cost, weight, bias, ln_weight, ln_bias, m, d, hq, wq, *strides, float(eps),
         G=g, PH=ph, PW=pw, K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), PREC=prec,
@@ -1740,14 +1724,12 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
         return out
     kp, np_ = _dot_pad(k, weight.dtype), _dot_pad(n, weight.dtype)
     bm = _linear_norm_rows(kp, np_)
-    warps = int(os.environ.get("COSTFORMER_LN_WARPS", 0)) or 4
+    warps = 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
-    prec = os.environ.get("COSTFORMER_WA_FP32", "tf32x3") if weight.dtype == torch.float32 else "tf32"
-    per_batch = _linear_norm_grid() == "batch"
+    prec = FP32_PRECISION if weight.dtype == torch.float32 else "tf32"
     batches = m // rows_per_batch
-    if per_batch and batches > 65535:  # the grid's second axis
-        per_batch = False
+    per_batch = batches <= LN_GRID_BATCHES  # programs over each batch entry's pixels (measured); else over all rows
     grid = (-(-rows_per_batch // bm), batches) if per_batch else (-(-m // bm),)
     _linear_norm_kernel[grid](
         x, out, residual if residual is not None else out, weight, bias, ln_weight, ln_bias, m, rows_per_batch,
@@ -1765,27 +1747,14 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
 # calls; the patch head lost with 64 rows (0.026 against 0.022 ms). Per forward 0.406 -> 0.351 ms.
 LN_ROWS = 64
 LN_PATCH_HEAD_ROWS = 32
+LN_GRID_BATCHES = 65535  # the grid's second axis: more batch entries take the flat grid over all rows
 
 
 def _linear_norm_rows(kp: int, np_: int, patch_head: bool = False) -> int:
-    """Rows per program of the embedding kernels: ``COSTFORMER_LN_BM`` (a power of two) where set,
-    else the measured 64 (32 for the patch head), halved while a program's ``BM·K·N`` passes
-    32·64·64, the old rule's largest (none of the model's does: its largest product is 128 x 8)."""
-    bm = int(os.environ.get("COSTFORMER_LN_BM", 0))
-    if bm:
-        if bm & (bm - 1):
-            raise ValueError(f"COSTFORMER_LN_BM must be a power of two, got {bm}")
-        return bm
+    """Rows per program of the embedding kernels: the measured 64 (32 for the patch head), halved
+    while a program's ``BM·K·N`` passes 32·64·64, the old rule's largest (none of the model's does:
+    its largest product is 128 x 8)."""
     bm = LN_PATCH_HEAD_ROWS if patch_head else LN_ROWS
     while bm > 16 and bm * kp * np_ > 32 * 64 * 64:
         bm //= 2
     return bm
-
-
-def _linear_norm_grid() -> str:
-    """``COSTFORMER_LN_GRID``: "batch" (the default, measured: programs over each batch entry's
-    pixels, :func:`_linear_norm_kernel`'s PER_BATCH) or "flat" (programs over all ``B·P`` rows)."""
-    grid = os.environ.get("COSTFORMER_LN_GRID", "batch")
-    if grid not in ("flat", "batch"):
-        raise ValueError(f"COSTFORMER_LN_GRID must be 'flat' or 'batch', got {grid!r}")
-    return grid

@@ -1,3 +1,4 @@
+import importlib
 import os
 
 import pytest
@@ -30,16 +31,43 @@ def _seed():
     yield
 
 
+def force_kernel_family(monkeypatch, family: str) -> None:
+    """Make the fused attention ops launch one kernel family everywhere ("tiles" or "rows"; head dims
+    above 16 keep the tiles) instead of the measured rule of ``costformer/ops/launch_defaults.py``:
+    the ops' calls of the rule are patched (no switch in the package does this)."""
+    wa = importlib.import_module("costformer.ops.window_attention")
+    tb = importlib.import_module("costformer.ops.transformer_block")
+    if family == "tiles":
+        monkeypatch.setattr(wa, "attention_variant", lambda window, head_dim: ())
+        monkeypatch.setattr(tb, "block_default", lambda window, head_dim: ())
+    else:
+        monkeypatch.setattr(wa, "attention_variant", lambda window, head_dim: (("bwd", "rows"), ("fwd", "rows")))
+        monkeypatch.setattr(tb, "block_default", lambda window, head_dim: (("block", "rows"),))
+    monkeypatch.setattr(tb, "block_variant", lambda *args: ())
+
+
+def force_correlation_modes(monkeypatch, backward: str | None = None, forward: str | None = None) -> None:
+    """Make the CUDA correlation kernels take a given backward plan (comma-separated words of
+    ``plain``, ``split``, ``cl``) and forward (``group`` or ``all_groups``) instead of the measured
+    ones (``costformer/ops/correlation.py``): each is the default on some shape, so each is tested
+    on all."""
+    corr = importlib.import_module("costformer.ops.correlation")
+    if backward is not None:
+        monkeypatch.setattr(corr, "_BWD_DEFAULT", backward)
+    if forward is not None:
+        monkeypatch.setattr(corr, "default_forward_mode", lambda groups, channels_per_group, source_views: forward)
+
+
 @pytest.fixture
 def interpret_triton(monkeypatch):
     """Run Triton kernels through the interpreter on the CPU (set before the kernels compile).
 
-    The fused ops launch the tile kernels here (``COSTFORMER_WA_DEFAULTS=tiles``): the per-op tests
-    are sized for them, and the interpreter walks the row-wise kernels' keys one at a time (7x
-    slower at a 2x7x7 op test). The row-wise kernels have their own tests at smaller shapes, and the
+    The fused ops launch the tile kernels here (:func:`force_kernel_family`): the per-op tests are
+    sized for them, and the interpreter walks the row-wise kernels' keys one at a time (7x slower
+    at a 2x7x7 op test). The row-wise kernels have their own tests at smaller shapes, and the
     measured mix runs in ``test_op_with_the_measured_kernel_mix`` and the whole-model test."""
     monkeypatch.setenv("TRITON_INTERPRET", "1")
-    monkeypatch.setenv("COSTFORMER_WA_DEFAULTS", "tiles")
+    force_kernel_family(monkeypatch, "tiles")
     yield
 
 

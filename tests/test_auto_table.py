@@ -44,9 +44,8 @@ def test_choose_nearest_shape_and_mode(tmp_path):
     assert auto_table.choose("variance_cost", CARD, "float32", stage1, False, static, table) is None
 
 
-def test_missing_and_malformed_tables(tmp_path, monkeypatch):
-    monkeypatch.setenv(auto_table.ENV_VAR, str(tmp_path / "absent.json"))
-    assert auto_table.load_table() == {"cards": {}}
+def test_missing_and_malformed_tables(tmp_path):
+    assert auto_table.load_table(str(tmp_path / "absent.json")) == {"cards": {}}
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"entries": []}))
     with pytest.raises(ValueError, match="not a costformer auto table"):

@@ -92,7 +92,7 @@ def test_sweep_table_ranks_variants_against_the_default(tmp_path):
         return dict(case="infer/x", dtype="torch.float32", dir=direction, variant=variant, ms=ms, err_vs_default=err)
 
     sweep = [row("fwd", {}, 0.2, 0.0), row("fwd", {"fwd": "rows"}, 0.05, 1e-7),
-             row("fwd", {"fwd": "rows", "rows_pack": 1}, "RuntimeError('a|b')", None),
+             row("fwd", {"fwd": "rows", "rows_per_sm": 4}, "RuntimeError('a|b')", None),
              row("fwd", {"fwd": "rows", "rows_per_sm": 4}, 0.4, 2e-7), row("bwd", {"bwd": "rows"}, 0.3, 3e-7)]
     path = tmp_path / "window_attention_rows.json"
     path.write_text(json.dumps({"card": "card", "copy_bandwidth_GBps": 3000.0, "cases": [], "sweep": sweep}))
@@ -102,7 +102,7 @@ def test_sweep_table_ranks_variants_against_the_default(tmp_path):
     rows = [line for line in t.stdout.splitlines() if line.startswith("| infer/x")]
     assert len({line.count("|") for line in rows}) == 1, rows
     assert [r.split("|")[4].strip() for r in rows] == ["fwd=rows", "default", "fwd=rows, rows_per_sm=4",
-                                                       "fwd=rows, rows_pack=1", "bwd=rows"]
+                                                       "fwd=rows, rows_per_sm=4", "bwd=rows"]
     assert "| 4.00x |" in rows[0] and "| 1.00x |" in rows[1] and "| 0.50x |" in rows[2]
     assert "error: RuntimeError('a/b')" in rows[3]
     assert rows[4].split("|")[6].strip() == "–"  # the backward group has no default to compare with
@@ -158,21 +158,7 @@ def test_bench_linear_norm_cpu_smoke(tmp_path):
     assert any(r["residual_strides"] for r in rows)  # RRT's head, with its residual in the cost's layout
     assert any(r.get("weight_randomised") for r in rows)
     for row in rows:
-        assert set(row["ms"]) == {"eager", "default", "flat_bm32"}
+        assert set(row["ms"]) == {"eager", "fused"}
         assert 0 < max(row["err"].values()) < 1e-5, row["err"]
 
 
-def test_check_block_variant_cpu_smoke():
-    """``check_block_variant.py`` (one block-kernel variant per process: the next GPU call's fault
-    finder) runs a variant under the interpreter's bounds checks and reports it against the reference;
-    an index past the list is refused."""
-    base = [sys.executable, str(ROOT / "benchmarks" / "check_block_variant.py"), "--tiny"]
-    listing = subprocess.run(base + ["--list"], capture_output=True, text=True, timeout=120, cwd=ROOT)
-    n = len(listing.stdout.splitlines())
-    assert listing.returncode == 0 and n > 15
-    r = subprocess.run(base + ["--bounds", "--variant", str(n - 1)], capture_output=True, text=True, timeout=300,
-                       cwd=ROOT)
-    assert r.returncode == 0 and r.stdout.startswith("OK "), r.stdout + r.stderr
-    assert float(r.stdout.rsplit("rel err", 1)[1]) < 1e-5
-    r = subprocess.run(base + ["--variant", str(n)], capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert r.returncode != 0

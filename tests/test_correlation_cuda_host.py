@@ -20,6 +20,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import force_correlation_modes
+
 from costformer import backend as bk
 from costformer.ops import correlation as corr
 from test_correlation_fused import agreeing_views_weight_grad_error, check_against_reference, make_case, rel
@@ -153,11 +155,10 @@ def _case(shape, dtype):
     return t, ref_t, g
 
 
-@pytest.mark.parametrize("fwd", ["group", "all_groups", "all_groups_cl"])
+@pytest.mark.parametrize("fwd", ["group", "all_groups"])
 @pytest.mark.parametrize("shape", SHAPES, ids=lambda s: "x".join(map(str, s)))
 def test_view_weighted_forward_modes(host_cuda, fwd, shape):
-    host_cuda.setenv("COSTFORMER_CORR_FWD", fwd)
-    host_cuda.setenv("COSTFORMER_CORR_BWD", "split,cl")
+    force_correlation_modes(host_cuda, "split,cl", fwd)
     t, ref_t, g = _case(shape, torch.float32)
     check_against_reference("view_weighted", t, g, "cuda", *TOL[torch.float32], ref_t=ref_t)
 
@@ -165,7 +166,7 @@ def test_view_weighted_forward_modes(host_cuda, fwd, shape):
 @pytest.mark.parametrize("bwd", ["plain", "split", "cl", "split,cl"])
 @pytest.mark.parametrize("op", ["group", "view_weighted", "variance"])
 def test_backward_modes(host_cuda, op, bwd):
-    host_cuda.setenv("COSTFORMER_CORR_BWD", bwd)
+    force_correlation_modes(host_cuda, bwd)
     # 12 hypotheses: "split" chunks them (at most D // 4 chunks: 6 would leave one) and the views,
     # as at the coarse PatchmatchNet stages
     t, ref_t, g = _case((2, 3, 16, 4, 5, 6, 7, 6, 12), torch.float32)
@@ -179,10 +180,10 @@ def test_backward_modes(host_cuda, op, bwd):
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
 # the forward mode picks the correlation kernel only: the variance cost has one
-@pytest.mark.parametrize("op,fwd", [("view_weighted", "group"), ("view_weighted", "all_groups_cl"),
+@pytest.mark.parametrize("op,fwd", [("view_weighted", "group"), ("view_weighted", "all_groups"),
                                     ("variance", "group")])
 def test_16bit_features(host_cuda, op, fwd, dtype):
-    host_cuda.setenv("COSTFORMER_CORR_FWD", fwd)
+    force_correlation_modes(host_cuda, forward=fwd)
     t, ref_t, g = _case((1, 2, 16, 2, 5, 6, 6, 5, 3), dtype)
     check_against_reference(op, t, g, "cuda", *TOL[dtype], ref_t=ref_t)
 
@@ -193,14 +194,14 @@ def test_view_weight_gradient_where_views_agree(host_cuda, bwd, dtype):
     """Where the views nearly agree the view-weight gradient keeps float32's accuracy in 16 bits
     too, split or not: it is formed from the kernels' float32 partials, not from the stored
     output (whose rounding gave a relative error of order 1 here)."""
-    host_cuda.setenv("COSTFORMER_CORR_BWD", bwd)
+    force_correlation_modes(host_cuda, bwd)
     host_cuda.setattr(corr, "_BWD_TARGET_THREADS", 1 << 12)
     assert agreeing_views_weight_grad_error("cuda", dtype, shape=(1, 3, 16, 4, 5, 6, 6, 5, 12)) < 1e-3
 
 
 def test_launchers_reject_what_the_kernels_cannot_take(host_lib):
     """The launchers' own checks (csrc/correlation_kernels.cu): a misaligned projection, groups that
-    do not divide C and a channels-last forward without its instance return cudaErrorInvalidValue (1)."""
+    do not divide C and an unknown forward code return cudaErrorInvalidValue (1)."""
     t, _, g = _case((1, 2, 16, 4, 4, 5, 4, 5, 2), torch.float32)
     proj = corr._projections(t["src_projs"], t["ref_proj"])
     out = torch.empty(1, g, 2, 4, 5)
@@ -214,16 +215,4 @@ def test_launchers_reject_what_the_kernels_cannot_take(host_lib):
     misaligned = torch.empty(proj.numel() + 1)[1:].view_as(proj).copy_(proj)
     assert misaligned.data_ptr() % 16 != 0 and fwd(misaligned, g, 0) == 1
     assert fwd(proj, 3, 0) == 1 and fwd(proj, 0, 0) == 1  # 16 channels in 3 or 0 groups
-    assert fwd(proj, 1, 2) == 1  # channels-last sources need C / G of 4 or 8, not 16
-    assert fwd(proj, g, 3) == 1
-
-
-def test_channels_last_sources_give_the_channel_first_result(host_cuda):
-    """Channel-first and channels-last sources give the same all-groups result: only the loads differ."""
-    t, _, g = _case((1, 3, 32, 4, 6, 7, 5, 8, 4), torch.float32)
-    outs = []
-    for fwd in ("all_groups", "all_groups_cl"):
-        host_cuda.setenv("COSTFORMER_CORR_FWD", fwd)
-        outs.append(corr.view_weighted_correlation(t["ref"], t["srcs"], t["src_projs"], t["ref_proj"], t["depth"], g,
-                                                   t["weights"], backend="cuda"))
-    assert rel(outs[0], outs[1]) < 1e-6
+    assert fwd(proj, g, 2) == 1 and fwd(proj, g, 3) == 1

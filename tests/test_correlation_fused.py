@@ -20,6 +20,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import force_correlation_modes
+
 if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")
 
@@ -403,11 +405,10 @@ def _poison_allocator():
     del x
 
 
-def test_cuda_backward_plan(monkeypatch):
+def test_cuda_backward_plan():
     """The CUDA backward's splits (no GPU needed: the plan is host arithmetic)."""
     plan = corr.cuda_backward_plan
-    # the default is split + channels-last (run 3's fastest), run 1's launch when asked
-    monkeypatch.delenv("COSTFORMER_CORR_BWD", raising=False)
+    # the default is split + channels-last (the fastest measured), neither when asked
     assert plan(124416, 4, 32, True) == plan(124416, 4, 32, True, mode="split,cl") == dict(vsplit=1, dchunk=16, cl=True)
     assert plan(124416, 4, 32, True, mode="plain") == dict(vsplit=0, dchunk=32, cl=False)
     # PatchmatchNet stage 3 at 1152x864 (B1 G8 144x108): 124k threads -> the views, then 2 chunks
@@ -421,13 +422,12 @@ def test_cuda_backward_plan(monkeypatch):
     p = plan(1000, 4, 6, True, mode="split", view_split=False)
     assert p["vsplit"] == 0 and p["dchunk"] >= min(6, corr._BWD_MIN_CHUNK)
     assert plan(1000, 1, 48, True, mode="split")["vsplit"] == 0  # one view: nothing to split
-    with pytest.raises(ValueError, match="COSTFORMER_CORR_BWD"):
+    with pytest.raises(ValueError, match="backward's mode"):
         plan(1000, 4, 8, True, mode="fast")
 
 
-def test_cuda_forward_mode(monkeypatch):
-    """``COSTFORMER_CORR_FWD`` picks the CUDA forward (host logic: no GPU needed)."""
-    monkeypatch.delenv("COSTFORMER_CORR_FWD", raising=False)
+def test_cuda_forward_mode():
+    """The CUDA forward of a shape (host logic: no GPU needed)."""
     assert corr.cuda_forward_mode() == "group"  # no shape given
     # the measured rule: all groups per thread at PatchmatchNet's stages 2 and 3 (G 8, C/G 4 or 8, 4 sources)
     assert corr.cuda_forward_mode(groups=8, channels_per_group=8, source_views=4) == "all_groups"
@@ -435,60 +435,17 @@ def test_cuda_forward_mode(monkeypatch):
     assert corr.cuda_forward_mode(groups=4, channels_per_group=4, source_views=4) == "group"  # stage 1
     assert corr.cuda_forward_mode(groups=8, channels_per_group=8, source_views=1) == "group"  # one source view
     assert corr.cuda_forward_mode(groups=8, channels_per_group=16, source_views=4) == "group"  # untimed C/G
-    monkeypatch.setenv("COSTFORMER_CORR_FWD", "all_groups_cl")
-    assert corr.cuda_forward_mode() == "all_groups_cl"
-    assert corr.cuda_forward_mode(groups=8, channels_per_group=8, source_views=4) == "all_groups_cl"  # env wins
-    monkeypatch.setenv("COSTFORMER_CORR_FWD", "group")
-    assert corr.cuda_forward_mode(groups=8, channels_per_group=8, source_views=4) == "group"
     assert corr.cuda_forward_mode("all_groups") == "all_groups"
-    with pytest.raises(ValueError, match="COSTFORMER_CORR_FWD"):
+    with pytest.raises(ValueError, match="forward's mode"):
         corr.cuda_forward_mode("fast")
-    # the extension's code: channels-last sources only where the all-groups kernel has an instance
-    assert [corr.cuda_forward_code(m, 4) for m in ("group", "all_groups", "all_groups_cl")] == [0, 1, 2]
-    assert corr.cuda_forward_code("all_groups_cl", 8) == 2
-    assert corr.cuda_forward_code("all_groups_cl", 16) == 0 and corr.cuda_forward_code("all_groups", 16) == 1
-
-
-def test_channels_last_sources_are_aligned_copies():
-    srcs = torch.randn(2, 3, 8, 5, 7)
-    cl = corr._channels_last_sources(srcs)
-    assert cl.shape == (2, 3, 5, 7, 8) and cl.is_contiguous() and cl.data_ptr() % 16 == 0
-    assert torch.equal(cl, srcs.permute(0, 1, 3, 4, 2))
-    # already channels-last in memory, at an odd offset: copied to an aligned address
-    base = torch.randn(1 + 2 * 3 * 5 * 7 * 8)[1:].view(2, 3, 5, 7, 8)
-    cl = corr._channels_last_sources(base.permute(0, 1, 4, 2, 3))
-    assert cl.data_ptr() % 16 == 0 and torch.equal(cl, base)
-
-
-def test_cuda_inputs_align_the_projections():
-    """The CUDA kernels read a view's projection in 16-byte loads: a misaligned view is copied."""
-    base = torch.randn(1 + 2 * 3 * 12)
-    proj = base[1:].view(2, 3, 12)  # 4 bytes past an aligned address
-    assert proj.data_ptr() % 16 != 0
-    ref, srcs, aligned, depth, weights = corr._cuda_inputs(torch.randn(1, 4, 3, 3), torch.randn(1, 2, 4, 3, 3)[:, :1],
-                                                            proj, torch.randn(1, 2, 3, 3), None)
-    assert aligned.data_ptr() % 16 == 0 and torch.equal(aligned, proj) and weights is None
-    assert srcs.is_contiguous() and srcs.shape == (1, 1, 4, 3, 3)
-    fresh = torch.randn(2, 3, 12)
-    assert corr._aligned16(fresh) is fresh  # no copy where none is needed
-
-
-def test_cuda_rejects_source_planes_beyond_32bit_offsets():
-    """Source planes past kMaxSourcePlane (csrc/correlation.h) are left to the other backends, with the reason."""
-    big = torch.empty(1).expand(1, 2, 1, 6000, 6000)  # 36M pixels a plane, no memory
-    ref = torch.empty(1).expand(1, 2, 4, 4)
-    reason = corr._can_run_cuda(ref, big, torch.eye(4).expand(1, 1, 4, 4), torch.eye(4).expand(1, 4, 4),
-                                torch.empty(1).expand(1, 2, 4, 4))
-    assert reason and "exceed" in reason and str(corr._CUDA_MAX_SOURCE_PLANE) in reason
-    text = (REPO / "csrc" / "correlation.h").read_text()
-    assert "kMaxSourcePlane = (1LL << 31) / 64" in text and corr._CUDA_MAX_SOURCE_PLANE == (1 << 31) // 64
+    assert [corr.cuda_forward_code(m, 4) for m in ("group", "all_groups")] == [0, 1]
 
 
 CUDA_BWD_MODES = ("plain", "split", "cl", "split,cl")
-# (backend, COSTFORMER_CORR_BWD, COSTFORMER_CORR_FWD) of the GPU tests: every backward mode, and the
-# all-groups forwards (channel-first and channels-last sources) with the default backward
+# (backend, backward plan, forward) of the GPU tests: every backward plan, and the all-groups
+# forward with the default backward (conftest.force_correlation_modes)
 GPU_MODES = ([("triton", "plain", "group")] + [("cuda", m, "group") for m in CUDA_BWD_MODES]
-             + [("cuda", "split,cl", "all_groups"), ("cuda", "split,cl", "all_groups_cl")])
+             + [("cuda", "split,cl", "all_groups")])
 
 
 @pytest.mark.gpu
@@ -513,8 +470,7 @@ def test_gpu_benchmark_shapes(case_idx, monkeypatch):
         eager_g = torch.autograd.grad(eager, [t[k] for k in grad_keys(op)], gout.to(dtype))
         del eager
         for backend, mode, fwd_mode in GPU_MODES:
-            monkeypatch.setenv("COSTFORMER_CORR_BWD", mode)
-            monkeypatch.setenv("COSTFORMER_CORR_FWD", fwd_mode)
+            force_correlation_modes(monkeypatch, mode, fwd_mode)
             _poison_allocator()
             out = bench.call(op, t, backend=backend)
             label = backend if backend == "triton" else f"cuda[{mode}, fwd {fwd_mode}]"
@@ -537,8 +493,7 @@ def test_gpu_benchmark_shapes(case_idx, monkeypatch):
 def test_gpu_opcheck_compile_and_auto(monkeypatch):
     t = make_case(2, 3, 16, 9, 13, 11, 14, 5, device="cuda")
     for backend, mode, fwd_mode in GPU_MODES:
-        monkeypatch.setenv("COSTFORMER_CORR_BWD", mode)
-        monkeypatch.setenv("COSTFORMER_CORR_FWD", fwd_mode)
+        force_correlation_modes(monkeypatch, mode, fwd_mode)
         ref, srcs, proj, dep, w = _kernel_args(t)
         corr_op, var_op = corr.FUSED_OPS[backend]
         for x in (ref, srcs, w):

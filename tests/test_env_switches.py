@@ -14,18 +14,7 @@ def _section() -> str:
 
 
 def _documented() -> set[str]:
-    """Full names, with the ``COSTFORMER_WA_…`` knobs written as ``_BM`` etc. and the table's
-    ``COSTFORMER_WA_FWD``, ``_BWD``, ``_BLOCK`` shorthand expanded."""
-    sec = _section()
-    names = {n for n in NAME.findall(sec) if n + "_…" not in sec}  # "COSTFORMER_WA_…" names a family
-    knobs = sec[sec.index("Launch knobs"):]
-    names |= {"COSTFORMER_WA" + k for k in re.findall(r"`(_[A-Z0-9_]+)`", knobs)}
-    for row in sec.splitlines():
-        m = re.match(r"\| `(COSTFORMER_[A-Z0-9_]+)`((?:, `_[A-Z0-9_]+`)+)", row)
-        if m:
-            prefix = m.group(1).rsplit("_", 1)[0]
-            names |= {prefix + k for k in re.findall(r"`(_[A-Z0-9_]+)`", m.group(2))}
-    return names
+    return set(NAME.findall(_section()))
 
 
 def _read_in_code() -> set[str]:

@@ -9,13 +9,6 @@ from costformer.ops import launch_defaults as ld
 RDACT_DAMSA1, RDACT_DAMSA2, RRT = (2, 7, 7), (2, 1, 1), (1, 8, 8)
 
 
-@pytest.fixture(autouse=True)
-def _no_wa_env(monkeypatch):
-    for k in list(__import__("os").environ):
-        if k.startswith("COSTFORMER_WA_"):
-            monkeypatch.delenv(k)
-
-
 def test_row_wise_where_the_sweep_measured_it_faster():
     assert ld.attention_variant(RDACT_DAMSA1, 4) == (("bwd", "rows"), ("fwd", "rows"))
     assert ld.attention_variant(RDACT_DAMSA2, 4) == (("fwd", "rows"),)  # its row-wise backward lost in bf16
@@ -26,30 +19,6 @@ def test_row_wise_where_the_sweep_measured_it_faster():
     assert ld.block_default(RDACT_DAMSA1, 4) == (("block", "rows"),)
     assert ld.block_default(RDACT_DAMSA2, 4) == (("block", "rows"),)
     assert ld.block_default(RRT, 16) == ()
-
-
-def test_environment_and_switch_take_precedence(monkeypatch):
-    """An explicit kernel choice wins and reaches the kernels in the variant (their plan is cached
-    per shape and variant, so a choice read only there would stick at a shape's first call)."""
-    monkeypatch.setenv("COSTFORMER_WA_FWD", "tiles")
-    assert ld.attention_variant(RDACT_DAMSA1, 4) == (("bwd", "rows"), ("fwd", "tiles"))
-    monkeypatch.setenv("COSTFORMER_WA_BWD", "tiles")
-    assert ld.attention_variant(RDACT_DAMSA1, 4) == (("bwd", "tiles"), ("fwd", "tiles"))
-    monkeypatch.setenv("COSTFORMER_WA_BIAS", "table")
-    assert ld.attention_variant(RDACT_DAMSA1, 32) == (("bias", "table"), ("bwd", "tiles"), ("fwd", "tiles"))
-    monkeypatch.setenv("COSTFORMER_WA_FWD", "rows")
-    assert ld.attention_variant(RRT, 8)[-1] == ("fwd", "rows")  # rows where the rule says tiles
-    monkeypatch.setenv("COSTFORMER_WA_BLOCK", "tiles")
-    assert ld.block_default(RDACT_DAMSA1, 4) == (("block", "tiles"),)
-    for k in ("COSTFORMER_WA_FWD", "COSTFORMER_WA_BWD", "COSTFORMER_WA_BIAS", "COSTFORMER_WA_BLOCK"):
-        monkeypatch.delenv(k)
-    monkeypatch.setenv("COSTFORMER_WA_DEFAULTS", "tiles")
-    assert ld.attention_variant(RDACT_DAMSA1, 4) == () and ld.block_default(RDACT_DAMSA1, 4) == ()
-    monkeypatch.setenv("COSTFORMER_WA_BLOCK", "rows")  # an explicit choice still holds
-    assert ld.block_default(RRT, 8) == (("block", "rows"),)
-    monkeypatch.setenv("COSTFORMER_WA_DEFAULTS", "rows")
-    with pytest.raises(ValueError, match="COSTFORMER_WA_DEFAULTS"):
-        ld.attention_variant(RDACT_DAMSA1, 4)
 
 
 def test_the_ops_pass_the_choice_to_the_kernels(monkeypatch):

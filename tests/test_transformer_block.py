@@ -119,34 +119,9 @@ def test_attention_block_rows(interpret_triton, shape, heads, window, shift, res
     assert torch.isfinite(out).all() and rel(out, ref) < 2e-6
 
 
-@pytest.mark.parametrize("shape,heads,window,shift,max_rows", [
-    ((1, 2, 8, 9, 8), 2, (2, 7, 7), (1, 3, 3), 256),  # 2 windows of 98 rows in 256; the last tile half full
-    ((1, 3, 5, 7, 8), 2, (2, 3, 3), (1, 1, 2), 64),   # 3 windows of 18 rows in 64
-    ((1, 6, 8, 8, 8), 2, (2, 1, 1), (1, 0, 0), 32),   # DA-MSA2: 16 windows of 2 rows
-], ids=["2x7x7-shift", "2x3x3-shift", "damsa2-shift"])
-def test_attention_block_rows_packed(interpret_triton, shape, heads, window, shift, max_rows):
-    """The row-wise block with packed tiles (variant ``rows_pack``: G windows of N rows end to end,
-    the rows past G·N no token), one program for every tile."""
-    kernels = tb_mod._triton_kernels("cpu")
-    p, _ = block_params(shape[-1], heads, window)
-    x, r = torch.randn(shape), torch.randn(shape)
-    win, sh = tb_mod.effective_window(shape[1:4], window, shift)
-    variant = (("block", "rows"), ("rows_pack", 1), ("rows_block", max_rows), ("rows_per_sm", 2))
-    pl = kernels._plan(tuple(shape[1:4]), tuple(win), tuple(sh), window, heads, shape[-1] // heads, torch.float32,
-                       kernels._freeze(variant))
-    assert pl["rows_rs"] == win[0] * win[1] * win[2] and pl["rows_fwd_block"] <= max_rows
-    out = kernels.attention_block_forward(
-        x, r, p["ln_weight"], p["ln_bias"], p["eps"], p["qkv_weight"], p["qkv_bias"], p["proj_weight"],
-        p["proj_bias"], p["bias_table"], heads, list(win), list(sh), list(window), (shape[-1] // heads) ** -0.5,
-        torch.float32, variant=variant)
-    with use_backend("reference"):
-        ref = run_attention(attention_block_reference, x, r, p, heads, window, shift)
-    assert torch.isfinite(out).all() and rel(out, ref) < 2e-6
-
-
 def test_block_key_defaults():
-    """Run 4's choice: fp32 blocks keep the tile's keys ("window"), 16-bit ones chunk them; the
-    variant and COSTFORMER_WA_BLOCK_KV override it."""
+    """The measured choice: fp32 blocks keep the tile's keys ("window"), 16-bit ones chunk them; the
+    variant overrides it."""
     kernels = tb_mod._triton_kernels("cpu")
     args = ((8, 27, 36), (2, 7, 7), (1, 3, 3), (2, 7, 7), 2, 4)
     assert kernels._plan(*args, torch.float32)["block_kv"] == "window"
@@ -180,12 +155,19 @@ def test_attention_block_16bit_keys(interpret_triton):
             assert rel(out, ref) < 2e-3, (shape, kv)
 
 
+def _linear_norm_grid(monkeypatch, grid: str) -> None:
+    """The embedding kernels' grid: per batch entry (the default) or flat over all rows (beyond
+    ``LN_GRID_BATCHES`` batch entries; lowered to 0 here to take it)."""
+    kern = tb_mod._triton_kernels("cpu")
+    monkeypatch.setattr(kern, "LN_GRID_BATCHES", 0 if grid == "flat" else 65535)
+
+
 @pytest.mark.parametrize("grid", ["flat", "batch"])
 def test_embed_norm_and_norm_head(interpret_triton, monkeypatch, grid):
     """RDACT's and RRT's (re-)embeddings with their LayerNorms: strided input (the cost read as
     [B, H·W, D]), K up to 128, and the residual written in the cost's layout; both launch grids
-    (``COSTFORMER_LN_GRID``: all rows, or per batch entry)."""
-    monkeypatch.setenv("COSTFORMER_LN_GRID", grid)
+    (per batch entry, and over all rows, taken beyond ``LN_GRID_BATCHES`` entries)."""
+    _linear_norm_grid(monkeypatch, grid)
     torch.manual_seed(3)
     cost = torch.randn(2, 48, 5, 7)  # [B, D, H, W]
     tokens = cost.flatten(2).transpose(1, 2)  # [B, H·W, D], strided
@@ -213,7 +195,7 @@ def test_embed_norm_and_norm_head(interpret_triton, monkeypatch, grid):
 @pytest.mark.parametrize("grid", ["flat", "batch"])
 def test_norm_head_with_an_expanded_residual(interpret_triton, monkeypatch, grid):
     """A residual broadcast over the batch (stride 0) must not make the output's rows alias."""
-    monkeypatch.setenv("COSTFORMER_LN_GRID", grid)
+    _linear_norm_grid(monkeypatch, grid)
     torch.manual_seed(5)
     x = torch.randn(2, 6, 8)
     w, b = torch.randn(5, 8) / 8 ** 0.5, torch.randn(5) * 0.1
@@ -298,25 +280,11 @@ def test_patch_ops_fall_back_where_the_kernel_cannot_run(interpret_triton):
     assert out.shape == cost.shape
 
 
-def test_linear_norm_grid_is_checked(interpret_triton, monkeypatch):
-    monkeypatch.setenv("COSTFORMER_LN_GRID", "rows")
-    x = torch.randn(1, 6, 8)
-    with torch.no_grad(), use_backend("triton"), pytest.raises(ValueError, match="COSTFORMER_LN_GRID"):
-        embed_norm(x, torch.randn(4, 8), torch.randn(4), torch.ones(4), torch.zeros(4), 1e-5)
-
-
-def test_linear_norm_rows_rule(monkeypatch):
-    """The embeddings' rows per program: the measured 64 (32 for the patch head), fewer for big
-    products, ``COSTFORMER_LN_BM`` wins and must be a power of two."""
+def test_linear_norm_rows_rule():
+    """The embeddings' rows per program: the measured 64 (32 for the patch head), fewer for big products."""
     kern = importlib.import_module("costformer._kernels.window_attention")
-    monkeypatch.delenv("COSTFORMER_LN_BM", raising=False)
     assert kern._linear_norm_rows(128, 8) == 64 and kern._linear_norm_rows(8, 128, patch_head=True) == 32
     assert kern._linear_norm_rows(64, 64) == 32 and kern._linear_norm_rows(128, 128) == 16
-    monkeypatch.setenv("COSTFORMER_LN_BM", "128")
-    assert kern._linear_norm_rows(128, 8) == 128
-    monkeypatch.setenv("COSTFORMER_LN_BM", "48")
-    with pytest.raises(ValueError, match="power of two"):
-        kern._linear_norm_rows(128, 8)
 
 
 def test_fused_blocks_check_the_shapes_as_the_reference_does(interpret_triton):
@@ -569,12 +537,11 @@ def test_block_launch_table(tmp_path, monkeypatch):
 def test_gpu_paper_shapes(dtype, impl, paper_attention_cases, monkeypatch):
     """Every RDACT / RRT attention of the paper's shapes as a fused block, against the composition
     (fp32: the reference; bf16: the composition under autocast, against an fp32 reference), under
-    the default mix (``launch_defaults.py``), the tile block everywhere (``COSTFORMER_WA_DEFAULTS=tiles``)
-    and the row-wise one everywhere (``COSTFORMER_WA_BLOCK=rows``)."""
-    if impl == "tiles":
-        monkeypatch.setenv("COSTFORMER_WA_DEFAULTS", "tiles")
-    if impl == "rows":
-        monkeypatch.setenv("COSTFORMER_WA_BLOCK", "rows")
+    the default mix (``launch_defaults.py``), the tile block everywhere and the row-wise one everywhere."""
+    from conftest import force_kernel_family
+
+    if impl != "default":
+        force_kernel_family(monkeypatch, impl)
     failures = []
     for case in paper_attention_cases:
         b, d, h, w = case["shape"]

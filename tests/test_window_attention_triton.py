@@ -95,7 +95,8 @@ def test_op_with_the_measured_kernel_mix(interpret_triton, monkeypatch, shape, h
     every gradient against the reference."""
     from costformer.ops import launch_defaults
 
-    monkeypatch.delenv("COSTFORMER_WA_DEFAULTS")
+    monkeypatch.undo()  # the measured rule, not interpret_triton's tile kernels
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
     assert launch_defaults.attention_variant(window, head_dim)  # not the kernels' own default launch
     errs = fused_vs_reference(shape, heads, head_dim, window, shift)
     assert max(errs.values()) < FP32_TOL, errs
@@ -179,46 +180,6 @@ def test_rows_forward_matches_reference(interpret_triton, shape, heads, head_dim
     assert torch.isfinite(out).all() and rel(out, ref) < FP32_TOL
 
 
-@pytest.mark.parametrize("shape,heads,head_dim,window,shift,bias,max_rows", [
-    pytest.param((1, 2, 8, 9), 2, 4, (2, 7, 7), (1, 3, 3), "table", 256, id="2x7x7-two-windows-in-256"),
-    pytest.param((1, 3, 5, 7), 2, 4, (2, 3, 3), (1, 1, 2), "dense", 64, id="2x3x3-three-windows-in-64-dense"),
-    pytest.param((2, 5, 3, 4), 2, 4, (2, 1, 1), (1, 0, 0), "table", 32, id="damsa2-sixteen-windows"),
-    pytest.param((1, 1, 7, 9), 2, 8, (1, 8, 8), (0, 4, 4), "table", 128, id="rrt-shrunk-56-rows"),
-])
-def test_rows_packed_forward_matches_reference(interpret_triton, shape, heads, head_dim, window, shift, bias,
-                                               max_rows):
-    """Packed row-wise tiles (variant ``rows_pack``): G windows of N rows end to end in the next
-    power of two of G·N rows (at most ``rows_block``); the rows past G·N hold no query and walk no
-    key outside the slot; one program takes every tile, the last one part-full."""
-    kernels = wa_mod._triton_kernels("cpu")
-    q, k, v, table, win, sh = kernel_inputs(shape, heads, head_dim, window, shift)
-    variant = (("fwd", "rows"), ("bias", bias), ("rows_pack", 1), ("rows_block", max_rows), ("rows_per_sm", 2))
-    pl = kernels._plan(tuple(q.shape[1:4]), tuple(win), tuple(sh), window, heads, head_dim, torch.float32,
-                       kernels._freeze(variant))
-    n = win[0] * win[1] * win[2]
-    assert pl["rows_rs"] == n and pl["rows_fwd_block"] <= max(max_rows, kernels._next_pow2(n))
-    out = kernels.forward(q, k, v, table, heads, win, sh, list(window), head_dim ** -0.5, variant=variant)
-    ref = window_attention_reference(q, k, v, table, heads, window, shift)
-    assert torch.isfinite(out).all() and rel(out, ref) < FP32_TOL
-
-
-def test_rows_packing_choice():
-    """The packed tile's windows: the fewest padded rows within the row limit, at least 128 rows where
-    the limit allows (2x7x7: 5 windows in 512 rows; DA-MSA2's 2-token windows: 64 in 128)."""
-    kernels = wa_mod._triton_kernels("cpu")
-    assert kernels._rows_packing(98, 512) == (98, 5)
-    assert kernels._rows_packing(2, 512) == (2, 64)
-    assert kernels._rows_packing(64, 512) == (64, 2)
-    assert kernels._rows_packing(98, 32) == (98, 1)
-    for n in range(1, 129):
-        rs, g = kernels._rows_packing(n, 512)
-        assert rs == n and kernels._next_pow2(g * n) <= max(512, kernels._next_pow2(n))
-        assert kernels._next_pow2(g * n) >= min(128, kernels._next_pow2(n))
-    plan = kernels._plan((8, 108, 144), (2, 7, 7), (1, 3, 3), (2, 7, 7), 1, 4, torch.float32, (("rows_pack", 1),))
-    assert (plan["rows_fwd_g"], plan["rows_fwd_block"], plan["rows_fwd_warps"]) == (5, 512, 16)
-    assert (plan["rows_g"], plan["rows_warps"]) == (1, 4)  # the backward keeps one padded window per tile
-
-
 @pytest.mark.parametrize("shape,heads,head_dim,window,shift,bias", [
     pytest.param((1, 2, 5, 6), 2, 4, (2, 3, 3), (1, 1, 2), "table", id="3d-shift-pad-heads2"),
     pytest.param((1, 2, 5, 6), 2, 4, (2, 3, 3), (1, 1, 2), "dense", id="3d-shift-pad-dense-bias"),
@@ -259,7 +220,7 @@ def test_rows_forward_no_nan_and_fallback(interpret_triton):
     assert all(torch.isfinite(x).all() for x in grads)
     assert kernels._plan((3, 5, 6), (2, 3, 3), (1, 1, 2), (2, 3, 3), 2, 20, torch.float32, (("fwd", "rows"),))[
         "fwd_impl"] == "tiles"
-    with pytest.raises(ValueError, match="COSTFORMER_WA_FWD"):
+    with pytest.raises(ValueError, match="variant fwd"):
         kernels._plan((3, 5, 6), (2, 3, 3), (1, 1, 2), (2, 3, 3), 2, 4, torch.float32, (("fwd", "row"),))
 
 
@@ -379,13 +340,12 @@ GPU_TOL = {torch.float32: 2e-5, torch.bfloat16: 2e-2}
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 def test_gpu_paper_shapes(dtype, impl, paper_attention_cases, monkeypatch):
     """Every paper shape, forward and backward, under the default mix (``launch_defaults.py``), the
-    tile kernels everywhere (``COSTFORMER_WA_DEFAULTS=tiles``) and the row-wise ones everywhere
-    (``COSTFORMER_WA_FWD`` / ``_BWD=rows``; head dims above 16 fall back to the tiles)."""
-    if impl == "tiles":
-        monkeypatch.setenv("COSTFORMER_WA_DEFAULTS", "tiles")
-    if impl == "rows":
-        monkeypatch.setenv("COSTFORMER_WA_FWD", "rows")
-        monkeypatch.setenv("COSTFORMER_WA_BWD", "rows")
+    tile kernels everywhere and the row-wise ones everywhere (head dims above 16 fall back to the
+    tiles): each family is the default on some shape, so each must hold on all."""
+    from conftest import force_kernel_family
+
+    if impl != "default":
+        force_kernel_family(monkeypatch, impl)
     failures = []
     for case in paper_attention_cases:
         try:
@@ -411,19 +371,15 @@ def test_gpu_bias_grad_deterministic_and_auto():
 
 
 @pytest.mark.gpu
-def test_gpu_16bit_with_gradients(monkeypatch):
-    """Run 3's faulting case (bf16, shifted 2x7x7, RDACT stage 3) runs the kernels under auto with
-    gradients, and matches the reference; COSTFORMER_WA_16BIT_GRAD=0 sends it to the reference."""
-    monkeypatch.delenv("COSTFORMER_WA_16BIT_GRAD", raising=False)
+def test_gpu_16bit_with_gradients():
+    """bf16, shifted 2x7x7 at RDACT stage 3 (a case Triton 3.4-3.6 once miscompiled on Hopper, where
+    the backward transposed 16-bit dot results) runs the kernels under auto with gradients and
+    matches the reference."""
     q, k, v, table, leaves = make_inputs((1, 48, 27, 36), 2, 4, (2, 7, 7), torch.bfloat16, "cuda")
     args = (q, k, v, table, 2, (2, 7, 7), (1, 3, 3))
     assert resolve("window_attention", *args)[0] == "triton"
     errs = fused_vs_reference((1, 48, 27, 36), 2, 4, (2, 7, 7), (1, 3, 3), dtype=torch.bfloat16, device="cuda")
     assert max(errs.values()) < GPU_TOL[torch.bfloat16], errs
-    monkeypatch.setenv("COSTFORMER_WA_16BIT_GRAD", "0")
-    assert resolve("window_attention", *args)[0] == "reference"
-    with torch.no_grad():
-        assert resolve("window_attention", *args)[0] == "triton"
 
 
 @pytest.mark.gpu

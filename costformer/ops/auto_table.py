@@ -27,7 +27,6 @@ from typing import Callable, Iterable, Optional
 import torch
 
 TABLE_PATH = Path(__file__).with_name("auto_table.json")
-ENV_VAR = "COSTFORMER_AUTO_TABLE"  # another table file (tests, a user's own measurements)
 
 
 @functools.lru_cache(maxsize=8)
@@ -40,8 +39,8 @@ def _load(path: str, mtime: float) -> dict:
 
 
 def load_table(path: Optional[str] = None) -> dict:
-    """The table at ``path`` (default: ``$COSTFORMER_AUTO_TABLE`` or the shipped file); empty if absent."""
-    path = str(path or os.environ.get(ENV_VAR) or TABLE_PATH)
+    """The table at ``path`` (default: the shipped file, :data:`TABLE_PATH`); empty if absent."""
+    path = str(path or TABLE_PATH)
     if not os.path.isfile(path):
         return {"cards": {}}
     return _load(path, os.path.getmtime(path))

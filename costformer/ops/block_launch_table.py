@@ -12,21 +12,18 @@ launch without a code change. Decided here:
   * Only the block kernel's own settings (``block_qsplit``, ``block_kv``, ``block_bm``,
     ``block_warps``, ``block_maxnreg``; ``block="rows"`` and the row-wise kernel's ``rows_*``) are applied;
     they change the launch, never the result beyond rounding (the tests cover every value).
-  * Any ``COSTFORMER_WA_BLOCK*`` or ``COSTFORMER_WA_ROWS_*`` environment variable, or ``COSTFORMER_BLOCK_TABLE=0``, turns the
-    table off, so a sweep's explicit settings are never overridden.
 """
 from __future__ import annotations
 
 import functools
 import json
 import math
-import os
 from pathlib import Path
 from typing import Optional
 
 TABLE_PATH = Path(__file__).with_name("block_launch_table.json")
 BLOCK_KEYS = ("block_qsplit", "block_kv", "block_bm", "block_warps", "block_maxnreg",
-              "block", "rows_per_sm", "rows_block", "rows_warps", "rows_pack", "rows_maxnreg")
+              "block", "rows_per_sm", "rows_block", "rows_warps", "rows_maxnreg")
 MIN_GAIN = 0.03  # a variant must be at least 3 % faster than the default launch to be written
 MAX_ERR_RATIO = 2.0  # ... and no more than twice as far from the reference
 
@@ -56,9 +53,6 @@ def block_variant(x, window, heads: int, head_dim: int, dtype) -> tuple:
     """The table's launch variant for a block call on ``x`` ``[B, D, H, W, C]`` (a sorted tuple of
     items, as the kernels' ``variant`` argument), or ``()``."""
     if x.device.type != "cuda" or not _load(str(TABLE_PATH)):  # no table: no per-call cost beyond this
-        return ()
-    if os.environ.get("COSTFORMER_BLOCK_TABLE", "1") == "0" or any(
-            k.startswith(("COSTFORMER_WA_BLOCK", "COSTFORMER_WA_ROWS_")) for k in os.environ):
         return ()
     card = _card(x.device.index if x.device.index is not None else 0)
     return lookup(x.shape[:4], window, heads, head_dim, dtype, card, TABLE_PATH)

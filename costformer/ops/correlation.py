@@ -301,20 +301,18 @@ def _contiguous(*tensors):
     return tuple(t.contiguous() if t is not None else None for t in tensors)
 
 
-# The CUDA backward's launch plan (csrc/correlation.h). Run 1 (H100) ran one thread per
-# (batch, group, pixel) over every view and hypothesis, scattering the source gradient channel
-# by channel: its fwd+bwd was 2.2-3.3x faster than eager against a 3x goal, and its backward cost
-# about 4x its forward at every PatchmatchNet stage (the same number of bilinear atomics, ~5e8,
-# at stage 3 and stage 1). Two remedies:
-#   "split": the views one by one and chunks of hypotheses in parallel (grid.y), up to about
-#            _BWD_TARGET_THREADS threads, for the coarse stages (stage 3: 124k threads of 128
-#            iterations); the reference gradient is then added across splits in float32;
-#   "cl":    a channels-last float32 source gradient, four channels per vector atomic
-#            (REDG.ADD.F32x4 on sm_90), transposed back once.
-# COSTFORMER_CORR_BWD = "plain" (run 1's), "split", "cl" or "split,cl" (the default). Run 3 (H100,
-# fp32, bench_correlation.py, fwd+bwd ms plain / split / cl / split,cl): PatchmatchNet stage 3 D32
-# 2.64 / 2.37 / 1.93 / 1.91, stage 1 2.66 / 2.66 / 2.41 / 2.40, CasMVSNet stage 2 11.0 / 10.9 /
-# 9.76 / 9.65; every mode passed the GPU tests against the float64 reference.
+# The CUDA backward's launch plan (csrc/correlation.h). One thread per (batch, group, pixel) over
+# every view and hypothesis, scattering the source gradient channel by channel, costs about 4x the
+# forward at every PatchmatchNet stage (the same number of bilinear atomics, ~5e8, at stage 3 and
+# stage 1). The plan takes two remedies where they apply:
+#   split: the views one by one and chunks of hypotheses in parallel (grid.y), up to about
+#          _BWD_TARGET_THREADS threads, for the coarse stages (stage 3: 124k threads of 128
+#          iterations); the reference gradient is then added across splits in float32;
+#   cl:    a channels-last float32 source gradient, four channels per vector atomic
+#          (REDG.ADD.F32x4 on sm_90), transposed back once, where the channels allow it.
+# Measured (H100, fp32, bench_correlation.py, fwd+bwd ms without either / split / cl / both):
+# PatchmatchNet stage 3 D32 2.64 / 2.37 / 1.93 / 1.91, stage 1 2.66 / 2.66 / 2.41 / 2.40,
+# CasMVSNet stage 2 11.0 / 10.9 / 9.76 / 9.65.
 _BWD_DEFAULT = "split,cl"
 _BWD_TARGET_THREADS = 1 << 19
 _BWD_MIN_CHUNK = 4  # hypotheses per split at least (the per-thread setup is V loads of weights)
@@ -325,11 +323,12 @@ def cuda_backward_plan(threads: int, views: int, depth: int, vector_ok: bool, vi
                        mode: Optional[str] = None) -> dict:
     """``dict(vsplit, dchunk, cl)`` for the CUDA backward of ``threads`` (pixel, group or channel
     chunk) threads over ``views`` x ``depth``; ``vector_ok``: the channels allow 4-wide atomics.
-    ``mode`` (default ``COSTFORMER_CORR_BWD``): comma-separated words of ``_BWD_MODES``."""
-    mode = mode if mode is not None else os.environ.get("COSTFORMER_CORR_BWD", _BWD_DEFAULT)
+    ``mode`` (default :data:`_BWD_DEFAULT`, both remedies; the tests give each): comma-separated
+    words of ``_BWD_MODES``."""
+    mode = mode if mode is not None else _BWD_DEFAULT
     words = {m.strip() for m in mode.split(",") if m.strip()}
     if not words <= set(_BWD_MODES):
-        raise ValueError(f"COSTFORMER_CORR_BWD must be comma-separated words of {_BWD_MODES}, got {mode!r}")
+        raise ValueError(f"the correlation backward's mode must be comma-separated words of {_BWD_MODES}, got {mode!r}")
     plan = dict(vsplit=0, dchunk=max(1, depth), cl=bool("cl" in words and vector_ok))
     need = -(-_BWD_TARGET_THREADS // max(1, threads))
     if "split" in words and need > 1 and depth > 0:
@@ -342,50 +341,44 @@ def cuda_backward_plan(threads: int, views: int, depth: int, vector_ok: bool, vi
 
 
 # The CUDA forward of the (view-weighted) group correlation: "group" (one thread per output
-# element: a view's projection computed G times per pixel and hypothesis), "all_groups" (one
+# element: a view's projection computed G times per pixel and hypothesis) or "all_groups" (one
 # thread per pixel and hypothesis, 4 groups per pass: the projection G / 4 times; C / G of 4 or 8,
-# else "group") or "all_groups_cl" (the same on the source features made channels-last first,
-# [B, V, Hs, Ws, C]: a corner's C / G channels are one 16-byte load instead of C / G scalar
-# ones; C / G of 4 or 8, else "group"). COSTFORMER_CORR_FWD picks it; without it the measured
-# rule of :func:`default_forward_mode`.
-_FWD_DEFAULT = "group"
-_FWD_MODES = ("group", "all_groups", "all_groups_cl")
+# else "group"), by the measured rule of :func:`default_forward_mode`.
+_FWD_MODES = ("group", "all_groups")
 
 
 def default_forward_mode(groups: int, channels_per_group: int, source_views: int) -> str:
-    """The CUDA forward a shape gets without ``COSTFORMER_CORR_FWD``: "all_groups" at 8 groups or
-    more of 4 or 8 channels with two source views or more, else "group".
+    """The CUDA forward of a shape: "all_groups" at 8 groups or more of 4 or 8 channels with two
+    source views or more, else "group".
 
-    Measured (H100, ``bench_correlation.py``, view-weighted, 4 source views; fp32 session 23, bf16
-    session 24), forward ms group → all_groups: PatchmatchNet stage 3 (C 64, G 8, D 32) 0.376 →
-    0.249 fp32, 0.379 → 0.239 bf16; D 48 0.533 → 0.318 bf16; stage 2 (C 32, G 8, D 16) 0.426 →
-    0.305 bf16; but stage 1 (C 16, G 4, D 8) 0.455 → 0.512 fp32, 0.439 → 0.474 bf16, and stage 3
-    with one source view 0.249 → 0.256 bf16. "all_groups_cl" (fastest at stage 1 in bf16, 0.349)
-    allocates a channels-last copy of the sources (3x the output's memory there): not a default.
-    End to end (session 25, H100, CostFormer-PatchmatchNet 1152x864 graphed, fp32 / bf16): 18.76 /
-    16.46 ms with this rule, 18.97 / 16.84 with "group" everywhere."""
+    Measured (H100, ``bench_correlation.py``, view-weighted, 4 source views), forward ms group →
+    all_groups: PatchmatchNet stage 3 (C 64, G 8, D 32) 0.376 → 0.249 fp32, 0.379 → 0.239 bf16; D 48
+    0.533 → 0.318 bf16; stage 2 (C 32, G 8, D 16) 0.426 → 0.305 bf16; but stage 1 (C 16, G 4, D 8)
+    0.455 → 0.512 fp32, 0.439 → 0.474 bf16, and stage 3 with one source view 0.249 → 0.256 bf16.
+    (All groups on channels-last sources, fastest at stage 1 in bf16, 0.349, allocated a
+    channels-last copy of the sources, 3x the output's memory there, and was no default anywhere.)
+    End to end (H100, CostFormer-PatchmatchNet 1152x864 graphed, fp32 / bf16): 18.76 / 16.46 ms
+    with this rule, 18.97 / 16.84 with "group" everywhere."""
     if groups >= 8 and channels_per_group in (4, 8) and source_views >= 2:
         return "all_groups"
-    return _FWD_DEFAULT
+    return "group"
 
 
 def cuda_forward_mode(mode: Optional[str] = None, groups: int = 0, channels_per_group: int = 0,
                       source_views: int = 0) -> str:
-    """The CUDA correlation forward: ``mode``, else ``COSTFORMER_CORR_FWD``, else
-    :func:`default_forward_mode` of the shape (``group`` where no shape is given); one of :data:`_FWD_MODES`."""
+    """The CUDA correlation forward: ``mode`` (the tests give each), else :func:`default_forward_mode`
+    of the shape (``group`` where no shape is given); one of :data:`_FWD_MODES`."""
     if mode is None:
-        mode = os.environ.get("COSTFORMER_CORR_FWD") or default_forward_mode(groups, channels_per_group, source_views)
+        mode = default_forward_mode(groups, channels_per_group, source_views)
     mode = mode.strip()
     if mode not in _FWD_MODES:
-        raise ValueError(f"COSTFORMER_CORR_FWD must be one of {_FWD_MODES}, got {mode!r}")
+        raise ValueError(f"the correlation forward's mode must be one of {_FWD_MODES}, got {mode!r}")
     return mode
 
 
 def cuda_forward_code(mode: str, channels_per_group: int) -> int:
     """The extension's ``all_groups`` argument (csrc/correlation.h) for a forward mode: 0 one thread
-    per group, 1 all groups, 2 all groups on channels-last sources (only where C / G is 4 or 8)."""
-    if mode == "all_groups_cl":
-        return 2 if channels_per_group in (4, 8) else 0
+    per group, 1 all groups."""
     return int(mode == "all_groups")
 
 
@@ -393,11 +386,6 @@ def _aligned16(t: torch.Tensor) -> torch.Tensor:
     """``t`` (contiguous) at a 16-byte aligned address: a copy where it is not (a view into a
     larger tensor); the CUDA kernels read such tensors in 16-byte loads."""
     return t if t.data_ptr() % 16 == 0 else t.clone()
-
-
-def _channels_last_sources(srcs: torch.Tensor) -> torch.Tensor:
-    """``[B, V, C, Hs, Ws]`` → contiguous ``[B, V, Hs, Ws, C]`` at a 16-byte aligned address."""
-    return _aligned16(srcs.permute(0, 1, 3, 4, 2).contiguous())
 
 
 def _cuda_inputs(*tensors):
@@ -450,8 +438,6 @@ def _kernel_impls(backend: str):
     def corr_fwd(ref, srcs, proj, depth, weights, groups):
         cpg = ref.shape[1] // groups
         code = cuda_forward_code(cuda_forward_mode(groups=groups, channels_per_group=cpg, source_views=srcs.shape[1]), cpg)
-        if code == 2:  # one copy into the kernel's layout (none to channel-first before it)
-            srcs = _channels_last_sources(srcs)
         ref, srcs, proj, depth, weights = _cuda_inputs(ref, srcs, proj, depth, weights)
         b, c, h, w = ref.shape
         out = ref.new_empty((b, groups, depth.shape[1], h, w))

@@ -31,28 +31,15 @@ The same rule runs on the CPU (Triton's interpreter), so a whole model run there
 kernels (the test suite's per-op interpreter tests pin the tile kernels, which they are sized for,
 and test the row-wise ones at smaller shapes: the interpreter walks their keys one at a time).
 
-The kernel choices ``COSTFORMER_WA_FWD``, ``COSTFORMER_WA_BWD``, ``COSTFORMER_WA_BLOCK`` and
-``COSTFORMER_WA_BIAS`` win over the rule, and are read here at every call and handed to the kernels
-in their variant: the kernels' plan is cached per shape and variant, so a choice read only there
-would be fixed at a shape's first call. A measured block launch table entry
-(``block_launch_table.py``) also wins; ``COSTFORMER_WA_DEFAULTS=tiles`` turns the rule off (the
-tile kernels everywhere, as before). The tile kernels' launch knobs (``COSTFORMER_WA_FWD_QSPLIT``
-and the like) tune the tile kernels only: with them, set ``COSTFORMER_WA_FWD=tiles`` too. Four
-dictionary lookups a call (about 5 µs): the ops' host cost matters where the kernels take tens of µs.
+A measured block launch table entry (``block_launch_table.py``) wins over the rule for the fused
+attention block. The rule costs a few comparisons a call: the ops' host cost matters where the
+kernels take tens of µs.
 """
 from __future__ import annotations
 
-import os
 from typing import Sequence
 
 ROWS_MAX_HEAD_DIM = 16  # the row-wise kernels hold at most 4 chunks of 4 channels per row
-
-
-def _rule_on() -> bool:
-    mode = os.environ.get("COSTFORMER_WA_DEFAULTS", "measured")
-    if mode not in ("measured", "tiles"):
-        raise ValueError(f"COSTFORMER_WA_DEFAULTS must be 'measured' or 'tiles', got {mode!r}")
-    return mode == "measured"
 
 
 def rows_forward(window: Sequence[int], head_dim: int) -> bool:
@@ -73,29 +60,15 @@ def dense_bias(head_dim: int) -> bool:
     return head_dim >= 32
 
 
-def _items(choices) -> tuple:
-    """``(key, value)`` items of ``choices`` = ``(key, environment variable, measured value or None)``:
-    the variable where set, else the measured value while the rule is on (the kernels check values)."""
-    measured = _rule_on()
-    out = []
-    for key, env, rule in choices:
-        value = os.environ.get(env) or (rule if measured else None)
-        if value:
-            out.append((key, value))
-    return tuple(out)
-
-
 def attention_variant(window: Sequence[int], head_dim: int) -> tuple:
     """The kernels' ``variant`` items for the window-attention op (forward and backward): the bias
-    layout, the backward and the forward, each from its variable or the measured rule."""
-    return _items((
-        ("bias", "COSTFORMER_WA_BIAS", "dense" if dense_bias(head_dim) else None),
-        ("bwd", "COSTFORMER_WA_BWD", "rows" if rows_backward(window, head_dim) else None),
-        ("fwd", "COSTFORMER_WA_FWD", "rows" if rows_forward(window, head_dim) else None),
-    ))
+    layout, the backward and the forward, from the measured rule."""
+    items = (("bias", "dense" if dense_bias(head_dim) else None),
+             ("bwd", "rows" if rows_backward(window, head_dim) else None),
+             ("fwd", "rows" if rows_forward(window, head_dim) else None))
+    return tuple((k, v) for k, v in items if v)
 
 
 def block_default(window: Sequence[int], head_dim: int) -> tuple:
-    """The fused attention block's ``variant`` items where the launch table has no entry:
-    ``COSTFORMER_WA_BLOCK`` or the measured rule."""
-    return _items((("block", "COSTFORMER_WA_BLOCK", "rows" if rows_forward(window, head_dim) else None),))
+    """The fused attention block's ``variant`` items where the launch table has no entry: the measured rule."""
+    return (("block", "rows"),) if rows_forward(window, head_dim) else ()

@@ -444,15 +444,6 @@ def _triton_can_run(q, k, v, bias_table, num_heads, window_size, shift_size=(0, 
     n = win[0] * win[1] * win[2]
     if n > 128:
         return f"windows of {n} tokens (> 128) are not supported"
-    if (q.device.type == "cuda" and q.dtype != torch.float32 and torch.is_grad_enabled()
-            and any(t.requires_grad for t in tensors) and os.environ.get("COSTFORMER_WA_16BIT_GRAD", "1") == "0"):
-        # Run 3 (H100, Triton 3.6): the bf16 shifted 2x7x7 backward at RDACT stage 3 stopped with an
-        # illegal memory access; the backward transposed dot results, which Triton 3.4-3.6
-        # miscompiles on Hopper for 16-bit operands. Rewritten (keys x queries), it ran every
-        # inference case and 21 of the 24 training cases in bf16 without fault in run 4, the
-        # faulting one under compute-sanitizer with no error. COSTFORMER_WA_16BIT_GRAD=0 still
-        # sends 16-bit training to the reference, should another Triton or card fault.
-        return "COSTFORMER_WA_16BIT_GRAD=0: 16-bit window attention with gradients runs the reference"
     return None
 
 
