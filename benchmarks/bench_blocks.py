@@ -2,7 +2,7 @@
 
 The fused attention block (``costformer.ops.attention_block``: LayerNorm, qkv, window attention,
 output projection, residual in one kernel) is the largest single cost of fused
-CostFormer-PatchmatchNet (run 3's profile: 5.5 ms per forward at 1152x864), but the
+CostFormer-PatchmatchNet (an H100 profile: 5.5 ms per forward at 1152x864), but the
 end-to-end benchmark only gives its total. This script times it per RDACT / RRT layer shape of
 ``bench_window_attention.paper_cases()`` (1152x864 inference), with the peers side by side:
 
@@ -48,20 +48,20 @@ BLOCK_VARIANTS = [
     {},
     {"block_qsplit": 2},
     {"block_qsplit": 4},
-    {"block_kv": "window"},  # the fp32 default since run 4
+    {"block_kv": "window"},  # the fp32 default
     {"block_kv": "chunk"},   # the 16-bit default
     {"block_kv": "window", "block_qsplit": 2},
     {"block_bm": 16},
     {"block_bm": 64},
     {"bn": 64},
     {"bias": "dense"},
-    {"min_k": 16},  # fp32: head dims and channels padded to 16 (before the tenth session), not 8
-    # occupancy (run 4's ncu: 2 programs of 4 warps per SM at 230-236 registers)
+    {"min_k": 16},  # fp32: head dims and channels padded to 16 (an earlier version), not 8
+    # occupancy (ncu on an H100: 2 programs of 4 warps per SM at 230-236 registers)
     {"block_warps": 8},
     {"block_maxnreg": 168},
     {"block_maxnreg": 128},
-    # {"block_warps": 8, "block_bm": 64} faulted at RDACT stage 1 (runs 5 and 6): the launcher refuses it
-    # the row-wise block (one query per thread, CUDA cores; the eleventh session)
+    # {"block_warps": 8, "block_bm": 64} faulted at RDACT stage 1 on an H100: the launcher refuses it
+    # the row-wise block (one query per thread, CUDA cores)
     {"block": "rows"},
     {"block": "rows", "rows_per_sm": 4},
     {"block": "rows", "rows_per_sm": 16},

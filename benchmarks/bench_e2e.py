@@ -161,9 +161,9 @@ def _sync():
 
 def _empty_cache():
     """Free what earlier variants / models left: a CUDA graph's private pool only goes with the
-    graph object, which a reference cycle can keep alive until a collection (run 1 on the H100
+    graph object, which a reference cycle can keep alive until a collection (on an H100 that
     counted ~100 MiB of PatchmatchNet's leftovers in CostFormer's peak), nor the eager reference's
-    cached masks (another ~100 MiB in every later CostFormer variant's peak, the twenty-third session)."""
+    cached masks (another ~100 MiB in every later CostFormer variant's peak)."""
     from costformer.ops import clear_reference_caches
 
     clear_reference_caches()
@@ -200,7 +200,7 @@ _CAPTURE_STREAM = None
 def graphed(fn):
     """Capture ``fn`` in a CUDA graph (after warm-up on a side stream); returns (replay, outputs).
     One side stream for every capture: cuBLAS allocates a workspace for each new stream and keeps
-    it, which run 2 (H100) saw as ~65 MiB more ``allocated_before_MiB`` per model."""
+    it, which an H100 showed as ~65 MiB more ``allocated_before_MiB`` per model."""
     global _CAPTURE_STREAM
     if _CAPTURE_STREAM is None:
         _CAPTURE_STREAM = torch.cuda.Stream()

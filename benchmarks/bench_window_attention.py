@@ -11,9 +11,9 @@ once, over the copy bandwidth measured here) and the compute floor (the attentio
 FLOPs over a large matmul's rate in that dtype, measured here). Errors of the fused op and of
 every peer (outputs and gradients) are against the reference in float64 on fresh random inputs.
 The card's name, versions, commit and ``COSTFORMER_*`` / ``TRITON_*`` variables go into the JSON,
-``benchmarks/results/window_attention_<card>.json``. Until the twenty-second session the eager
-reference copied its masks from the host on every call: the eager times of earlier results are
-inflated (README).
+``benchmarks/results/window_attention_<card>.json``. (An earlier eager reference copied its masks
+from the host on every call: the eager times of results made before it built them once on the
+device are inflated; ``docs/performance.md`` says which.)
 
 Shapes (paper §4.2, decisions in costformer/models/costformer.py): input H x W, stage s at
 1/2^s; RDACT tokens ``[B, D, ceil(Hs/4), ceil(Ws/4), E]``, E = 8/8/4 (head dim 4: 2/2/1 heads)
@@ -237,7 +237,7 @@ def sweep(bench, cases=SWEEP_CASES, fwd_only=False, rows_only=False, on_row=None
                             dict(fwd_bm=64, bn=32, fwd_hsplit=8), dict(fwd_bm=64, bn=32, fwd_qsplit=2, fwd_hsplit=8),
                             dict(fwd_bm=32, bn=32, fwd_qsplit=4, fwd_hsplit=8)]
             if dtype == torch.float32:
-                # plain tf32; the head dim padded to 16 columns as before the tenth session (now 8 in fp32)
+                # plain tf32; the head dim padded to 16 columns as an earlier version did (now 8 in fp32)
                 fwd_variants += [dict(fwd_bm=64, bn=32, fp32="tf32"), dict(fwd_bm=64, bn=32, min_k=16)]
             # the row-wise forward (one query per thread, CUDA cores): programs per SM, warps, bias layouts
             fwd_variants = [dict()] + ROWS_VARIANTS + ([] if rows_only else fwd_variants)  # dict(): the default

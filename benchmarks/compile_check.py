@@ -182,7 +182,7 @@ def configurations(kern, bench) -> list[tuple]:
             pl = kern._plan((d, h, w), tuple(win), tuple(shift), tuple(case["window"]), heads, hd, dtype)
             common = dict(NH=heads, HD=hd, HDP=pl["hdp"], N_PAD=pl["n_pad"], G=pl["g"], PREC=pl["prec"])
             if hasattr(kern, "_common_args") and len(inspect.signature(kern._common_args).parameters) > 7:
-                # the window geometry and the bias layout are constexpr (the fifth session's kernels)
+                # the window geometry and the bias layout are constexpr
                 common.update(kern._common_args(pl, b, (d, h, w), win, shift, heads, 1.0)[2])
                 if hasattr(kern, "_bias_constexpr"):
                     common["BIAS"] = kern._bias_constexpr(pl, heads, win)

@@ -9,7 +9,7 @@ copy) and writing ``out`` ``[B, D, H, W, C]`` (contiguous):
   index arithmetic: row ``r`` of a program's tile is token ``r % N_PAD`` of window
   ``tile·G + r // N_PAD``, whose rolled coordinate ``p`` maps to the original ``(p + s) mod P``.
   The window shape and shift are constexpr (a few compiled variants per model) and one window
-  per program has scalar coordinates: run 2's kernels took them at run time and ~90 % of their
+  per program has scalar coordinates: an earlier version took them at run time and ~90 % of their
   SASS instructions were integer arithmetic, mostly divisions (``compile_check.py --sass
   --unroll``, bf16 forward, instructions a thread executes: RRT stage 1 5312 → 920, shifted
   2x7x7 14088 → 5296; registers 201 → 92 and 255 with spills → 128);
@@ -24,7 +24,7 @@ copy) and writing ``out`` ``[B, D, H, W, C]`` (contiguous):
   runs unpipelined (one stage). The first version held a ``[BM, BLOCK]`` tile and the tile's
   keys; at 2x7x7 windows it used 255 registers, 556 bytes of spills and 70 KB of shared memory
   (``benchmarks/compile_check.py``, sm_90a) and ran 200-400x above the memory floor on the H100
-  (run 2). The present forward uses 115-193 registers there, no spills. Its timing is pending
+  (that version). The present forward uses 115-193 registers there, no spills. Its timing is pending
   (``bench_window_attention.py``; ``gpu_session.sh run3``);
 * every product is a ``tl.dot`` with the head dim zero-padded to ``HDP >= 16`` (the GPU needs
   K >= 16): fp32 inputs use ``tf32x3`` (three tf32 products, fp32-level accuracy) by default,
@@ -38,7 +38,7 @@ own ``[BLOCK, BLOCK]`` partial per head (program-private memory, no atomics); th
 summed over the programs (``torch.sum``: coalesced, no atomics), then a second kernel, one program
 per (table row, head), sums the summed partial along that row's offset in a fixed order. The
 table kernel used to gather every program's partial for every table row (n_prog·BLOCK loads per
-row), which is the likely cause of the ~1 ms that every fused backward cost in run 2.
+row), which is the likely cause of the ~1 ms that every fused backward cost in that earlier version.
 No atomics anywhere.
 
 Padded queries (and tile rows past ``N``) attend to nothing and are never written.
@@ -103,7 +103,7 @@ def _tokens(r, tile, geo, WIN: tl.constexpr, G: tl.constexpr, N_PAD: tl.constexp
 
     The window shape and shift are constexpr, so the in-window split of ``t`` is shifts and
     multiplies; with one window per program (G = 1) the window's coordinates are per-program
-    scalars. Run 2's version took every size at run time (RRT stage 1 bf16: 5032 SASS
+    scalars. An earlier version took every size at run time (RRT stage 1 bf16: 5032 SASS
     instructions, 89 % of them integer; ``compile_check.py --sass``)."""
     n_windows, nw_batch, nw_hw, nw_w, D, H, W, DP, HP, WP = geo
     N: tl.constexpr = WIN[0]
@@ -419,7 +419,7 @@ def _dot_pad(n: int, dtype, min_k: int = 0) -> int:
     for products in ``dtype``: fp32 head dims of 4 take 8 columns, not 16 (half the MMA work and
     half the registers of every q / k / v tile). ``min_k`` (the variant key) overrides the rule.
     Offline (compile_check.py, sm_90a, Triton 3.9, fp32): the 2x7x7 attention block at E = 8
-    went from 247 to 167 registers, the forward from 255 to 226; on the H100 (run 4, Triton 3.6)
+    went from 247 to 167 registers, the forward from 255 to 226; on an H100 (Triton 3.6)
     the shifted DA-MSA1 block took the same time either way (0.332 / 0.330 ms at RDACT stage 3)."""
     return max(int(min_k) or _min_dot_k(32 if dtype == torch.float32 else 16), _next_pow2(n))
 
@@ -473,13 +473,13 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     # none by default until a GPU sweep says otherwise (compile_check: the 2x7x7 bf16 forward at
     # 193 registers fits 128 with 36 bytes of spills, or 120 and none at 8 warps)
     fwd_maxnreg = variant.get("fwd_maxnreg") or None
-    # the attention block's own warps and register cap (default: the forward's). Run 4's Nsight
+    # the attention block's own warps and register cap (default: the forward's). Nsight
     # Compute: the block at 230-236 registers holds 2 programs of 4 warps per SM (12.5 % occupancy)
     block_warps = variant.get("block_warps") or num_warps
     block_maxnreg = variant.get("block_maxnreg") or fwd_maxnreg
     bwd_maxnreg = variant.get("bwd_maxnreg") or None
     # backward programs per SM (persistent programs, each with a private bias-gradient partial):
-    # run 2 capped the partials at 8 MB and rounded the tiles per program up to a power of two,
+    # an earlier version capped the partials at 8 MB and rounded the tiles per program up to a power of two,
     # which left 79-88 programs of 4 warps for 132 SMs on the 2x7x7 cases (its fwd+bwd at 20,000
     # windows, 38.5 ms, was slower than eager's 31.3); now 4 per SM within _BWD_PARTIAL_BYTES
     # (at 255 registers the kernel holds 2 programs per SM). Untimed: the GPU sweep has 1, 2, 8
@@ -500,7 +500,7 @@ def _plan(size, window, shift, table_window, num_heads, head_dim, dtype, variant
     # online softmax), "window" (the tile's rows normalised once per program, full-row softmax) or
     # "small" (window for tiles of at most 64 rows: compile_check.py, sm_90a, gave the 8x8 RRT tiles
     # fewer fp32 registers with it, the 2x7x7 tiles 255 and spills)
-    # Run 4 (H100, bench_blocks.py, fp32): "window" took the shifted 2x7x7 DA-MSA1 block from 0.332
+    # Measured (H100, bench_blocks.py, fp32): "window" took the shifted 2x7x7 DA-MSA1 block from 0.332
     # to 0.201 ms at RDACT stage 3 (D48) and from 0.357 to 0.220 at stage 1, and CostFormer-
     # PatchmatchNet's folded fp32 inference from 40.5 to 38.1 ms; 16-bit is untimed (more registers
     # offline at the 8x8 tiles), so it keeps "chunk"
@@ -739,7 +739,7 @@ def _table_grad(part, dtable, pl, g, window, table_window):
 
 def _dbias_rows_per_program(n_rows: int, block: int) -> int:
     """Table rows ``BT`` per program of :func:`_dbias_kernel`: a ``[BT, BLOCK]`` gather of at most
-    2048 values. On the H100 (run 4) one row per program took 3.5 us over 507 programs, bound by
+    2048 values. On an H100 one row per program took 3.5 us over 507 programs, bound by
     their start-up; under the interpreter each program costs tens of milliseconds, and 507 of them
     per head per backward made this kernel 80 % of the interpreted whole-model check (245 s → 61 s
     with BT = 16)."""
@@ -755,7 +755,7 @@ def _dbias_warps(bt: int, block: int) -> int:
 # Row-wise forward ("rows"): one query row per thread, the window's keys walked one at a time on
 # the CUDA cores. At head dims of 4-16 a tensor-core tile is mostly padding (a 2x7x7 window's 98
 # tokens fill 128 rows, its head dim of 4 a K of 8 or 16) and each tl.dot pays a round trip through
-# shared memory and a barrier; from run 4's Nsight Compute figures the tile forward issues roughly 140 instructions
+# shared memory and a barrier; from Nsight Compute figures on an H100, the tile forward issues roughly 140 instructions
 # per score at 12.5 % occupancy (190 registers). Here a score costs its HD multiply-adds, one bias
 # load and the online-softmax update, only real keys are visited (N, not N_PAD), and a thread holds
 # its query, its output accumulator and three running scalars.
@@ -1244,7 +1244,7 @@ def _rows_grid(pl, n_windows: int, device: torch.device, forward: bool = False) 
 
 def _channels_contiguous(x: torch.Tensor) -> torch.Tensor:
     """``x`` itself where its channel stride is 1, else a contiguous copy. The row-wise kernels
-    read a token's channels as one vector; with a strided channel axis (bf16, run 6, session 24:
+    read a token's channels as one vector; with a strided channel axis (bf16, on an H100:
     the incoming gradient of ``test_gpu_paper_shapes``, reversed strides) the row-wise backward
     gave wrong gradients at RDACT stage 1 (training, E 4: error 1.5) and an illegal address in
     another run of the same case, while fp32 and channel-contiguous bf16 matched the reference.
@@ -1537,7 +1537,7 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
         )
         return out
     if x.device.type == "cuda" and pl["block_warps"] >= 8 and pl["block_bm"] >= 64:
-        # run 5's block-sweep fault, named in run 6 (H100, Triton 3.6, session 24): the tile block at 8 warps and
+        # a fault of the block sweep (H100, Triton 3.6): the tile block at 8 warps and
         # 64-row query chunks stopped with an illegal address at RDACT stage 1 (fp32, shifted 2x7x7, E 4); each
         # knob alone ran clean
         raise ValueError(f"the attention block's tile kernel at {pl['block_warps']} warps with {pl['block_bm']}-row "
@@ -1740,7 +1740,7 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
     return out
 
 
-# The embeddings' and heads' launches, from bench_linear_norm.py on an H200 (session 25, fp32, the 16
+# The embeddings' and heads' launches, from bench_linear_norm.py on an H200 (fp32, the 16
 # distinct calls of CostFormer-PatchmatchNet at 1152x864; benchmarks/results/linear_norm_s25_NVIDIA_H200.json):
 # 64 rows a program were 1.3-1.45x faster than 32 for the patch embedding and 1.0-1.65x for the token
 # embeddings and heads, the per-batch grid as fast or faster than the flat one at 6 of the 8 token

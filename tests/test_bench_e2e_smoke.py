@@ -1,7 +1,7 @@
 """The end-to-end benchmark script runs (``--device cpu`` smoke mode, tiny sizes) and its tables render.
 
 Not a measurement: this keeps ``benchmarks/bench_e2e.py`` and ``benchmarks/tables.py`` from rotting
-between GPU sessions (a broken script would waste a device call)."""
+between GPU runs (a broken script would waste a device call)."""
 import json
 import subprocess
 import sys

@@ -1,7 +1,7 @@
 """Inference replayed from CUDA graphs: one capture per input shape, then copy in, replay, copy out.
 
 CostFormer's plug-ins launch many small kernels, so a fused forward is bound by the host's
-launches: on an H100 (session 24, 1152x864, 5 views, fp32) CostFormer-PatchmatchNet took
+launches: on an H100 (1152x864, 5 views, fp32) CostFormer-PatchmatchNet took
 36.8 ms a call launched op by op and 19.8 ms replayed from one graph (PatchmatchNet 17.5 and
 16.4). :class:`GraphedInference` wraps a model for inference so that every call of a shape seen
 before is one replay. Decided here:

@@ -2,7 +2,7 @@
 
 ``kernels/window_attention.py`` has two families: the tile kernels (tensor-core products over
 padded window tiles; the kernels' own default) and the row-wise kernels (one query per thread,
-the keys walked on the CUDA cores). Neither wins everywhere. The twenty-third session's sweep
+the keys walked on the CUDA cores). Neither wins everywhere. The kernel sweep on an H100
 (``benchmarks/results/window_attention_rows_s23_NVIDIA_H100_80GB_HBM3.json``; RDACT stage 3, DA-MSA2
 and the RRT's E64 in ``benchmarks/results/logs/s23/call1_console.txt``, whose JSON did not come
 back from the device; the row-wise variants against the tile kernels' default launch; ranges over
@@ -25,7 +25,7 @@ kernels hold at most 16 channels a row; at head dim 32 the tile kernels read the
 tile, :func:`dense_bias`). End to end (``bench_e2e.py``, H100, graphed fp32
 CostFormer-PatchmatchNet at 1152x864) the row-wise kernels on every layer took 19.7 ms against the
 tile kernels' 22.2 (two H100 machines, whose PatchmatchNet times agreed within 0.3 %); per-layer
-block times are not measured yet (``bench_blocks.py --variants`` faulted in that session).
+block times are not measured yet (``bench_blocks.py --variants``).
 
 The same rule runs on the CPU (Triton's interpreter), so a whole model run there takes the GPU's
 kernels (the test suite's per-op interpreter tests pin the tile kernels, which they are sized for,

@@ -170,7 +170,7 @@ def _window_masks_cached(size: Triple, window: Triple, shift: Triple, device=Non
 def clear_reference_caches() -> None:
     """Free the reference path's per-device masks and relative-position indices (kept between calls,
     as Video Swin keeps its attention mask): about 100 MiB on the GPU after an eager fp32
-    CostFormer-PatchmatchNet forward at 1152x864 (H100, the twenty-third session). The fused kernels keep none."""
+    CostFormer-PatchmatchNet forward at 1152x864 (H100). The fused kernels keep none."""
     _window_masks_cached.cache_clear()
     _relative_position_index_cached.cache_clear()
 
