@@ -1741,7 +1741,7 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
 
 
 # The embeddings' and heads' launches, from bench_linear_norm.py on an H200 (fp32, the 16
-# distinct calls of CostFormer-PatchmatchNet at 1152x864; benchmarks/results/linear_norm_s25_NVIDIA_H200.json):
+# distinct calls of CostFormer-PatchmatchNet at 1152x864; benchmarks/results/linear_norm_NVIDIA_H200.json):
 # 64 rows a program were 1.3-1.45x faster than 32 for the patch embedding and 1.0-1.65x for the token
 # embeddings and heads, the per-batch grid as fast or faster than the flat one at 6 of the 8 token
 # calls; the patch head lost with 64 rows (0.026 against 0.022 ms). Per forward 0.406 -> 0.351 ms.

@@ -5,16 +5,12 @@ axis no larger than the window, and then never shifted there
 (:func:`costformer.ops.window_attention.effective_window`). A plug-in trained where its grid is
 that small attends over the whole image: RDACT's stage 3, at PatchmatchNet's 1/8 scale and 4x4
 patches, sees a 4x5 grid at 160x128 against its 7x7 window. On a larger image the same window
-covers part of it. The shipped CostFormer-PatchmatchNet weights were trained so, and
-``benchmarks/ablate_plugins.py`` measures the cost (``benchmarks/results/ablate_plugins_cpu-2cores.json``).
-At twice the training size their error is 35.4 mm with the stage-3 RDACT and 27.0 mm without it.
-At the training size it is 13.8 mm with it and 15.6 mm without it. The unshifted windows alone do
-not explain this: run in tiles of its training grid, the stage-3 RDACT does worse at 320x256
-(42.8 mm). It learnt whole-image attention. Trained at 256x256 instead, where that grid is 8x8,
-two CostFormer seeds of three carried over to 512x512 and one did not, with no single plug-in to
-blame, while all three PatchmatchNet seeds did (``benchmarks/results/compare_models_256_3seeds_cpu-2cores.json``,
-``ablate_plugins_256_seed1_...``; with 192 training scenes one seed of three still did not,
-``compare_models_256_s192_3seeds_...``): shifting windows are needed, not enough.
+covers part of it. Measured on CostFormer-PatchmatchNet weights trained at 160x128 on synthetic
+scenes (``benchmarks/ablate_plugins.py``; the measurements are in ``docs/performance.md``): at twice
+the training size the error was 35.4 mm with the stage-3 RDACT and 27.0 mm without it, at the
+training size 13.8 and 15.6 mm; run in tiles of its training grid the stage-3 RDACT did worse
+(42.8 mm): it learnt whole-image attention. Trained at 256x256, where that grid is 8x8, two seeds
+of three carried over to 512x512: shifting windows are needed, not enough.
 
 :func:`record_windows` records it per plug-in call; :func:`unshifted_axes` lists the plug-ins
 whose shifted layers cannot shift on an axis, and the image size at which they would.

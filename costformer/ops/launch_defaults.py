@@ -3,10 +3,9 @@
 ``kernels/window_attention.py`` has two families: the tile kernels (tensor-core products over
 padded window tiles; the kernels' own default) and the row-wise kernels (one query per thread,
 the keys walked on the CUDA cores). Neither wins everywhere. The kernel sweep on an H100
-(``benchmarks/results/window_attention_rows_s23_NVIDIA_H100_80GB_HBM3.json``; RDACT stage 3, DA-MSA2
-and the RRT's E64 in ``benchmarks/results/logs/s23/call1_console.txt``, whose JSON did not come
-back from the device; the row-wise variants against the tile kernels' default launch; ranges over
-fp32 and bf16, pairs fp32 / bf16):
+(``benchmarks/results/window_attention_rows_NVIDIA_H100_80GB_HBM3.json`` and the sweep's console
+rows for RDACT stage 3, DA-MSA2 and the RRT's E64; the row-wise variants against the tile
+kernels' default launch; ranges over fp32 and bf16, pairs fp32 / bf16):
 
 ==========================================  ================  ================
 window (heads x head dim)                    row-wise forward  row-wise backward
