@@ -706,14 +706,59 @@ def _ranks_with(flag: bool, d: Dist) -> int:
     return int(round(t.item()))
 
 
-def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str] = None, progress: bool = True,
-          overwrite: bool = False) -> dict:
-    """Run (or continue) training; returns ``{"step", "loss", "skipped"}`` of the last step.
+@dataclass
+class _Run:
+    """What one training run holds between its steps (set up by :func:`_set_up`)."""
 
-    ``resume``: continue ``out/last.pt`` (same settings and data, see :func:`check_resume`). Otherwise
-    a folder holding a previous run is refused unless ``overwrite``, which deletes that run's files
-    first. Every check runs before anything in ``out`` is changed. Non-finite numbers and Ctrl-C:
-    see the module doc."""
+    cfg: TrainConfig
+    out: str
+    d: Dist
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    sched: object
+    dataset: object
+    identity: dict
+    step: int = 0  # steps done
+    skipped: int = 0  # steps whose update was skipped (non-finite gradients), over the whole run
+    saved_step: int = 0  # the step last.pt holds (0: none)
+    resumed: bool = False
+
+    @property
+    def last_path(self) -> str:
+        return os.path.join(self.out, "last.pt")
+
+    def kept(self) -> str:
+        return (f"{self.last_path} keeps the last good checkpoint (step {self.saved_step})" if self.saved_step
+                else f"no checkpoint had been written ({self.last_path})")
+
+    def save(self, at: int, rng: list, state: Optional[dict] = None, skipped_then: Optional[int] = None) -> None:
+        """Write ``last.pt`` at step ``at`` (rank 0), refusing non-finite weights on every rank alike."""
+        state = self.model.state_dict() if state is None else state
+        bad = _nonfinite(state)  # every rank alike: DDP keeps the weights equal
+        if bad:
+            raise NonFiniteWeightsError(f"step {at}: {len(bad)} tensor(s) of the model are not finite (e.g. {bad[0]}), "
+                                        f"so no checkpoint is written: {self.kept()}")
+        if self.d.main:
+            save_checkpoint(self.last_path, state, self.cfg.model, self.cfg.model_overrides,
+                            optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict(), step=at, rng=rng,
+                            skipped_steps=self.skipped if skipped_then is None else skipped_then,
+                            train_config=asdict(self.cfg), dataset=self.identity)
+
+
+def _check_batch_fits(cfg: TrainConfig, d: Dist, n: int) -> None:
+    if n == 0:
+        raise ValueError(f"the training set at {cfg.data!r} is empty")
+    if cfg.batch_size * d.world > n:
+        per = f"--batch-size {cfg.batch_size} x {d.world} processes = {cfg.batch_size * d.world}" if d.world > 1 \
+            else f"--batch-size {cfg.batch_size}"
+        fix = f"give a --batch-size of at most {n // d.world}" if n >= d.world else "use fewer processes"
+        raise ValueError(f"{per} samples a step, but the training set at {cfg.data!r} has only {n}: every "
+                         f"batch would repeat samples; {fix}")
+
+
+def _set_up(cfg: TrainConfig, out: str, resume: bool, overwrite: bool, device: Optional[str]) -> _Run:
+    """Set-up: check the settings, build the model, optimiser and data, resume or start afresh (a
+    previous run's files deleted only after every check has passed)."""
     cfg = replace(cfg)  # a copy: the stored run config gets the --init it was started from
     cfg.validate()
     cfg = cfg.normalised()
@@ -725,10 +770,8 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     d = init_distributed(device)
     last_path = os.path.join(out, "last.pt")
     seed_everything(cfg.seed + d.rank)
-
     model = build_train_model(cfg).to(d.device)
     opt, sched = make_optimizer(model, cfg)
-    step = 0
     ckpt = _load_training_checkpoint(last_path, cfg) if resume and os.path.isfile(last_path) else None
     if ckpt is not None and len(ckpt["rng"]) != d.world:
         raise ValueError(f"--resume: checkpoint has {len(ckpt['rng'])} ranks, this run has {d.world}")
@@ -747,15 +790,7 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
         if not d.main:
             warnings.simplefilter("ignore")  # a warning about the data once, from rank 0
         dataset = build_dataset(cfg, d.main)
-    if len(dataset) == 0:
-        raise ValueError(f"the training set at {cfg.data!r} is empty")
-    if cfg.batch_size * d.world > len(dataset):
-        per = f"--batch-size {cfg.batch_size} x {d.world} processes = {cfg.batch_size * d.world}" if d.world > 1 \
-            else f"--batch-size {cfg.batch_size}"
-        fix = (f"give a --batch-size of at most {len(dataset) // d.world}" if len(dataset) >= d.world
-               else "use fewer processes")
-        raise ValueError(f"{per} samples a step, but the training set at {cfg.data!r} has only {len(dataset)}: every "
-                         f"batch would repeat samples; {fix}")
+    _check_batch_fits(cfg, d, len(dataset))
     identity = dataset_identity(dataset)
     if ckpt is not None and isinstance(ckpt.get("dataset"), dict):  # (checkpoints from before have none)
         check_dataset(ckpt["dataset"], identity, cfg.data, last_path)
@@ -768,59 +803,106 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
               f"deleted {names} in {out} (temporary files of a write that was killed)", flush=True)
     if d.world > 1:
         dist.barrier()  # nobody logs before the old files are gone
-    skipped = 0  # steps whose update was skipped (non-finite gradients), over the whole run
+    run = _Run(cfg, out, d, model, opt, sched, dataset, identity)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
-        step = int(ckpt["step"])
-        skipped = int(ckpt.get("skipped_steps", 0))
+        run.step = run.saved_step = int(ckpt["step"])
+        run.skipped = int(ckpt.get("skipped_steps", 0))
+        run.resumed = True
         set_rng_state(ckpt["rng"][d.rank])
         if d.main:
-            _truncate_metrics(os.path.join(out, "metrics.jsonl"), step)
-            print(f"resumed from {last_path} at step {step}", flush=True)
+            _truncate_metrics(os.path.join(out, "metrics.jsonl"), run.step)
+            print(f"resumed from {last_path} at step {run.step}", flush=True)
     elif resume and d.main:
         print(f"--resume: no checkpoint at {last_path}; starting from step 0", flush=True)
-    saved_step = step  # the step last.pt holds (0: none)
+    return run
 
-    def kept() -> str:
-        return (f"{last_path} keeps the last good checkpoint (step {saved_step})" if saved_step
-                else f"no checkpoint had been written ({last_path})")
 
-    config_blob = {"train_config": asdict(cfg), "dataset": identity}
-
-    def save(at: int, rng: list, state: Optional[dict] = None, skipped_then: Optional[int] = None) -> None:
-        state = model.state_dict() if state is None else state
-        bad = _nonfinite(state)  # every rank alike: DDP keeps the weights equal
-        if bad:
-            raise NonFiniteWeightsError(f"step {at}: {len(bad)} tensor(s) of the model are not finite (e.g. {bad[0]}), "
-                                        f"so no checkpoint is written: {kept()}")
-        if d.main:
-            save_checkpoint(last_path, state, cfg.model, cfg.model_overrides, optimizer=opt.state_dict(),
-                            scheduler=sched.state_dict(), step=at, rng=rng,
-                            skipped_steps=skipped if skipped_then is None else skipped_then, **config_blob)
-
-    net = model
-    if d.world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[d.local_rank] if d.device.type == "cuda" else None)
-
-    loader = torch.utils.data.DataLoader(
-        dataset,
-        batch_sampler=StepBatches(len(dataset), cfg.batch_size, d.world, d.rank, cfg.seed, step, cfg.steps),
+def _data_loader(run: _Run):
+    """The batches of the steps left, in the run's deterministic order (a pure function of seed and step)."""
+    cfg, d = run.cfg, run.d
+    return torch.utils.data.DataLoader(
+        run.dataset,
+        batch_sampler=StepBatches(len(run.dataset), cfg.batch_size, d.world, d.rank, cfg.seed, run.step, cfg.steps),
         collate_fn=collate,
         num_workers=cfg.workers,
         pin_memory=d.device.type == "cuda",
         generator=torch.Generator().manual_seed(cfg.seed),  # the iterator's seed draw must not touch the global RNG
     )
-    log = _Logger(out, d.main, purge_step=step + 1 if ckpt is not None else None)
+
+
+def _check_loss(run: _Run, k: int, loss, terms) -> None:
+    """Stop before the backward pass on a non-finite loss on any rank (a NaN there can crash
+    grid_sample's CPU backward, and gives nothing to update with)."""
+    bad = _ranks_with(not bool(torch.isfinite(loss.detach()).all()), run.d)
+    if bad:
+        where = f" on {bad} of {run.d.world} ranks" if run.d.world > 1 else ""
+        values = ", ".join(f"{n} {v.detach().item():.4g}" for n, v in [("loss", loss), *terms.items()])
+        raise NonFiniteLossError(f"step {k}: the loss is not finite{where} ({values}); stopped before its "
+                                 f"backward pass and update: {run.kept()}. A diverging run? Try a lower --lr")
+
+
+def _reduced_stats(run: _Run, loss, terms, grad_norm) -> tuple[float, dict, bool]:
+    """One all-reduce: the loss and its terms (averaged over the ranks) and whether any rank's
+    gradients are not finite."""
+    stats = torch.stack([loss.detach().float().reshape(()), *(v.detach().float().reshape(()) for v in terms.values()),
+                         (~torch.isfinite(grad_norm.detach())).float().reshape(()).to(loss.device)])
+    if run.d.world > 1:
+        dist.all_reduce(stats)
+    stats = stats.cpu()
+    return float(stats[0]) / run.d.world, {n: float(v) / run.d.world for n, v in zip(terms, stats[1:-1])}, bool(stats[-1] > 0)
+
+
+def _update(run: _Run, k: int, skip: bool, in_a_row: int, grad_norm, loss_value: float) -> int:
+    """The optimiser and scheduler steps of step ``k``, or a skipped update (non-finite gradients:
+    the weights and Adam's moments stay, the step and the schedule move on); returns the skips in a row."""
+    if not skip:
+        run.opt.step()
+        run.sched.step()
+        return 0
+    run.skipped += 1
+    in_a_row += 1
+    run.opt.zero_grad(set_to_none=True)
+    if in_a_row >= MAX_SKIPPED_IN_A_ROW:
+        raise NonFiniteGradientError(
+            f"steps {k - in_a_row + 1}-{k}: the gradients were not finite {in_a_row} times in a row (with "
+            f"a finite loss), each update skipped; stopped: {run.kept()}")
+    if run.d.main:
+        warnings.warn(f"step {k}: the gradients are not finite (norm {float(grad_norm)}) with a finite loss "
+                      f"{loss_value:.4g}: update skipped, weights unchanged ({run.skipped} skipped so far)")
+    with warnings.catch_warnings():  # (the step before any optimizer.step() is a skipped one)
+        warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler\.step\(\)`")
+        run.sched.step()
+    return in_a_row
+
+
+def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str] = None, progress: bool = True,
+          overwrite: bool = False) -> dict:
+    """Run (or continue) training; returns ``{"step", "loss", "skipped"}`` of the last step.
+
+    ``resume``: continue ``out/last.pt`` (same settings and data, see :func:`check_resume`). Otherwise
+    a folder holding a previous run is refused unless ``overwrite``, which deletes that run's files
+    first. Every check runs before anything in ``out`` is changed. Non-finite numbers and Ctrl-C:
+    see the module doc. The steps: :func:`_set_up`, :func:`_data_loader`, then per batch the
+    forward and loss (:func:`_check_loss`), backward, :func:`_reduced_stats`, :func:`_update`, the
+    log and the checkpoint."""
+    run = _set_up(cfg, out, resume, overwrite, device)
+    cfg, d, model = run.cfg, run.d, run.model
+    net = model
+    if d.world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[d.local_rank] if d.device.type == "cuda" else None)
+    loader = _data_loader(run)
+    log = _Logger(out, d.main, purge_step=run.step + 1 if run.resumed else None)
     bar = None
     if progress and d.main:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, initial=step, desc=cfg.model, dynamic_ncols=True, file=sys.stderr)
+        bar = tqdm(total=cfg.steps, initial=run.step, desc=cfg.model, dynamic_ncols=True, file=sys.stderr)
     autocast = torch.autocast(device_type=d.device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
     model.train()
-    last = {"step": step, "loss": None, "skipped": skipped}  # loss None: no step left to run
+    last = {"step": run.step, "loss": None, "skipped": run.skipped}  # loss None: no step left to run
     t0, seen = time.time(), 0
     first = True
     in_a_row = 0  # skipped steps in a row
@@ -829,7 +911,7 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     updating = False  # between an update's start and its step's end (logs, checkpoint): no state to save
     try:
         for batch in loader:
-            k = step + 1  # the step being run, 1-based as in the logs and checkpoints
+            k = run.step + 1  # the step being run, 1-based as in the logs and checkpoints
             batch = _to(batch, d.device)
             with autocast, (record_windows(model) if first and d.main else contextlib.nullcontext()) as windows:
                 outputs = net(batch["images"], batch["intrinsics"], batch["extrinsics"], batch["depth_min"], batch["depth_max"])
@@ -840,69 +922,38 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
             first = False
             outputs = float_outputs(outputs)
             loss, terms = model.loss(outputs, batch["depth"], batch["mask"] > 0.5)
-            # before backward: a NaN there can crash (grid_sample's CPU backward) and gives nothing to update with
-            bad = _ranks_with(not bool(torch.isfinite(loss.detach()).all()), d)
-            if bad:
-                where = f" on {bad} of {d.world} ranks" if d.world > 1 else ""
-                values = ", ".join(f"{n} {v.detach().item():.4g}" for n, v in [("loss", loss), *terms.items()])
-                raise NonFiniteLossError(f"step {k}: the loss is not finite{where} ({values}); stopped before its "
-                                         f"backward pass and update: {kept()}. A diverging run? Try a lower --lr")
-            opt.zero_grad(set_to_none=True)
+            _check_loss(run, k, loss, terms)
+            run.opt.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
-            # one all-reduce: the loss and its terms (averaged over the ranks) and the gradients' finiteness
-            stats = torch.stack([loss.detach().float().reshape(()), *(v.detach().float().reshape(()) for v in terms.values()),
-                                 (~torch.isfinite(grad_norm.detach())).float().reshape(()).to(loss.device)])
-            if d.world > 1:
-                dist.all_reduce(stats)
-            stats = stats.cpu()
-            loss_value = float(stats[0]) / d.world
-            term_values = {n: float(v) / d.world for n, v in zip(terms, stats[1:-1])}
-            skip = bool(stats[-1] > 0)
-            lr = opt.param_groups[0]["lr"]  # the rate of this step's update (sched.step() sets the next step's)
+            loss_value, term_values, skip = _reduced_stats(run, loss, terms, grad_norm)
+            lr = run.opt.param_groups[0]["lr"]  # the rate of this step's update (sched.step() sets the next step's)
             updating = True
-            if skip:  # no update: the weights and Adam's moments stay; the step and the schedule move on
-                skipped += 1
-                in_a_row += 1
-                opt.zero_grad(set_to_none=True)
-                if in_a_row >= MAX_SKIPPED_IN_A_ROW:
-                    raise NonFiniteGradientError(
-                        f"steps {k - in_a_row + 1}-{k}: the gradients were not finite {in_a_row} times in a row (with "
-                        f"a finite loss), each update skipped; stopped: {kept()}")
-                if d.main:
-                    warnings.warn(f"step {k}: the gradients are not finite (norm {float(grad_norm)}) with a finite loss "
-                                  f"{loss_value:.4g}: update skipped, weights unchanged ({skipped} skipped so far)")
-                with warnings.catch_warnings():  # (the step before any optimizer.step() is a skipped one)
-                    warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler\.step\(\)`")
-                    sched.step()
-            else:
-                in_a_row = 0
-                opt.step()
-                sched.step()
-            step += 1
+            in_a_row = _update(run, k, skip, in_a_row, grad_norm, loss_value)
+            run.step += 1
             seen += cfg.batch_size * d.world
-            last = {"step": step, "loss": loss_value, "skipped": skipped}
-            if step % cfg.log_every == 0 or step == cfg.steps:
+            last = {"step": run.step, "loss": loss_value, "skipped": run.skipped}
+            if run.step % cfg.log_every == 0 or run.step == cfg.steps:
                 rate = seen / max(time.time() - t0, 1e-9)
                 norm = float(grad_norm)
-                log.scalars(step, {"loss": loss_value, "lr": lr, "grad_norm": norm if math.isfinite(norm) else None,
-                                   "skipped_steps": skipped, "samples_per_s": rate,
-                                   **{f"loss/{n}": v for n, v in term_values.items()}})
-                log.depth_images(step, outputs["depth"], batch["depth"], batch["mask"])
+                log.scalars(run.step, {"loss": loss_value, "lr": lr, "grad_norm": norm if math.isfinite(norm) else None,
+                                       "skipped_steps": run.skipped, "samples_per_s": rate,
+                                       **{f"loss/{n}": v for n, v in term_values.items()}})
+                log.depth_images(run.step, outputs["depth"], batch["depth"], batch["mask"])
             if bar is not None:
                 bar.set_postfix(loss=f"{loss_value:.3f}", samples_s=f"{seen / max(time.time() - t0, 1e-9):.1f}")
                 bar.update(1)
-            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                save(step, _gather_rng(d))
-                saved_step = step
+            if run.step % cfg.checkpoint_every == 0 or run.step == cfg.steps:
+                run.save(run.step, _gather_rng(d))
+                run.saved_step = run.step
             if d.world == 1:  # what a final checkpoint needs if Ctrl-C comes before the next update
-                done = {"step": step, "rng": rng_state(), "skipped": skipped,
+                done = {"step": run.step, "rng": rng_state(), "skipped": run.skipped,
                         "buffers": {n: v.detach().clone() for n, v in model.state_dict().items() if n in buffer_keys}}
             del outputs, loss, terms, batch
             updating = False
     except KeyboardInterrupt:
         if d.main:
-            _final_checkpoint(done, updating, d, saved_step, last_path, model, save)
+            _final_checkpoint(done, updating, d, run.saved_step, run.last_path, model, run.save)
         raise
     finally:
         if bar is not None:
