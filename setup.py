@@ -21,6 +21,7 @@ setup(
         "costformer.data",
         "costformer.eval",
         "costformer._kernels",
+        "costformer._kernels.window_attention",
         "costformer._csrc",
     ],
     package_dir={"costformer._kernels": "kernels", "costformer._csrc": "csrc"},

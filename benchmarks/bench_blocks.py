@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from run_info import run_metadata  # noqa: E402
 
-# launch settings of the fused attention block tried with --variants (see kernels/window_attention.py, _plan)
+# launch settings of the fused attention block tried with --variants (see kernels/window_attention/common.py, _plan)
 BLOCK_VARIANTS = [
     {},
     {"block_qsplit": 2},

@@ -31,8 +31,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _load(path: Path, name: str):
-    spec = importlib.util.spec_from_file_location(name, path)
+    """A module from a file, or a package from a folder (its modules loaded anew under ``name``)."""
+    import sys
+
+    if path.is_dir():
+        spec = importlib.util.spec_from_file_location(name, path / "__init__.py", submodule_search_locations=[str(path)])
+    else:
+        spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
 
@@ -147,13 +154,16 @@ def _sass_counts(sass: str) -> dict:
 
 
 def _unrolled_source(path: Path) -> Path:
-    """A copy of the kernel file with every ``for x in range(...)`` loop as ``tl.static_range``: all
-    loops of these kernels have compile-time bounds, so the static SASS count of the copy is the
-    instructions one thread executes (the looped kernel's count is per loop body)."""
-    text = re.sub(r"for (\w+) in range\(", r"for \1 in tl.static_range(", path.read_text())
-    out = Path(tempfile.mkdtemp()) / "window_attention_unrolled.py"
-    out.write_text(text)
-    return out
+    """A copy of the kernel package (or file) with every ``for x in range(...)`` loop as
+    ``tl.static_range``: all loops of these kernels have compile-time bounds, so the static SASS
+    count of the copy is the instructions one thread executes (the looped kernel's count is per loop body)."""
+    out = Path(tempfile.mkdtemp()) / "window_attention_unrolled"
+    files = sorted(path.glob("*.py")) if path.is_dir() else [path]
+    out.mkdir()
+    for f in files:
+        text = re.sub(r"for (\w+) in range\(", r"for \1 in tl.static_range(", f.read_text())
+        (out / f.name).write_text(text)
+    return out if path.is_dir() else out / path.name
 
 
 def _describe(row: dict) -> str:
@@ -281,8 +291,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--only", default="", help="comma-separated kernel names")
-    ap.add_argument("--kernels", default=str(ROOT / "kernels" / "window_attention.py"),
-                    help="the kernel file (e.g. an older one from `git show REV:kernels/window_attention.py`)")
+    ap.add_argument("--kernels", default=str(ROOT / "kernels" / "window_attention"),
+                    help="the kernel package folder (or an older single kernel file)")
     ap.add_argument("--sass", action="store_true", help="also count SASS instructions (needs nvdisasm: "
                     "`pip install nvidia-cuda-nvdisasm`, or --nvdisasm PATH)")
     ap.add_argument("--nvdisasm", default="", help="the nvdisasm binary (default: PATH, then the pip package)")

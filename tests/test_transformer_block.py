@@ -159,7 +159,7 @@ def _linear_norm_grid(monkeypatch, grid: str) -> None:
     """The embedding kernels' grid: per batch entry (the default) or flat over all rows (beyond
     ``LN_GRID_BATCHES`` batch entries; lowered to 0 here to take it)."""
     kern = tb_mod._triton_kernels("cpu")
-    monkeypatch.setattr(kern, "LN_GRID_BATCHES", 0 if grid == "flat" else 65535)
+    monkeypatch.setattr(kern.linear_norm, "LN_GRID_BATCHES", 0 if grid == "flat" else 65535)
 
 
 @pytest.mark.parametrize("grid", ["flat", "batch"])

@@ -1,6 +1,6 @@
 """Which window-attention kernel the fused ops launch, per window shape, from the H100 measurements.
 
-``kernels/window_attention.py`` has two families: the tile kernels (tensor-core products over
+``kernels/window_attention/`` has two families: the tile kernels (tensor-core products over
 padded window tiles; the kernels' own default) and the row-wise kernels (one query per thread,
 the keys walked on the CUDA cores). Neither wins everywhere. The kernel sweep on an H100
 (``benchmarks/results/window_attention_rows_NVIDIA_H100_80GB_HBM3.json`` and the sweep's console

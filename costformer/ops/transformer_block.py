@@ -12,7 +12,7 @@ their LayerNorms; ``norm_head`` — ``[residual +] LN(x) Wᵀ + b``: the final L
 
 The reference is the composition the modules always computed (``F.layer_norm``, ``F.linear``,
 :func:`~costformer.ops.window_attention` through its own backend switch, ``F.linear``, ``+``),
-so it serves training and every backend. The fused path (``kernels/window_attention.py``,
+so it serves training and every backend. The fused path (``kernels/window_attention/blocks.py``,
 ``_attn_block_kernel`` / ``_mlp_block_kernel``) makes each sub-layer one pass over memory: at
 E = 4..64 a token's channels sit in registers and LayerNorm, the projections, the attention,
 the bias and the residual never leave the chip. Decided here:

@@ -281,14 +281,18 @@ register("window_attention", "reference", window_attention_reference, always)
 
 
 # ----------------------------------------------------------------------------------------------
-# ``triton`` backend: torch.library registration of the fused kernels (kernels/window_attention.py,
-# installed as ``costformer._kernels.window_attention``) and its dispatch glue.
+# ``triton`` backend: torch.library registration of the fused kernels (the package
+# kernels/window_attention/, installed as ``costformer._kernels.window_attention``) and its dispatch glue.
 
 _KERNELS: dict = {}
 _KERNEL_MODULE = "costformer._kernels.window_attention"
 
 
 def _load_kernels(name: str):
+    """The kernel package as module ``name``: the installed one for :data:`_KERNEL_MODULE` where it
+    imports, else a fresh copy of its files (the installed package's, or kernels/ of a source
+    checkout) under ``name``, its modules loaded anew (their ``triton.jit`` reads
+    ``TRITON_INTERPRET`` when they are defined)."""
     import importlib
     import importlib.util
     import pathlib
@@ -299,12 +303,12 @@ def _load_kernels(name: str):
             return importlib.import_module(name)
         except ModuleNotFoundError:
             pass
-    try:  # the installed package's file, else kernels/ of a source checkout
+    try:  # the installed package's files, else kernels/ of a source checkout
         spec0 = importlib.util.find_spec(_KERNEL_MODULE)
         path = pathlib.Path(spec0.origin)
-    except (ModuleNotFoundError, AttributeError, TypeError):
-        path = pathlib.Path(__file__).resolve().parents[2] / "kernels" / "window_attention.py"
-    spec = importlib.util.spec_from_file_location(name, path)
+    except (ModuleNotFoundError, AttributeError, TypeError, ValueError):
+        path = pathlib.Path(__file__).resolve().parents[2] / "kernels" / "window_attention" / "__init__.py"
+    spec = importlib.util.spec_from_file_location(name, path, submodule_search_locations=[str(path.parent)])
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
     spec.loader.exec_module(module)
