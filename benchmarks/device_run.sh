@@ -27,9 +27,9 @@ step() {  # step LIMIT CMD...: CMD under a time limit of LIMIT seconds
 card=$(python -c "import torch; print(torch.cuda.get_device_name(0).replace(' ', '_'))")
 case "$part" in
   drop-in)
-    step 240 python -m pytest -q -rf --tb=short -m gpu tests/test_official_patchmatchnet.py tests/test_graphed.py \
+    step 200 python -m pytest -q -rf --tb=short -m gpu tests/test_official_patchmatchnet.py tests/test_graphed.py \
       > "$OUT/tests_drop_in.log" 2>&1; tail -5 "$OUT/tests_drop_in.log"
-    step 330 python benchmarks/bench_e2e.py --models patchmatchnet,costformer-patchmatchnet --train-models "" --bf16 \
+    step 240 python benchmarks/bench_e2e.py --models patchmatchnet,costformer-patchmatchnet --train-models "" --bf16 \
       --variants eager,fused+fold,fused+fold/bf16 --reps 10 --out "$OUT/e2e_drop_in_$card.json" 2>&1 \
       | tee "$OUT/e2e_drop_in.log" | tail -45
     ;;
