@@ -10,7 +10,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def test_whole_model_triton_interpreter_matches_reference():
     env = dict(os.environ, TRITON_INTERPRET="1", PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "check_model_backends.py"), "--backend", "triton",
+    cmd = [sys.executable, os.path.join(ROOT, "tests", "model_backends_check.py"), "--backend", "triton",
            "--batch", "1", "--views", "2", "--height", "24", "--width", "32"]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-3000:]

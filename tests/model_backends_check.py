@@ -6,8 +6,8 @@ matters) forward in eval mode and forward + backward in training mode, once with
 prints ‖x − x_ref‖ / ‖x_ref‖ for the depth, the confidence, the stage depths and the
 concatenated parameter gradients as JSON.
 
-    TRITON_INTERPRET=1 python benchmarks/check_model_backends.py --backend triton          # CPU
-    python benchmarks/check_model_backends.py --backend auto --device cuda --height 256 --width 320
+    TRITON_INTERPRET=1 python tests/model_backends_check.py --backend triton          # CPU
+    python tests/model_backends_check.py --backend auto --device cuda --height 256 --width 320
 """
 from __future__ import annotations
 
