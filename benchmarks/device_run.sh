@@ -5,6 +5,8 @@
 #                                           # (fused build and CUDA graphs against the official TorchScript module,
 #                                           # CUDA-graph inference), then bench_e2e of PatchmatchNet and
 #                                           # CostFormer-PatchmatchNet beside the official module (fp32, bf16)
+#   bash benchmarks/device_run.sh drop-in-short  # the same within 4 minutes: the fused build against the official
+#                                           # module at 324x244, then PatchmatchNet's e2e beside the official module (fp32)
 #   bash benchmarks/device_run.sh tests     # every GPU test (pytest -m gpu), in three processes at once
 #   bash benchmarks/device_run.sh e2e       # bench_e2e: all six models' inference (fp32, bf16, graphs) and the
 #                                           # training step of PatchmatchNet and CostFormer-PatchmatchNet
@@ -33,6 +35,12 @@ case "$part" in
       --variants eager,fused+fold,fused+fold/bf16 --reps 10 --out "$OUT/e2e_drop_in_$card.json" 2>&1 \
       | tee "$OUT/e2e_drop_in.log" | tail -45
     ;;
+  drop-in-short)
+    step 130 python -m pytest -q -rf --tb=short -m gpu tests/test_official_patchmatchnet.py -k "fused_build and 324" \
+      > "$OUT/tests_drop_in.log" 2>&1; tail -5 "$OUT/tests_drop_in.log"
+    step 100 python benchmarks/bench_e2e.py --models patchmatchnet --train-models "" --variants fused+fold --reps 5 \
+      --out "$OUT/e2e_drop_in_$card.json" 2>&1 | tee "$OUT/e2e_drop_in.log" | tail -20
+    ;;
   tests)
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_window_attention_triton.py > "$OUT/tests_attention.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py tests/test_correlation_fused.py \
@@ -55,5 +63,5 @@ case "$part" in
     step 120 python benchmarks/profile_model.py --model costformer-patchmatchnet --rows 40 --out "$OUT/profile_$card.txt" \
       > /dev/null 2>&1; head -60 "$OUT/profile_$card.txt"
     ;;
-  *) echo "unknown part $part (drop-in, tests, e2e, kernels, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, tests, e2e, kernels, profile)"; exit 2 ;;
 esac
