@@ -178,7 +178,7 @@ def test_motorcycle_pair_infer_and_evaluate_give_the_official_figures(tmp_path):
 
 @needs_peers
 @pytest.mark.gpu
-@pytest.mark.parametrize("size,n_views", [((324, 244), 5), ((640, 512), 3)])
+@pytest.mark.parametrize("size,n_views", [((324, 244), 5), ((640, 512), 3)], ids=["324x244-5views", "640x512-3views"])
 def test_fused_build_on_the_gpu_matches_the_official_module_on_the_gpu(tmp_path, size, n_views):
     """The fused build (Triton / CUDA warp + correlation, batch norm folded, and replayed from a CUDA
     graph) with the official weights against the TorchScript module on the same GPU, the same seed:
