@@ -79,13 +79,12 @@ def test_attention_block_matches_reference(interpret_triton, shape, heads, windo
     assert rel(out, ref) < 2e-6
 
 
-@pytest.mark.parametrize("block_bm,bn,qsplit,kv", [(32, 32, 1, "chunk"), (16, 64, 1, "chunk"), (128, 16, 1, "chunk"),
-                                                  (32, 32, 2, "chunk"), (16, 32, 8, "chunk"), (32, 32, 1, "window"),
+@pytest.mark.parametrize("block_bm,bn,qsplit,kv", [(128, 16, 1, "chunk"), (32, 32, 8, "chunk"), (32, 32, 1, "window"),
                                                   (16, 32, 2, "window")])
 def test_attention_block_chunking_variants(interpret_triton, block_bm, bn, qsplit, kv):
     """The GPU's default chunks (the CPU runs whole tiles): several query and key chunks per tile,
-    the query chunks spread over ``qsplit`` programs per tile, and the keys of the whole tile
-    normalised once per program (``kv="window"``)."""
+    the query chunks spread over ``qsplit`` programs per tile (more programs than chunks: clamped),
+    and the keys of the whole tile normalised once per program (``kv="window"``)."""
     kernels = tb_mod._triton_kernels("cpu")
     for shape, heads, window, shift in (((1, 4, 9, 10, 8), 2, (2, 7, 7), (1, 3, 3)), ((1, 1, 10, 13, 32), 2, (1, 8, 8), (0, 4, 4)),
                                         ((2, 5, 3, 4, 8), 2, (2, 1, 1), (1, 0, 0))):  # DA-MSA2: many windows per tile

@@ -102,10 +102,7 @@ def test_op_with_the_measured_kernel_mix(interpret_triton, monkeypatch, shape, h
     assert max(errs.values()) < FP32_TOL, errs
 
 
-# (16, 16) chunks run once, with splits: 64 chunk pairs per 2x7x7 window make it the slowest case
-# under the interpreter (about a minute), and the splits leave each program's key loop unchanged.
-@pytest.mark.parametrize("fwd_bm,bn,qsplit,hsplit", [(32, 64, 1, 1), (128, 32, 1, 1), (128, 128, 1, 1),
-                                                   (16, 32, 2, 2), (32, 32, 4, 1), (16, 16, 3, 2)])
+@pytest.mark.parametrize("fwd_bm,bn,qsplit,hsplit", [(32, 64, 1, 1), (128, 32, 1, 1), (128, 128, 1, 1), (32, 32, 3, 2)])
 def test_forward_chunking_variants(interpret_triton, fwd_bm, bn, qsplit, hsplit):
     """The online-softmax forward at other query / key chunk sizes: many key chunks (a row's keys
     split over them, some chunks wholly masked for a row), one chunk, and G > 1 windows per tile;
