@@ -41,7 +41,7 @@ def test_compare_models_reports_the_controls(tmp_path):
     assert again["per_seed"]["patchmatchnet"]["0"]["all"] == metrics["all"]
 
     # the same held-out sets for given weights, nothing trained
-    cmd2 = cmd[:cmd.index("--export")] + ["--checkpoints", str(tmp_path / "weights" / "patchmatchnet.pt"),
+    cmd2 = cmd[:cmd.index("--export")] + ["--checkpoints", str(tmp_path / "weights" / "patchmatchnet.pt"), "--no-controls",
                                            "--results", str(tmp_path / "given"), "--name", "given"]
     r = subprocess.run(cmd2, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
