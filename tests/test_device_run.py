@@ -91,13 +91,28 @@ def _pytest_calls() -> list[list[str]]:
     return [shlex.split(seg) for seg in _commands("python -m pytest")]
 
 
+def _selection(args: list[str]) -> tuple[str, ...]:
+    """The call's ``-m`` and ``-k`` options: what narrows the tests its files hold."""
+    out = []
+    for opt in ("-m", "-k"):
+        if opt in args:
+            out += [opt, args[args.index(opt) + 1]]
+    return tuple(out)
+
+
 def test_every_pytest_call_collects_gpu_tests():
+    """One collection per distinct ``-m``/``-k`` selection (each a pytest start-up of about five
+    seconds), and every call's files hold at least one selected test."""
     calls = _pytest_calls()
     assert len(calls) >= 3, "fewer pytest calls than the script has: the pattern is wrong"
+    groups: dict[tuple[str, ...], list[list[str]]] = {}
     for args in calls:
-        files = [a for a in args if a.startswith("tests/")]
-        marker = ["-m", args[args.index("-m") + 1]] if "-m" in args else []
-        run = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:xdist", *marker, *files],
+        groups.setdefault(_selection(args), []).append([a for a in args if a.startswith("tests/")])
+    for selection, file_lists in groups.items():
+        files = sorted({f for fl in file_lists for f in fl})
+        run = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:xdist", *selection, *files],
                              cwd=ROOT, capture_output=True, text=True, timeout=300)
-        assert run.returncode == 0 and re.search(r"\b[1-9]\d*(/\d+)? tests? collected", run.stdout), \
-            (files, run.stdout[-1500:], run.stderr[-1500:])
+        assert run.returncode == 0, (selection, run.stdout[-1500:], run.stderr[-1500:])
+        collected = [ln.split("::")[0] for ln in run.stdout.splitlines() if "::" in ln]
+        for fl in file_lists:
+            assert fl and any(c in fl for c in collected), (selection, fl, run.stdout[-1500:])
