@@ -403,13 +403,14 @@ def cast(scene: Scene, o, d):
     best = np.full(len(d), np.inf)
     idx = np.full(len(d), -1)
     o = np.broadcast_to(o, d.shape)
+    a = _dot(d, d)
     for k, shape in enumerate(scene.shapes):
         c, r = shape.bounds()
         # cull rays that miss the bounding sphere (the objects cover a small part of each image)
         oc = o - c
-        a = _dot(d, d)
         b = _dot(oc, d)
-        near = (b * b - a * (_dot(oc, oc) - r * r) >= 0) & ((b <= 0) | (_dot(oc, oc) <= r * r))
+        oc2 = _dot(oc, oc)
+        near = (b * b - a * (oc2 - r * r) >= 0) & ((b <= 0) | (oc2 <= r * r))
         sel = np.flatnonzero(near)
         if len(sel) == 0:
             continue
