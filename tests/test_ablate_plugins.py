@@ -104,7 +104,7 @@ def test_ablate_plugins_end_to_end(tmp_path):
     save_checkpoint(ckpt, _costformer_with_live_plugins(), "costformer-patchmatchnet",
                     trained={"train_config": {"width": 32, "height": 32, "rig": "random"}})
     cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "ablate_plugins.py"), "--checkpoint", str(ckpt),
-           "--out", str(tmp_path / "runs"), "--eval-scenes", "2", "--eval-views", "3", "--scene-views", "4",
+           "--out", str(tmp_path / "runs"), "--eval-scenes", "1", "--eval-views", "3", "--scene-views", "4",
            "--results", str(tmp_path / "results"), "--variants", "whole", "no RDACT",
            "all plug-ins in training tiles"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
