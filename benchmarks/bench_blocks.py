@@ -69,6 +69,11 @@ BLOCK_VARIANTS = [
 ]
 
 
+def variant_label(var: dict) -> str:
+    """How a launch variant is printed and keyed in the JSON: ``k=v`` pairs joined by commas."""
+    return ",".join(f"{k}={v}" for k, v in var.items()) or "default"
+
+
 def block_cases(tiny: bool = False):
     """The attention-block layer shapes of one CostFormer-PatchmatchNet forward at 1152x864:
     ``paper_cases()``'s inference cases with the layer's residual (DA-MSA2 has none) and ``calls``.
@@ -158,6 +163,8 @@ def main():
     ap.add_argument("--only", default="", help="comma-separated case names (default: every inference layer)")
     ap.add_argument("--variants", action="store_true", help="also time the fused kernel's launch variants")
     ap.add_argument("--variant-cases", default="", help="comma-separated cases of --variants (default: all)")
+    ap.add_argument("--variant", action="append", default=[], metavar="LABEL",
+                    help="with --variants: time only this one (a label as printed, e.g. block_qsplit=2; repeatable)")
     ap.add_argument("--once", action="store_true",
                     help="run each fused path once, untimed, without the eager peers (ncu, Triton's compile cache)")
     ap.add_argument("--mlp", action="store_true", help="also time the MLP block of each layer")
@@ -167,6 +174,12 @@ def main():
     ap.add_argument("--write-table", default="", metavar="PATH",
                     help="with --variants: write the measured launch table (costformer/ops/block_launch_table.json)")
     args = ap.parse_args()
+    unknown = set(args.variant) - {variant_label(v) for v in BLOCK_VARIANTS}
+    if args.variant and args.write_table:
+        ap.error("--write-table takes the best of every variant: leave out --variant")
+    if unknown:
+        ap.error(f"unknown --variant {sorted(unknown)}; the labels are: "
+                 + " ".join(variant_label(v) for v in BLOCK_VARIANTS))
 
     if args.device == "cpu":
         os.environ.setdefault("TRITON_INTERPRET", "1")
@@ -265,7 +278,9 @@ def main():
                     win, _ = effective_window(tuple(case["shape"][1:]), case["window"], case["shift"])
                     row["window_eff"], row["head_dim"], row["variants"] = list(win), case["head_dim"], {}
                     for var in BLOCK_VARIANTS:
-                        label = ",".join(f"{k}={v}" for k, v in var.items()) or "default"
+                        label = variant_label(var)
+                        if args.variant and label not in args.variant:
+                            continue
                         row["variants"][label] = var
                         call = (lambda var=var: variant_call(kernels, p, case, dtype, var, dev))
                         try:

@@ -125,17 +125,18 @@ def test_compile_check_for_sm90a():
 
 
 def test_bench_blocks_cpu_smoke(tmp_path):
-    """``bench_blocks.py`` runs in the interpreter (one tiny layer, every launch variant, the MLP)
+    """``bench_blocks.py`` runs in the interpreter (one tiny layer, three launch variants, the MLP)
     and every fused path matches the eager composition."""
     out = tmp_path / "blocks.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_blocks.py"), "--device", "cpu", "--tiny",
-           "--dtypes", "float32", "--variants", "--mlp", "--only", "infer1152x864/rrt_s1_D8_E8_shift",
-           "--out", str(out)]
+           "--dtypes", "float32", "--variants", "--variant", "block_qsplit=2", "--variant", "block_kv=window",
+           "--variant", "block=rows", "--mlp", "--only", "infer1152x864/rrt_s1_D8_E8_shift", "--out", str(out)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
     doc = json.loads(out.read_text())
     (row,) = doc["rows"]
-    assert {"eager", "unfused", "fused", "mlp_eager", "mlp_fused", "block_qsplit=2", "block_kv=window"} <= set(row["ms"])
+    assert {"eager", "unfused", "fused", "mlp_eager", "mlp_fused", "block_qsplit=2", "block_kv=window", "block=rows"} <= set(row["ms"])
+    assert "block_bm=16" not in row["ms"]
     assert all(isinstance(v, float) for v in row["ms"].values()), row["ms"]
     assert max(row["err"].values()) < 1e-5, row["err"]
     assert doc["per_forward_ms"]["float32"]["fused"] > 0
