@@ -11,7 +11,7 @@ RRT (Residual Regression Transformer), one per PatchMatch iteration, on the aggr
 ``[B, D, H, W]`` with depth as channels: 1x1 embedding D→E + LayerNorm → regular then shifted
 Swin layers in 2D windows → LayerNorm → RER (1x1 conv E→D) → ``C_out = RER(C_L) + C_0`` (eq. 18).
 
-Decisions where the paper is silent (paper-reading.md, "open"):
+Decisions where the paper is silent:
   1. Heads: RDACT uses head dim 4 (E/4 heads: 2, 2, 1 at stages 3, 2, 1), RRT head dim 16
      (max(1, E/16) heads). Small heads keep every window's score tile on chip.
   2. MLP hidden ratio 4 (Swin's).
