@@ -11,9 +11,11 @@ if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")
 
 # pytest-xdist (the README's test command runs two workers, CI has two cores): one torch thread
-# per worker, so the workers do not fight over the cores
+# per worker, and per process a test starts (the commands run end to end), so the workers do not
+# fight over the cores
 if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def pytest_collection_modifyitems(config, items):
