@@ -211,6 +211,17 @@ def sample_neighbours(x: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return out.view(b, c, -1, h, w)
 
 
+def weighted_neighbour_sum(x: torch.Tensor, grid: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``sum_k weight[:, :, k] * x`` at neighbour ``k`` of ``grid``: ``x`` ``[B, D, H, W]``, ``weight``
+    ``[B, D, K, H, W]`` → ``[B, D, H, W]`` (the adaptive spatial aggregation, PatchmatchNet eq. 3).
+    Without autograd the product is taken in place in the sampled neighbours (same values, one
+    ``[B, D, K, H, W]`` buffer less)."""
+    neighbours = sample_neighbours(x, grid)
+    if torch.is_grad_enabled() and (neighbours.requires_grad or weight.requires_grad):
+        return (neighbours * weight).sum(2)
+    return neighbours.mul_(weight).sum(2)
+
+
 def normalised_inverse_depth(depth, depth_min, depth_max):
     """Map depth to [0, 1] in inverse depth: 0 at ``depth_max``, 1 at ``depth_min``."""
     inv_lo = 1.0 / depth_max.view(-1, 1, 1, 1)
@@ -320,6 +331,47 @@ class PatchMatchStage(nn.Module):
         inv = 1.0 / depth + (inv_hi - inv_lo) * self.interval_scale * steps
         return 1.0 / torch.minimum(torch.maximum(inv, inv_lo), inv_hi)
 
+    # ----- adaptive evaluation's weights (each a function of its own, so that its temporaries,
+    # [B, D, K, h, w] each, are freed before the next step's)
+    def feature_weights(self, ref_feat, eval_grid):
+        """Feature weights of the evaluation neighbours ``[B, K, h, w]``: group correlation of
+        each neighbour's reference feature with the centre's, through the weight net."""
+        b, c, h, w = ref_feat.shape
+        ref_d = ref_feat.detach()
+        neigh = sample_neighbours(ref_d, eval_grid).view(b, self.groups, c // self.groups, -1, h, w)
+        centre = ref_d.view(b, self.groups, c // self.groups, 1, h, w)
+        similarity = neigh.mul_(centre).mean(2)  # [B, G, K, h, w]; in place: neigh has no autograd history
+        del neigh
+        return torch.sigmoid(self.feature_weight_net(similarity))
+
+    def aggregation_weights(self, samples, depth_min, depth_max, eval_grid, feature_weight):
+        """Adaptive spatial aggregation weights ``[B, D, K, h, w]``, summing to 1 over K: depth
+        similarity x feature similarity (PatchmatchNet eq. 3)."""
+        inv = normalised_inverse_depth(samples, depth_min, depth_max)
+        inv_neigh = sample_neighbours(inv, eval_grid.detach())  # [B, D, K, h, w]
+        diff = (inv_neigh - inv.unsqueeze(2)).abs() / self.interval_scale
+        del inv_neigh
+        depth_weight = torch.sigmoid(4.0 - 2.0 * diff.clamp(0, 4)).detach()
+        del diff
+        weight = depth_weight * feature_weight.unsqueeze(1)
+        del depth_weight
+        return weight / weight.sum(2, keepdim=True)
+
+    def view_weighted_cost(self, ref_feat, src_feats, src_projs, ref_proj, samples):
+        """The cost ``[B, G, D, h, w]`` of eq. 2 with the pixel-wise view weights it computes
+        (``[B, N-1, h, w]``, detached) — the first evaluation of a stage without given weights.
+        One source view's correlation at a time is alive: the weighted sum and the weights' sum
+        run as the official ``sum`` / ``reduce`` do, in the same order (the same bits)."""
+        numerator, weight_sum, weights = 0, VIEW_WEIGHT_EPS, []  # ε first
+        for i in range(src_feats.shape[1]):
+            sim = group_correlation(ref_feat, src_feats[:, i], src_projs[:, i], ref_proj, samples, self.groups)
+            vw = torch.sigmoid(self.evaluation.pixel_wise_net(sim)).amax(1, keepdim=True)  # [B, 1, h, w]
+            weight_sum = torch.add(weight_sum, vw.unsqueeze(1))
+            numerator = numerator + sim * vw.unsqueeze(1)
+            weights.append(vw)
+            del sim
+        return numerator / weight_sum, torch.cat(weights, 1).detach()
+
     # ----- forward -----
     def forward(
         self,
@@ -339,12 +391,7 @@ class PatchMatchStage(nn.Module):
             raise ValueError(f"stage {self.stage} needs the previous stage's depth")
         eval_grid = neighbour_grid(self.evaluation_base, self.eval_conv(ref_feat))
         propa_grid = neighbour_grid(self.propagation_base, self.propa_conv(ref_feat)) if self.uses_propagation() else None
-        # Feature weights of the evaluation neighbours: group correlation of each neighbour's
-        # reference feature with the centre's, through the weight net.   [B, K, h, w]
-        ref_d = ref_feat.detach()
-        neigh = sample_neighbours(ref_d, eval_grid).view(b, self.groups, c // self.groups, -1, h, w)
-        centre = ref_d.view(b, self.groups, c // self.groups, 1, h, w)
-        feature_weight = torch.sigmoid(self.feature_weight_net((neigh * centre).mean(2)))
+        feature_weight = self.feature_weights(ref_feat, eval_grid)
         evaluation = self.evaluation
 
         depths, score = [], None
@@ -362,30 +409,18 @@ class PatchMatchStage(nn.Module):
             # backend computes the same gradients.
             fixed = samples.detach()
 
-            # adaptive spatial aggregation weights: depth similarity x feature similarity, eq. 3
-            inv = normalised_inverse_depth(fixed, depth_min, depth_max)
-            inv_neigh = sample_neighbours(inv, eval_grid.detach())  # [B, D, K, h, w]
-            diff = (inv_neigh - inv.unsqueeze(2)).abs() / self.interval_scale
-            depth_weight = torch.sigmoid(4.0 - 2.0 * diff.clamp(0, 4)).detach()
-            weight = depth_weight * feature_weight.unsqueeze(1)
-            weight = weight / weight.sum(2, keepdim=True)
+            weight = self.aggregation_weights(fixed, depth_min, depth_max, eval_grid, feature_weight)
 
             # matching cost aggregated over source views, eq. 2 with pixel-wise view weights
             if view_weights is None:
-                sims = [
-                    group_correlation(ref_feat, src_feats[:, i], src_projs[:, i], ref_proj, fixed, self.groups)
-                    for i in range(src_feats.shape[1])
-                ]
-                vw = [torch.sigmoid(evaluation.pixel_wise_net(s)).amax(1, keepdim=True) for s in sims]
-                weight_sum = functools.reduce(torch.add, (x.unsqueeze(1) for x in vw), VIEW_WEIGHT_EPS)  # ε first
-                cost = sum(s * x.unsqueeze(1) for s, x in zip(sims, vw)) / weight_sum
-                view_weights = torch.cat(vw, 1).detach()
+                cost, view_weights = self.view_weighted_cost(ref_feat, src_feats, src_projs, ref_proj, fixed)
             else:
                 cost = view_weighted_correlation(ref_feat, src_feats, src_projs, ref_proj, fixed, self.groups, view_weights)
             if cost_transformer is not None:
                 cost = cost_transformer(cost)  # RDACT, [B, G, D, h, w]
             sim = evaluation.similarity_net(cost)  # [B, D, h, w]
-            aggregated = (sample_neighbours(sim, eval_grid) * weight).sum(2)  # [B, D, h, w]
+            aggregated = weighted_neighbour_sum(sim, eval_grid, weight)  # [B, D, h, w]
+            del sim, weight
             rrt = regression_transformers[it - 1] if regression_transformers is not None else None
             if rrt is not None:
                 aggregated = rrt(aggregated)  # RRT, [B, D, h, w]
@@ -558,6 +593,7 @@ class PatchmatchNet(nn.Module):
         images, intrinsics = resize_to_network(images, intrinsics.float())
         per_view = [self.feature(images[:, i]) for i in range(n)]  # one view a call, as the official network:
         feats = {s: torch.stack([f[s] for f in per_view], 1) for s in STAGES}  # its batch statistics in training too
+        del per_view  # the stacks hold the features now
 
         depth, view_weights, score = None, None, None
         stage_depths: dict[int, list[torch.Tensor]] = {}
@@ -565,9 +601,10 @@ class PatchmatchNet(nn.Module):
             proj = projection_matrices(intrinsics, extrinsics.float(), 0.5**s)
             rrts = [self.regression_transformers[f"stage{s}_iter{i}"] if f"stage{s}_iter{i}" in self.regression_transformers else None
                     for i in range(1, self.stage(s).iterations + 1)]
+            feat = feats.pop(s)  # each stage's features are freed once it is done
             depths, score, view_weights = self.stage(s)(
-                feats[s][:, 0],
-                feats[s][:, 1:],
+                feat[:, 0],
+                feat[:, 1:],
                 proj[:, 0],
                 proj[:, 1:],
                 depth_min,
@@ -577,6 +614,7 @@ class PatchmatchNet(nn.Module):
                 cost_transformer=self.cost_transformers[f"stage{s}"] if f"stage{s}" in self.cost_transformers else None,
                 regression_transformers=rrts,
             )
+            del feat
             stage_depths[s] = depths
             depth = depths[-1].detach()
             if s > min(STAGES):
