@@ -10,6 +10,8 @@
   projections, residual; eqs. 12–17), one fused kernel each at inference
 * :func:`transformer_layer` — a whole layer (DATL / DASTL, eqs. 12–15, or the RRT's, eq. 17) of
   those sub-layers
+* :func:`pointwise_net` — PatchmatchNet's 1x1x1 similarity / view-weight / feature-weight net
+  (PatchmatchNet §3.3; weights from :func:`pointwise_net_params`), fused without hidden activations
 """
 from .correlation import (
     group_correlation,
@@ -19,6 +21,7 @@ from .correlation import (
     view_weighted_correlation,
     view_weighted_correlation_reference,
 )
+from .pointwise_net import pointwise_net, pointwise_net_params, pointwise_net_reference
 from .transformer_block import (
     AttentionParams,
     MlpParams,
@@ -69,4 +72,7 @@ __all__ = [
     "transformer_layer_reference",
     "AttentionParams",
     "MlpParams",
+    "pointwise_net",
+    "pointwise_net_reference",
+    "pointwise_net_params",
 ]
