@@ -92,9 +92,11 @@ class FeatureNet(nn.Module):
         quarter = self.conv7(self.conv6(self.conv5(half)))
         eighth = self.conv10(self.conv9(self.conv8(quarter)))
         out = {3: self.output1(eighth)}
-        top = F.interpolate(eighth, scale_factor=2.0, mode="bilinear", align_corners=False) + self.inner1(quarter)
+        top = F.interpolate(eighth, scale_factor=2.0, mode="bilinear", align_corners=False)
+        top += self.inner1(quarter)  # in place: the same sum, one 64-channel map less alive
         out[2] = self.output2(top)
-        top = F.interpolate(top, scale_factor=2.0, mode="bilinear", align_corners=False) + self.inner2(half)
+        top = F.interpolate(top, scale_factor=2.0, mode="bilinear", align_corners=False)
+        top += self.inner2(half)
         out[1] = self.output3(top)
         return out
 
@@ -585,15 +587,31 @@ class PatchmatchNet(nn.Module):
         """Paper eq. 20 over ``outputs``; returns ``(loss, terms)`` (see :func:`patchmatchnet_loss`)."""
         return patchmatchnet_loss(outputs, depth_gt, mask)
 
+    def view_features(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
+        """``{s: [B, N, C_s, H_s, W_s]}``: the feature pyramid of each view, one view a call as the
+        official network runs it (its batch statistics in training too). Without autograd each
+        view's maps are copied into the stacks as they come (one view's maps alive besides them)."""
+        n = images.shape[1]
+        if torch.is_grad_enabled():
+            per_view = [self.feature(images[:, i]) for i in range(n)]
+            return {s: torch.stack([f[s] for f in per_view], 1) for s in STAGES}
+        feats = {}
+        for i in range(n):
+            view = self.feature(images[:, i])
+            for s in STAGES:
+                if s not in feats:
+                    feats[s] = view[s].new_empty((view[s].shape[0], n, *view[s].shape[1:]))
+                feats[s][:, i].copy_(view[s])
+            del view
+        return feats
+
     def forward(self, images, intrinsics, extrinsics, depth_min, depth_max):
         check_inputs(images, intrinsics, extrinsics, depth_min, depth_max)
         b, n, _, h, w = images.shape
         depth_min = depth_min.float()
         depth_max = depth_max.float()
         images, intrinsics = resize_to_network(images, intrinsics.float())
-        per_view = [self.feature(images[:, i]) for i in range(n)]  # one view a call, as the official network:
-        feats = {s: torch.stack([f[s] for f in per_view], 1) for s in STAGES}  # its batch statistics in training too
-        del per_view  # the stacks hold the features now
+        feats = self.view_features(images)
 
         depth, view_weights, score = None, None, None
         stage_depths: dict[int, list[torch.Tensor]] = {}
