@@ -7,6 +7,8 @@
 #                                           # CostFormer-PatchmatchNet beside the official module (fp32, bf16)
 #   bash benchmarks/device_run.sh drop-in-short  # the same within 4 minutes: the fused build against the official
 #                                           # module at 324x244, then PatchmatchNet's e2e beside the official module (fp32)
+#   bash benchmarks/device_run.sh memory    # inference memory and time against image size beside the official module
+#                                           # (bench_memory, its picture), and what is alive at the peak at 1920x1056
 #   bash benchmarks/device_run.sh tests     # every GPU test (pytest -m gpu), in three processes at once
 #   bash benchmarks/device_run.sh e2e       # bench_e2e: all six models' inference (fp32, bf16, graphs) and the
 #                                           # training step of PatchmatchNet and CostFormer-PatchmatchNet
@@ -41,6 +43,15 @@ case "$part" in
     step 100 python benchmarks/bench_e2e.py --models patchmatchnet --train-models "" --variants fused+fold --reps 5 \
       --out "$OUT/e2e_drop_in_$card.json" 2>&1 | tee "$OUT/e2e_drop_in.log" | tail -20
     ;;
+  memory)
+    step 220 python benchmarks/bench_memory.py --out "$OUT/memory_$card.json" --png "$OUT/memory_$card.png" 2>&1 \
+      | tee "$OUT/memory.log" | tail -50
+    for model in official patchmatchnet costformer-patchmatchnet; do
+      which="--model $model"; [ "$model" = official ] && which="--official ../shared/peers/patchmatchnet/module_000007.pt"
+      step 40 python benchmarks/memory_account.py $which --height 1056 --width 1920 --rows 30 >> "$OUT/accounts.txt" 2>&1
+    done
+    grep -A3 "^peak above" "$OUT/accounts.txt"
+    ;;
   tests)
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_window_attention_triton.py > "$OUT/tests_attention.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py tests/test_correlation_fused.py \
@@ -63,5 +74,5 @@ case "$part" in
     step 120 python benchmarks/profile_model.py --model costformer-patchmatchnet --rows 40 --out "$OUT/profile_$card.txt" \
       > /dev/null 2>&1; head -60 "$OUT/profile_$card.txt"
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, tests, e2e, kernels, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, tests, e2e, kernels, profile)"; exit 2 ;;
 esac
