@@ -6,7 +6,8 @@ command is one line in ``COMMANDS`` and never touches another command.
 
 Errors: bad input (the package raises ``ValueError`` for it — :class:`~costformer.data.FormatError`,
 :class:`~costformer.checkpoint.CheckpointError` and the checks of every command — and
-:class:`~costformer.backend.BackendUnavailable`) prints one line ``costformer <cmd>: error: ...`` and
+:class:`~costformer.backend.BackendUnavailable`, and a forward that does not fit the device even on
+``infer``'s memory fallback, :class:`~costformer.eval.infer.DoesNotFit`) prints one line ``costformer <cmd>: error: ...`` and
 exits with 2, as argparse does for a bad flag; ``COSTFORMER_DEBUG=1`` shows the traceback instead.
 Anything else (an internal bug) keeps its traceback. Warnings print as ``costformer <cmd>: warning: ...``. Ctrl-C prints one line and exits with 130
 (checkpoints and outputs are written to a temporary name and renamed, so none is left half-written).
@@ -53,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from .backend import BackendUnavailable, get_backend
+    from .eval.infer import DoesNotFit
 
     args = build_parser().parse_args(argv)
     debug = os.environ.get(DEBUG_ENV, "") not in ("", "0")
@@ -71,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"\ncostformer {args.command}: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, BackendUnavailable) as e:  # bad input: say what, not where in our code
+    except (ValueError, BackendUnavailable, DoesNotFit) as e:  # bad input: say what, not where in our code
         if debug:
             raise
         print(f"costformer {args.command}: error: {e}", file=sys.stderr)

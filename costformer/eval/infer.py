@@ -25,6 +25,84 @@ from ..data.pfm import write_pfm
 from ..data.scene_dataset import MVSSceneDataset
 
 _TURBO = getattr(cv2, "COLORMAP_TURBO", cv2.COLORMAP_JET)
+SMALLEST_FALLBACK_SCALE = 0.25  # the memory fallback shrinks the images at most to this (sides)
+
+
+class DoesNotFit(RuntimeError):
+    """A view's forward runs out of device memory even on the smallest fallback."""
+
+
+class MemoryFallback:
+    """One forward that fits the device: on ``torch.OutOfMemoryError`` the model is run again,
+    each step said once (a warning) and kept for the samples after it:
+
+    1. without the CUDA graphs (their private pools go);
+    2. in bf16 autocast (when not already);
+    3. on images shrunk by 1/√2 in each side, down to :data:`SMALLEST_FALLBACK_SCALE` (intrinsics
+       scaled; the maps come back at the input size: depth bilinear, confidence nearest).
+
+    After the last step a :class:`DoesNotFit` names the view, its size and the options that
+    reduce the memory. Never an out-of-memory traceback."""
+
+    def __init__(self, model, device, bf16: bool = False):
+        self.model, self.device, self.bf16, self.scale = model, torch.device(device), bf16, 1.0
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, torch.bfloat16, enabled=self.bf16)
+
+    def _run(self, images, intrinsics, *rest):
+        if self.scale == 1.0:
+            with self._autocast():
+                return self.model(images, intrinsics, *rest)
+        b, n, _, h, w = images.shape
+        sh, sw = max(8, round(h * self.scale)), max(8, round(w * self.scale))
+        small = F.interpolate(images.flatten(0, 1), size=(sh, sw), mode="bilinear", align_corners=False,
+                              antialias=True).view(b, n, 3, sh, sw)
+        k = intrinsics.clone()
+        k[..., 0, :] *= sw / w
+        k[..., 1, :] *= sh / h
+        with self._autocast():
+            out = dict(self.model(small, k, *rest))
+        out["depth"] = F.interpolate(out["depth"].float(), size=(h, w), mode="bilinear", align_corners=False)
+        if out.get("confidence") is not None:
+            conf = out["confidence"].float()
+            conf = conf if conf.dim() == 4 else conf.unsqueeze(1)
+            out["confidence"] = F.interpolate(conf, size=(h, w), mode="nearest")
+        return out
+
+    def _next_step(self) -> str | None:
+        from ..models.graphed import GraphedInference
+
+        if isinstance(self.model, GraphedInference):
+            self.model.release()
+            self.model = self.model.fn
+            return "running op by op (no CUDA graphs)"
+        if not self.bf16 and self.device.type == "cuda":
+            self.bf16 = True
+            return "running in bf16 autocast"
+        if self.scale / 2**0.5 >= SMALLEST_FALLBACK_SCALE - 1e-6:
+            self.scale /= 2**0.5
+            return f"running on images shrunk to {self.scale:.2f} of their sides (maps resized back)"
+        return None
+
+    def __call__(self, *args, where: str = ""):
+        while True:
+            try:
+                return self._run(*args)
+            except torch.OutOfMemoryError as e:
+                first = str(e).splitlines()[0] if str(e) else "out of memory"
+            if self.device.type == "cuda":
+                torch.cuda.empty_cache()
+            step = self._next_step()
+            if step is None:
+                _, n, _, h, w = args[0].shape
+                raise DoesNotFit(f"{where}: {w}x{h} with {n} views does not fit in {self.device}'s memory even in "
+                                 f"bf16 on images shrunk to {self.scale:.2f} ({first}); give fewer --num-views, a "
+                                 f"smaller --max-size, or a device with more memory")
+            import warnings
+
+            warnings.warn(f"infer: {where} ran out of device memory ({first[:120]}); {step} from here on",
+                          stacklevel=2)
 
 
 def colorize_depth(depth: np.ndarray, dmin: float, dmax: float) -> np.ndarray:
@@ -51,7 +129,7 @@ def _crop_valid(t: torch.Tensor, valid_hw, in_hw) -> torch.Tensor:
 @torch.no_grad()
 def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png: bool = True,
                 fold_bn: bool = True, per_scene: bool | None = None, cuda_graphs: bool = True,
-                seed: int | None = 0) -> list[int]:
+                seed: int | None = 0, bf16: bool = False) -> list[int]:
     """Run ``model`` over every sample of ``dataset`` (batch 1) and write the maps; returns the view ids.
 
     ``seed``: ``torch.manual_seed(seed)`` before each sample, so that a model that draws random
@@ -61,6 +139,9 @@ def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png:
     ``fold_bn``: fold batch norm into the convolutions first (a copy; same outputs to rounding, faster).
     ``cuda_graphs``: on a CUDA device, replay each input size's forward from a CUDA graph
     (:class:`~costformer.models.graphed.GraphedInference`; the first sample of a size runs op by op).
+    ``bf16``: bf16 autocast (about half the activation memory). A forward that runs out of device
+    memory falls back as :class:`MemoryFallback` says (a warning per step), or stops with
+    :class:`DoesNotFit`.
     Every sample's inputs are checked first (:func:`~costformer.data.sample.check_inputs`: a NaN
     pixel or camera entry, or images outside [0, 1], is a ``ValueError``); a view whose depth comes
     back with no finite pixel is warned about (it is written as 0, no depth).
@@ -85,7 +166,8 @@ def infer_scene(model, dataset, out_dir, device="cpu", progress=None, write_png:
             from ..models.graphed import GraphedInference
 
             run = GraphedInference(run)
-        return _infer_samples(run, dataset, out_dir, device, progress, write_png, per_scene, seed)
+        return _infer_samples(MemoryFallback(run, device, bf16), dataset, out_dir, device, progress, write_png,
+                              per_scene, seed)
     finally:  # a validation pass inside training must not leave the model in eval mode
         if restore is not None:
             model.train(restore[0])
@@ -119,7 +201,7 @@ def _infer_samples(model, dataset, out_dir, device, progress, write_png, per_sce
         args = [s[k].unsqueeze(0).to(device) for k in names]
         if seed is not None:
             torch.manual_seed(seed)
-        out = model(*args)
+        out = model(*args, where=where) if isinstance(model, MemoryFallback) else model(*args)
         if not isinstance(out, dict) or "depth" not in out:
             raise TypeError("the model must return a dict with 'depth' [B, 1, H, W] (and 'confidence')")
         depth = out["depth"].float()[0]
@@ -179,6 +261,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-png", action="store_true", help="skip the colour-mapped PNGs")
     p.add_argument("--no-cuda-graphs", action="store_true",
                    help="on a GPU, launch every op of every forward instead of replaying a CUDA graph per image size")
+    p.add_argument("--bf16", action="store_true",
+                   help="bf16 autocast: less memory and, on a GPU, faster (out of memory, infer falls back to it anyway, "
+                        "then to shrunk images, and says so)")
 
 
 def run(args) -> int:
@@ -201,7 +286,7 @@ def run(args) -> int:
     t0 = time.time()
     views = infer_scene(model, ds, out, device, progress=lambda it: progress_bar(it, desc="infer", unit="view"),
                         write_png=not args.no_png, per_scene=per_scene, cuda_graphs=not args.no_cuda_graphs,
-                        seed=args.seed)
+                        seed=args.seed, bf16=args.bf16)
     where = f"{os.path.join(out, '<scene>')} for {len(ds.scenes)} scene(s)" if per_scene else out
     print(f"wrote depth and confidence of {len(views)} views to {where} on {device} in {time.time() - t0:.1f} s")
     return 0

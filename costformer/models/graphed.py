@@ -80,6 +80,10 @@ class GraphedInference:
         graph.replay()
         return _clone(static_out)
 
+    def release(self) -> None:
+        """Drop every captured graph (and so its private memory pool)."""
+        self._graphs.clear()
+
     def _capture(self, args):
         static_in = [a.detach().clone() if isinstance(a, torch.Tensor) else a for a in args]
         try:
