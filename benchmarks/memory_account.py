@@ -14,7 +14,7 @@ module) has no Python frames: its tensors are named by op and shape.
 The fused ops (correlation, transformer blocks) are ``torch.library`` custom ops on the GPU and are
 seen as one op, so the account on CUDA is that of the fused build, workspace of the kernels aside.
 On the CPU the fused ops do not exist; the ops with one dispatch point (warp, correlation, window
-attention) are run here as single ops (their output counted, their internals not), which models the
+attention, PatchmatchNet's pointwise nets) are run here as single ops (their output counted, their internals not), which models the
 fused build's memory on a machine without a GPU; the transformer blocks run their reference there. The account counts storage bytes; the CUDA caching allocator rounds each block up (512 B) and
 adds cuDNN workspace, so ``torch.cuda.max_memory_allocated`` reads a little higher.
 """
@@ -154,6 +154,14 @@ def fused_ops_as_single_ops(tracker: LiveTensors):
             chosen, fn = _real(name, *a, **k)
             return chosen, single(fn, name)
         mod.resolve = resolve
+    import costformer.models.patchmatchnet as patchmatchnet
+    from costformer.ops.pointwise_net import pointwise_net_reference
+
+    def pointwise_fused(name, *a, **k):  # PointwiseNet3D takes its fused path, here its reference as one op
+        return ("modelled", single(pointwise_net_reference, name)) if name == "pointwise_net" else real_resolve(name, *a, **k)
+    real_resolve = patchmatchnet.resolve
+    saved.append((patchmatchnet, "resolve", real_resolve))
+    patchmatchnet.resolve = pointwise_fused
     try:
         yield
     finally:

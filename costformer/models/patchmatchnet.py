@@ -47,7 +47,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..ops import group_correlation, view_weighted_correlation
+from ..backend import resolve
+from ..ops import group_correlation, pointwise_net_params, view_weighted_correlation
 from ..ops.correlation import VIEW_WEIGHT_EPS
 from .layers import ConvBnReLU, ConvBnReLU3D
 from .loss import patchmatchnet_loss
@@ -104,7 +105,10 @@ class FeatureNet(nn.Module):
 class PointwiseNet3D(nn.Module):
     """1x1x1 3D convs G→16→8→1: ``[B, G, D, H, W]`` → ``[B, D, H, W]`` (two bias-free conv-BN-ReLU
     blocks, a plain last conv). ``last`` names the last conv as the official net of that role does:
-    ``"similarity"`` (similarity and feature-weight nets) or ``"conv2"`` (pixel-wise view-weight net)."""
+    ``"similarity"`` (similarity and feature-weight nets) or ``"conv2"`` (pixel-wise view-weight net).
+    Inference (eval mode, no autograd) on a GPU runs :func:`costformer.ops.pointwise_net`, one kernel
+    that stores no hidden activation (the 16- and 8-channel volumes were the largest tensors alive at
+    the forward's memory peak); elsewhere the modules run as the official network's."""
 
     def __init__(self, groups: int, last: str = "similarity"):
         super().__init__()
@@ -114,6 +118,11 @@ class PointwiseNet3D(nn.Module):
         self.add_module(last, nn.Conv3d(8, 1, kernel_size=1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training and not torch.is_grad_enabled():  # inference: the fused net where one runs
+            params = pointwise_net_params(self)
+            backend, fn = resolve("pointwise_net", x, *params)
+            if backend != "reference":  # (the reference path is the modules below, bit for bit the official)
+                return fn(x, *params)
         return getattr(self, self.last)(self.conv1(self.conv0(x))).squeeze(1)
 
 
@@ -349,15 +358,16 @@ class PatchMatchStage(nn.Module):
     def aggregation_weights(self, samples, depth_min, depth_max, eval_grid, feature_weight):
         """Adaptive spatial aggregation weights ``[B, D, K, h, w]``, summing to 1 over K: depth
         similarity x feature similarity (PatchmatchNet eq. 3)."""
-        inv = normalised_inverse_depth(samples, depth_min, depth_max)
-        inv_neigh = sample_neighbours(inv, eval_grid.detach())  # [B, D, K, h, w]
-        diff = (inv_neigh - inv.unsqueeze(2)).abs() / self.interval_scale
-        del inv_neigh
-        depth_weight = torch.sigmoid(4.0 - 2.0 * diff.clamp(0, 4)).detach()
-        del diff
-        weight = depth_weight * feature_weight.unsqueeze(1)
-        del depth_weight
-        return weight / weight.sum(2, keepdim=True)
+        inv = normalised_inverse_depth(samples.detach(), depth_min, depth_max)
+        # depth similarity, detached: in place in one [B, D, K, h, w] buffer (4 - 2c = -2c + 4 exactly)
+        depth_weight = sample_neighbours(inv, eval_grid.detach())
+        depth_weight.sub_(inv.unsqueeze(2)).abs_().div_(self.interval_scale)
+        depth_weight.clamp_(0, 4).mul_(-2.0).add_(4.0).sigmoid_()
+        if torch.is_grad_enabled() and feature_weight.requires_grad:  # autograd keeps both factors
+            weight = depth_weight * feature_weight.unsqueeze(1)
+            return weight / weight.sum(2, keepdim=True)
+        weight = depth_weight.mul_(feature_weight.unsqueeze(1))
+        return weight.div_(weight.sum(2, keepdim=True))
 
     def view_weighted_cost(self, ref_feat, src_feats, src_projs, ref_proj, samples):
         """The cost ``[B, G, D, h, w]`` of eq. 2 with the pixel-wise view weights it computes
