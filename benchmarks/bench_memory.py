@@ -11,9 +11,9 @@ One forward, batch 1, ``--views`` views (5), under ``torch.no_grad()``, at each 
   projections moved off their zero start, as in ``bench_e2e.py``) in the fused build with batch
   norm folded: fp32 and bf16 autocast, each eager and replayed from a CUDA graph.
 
-Per row: ``peak_above_inputs_MiB`` (``torch.cuda.max_memory_allocated`` during the call minus what
-was allocated before it: weights and inputs excluded; for a graph, the peak over capture and
-replay, its private pool included), median time (CUDA events around the call), and the relative
+Per row: ``peak_above_inputs_MiB`` (``torch.cuda.max_memory_allocated`` during a call after a first
+one, minus what was allocated before it: weights and inputs excluded; for a graph, the peak over
+capture and replay after one eager call, its private pool included), median time (CUDA events around the call), and the relative
 L2 error of the depth against the official module's (fp32 rows of ``patchmatchnet``: the
 drop-in's error on the GPU). A row that does not fit the card says so (``error``) and the others
 go on. ``--png`` draws time and peak memory against the image's pixel count (OpenCV, no plotting
@@ -46,16 +46,27 @@ MODELS = ("patchmatchnet", "costformer-patchmatchnet")
 MIB = 1 << 20
 
 
-def _measure(label, make, reps, official_depth, log) -> dict:
+def _measure(label, make, reps, official_depth, log, warm=None) -> dict:
     """``make()`` → a callable returning the depth (for a graph: capture it); the peak over
-    ``make()`` and one call, the time and the error, or the error that stopped it."""
+    ``make()`` and one call, the time and the error, or the error that stopped it. ``warm`` (or the
+    callable itself) is called once before the peak is taken: a first call holds what later ones do
+    not (cuDNN's benchmark tries algorithms with large workspaces, TorchScript profiles its graph),
+    which at 1152x864 tripled the official module's peak (2127 against 726 MiB)."""
     rec = {"variant": label}
     try:
+        if warm is not None:
+            warm()
         torch.cuda.synchronize()
         e2e._empty_cache()
         base = torch.cuda.memory_allocated()
         torch.cuda.reset_peak_memory_stats()
         fn = make()
+        if warm is None:  # an eager callable: its first call warms, the second is measured
+            fn()
+            torch.cuda.synchronize()
+            e2e._empty_cache()
+            base = torch.cuda.memory_allocated()
+            torch.cuda.reset_peak_memory_stats()
         torch.manual_seed(e2e.SEED)
         fn()
         torch.cuda.synchronize()
@@ -116,7 +127,8 @@ def bench_size(w, h, args, models, log) -> dict:
             dt = "bf16" if bf16 else "fp32"
             row["rows"].append({"model": name, **_measure(f"{name} {dt}", forward, args.reps, ref, log)})
             if not args.no_graphs:
-                row["rows"].append({"model": name, **_measure(f"{name} {dt} graphed", make_graphed, args.reps, ref, log)})
+                row["rows"].append({"model": name, **_measure(f"{name} {dt} graphed", make_graphed, args.reps, ref, log,
+                                                              warm=forward())})
     del inputs
     e2e._empty_cache()
     return row

@@ -2,6 +2,8 @@
 for that, :mod:`costformer.data.synthetic`)."""
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 
@@ -47,3 +49,18 @@ def random_state(shapes: dict, seed: int, gains: dict | None = None) -> dict:
             if name.endswith(suffix):
                 out[name] = out[name] * gain
     return out
+
+
+@contextlib.contextmanager
+def ieee_fp32():
+    """TF32 off for cuDNN convolutions and matmuls inside: PyTorch lets cuDNN convolve fp32 in TF32
+    by default (10-bit mantissa, ~1e-3 relative per conv), so two fp32 builds that pick other
+    convolution algorithms, or a fused kernel in true fp32 against a TF32 convolution, differ by
+    that much before PatchMatch's discrete choices (sort, argmax of the hypotheses) amplify it.
+    Comparisons "in fp32" on a GPU run inside this."""
+    saved = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = saved

@@ -180,29 +180,61 @@ def test_motorcycle_pair_infer_and_evaluate_give_the_official_figures(tmp_path):
 @pytest.mark.gpu
 @pytest.mark.parametrize("size,n_views", [((324, 244), 5), ((640, 512), 3)], ids=["324x244-5views", "640x512-3views"])
 def test_fused_build_on_the_gpu_matches_the_official_module_on_the_gpu(tmp_path, size, n_views):
-    """The fused build (Triton / CUDA warp + correlation, batch norm folded, and replayed from a CUDA
-    graph) with the official weights against the TorchScript module on the same GPU, the same seed:
-    depth within 1e-3 relative (L2 over the map), and 99 % of its pixels within 1e-3 relative."""
+    """Our build with the official weights against the TorchScript module on the same GPU, the same
+    seed, both in IEEE fp32 (:func:`costformer.testing.ieee_fp32`: no TF32 convolutions).
+
+    * Our network op by op (the reference ops, batch norm as it is): the module's depth to 1e-6.
+    * The fused build (Triton / CUDA warp + correlation, the fused pointwise nets, batch norm
+      folded; also replayed from a CUDA graph): within the module's own spread. PatchMatch's
+      discrete steps (the sort of the hypotheses, their selection) amplify rounding, so the
+      module against itself with other cuDNN convolution algorithms (``cudnn.benchmark``) differs
+      too — on an H200 by 1.0e-4 relative (L2) at 324x244 with 5 views and 1.5e-3 (90.3 % of the
+      pixels within 1e-3) at 640x512 with 3 views, where the fused build gave 7.7e-5 and 1.25e-3
+      (88.9 %). The bound: relative L2 at most max(1e-3, 1.5x that spread), and a share of pixels
+      within 1e-3 at most 5 points below the module's against itself (and 99 % where that is 100 %).
+    """
+    from costformer import use_backend
     from costformer.data import synthetic as S
     from costformer.models.graphed import GraphedInference
     from costformer.models.inference import fold_batchnorm
+    from costformer.testing import ieee_fp32
+
+    def rel_and_share(ours, depth):
+        return (float((ours - depth).norm() / depth.norm()),
+                float(((ours - depth).abs() / depth <= 1e-3).float().mean()))
 
     S.write_scene(tmp_path, seed=5, num_views=n_views + 1, width=size[0], height=size[1], gt_density=0.01)
     inputs = [t.cuda() for t in _sample(tmp_path, n_views)]
-    module = torch.jit.load(str(MODULE), map_location="cuda").eval()
-    depth, _ = _official_output(module, *inputs, seed=2)
-    model = fold_batchnorm(load_model(PARAMS, map_location="cuda"))
-    graphed = GraphedInference(model)
-    runs = {}
-    for label, run in (("fused+fold", model), ("graph: eager first call", graphed), ("graph: replay", graphed)):
-        torch.manual_seed(2)
-        with torch.no_grad():
-            runs[label] = run(*inputs)["depth"]
+    benchmark = torch.backends.cudnn.benchmark
+    try:
+        with ieee_fp32():
+            module = torch.jit.load(str(MODULE), map_location="cuda").eval()
+            torch.backends.cudnn.benchmark = False
+            depth, _ = _official_output(module, *inputs, seed=2)
+            torch.backends.cudnn.benchmark = True
+            spread, official_share = rel_and_share(_official_output(module, *inputs, seed=2)[0], depth)
+            torch.backends.cudnn.benchmark = False
+            model = load_model(PARAMS, map_location="cuda")
+            torch.manual_seed(2)
+            with torch.no_grad(), use_backend("reference"):
+                op_by_op = model(*inputs)["depth"]
+            folded = fold_batchnorm(model)
+            graphed = GraphedInference(folded)
+            runs = {}
+            for label, run in (("fused+fold", folded), ("graph: eager first call", graphed), ("graph: replay", graphed)):
+                torch.manual_seed(2)
+                with torch.no_grad():
+                    runs[label] = run(*inputs)["depth"]
+    finally:
+        torch.backends.cudnn.benchmark = benchmark
     assert graphed.captures == 1
+    print(f"official against itself (other cuDNN algorithms): relative L2 {spread:.2e}, "
+          f"{official_share:.2%} of pixels within 1e-3")
+    assert rel_and_share(op_by_op, depth)[0] <= 1e-6
     for label, ours in runs.items():
-        rel_l2 = float((ours - depth).norm() / depth.norm())
-        share = float(((ours - depth).abs() / depth <= 1e-3).float().mean())
-        assert rel_l2 <= 1e-3 and share >= 0.99, (label, rel_l2, share)
+        rel_l2, share = rel_and_share(ours, depth)
+        print(f"{label}: relative L2 {rel_l2:.2e}, {share:.2%} of pixels within 1e-3")
+        assert rel_l2 <= max(1e-3, 1.5 * spread) and share >= min(0.99, official_share - 0.05), (label, rel_l2, share)
 
 
 FOUNTAIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "fountain-P11"

@@ -184,9 +184,12 @@ def test_opcheck():
 @pytest.mark.parametrize("groups", [4, 8])
 def test_gpu_stage_shape(groups):
     """PatchmatchNet stage 1 of a 1152x864 image: [1, G, 8, 216, 288]; fp32 and bf16, auto picks triton."""
+    from costformer.testing import ieee_fp32
+
     params = random_params(groups, device="cuda")
     x32 = torch.randn(1, groups, 8, 216, 288, device="cuda")
-    expect = pointwise_net_reference(x32, *params)
+    with ieee_fp32():  # the reference's cuDNN convolutions in fp32, not TF32
+        expect = pointwise_net_reference(x32, *params)
     assert bk.resolve("pointwise_net", x32, *params)[0] == "triton"
     for dtype, tol in ((torch.float32, 1e-5), (torch.bfloat16, 2e-2)):
         got = pointwise_net(x32.to(dtype), *params, backend="triton")
