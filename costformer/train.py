@@ -48,7 +48,9 @@
 * A run folder holds one run: without ``--resume`` a folder with a previous run's checkpoint or
   logs is refused, unless ``--overwrite`` (which deletes them first).
 * Several processes: ``torchrun --nproc_per_node=N -m costformer.cli train ...`` (NCCL on GPUs,
-  gloo on CPUs); each rank takes its slice of the global batch. Batch norm is not synchronised
+  gloo on CPUs); each rank takes its slice of the global batch. ``--resume`` may continue a run on
+  another number of processes with the same global batch (``--batch-size`` x N; the ranks it had
+  take their RNG states, new ones their own streams). Batch norm is not synchronised
   (no SyncBatchNorm, as in PatchmatchNet and CasMVSNet's default): each rank normalises over its
   own ``--batch-size`` samples, so N processes of batch B are not one process of batch N·B, and
   the running statistics are rank 0's (DDP broadcasts the buffers).
@@ -422,8 +424,9 @@ def rng_state() -> dict:
 
 def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    if state["cuda"] and torch.cuda.is_available():  # (a machine with fewer GPUs takes the first ones)
+        for i, cuda_state in enumerate(state["cuda"][:torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(cuda_state, i)
     name, keys, pos, has_gauss, cached = state["numpy"]
     np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
     random.setstate(state["python"])
@@ -497,9 +500,14 @@ def _refuse_previous_run(out: str, files: list[str]) -> None:
                      f"start afresh (deletes its last.pt, metrics.jsonl and TensorBoard events), or another --out")
 
 
-def check_resume(saved: dict, cfg: TrainConfig, path: str) -> None:
+def check_resume(saved: dict, cfg: TrainConfig, path: str, saved_world: int = 1, world: int = 1) -> None:
     """``ValueError`` unless ``cfg`` is the run of checkpoint config ``saved`` (only
-    :data:`RESUME_MAY_CHANGE` may differ), naming every changed key with both values."""
+    :data:`RESUME_MAY_CHANGE` may differ), naming every changed key with both values.
+
+    On another number of processes (``world`` against the checkpoint's ``saved_world``) the run
+    continues if its global batch is the same (``--batch-size`` x processes): each step then reads
+    the same samples (:func:`batch_indices`); otherwise the error names the ``--batch-size`` that
+    keeps it."""
     from .data.dtu import IMAGE_SIZE as DTU_SIZE
 
     saved = {"rig": "fixed", **saved}  # runs from before --rig had the fixed rig
@@ -523,8 +531,18 @@ def check_resume(saved: dict, cfg: TrainConfig, path: str) -> None:
                          f"the learning-rate schedule is set in fractions of the steps (halved at 10/16, 12/16, 14/16), "
                          f"so a run of {cfg.steps} steps is another run, not a continuation: keep --steps "
                          f"{saved['steps']}, or start a new run in another --out")
+    may_change = RESUME_MAY_CHANGE
+    if world != saved_world and "batch_size" in saved:
+        global_batch = saved["batch_size"] * saved_world
+        if cfg.batch_size * world != global_batch:
+            fix = (f"give --batch-size {global_batch // world}" if global_batch % world == 0 else
+                   f"use a number of processes that divides {global_batch}")
+            raise ValueError(f"--resume: {path} was written by {saved_world} process(es) of --batch-size "
+                             f"{saved['batch_size']} (global batch {global_batch}); {world} process(es) of "
+                             f"--batch-size {cfg.batch_size} make a global batch of {cfg.batch_size * world}: {fix}")
+        may_change = (*may_change, "batch_size")
     changed = [f"{k}: saved {saved[k]!r}, now {new[k]!r}" for k in new
-               if k in saved and k not in RESUME_MAY_CHANGE and saved[k] != new[k]]
+               if k in saved and k not in may_change and saved[k] != new[k]]
     hints = {"split": "the run is from before --split, when every scan or scene was trained on: --split all "
                       "continues it",
              "interval_scale": "the run is from before --interval-scale, when intervals were read as written: "
@@ -536,7 +554,7 @@ def check_resume(saved: dict, cfg: TrainConfig, path: str) -> None:
                          f"(only {', '.join('--' + k.replace('_', '-') for k in RESUME_MAY_CHANGE)} may change)")
 
 
-def _load_training_checkpoint(path: str, cfg: TrainConfig) -> dict:
+def _load_training_checkpoint(path: str, cfg: TrainConfig, world: int = 1) -> dict:
     ckpt = load_checkpoint(path, map_location="cpu")
     lacking = [k for k in ("optimizer", "scheduler", "step", "rng", "train_config") if k not in ckpt]
     if lacking:
@@ -544,7 +562,7 @@ def _load_training_checkpoint(path: str, cfg: TrainConfig) -> dict:
                               f"{', '.join(lacking)}), not a training checkpoint of costformer train; "
                               f"to start from its weights, train in a new --out")
     cfg.init = ckpt["train_config"].get("init", "")  # the run keeps the weights it was started from
-    check_resume(ckpt["train_config"], cfg, path)
+    check_resume(ckpt["train_config"], cfg, path, saved_world=len(ckpt["rng"]), world=world)
     return ckpt
 
 
@@ -772,9 +790,7 @@ def _set_up(cfg: TrainConfig, out: str, resume: bool, overwrite: bool, device: O
     seed_everything(cfg.seed + d.rank)
     model = build_train_model(cfg).to(d.device)
     opt, sched = make_optimizer(model, cfg)
-    ckpt = _load_training_checkpoint(last_path, cfg) if resume and os.path.isfile(last_path) else None
-    if ckpt is not None and len(ckpt["rng"]) != d.world:
-        raise ValueError(f"--resume: checkpoint has {len(ckpt['rng'])} ranks, this run has {d.world}")
+    ckpt = _load_training_checkpoint(last_path, cfg, d.world) if resume and os.path.isfile(last_path) else None
     if cfg.data != "synthetic":
         cfg.data = os.path.abspath(cfg.data)  # the run config names the data wherever the run is resumed
     # a previous run's files, to delete before starting afresh; a resumed run's leftover temporary files
@@ -811,10 +827,16 @@ def _set_up(cfg: TrainConfig, out: str, resume: bool, overwrite: bool, device: O
         run.step = run.saved_step = int(ckpt["step"])
         run.skipped = int(ckpt.get("skipped_steps", 0))
         run.resumed = True
-        set_rng_state(ckpt["rng"][d.rank])
+        saved_world = len(ckpt["rng"])
+        if d.rank < saved_world:
+            set_rng_state(ckpt["rng"][d.rank])
+        else:  # a rank the killed run did not have: its own stream, not one that step 0 drew already
+            seed_everything(cfg.seed + d.rank + 7919 * run.step)
         if d.main:
             _truncate_metrics(os.path.join(out, "metrics.jsonl"), run.step)
-            print(f"resumed from {last_path} at step {run.step}", flush=True)
+            moved = f" (written by {saved_world} process(es), continued on {d.world}: the same global batches; " \
+                    f"batch norm sees {cfg.batch_size} per process)" if saved_world != d.world else ""
+            print(f"resumed from {last_path} at step {run.step}{moved}", flush=True)
     elif resume and d.main:
         print(f"--resume: no checkpoint at {last_path}; starting from step 0", flush=True)
     return run

@@ -88,21 +88,47 @@ def test_tensorboard_scalars_and_depth_images(tmp_path, cache):
     assert {"depth/pred", "depth/gt"} <= set(acc.Tags()["images"])
 
 
-def test_two_process_gloo_run(tmp_path, cache):
+def test_two_process_gloo_run_killed_and_resumed_on_one_process(tmp_path, cache):
+    """Two gloo processes, killed after step 2's checkpoint; the run continues on one process with
+    the same global batch (and refuses another global batch, naming the --batch-size to give)."""
+    script = tmp_path / "killed_at_step_3.py"
+    script.write_text(textwrap.dedent("""
+        import os, sys
+        from costformer import cli
+        from costformer.models.patchmatchnet import PatchmatchNet
+        real, calls = PatchmatchNet.loss, []
+        def loss(self, *args):
+            calls.append(1)
+            if len(calls) == 3:  # step 3's forward: step 2's checkpoint is written
+                os._exit(3)
+            return real(self, *args)
+        PatchmatchNet.loss = loss
+        sys.exit(cli.main(sys.argv[1:]))
+    """))
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(_free_port()), "-m", "costformer.cli", "train", "--device", "cpu",
-           "--out", str(out), "--cache", str(cache), "--steps", "2", "--checkpoint-every", "2", *TINY]
+           "--master_port", str(_free_port()), str(script), "train", "--device", "cpu", "--model", "patchmatchnet",
+           "--out", str(out), "--cache", str(cache), "--steps", "3", "--checkpoint-every", "2", *TINY]
     res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.returncode != 0, "the run was not killed"
     ckpt = load_checkpoint(out / "last.pt")
     assert ckpt["step"] == 2 and len(ckpt["rng"]) == 2  # both ranks' RNG states
     losses = _losses(out)
-    assert len(losses) == 2 and all(torch.isfinite(torch.tensor(v)) for _, v in losses)
+    assert [s for s, _ in losses] == [1, 2] and all(torch.isfinite(torch.tensor(v)) for _, v in losses)
     with open(out / "metrics.jsonl") as f:
         for r in map(json.loads, f):  # the loss is the sum of its terms: both averaged over the ranks
             terms = [v for k, v in r.items() if k.startswith("loss/")]
             assert len(terms) > 1 and abs(sum(terms) - r["loss"]) <= 1e-4 * r["loss"], r
+    one = [sys.executable, "-m", "costformer.cli", "train", "--device", "cpu", "--model", "patchmatchnet",
+           "--out", str(out), "--cache", str(cache), "--steps", "3", "--checkpoint-every", "2", *TINY, "--resume"]
+    wrong = subprocess.run(one, env=_env(), capture_output=True, text=True, timeout=300)
+    assert wrong.returncode == 2 and "give --batch-size 2" in wrong.stderr, wrong.stderr[-2000:]
+    res = subprocess.run(one + ["--batch-size", "2"], env=_env(), capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "at step 2 (written by 2 process(es), continued on 1" in res.stdout, res.stdout
+    ckpt = load_checkpoint(out / "last.pt")
+    assert ckpt["step"] == 3 and len(ckpt["rng"]) == 1
+    assert [s for s, _ in _losses(out)] == [1, 2, 3] and torch.isfinite(torch.tensor(_losses(out)[-1][1]))
 
 
 def test_a_nonfinite_loss_on_one_rank_stops_every_rank(tmp_path, cache):
