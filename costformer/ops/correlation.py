@@ -29,10 +29,7 @@ The CUDA backend keeps at most 16 channels per group in registers (others: Trito
 from __future__ import annotations
 
 import contextlib
-import importlib
-import importlib.util
 import os
-import sys
 import threading
 import time
 import warnings
@@ -44,6 +41,7 @@ import torch
 from ..backend import always, register, resolve, set_auto_chooser, set_auto_order
 from . import auto_table
 from .warp import _check_warp_inputs, homography_warp_reference
+from .triton_kernels import TritonKernels
 
 VIEW_WEIGHT_EPS = 1e-5
 
@@ -165,38 +163,14 @@ def _projections(src_projs: torch.Tensor, ref_proj: torch.Tensor) -> torch.Tenso
         return proj[:, :, :3, :].reshape(proj.shape[0], proj.shape[1], 12).contiguous()
 
 
-def _load_triton_kernels():
-    """``costformer._kernels.correlation`` (installed) or ``kernels/correlation.py`` (checkout)."""
-    try:
-        return importlib.import_module("costformer._kernels.correlation")
-    except ImportError:
-        name = "costformer._kernels.correlation"
-        if name in sys.modules:
-            return sys.modules[name]
-        path = _REPO_ROOT / "kernels" / "correlation.py"
-        if not path.is_file():
-            raise
-        spec = importlib.util.spec_from_file_location(name, path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-        return module
 
 
-_TRITON: dict = {}
+_KERNELS = TritonKernels("correlation", "Triton kernels")
 
 
 def _triton():
-    """The Triton kernel module (imported on first use; records interpreter mode)."""
-    if "module" not in _TRITON:
-        try:
-            _TRITON["interpret"] = os.environ.get("TRITON_INTERPRET", "0") == "1"
-            _TRITON["module"] = _load_triton_kernels()
-            _TRITON["error"] = None
-        except Exception as exc:  # no triton, broken install
-            _TRITON["module"] = None
-            _TRITON["error"] = f"Triton is unavailable ({type(exc).__name__}: {exc})"
-    return _TRITON["module"]
+    """The Triton kernel module (imported on first use, see :class:`TritonKernels`)."""
+    return _KERNELS.module()
 
 
 _CUDA: dict = {}
@@ -657,14 +631,7 @@ def _can_run_triton(ref_feat, *args) -> Optional[str]:
 def _triton_reason(on_cuda: bool) -> Optional[str]:
     """Why the Triton kernels cannot run on this device type (``None``: they can). A constant to
     ``torch.compile``, which cannot trace the kernels' first import."""
-    if not on_cuda and os.environ.get("TRITON_INTERPRET", "0") != "1":
-        return "CPU tensors run the Triton kernels only under TRITON_INTERPRET=1"
-    if _triton() is None:
-        return _TRITON["error"]
-    if _TRITON["interpret"] != (not on_cuda):
-        mode = "interpreter" if _TRITON["interpret"] else "GPU"
-        return f"the Triton kernels were imported in {mode} mode (TRITON_INTERPRET is read at first import)"
-    return None
+    return _KERNELS.reason(on_cuda)
 
 
 # The CUDA kernels address a view's channel planes with 32-bit offsets: Hs·Ws at most this

@@ -17,11 +17,6 @@ training through it is correct but saves nothing.
 """
 from __future__ import annotations
 
-import importlib
-import importlib.util
-import os
-import sys
-from pathlib import Path
 from typing import Optional
 
 import torch
@@ -29,6 +24,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..backend import always, register, resolve, set_auto_order
+from .triton_kernels import TritonKernels
 
 OP = "pointwise_net"
 MAX_GROUPS = 64  # kernels/pointwise_net.py unrolls its first layer over the G input channels
@@ -129,39 +125,12 @@ def pointwise_net_params(net: nn.Module):
 # ============================================================================================
 # triton backend: kernel loading, the torch.library custom op
 # ============================================================================================
-_KERNEL_MODULE = "costformer._kernels.pointwise_net"
-_REPO_ROOT = Path(__file__).resolve().parents[2]
-_TRITON: dict = {}
-
-
-def _load_triton_kernels():
-    """``costformer._kernels.pointwise_net`` (installed) or ``kernels/pointwise_net.py`` (checkout)."""
-    try:
-        return importlib.import_module(_KERNEL_MODULE)
-    except ImportError:
-        if _KERNEL_MODULE in sys.modules:
-            return sys.modules[_KERNEL_MODULE]
-        path = _REPO_ROOT / "kernels" / "pointwise_net.py"
-        if not path.is_file():
-            raise
-        spec = importlib.util.spec_from_file_location(_KERNEL_MODULE, path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[_KERNEL_MODULE] = module
-        spec.loader.exec_module(module)
-        return module
+_KERNELS = TritonKernels("pointwise_net", "Triton kernel")
 
 
 def _triton():
-    """The kernel module (imported on first use; records whether it was defined interpreted)."""
-    if "module" not in _TRITON:
-        try:
-            _TRITON["interpret"] = os.environ.get("TRITON_INTERPRET", "0") == "1"
-            _TRITON["module"] = _load_triton_kernels()
-            _TRITON["error"] = None
-        except Exception as exc:  # no triton, broken install
-            _TRITON["module"] = None
-            _TRITON["error"] = f"Triton is unavailable ({type(exc).__name__}: {exc})"
-    return _TRITON["module"]
+    """The Triton kernel module (imported on first use, see :class:`TritonKernels`)."""
+    return _KERNELS.module()
 
 
 @torch.library.custom_op("costformer::pointwise_net", mutates_args=())
@@ -208,14 +177,7 @@ _pointwise_net_op.register_autograd(_backward, setup_context=_setup_context)
 def _triton_reason(on_cuda: bool) -> Optional[str]:
     """Why the Triton kernel cannot run on this device type (``None``: it can). A constant to
     ``torch.compile``, which cannot trace the kernel's first import."""
-    if not on_cuda and os.environ.get("TRITON_INTERPRET", "0") != "1":
-        return "CPU tensors run the Triton kernel only under TRITON_INTERPRET=1"
-    if _triton() is None:
-        return _TRITON["error"]
-    if _TRITON["interpret"] != (not on_cuda):
-        mode = "interpreter" if _TRITON["interpret"] else "GPU"
-        return f"the Triton kernel was imported in {mode} mode (TRITON_INTERPRET is read at first import)"
-    return None
+    return _KERNELS.reason(on_cuda)
 
 
 def _can_run_triton(x, w0, b0, w1, b1, w2, b2) -> Optional[str]:
