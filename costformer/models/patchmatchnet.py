@@ -351,7 +351,7 @@ class PatchMatchStage(nn.Module):
         ref_d = ref_feat.detach()
         neigh = sample_neighbours(ref_d, eval_grid).view(b, self.groups, c // self.groups, -1, h, w)
         centre = ref_d.view(b, self.groups, c // self.groups, 1, h, w)
-        similarity = neigh.mul_(centre).mean(2)  # [B, G, K, h, w]; in place: neigh has no autograd history
+        similarity = neigh.mul_(centre).mean(2)  # [B, G, K, h, w]; in place: autograd needs only centre
         del neigh
         return torch.sigmoid(self.feature_weight_net(similarity))
 
