@@ -9,6 +9,12 @@
 #                                           # module at 324x244, then PatchmatchNet's e2e beside the official module (fp32)
 #   bash benchmarks/device_run.sh memory    # inference memory and time against image size beside the official module
 #                                           # (bench_memory, its picture), and what is alive at the peak at 1920x1056
+#   bash benchmarks/device_run.sh train-piece ARGS...  # one piece of a GPU training run (costformer train ARGS,
+#                                           # e.g. --model costformer-patchmatchnet --init costformer/weights/patchmatchnet.pt
+#                                           # --width 640 --height 512 --batch-size 4 --views 5 --steps 20000 --bf16):
+#                                           # continues .carry/train-run for at most 480 s (--resume --time-limit), says how
+#                                           # far the run is; last.pt, metrics.jsonl and tensorboard.tar come back in $OUT
+#                                           # (put them into .carry/train-run before the next piece's call)
 #   bash benchmarks/device_run.sh tests     # every GPU test (pytest -m gpu), in three processes at once
 #   bash benchmarks/device_run.sh e2e       # bench_e2e: all six models' inference (fp32, bf16, graphs) and the
 #                                           # training step of PatchmatchNet and CostFormer-PatchmatchNet
@@ -52,6 +58,18 @@ case "$part" in
     done
     grep -A3 "^peak above" "$OUT/accounts.txt"
     ;;
+  train-piece)
+    shift
+    run_dir=.carry/train-run
+    mkdir -p "$run_dir"
+    [ -f "$run_dir/tensorboard.tar" ] && tar -xf "$run_dir/tensorboard.tar" -C "$run_dir" && rm "$run_dir/tensorboard.tar"
+    step 540 python -m costformer train --out "$run_dir" --resume --time-limit 480 --no-progress "$@" 2>&1 \
+      | tee "$OUT/train_piece.log" | tail -20
+    cp "$run_dir/last.pt" "$run_dir/metrics.jsonl" "$OUT/" 2>/dev/null
+    [ -d "$run_dir/tensorboard" ] && tar -cf "$OUT/tensorboard.tar" -C "$run_dir" tensorboard
+    python -c "import json,sys; r=[json.loads(l) for l in open(sys.argv[1])]; print('the run is at step', r[-1]['step'])" \
+      "$run_dir/metrics.jsonl" 2>/dev/null || echo "no step logged yet"
+    ;;
   tests)
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_window_attention_triton.py > "$OUT/tests_attention.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py tests/test_correlation_fused.py \
@@ -74,5 +92,5 @@ case "$part" in
     step 120 python benchmarks/profile_model.py --model costformer-patchmatchnet --rows 40 --out "$OUT/profile_$card.txt" \
       > /dev/null 2>&1; head -60 "$OUT/profile_$card.txt"
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, tests, e2e, kernels, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, tests, e2e, kernels, profile)"; exit 2 ;;
 esac

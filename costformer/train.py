@@ -42,6 +42,10 @@
 * Devices: ``--device`` is ``cpu``, ``cuda`` or ``cuda:N`` (anything else, or CUDA on a torch
   without it, is an error); one process uses ``cuda:N`` as given, torchrun's processes
   ``cuda:LOCAL_RANK``.
+* Runs in pieces: ``--time-limit SECONDS`` stops before a step would end past that time (set-up
+  included, the next step's length guessed as twice the last one's), with a checkpoint of the last
+  completed step; ``--resume`` continues it on the same loss curve (a device call of fixed length
+  per piece).
 * Fine-tuning: ``--init PATH`` starts from the weights of a weights file or training checkpoint of
   this package (not its optimiser or step), e.g. a backbone's weights into the CostFormer build of
   that backbone (:func:`init_weights`).
@@ -85,7 +89,7 @@ LR_MILESTONES = (10 / 16, 12 / 16, 14 / 16)
 LR_GAMMA = 0.5
 # Settings --resume accepts changed: they change neither the data, the model nor the numbers (the
 # synthetic scenes are a pure function of their settings, so another --cache renders the same ones).
-RESUME_MAY_CHANGE = ("log_every", "checkpoint_every", "workers", "cache")
+RESUME_MAY_CHANGE = ("log_every", "checkpoint_every", "workers", "cache", "time_limit")
 FORMATS = ("eval", "dtu", "blendedmvs")
 SPLIT_FORMATS = ("dtu", "blendedmvs")  # the formats --split applies to (default "train")
 CONVENTIONS = ("mvsnet", "min_max")
@@ -142,6 +146,7 @@ class TrainConfig:
     workers: int = 0
     cache: str = ""
     init: str = ""  # weights the run started from (--init), "" = random initialisation
+    time_limit: float = 0.0  # seconds this process may train (--time-limit; 0 = no limit)
 
     def validate(self) -> None:
         """``ValueError`` for a setting no run can have (checked before anything is built or written)."""
@@ -152,6 +157,8 @@ class TrainConfig:
                          ("checkpoint_every", 1), ("log_every", 1), ("workers", 0)):
             if getattr(self, key) < low:
                 raise ValueError(f"--{key.replace('_', '-')} must be at least {low}, got {getattr(self, key)}")
+        if not self.time_limit >= 0:
+            raise ValueError(f"--time-limit must be at least 0 seconds (0: none), got {self.time_limit}")
         if not self.lr > 0 or not self.grad_clip >= 0:
             raise ValueError(f"need --lr > 0 and --grad-clip >= 0, got {self.lr} and {self.grad_clip}")
         if self.rig not in ("random", "fixed"):
@@ -910,6 +917,7 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     see the module doc. The steps: :func:`_set_up`, :func:`_data_loader`, then per batch the
     forward and loss (:func:`_check_loss`), backward, :func:`_reduced_stats`, :func:`_update`, the
     log and the checkpoint."""
+    started = time.time()
     run = _set_up(cfg, out, resume, overwrite, device)
     cfg, d, model = run.cfg, run.d, run.model
     net = model
@@ -926,6 +934,7 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     model.train()
     last = {"step": run.step, "loss": None, "skipped": run.skipped}  # loss None: no step left to run
     t0, seen = time.time(), 0
+    step_end = t0
     first = True
     in_a_row = 0  # skipped steps in a row
     buffer_keys = {k for k, _ in model.named_buffers()} & set(model.state_dict())
@@ -973,6 +982,18 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
                         "buffers": {n: v.detach().clone() for n, v in model.state_dict().items() if n in buffer_keys}}
             del outputs, loss, terms, batch
             updating = False
+            now = time.time()
+            last_step_s, step_end = now - step_end, now
+            if cfg.time_limit and run.step < cfg.steps and _out_of_time(d, now - started + 2 * last_step_s, cfg.time_limit):
+                if run.saved_step != run.step:
+                    run.save(run.step, _gather_rng(d))
+                    run.saved_step = run.step
+                last["time_limit"] = True
+                if d.main:
+                    print(f"time limit: {cfg.time_limit:g} s would pass before step {run.step + 1} ends; stopped at "
+                          f"step {run.step} of {cfg.steps} with a checkpoint ({run.last_path}); --resume continues",
+                          flush=True)
+                break
     except KeyboardInterrupt:
         if d.main:
             _final_checkpoint(done, updating, d, run.saved_step, run.last_path, model, run.save)
@@ -984,6 +1005,17 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     if d.world > 1:
         dist.barrier()
     return last
+
+
+def _out_of_time(d: Dist, expected_s: float, limit_s: float) -> bool:
+    """Whether the next step would end past ``limit_s`` (``expected_s``: the time spent so far plus
+    twice the last step's); every rank takes the slowest rank's answer."""
+    late = expected_s > limit_s
+    if d.world > 1:
+        flag = torch.tensor([float(late)], device=d.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        late = bool(flag.item() > 0)
+    return late
 
 
 def _final_checkpoint(done, updating, d: Dist, saved_step: int, path: str, model, save) -> None:
@@ -1069,6 +1101,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "weights initialise that backbone inside its costformer-* build (RDACT and RRT keep their "
                         "identity initialisation). Not with --resume")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--time-limit", type=float, default=0.0, metavar="SECONDS",
+                   help="stop, with a checkpoint, before a step would end more than SECONDS after the start (set-up "
+                        "included; 0: no limit): a run in pieces of a fixed length, each continued with --resume")
 
 
 def config_from_args(args) -> TrainConfig:
@@ -1087,7 +1122,7 @@ def config_from_args(args) -> TrainConfig:
         width=width if args.width is None else args.width, height=height if args.height is None else args.height,
         batch_size=args.batch_size, steps=args.steps, lr=args.lr, grad_clip=args.grad_clip, bf16=args.bf16,
         seed=args.seed, checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
-        cache=args.cache, init=args.init,
+        cache=args.cache, init=args.init, time_limit=args.time_limit,
     )
 
 
@@ -1098,6 +1133,9 @@ def run(args) -> int:
     if int(os.environ.get("RANK", "0")) == 0:
         if result["loss"] is None:
             print(f"nothing to do: {args.out} is at step {result['step']} of {cfg.steps}")
+        elif result.get("time_limit"):
+            print(f"step {result['step']} of {cfg.steps}: loss {result['loss']:.4f}; checkpoint "
+                  f"{os.path.join(args.out, 'last.pt')} (time limit; --resume continues)")
         else:
             skipped = f" ({result['skipped']} step(s) skipped: non-finite gradients)" if result.get("skipped") else ""
             print(f"step {result['step']}: loss {result['loss']:.4f}; checkpoint {os.path.join(args.out, 'last.pt')}{skipped}")

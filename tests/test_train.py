@@ -77,6 +77,21 @@ def _free_port():
         return s.getsockname()[1]
 
 
+def test_a_run_in_pieces_of_a_time_limit_follows_the_same_loss_curve(tmp_path, cache, capsys):
+    from costformer import cli
+
+    def train(out, *extra):
+        assert cli.main(_train_cmd(out, cache, 4, "--device", "cpu", *extra)[3:]) == 0  # in this process: no start-up
+        return capsys.readouterr().out
+
+    train(tmp_path / "whole")
+    said = train(tmp_path / "pieces", "--time-limit", "0.001")  # a limit no step fits in: one step, a checkpoint
+    assert "stopped at step 1 of 4" in said and "(time limit; --resume continues)" in said, said
+    assert load_checkpoint(tmp_path / "pieces" / "last.pt")["step"] == 1
+    train(tmp_path / "pieces", "--resume")
+    assert _losses(tmp_path / "pieces") == _losses(tmp_path / "whole")  # bit-identical: it ended on a checkpoint
+
+
 def test_tensorboard_scalars_and_depth_images(tmp_path, cache):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 

@@ -83,9 +83,9 @@ def test_resume_refuses_every_changed_setting_of_the_run(tmp_path, cache, capsys
     refused(train(capsys, out, cache, "--resume", "--bf16"), "bf16: saved False, now True")
     refused(train(capsys, out, cache, "--resume", "--model", "costformer-patchmatchnet"), "model: saved 'patchmatchnet'")
     refused(train(capsys, out, cache, "--resume", steps=4), "a run of 2 steps", "--steps 4", "another run")
-    assert set(RESUME_MAY_CHANGE) == {"log_every", "checkpoint_every", "workers", "cache"}
+    assert set(RESUME_MAY_CHANGE) == {"log_every", "checkpoint_every", "workers", "cache", "time_limit"}
     rc, stdout, err = train(capsys, out, cache, "--resume", "--log-every", "5", "--checkpoint-every", "7",
-                            "--workers", "0", "--cache", str(tmp_path / "other_cache"))
+                            "--workers", "0", "--cache", str(tmp_path / "other_cache"), "--time-limit", "60")
     assert rc == 0 and "is at step 2 of 2" in stdout, err
 
 
@@ -97,6 +97,7 @@ def test_bad_settings_fail_before_anything_is_written(tmp_path, cache, capsys):
              ("--model", "foo"): "unknown --model 'foo'",
              ("--model-overrides", '{"bogus": 1}'): "unknown settings ['bogus']",
              ("--model-overrides", "{"): "not valid JSON", ("--steps", "0"): "--steps must be at least 1",
+             ("--time-limit", "-1"): "--time-limit must be at least 0",
              # 2 scenes x 3 views = 6 samples: a batch of 7 would repeat samples
              ("--batch-size", "7"): "--batch-size 7 samples a step, but the training set at 'synthetic' has only 6",
              ("--split", "val"): "--split chooses the scans of --format dtu",
