@@ -5,8 +5,9 @@
 #                                           # (fused build and CUDA graphs against the official TorchScript module,
 #                                           # CUDA-graph inference), then bench_e2e of PatchmatchNet and
 #                                           # CostFormer-PatchmatchNet beside the official module (fp32, bf16)
-#   bash benchmarks/device_run.sh drop-in-short  # the same within 4 minutes: the fused build against the official
-#                                           # module at 324x244, then PatchmatchNet's e2e beside the official module (fp32)
+#   bash benchmarks/device_run.sh drop-in-short  # the same within 5 minutes: the fused build against the official
+#                                           # module at 324x244, PatchmatchNet's e2e beside the official module (fp32),
+#                                           # and our builds against the module beside its own spread (official_spread)
 #   bash benchmarks/device_run.sh memory    # inference memory and time against image size beside the official module
 #                                           # (bench_memory, its picture), and what is alive at the peak at 1920x1056
 #   bash benchmarks/device_run.sh train-piece ARGS...  # one piece of a GPU training run (costformer train ARGS,
@@ -48,6 +49,7 @@ case "$part" in
       > "$OUT/tests_drop_in.log" 2>&1; tail -5 "$OUT/tests_drop_in.log"
     step 100 python benchmarks/bench_e2e.py --models patchmatchnet --train-models "" --variants fused+fold --reps 5 \
       --out "$OUT/e2e_drop_in_$card.json" 2>&1 | tee "$OUT/e2e_drop_in.log" | tail -20
+    step 60 python benchmarks/official_spread.py --out "$OUT/official_spread_$card.json" 2>&1 | grep -v -i warn
     ;;
   memory)
     step 220 python benchmarks/bench_memory.py --out "$OUT/memory_$card.json" --png "$OUT/memory_$card.png" 2>&1 \

@@ -230,6 +230,7 @@ def test_fused_build_on_the_gpu_matches_the_official_module_on_the_gpu(tmp_path,
     assert graphed.captures == 1
     print(f"official against itself (other cuDNN algorithms): relative L2 {spread:.2e}, "
           f"{official_share:.2%} of pixels within 1e-3")
+    print(f"op by op: relative L2 {rel_and_share(op_by_op, depth)[0]:.2e}")
     assert rel_and_share(op_by_op, depth)[0] <= 1e-6
     for label, ours in runs.items():
         rel_l2, share = rel_and_share(ours, depth)

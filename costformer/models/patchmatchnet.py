@@ -398,7 +398,7 @@ class PatchMatchStage(nn.Module):
         cost_transformer: Optional[nn.Module] = None,
         regression_transformers: Optional[Sequence[Optional[nn.Module]]] = None,
     ):
-        b, c, h, w = ref_feat.shape
+        h, w = ref_feat.shape[-2:]
         if depth is None and not self.first_is_random():
             raise ValueError(f"stage {self.stage} needs the previous stage's depth")
         eval_grid = neighbour_grid(self.evaluation_base, self.eval_conv(ref_feat))
