@@ -14,6 +14,7 @@ uncapped fp32 run; or the one-line :class:`DoesNotFit` message. ::
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 import time
@@ -57,17 +58,27 @@ def one_run(model, inputs, cap_gib: float | None, base_bytes: int) -> dict:
                 rec[f"{call}_call_s"] = time.perf_counter() - t0
             rec["peak_above_inputs_MiB"] = (torch.cuda.max_memory_allocated() - base_bytes) / MIB
         rec["steps"] = [str(w.message).split("; ", 1)[-1] for w in caught if "ran out of device memory" in str(w.message)]
+        rec["warnings"] = [str(w.message)[:300] for w in caught]
         rec["final"] = {"bf16": run.bf16, "scale": run.scale, "graphs": isinstance(run.model, GraphedInference)}
         rec["depth"] = out["depth"].float()
     except DoesNotFit as e:
         rec["does_not_fit"] = str(e)
     finally:
+        rec["reserved_at_end_MiB"] = torch.cuda.memory_reserved() / MIB
+        rec["private_pools_at_end_MiB"] = private_pool_bytes() / MIB
         if isinstance(run.model, GraphedInference):
             run.model.release()
         del run
+        gc.collect()
         torch.cuda.empty_cache()
+        rec["private_pools_after_release_MiB"] = private_pool_bytes() / MIB
         torch.cuda.set_per_process_memory_fraction(1.0)
     return rec
+
+
+def private_pool_bytes() -> int:
+    """Bytes the caching allocator holds in CUDA graphs' private pools (segments outside pool (0, 0))."""
+    return sum(seg["total_size"] for seg in torch.cuda.memory_snapshot() if tuple(seg.get("segment_pool_id", (0, 0))) != (0, 0))
 
 
 def main() -> int:
@@ -106,6 +117,8 @@ def main() -> int:
         else:
             print(f"  {cap_s:16s} peak {rec['peak_above_inputs_MiB']:7.0f} MiB  second call {rec['second_call_s'] * 1e3:7.1f} ms  "
                   f"depth vs uncapped {rec['depth_rel_vs_uncapped']:.2e}  steps: {'; '.join(rec['steps']) or 'none'}")
+        print(f"  {'':16s} graph pools held at the end {rec['private_pools_at_end_MiB']:.0f} MiB, after release "
+              f"{rec['private_pools_after_release_MiB']:.0f} MiB; warnings: {rec.get('warnings', [])}")
     doc = {"benchmark": "fallback", "card": card, "model": args.model, "width": args.width, "height": args.height,
            "views": args.views, "inputs_and_weights_MiB": base / MIB, "runs": runs,
            "command": "python " + " ".join(sys.argv), **run_metadata()}

@@ -11,6 +11,7 @@ each scene's own folder). The model: ``--checkpoint`` (see :mod:`costformer.chec
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import time
 
@@ -91,7 +92,8 @@ class MemoryFallback:
                 return self._run(*args)
             except torch.OutOfMemoryError as e:
                 first = str(e).splitlines()[0] if str(e) else "out of memory"
-            if self.device.type == "cuda":
+            if self.device.type == "cuda":  # the failed forward's tensors (cycles through its frames too) go back
+                gc.collect()
                 torch.cuda.empty_cache()
             step = self._next_step()
             if step is None:

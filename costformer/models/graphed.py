@@ -21,6 +21,7 @@ before is one replay. Decided here:
 from __future__ import annotations
 
 import collections
+import gc
 import os
 import warnings
 from typing import Any, Callable
@@ -86,18 +87,28 @@ class GraphedInference:
 
     def _capture(self, args):
         static_in = [a.detach().clone() if isinstance(a, torch.Tensor) else a for a in args]
+        graph = static_out = None
         try:
             side = torch.cuda.Stream()
             side.wait_stream(torch.cuda.current_stream())
             with torch.cuda.stream(side):
                 self.fn(*static_in)
             torch.cuda.current_stream().wait_stream(side)
+            # The capture's private pool cannot take the blocks cached by the calls before it, and
+            # nothing is given back to the driver during a capture: hand them back first, so that
+            # a card (or a memory cap) that fits the eager call also fits the graph.
+            torch.cuda.synchronize()
+            torch.cuda.empty_cache()
             graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(graph):
                 static_out = self.fn(*static_in)
         except Exception as e:  # noqa: BLE001 - any capture failure: eager calls for this key, said once
-            warnings.warn(f"CUDA graph capture failed ({e!r:.200}); running this input shape op by op", stacklevel=3)
+            message = f"{e!r:.200}"
+            graph = static_out = static_in = None  # the failed capture's pool goes with its last tensor
+            gc.collect()
             torch.cuda.synchronize()
+            torch.cuda.empty_cache()
+            warnings.warn(f"CUDA graph capture failed ({message}); running this input shape op by op", stacklevel=3)
             return None
         self.captures += 1
         return graph, static_in, static_out
