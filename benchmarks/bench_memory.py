@@ -199,7 +199,8 @@ def draw(doc, path: Path) -> None:
         cv2.putText(img, title, (x0, y0 - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
         for k, (label, pts) in enumerate(series.items()):
             poly = np.array([to_px(x, y) for x, y in pts], np.int32)
-            cv2.polylines(img, [poly], False, COLOURS[label], 2, cv2.LINE_AA)
+            wide = 6 if label.startswith("patchmatchnet") else 2  # under CostFormer's line where they coincide
+            cv2.polylines(img, [poly], False, COLOURS[label], wide, cv2.LINE_AA)
             for p in poly:
                 cv2.circle(img, tuple(int(v) for v in p), 3, COLOURS[label], -1, cv2.LINE_AA)
             if panel == 0:

@@ -1,7 +1,12 @@
 """Markdown tables from the benchmark JSON files (for the README and the issues' notes).
 
     python benchmarks/tables.py benchmarks/results/window_attention_*.json benchmarks/results/correlation_*.json \
-        benchmarks/results/e2e_*.json
+        benchmarks/results/e2e_*.json benchmarks/results/memory_*.json
+    python benchmarks/tables.py --readme README.md   # rewrite the README's generated tables from their JSON
+
+A generated table in a Markdown file sits between ``<!-- table: benchmarks/results/X.json -->`` and
+``<!-- end table -->``; ``--readme`` rewrites each such block from its file (``--check``: only
+say whether they are up to date, exit status 1 if not).
 
 A window-attention file with a variant sweep (``--sweep`` / ``--sweep-only``) also gets the
 sweep's table: per case, dtype and direction, every variant against the default launch
@@ -11,7 +16,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
+from pathlib import Path
 
 
 def _f(x, fmt="{:.3f}"):
@@ -109,24 +116,74 @@ def e2e(doc) -> str:
     return "\n".join(lines)
 
 
+def memory(doc) -> str:
+    """bench_memory: per variant (rows) and image size (columns), median ms / peak MiB above the inputs."""
+    sizes = [s["size"] for s in doc["sizes"]]
+    variants = list(dict.fromkeys(r["variant"] for s in doc["sizes"] for r in s["rows"]))
+    lines = [f"Inference against image size on {doc['card']}, batch 1, {doc['views']} views, our builds fused with batch "
+             "norm folded; ms (median) / peak MiB above the inputs", "",
+             "| model | " + " | ".join(sizes) + " |", "|---|" + "---|" * len(sizes)]
+    for v in variants:
+        cells = []
+        for s in doc["sizes"]:
+            r = next((r for r in s["rows"] if r["variant"] == v), None)
+            cells.append("–" if r is None else "does not fit" if "error" in r else
+                         f"{r['median_ms']:.1f} / {r['peak_above_inputs_MiB']:.0f}")
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def table(doc) -> str:
+    """The tables of one benchmark file, by its kind."""
+    if "cases" in doc:
+        parts = [window_attention(doc)] if doc["cases"] or "sweep" not in doc else []
+        return "\n\n".join(parts + ([sweep(doc["sweep"])] if doc.get("sweep") else []))
+    if "results" in doc:
+        return correlation(doc)
+    if "inference" in doc:
+        return e2e(doc)
+    if "sizes" in doc:
+        return memory(doc)
+    raise ValueError("not a benchmark file this script knows (window attention, correlation, e2e, memory)")
+
+
+BLOCK = re.compile(r"(<!-- table: (?P<path>[^ ]+) -->\n)(?P<body>.*?)(<!-- end table -->)", re.S)
+
+
+def rewrite_blocks(text: str, root: Path) -> str:
+    """``text`` with every generated block's body made from its JSON file (paths relative to ``root``)."""
+    def body(m):
+        doc = json.loads((root / m.group("path")).read_text())
+        return m.group(1) + f"<!-- made by `python benchmarks/tables.py --readme` from {m.group('path')}, " \
+            f"its command: `{doc.get('command', '?')}` -->\n\n" + table(doc) + "\n\n" + m.group(4)
+    return BLOCK.sub(body, text)
+
+
 def main(argv) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("paths", nargs="+", metavar="JSON", help="benchmark result files (window attention, correlation, e2e)")
-    for p in ap.parse_args(argv).paths:
+    ap.add_argument("paths", nargs="*", metavar="JSON", help="benchmark result files (window attention, correlation, "
+                    "e2e, memory)")
+    ap.add_argument("--readme", default="", help="rewrite this Markdown file's generated tables from their JSON")
+    ap.add_argument("--check", action="store_true", help="with --readme: only check that they are up to date")
+    a = ap.parse_args(argv)
+    if a.readme:
+        path = Path(a.readme)
+        text = path.read_text()
+        new = rewrite_blocks(text, path.resolve().parent)
+        if a.check:
+            print(f"{path}: generated tables {'up to date' if new == text else 'out of date (run --readme)'}")
+            return 0 if new == text else 1
+        path.write_text(new)
+        return 0
+    if not a.paths:
+        ap.error("give JSON files or --readme")
+    for p in a.paths:
         try:
             with open(p) as f:
                 doc = json.load(f)
-        except (OSError, json.JSONDecodeError) as e:
+            print(table(doc))
+        except (OSError, json.JSONDecodeError, ValueError) as e:
             ap.error(f"{p}: {e}")
-        if "cases" in doc:
-            if doc["cases"] or "sweep" not in doc:
-                print(window_attention(doc))
-            if doc.get("sweep"):
-                print(sweep(doc["sweep"]))
-        elif "results" in doc:
-            print(correlation(doc))
-        elif "inference" in doc:
-            print(e2e(doc))
         print()
     return 0
 
