@@ -30,8 +30,9 @@ the eager run on the same weights and inputs. Also bf16 autocast for the fused v
 CostFormer-PatchmatchNet) and our ratios.
 
 Training step (``--train-height 512 --train-width 640 --train-batch 4``, 5 views): forward in
-training mode, the model's own loss, backward, Adam step — eager vs fused, fp32 and bf16
-autocast; median time and peak memory.
+training mode, the model's own loss, backward, the host's read of the loss, Adam step — eager,
+fused, and fused replayed from CUDA graphs (``fused+graph``: :mod:`costformer.training_step`, what
+``costformer train`` runs on one GPU), fp32 and bf16 autocast; median time and peak memory.
 
 The official PatchmatchNet (``--official``, default its published TorchScript module in
 ``../shared/peers/patchmatchnet/``) is timed on the same card and inputs as a row of its own
@@ -71,8 +72,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from costformer import build_model, use_backend  # noqa: E402
-from costformer.testing import toy_batch  # noqa: E402
-from costformer.train import float_outputs  # noqa: E402
+from costformer.testing import toy_batch, toy_training_batch, training_step  # noqa: E402
 from run_info import run_metadata  # noqa: E402
 
 WEIGHTS = ROOT / "costformer" / "weights"
@@ -349,30 +349,27 @@ def bench_inference(name, args, log) -> dict:
 
 
 def bench_train_step(name, args, log) -> dict:
+    """One training step (forward, loss, backward, the host's read of the loss, Adam) on a fixed toy
+    batch: eager, fused, and fused replayed from CUDA graphs (``costformer.training_step``, what
+    ``costformer train`` runs on one GPU), each in fp32 and bf16 autocast."""
     torch.manual_seed(0)
     model = build_model(name).to(DEVICE).train()
     perturb_plugins(model)
     b, n, h, w = args.train_batch, args.views, args.train_height, args.train_width
-    images, intr, extr, dmin, dmax = toy_batch(b, n, h, w, DEVICE, seed=1)
-    yy, xx = torch.meshgrid(torch.linspace(0, 1, h, device=DEVICE), torch.linspace(0, 1, w, device=DEVICE), indexing="ij")
-    depth_gt = (3.0 + 1.5 * torch.sin(3 * xx) * torch.cos(2 * yy)).expand(b, 1, h, w).contiguous()
-    mask = torch.ones(b, 1, h, w, dtype=torch.bool, device=DEVICE)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    batch = toy_training_batch(b, n, h, w, DEVICE, seed=1)
     row = {"model": name, "batch": b, "views": n, "height": h, "width": w, "variants": {}}
-    for label, backend, bf16 in [("eager", "reference", False), ("fused", "auto", False),
-                                 ("eager/bf16", "reference", True), ("fused/bf16", "auto", True)]:
+    for label, backend, bf16, graphs in [("eager", "reference", False, False), ("fused", "auto", False, False),
+                                         ("fused+graph", "auto", False, True), ("eager/bf16", "reference", True, False),
+                                         ("fused/bf16", "auto", True, False), ("fused+graph/bf16", "auto", True, True)]:
         if bf16 and not args.bf16:
             continue
+        if args.train_variants and label not in args.train_variants.split(","):
+            continue
+        stepper, one_step = training_step(model, batch, lr=1e-4, bf16=bf16, cuda_graphs=graphs)
 
-        def step():
+        def step(one_step=one_step, backend=backend):
             with use_backend(backend):
-                with torch.autocast(DEVICE, torch.bfloat16, enabled=bf16):
-                    out = model(images, intr, extr, dmin, dmax)
-                loss, _ = model.loss(float_outputs(out), depth_gt, mask)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-            return loss
+                return one_step()
 
         rec = {}
         try:
@@ -383,13 +380,17 @@ def bench_train_step(name, args, log) -> dict:
             rec["loss_finite"] = bool(torch.isfinite(loss))
             rec.update(peak_memory(step))
             rec.update(time_cuda(step, args.train_reps, 2))
+            rec["graphed"] = stepper.graphed
         except Exception as e:
             rec["error"] = f"{type(e).__name__}: {str(e)[:300]}"
         row["variants"][label] = rec
-        log(f"  train {name:20s} {label:12s} " + (f"{rec['median_ms']:8.2f} ms  {rec['peak_MiB']:8.0f} MiB"
+        log(f"  train {name:20s} {label:18s} " + (f"{rec['median_ms']:8.2f} ms  {rec['peak_MiB']:8.0f} MiB"
+                                                  + ("  (graphed)" if rec.get("graphed") else "")
                                                   if "median_ms" in rec else rec.get("error", "")))
+        stepper.release()
+        del stepper, one_step
         _empty_cache()
-    del model, opt
+    del model
     _empty_cache()
     return row
 
@@ -447,6 +448,8 @@ def main() -> int:
     ap.add_argument("--train-batch", type=int, default=4)
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--train-reps", type=int, default=8)
+    ap.add_argument("--train-variants", default="", help="comma-separated training rows to run (default all: eager, "
+                    "fused, fused+graph and their /bf16 twins with --bf16)")
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--bf16", action="store_true", help="also bf16 autocast variants")
     ap.add_argument("--no-graphs", action="store_true")

@@ -3,7 +3,8 @@ kernels by GPU time, for one inference forward or (``--train``) one training ste
 
 Not a benchmark (the profiler adds overhead to the tables; the timing block is measured before it,
 without the profiler). Inference as in ``bench_e2e.py`` (1152x864, 5 views, batch 1, ``auto``
-backend, batch norm folded); ``--train`` as its training rows (640x512, batch 4, Adam step)::
+backend, batch norm folded); ``--train`` as its training rows (640x512, batch 4, Adam step;
+``--graphs``: replayed from CUDA graphs, as ``costformer train`` runs it)::
 
     python benchmarks/profile_model.py --model costformer-patchmatchnet --out prof.txt
     python benchmarks/profile_model.py --model patchmatchnet --train --bf16
@@ -30,8 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from costformer import build_model, use_backend  # noqa: E402
 from costformer.models.inference import fold_batchnorm  # noqa: E402
-from costformer.testing import toy_batch  # noqa: E402
-from costformer.train import float_outputs  # noqa: E402
+from costformer.testing import toy_batch, toy_training_batch, training_step  # noqa: E402
 
 
 def annotate_modules(model: torch.nn.Module, depth: int = 3) -> None:
@@ -75,25 +75,6 @@ def kernel_totals(prof, reps: int) -> dict:
             "kernel_busy_ms": sum(e.self_device_time_total for e in kernels) / reps / 1e3}
 
 
-def training_step(model, args):
-    """One training step (forward, loss, backward, Adam) on a fixed toy batch, as bench_e2e's rows."""
-    b, n, h, w, dev = args.batch, args.views, args.height, args.width, args.device
-    images, intr, extr, dmin, dmax = toy_batch(b, n, h, w, dev, seed=1)
-    yy, xx = torch.meshgrid(torch.linspace(0, 1, h, device=dev), torch.linspace(0, 1, w, device=dev), indexing="ij")
-    depth_gt = (3.0 + 1.5 * torch.sin(3 * xx) * torch.cos(2 * yy)).expand(b, 1, h, w).contiguous()
-    mask = torch.ones(b, 1, h, w, dtype=torch.bool, device=dev)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-
-    def step():
-        with use_backend(args.backend), torch.autocast(dev, torch.bfloat16, enabled=args.bf16):
-            out = model(images, intr, extr, dmin, dmax)
-        loss, _ = model.loss(float_outputs(out), depth_gt, mask)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-    return step
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="costformer-patchmatchnet")
@@ -106,6 +87,8 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--rows", type=int, default=30)
     ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--graphs", action="store_true", help="with --train: the step replayed from CUDA graphs "
+                    "(costformer.training_step), as costformer train runs it")
     ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
     ap.add_argument("--out", default="", help="also write the tables to this file")
     args = ap.parse_args()
@@ -120,7 +103,12 @@ def main() -> int:
     torch.manual_seed(0)
     if args.train:
         model = build_model(args.model).to(args.device).train()
-        call = training_step(model, args)
+        batch = toy_training_batch(args.batch, args.views, args.height, args.width, args.device, seed=1)
+        stepper, one_step = training_step(model, batch, bf16=args.bf16, cuda_graphs=args.graphs)
+
+        def call():
+            with use_backend(args.backend):
+                return one_step()
     else:
         model = fold_batchnorm(build_model(args.model).to(args.device).eval())
         inputs = toy_batch(args.batch, args.views, args.height, args.width, args.device, seed=0)
@@ -130,7 +118,9 @@ def main() -> int:
                     torch.autocast(args.device, torch.bfloat16, enabled=args.bf16):
                 return model(*inputs)["depth"]
 
-    for _ in range(2):  # compile the kernels, let cudnn pick its algorithms
+    if args.graphs and not (args.train and on_cuda):
+        ap.error("--graphs profiles a training step on a CUDA device (--train)")
+    for _ in range(2):  # compile the kernels, let cudnn pick its algorithms (and capture, with --graphs)
         call()
     times = host_and_gpu_ms(call, max(args.reps, 5), on_cuda)  # before the profiler's hooks
     annotate_modules(model)
@@ -147,7 +137,7 @@ def main() -> int:
         times.update(kernel_totals(prof, args.reps))
     key = "self_device_time_total" if on_cuda else "self_cpu_time_total"
     card = torch.cuda.get_device_name() if on_cuda else "cpu"
-    what = "training step" if args.train else "forward"
+    what = ("graphed training step" if args.graphs else "training step") if args.train else "forward"
     timing = "  ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in times.items())
     text = [f"{args.model} {what} {args.width}x{args.height}, batch {args.batch}, {args.views} views, "
             f"backend {args.backend}, bf16 {args.bf16}, {card}; tables total {args.reps} calls", "",

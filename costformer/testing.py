@@ -22,6 +22,43 @@ def toy_batch(b: int = 2, n: int = 3, h: int = 64, w: int = 80, device="cpu", se
     return tuple(t.to(device) for t in (images, k, e, torch.full((b,), 2.0), torch.full((b,), 6.0)))
 
 
+def toy_training_batch(b: int = 4, n: int = 5, h: int = 512, w: int = 640, device="cpu", seed: int = 1) -> dict:
+    """:func:`toy_batch` with a smooth ground-truth depth (3 ± 1.5) and a full mask, as the training
+    step takes it (``costformer.train``'s batch keys): the fixed batch the benchmarks time and the
+    tests train on."""
+    images, intr, extr, dmin, dmax = toy_batch(b, n, h, w, device, seed=seed)
+    yy, xx = torch.meshgrid(torch.linspace(0, 1, h, device=device), torch.linspace(0, 1, w, device=device), indexing="ij")
+    depth = (3.0 + 1.5 * torch.sin(3 * xx) * torch.cos(2 * yy)).expand(b, 1, h, w).contiguous()
+    return {"images": images, "intrinsics": intr, "extrinsics": extr, "depth_min": dmin, "depth_max": dmax,
+            "depth": depth, "mask": torch.ones(b, 1, h, w, device=device)}
+
+
+def training_step(model, batch: dict, lr: float = 1e-4, bf16: bool = False, cuda_graphs: bool = False,
+                  grad_clip: float = 0.0):
+    """A :class:`~costformer.training_step.TrainingStep` of ``model`` (Adam at ``lr``, capturable
+    where graphed) on ``batch``, and ``step()``: one whole step that returns the loss (a tensor)."""
+    from .train import float_outputs
+    from .training_step import TrainingStep
+
+    device = batch["images"].device
+    opt = torch.optim.Adam(model.parameters(), lr=lr, capturable=cuda_graphs)
+
+    def forward_loss(bt):
+        with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
+            out = model(bt["images"], bt["intrinsics"], bt["extrinsics"], bt["depth_min"], bt["depth_max"])
+        loss, terms = model.loss(float_outputs(out), bt["depth"], bt["mask"] > 0.5)
+        return out, loss, terms
+
+    stepper = TrainingStep(model, opt, forward_loss, grad_clip=grad_clip, cuda_graphs=cuda_graphs)
+
+    def step():  # as costformer.train's: the host reads the loss and the gradients' norm before the update
+        _, loss, _, grad_norm = stepper.grads(batch)
+        torch.stack([loss.detach().float(), grad_norm.float()]).cpu()
+        stepper.update()
+        return loss
+    return stepper, step
+
+
 def random_state(shapes: dict, seed: int, gains: dict | None = None) -> dict:
     """Random weights for a state dict of these ``{name: shape}`` (sorted by name, one generator):
     convolution / linear weights N(0, 1 / fan_in), biases N(0, 0.1), batch norms' weight U(0.5, 1.5),

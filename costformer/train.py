@@ -88,12 +88,13 @@ from .data.augment import augment_seed, photometric_augment
 from .devices import parse_device
 from .models import build_model
 from .models.window_report import record_windows, unshifted_warning
+from .training_step import TrainingStep, graphs_possible, set_capturable
 
 LR_MILESTONES = (10 / 16, 12 / 16, 14 / 16)
 LR_GAMMA = 0.5
 # Settings --resume accepts changed: they change neither the data, the model nor the numbers (the
 # synthetic scenes are a pure function of their settings, so another --cache renders the same ones).
-RESUME_MAY_CHANGE = ("log_every", "checkpoint_every", "workers", "cache", "time_limit")
+RESUME_MAY_CHANGE = ("log_every", "checkpoint_every", "workers", "cache", "time_limit", "cuda_graphs")
 FORMATS = ("eval", "dtu", "blendedmvs")
 SPLIT_FORMATS = ("dtu", "blendedmvs")  # the formats --split applies to (default "train")
 CONVENTIONS = ("mvsnet", "min_max")
@@ -152,6 +153,7 @@ class TrainConfig:
     init: str = ""  # weights the run started from (--init), "" = random initialisation
     time_limit: float = 0.0  # seconds this process may train (--time-limit; 0 = no limit)
     augment: bool = False  # photometric augmentation of every view (--augment, costformer.data.augment)
+    cuda_graphs: bool = True  # replay each step from CUDA graphs where possible (costformer.training_step)
 
     def validate(self) -> None:
         """``ValueError`` for a setting no run can have (checked before anything is built or written)."""
@@ -457,11 +459,12 @@ def float_outputs(outputs: dict) -> dict:
             "stage_depths": {s: [x.float() for x in v] for s, v in outputs["stage_depths"].items()}}
 
 
-def make_optimizer(model, cfg: TrainConfig):
+def make_optimizer(model, cfg: TrainConfig, capturable: bool = False):
     """Adam and its schedule: halved at each of :data:`LR_MILESTONES` of the steps. The milestones
     are a list, not a set: where two fall on the same step (few ``--steps``) MultiStepLR, which
-    counts repeated milestones, halves twice there, so the rate still ends at 1/8."""
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    counts repeated milestones, halves twice there, so the rate still ends at 1/8. ``capturable``:
+    Adam's step can be recorded in a CUDA graph (:mod:`costformer.training_step`)."""
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, capturable=capturable)
     milestones = [max(1, int(round(f * cfg.steps))) for f in LR_MILESTONES]
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=milestones, gamma=LR_GAMMA)
     return opt, sched
@@ -510,6 +513,11 @@ def _refuse_previous_run(out: str, files: list[str]) -> None:
             what = "a last.pt"
     raise ValueError(f"--out {out} already holds a run ({what}): pass --resume to continue it, --overwrite to "
                      f"start afresh (deletes its last.pt, metrics.jsonl and TensorBoard events), or another --out")
+
+
+def _flag(key: str) -> str:
+    """The command-line flag of a TrainConfig key."""
+    return "--no-cuda-graphs" if key == "cuda_graphs" else "--" + key.replace("_", "-")
 
 
 def check_resume(saved: dict, cfg: TrainConfig, path: str, saved_world: int = 1, world: int = 1) -> None:
@@ -563,7 +571,7 @@ def check_resume(saved: dict, cfg: TrainConfig, path: str, saved_world: int = 1,
     changed = [c + f" ({hints[c.split(':')[0]]})" if c.split(":")[0] in older else c for c in changed]
     if changed:
         raise ValueError(f"--resume: this run's settings differ from those of {path}: {'; '.join(changed)} "
-                         f"(only {', '.join('--' + k.replace('_', '-') for k in RESUME_MAY_CHANGE)} may change)")
+                         f"(only {', '.join(_flag(k) for k in RESUME_MAY_CHANGE)} may change)")
 
 
 def _load_training_checkpoint(path: str, cfg: TrainConfig, world: int = 1) -> dict:
@@ -752,6 +760,8 @@ class _Run:
     skipped: int = 0  # steps whose update was skipped (non-finite gradients), over the whole run
     saved_step: int = 0  # the step last.pt holds (0: none)
     resumed: bool = False
+    graphs: bool = False  # the step may be replayed from CUDA graphs (costformer.training_step)
+    stepper: Optional[TrainingStep] = None
 
     @property
     def last_path(self) -> str:
@@ -801,7 +811,8 @@ def _set_up(cfg: TrainConfig, out: str, resume: bool, overwrite: bool, device: O
     last_path = os.path.join(out, "last.pt")
     seed_everything(cfg.seed + d.rank)
     model = build_train_model(cfg).to(d.device)
-    opt, sched = make_optimizer(model, cfg)
+    graphs = cfg.cuda_graphs and graphs_possible(d.device, d.world)
+    opt, sched = make_optimizer(model, cfg, capturable=graphs)
     ckpt = _load_training_checkpoint(last_path, cfg, d.world) if resume and os.path.isfile(last_path) else None
     if cfg.data != "synthetic":
         cfg.data = os.path.abspath(cfg.data)  # the run config names the data wherever the run is resumed
@@ -831,10 +842,11 @@ def _set_up(cfg: TrainConfig, out: str, resume: bool, overwrite: bool, device: O
               f"deleted {names} in {out} (temporary files of a write that was killed)", flush=True)
     if d.world > 1:
         dist.barrier()  # nobody logs before the old files are gone
-    run = _Run(cfg, out, d, model, opt, sched, dataset, identity)
+    run = _Run(cfg, out, d, model, opt, sched, dataset, identity, graphs=graphs)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
+        set_capturable(opt, graphs)  # (the saved state has the flag of the run that wrote it)
         sched.load_state_dict(ckpt["scheduler"])
         run.step = run.saved_step = int(ckpt["step"])
         run.skipped = int(ckpt.get("skipped_steps", 0))
@@ -868,8 +880,9 @@ def _data_loader(run: _Run):
 
 
 def _check_loss(run: _Run, k: int, loss, terms) -> None:
-    """Stop before the backward pass on a non-finite loss on any rank (a NaN there can crash
-    grid_sample's CPU backward, and gives nothing to update with)."""
+    """Stop on a non-finite loss on any rank, before the update: op by op before the backward pass
+    too (a NaN there can crash grid_sample's CPU backward), after the replay of a graphed step
+    (:mod:`costformer.training_step`); there is nothing to update with."""
     bad = _ranks_with(not bool(torch.isfinite(loss.detach()).all()), run.d)
     if bad:
         where = f" on {bad} of {run.d.world} ranks" if run.d.world > 1 else ""
@@ -893,12 +906,12 @@ def _update(run: _Run, k: int, skip: bool, in_a_row: int, grad_norm, loss_value:
     """The optimiser and scheduler steps of step ``k``, or a skipped update (non-finite gradients:
     the weights and Adam's moments stay, the step and the schedule move on); returns the skips in a row."""
     if not skip:
-        run.opt.step()
+        run.stepper.update()
         run.sched.step()
         return 0
     run.skipped += 1
     in_a_row += 1
-    run.opt.zero_grad(set_to_none=True)
+    run.stepper.skip()
     if in_a_row >= MAX_SKIPPED_IN_A_ROW:
         raise NonFiniteGradientError(
             f"steps {k - in_a_row + 1}-{k}: the gradients were not finite {in_a_row} times in a row (with "
@@ -936,12 +949,36 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
 
         bar = tqdm(total=cfg.steps, initial=run.step, desc=cfg.model, dynamic_ncols=True, file=sys.stderr)
     autocast = torch.autocast(device_type=d.device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
+    first = True
+
+    def forward_loss(batch):
+        nonlocal first
+        with autocast, (record_windows(model) if first and d.main else contextlib.nullcontext()) as windows:
+            outputs = net(batch["images"], batch["intrinsics"], batch["extrinsics"], batch["depth_min"], batch["depth_max"])
+        if first and d.main:
+            message = unshifted_warning(windows)
+            if message:
+                print("warning: " + message, flush=True)
+        first = False
+        outputs = float_outputs(outputs)
+        loss, terms = model.loss(outputs, batch["depth"], batch["mask"] > 0.5)
+        return outputs, loss, terms
+
+    step_k = [run.step + 1]
+    run.stepper = TrainingStep(model, run.opt, forward_loss, lambda loss, terms: _check_loss(run, step_k[0], loss, terms),
+                               cfg.grad_clip, cuda_graphs=run.graphs)
+    if d.main:
+        print(f"training step: {'CUDA graphs (from the second step)' if run.graphs else 'op by op'}, "
+              f"{'bf16 autocast' if cfg.bf16 else 'fp32'}, on {d.device}"
+              + ("" if run.graphs or d.device.type != "cuda" else
+                 " (graphs off: " + ("--no-cuda-graphs" if not cfg.cuda_graphs else
+                                      "several processes" if d.world > 1 else "COSTFORMER_CUDA_GRAPHS=0") + ")"),
+              flush=True)
     model.train()
     last = {"step": run.step, "loss": None, "skipped": run.skipped}  # loss None: no step left to run
     t0, seen = time.time(), 0
     step_end = t0
     data_wait, logged_at = 0.0, run.step  # seconds waiting for batches since the last log, and its step
-    first = True
     in_a_row = 0  # skipped steps in a row
     buffer_keys = {k for k, _ in model.named_buffers()} & set(model.state_dict())
     done = None  # one process: the step last completed, its RNG states and batch-norm statistics
@@ -953,19 +990,8 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
             batch = _to(batch, d.device)
             if cfg.augment:
                 batch["images"] = photometric_augment(batch["images"], augment_seed(cfg.seed, k, d.rank))
-            with autocast, (record_windows(model) if first and d.main else contextlib.nullcontext()) as windows:
-                outputs = net(batch["images"], batch["intrinsics"], batch["extrinsics"], batch["depth_min"], batch["depth_max"])
-            if first and d.main:
-                message = unshifted_warning(windows)
-                if message:
-                    print("warning: " + message, flush=True)
-            first = False
-            outputs = float_outputs(outputs)
-            loss, terms = model.loss(outputs, batch["depth"], batch["mask"] > 0.5)
-            _check_loss(run, k, loss, terms)
-            run.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else float("inf"))
+            step_k[0] = k
+            outputs, loss, terms, grad_norm = run.stepper.grads(batch)
             loss_value, term_values, skip = _reduced_stats(run, loss, terms, grad_norm)
             lr = run.opt.param_groups[0]["lr"]  # the rate of this step's update (sched.step() sets the next step's)
             updating = True
@@ -1093,6 +1119,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bf16", action="store_true", help="bf16 autocast (geometry stays fp32)")
     p.add_argument("--augment", action="store_true", help="photometric augmentation of every view on the device "
                    "(exposure, white balance, vignetting, defocus, sensor noise, response curve; costformer.data.augment)")
+    p.add_argument("--no-cuda-graphs", dest="cuda_graphs", action="store_false",
+                   help="run every step op by op (by default a CUDA device with one process replays the step from "
+                        "CUDA graphs from its second step; costformer.training_step)")
     p.add_argument("--seed", type=int, default=c.seed, help=f"seed of data order and initialisation; --scene-seed picks the scenes (default {c.seed})")
     p.add_argument("--checkpoint-every", type=int, default=c.checkpoint_every, help=f"steps between checkpoints (default {c.checkpoint_every})")
     p.add_argument("--log-every", type=int, default=c.log_every, help=f"steps between log lines (default {c.log_every})")
@@ -1136,6 +1165,7 @@ def config_from_args(args) -> TrainConfig:
         batch_size=args.batch_size, steps=args.steps, lr=args.lr, grad_clip=args.grad_clip, bf16=args.bf16,
         seed=args.seed, checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
         cache=args.cache, init=args.init, time_limit=args.time_limit, augment=args.augment,
+        cuda_graphs=args.cuda_graphs,
     )
 
 

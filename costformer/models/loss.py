@@ -34,10 +34,14 @@ def _ground_truth_resized(depth_gt: torch.Tensor, mask: torch.Tensor, h: int, w:
 
 
 def smooth_l1_masked(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, beta: float = 1.0) -> torch.Tensor:
-    """Mean smooth-L1 over ``mask``; zero (with a graph) when the mask is empty."""
-    if not bool(mask.any()):
-        return pred.sum() * 0.0
-    return F.smooth_l1_loss(pred[mask], gt[mask], reduction="mean", beta=beta)
+    """Mean smooth-L1 over ``mask`` (sum over the mask / its count), zero with a graph when the mask is
+    empty. No host read of device data (no boolean indexing): one step can be captured in a CUDA
+    graph, and nothing waits for the GPU. Pixels outside the mask give 0 even where ``pred`` is not
+    finite there."""
+    gt = torch.where(mask, gt.to(pred.dtype), torch.zeros((), dtype=pred.dtype, device=pred.device))
+    pred = torch.where(mask, pred, gt)  # outside the mask: no difference, no gradient (and no NaN through it)
+    total = F.smooth_l1_loss(pred, gt, reduction="sum", beta=beta)
+    return total / mask.sum().clamp_min(1).to(total.dtype)
 
 
 def patchmatchnet_loss(outputs: dict, depth_gt: torch.Tensor, mask: torch.Tensor, beta: float = 1.0) -> tuple[torch.Tensor, dict]:

@@ -1,0 +1,164 @@
+"""costformer.training_step: the training step op by op (CPU) and replayed from CUDA graphs (GPU)."""
+import copy
+import json
+
+import pytest
+import torch
+
+from costformer import build_model
+from costformer.testing import toy_training_batch, training_step
+from costformer.training_step import TrainingStep, graphs_possible, set_capturable
+
+cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+def _model(name="patchmatchnet", device="cpu", seed=0):
+    torch.manual_seed(seed)
+    return build_model(name).to(device).train()
+
+
+def test_op_by_op_step_is_the_plain_step():
+    """grads + update = forward, loss, zero_grad, backward, clip, Adam; skip leaves the weights."""
+    batch = toy_training_batch(1, 3, 32, 40)
+    a, b = _model(), _model()
+    b.load_state_dict(a.state_dict())
+    stepper, step = training_step(a, batch, lr=1e-3, grad_clip=1.0)
+    opt_b = torch.optim.Adam(b.parameters(), lr=1e-3)
+    for _ in range(2):
+        torch.manual_seed(5)
+        loss_a = step()
+        torch.manual_seed(5)
+        out = b(batch["images"], batch["intrinsics"], batch["extrinsics"], batch["depth_min"], batch["depth_max"])
+        loss_b, _ = b.loss(out, batch["depth"], batch["mask"] > 0.5)
+        opt_b.zero_grad(set_to_none=True)
+        loss_b.backward()
+        torch.nn.utils.clip_grad_norm_(b.parameters(), 1.0)
+        opt_b.step()
+        assert torch.equal(loss_a, loss_b)
+    for pa, pb in zip(a.parameters(), b.parameters()):
+        assert torch.equal(pa, pb)
+    before = [p.detach().clone() for p in a.parameters()]
+    stepper.grads(batch)
+    stepper.skip()
+    assert all(p.grad is None for p in a.parameters())
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), before)) and not stepper.graphed
+
+
+def test_graphs_need_a_capturable_optimiser_and_a_cuda_device_with_one_process(monkeypatch):
+    model = _model()
+    opt = torch.optim.Adam(model.parameters())
+    with pytest.raises(ValueError, match="capturable"):
+        TrainingStep(model, opt, lambda b: None, cuda_graphs=True)
+    assert not graphs_possible(torch.device("cpu"), 1)
+    assert not graphs_possible(torch.device("cuda", 0), 2)
+    monkeypatch.setenv("COSTFORMER_CUDA_GRAPHS", "0")
+    assert not graphs_possible(torch.device("cuda", 0), 1)
+
+
+def test_set_capturable_moves_the_step_counters():
+    model = _model()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    sum(p.sum() for p in model.parameters()).backward()
+    opt.step()
+    set_capturable(opt, False)
+    assert all(not g["capturable"] for g in opt.param_groups)
+    steps = [s["step"] for s in opt.state.values()]
+    assert steps and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in steps)
+
+
+def test_costformer_train_says_how_it_runs_the_step(tmp_path, capsys):
+    from costformer import cli
+
+    rc = cli.main(["train", "--model", "patchmatchnet", "--out", str(tmp_path / "run"), "--steps", "1", "--width", "32",
+                   "--height", "32", "--batch-size", "1", "--scenes", "1", "--cache", str(tmp_path / "cache"),
+                   "--no-progress", "--device", "cpu"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "training step: op by op, fp32, on cpu" in out, out
+
+
+# ---------------------------------------------------------------- GPU
+def _curves(name, steps, bf16, graphs, seed=0, size=(128, 160)):
+    """The loss of ``steps`` steps on one fixed batch from the same initial weights (seed 0);
+    ``seed``: the generator the random hypotheses draw from."""
+    h, w = size
+    batch = toy_training_batch(2, 3, h, w, "cuda", seed=1)
+    model = _model(name, "cuda", 0)
+    stepper, step = training_step(model, batch, lr=1e-4, bf16=bf16, cuda_graphs=graphs)
+    torch.manual_seed(seed)
+    losses = [float(step()) for _ in range(steps)]
+    return losses, stepper
+
+
+@cuda
+@pytest.mark.gpu
+@pytest.mark.parametrize("name", ["patchmatchnet", "costformer-patchmatchnet"])
+def test_graphed_step_follows_the_op_by_op_loss_curve_fp32(name):
+    eager, _ = _curves(name, 50, False, False)
+    again, _ = _curves(name, 50, False, False)
+    graphed, stepper = _curves(name, 50, False, True)
+    assert stepper.captures == 1 and stepper.graphed
+    rel = [abs(g - e) / abs(e) for g, e in zip(graphed, eager)]
+    noise = [abs(a - e) / abs(e) for a, e in zip(again, eager)]
+    print(f"\n{name} fp32, 50 steps: graphed vs op by op max {max(rel):.2e} (op by op twice: {max(noise):.2e}); "
+          f"loss {eager[0]:.4f} -> {eager[-1]:.4f}")
+    assert all(map(lambda x: x == x, graphed)) and eager[-1] < eager[0]
+    assert max(rel) <= 1e-4, (rel, noise)
+
+
+@cuda
+@pytest.mark.gpu
+@pytest.mark.parametrize("name", ["patchmatchnet", "costformer-patchmatchnet"])
+def test_graphed_step_in_bf16_stays_within_the_seed_spread(name):
+    eager, _ = _curves(name, 50, True, False, seed=0)
+    other_seed, _ = _curves(name, 50, True, False, seed=1)
+    graphed, stepper = _curves(name, 50, True, True, seed=0)
+    assert stepper.graphed
+    diff = sum(abs(g - e) for g, e in zip(graphed, eager)) / 50
+    spread = sum(abs(o - e) for o, e in zip(other_seed, eager)) / 50
+    print(f"\n{name} bf16, 50 steps: mean |graphed - op by op| {diff:.2e}, mean seed-to-seed {spread:.2e}")
+    assert diff <= spread
+
+
+@cuda
+@pytest.mark.gpu
+def test_costformer_train_graphed_resumes_on_the_same_curve(tmp_path, capsys):
+    """A graphed run of 8 steps against one of 1 + 7 (the resumed piece: its first step op by op,
+    the second captured, then replays)."""
+    from costformer import cli
+
+    def train(out, *extra):
+        rc = cli.main(["train", "--model", "patchmatchnet", "--out", str(out), "--steps", "8", "--width", "64",
+                       "--height", "64", "--views", "3", "--batch-size", "2", "--scenes", "2", "--scene-views", "4",
+                       "--cache", str(tmp_path / "cache"), "--log-every", "1", "--checkpoint-every", "4",
+                       "--no-progress", "--device", "cuda", *extra])
+        return rc, capsys.readouterr().out
+
+    rc, out = train(tmp_path / "whole")
+    assert rc == 0 and "training step: CUDA graphs" in out, out
+    rc, out = train(tmp_path / "pieces", "--time-limit", "0.001")
+    assert rc == 0 and "stopped at step 1 of 8" in out, out
+    rc, out = train(tmp_path / "pieces", "--resume")
+    assert rc == 0 and "resumed from" in out, out
+
+    def losses(run):
+        return [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+    whole, pieces = losses(tmp_path / "whole"), losses(tmp_path / "pieces")
+    assert len(whole) == len(pieces) == 8
+    rel = [abs(a - b) / abs(a) for a, b in zip(whole, pieces)]
+    print(f"\ngraphed run whole against 1 + 7 resumed: max rel {max(rel):.2e}")
+    assert max(rel) <= 1e-4, (whole, pieces)
+
+
+@cuda
+@pytest.mark.gpu
+def test_a_batch_of_other_shapes_is_recaptured():
+    model = _model("patchmatchnet", "cuda")
+    small, big = toy_training_batch(1, 3, 64, 64, "cuda"), toy_training_batch(1, 3, 64, 96, "cuda")
+    stepper, _ = training_step(model, small, cuda_graphs=True)
+    ref = copy.deepcopy(model)
+    for batch in (small, small, small, big, big, big):
+        _, loss, _, _ = stepper.grads(batch)
+        stepper.update()
+    assert stepper.captures == 2 and stepper.graphed and torch.isfinite(loss)
+    assert any(not torch.equal(p, q) for p, q in zip(model.parameters(), ref.parameters()))
