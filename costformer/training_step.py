@@ -119,7 +119,7 @@ class TrainingStep:
             graph = torch.cuda.CUDAGraph()
             torch.cuda.synchronize()
             try:
-                with torch.cuda.graph(graph, pool=self._graph[1].pool()):
+                with torch.cuda.graph(graph, pool=self._graph[1].pool(), capture_error_mode="thread_local"):
                     self.opt.step()
             except Exception as e:  # noqa: BLE001 - the update op by op from here on (the gradients stay graphed)
                 graph = None
@@ -190,7 +190,7 @@ class TrainingStep:
             gc.collect()
             torch.cuda.empty_cache()
             graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph):
+            with torch.cuda.graph(graph, capture_error_mode="thread_local"):  # (a loader's pinning thread may run)
                 outputs, loss, terms = self.forward_loss(static)
                 grad_norm = self._backward(loss)
             torch.set_rng_state(rng[0])  # the replays draw from where the op-by-op step would

@@ -100,7 +100,7 @@ class GraphedInference:
             torch.cuda.synchronize()
             torch.cuda.empty_cache()
             graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph):
+            with torch.cuda.graph(graph, capture_error_mode="thread_local"):  # (a loader's pinning thread may run)
                 static_out = self.fn(*static_in)
         except Exception as e:  # noqa: BLE001 - any capture failure: eager calls for this key, said once
             message = f"{e!r:.200}"
