@@ -381,6 +381,8 @@ def bench_train_step(name, args, log) -> dict:
             rec.update(peak_memory(step))
             rec.update(time_cuda(step, args.train_reps, 2))
             rec["graphed"] = stepper.graphed
+            if stepper.capture_error:
+                rec["capture_error"] = stepper.capture_error
         except Exception as e:
             rec["error"] = f"{type(e).__name__}: {str(e)[:300]}"
         row["variants"][label] = rec

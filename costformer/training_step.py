@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import gc
 import os
+import traceback
 import warnings
 from typing import Callable, Optional
 
@@ -81,6 +82,7 @@ class TrainingStep:
             raise ValueError("a training step replayed from CUDA graphs needs a capturable optimiser "
                              "(torch.optim.Adam(..., capturable=True))")
         self.recaptures = 0
+        self.capture_error: Optional[str] = None  # why the last capture failed (logs, benchmarks)
         self.captures = 0  # grads graphs captured so far (tests, logs)
         self._seen: Optional[tuple] = None  # the key of the last op-by-op step, to capture at the next
         self._graph = None  # (key, grads graph, static batch, outputs, loss, terms, grad norm)
@@ -197,6 +199,7 @@ class TrainingStep:
             torch.cuda.set_rng_state(rng[1])
         except Exception as e:  # noqa: BLE001 - any capture failure: op by op from here on, said once
             message = f"{e!r:.300}"
+            self.capture_error = message + "\n" + "".join(traceback.format_tb(e.__traceback__)[-6:])
             graph = None
             with torch.no_grad():
                 for b, saved in buffers:
