@@ -39,6 +39,8 @@ from typing import Callable, Optional
 
 import torch
 
+from .capture_guard import capture_guard
+
 MAX_RECAPTURES = 3  # batch shapes changed this many times: graphs off for the rest of the run
 
 
@@ -121,7 +123,7 @@ class TrainingStep:
             graph = torch.cuda.CUDAGraph()
             torch.cuda.synchronize()
             try:
-                with torch.cuda.graph(graph, pool=self._graph[1].pool(), capture_error_mode="thread_local"):
+                with capture_guard(), torch.cuda.graph(graph, pool=self._graph[1].pool(), capture_error_mode="thread_local"):
                     self.opt.step()
             except Exception as e:  # noqa: BLE001 - the update op by op from here on (the gradients stay graphed)
                 graph = None
@@ -192,7 +194,7 @@ class TrainingStep:
             gc.collect()
             torch.cuda.empty_cache()
             graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph, capture_error_mode="thread_local"):  # (a loader's pinning thread may run)
+            with capture_guard(), torch.cuda.graph(graph, capture_error_mode="thread_local"):  # (a loader's pinning thread may run)
                 outputs, loss, terms = self.forward_loss(static)
                 grad_norm = self._backward(loss)
             torch.set_rng_state(rng[0])  # the replays draw from where the op-by-op step would

@@ -99,10 +99,14 @@ def test_graphed_step_follows_the_op_by_op_loss_curve_fp32(name):
     assert stepper.captures == 1 and stepper.graphed
     rel = [abs(g - e) / abs(e) for g, e in zip(graphed, eager)]
     noise = [abs(a - e) / abs(e) for a, e in zip(again, eager)]
-    print(f"\n{name} fp32, 50 steps: graphed vs op by op max {max(rel):.2e} (op by op twice: {max(noise):.2e}); "
-          f"loss {eager[0]:.4f} -> {eager[-1]:.4f}")
+    print(f"\n{name} fp32, 50 steps: graphed vs op by op max {max(rel):.2e}, first 5 steps {max(rel[:5]):.2e} "
+          f"(op by op twice: {max(noise):.2e}, {max(noise[:5]):.2e}); loss {eager[0]:.4f} -> {eager[-1]:.4f}")
     assert all(map(lambda x: x == x, graphed)) and eager[-1] < eager[0]
-    assert max(rel) <= 1e-4, (rel, noise)
+    # The GPU's backward passes add with atomics (grid_sample's among them), so two op-by-op runs
+    # drift apart too (1.9e-3 after 50 steps on an H100) once PatchMatch's discrete choices amplify
+    # the last bits: the first steps are held to 1e-4, the whole curve to that run-to-run drift.
+    assert max(rel[:5]) <= 1e-4, (rel, noise)
+    assert max(rel) <= max(1e-4, 3 * max(noise)), (rel, noise)
 
 
 @cuda
@@ -148,6 +152,30 @@ def test_costformer_train_graphed_resumes_on_the_same_curve(tmp_path, capsys):
     rel = [abs(a - b) / abs(a) for a, b in zip(whole, pieces)]
     print(f"\ngraphed run whole against 1 + 7 resumed: max rel {max(rel):.2e}")
     assert max(rel) <= 1e-4, (whole, pieces)
+
+
+@cuda
+@pytest.mark.gpu
+def test_a_failed_capture_leaves_an_op_by_op_step_that_works():
+    """A forward that reads the GPU from the host cannot be captured: one warning, the step runs op
+    by op, and the random generator (PatchmatchNet's hypotheses) still works after the failure."""
+    model = _model("patchmatchnet", "cuda")
+    batch = toy_training_batch(1, 3, 64, 64, "cuda")
+    opt = torch.optim.Adam(model.parameters(), capturable=True)
+
+    def forward_loss(bt):
+        out = model(bt["images"], bt["intrinsics"], bt["extrinsics"], bt["depth_min"], bt["depth_max"])
+        loss, terms = model.loss(out, bt["depth"], bt["mask"] > 0.5)
+        float(loss)  # a host read: not capturable
+        return out, loss, terms
+
+    stepper = TrainingStep(model, opt, forward_loss, cuda_graphs=True)
+    with pytest.warns(UserWarning, match="capture failed"):
+        for _ in range(3):
+            _, loss, _, _ = stepper.grads(batch)
+            stepper.update()
+    assert not stepper.graphed and stepper.capture_error and torch.isfinite(loss)
+    assert torch.isfinite(torch.rand(4, device="cuda")).all()
 
 
 @cuda

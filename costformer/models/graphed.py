@@ -28,6 +28,8 @@ from typing import Any, Callable
 
 import torch
 
+from ..capture_guard import capture_guard
+
 
 def _key(args) -> tuple:
     return tuple((tuple(a.shape), a.dtype, str(a.device)) if isinstance(a, torch.Tensor) else ("value", a)
@@ -100,7 +102,7 @@ class GraphedInference:
             torch.cuda.synchronize()
             torch.cuda.empty_cache()
             graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph, capture_error_mode="thread_local"):  # (a loader's pinning thread may run)
+            with capture_guard(), torch.cuda.graph(graph, capture_error_mode="thread_local"):  # (a loader's pinning thread may run)
                 static_out = self.fn(*static_in)
         except Exception as e:  # noqa: BLE001 - any capture failure: eager calls for this key, said once
             message = f"{e!r:.200}"
