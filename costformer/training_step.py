@@ -16,18 +16,24 @@ Decided here:
     capture. The second step captures both graphs, then replays them. A warm-up forward and
     backward on a side stream comes before the capture; the batch-norm statistics and the random
     generators it moved are put back, so capturing changes nothing the run would compute.
-  * **Adam** is built ``capturable`` on a CUDA device (its step counter on the device), op by op
-    too, so both paths compute the same update. Its learning rate is a number baked into the
+  * **Adam** is built ``capturable`` (its step counter on the device) for a graphed run, its
+    op-by-op steps too, so both paths of the run compute the same update. Its learning rate is a number baked into the
     ``update`` graph, which is captured again when the schedule changes it (a handful of times a
     run).
   * **Only where it holds:** a CUDA device, one process (DDP's gradient hooks are not captured
     here), gradients of fixed shapes. A batch of other shapes drops the graphs and runs op by op,
     then is captured anew; after :data:`MAX_RECAPTURES` such changes the run stays op by op (and
-    says so). ``COSTFORMER_CUDA_GRAPHS=0`` or ``costformer train --no-cuda-graphs`` turn it off.
+    says so). ``costformer train --cuda-graphs`` turns it on (``COSTFORMER_CUDA_GRAPHS=0`` off
+    again); it is not the default until its speed-up is measured on a GPU (``docs/performance.md``).
+  * **A capture that fails** (a host read of device data in the step, say) warns once and runs
+    op by op from then on; :mod:`costformer.capture_guard` keeps the random generators usable.
 
 Numerics: a replay runs the kernels the op-by-op step runs, on the same inputs; PatchmatchNet's
 random hypotheses come from the same generator (PyTorch's graph-safe Philox offsets). The GPU
-tests check 50 steps of a fixed batch against the op-by-op step (fp32: 1e-4 relative per step).
+tests check 50 steps of a fixed batch against the op-by-op step: fp32 within 1e-4 relative for
+the first steps, then within the drift of two op-by-op runs (the backward passes add with atomics:
+1.9e-3 apart after 50 steps on an H100, where graphed and op by op were 2.6e-3 apart); bf16 within
+the seed-to-seed spread.
 """
 from __future__ import annotations
 

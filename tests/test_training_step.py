@@ -134,7 +134,7 @@ def test_costformer_train_graphed_resumes_on_the_same_curve(tmp_path, capsys):
         rc = cli.main(["train", "--model", "patchmatchnet", "--out", str(out), "--steps", "8", "--width", "64",
                        "--height", "64", "--views", "3", "--batch-size", "2", "--scenes", "2", "--scene-views", "4",
                        "--cache", str(tmp_path / "cache"), "--log-every", "1", "--checkpoint-every", "4",
-                       "--no-progress", "--device", "cuda", *extra])
+                       "--no-progress", "--device", "cuda", "--cuda-graphs", *extra])
         return rc, capsys.readouterr().out
 
     rc, out = train(tmp_path / "whole")
