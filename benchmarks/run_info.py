@@ -2,7 +2,9 @@
 environment switches that pick kernel variants, and the tables in effect.
 
 ``run_metadata()`` → a dict for the results JSON: ``torch``, ``triton``, ``cuda``, ``commit``
-(``git rev-parse HEAD``, with ``+dirty`` when the tree has changes; None outside a checkout),
+(``COSTFORMER_COMMIT`` where set — a copy of the tree on a lent machine carries stale git
+metadata, so its caller names the commit —, else ``git rev-parse HEAD``, with ``+dirty`` when the
+tree has changes; None outside a checkout),
 ``env`` (every ``COSTFORMER_*`` / ``TRITON_*`` variable that is set: ``gpu_session.sh`` selects
 variants through them) and ``tables`` (the measured launch / backend tables the ops read, where
 they exist).
@@ -41,4 +43,4 @@ def run_metadata() -> dict:
     env = {k: v for k, v in sorted(os.environ.items()) if k.startswith(("COSTFORMER_", "TRITON_"))}
     tables = [t for t in TABLES if (ROOT / t).is_file()]
     return {"torch": torch.__version__, "triton": triton_version, "cuda": torch.version.cuda,
-            "commit": git_commit() or os.environ.get("COSTFORMER_COMMIT"), "env": env, "tables": tables}
+            "commit": os.environ.get("COSTFORMER_COMMIT") or git_commit(), "env": env, "tables": tables}
