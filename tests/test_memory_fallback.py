@@ -73,6 +73,36 @@ def test_out_of_memory_everywhere_is_one_clear_error():
     assert smallest >= 96 * SMALLEST_FALLBACK_SCALE - 1
 
 
+class Raises:
+    """A stand-in model that raises ``error`` on its first ``times`` calls, then gives a depth."""
+
+    def __init__(self, error, times=1):
+        self.error, self.times, self.calls = error, times, 0
+
+    def __call__(self, images, *rest):
+        self.calls += 1
+        if self.calls <= self.times:
+            raise self.error
+        return {"depth": images[:, 0, :1].clone()}
+
+
+@pytest.mark.parametrize("message", ["cuDNN error: CUDNN_STATUS_ALLOC_FAILED",
+                                     "CUDA error: CUBLAS_STATUS_ALLOC_FAILED when calling cublasCreate",
+                                     "CUDA out of memory. Tried to allocate 2.00 MiB"])
+def test_a_library_that_cannot_allocate_falls_back_too(message):
+    model = Raises(RuntimeError(message))
+    with pytest.warns(UserWarning, match="ran out of device memory"):
+        out = MemoryFallback(model, "cpu")(*_batch(), where="view 0")
+    assert model.calls == 2 and out["depth"].shape[-2:] == (64, 96)
+
+
+def test_another_error_is_not_taken_for_memory():
+    model = Raises(RuntimeError("Offset increment outside graph capture encountered unexpectedly"))
+    with pytest.raises(RuntimeError, match="Offset increment"):
+        MemoryFallback(model, "cpu")(*_batch(), where="view 0")
+    assert model.calls == 1
+
+
 def test_the_cli_says_it_in_one_line(tmp_path, monkeypatch, capsys):
     from costformer import cli
     from costformer.eval import infer

@@ -33,6 +33,17 @@ class DoesNotFit(RuntimeError):
     """A view's forward runs out of device memory even on the smallest fallback."""
 
 
+# What libraries say when the caching allocator gives them no more memory (cuDNN's and cuBLAS's own
+# workspaces come through it, and they raise RuntimeError rather than torch.OutOfMemoryError).
+_ALLOCATION_FAILED = ("out of memory", "CUDNN_STATUS_ALLOC_FAILED", "CUBLAS_STATUS_ALLOC_FAILED")
+
+
+def out_of_memory(e: BaseException) -> bool:
+    """Whether ``e`` says that a device allocation failed."""
+    return isinstance(e, torch.OutOfMemoryError) or (
+        isinstance(e, RuntimeError) and any(m in str(e) for m in _ALLOCATION_FAILED))
+
+
 class MemoryFallback:
     """One forward that fits the device: on ``torch.OutOfMemoryError`` the model is run again,
     each step said once (a warning) and kept for the samples after it:
@@ -90,7 +101,9 @@ class MemoryFallback:
         while True:
             try:
                 return self._run(*args)
-            except torch.OutOfMemoryError as e:
+            except RuntimeError as e:  # (torch.OutOfMemoryError is one)
+                if not out_of_memory(e):
+                    raise
                 first = str(e).splitlines()[0] if str(e) else "out of memory"
             if self.device.type == "cuda":  # the failed forward's tensors (cycles through its frames too) go back
                 gc.collect()
