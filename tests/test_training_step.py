@@ -190,3 +190,36 @@ def test_a_batch_of_other_shapes_is_recaptured():
         stepper.update()
     assert stepper.captures == 2 and stepper.graphed and torch.isfinite(loss)
     assert any(not torch.equal(p, q) for p, q in zip(model.parameters(), ref.parameters()))
+
+
+def test_capture_guard_swaps_clean_generator_states_back_only_on_failure(monkeypatch):
+    """CPU stand-ins for the CUDA generators: a failing capture gets each generator's clean state
+    (and its seed and offset) back; a capture that works leaves them alone."""
+    from costformer import capture_guard as guard
+
+    class Generator:
+        def __init__(self):
+            self.swapped, self.restored = None, None
+
+        def clone_state(self):
+            return "clean"
+
+        def get_state(self):
+            return "seed+offset"
+
+        def graphsafe_set_state(self, state):
+            self.swapped = state
+
+        def set_state(self, state):
+            self.restored = state
+
+    gens = [Generator(), Generator()]
+    monkeypatch.setattr(guard.torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(guard.torch.cuda, "default_generators", gens, raising=False)
+    with guard.capture_guard():
+        pass
+    assert all(g.swapped is None for g in gens)
+    with pytest.raises(RuntimeError, match="stream is capturing"):
+        with guard.capture_guard():
+            raise RuntimeError("operation not permitted when stream is capturing")
+    assert all(g.swapped == "clean" and g.restored == "seed+offset" for g in gens)
