@@ -446,8 +446,8 @@ def test_gradients_take_the_composition(interpret_triton, monkeypatch):
     called, and gradients flow as through the modules."""
     attn_p, mlp_p = block_params(8, 2, (2, 7, 7))
     calls = []
-    real = tb_mod._attention_block_op
-    monkeypatch.setattr(torch.ops.costformer, "attention_block", lambda *a: calls.append(1) or real(*a), raising=False)
+    real = tb_mod.call_op
+    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: (op is tb_mod._attention_block_op and calls.append(1)) or real(op, *a))
     x = torch.randn(1, 4, 9, 10, 8, requires_grad=True)
     with use_backend("triton"):
         out = run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))

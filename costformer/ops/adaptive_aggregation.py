@@ -33,6 +33,7 @@ from typing import Optional
 import torch
 import torch.nn.functional as F
 
+from .eager import call as call_op
 from ..backend import always, register, resolve, set_auto_order
 from .recompute import recomputed_gradients
 from .triton_kernels import TritonKernels
@@ -195,7 +196,7 @@ def _can_run_triton(sim, inv, grid, feature_weight, interval_scale) -> Optional[
 def adaptive_aggregation_triton(sim, inv, grid, feature_weight, interval_scale):
     """``triton`` backend of :func:`adaptive_aggregation`: the fused forward, no [B, D, K, H, W] tensor."""
     _check_inputs(sim, inv, grid, feature_weight, interval_scale)
-    return _adaptive_aggregation_op(sim, inv, grid, feature_weight, float(interval_scale))
+    return call_op(_adaptive_aggregation_op, sim, inv, grid, feature_weight, float(interval_scale))
 
 
 # ============================================================================================

@@ -38,6 +38,7 @@ from typing import Optional
 
 import torch
 
+from .eager import call as call_op
 from ..backend import always, register, resolve, set_auto_chooser, set_auto_order
 from . import auto_table
 from .warp import _check_warp_inputs, homography_warp_reference
@@ -582,7 +583,7 @@ def _fused_group_correlation(backend: str):
         _check_multi_view(ref_feat, src_feat.unsqueeze(1), src_proj.unsqueeze(1), ref_proj, depth)
         _check_groups(ref_feat.shape[1], groups)
         ref, srcs, proj, dep, _ = _prepare(ref_feat, src_feat.unsqueeze(1), src_proj.unsqueeze(1), ref_proj, depth)
-        return FUSED_OPS[backend][0](ref, srcs, proj, dep, None, groups)
+        return call_op(FUSED_OPS[backend][0], ref, srcs, proj, dep, None, groups)
 
     fn.__name__ = f"group_correlation_{backend}"
     return fn
@@ -594,7 +595,7 @@ def _fused_view_weighted_correlation(backend: str):
         _check_multi_view(ref_feat, src_feats, src_projs, ref_proj, depth, view_weights)
         _check_groups(ref_feat.shape[1], groups)
         ref, srcs, proj, dep, weights = _prepare(ref_feat, src_feats, src_projs, ref_proj, depth, view_weights)
-        return FUSED_OPS[backend][0](ref, srcs, proj, dep, weights, groups)
+        return call_op(FUSED_OPS[backend][0], ref, srcs, proj, dep, weights, groups)
 
     fn.__name__ = f"view_weighted_correlation_{backend}"
     return fn
@@ -605,7 +606,7 @@ def _fused_variance_cost(backend: str):
         """Fused :func:`variance_cost_reference` (``[B, C, D, H, W]``)."""
         _check_multi_view(ref_feat, src_feats, src_projs, ref_proj, depth)
         ref, srcs, proj, dep, _ = _prepare(ref_feat, src_feats, src_projs, ref_proj, depth)
-        return FUSED_OPS[backend][1](ref, srcs, proj, dep)
+        return call_op(FUSED_OPS[backend][1], ref, srcs, proj, dep)
 
     fn.__name__ = f"variance_cost_{backend}"
     return fn

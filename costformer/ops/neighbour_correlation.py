@@ -24,6 +24,7 @@ from typing import Optional
 import torch
 import torch.nn.functional as F
 
+from .eager import call as call_op
 from ..backend import always, register, resolve, set_auto_order
 from .recompute import recomputed_gradients
 from .triton_kernels import TritonKernels
@@ -141,7 +142,7 @@ def _can_run_triton(feat, grid, groups) -> Optional[str]:
 def neighbour_correlation_triton(feat, grid, groups):
     """``triton`` backend of :func:`neighbour_correlation`: the fused forward, no sampled neighbours stored."""
     _check_inputs(feat, grid, groups)
-    return _neighbour_correlation_op(feat, grid, groups)
+    return call_op(_neighbour_correlation_op, feat, grid, groups)
 
 
 # ============================================================================================

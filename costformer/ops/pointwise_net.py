@@ -23,6 +23,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .eager import call as call_op
 from ..backend import always, register, resolve, set_auto_order
 from .recompute import recomputed_gradients
 from .triton_kernels import TritonKernels
@@ -191,7 +192,7 @@ def _can_run_triton(x, w0, b0, w1, b1, w2, b2) -> Optional[str]:
 def pointwise_net_triton(x, w0, b0, w1, b1, w2, b2):
     """``triton`` backend of :func:`pointwise_net`: the fused forward, no hidden activation stored."""
     _check_inputs(x, w0, b0, w1, b1, w2, b2)
-    return _pointwise_net_op(x, w0, b0, w1, b1, w2, b2)
+    return call_op(_pointwise_net_op, x, w0, b0, w1, b1, w2, b2)
 
 
 # ============================================================================================

@@ -40,6 +40,7 @@ import torch
 import torch.nn.functional as F
 
 from ..backend import get_backend
+from .eager import call as call_op
 from .block_launch_table import block_variant
 from .launch_defaults import block_default
 from .window_attention import (
@@ -224,7 +225,7 @@ def attention_block(x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight
     x = x if x.stride(-1) == 1 else x.contiguous()
     if residual is not None and residual.stride(-1) != 1:
         residual = residual.contiguous()
-    return torch.ops.costformer.attention_block(
+    return call_op(_attention_block_op, 
         x, residual, ln_weight, ln_bias, float(eps), _weight_as(qkv_weight, dt), _weight_as(qkv_bias, dt),
         _weight_as(proj_weight, dt), _weight_as(proj_bias, dt), bias_table, int(num_heads),
         list(window_size), list(shift_size), scale, out_dtype)
@@ -250,7 +251,7 @@ def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_b
     if reason is not None:
         return mlp_block_reference(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
     dt = _compute_dtype(x)
-    return torch.ops.costformer.mlp_block(
+    return call_op(_mlp_block_op, 
         x.contiguous(), ln_weight, ln_bias, float(eps), _weight_as(fc1_weight, dt), _weight_as(fc1_bias, dt),
         _weight_as(fc2_weight, dt), _weight_as(fc2_bias, dt),
         x.dtype if x.dtype == dt else torch.promote_types(x.dtype, dt))
@@ -455,7 +456,7 @@ def patch_embed_norm(cost: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: 
         return patch_embed_norm_reference(cost, weight, bias, ln_weight, ln_bias, eps, patch)
     dt = _compute_dtype(cost)
     out_dtype = torch.float32 if torch.is_autocast_enabled(cost.device.type) else cost.dtype
-    return torch.ops.costformer.patch_embed_norm(cost, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight,
+    return call_op(_patch_embed_norm_op, cost, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight,
                                                  ln_bias, float(eps), patch, out_dtype)
 
 
@@ -475,7 +476,7 @@ def patch_norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bia
         return patch_norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, cost, patch)
     dt = _compute_dtype(x)
     out_dtype = dt if cost.dtype == dt else torch.promote_types(cost.dtype, dt)
-    return torch.ops.costformer.patch_norm_head(x, ln_weight, ln_bias, float(eps), _weight_as(weight, dt),
+    return call_op(_patch_norm_head_op, x, ln_weight, ln_bias, float(eps), _weight_as(weight, dt),
                                                 _weight_as(bias, dt), cost, patch, out_dtype)
 
 
@@ -485,7 +486,7 @@ def embed_norm(x: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float) ->
         return embed_norm_reference(x, weight, bias, ln_weight, ln_bias, eps)
     dt = _compute_dtype(x)
     out_dtype = torch.float32 if torch.is_autocast_enabled(x.device.type) else x.dtype  # layer_norm autocasts to fp32
-    return torch.ops.costformer.embed_norm(x, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight,
+    return call_op(_embed_norm_op, x, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight,
                                            ln_bias, float(eps), out_dtype)
 
 
@@ -498,7 +499,7 @@ def norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, res
         raise ValueError(f"residual {tuple(residual.shape)} does not match the output {(x.shape[0], x.shape[1], weight.shape[0])}")
     dt = _compute_dtype(x)
     out_dtype = dt if residual is None or residual.dtype == dt else torch.promote_types(residual.dtype, dt)
-    return torch.ops.costformer.norm_head(x, ln_weight, ln_bias, float(eps), _weight_as(weight, dt),
+    return call_op(_norm_head_op, x, ln_weight, ln_bias, float(eps), _weight_as(weight, dt),
                                           _weight_as(bias, dt), residual, out_dtype)
 
 

@@ -32,6 +32,7 @@ from typing import Optional, Sequence
 
 import torch
 
+from .eager import call as call_op
 from ..backend import always, register, resolve, set_auto_order
 from .launch_defaults import attention_variant
 
@@ -459,8 +460,8 @@ def window_attention_triton(q, k, v, bias_table, num_heads, window_size, shift_s
     effective_window(tuple(q.shape[1:4]), window_size, shift_size)  # validates the shift
     hd = q.shape[-1] // num_heads
     scale = hd**-0.5 if scale is None else float(scale)
-    return torch.ops.costformer.window_attention(
-        q, k, v, bias_table, int(num_heads), list(window_size), list(shift_size), scale
+    return call_op(
+        _window_attention_op, q, k, v, bias_table, int(num_heads), list(window_size), list(shift_size), scale
     )
 
 
