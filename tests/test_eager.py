@@ -104,9 +104,8 @@ def test_functorch_transforms_and_subclasses_see_the_op(direct_calls):
         pass
 
     assert not eager.direct_ok(_affine, (x.as_subclass(Tagged), w, 0.5))
-    assert eager.direct_ok(_affine, ([x, w], 0.5))  # lists are looked into
     xg, _ = _inputs(requires_grad=True)
-    assert not eager.direct_ok(_affine, ([xg], 0.5))
+    assert eager.direct_ok(_affine, (x, w, 0.5)) and not eager.direct_ok(_affine, (x, xg, 0.5))
     assert not direct_calls
 
 

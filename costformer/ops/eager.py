@@ -29,23 +29,16 @@ _PLAIN = (torch.Tensor, torch.nn.Parameter)
 _is_wrapped = torch._C._functorch.is_functorch_wrapped_tensor
 
 
-def _tensors(args):
-    for a in args:
-        if isinstance(a, torch.Tensor):
-            yield a
-        elif isinstance(a, (list, tuple)):
-            yield from (t for t in a if isinstance(t, torch.Tensor))
-
-
 def direct_ok(op: CustomOpDef, args) -> bool:
-    """Whether ``op(*args)`` may skip the dispatcher (module docstring)."""
+    """Whether ``op(*args)`` may skip the dispatcher (module docstring). The ops take no tensor lists:
+    only the arguments themselves are looked at."""
     if (torch.compiler.is_compiling() or torch.jit.is_tracing() or torch._C._len_torch_dispatch_stack()
             or torch._C._is_torch_function_mode_enabled() or torch._C._autograd._profiler_enabled()
             or op._backend_fns.keys() - {None} or op._disabled_kernel):
         return False
     grad = torch.is_grad_enabled()
-    for t in _tensors(args):
-        if type(t) not in _PLAIN or _is_wrapped(t) or (grad and t.requires_grad):
+    for t in args:
+        if isinstance(t, torch.Tensor) and (type(t) not in _PLAIN or _is_wrapped(t) or (grad and t.requires_grad)):
             return False
     return True
 

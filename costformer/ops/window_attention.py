@@ -40,6 +40,8 @@ Triple = tuple[int, int, int]
 
 
 def _triple(v: Sequence[int] | int, name: str) -> Triple:
+    if type(v) is tuple and len(v) == 3 and type(v[0]) is int and type(v[1]) is int and type(v[2]) is int:
+        return v  # the common case, without the copy (called a few times per op call)
     if isinstance(v, int):
         v = (v, v, v)
     v = tuple(int(x) for x in v)
@@ -50,8 +52,12 @@ def _triple(v: Sequence[int] | int, name: str) -> Triple:
 
 def effective_window(size: Sequence[int], window_size: Sequence[int], shift_size: Sequence[int]) -> tuple[Triple, Triple]:
     """Window and shift actually used for a ``(D, H, W)`` volume (shrinking rule above)."""
-    window_size = _triple(window_size, "window_size")
-    shift_size = _triple(shift_size, "shift_size")
+    return _effective_window(tuple(int(n) for n in size), _triple(window_size, "window_size"),
+                             _triple(shift_size, "shift_size"))
+
+
+@functools.lru_cache(maxsize=1024)
+def _effective_window(size: Triple, window_size: Triple, shift_size: Triple) -> tuple[Triple, Triple]:
     ws, ss = [], []
     for n, w, s in zip(size, window_size, shift_size):
         if w < 1:
