@@ -184,3 +184,18 @@ def test_bench_linear_norm_cpu_smoke(tmp_path):
         assert 0 < max(row["err"].values()) < 1e-5, row["err"]
 
 
+
+
+def test_host_path_counts_the_fused_launches(tmp_path):
+    """benchmarks/host_path.py: every row timed both ways, the plug-ins' launches counted (RDACT's
+    layer: DA-MSA2, DA-MSA1, MLP; the RRT: embedding, 2 x (MSA, MLP), head), CostFormer's forward
+    launching more fused kernels than its backbone's with about the same ATen ops."""
+    out = tmp_path / "host.json"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "host_path.py"), "--batches", "1", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = {row["name"].split(",")[0].split(" (")[0]: row for row in json.loads(out.read_text())["rows"]}
+    assert rows["RDACT DASTL layer"]["launches"] == 3 and rows["RRT"]["launches"] == 6
+    pmn, cf = rows["patchmatchnet forward 64x64"], rows["costformer-patchmatchnet forward 64x64"]
+    assert cf["launches"] > pmn["launches"] > 0 and abs(cf["aten_ops"] - pmn["aten_ops"]) < 0.05 * pmn["aten_ops"]
+    assert all(row["direct_us"] > 0 and row["dispatched_us"] > 0 for row in rows.values())
