@@ -14,8 +14,11 @@ Decided here:
   * **When.** The first step of a run (and of a resumed piece) runs op by op: it compiles the
     Triton kernels, lets cuDNN choose and fills the ops' caches, none of which may happen in a
     capture. The second step captures both graphs, then replays them. A warm-up forward and
-    backward on a side stream comes before the capture; the batch-norm statistics and the random
-    generators it moved are put back, so capturing changes nothing the run would compute.
+    backward on a side stream comes before the capture, which records on that same stream (cuDNN's
+    and cuBLAS's workspaces are kept per stream: the capture finds them made); the batch-norm
+    statistics and the random generators the warm-up moved are put back, so capturing changes
+    nothing the run would compute. Errors are the capturing thread's own (``thread_local``: a data
+    loader's pinning thread may run meanwhile).
   * **Adam** is built ``capturable`` (its step counter on the device) for a graphed run, its
     op-by-op steps too, so both paths of the run compute the same update. Its learning rate is a number baked into the
     ``update`` graph, which is captured again when the schedule changes it (a handful of times a
@@ -200,7 +203,7 @@ class TrainingStep:
             gc.collect()
             torch.cuda.empty_cache()
             graph = torch.cuda.CUDAGraph()
-            with capture_guard(), torch.cuda.graph(graph, capture_error_mode="thread_local"):  # (a loader's pinning thread may run)
+            with capture_guard(), torch.cuda.graph(graph, stream=side, capture_error_mode="thread_local"):
                 outputs, loss, terms = self.forward_loss(static)
                 grad_norm = self._backward(loss)
             torch.set_rng_state(rng[0])  # the replays draw from where the op-by-op step would
