@@ -15,7 +15,7 @@ kernels and what is timed is the code in front of them. Printed side by side:
 
 Not a GPU figure: the real Triton launcher and the CUDA driver add their own cost per launch
 (``benchmarks/profile_model.py`` on a GPU measures host against GPU time). Each figure is the best
-of several batches of calls (a shared 2-core machine is noisy)::
+of several batches of calls, the two ways taking turns (a shared 2-core machine is noisy)::
 
     python benchmarks/host_path.py --json benchmarks/results/host_path_cpu.json
 """
@@ -69,28 +69,32 @@ class _AtenOps(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def best_us(fn, calls: int, batches: int) -> float:
-    """Best mean time of one call over ``batches`` batches of ``calls`` calls, µs."""
-    fn()
-    best = float("inf")
-    for _ in range(batches):
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / calls * 1e6)
-    return best
+def _mean_us(fn, calls: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    return (time.perf_counter() - t0) / calls * 1e6
 
 
 def both_ways(fn, calls: int, batches: int) -> dict:
-    """``fn``'s host µs with the fused ops called directly and through the dispatcher."""
-    direct = best_us(fn, calls, batches)
+    """``fn``'s host µs with the fused ops called directly and through the dispatcher: the best
+    mean of ``batches`` batches of ``calls`` calls each way, the two ways taking turns (a slow spell
+    of a shared machine falls on both)."""
     real = eager.direct_ok
-    eager.direct_ok = lambda op, args: False
-    try:
-        dispatched = best_us(fn, calls, batches)
-    finally:
-        eager.direct_ok = real
-    return {"direct_us": round(direct, 1), "dispatched_us": round(dispatched, 1)}
+
+    def dispatched():
+        eager.direct_ok = lambda op, args: False
+        try:
+            return _mean_us(fn, calls)
+        finally:
+            eager.direct_ok = real
+
+    fn()
+    times = {"direct_us": [], "dispatched_us": []}
+    for _ in range(batches):
+        times["direct_us"].append(_mean_us(fn, calls))
+        times["dispatched_us"].append(dispatched())
+    return {k: round(min(v), 1) for k, v in times.items()}
 
 
 def launches_of(fn) -> int:
