@@ -17,7 +17,7 @@ Not a GPU figure: the real Triton launcher and the CUDA driver add their own cos
 (``benchmarks/profile_model.py`` on a GPU measures host against GPU time). Each figure is the best
 of several batches of calls, the two ways taking turns (a shared 2-core machine is noisy)::
 
-    python benchmarks/host_path.py --json benchmarks/results/host_path_cpu.json
+    python benchmarks/host_path.py --batches 15 --json benchmarks/results/host_path_cpu.json
 """
 from __future__ import annotations
 
