@@ -348,6 +348,20 @@ def bench_inference(name, args, log) -> dict:
     return row
 
 
+# Each backbone's training setting per GPU in its public training scripts, at 640x512: (batch, views).
+# PatchmatchNet: batch 4, 5 views; CasMVSNet: 3 views (its train.py), batch 2 a GPU (16 on 8 GPUs);
+# UniMVSNet: batch 2, 5 views (scripts/dtu_train.sh). The CostFormer build of a backbone trains as
+# the backbone does.
+PAPER_TRAINING = {"patchmatchnet": (4, 5), "casmvsnet": (2, 3), "unimvsnet": (2, 5)}
+
+
+def train_setting(name: str, args) -> tuple[int, int]:
+    """``(batch, views)`` of a training row: ``--train-batch`` / ``--train-views`` where given (> 0),
+    else the backbone's own setting (:data:`PAPER_TRAINING`)."""
+    batch, views = PAPER_TRAINING[name.removeprefix("costformer-")]
+    return args.train_batch or batch, args.train_views or views
+
+
 def bench_train_step(name, args, log) -> dict:
     """One training step (forward, loss, backward, the host's read of the loss, Adam) on a fixed toy
     batch: eager, fused, and fused replayed from CUDA graphs (``costformer.training_step``, what
@@ -355,7 +369,7 @@ def bench_train_step(name, args, log) -> dict:
     torch.manual_seed(0)
     model = build_model(name).to(DEVICE).train()
     perturb_plugins(model)
-    b, n, h, w = args.train_batch, args.views, args.train_height, args.train_width
+    (b, n), h, w = train_setting(name, args), args.train_height, args.train_width
     batch = toy_training_batch(b, n, h, w, DEVICE, seed=1)
     row = {"model": name, "batch": b, "views": n, "height": h, "width": w, "variants": {}}
     for label, backend, bf16, graphs in [("eager", "reference", False, False), ("fused", "auto", False, False),
@@ -435,6 +449,18 @@ def summarise(doc) -> dict:
                 s[f"percent_of_costformer_pmn_time/{m}/{v}"] = 100 * get(m, v) / get(cf, v)
             if get(m, v, "peak_MiB") and get(cf, v, "peak_MiB"):
                 s[f"percent_of_costformer_pmn_memory/{m}/{v}"] = 100 * get(m, v, "peak_MiB") / get(cf, v, "peak_MiB")
+    train = {r["model"]: r["variants"] for r in doc.get("train_step", [])}
+
+    def step_ms(model, variant):
+        return train.get(model, {}).get(variant, {}).get("median_ms")
+
+    for m, variants in train.items():  # the training goals: CostFormer over its backbone, bf16 over fp32
+        for v in variants:
+            if m.startswith("costformer-") and step_ms(m, v) and step_ms(m.removeprefix("costformer-"), v):
+                s[f"train_costformer_over_backbone/{m.removeprefix('costformer-')}/{v}"] = (
+                    step_ms(m, v) / step_ms(m.removeprefix("costformer-"), v))
+            if v.endswith("/bf16") and step_ms(m, v) and step_ms(m, v.removesuffix("/bf16")):
+                s[f"train_bf16_speedup/{m}/{v.removesuffix('/bf16')}"] = step_ms(m, v.removesuffix("/bf16")) / step_ms(m, v)
     return s
 
 
@@ -447,7 +473,9 @@ def main() -> int:
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--train-height", type=int, default=512)
     ap.add_argument("--train-width", type=int, default=640)
-    ap.add_argument("--train-batch", type=int, default=4)
+    ap.add_argument("--train-batch", type=int, default=0, help="the training rows' batch (default: each backbone's "
+                    "own, PAPER_TRAINING)")
+    ap.add_argument("--train-views", type=int, default=0, help="the training rows' views (default: each backbone's own)")
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--train-reps", type=int, default=8)
     ap.add_argument("--train-variants", default="", help="comma-separated training rows to run (default all: eager, "
@@ -481,7 +509,7 @@ def main() -> int:
     t_start = time.time()
     doc = {"card": card, **run_metadata(), "command": " ".join(["python"] + sys.argv),
            "settings": {k: getattr(args, k) for k in ("height", "width", "views", "train_height", "train_width",
-                                                         "train_batch", "reps", "train_reps", "bf16", "compile", "compile_layers")},
+                                                         "train_batch", "train_views", "reps", "train_reps", "bf16", "compile", "compile_layers")},
            "cudnn_benchmark": True, "paper_v100": PAPER_V100,
            "paper_percent_of_costformer_pmn": PAPER_PERCENT_OF_COSTFORMER_PMN,
            "notes": "median of CUDA-event times around the whole call; peak_MiB = max_memory_allocated during one "
@@ -503,7 +531,9 @@ def main() -> int:
     for name in filter(None, args.models.split(",")):
         doc["inference"].append(bench_inference(name, args, log))
         save()
-    log(f"training step {args.train_width}x{args.train_height}, batch {args.train_batch}, {args.views} views")
+    own = "each backbone's own"
+    log(f"training step {args.train_width}x{args.train_height}, batch {args.train_batch or own}, "
+        f"views {args.train_views or own}")
     for name in filter(None, args.train_models.split(",")):
         doc["train_step"].append(bench_train_step(name, args, log))
         save()

@@ -26,6 +26,8 @@
 #                                           # against op by op, fp32 and bf16; a graphed run resumed), bench_e2e's
 #                                           # training rows of PatchmatchNet and CostFormer-PatchmatchNet (fused, fused+graph,
 #                                           # fp32 and bf16) and the graphed step's profile
+#   bash benchmarks/device_run.sh train-six  # bench_e2e's training rows of all six models, each at its backbone's own
+#                                           # batch and views at 640x512 (fused, fused+graph, fp32 and bf16), one table
 #   bash benchmarks/device_run.sh profile   # host time against GPU time, launches and top kernels of PatchmatchNet and
 #                                           # CostFormer-PatchmatchNet: inference (1152x864) and training step (640x512,
 #                                           # batch 4), fp32 and bf16, all in one file
@@ -113,6 +115,12 @@ case "$part" in
         > /dev/null 2>&1; cat "$OUT/profile.part" >> "$OUT/profile_train_graphed_$card.txt"; rm -f "$OUT/profile.part"
     done
     ;;
+  train-six)
+    step 560 python benchmarks/bench_e2e.py --models "" --official "" --bf16 --train-reps 5 \
+      --train-models patchmatchnet,costformer-patchmatchnet,casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet \
+      --train-variants fused,fused+graph,fused/bf16,fused+graph/bf16 \
+      --out "$OUT/e2e_train_six_$card.json" 2>&1 | tee "$OUT/e2e_train_six.log" | grep -E "train|ratio|over|speedup" | tail -40
+    ;;
   profile)
     for model in patchmatchnet costformer-patchmatchnet; do
       for mode in "" --train; do
@@ -125,5 +133,5 @@ case "$part" in
       done
     done
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, train-step, tests, e2e, e2e-inference, kernels, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, train-step, train-six, tests, e2e, e2e-inference, kernels, profile)"; exit 2 ;;
 esac

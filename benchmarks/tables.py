@@ -106,12 +106,17 @@ def e2e(doc) -> str:
                          if "median_ms" in x else "err")
         lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
     if doc.get("train_step"):
-        lines += ["", f"Training step {s['train_width']}x{s['train_height']}, batch {s['train_batch']}: ms / peak MiB", "",
-                  "| model | " + " | ".join(doc["train_step"][0]["variants"]) + " |",
-                  "|---|" + "---|" * len(doc["train_step"][0]["variants"])]
+        columns = list(dict.fromkeys(v for r in doc["train_step"] for v in r["variants"]))
+        lines += ["", f"Training step {s['train_width']}x{s['train_height']}: ms / peak MiB", "",
+                  "| model | batch, views | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
         for r in doc["train_step"]:
-            cells = [f"{x['median_ms']:.1f} / {x['peak_MiB']:.0f}" if "median_ms" in x else "err" for x in r["variants"].values()]
-            lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
+            cells = []
+            for v in columns:
+                x = r["variants"].get(v)
+                cells.append("–" if x is None else f"{x['median_ms']:.1f} / {x['peak_MiB']:.0f}" if "median_ms" in x
+                             else "err")
+            setting = f"{r.get('batch', s.get('train_batch'))}, {r.get('views', s.get('views'))}"
+            lines.append(f"| {r['model']} | {setting} | " + " | ".join(cells) + " |")
     lines += ["", "| ratio | value |", "|---|---|"] + [f"| {k} | {v:.3f} |" for k, v in doc.get("summary", {}).items()]
     return "\n".join(lines)
 
