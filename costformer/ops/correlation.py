@@ -527,7 +527,7 @@ def _define_ops(backend: str):
 
     def corr_backward(ctx, gout):
         ref, srcs, proj, depth, weights = ctx.saved_tensors
-        gref, gsrc, gw = corr_bwd(gout.contiguous(), ref, srcs, proj, depth, weights, ctx.groups)
+        gref, gsrc, gw = call_op(corr_bwd, gout.contiguous(), ref, srcs, proj, depth, weights, ctx.groups)
         return gref, gsrc, None, None, (gw if ctx.weighted else None), None
 
     corr_fwd.register_autograd(corr_backward, setup_context=corr_setup)
@@ -559,7 +559,7 @@ def _define_ops(backend: str):
 
     def var_backward(ctx, gout):
         ref, srcs, proj, depth = ctx.saved_tensors
-        gref, gsrc = var_bwd(gout.contiguous(), ref, srcs, proj, depth)
+        gref, gsrc = call_op(var_bwd, gout.contiguous(), ref, srcs, proj, depth)
         return gref, gsrc, None, None
 
     var_fwd.register_autograd(var_backward, setup_context=var_setup)

@@ -6,7 +6,8 @@ eager code with no gradient to record, the dispatcher's layers add nothing but h
 autograd wrapper that calls the forward under no-grad, a redispatch, the
 ``torch._dynamo.disable`` wrapper around the implementation — about 70 µs a call on a 2-core CPU
 (the implementation's own Python, the fused kernel's launch included, is some 50 µs), paid at each
-of the ~80 fused calls of a CostFormer-PatchmatchNet forward. :func:`call` runs the implementation
+of the ~80 fused calls of a CostFormer-PatchmatchNet forward, and at each fused backward of a training
+step (autograd runs a backward formula with grad mode off). :func:`call` runs the implementation
 directly when nothing can observe the difference, and the op otherwise:
 
   * no gradient is needed (grad mode off, or no input requires grad);

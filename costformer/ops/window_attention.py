@@ -419,8 +419,8 @@ def _wa_setup_context(ctx, inputs, output):
 def _wa_backward(ctx, grad_out):
     q, k, v, bias_table = ctx.saved_tensors
     num_heads, window_size, shift_size, scale = ctx.params
-    dq, dk, dv, dtable = torch.ops.costformer.window_attention_backward(
-        grad_out, q, k, v, bias_table, num_heads, window_size, shift_size, scale, bool(ctx.needs_input_grad[3])
+    dq, dk, dv, dtable = call_op(
+        _window_attention_backward_op, grad_out, q, k, v, bias_table, num_heads, window_size, shift_size, scale, bool(ctx.needs_input_grad[3])
     )
     return dq, dk, dv, (dtable if ctx.needs_input_grad[3] else None), None, None, None, None
 
