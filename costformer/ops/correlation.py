@@ -38,8 +38,8 @@ from typing import Optional
 
 import torch
 
-from .eager import call as call_op
 from ..backend import always, register, resolve, set_auto_chooser, set_auto_order
+from .eager import call as call_op
 from . import auto_table
 from .warp import _check_warp_inputs, homography_warp_reference
 from .triton_kernels import TritonKernels

@@ -5,7 +5,7 @@ dispatch modes and autograd see one op with its fake implementation and its back
 eager code with no gradient to record, the dispatcher's layers add nothing but host time: an
 autograd wrapper that calls the forward under no-grad, a redispatch, the
 ``torch._dynamo.disable`` wrapper around the implementation — about 70 µs a call on a 2-core CPU
-(the implementation's own Python, the fused kernel's launch included, is some 50 µs), paid at each
+(the implementation's own Python up to its kernel's launch is some 50 µs; ``benchmarks/host_path.py``), paid at each
 of the ~80 fused calls of a CostFormer-PatchmatchNet forward, and at each fused backward of a training
 step (autograd runs a backward formula with grad mode off). :func:`call` runs the implementation
 directly when nothing can observe the difference, and the op otherwise:

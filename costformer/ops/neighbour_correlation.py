@@ -24,8 +24,8 @@ from typing import Optional
 import torch
 import torch.nn.functional as F
 
-from .eager import call as call_op
 from ..backend import always, register, resolve, set_auto_order
+from .eager import call as call_op
 from .recompute import recomputed_gradients
 from .triton_kernels import TritonKernels
 

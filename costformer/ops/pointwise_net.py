@@ -23,8 +23,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .eager import call as call_op
 from ..backend import always, register, resolve, set_auto_order
+from .eager import call as call_op
 from .recompute import recomputed_gradients
 from .triton_kernels import TritonKernels
 

@@ -32,8 +32,8 @@ from typing import Optional, Sequence
 
 import torch
 
-from .eager import call as call_op
 from ..backend import always, register, resolve, set_auto_order
+from .eager import call as call_op
 from .launch_defaults import attention_variant
 
 Triple = tuple[int, int, int]
