@@ -52,8 +52,8 @@ def _triple(v: Sequence[int] | int, name: str) -> Triple:
 
 def effective_window(size: Sequence[int], window_size: Sequence[int], shift_size: Sequence[int]) -> tuple[Triple, Triple]:
     """Window and shift actually used for a ``(D, H, W)`` volume (shrinking rule above)."""
-    return _effective_window(tuple(int(n) for n in size), _triple(window_size, "window_size"),
-                             _triple(shift_size, "shift_size"))
+    shrink = _effective_window.__wrapped__ if torch.compiler.is_compiling() else _effective_window  # traced: no cache
+    return shrink(tuple(int(n) for n in size), _triple(window_size, "window_size"), _triple(shift_size, "shift_size"))
 
 
 @functools.lru_cache(maxsize=1024)
