@@ -22,10 +22,10 @@
 #   bash benchmarks/device_run.sh kernels   # the window-attention and correlation benchmarks (peers, floors, errors)
 #   bash benchmarks/device_run.sh e2e-inference  # bench_e2e: all six models' inference (eager, fused, bf16, graphs)
 #                                           # beside the official module, no training rows
-#   bash benchmarks/device_run.sh train-step  # the training step replayed from CUDA graphs: its GPU tests (50 steps
-#                                           # against op by op, fp32 and bf16; a graphed run resumed), bench_e2e's
-#                                           # training rows of PatchmatchNet and CostFormer-PatchmatchNet (fused, fused+graph,
-#                                           # fp32 and bf16) and the graphed step's profile
+#   bash benchmarks/device_run.sh train-step  # the training step replayed from CUDA graphs: bench_e2e's training rows
+#                                           # of PatchmatchNet and CostFormer-PatchmatchNet (fused, fused+graph, fp32 and
+#                                           # bf16; why a capture failed, if one did), its GPU tests (50 steps against op
+#                                           # by op, fp32 and bf16; a graphed run resumed) and the graphed step's profile
 #   bash benchmarks/device_run.sh train-six  # bench_e2e's training rows of all six models, each at its backbone's own
 #                                           # batch and views at 640x512 (fused, fused+graph, fp32 and bf16), one table
 #   bash benchmarks/device_run.sh profile   # host time against GPU time, launches and top kernels of PatchmatchNet and
@@ -105,11 +105,12 @@ case "$part" in
       --reps 10 --out "$OUT/e2e_inference_$card.json" 2>&1 | tee "$OUT/e2e_inference.log" | tail -45
     ;;
   train-step)
-    step 200 python -m pytest -q -rf --tb=short -s -m gpu tests/test_training_step.py > "$OUT/test_training_step.log" 2>&1
-    grep -E "graphed|bf16, 50|passed|failed|Error" "$OUT/test_training_step.log" | tail -14
     step 200 python benchmarks/bench_e2e.py --models "" --official "" --train-models patchmatchnet,costformer-patchmatchnet \
       --bf16 --train-variants eager,fused,fused+graph,fused/bf16,fused+graph/bf16 --train-reps 5 \
-      --out "$OUT/e2e_train_$card.json" 2>&1 | tee "$OUT/e2e_train.log" | grep -E "train|ratio" | tail -14
+      --out "$OUT/e2e_train_$card.json" 2>&1 | tee "$OUT/e2e_train.log" | grep -E "train|ratio|over|speedup" | tail -16
+    python -c "import json,sys; [print(r['model'], v, x['capture_error'][:600]) for r in json.load(open(sys.argv[1]))['train_step'] for v, x in r['variants'].items() if 'capture_error' in x]" "$OUT/e2e_train_$card.json" 2>/dev/null
+    step 200 python -m pytest -q -rf --tb=short -s -m gpu tests/test_training_step.py > "$OUT/test_training_step.log" 2>&1
+    grep -E "graphed|bf16, 50|passed|failed|Error" "$OUT/test_training_step.log" | tail -14
     for model in patchmatchnet costformer-patchmatchnet; do
       step 60 python benchmarks/profile_model.py --model $model --train --graphs --rows 25 --out "$OUT/profile.part" \
         > /dev/null 2>&1; cat "$OUT/profile.part" >> "$OUT/profile_train_graphed_$card.txt"; rm -f "$OUT/profile.part"
