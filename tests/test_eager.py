@@ -104,6 +104,12 @@ def test_functorch_transforms_and_subclasses_see_the_op(direct_calls):
         pass
 
     assert not eager.direct_ok(_affine, (x.as_subclass(Tagged), w, 0.5))
+    class Traced:  # stands in for an FX proxy: not a tensor, but it takes torch functions itself
+        @classmethod
+        def __torch_function__(cls, func, types, args=(), kwargs=None):
+            return NotImplemented
+
+    assert not eager.direct_ok(_affine, (Traced(), w, 0.5))
     xg, _ = _inputs(requires_grad=True)
     assert eager.direct_ok(_affine, (x, w, 0.5)) and not eager.direct_ok(_affine, (x, xg, 0.5))
     assert not direct_calls

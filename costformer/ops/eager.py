@@ -13,7 +13,8 @@ directly when nothing can observe the difference, and the op otherwise:
   * no gradient is needed (grad mode off, or no input requires grad);
   * not under ``torch.compile``, ``torch.jit`` tracing or a functorch transform (vmap, grad);
   * no ``TorchDispatchMode`` or ``TorchFunctionMode`` active (fake tensors, FLOP counters,
-    ``with torch.device(...)``), no tensor subclass among the inputs (``nn.Parameter`` aside);
+    ``with torch.device(...)``), no tensor subclass among the inputs (``nn.Parameter`` aside) and
+    no argument with a ``__torch_function__`` of its own (an FX proxy);
   * the autograd profiler is off, so profiles keep the op's name (``costformer::attention_block``);
   * the op has no kernel registered per device (``register_kernel``) and none disabled: its one
     implementation is the function it was defined with.
@@ -35,8 +36,8 @@ def direct_ok(op: CustomOpDef, args) -> bool:
     only the arguments themselves are looked at."""
     if (torch.compiler.is_compiling() or torch.jit.is_tracing() or torch._C._len_torch_dispatch_stack()
             or torch._C._is_torch_function_mode_enabled() or torch._C._autograd._profiler_enabled()
-            or op._backend_fns.keys() - {None} or op._disabled_kernel):
-        return False
+            or op._backend_fns.keys() - {None} or op._disabled_kernel or torch._C._has_torch_function(args)):
+        return False  # (the last: an argument with its own __torch_function__, an FX proxy say)
     grad = torch.is_grad_enabled()
     for t in args:
         if isinstance(t, torch.Tensor) and (type(t) not in _PLAIN or _is_wrapped(t) or (grad and t.requires_grad)):
