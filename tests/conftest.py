@@ -33,6 +33,18 @@ def _seed():
     yield
 
 
+def benchmark_module(name: str):
+    """``benchmarks/<name>.py`` imported as a module (the benchmarks are scripts, not a package)."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"_benchmark_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def force_kernel_family(monkeypatch, family: str) -> None:
     """Make the fused attention ops launch one kernel family everywhere ("tiles" or "rows"; head dims
     above 16 keep the tiles) instead of the measured rule of ``costformer/ops/launch_defaults.py``:
@@ -86,14 +98,7 @@ def one_thread():
 def paper_attention_cases():
     """Every window-attention call of CostFormer-PatchmatchNet at the paper's sizes, as
     ``benchmarks/bench_window_attention.py`` lists them (the large problem left out)."""
-    import importlib.util
-    import pathlib
-
-    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "bench_window_attention.py"
-    spec = importlib.util.spec_from_file_location("_bench_window_attention", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.paper_cases(include_large=False)
+    return benchmark_module("bench_window_attention").paper_cases(include_large=False)
 
 
 @pytest.fixture(scope="session")

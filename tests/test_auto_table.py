@@ -1,11 +1,9 @@
 """The measured `auto` choice: table lookup, the backend hook, and the benchmark's table writer."""
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 import torch
+from conftest import benchmark_module
 
 from costformer import backend
 from costformer.ops import auto_table
@@ -95,10 +93,7 @@ def test_correlation_ops_register_a_chooser_that_passes_on_cpu():
 
 
 def test_benchmark_results_become_entries():
-    spec = importlib.util.spec_from_file_location(
-        "bench_correlation", Path(__file__).resolve().parents[1] / "benchmarks" / "bench_correlation.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = benchmark_module("bench_correlation")
     results = [
         {"case": "pmn_stage1", "op": "view_weighted", "dtype": "float32", "shape": {"C": 16, "G": 4, "D": 8},
          "hw": [432, 576], "views": 5,

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import force_correlation_modes
+from conftest import benchmark_module, force_correlation_modes
 
 if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")
@@ -391,10 +391,7 @@ def test_cuda_binding_compiles_against_torch_headers():
 # GPU: every benchmark shape, float32 and bfloat16, both fused backends
 # ============================================================================================
 def _bench_module():
-    spec = importlib.util.spec_from_file_location("bench_correlation", REPO / "benchmarks" / "bench_correlation.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmark_module("bench_correlation")
 
 
 def _poison_allocator():

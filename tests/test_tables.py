@@ -1,18 +1,15 @@
 """benchmarks/tables.py: the README's generated tables match their committed JSON."""
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from conftest import benchmark_module
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _tables():
-    spec = importlib.util.spec_from_file_location("tables", ROOT / "benchmarks" / "tables.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmark_module("tables")
 
 
 def test_the_readme_tables_are_made_from_the_committed_json():
