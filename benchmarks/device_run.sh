@@ -45,6 +45,8 @@ python -c "import torch, triton; print('torch', torch.__version__, 'triton', tri
 step() {  # step LIMIT CMD...: CMD under a time limit of LIMIT seconds
   local limit=$1; shift
   echo "=== $* (limit ${limit}s)"; local t0=$SECONDS; timeout "$limit" "$@"; echo "=== rc=$? in $((SECONDS - t0))s"; }
+capture_errors() {  # capture_errors JSON: why a training row's CUDA-graph capture failed, where one did
+  python -c "import json,sys; [print(r['model'], v, x['capture_error'][:600]) for r in json.load(open(sys.argv[1]))['train_step'] for v, x in r['variants'].items() if 'capture_error' in x]" "$1" 2>/dev/null; }
 card=$(python -c "import torch; print(torch.cuda.get_device_name(0).replace(' ', '_'))")
 case "$part" in
   drop-in)
@@ -108,7 +110,7 @@ case "$part" in
     step 200 python benchmarks/bench_e2e.py --models "" --official "" --train-models patchmatchnet,costformer-patchmatchnet \
       --bf16 --train-variants eager,fused,fused+graph,fused/bf16,fused+graph/bf16 --train-reps 5 \
       --out "$OUT/e2e_train_$card.json" 2>&1 | tee "$OUT/e2e_train.log" | grep -E "train|ratio|over|speedup" | tail -16
-    python -c "import json,sys; [print(r['model'], v, x['capture_error'][:600]) for r in json.load(open(sys.argv[1]))['train_step'] for v, x in r['variants'].items() if 'capture_error' in x]" "$OUT/e2e_train_$card.json" 2>/dev/null
+    capture_errors "$OUT/e2e_train_$card.json"
     step 200 python -m pytest -q -rf --tb=short -s -m gpu tests/test_training_step.py > "$OUT/test_training_step.log" 2>&1
     grep -E "graphed|bf16, 50|passed|failed|Error" "$OUT/test_training_step.log" | tail -14
     for model in patchmatchnet costformer-patchmatchnet; do
@@ -121,6 +123,7 @@ case "$part" in
       --train-models patchmatchnet,costformer-patchmatchnet,casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet \
       --train-variants fused,fused+graph,fused/bf16,fused+graph/bf16 \
       --out "$OUT/e2e_train_six_$card.json" 2>&1 | tee "$OUT/e2e_train_six.log" | grep -E "train|ratio|over|speedup" | tail -40
+    capture_errors "$OUT/e2e_train_six_$card.json"
     ;;
   profile)
     for model in patchmatchnet costformer-patchmatchnet; do
