@@ -17,6 +17,28 @@ Depth metrics (:class:`costformer.eval.metrics.DepthMetrics`) pooled over the gr
 pixels of every reference view: mean absolute error (mm), RMSE, % within 1 / 2 / 4 mm, and EPE /
 e1 / e3 in depth-interval units (the interval of the scenes' cam files), as BlendedMVS tables report.
 
+From published weights (``--init``, e.g. ``costformer/weights/patchmatchnet.pt``: PatchmatchNet's DTU
+weights, into the CostFormer build too, whose plug-ins start as the identity), with the weights as
+they are beside the fine-tuned runs (``--baselines NAME=PATH``: scored, not trained):
+
+    python benchmarks/compare_models.py --out runs/finetune --init costformer/weights/patchmatchnet.pt \
+        --baselines official-patchmatchnet=costformer/weights/patchmatchnet.pt --width 640 --height 512 \
+        --views 5 --steps 20000 --augment --cuda-graphs --time-limit 480
+
+With ``--time-limit`` every run trains at most that many seconds per call (``costformer train
+--time-limit``), and a call that leaves a run short of ``--steps`` says how far each is and stops
+before evaluating: the same command continues them (a device call of fixed length per piece;
+``benchmarks/device_run.sh experiment``).
+
+Besides the depth metrics every checkpoint is scored (:mod:`costformer.eval.score`, as ``costformer
+demo`` scores) on the main held-out scenes' fused point clouds (DTU accuracy / completeness /
+overall, precision / recall / F-score at 1 and 2 mm; the mean over the scenes: ``points``) and on
+the real Middlebury motorcycle pair (share of ground-truth pixels within 1 / 2 / 5 % relative depth
+error, the median: ``motorcycle``); ``--no-points`` / ``--no-motorcycle`` skip them. ``--export``
+writes, for each model of ``--export-models`` (default: every trained model), the seed that is
+best on the motorcycle pair (within 1 %; seed 0 with ``--no-motorcycle``), with its figures, the
+command, the commit and the training settings as provenance.
+
 Controls, overall only: ``swapped_sources`` (each sample's source images from another held-out
 scene, cameras kept: what is left when matching is impossible), ``fixed_rig`` (the held-out scenes
 on the fixed rig of ``costformer render``) and ``<2W>x<2H>`` (the held-out scenes at twice the
@@ -37,11 +59,14 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
+sys.path.insert(0, HERE)
 
 from costformer.checkpoint import load_checkpoint, load_model, save_checkpoint  # noqa: E402
 from costformer.data import MVSSceneDataset  # noqa: E402
 from costformer.data.synthetic import is_current_scene, write_scene  # noqa: E402
 from costformer.eval.metrics import DepthMetrics  # noqa: E402
+from costformer.eval.score import OFFICIAL_MOTORCYCLE, score_motorcycle, score_scene  # noqa: E402
+from run_info import run_metadata  # noqa: E402
 
 HELD_OUT_SEED = 900_000  # training scenes use seeds seed * 100003 + i; these never collide
 
@@ -94,6 +119,40 @@ def evaluate_model(model: torch.nn.Module, scene_sets: dict, views: int, device)
     return {k: m.result() for k, m in acc.items()}
 
 
+POINT_KEYS = ("accuracy", "completeness", "overall")
+TAUS = (1.0, 2.0)  # mm, the F-score thresholds (costformer demo's)
+MOTORCYCLE_KEYS = tuple(OFFICIAL_MOTORCYCLE)
+
+
+def score_points(model: torch.nn.Module, scenes: list, maps_root: str, views: int, device) -> dict:
+    """The fused clouds of ``scenes`` (``[(folder, kind)]``) against their ground-truth clouds
+    (:func:`costformer.eval.score.score_scene`; the maps under ``maps_root/<scene>``): DTU accuracy,
+    completeness, overall and F-score at :data:`TAUS`, each the mean over the scenes (a scene
+    with no fused point counts as F-score 0 and is left out of the distances: ``empty_clouds``)."""
+    rows = []
+    for scene, _ in scenes:
+        maps = os.path.join(maps_root, os.path.basename(scene))
+        rows.append(score_scene(model, scene, str(device), num_views=views, tau=TAUS, maps_dir=maps)["points"])
+    out = {k: float(np.mean([r["dtu"][k] for r in rows if r["dtu"]] or [np.nan])) for k in POINT_KEYS}
+    for i, tau in enumerate(TAUS):
+        out[f"f_score_{tau:g}mm_%"] = float(np.mean([r["fscore"][i]["f_score_%"] if r["fscore"] else 0.0 for r in rows]))
+    out["empty_clouds"] = sum(not r["dtu"] for r in rows)
+    return out
+
+
+def score_checkpoint(ckpt: str, scene_sets: dict, args, eval_dir: str, device) -> dict:
+    """Every figure of one checkpoint: the depth metrics per scene set (:func:`evaluate`), ``points``
+    on the main held-out scenes and ``motorcycle`` (the real pair), unless switched off."""
+    result = evaluate(ckpt, scene_sets, args.eval_views, device)
+    model = load_model(ckpt, map_location="cpu")
+    if not args.no_points:
+        result["points"] = score_points(model, scene_sets["main"], os.path.join(eval_dir, "points"), args.eval_views, device)
+    if not args.no_motorcycle:
+        m = score_motorcycle(model, os.path.join(eval_dir, "motorcycle"), str(device))
+        result["motorcycle"] = {k: float(m[k]) for k in MOTORCYCLE_KEYS}
+    return result
+
+
 def _checkpoint_step(ckpt: str) -> int:
     """The step a run's ``last.pt`` is at (0 when it has none)."""
     return int(load_checkpoint(ckpt)["step"]) if os.path.isfile(ckpt) else 0
@@ -118,13 +177,19 @@ def _add_seconds(run_dir: str, seconds: float, steps: int) -> float:
     return total
 
 
-def _train_cmd(args, model, seed, out, cache, steps, log_every=None):
+def _train_cmd(args, model, seed, out, cache, steps, log_every=None, time_limit=0.0):
+    """``costformer train`` of one run: ``--resume`` (a killed or time-limited run continues), or with
+    ``--init`` and no checkpoint yet in ``out`` a new run from those weights (``--overwrite``: the
+    logs of a call killed before its first checkpoint go)."""
+    fresh = not os.path.isfile(os.path.join(out, "last.pt"))
+    again = ["--init", args.init, "--overwrite"] if args.init and fresh else ["--resume"]
     return [sys.executable, "-m", "costformer.cli", "train", "--model", model, "--seed", str(seed), "--out", out,
             "--cache", cache, "--scenes", str(args.train_scenes), "--steps", str(steps),
             "--batch-size", str(args.batch_size), "--width", str(args.width), "--height", str(args.height),
             "--views", str(args.views), "--workers", str(args.workers), "--checkpoint-every", str(max(steps // 4, 1)),
-            "--log-every", str(log_every or min(50, steps)), "--no-progress", "--resume", "--rig", args.rig] \
-        + (["--bf16"] if args.bf16 else [])
+            "--log-every", str(log_every or min(50, steps)), "--no-progress", *again, "--rig", args.rig] \
+        + (["--bf16"] if args.bf16 else []) + (["--augment"] if args.augment else []) \
+        + (["--cuda-graphs"] if args.cuda_graphs else []) + (["--time-limit", str(time_limit)] if time_limit else [])
 
 
 def probe_steps(args, cache) -> int:
@@ -169,11 +234,46 @@ def summarise(results: dict) -> dict:
 
 
 def print_summary(summary: dict) -> None:
-    cols = ("abs_error", "within_2_%", "epe", "e1_%", "e3_%")
-    print(f"\n{'model':<28} {'scenes':<16} " + " ".join(f"{k:>16}" for k in cols))
-    for m in summary:
-        for kind, row in summary[m].items():
-            print(f"{m:<28} {kind:<16} " + " ".join(f"{row[k]['mean']:>9.3f}±{row[k]['std']:<6.3f}" for k in cols))
+    """The depth metrics per scene set, then the fused clouds and the motorcycle pair, mean±std over seeds."""
+    blocks = [(None, ("abs_error", "within_2_%", "epe", "e1_%", "e3_%")),
+              ("points", POINT_KEYS + tuple(f"f_score_{t:g}mm_%" for t in TAUS)), ("motorcycle", MOTORCYCLE_KEYS)]
+    for only, cols in blocks:
+        rows = [(m, kind, row) for m in summary for kind, row in summary[m].items()
+                if (kind == only if only else kind not in ("points", "motorcycle"))]
+        if not rows:
+            continue
+        print(f"\n{'model':<28} {'scenes':<16} " + " ".join(f"{k:>18}" for k in cols))
+        for m, kind, row in rows:
+            print(f"{m:<28} {kind:<16} " + " ".join(f"{row[k]['mean']:>11.3f}±{row[k]['std']:<6.3f}" for k in cols))
+
+
+def _baseline(spec: str) -> tuple[str, str]:
+    """``NAME=PATH`` of ``--baselines`` -> ``(NAME, PATH)``; ``SystemExit`` naming what is wrong."""
+    name, sep, path = spec.partition("=")
+    if not sep or not name or not path:
+        raise SystemExit(f"--baselines {spec!r}: give NAME=PATH, e.g. official-patchmatchnet=costformer/weights/patchmatchnet.pt")
+    if not os.path.isfile(path):
+        raise SystemExit(f"--baselines {spec!r}: no file {path}")
+    return name, path
+
+
+def export_choice(model: str, seeds: list, results: dict, baselines: dict) -> tuple:
+    """``(seed, why)``: the seed of ``model`` to export — the best on the motorcycle pair (share
+    within 1 %), seed 0's when the pair was not scored — or ``(None, why)`` when a baseline scores
+    higher on the pair: weights that lose to the ones they started from are not shipped."""
+    scored = [s for s in seeds if "motorcycle" in results[model][s]]
+    if not scored:
+        return seeds[0], f"seed {seeds[0]} (the motorcycle pair not scored)"
+    key = "within_1%_rel_%"
+    best = max(scored, key=lambda s: results[model][s]["motorcycle"][key])
+    mine = results[model][best]["motorcycle"][key]
+    for name in baselines:
+        theirs = results[name][0]["motorcycle"][key]
+        if theirs >= mine:
+            return None, (f"not exported: its best seed ({best}) has {mine:.1f} % of the motorcycle pair within 1 %, "
+                          f"{name} {theirs:.1f} %")
+    ahead = ", ".join(f"{name} {results[name][0]['motorcycle'][key]:.1f} %" for name in baselines)
+    return best, f"seed {best}: {mine:.1f} % of the motorcycle pair within 1 %" + (f" (ahead of {ahead})" if ahead else "")
 
 
 def _processor() -> str:
@@ -199,6 +299,17 @@ def main() -> int:
     p.add_argument("--train-scenes", type=int, default=48)
     p.add_argument("--eval-scenes", type=int, default=6)
     p.add_argument("--bf16", action="store_true")
+    p.add_argument("--augment", action="store_true", help="photometric augmentation (costformer train --augment)")
+    p.add_argument("--cuda-graphs", action="store_true", help="training steps from CUDA graphs (costformer train --cuda-graphs)")
+    p.add_argument("--init", default="", metavar="PATH", help="every run starts from these weights (costformer train --init)")
+    p.add_argument("--baselines", nargs="+", default=[], metavar="NAME=PATH",
+                   help="weights scored as they are beside the trained runs, e.g. "
+                        "official-patchmatchnet=costformer/weights/patchmatchnet.pt")
+    p.add_argument("--time-limit", type=float, default=0.0, metavar="SECONDS",
+                   help="seconds each run may train in this call; runs left short of --steps are continued by the "
+                        "same command, and nothing is evaluated until every run is done")
+    p.add_argument("--no-points", action="store_true", help="skip the fused clouds' metrics on the held-out scenes")
+    p.add_argument("--no-motorcycle", action="store_true", help="skip the real motorcycle pair")
     p.add_argument("--rig", choices=["random", "fixed"], default="random",
                    help="cameras of the training and held-out scenes (costformer train --rig; default random)")
     p.add_argument("--no-controls", action="store_true",
@@ -207,7 +318,8 @@ def main() -> int:
     p.add_argument("--skip-train", action="store_true", help="evaluate the checkpoints already in --out")
     p.add_argument("--checkpoints", nargs="+", default=[],
                    help="evaluate these checkpoints (e.g. costformer/weights/*.pt) on the held-out sets instead of training")
-    p.add_argument("--export", default="", help="folder for seed 0's weights (e.g. costformer/weights)")
+    p.add_argument("--export", default="", help="folder for each exported model's best seed (e.g. costformer/weights)")
+    p.add_argument("--export-models", nargs="+", default=[], help="models to export (default: every trained model)")
     p.add_argument("--results", default=os.path.join(HERE, "results"))
     p.add_argument("--name", default="compare_models", help="results file: RESULTS/NAME_<card>.json")
     args = p.parse_args()
@@ -236,7 +348,7 @@ def main() -> int:
         for (m, s), ckpt in runs.items():
             out = os.path.dirname(ckpt)
             trains[(m, s)] = _checkpoint_step(ckpt) < args.steps  # False: finished earlier, reused
-            cmd = _train_cmd(args, m, s, out, cache, args.steps)
+            cmd = _train_cmd(args, m, s, out, cache, args.steps, time_limit=args.time_limit)
             log = open(out + ".log", "w")
             procs[(m, s)] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT), time.time(), log)
         pending = dict(procs)
@@ -255,6 +367,11 @@ def main() -> int:
                                                      if trains[key] else _stored_seconds(run_dir))
             time.sleep(1)
         print("training wall times (s):", json.dumps(timings), flush=True)
+        short = {f"{m}_seed{s}": _checkpoint_step(ckpt) for (m, s), ckpt in runs.items() if _checkpoint_step(ckpt) < args.steps}
+        if short:  # a time-limited call: continued by the same command, evaluated once every run is done
+            print(f"not evaluated: {len(short)} of {len(runs)} runs are short of {args.steps} steps ("
+                  + ", ".join(f"{k} at {v}" for k, v in short.items()) + "); the same command continues them", flush=True)
+            return 0
 
     heldout = os.path.join(args.out, "heldout")
     scene_sets = {"main": held_out_scenes(heldout, args.eval_scenes, 10, args.width, args.height, args.rig)}
@@ -263,31 +380,43 @@ def main() -> int:
             heldout, args.eval_scenes, 10, args.width, args.height, "fixed" if args.rig == "random" else "random")
         scene_sets[f"{2 * args.width}x{2 * args.height}"] = held_out_scenes(
             heldout, args.eval_scenes, 10, 2 * args.width, 2 * args.height, args.rig)
+    baselines = dict(_baseline(b) for b in args.baselines)
     results = {}
-    for (m, s), ckpt in runs.items():
-        results.setdefault(m, {})[s] = evaluate(ckpt, scene_sets, args.eval_views, device)
-        print(m, s, json.dumps(results[m][s]["all"]), flush=True)
+    for (m, s), ckpt in list(runs.items()) + [((name, 0), path) for name, path in baselines.items()]:
+        results.setdefault(m, {})[s] = score_checkpoint(ckpt, scene_sets, args, os.path.join(args.out, "eval", f"{m}_seed{s}"),
+                                                        device)
+        print(m, s, json.dumps({k: results[m][s][k] for k in ("all", "points", "motorcycle") if k in results[m][s]}),
+              flush=True)
 
     summary = summarise(results)
     print_summary(summary)
 
+    exported = {}
     if args.export:
         os.makedirs(args.export, exist_ok=True)
-        for m in args.models:
-            src = runs[(m, args.seeds[0])]
+        commit = run_metadata()["commit"]
+        for m in args.export_models or args.models:
+            seed, why = export_choice(m, args.seeds, results, baselines)
+            print(f"export {m}: {why}", flush=True)
+            if seed is None:
+                exported[m] = {"exported": False, "why": why}
+                continue
+            src = runs[(m, seed)]
             model = load_model(src)
             blob = load_checkpoint(src)
-            info = {"command": " ".join(sys.argv), "card": card, "steps": blob["step"],
-                    "train_config": blob.get("train_config"), "heldout_metrics": results[m][args.seeds[0]],
-                    "train_seconds": timings.get(f"{m}_seed{args.seeds[0]}")}
+            info = {"command": " ".join(sys.argv), "card": card, "commit": commit, "steps": blob["step"], "seed": seed,
+                    "init": args.init, "train_config": blob.get("train_config"), "heldout_metrics": results[m][seed],
+                    "train_seconds": timings.get(f"{m}_seed{seed}"), "chosen": why}
             info = json.loads(json.dumps(info, default=float))  # plain types only: weights_only loading
             save_checkpoint(os.path.join(args.export, f"{m}.pt"), model, m, blob["config"], trained=info)
+            exported[m] = {"exported": True, "seed": seed, "why": why}
 
     os.makedirs(args.results, exist_ok=True)
     name = card.replace(" ", "_").replace("/", "_")
     record = {"command": " ".join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:]), "card": card,
               "processor": _processor(),
-              "torch": torch.__version__, "settings": vars(args), "train_seconds": timings,
+              **run_metadata(), "settings": vars(args), "train_seconds": timings, "baselines": baselines,
+              "exported": exported, "official_patchmatchnet_motorcycle": OFFICIAL_MOTORCYCLE,
               "per_seed": {m: {str(s): r for s, r in v.items()} for m, v in results.items()}, "summary": summary}
     path = os.path.join(args.results, f"{args.name}_{name}.json")
     with open(path + ".tmp", "w") as f:

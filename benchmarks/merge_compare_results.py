@@ -3,7 +3,8 @@
 Each file holds the per-seed held-out metrics of some seeds; the merged file holds every seed's and
 the mean ± std over all of them (``compare_models.summarise``), without evaluating anything again.
 The files must agree on every setting that defines the experiment (models, steps, sizes, scenes,
-rig, views, dtype, controls) and on the card, and no (model, seed) may appear twice:
+rig, views, dtype, controls, init, baselines) and on the card, and no (model, seed) may appear twice (the
+``--baselines``, scored as they are, appear in every file and must score alike):
 
     python benchmarks/merge_compare_results.py runs/c/results/a_cpu-2cores.json runs/c/results/b_cpu-2cores.json \\
         --out benchmarks/results/c_3seeds_cpu-2cores.json
@@ -26,8 +27,8 @@ from compare_models import print_summary, summarise  # noqa: E402
 from costformer.data.io import write_text  # noqa: E402
 
 # Settings that only say where things go or how a call ran, not what was trained and evaluated.
-PER_CALL_SETTINGS = {"out", "seeds", "name", "results", "skip_train", "export", "checkpoints", "workers",
-                     "time_budget"}
+PER_CALL_SETTINGS = {"out", "seeds", "name", "results", "skip_train", "export", "export_models", "checkpoints", "workers",
+                     "time_budget", "time_limit"}
 
 
 def merge(records: list[dict], command: str) -> dict:
@@ -49,8 +50,13 @@ def merge(records: list[dict], command: str) -> dict:
                              + ", ".join(f"{k} ({same.get(k)!r} vs {other.get(k)!r})" for k in diff))
         if sorted(rec["per_seed"]) != sorted(first["per_seed"]):
             raise ValueError(f"file {i} has models {sorted(rec['per_seed'])}, file 0 {sorted(first['per_seed'])}")
+        baselines = {b.partition("=")[0] for b in rec["settings"].get("baselines") or []}
         for m, by_seed in rec["per_seed"].items():
             for s, metrics in by_seed.items():
+                if m in baselines and s in per_seed.get(m, {}):  # weights scored as they are: in every file, alike
+                    if per_seed[m][s] != metrics:
+                        raise ValueError(f"baseline {m} scores differently in file {i} than in an earlier file")
+                    continue
                 if s in per_seed.setdefault(m, {}):
                     raise ValueError(f"{m} seed {s} is in more than one file")
                 per_seed[m][s] = metrics

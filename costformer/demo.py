@@ -33,12 +33,12 @@ import time
 
 import numpy as np
 
+from .eval.score import OFFICIAL_MOTORCYCLE
+
 WEIGHTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights")
 DEMO_SEED = 4_242_424  # far from the training (seed * 100003 + i) and held-out (900000 + i) seeds
 MARKER = ".costformer-demo"  # in OUT: the demo wrote OUT's scene/, fused.ply and results.json
 OUTPUTS = ("scene", "fused.ply", "motorcycle", "motorcycle.png", "results.json")
-# the official PatchmatchNet (its DTU weights) on the motorcycle pair, shared/reference/mvs-facts.md
-OFFICIAL_MOTORCYCLE = {"within_1%_rel_%": 67.1, "within_2%_rel_%": 80.7, "within_5%_rel_%": 89.0, "median_rel_error_%": 0.61}
 _RESULT_KEYS = {"checkpoint", "device", "scene", "depth", "points", "fusion", "seconds"}
 
 
@@ -113,14 +113,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from .checkpoint import load_checkpoint, load_model
-    from .data import MVSSceneDataset
     from .data.io import progress, write_text
     from .data.synthetic import write_scene
-    from .eval.evaluate import evaluate_depths
-    from .eval.fusion import FusionParams, fuse_scene
-    from .eval.infer import infer_scene
-    from .eval.metrics import dtu_metrics, fscore
-    from .eval.ply import read_points
+    from .eval.score import score_scene
 
     from .devices import parse_device
 
@@ -138,7 +133,6 @@ def run(args) -> int:
 
         data_dir()  # scikit-image and its files are there, before OUT is touched
     scene = os.path.join(args.out, "scene")
-    times = {}
     deleted = prepare_out(args.out)
     if deleted:
         print(f"deleted the previous demo's {', '.join(deleted)} in {args.out}")
@@ -148,31 +142,17 @@ def run(args) -> int:
     t = time.time()
     info = write_scene(scene, seed=args.seed, num_views=args.views, width=args.width, height=args.height, kind=args.kind,
                        rig=args.rig)
-    times["render"] = time.time() - t
-    print(f"rendered {args.views} views ({args.kind}, {args.rig} rig) {args.width}x{args.height} in {times['render']:.1f} s "
+    render_s = time.time() - t
+    print(f"rendered {args.views} views ({args.kind}, {args.rig} rig) {args.width}x{args.height} in {render_s:.1f} s "
           f"-> {scene}")
 
-    t = time.time()
-    ds = MVSSceneDataset(scene, convention="mvsnet", num_views=args.num_views, load_depth=False)
-    infer_scene(model, ds, scene, device, progress=lambda it: progress(it, desc="infer", unit="view"), seed=args.seed_infer)
-    times["infer"] = time.time() - t
-    print(f"inferred {len(ds)} depth maps with {os.path.relpath(ckpt)} on {device} in {times['infer']:.1f} s")
-
-    t = time.time()
     ply = os.path.join(args.out, "fused.ply")
-    fused = fuse_scene(scene, os.path.join(scene, "depth"), ply, FusionParams.preset("dtu"),
-                       confidence_dir=os.path.join(scene, "confidence"), device=device)
-    times["fuse"] = time.time() - t
+    scored = score_scene(model, scene, device, num_views=args.num_views, seed=args.seed_infer, tau=args.tau, ply=ply,
+                         progress=lambda it: progress(it, desc="infer", unit="view"))
+    times = {"render": render_s, **scored["seconds"]}
+    depth, pts, fused = scored["depth"], scored["points"], scored["fusion"]
+    print(f"inferred {fused['views']} depth maps with {os.path.relpath(ckpt)} on {device} in {times['infer']:.1f} s")
     print(f"fused {fused['points']} points in {times['fuse']:.1f} s -> {ply}")
-
-    t = time.time()
-    depth = evaluate_depths(os.path.join(scene, "depth"), os.path.join(scene, "depths"), os.path.join(scene, "masks"),
-                            os.path.join(scene, "cams"))
-    points, _ = read_points(ply)
-    gt, _ = read_points(os.path.join(scene, "gt_points.ply"))
-    pts = {"dtu": dtu_metrics(points, gt) if len(points) else {},
-           "fscore": [fscore(points, gt, tau) for tau in args.tau] if len(points) else []}
-    times["evaluate"] = time.time() - t
 
     print("\ndepth maps vs ground truth (mm; EPE / e1 / e3 in depth intervals)")
     for k in ("abs_error", "rmse", "within_1_%", "within_2_%", "within_4_%", "epe", "e1_%", "e3_%"):
@@ -191,28 +171,14 @@ def run(args) -> int:
     return 0
 
 
-def _jsonable(x):
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return str(x)
-
-
 def run_real(args, model, ckpt: str, device: str) -> int:
     """``--real``: the motorcycle pair through infer and evaluate, its figures and ``motorcycle.png`` (module doc)."""
-    from .data import MVSSceneDataset
     from .data.io import write_text
-    from .data.motorcycle import write_motorcycle_scene
-    from .eval.evaluate import evaluate_depths
-    from .eval.infer import infer_scene
+    from .eval.score import score_motorcycle
 
-    t = time.time()
-    scene = write_motorcycle_scene(os.path.join(args.out, "motorcycle"))
-    ds = MVSSceneDataset(scene, convention="mvsnet", num_views=2, load_depth=False, multiple=1)
-    infer_scene(model, ds, scene, device, seed=args.seed_infer)
-    seconds = time.time() - t
-    depth = evaluate_depths(os.path.join(scene, "depth"), os.path.join(scene, "depths"), os.path.join(scene, "masks"))
+    scene = os.path.join(args.out, "motorcycle")
+    depth = score_motorcycle(model, scene, device, seed=args.seed_infer)
+    seconds = depth.pop("seconds")
     png = os.path.join(args.out, "motorcycle.png")
     write_real_panel(scene, png, depth)
     print(f"the Middlebury motorcycle pair (741x500, 2 views) with {os.path.relpath(ckpt)} on {device} in {seconds:.1f} s")
@@ -224,6 +190,14 @@ def run_real(args, model, ckpt: str, device: str) -> int:
               "official_patchmatchnet": OFFICIAL_MOTORCYCLE, "seconds": {"infer": seconds}}
     write_text(os.path.join(args.out, "results.json"), json.dumps(result, indent=1, default=_jsonable) + "\n")
     return 0
+
+
+def _jsonable(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return str(x)
 
 
 def write_real_panel(scene: str, path: str, figures: dict, max_error: float = 0.05) -> None:

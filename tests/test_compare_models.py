@@ -1,8 +1,11 @@
-"""benchmarks/compare_models.py end to end at a tiny size: train, evaluate, controls, export."""
+"""benchmarks/compare_models.py end to end at a tiny size: train, evaluate, controls, export; fine-tuning from
+published weights in time-limited pieces beside the weights as they are."""
 import json
 import os
 import subprocess
 import sys
+
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -13,14 +16,17 @@ def test_compare_models_reports_the_controls(tmp_path):
     cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "compare_models.py"), "--out", str(tmp_path / "runs"),
            "--models", "patchmatchnet", "--seeds", "0", "--steps", "2", "--width", "32", "--height", "32",
            "--batch-size", "1", "--train-scenes", "2", "--eval-scenes", "2", "--eval-views", "3", "--workers", "0",
-           "--export", str(tmp_path / "weights"), "--results", str(tmp_path / "results")]
+           "--no-motorcycle", "--export", str(tmp_path / "weights"), "--results", str(tmp_path / "results")]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     (path,) = (tmp_path / "results").iterdir()
     record = json.loads(path.read_text())
     metrics = record["per_seed"]["patchmatchnet"]["0"]
     assert {"all", "mixed", "repetitive", "swapped_sources", "fixed_rig", "64x64"} <= set(metrics)
-    for m in metrics.values():
+    for name, m in metrics.items():
+        if name == "points":  # the fused clouds of the main held-out scenes
+            assert set(m) >= {"accuracy", "completeness", "overall", "f_score_1mm_%", "empty_clouds"}
+            continue
         assert m["pixels"] > 0 and 0 <= m["within_2_%"] <= 100
     assert metrics["swapped_sources"]["pixels"] == metrics["all"]["pixels"]
     assert record["settings"]["rig"] == "random"
@@ -48,3 +54,45 @@ def test_compare_models_reports_the_controls(tmp_path):
     (path,) = (tmp_path / "given").iterdir()
     given = json.loads(path.read_text())["per_seed"]["patchmatchnet"]["0"]
     assert given["all"] == metrics["all"]  # the exported weights are the trained run's
+
+
+def test_compare_models_fine_tunes_in_pieces_beside_a_baseline(tmp_path):
+    """From published weights (--init), in time-limited calls: the first call stops short and evaluates
+    nothing, the same command finishes the run; the run and the weights as they are (--baselines)
+    are scored on the held-out clouds and the real motorcycle pair."""
+    pytest.importorskip("skimage")
+    weights = os.path.join(ROOT, "costformer", "weights", "patchmatchnet.pt")
+    cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "compare_models.py"), "--out", str(tmp_path / "runs"),
+           "--models", "costformer-patchmatchnet", "--seeds", "0", "--steps", "3", "--width", "64", "--height", "64",
+           "--batch-size", "1", "--train-scenes", "2", "--eval-scenes", "1", "--eval-views", "3", "--workers", "0",
+           "--no-controls", "--init", weights, "--baselines", f"official-patchmatchnet={weights}",
+           "--results", str(tmp_path / "results")]
+    r = subprocess.run(cmd + ["--time-limit", "0.5"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "not evaluated: 1 of 1 runs are short of 3 steps" in r.stdout and not (tmp_path / "results").exists()
+    log = (tmp_path / "runs" / "costformer-patchmatchnet_seed0.log").read_text()
+    assert "initialised 242 of" in log and "from " + weights in log
+
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    (path,) = (tmp_path / "results").iterdir()
+    record = json.loads(path.read_text())
+    run, base = record["per_seed"]["costformer-patchmatchnet"]["0"], record["per_seed"]["official-patchmatchnet"]["0"]
+    for scored in (run, base):
+        assert 0 < scored["motorcycle"]["within_1%_rel_%"] <= scored["motorcycle"]["within_5%_rel_%"] <= 100
+        assert scored["points"]["empty_clouds"] == 0 and scored["points"]["overall"] > 0
+    # the published weights as they are give the official PatchmatchNet's figure on the pair (67.1 %)
+    assert abs(base["motorcycle"]["within_1%_rel_%"] - 67.1) < 0.5
+    assert record["summary"]["official-patchmatchnet"]["motorcycle"]["within_1%_rel_%"]["std"] == 0
+
+
+def test_export_ships_the_best_seed_only_where_it_beats_the_baselines():
+    from conftest import benchmark_module
+
+    compare = benchmark_module("compare_models")
+    moto = lambda x: {"motorcycle": {"within_1%_rel_%": x}}  # noqa: E731
+    results = {"cf": {0: moto(60.0), 1: moto(70.0)}, "official": {0: moto(67.1)}}
+    assert compare.export_choice("cf", [0, 1], results, {"official": "w.pt"})[0] == 1
+    seed, why = compare.export_choice("cf", [0, 1], {**results, "official": {0: moto(71.0)}}, {"official": "w.pt"})
+    assert seed is None and "not exported" in why and "71.0" in why
+    assert compare.export_choice("cf", [0, 1], {"cf": {0: {}, 1: {}}}, {})[0] == 0  # the pair not scored: seed 0
