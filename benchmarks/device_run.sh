@@ -16,6 +16,14 @@
 #                                           # continues .carry/train-run for at most 480 s (--resume --time-limit), says how
 #                                           # far the run is; last.pt, metrics.jsonl and tensorboard.tar come back in $OUT
 #                                           # (put them into .carry/train-run before the next piece's call)
+#   bash benchmarks/device_run.sh experiment ARGS...  # one piece of benchmarks/compare_models.py ARGS (give --time-limit,
+#                                           # e.g. --models patchmatchnet costformer-patchmatchnet --seeds 0 1 --init
+#                                           # costformer/weights/patchmatchnet.pt --baselines official-patchmatchnet=costformer/
+#                                           # weights/patchmatchnet.pt --width 640 --height 512 --views 5 --steps 4000
+#                                           # --augment --cuda-graphs --time-limit 420): continues the runs in
+#                                           # .carry/experiment; each run comes back as <run>.tar in $OUT (put them into
+#                                           # .carry/experiment before the next piece's call), and the results JSON once
+#                                           # every run is done
 #   bash benchmarks/device_run.sh tests     # every GPU test (pytest -m gpu), in three processes at once
 #   bash benchmarks/device_run.sh e2e       # bench_e2e: all six models' inference (fp32, bf16, graphs) and the
 #                                           # training step of PatchmatchNet and CostFormer-PatchmatchNet
@@ -84,6 +92,20 @@ case "$part" in
     python -c "import json,sys; r=[json.loads(l) for l in open(sys.argv[1])]; print('the run is at step', r[-1]['step'])" \
       "$run_dir/metrics.jsonl" 2>/dev/null || echo "no step logged yet"
     ;;
+  experiment)
+    shift
+    run_dir=.carry/experiment
+    mkdir -p "$run_dir"
+    for t in "$run_dir"/*.tar; do [ -f "$t" ] && tar -xf "$t" -C "$run_dir" && rm "$t"; done
+    step 570 python benchmarks/compare_models.py --out "$run_dir" --results "$OUT" "$@" 2>&1 \
+      | tee "$OUT/experiment.log" | grep -v -i warn | tail -40
+    for d in "$run_dir"/*_seed*/; do
+      [ -d "$d" ] || continue; name=$(basename "$d")
+      tar -cf "$OUT/$name.tar" -C "$run_dir" "$name" $( [ -f "$run_dir/$name.log" ] && echo "$name.log" )
+      python -c "import json,sys; r=[json.loads(l) for l in open(sys.argv[1])]; print(sys.argv[2], 'at step', r[-1]['step'])" \
+        "$d/metrics.jsonl" "$name" 2>/dev/null
+    done
+    ;;
   tests)
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_window_attention_triton.py > "$OUT/tests_attention.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py tests/test_correlation_fused.py \
@@ -137,5 +159,5 @@ case "$part" in
       done
     done
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, train-step, train-six, tests, e2e, e2e-inference, kernels, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-six, tests, e2e, e2e-inference, kernels, profile)"; exit 2 ;;
 esac
