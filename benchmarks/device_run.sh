@@ -54,7 +54,7 @@ step() {  # step LIMIT CMD...: CMD under a time limit of LIMIT seconds
   local limit=$1; shift
   echo "=== $* (limit ${limit}s)"; local t0=$SECONDS; timeout "$limit" "$@"; echo "=== rc=$? in $((SECONDS - t0))s"; }
 capture_errors() {  # capture_errors JSON: why a training row's CUDA-graph capture failed, where one did
-  python -c "import json,sys; [print(r['model'], v, x['capture_error'][:600]) for r in json.load(open(sys.argv[1]))['train_step'] for v, x in r['variants'].items() if 'capture_error' in x]" "$1" 2>/dev/null; }
+  python -c "import json,sys; [print(r['model'], v, x['capture_error'][:2500]) for r in json.load(open(sys.argv[1]))['train_step'] for v, x in r['variants'].items() if 'capture_error' in x]" "$1" 2>/dev/null; }
 card=$(python -c "import torch; print(torch.cuda.get_device_name(0).replace(' ', '_'))")
 case "$part" in
   drop-in)

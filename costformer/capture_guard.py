@@ -6,10 +6,16 @@ raises before the generators are released, and every later random op of the proc
 the eager fallback it is meant to leave. :func:`capture_guard` keeps a clean copy of each
 generator's state before the capture and, if the capture raises, swaps it back in (with the
 seed and offset of before), then lets the error go on to the caller's fallback.
+
+A failed capture's error is often not the first one: ``capture_end`` raises "operation failed due
+to a previous error during capture" while the capture's own error goes up.
+:func:`exception_chain` / :func:`describe_failure` put the first cause first, for the warning and
+the record of what failed.
 """
 from __future__ import annotations
 
 import contextlib
+import traceback
 
 import torch
 
@@ -29,3 +35,19 @@ def capture_guard():
             except RuntimeError:  # (a generator that cannot be reset: leave it, the error says what failed)
                 pass
         raise
+
+
+def exception_chain(e: BaseException) -> list:
+    """``e`` and the exceptions it was raised while handling, first cause first (at most 8): a
+    capture's own error comes before the one ``capture_end`` raises on the way up ("operation
+    failed due to a previous error during capture")."""
+    chain = [e]
+    while (chain[-1].__cause__ or chain[-1].__context__) is not None and len(chain) < 8:
+        chain.append(chain[-1].__cause__ or chain[-1].__context__)
+    return chain[::-1]
+
+
+def describe_failure(e: BaseException, frames: int = 6) -> str:
+    """:func:`exception_chain` of ``e``, each exception with the last ``frames`` frames of its traceback."""
+    return "\n-- then, while it went up --\n".join(
+        f"{x!r:.400}\n" + "".join(traceback.format_tb(x.__traceback__)[-frames:]) for x in exception_chain(e))

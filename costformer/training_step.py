@@ -42,13 +42,12 @@ from __future__ import annotations
 
 import gc
 import os
-import traceback
 import warnings
 from typing import Callable, Optional
 
 import torch
 
-from .capture_guard import capture_guard
+from .capture_guard import capture_guard, describe_failure, exception_chain
 
 MAX_RECAPTURES = 3  # batch shapes changed this many times: graphs off for the rest of the run
 
@@ -209,8 +208,8 @@ class TrainingStep:
             torch.set_rng_state(rng[0])  # the replays draw from where the op-by-op step would
             torch.cuda.set_rng_state(rng[1])
         except Exception as e:  # noqa: BLE001 - any capture failure: op by op from here on, said once
-            message = f"{e!r:.300}"
-            self.capture_error = message + "\n" + "".join(traceback.format_tb(e.__traceback__)[-6:])
+            self.capture_error = describe_failure(e)
+            message = f"{exception_chain(e)[0]!r:.300}"
             graph = None
             with torch.no_grad():
                 for b, saved in buffers:

@@ -7,6 +7,7 @@ import torch
 
 from costformer import build_model
 from costformer.testing import toy_training_batch, training_step
+from costformer.capture_guard import describe_failure, exception_chain
 from costformer.training_step import TrainingStep, graphs_possible, set_capturable
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
@@ -53,6 +54,23 @@ def test_graphs_need_a_capturable_optimiser_and_a_cuda_device_with_one_process(m
     assert not graphs_possible(torch.device("cuda", 0), 2)
     monkeypatch.setenv("COSTFORMER_CUDA_GRAPHS", "0")
     assert not graphs_possible(torch.device("cuda", 0), 1)
+
+
+def test_a_failed_capture_is_told_by_its_first_error():
+    """capture_end raises its own error while the capture's goes up: the record starts with the first."""
+    def capture():
+        try:
+            raise RuntimeError("operation not permitted when stream is capturing")
+        finally:
+            raise RuntimeError("operation failed due to a previous error during capture")
+
+    with pytest.raises(RuntimeError) as info:
+        capture()
+    first, then = exception_chain(info.value)
+    assert "not permitted" in str(first) and "previous error" in str(then)
+    text = describe_failure(info.value)
+    assert text.index("not permitted") < text.index("then, while it went up") < text.index("previous error")
+    assert "in capture" in text  # each with its frames
 
 
 def test_set_capturable_moves_the_step_counters():

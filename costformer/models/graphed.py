@@ -28,7 +28,7 @@ from typing import Any, Callable
 
 import torch
 
-from ..capture_guard import capture_guard
+from ..capture_guard import capture_guard, exception_chain
 
 
 def _key(args) -> tuple:
@@ -105,7 +105,7 @@ class GraphedInference:
             with capture_guard(), torch.cuda.graph(graph, capture_error_mode="thread_local"):  # (a loader's pinning thread may run)
                 static_out = self.fn(*static_in)
         except Exception as e:  # noqa: BLE001 - any capture failure: eager calls for this key, said once
-            message = f"{e!r:.200}"
+            message = f"{exception_chain(e)[0]!r:.200}"
             graph = static_out = static_in = None  # the failed capture's pool goes with its last tensor
             gc.collect()
             torch.cuda.synchronize()
