@@ -84,18 +84,12 @@ def held_out_scenes(root: str, count: int, views: int, width: int, height: int, 
 
 
 @torch.no_grad()
-def evaluate(ckpt: str, scene_sets: dict, views: int, device) -> dict:
-    """Depth metrics of a checkpoint, pooled over the pixels of every view: per scene kind and
+def evaluate_model(model: torch.nn.Module, scene_sets: dict, views: int, device) -> dict:
+    """Depth metrics of ``model``, pooled over the pixels of every view: per scene kind and
     overall on the main held-out set (``scene_sets["main"]``), overall on every other set, and the
     control ``swapped_sources``: the main set with each sample's source images taken from the next
     held-out scene (cameras kept). A network that matches across views must fail the control; one
     that has learnt depth from image content and position alone keeps its score."""
-    return evaluate_model(load_model(ckpt, map_location="cpu").to(device), scene_sets, views, device)
-
-
-@torch.no_grad()
-def evaluate_model(model: torch.nn.Module, scene_sets: dict, views: int, device) -> dict:
-    """:func:`evaluate` of a model already built (e.g. one with a plug-in removed)."""
     model.eval()
     acc = {}
 
@@ -141,10 +135,10 @@ def score_points(model: torch.nn.Module, scenes: list, maps_root: str, views: in
 
 
 def score_checkpoint(ckpt: str, scene_sets: dict, args, eval_dir: str, device) -> dict:
-    """Every figure of one checkpoint: the depth metrics per scene set (:func:`evaluate`), ``points``
+    """Every figure of one checkpoint: the depth metrics per scene set (:func:`evaluate_model`), ``points``
     on the main held-out scenes and ``motorcycle`` (the real pair), unless switched off."""
-    result = evaluate(ckpt, scene_sets, args.eval_views, device)
     model = load_model(ckpt, map_location="cpu")
+    result = evaluate_model(model.to(device), scene_sets, args.eval_views, device)
     if not args.no_points:
         result["points"] = score_points(model, scene_sets["main"], os.path.join(eval_dir, "points"), args.eval_views, device)
     if not args.no_motorcycle:
@@ -333,6 +327,9 @@ def main() -> int:
         runs = {(load_checkpoint(c)["model_name"], i): c for i, c in enumerate(args.checkpoints)}
         args.models, args.seeds, args.skip_train, args.export = sorted({m for m, _ in runs}), sorted({i for _, i in runs}), True, ""
 
+    unknown = sorted(set(args.export_models) - set(args.models))
+    if args.export and unknown:
+        raise SystemExit(f"--export-models {' '.join(unknown)}: not among the trained --models ({' '.join(args.models)})")
     timings = {}
     if not args.skip_train:
         # Render every seed's training scenes once, before the runs start side by side.
@@ -367,7 +364,8 @@ def main() -> int:
                                                      if trains[key] else _stored_seconds(run_dir))
             time.sleep(1)
         print("training wall times (s):", json.dumps(timings), flush=True)
-        short = {f"{m}_seed{s}": _checkpoint_step(ckpt) for (m, s), ckpt in runs.items() if _checkpoint_step(ckpt) < args.steps}
+        at = {f"{m}_seed{s}": _checkpoint_step(ckpt) for (m, s), ckpt in runs.items()}
+        short = {k: v for k, v in at.items() if v < args.steps}
         if short:  # a time-limited call: continued by the same command, evaluated once every run is done
             print(f"not evaluated: {len(short)} of {len(runs)} runs are short of {args.steps} steps ("
                   + ", ".join(f"{k} at {v}" for k, v in short.items()) + "); the same command continues them", flush=True)
