@@ -392,6 +392,7 @@ def bench_train_step(name, args, log) -> dict:
             _sync()
             rec["first_call_s"] = time.time() - t0
             rec["loss_finite"] = bool(torch.isfinite(loss))
+            del loss  # (its autograd graph is not the next steps' to carry)
             rec.update(peak_memory(step))
             rec.update(time_cuda(step, args.train_reps, 2))
             rec["graphed"] = stepper.graphed

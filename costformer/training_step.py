@@ -13,9 +13,10 @@ Decided here:
     stops the run with the weights of the step before.
   * **When.** The first step of a run (and of a resumed piece) runs op by op: it compiles the
     Triton kernels, lets cuDNN choose and fills the ops' caches, none of which may happen in a
-    capture. The second step captures both graphs, then replays them. A warm-up forward and
-    backward on a side stream comes before the capture, which records on that same stream (cuDNN's
-    and cuBLAS's workspaces are kept per stream: the capture finds them made); the batch-norm
+    capture. The second step captures both graphs, then replays them. The op-by-op steps, a
+    warm-up forward and backward, and the capture all run on one side stream (cuDNN's and cuBLAS's
+    workspaces are kept per stream, and so are autograd's gradient accumulators: the capture finds
+    them made on its own stream, whatever the caller still holds of the step before); the batch-norm
     statistics and the random generators the warm-up moved are put back, so capturing changes
     nothing the run would compute. Errors are the capturing thread's own (``thread_local``: a data
     loader's pinning thread may run meanwhile).
@@ -40,6 +41,7 @@ the seed-to-seed spread.
 """
 from __future__ import annotations
 
+import contextlib
 import gc
 import os
 import warnings
@@ -98,6 +100,7 @@ class TrainingStep:
         self._graph = None  # (key, grads graph, static batch, outputs, loss, terms, grad norm)
         self._update_graph = None  # (learning rates, graph)
         self._last_replayed = False
+        self._stream: Optional[torch.cuda.Stream] = None  # the captures' stream, the op-by-op steps' too
 
     @property
     def graphed(self) -> bool:
@@ -166,10 +169,33 @@ class TrainingStep:
         return torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.max_norm)
 
     def _eager(self, batch):
-        outputs, loss, terms = self.forward_loss(batch)
-        self.check_loss(loss, terms)
-        self.opt.zero_grad(set_to_none=True)
-        return outputs, loss, terms, self._backward(loss)
+        with self._on_capture_stream(batch):
+            outputs, loss, terms = self.forward_loss(batch)
+            self.check_loss(loss, terms)
+            self.opt.zero_grad(set_to_none=True)
+            return outputs, loss, terms, self._backward(loss)
+
+    @contextlib.contextmanager
+    def _on_capture_stream(self, batch: dict):
+        """With ``cuda_graphs`` (CUDA tensors), the op-by-op steps run on the stream the graphs
+        are captured on; the caller's stream waits for them. Autograd keeps a parameter's gradient
+        accumulator, and the stream it was made on, while any graph through the parameter is alive
+        (a caller holding the last step's loss): made on the default stream, it makes the capture's
+        backward wait on that legacy stream, which no capture may record ("operation would make the
+        legacy stream depend on a capturing blocking stream"; an H200 at 640x512, batch 4)."""
+        on_cuda = any(isinstance(v, torch.Tensor) and v.is_cuda for v in batch.values())
+        if not (on_cuda and (self.cuda_graphs or self._stream is not None)):
+            yield
+            return
+        if self._stream is None:
+            self._stream = torch.cuda.Stream()
+        caller = torch.cuda.current_stream()
+        self._stream.wait_stream(caller)
+        try:
+            with torch.cuda.stream(self._stream):
+                yield
+        finally:
+            caller.wait_stream(self._stream)
 
     # ------------------------------------------------------------------ graphs
     def _drop(self, why: str) -> None:
@@ -185,7 +211,9 @@ class TrainingStep:
         rng = (torch.get_rng_state(), torch.cuda.get_rng_state())
         try:
             self.opt.zero_grad(set_to_none=True)
-            side = torch.cuda.Stream()
+            if self._stream is None:
+                self._stream = torch.cuda.Stream()
+            side = self._stream
             side.wait_stream(torch.cuda.current_stream())
             with torch.cuda.stream(side):
                 _, loss, _ = self.forward_loss(static)

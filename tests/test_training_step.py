@@ -210,6 +210,22 @@ def test_a_batch_of_other_shapes_is_recaptured():
     assert any(not torch.equal(p, q) for p, q in zip(model.parameters(), ref.parameters()))
 
 
+@cuda
+@pytest.mark.gpu
+@pytest.mark.parametrize("name", ["patchmatchnet", "costformer-patchmatchnet"])
+def test_a_caller_holding_the_last_steps_loss_still_gets_graphs(name):
+    """bench_e2e held the first step's loss, and with it that step's autograd graph, while the second
+    step captured: PatchmatchNet's capture failed on an H200 at 640x512 ("operation would make the
+    legacy stream depend on a capturing blocking stream"). Every step on the capture's stream
+    makes the held graph harmless."""
+    model = _model(name, "cuda")
+    batch = toy_training_batch(2, 3, 128, 160, "cuda")
+    stepper, step = training_step(model, batch, cuda_graphs=True)
+    held = [step() for _ in range(3)]  # every loss kept, the first with its graph
+    torch.cuda.synchronize()
+    assert stepper.capture_error is None and stepper.graphed and all(torch.isfinite(x) for x in held)
+
+
 def test_capture_guard_swaps_clean_generator_states_back_only_on_failure(monkeypatch):
     """CPU stand-ins for the CUDA generators: a failing capture gets each generator's clean state
     (and its seed and offset) back; a capture that works leaves them alone."""
