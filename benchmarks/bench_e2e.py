@@ -452,8 +452,9 @@ def summarise(doc) -> dict:
                 s[f"percent_of_costformer_pmn_memory/{m}/{v}"] = 100 * get(m, v, "peak_MiB") / get(cf, v, "peak_MiB")
     train = {r["model"]: r["variants"] for r in doc.get("train_step", [])}
 
-    def step_ms(model, variant):
-        return train.get(model, {}).get(variant, {}).get("median_ms")
+    def step_ms(model, variant):  # None where a graphed variant ran op by op (its capture failed)
+        rec = train.get(model, {}).get(variant, {})
+        return None if "graph" in variant and not rec.get("graphed") else rec.get("median_ms")
 
     for m, variants in train.items():  # the training goals: CostFormer over its backbone, bf16 over fp32
         for v in variants:

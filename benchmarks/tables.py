@@ -97,7 +97,8 @@ def e2e(doc) -> str:
     s = doc["settings"]
     columns = list(dict.fromkeys(v for r in doc["inference"] for v in r["variants"]))  # every model's, in order
     lines = [f"End to end on {doc['card']}: inference {s['width']}x{s['height']}, {s['views']} views; ms (median) / peak MiB",
-             "", "| model | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+             "", "| model | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)] if columns else \
+        [f"End to end on {doc['card']}"]
     for r in doc["inference"]:
         cells = []
         for v in columns:
@@ -113,8 +114,9 @@ def e2e(doc) -> str:
             cells = []
             for v in columns:
                 x = r["variants"].get(v)
-                cells.append("–" if x is None else f"{x['median_ms']:.1f} / {x['peak_MiB']:.0f}" if "median_ms" in x
-                             else "err")
+                cells.append("–" if x is None else f"{x['median_ms']:.1f} / {x['peak_MiB']:.0f}"
+                             + (" (capture failed: op by op)" if "graph" in v and not x.get("graphed") else "")
+                             if "median_ms" in x else "err")
             setting = f"{r.get('batch', s.get('train_batch'))}, {r.get('views', s.get('views'))}"
             lines.append(f"| {r['model']} | {setting} | " + " | ".join(cells) + " |")
     lines += ["", "| ratio | value |", "|---|---|"] + [f"| {k} | {v:.3f} |" for k, v in doc.get("summary", {}).items()]
