@@ -93,6 +93,16 @@ def correlation(doc) -> str:
     return "\n".join(lines)
 
 
+def _train_cell(variant: str, x) -> str:
+    """A training row's cell: ms / peak MiB, marked where a graphed variant's capture failed."""
+    if x is None:
+        return "–"
+    if "median_ms" not in x:
+        return "err"
+    failed = " (capture failed: op by op)" if "graph" in variant and not x.get("graphed") else ""
+    return f"{x['median_ms']:.1f} / {x['peak_MiB']:.0f}{failed}"
+
+
 def e2e(doc) -> str:
     s = doc["settings"]
     columns = list(dict.fromkeys(v for r in doc["inference"] for v in r["variants"]))  # every model's, in order
@@ -111,12 +121,7 @@ def e2e(doc) -> str:
         lines += ["", f"Training step {s['train_width']}x{s['train_height']}: ms / peak MiB", "",
                   "| model | batch, views | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
         for r in doc["train_step"]:
-            cells = []
-            for v in columns:
-                x = r["variants"].get(v)
-                cells.append("–" if x is None else f"{x['median_ms']:.1f} / {x['peak_MiB']:.0f}"
-                             + (" (capture failed: op by op)" if "graph" in v and not x.get("graphed") else "")
-                             if "median_ms" in x else "err")
+            cells = [_train_cell(v, r["variants"].get(v)) for v in columns]
             setting = f"{r.get('batch', s.get('train_batch'))}, {r.get('views', s.get('views'))}"
             lines.append(f"| {r['model']} | {setting} | " + " | ".join(cells) + " |")
     lines += ["", "| ratio | value |", "|---|---|"] + [f"| {k} | {v:.3f} |" for k, v in doc.get("summary", {}).items()]

@@ -36,3 +36,14 @@ def test_a_block_is_rewritten_from_its_file_and_a_stale_one_is_found(tmp_path):
     assert tables.main(["--readme", str(md), "--check"]) == 0
     with pytest.raises(ValueError):
         tables.table({"unknown": 1})
+
+
+def test_a_graphed_training_row_whose_capture_failed_is_marked():
+    from conftest import benchmark_module
+
+    tables = benchmark_module("tables")
+    ok = {"median_ms": 214.6, "peak_MiB": 9226.0, "graphed": True}
+    assert tables._train_cell("fused+graph", ok) == "214.6 / 9226"
+    assert tables._train_cell("fused+graph", {**ok, "graphed": False}).endswith("(capture failed: op by op)")
+    assert tables._train_cell("fused", {**ok, "graphed": False}) == "214.6 / 9226"
+    assert tables._train_cell("fused", None) == "–" and tables._train_cell("fused", {"error": "x"}) == "err"
