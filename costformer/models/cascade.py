@@ -52,7 +52,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..ops import variance_cost
+from ..ops import batch_norm_relu, variance_cost
 from .layers import ConvBnReLU, ConvBnReLU3D
 from .patchmatchnet import check_inputs, projection_matrices
 
@@ -143,7 +143,7 @@ class DeconvBnReLU3D(nn.Module):
         self.bn = nn.BatchNorm3d(out_channels)
 
     def forward(self, x):
-        return F.relu(self.bn(self.conv(x)), inplace=True)
+        return batch_norm_relu(self.conv(x), self.bn)
 
 
 class CostRegNet(nn.Module):

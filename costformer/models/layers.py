@@ -1,8 +1,10 @@
-"""Small building blocks shared by the backbones: conv + batch-norm + ReLU in 2D and 3D."""
+"""Small building blocks shared by the backbones: conv + batch-norm + ReLU in 2D and 3D (the last two
+one op, :func:`costformer.ops.batch_norm_relu`)."""
 from __future__ import annotations
 
 import torch.nn as nn
-import torch.nn.functional as F
+
+from ..ops import batch_norm_relu
 
 
 class ConvBnReLU(nn.Module):
@@ -14,7 +16,7 @@ class ConvBnReLU(nn.Module):
         self.bn = nn.BatchNorm2d(out_channels)
 
     def forward(self, x):
-        return F.relu(self.bn(self.conv(x)), inplace=True)
+        return batch_norm_relu(self.conv(x), self.bn)
 
 
 class ConvBnReLU3D(nn.Module):
@@ -26,4 +28,4 @@ class ConvBnReLU3D(nn.Module):
         self.bn = nn.BatchNorm3d(out_channels)
 
     def forward(self, x):
-        return F.relu(self.bn(self.conv(x)), inplace=True)
+        return batch_norm_relu(self.conv(x), self.bn)

@@ -48,7 +48,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..backend import resolve
-from ..ops import adaptive_aggregation, group_correlation, neighbour_correlation, pointwise_net_params, view_weighted_correlation
+from ..ops import adaptive_aggregation, batch_norm_relu, group_correlation, neighbour_correlation, pointwise_net_params, view_weighted_correlation
 from ..ops.correlation import VIEW_WEIGHT_EPS
 from .layers import ConvBnReLU, ConvBnReLU3D
 from .loss import patchmatchnet_loss
@@ -164,7 +164,7 @@ class Refinement(nn.Module):
         lo = depth_min.view(-1, 1, 1, 1)
         span = (depth_max - depth_min).view(-1, 1, 1, 1)
         normed = (depth - lo) / span
-        up = F.relu(self.bn(self.deconv(self.conv2(self.conv1(normed)))), inplace=True)
+        up = batch_norm_relu(self.deconv(self.conv2(self.conv1(normed))), self.bn)
         res = self.res(self.conv3(torch.cat((up, self.conv0(image)), 1)))
         return (F.interpolate(normed, scale_factor=2.0, mode="nearest") + res) * span + lo
 

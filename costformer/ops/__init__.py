@@ -17,8 +17,11 @@
 * :func:`neighbour_correlation` — group correlation of PatchmatchNet's evaluation neighbours with the
   centre pixel (the feature-weight net's input, PatchmatchNet §3.3), fused without the sampled
   [B, C, K, H, W] neighbours
+* :func:`batch_norm_relu` — a conv block's training-mode BatchNorm and ReLU, spread over the whole
+  tensor whatever its channel count
 """
 from .adaptive_aggregation import adaptive_aggregation, adaptive_aggregation_reference
+from .batch_norm import batch_norm_relu, batch_norm_relu_reference
 from .correlation import (
     group_correlation,
     group_correlation_reference,
@@ -86,4 +89,6 @@ __all__ = [
     "adaptive_aggregation_reference",
     "neighbour_correlation",
     "neighbour_correlation_reference",
+    "batch_norm_relu",
+    "batch_norm_relu_reference",
 ]
