@@ -10,7 +10,8 @@ spread a channel over one block, so a layer of few channels and many pixels (Pat
 multiprocessors. Here every program takes BLOCK elements of one (n, c) row, so the grid covers the
 tensor whatever C is:
 
-forward   ``stats_partial``  each program's count, mean and M2 = Σ(x − mean)² of its block
+forward   ``stats_partial``  each program's mean and M2 = Σ(x − mean)² of its block (summed about
+                             the block's first value, so a mean far from zero keeps its digits)
           ``stats_final``    one program per channel merges them (Chan's pairwise formula, two passes
                              over the partials: no E[x²] − E[x]² cancellation) into mean, invstd and
                              the unbiased variance the running estimate takes
@@ -45,10 +46,13 @@ def stats_partial_kernel(x_ptr, mean_ptr, m2_ptr, S, C, P, BLOCK: tl.constexpr):
     offs = sb * BLOCK + tl.arange(0, BLOCK)
     valid = offs < S
     row = x_ptr + (n.to(tl.int64) * C + c) * S
+    pivot = tl.load(row + sb * BLOCK).to(tl.float32)  # the block's first value: sums of x − pivot stay small
     x = tl.load(row + offs, mask=valid, other=0.0).to(tl.float32)
     count = tl.minimum(S - sb * BLOCK, BLOCK).to(tl.float32)
-    mean = tl.sum(x, axis=0) / count
-    d = tl.where(valid, x - mean, 0.0)
+    shifted = tl.where(valid, x - pivot, 0.0)
+    mean_shift = tl.sum(shifted, axis=0) / count
+    mean = pivot + mean_shift
+    d = tl.where(valid, shifted - mean_shift, 0.0)
     p = n * tl.num_programs(0) + sb
     tl.store(mean_ptr + c * P + p, mean)
     tl.store(m2_ptr + c * P + p, tl.sum(d * d, axis=0))
@@ -69,17 +73,20 @@ def stats_final_kernel(mean_ptr, m2_ptr, out_mean_ptr, out_invstd_ptr, out_var_p
     c = tl.program_id(0)
     base = c * P
     total = (S * (P // SB)).to(tl.float32)
+    pivot = tl.load(mean_ptr + base)  # sums about the first partial's mean, as each block's about its first value
     acc = tl.zeros((FINAL_BLOCK,), dtype=tl.float32)
     for start in range(0, P, FINAL_BLOCK):
         i = start + tl.arange(0, FINAL_BLOCK)
         ok = i < P
-        acc += tl.load(mean_ptr + base + i, mask=ok, other=0.0) * _partial_counts(i, ok, S, SB, BLOCK)
-    mean = tl.sum(acc, axis=0) / total
+        d = tl.load(mean_ptr + base + i, mask=ok, other=0.0) - pivot
+        acc += d * _partial_counts(i, ok, S, SB, BLOCK)
+    shift = tl.sum(acc, axis=0) / total
+    mean = pivot + shift
     acc = tl.zeros((FINAL_BLOCK,), dtype=tl.float32)
     for start in range(0, P, FINAL_BLOCK):
         i = start + tl.arange(0, FINAL_BLOCK)
         ok = i < P
-        d = tl.load(mean_ptr + base + i, mask=ok, other=0.0) - mean
+        d = (tl.load(mean_ptr + base + i, mask=ok, other=0.0) - pivot) - shift
         acc += tl.load(m2_ptr + base + i, mask=ok, other=0.0) + _partial_counts(i, ok, S, SB, BLOCK) * d * d
     m2 = tl.sum(acc, axis=0)
     tl.store(out_mean_ptr + c, mean)
@@ -97,9 +104,8 @@ def forward_apply_kernel(x_ptr, y_ptr, mean_ptr, invstd_ptr, w_ptr, b_ptr, S, C,
     valid = offs < S
     start = (n.to(tl.int64) * C + c) * S
     scale = tl.load(invstd_ptr + c) * tl.load(w_ptr + c)
-    shift = tl.load(b_ptr + c) - tl.load(mean_ptr + c) * scale
     x = tl.load(x_ptr + start + offs, mask=valid, other=0.0).to(tl.float32)
-    y = tl.maximum(x * scale + shift, 0.0)
+    y = tl.maximum((x - tl.load(mean_ptr + c)) * scale + tl.load(b_ptr + c), 0.0)  # (not x·scale + shift: mean ≫ std)
     tl.store(y_ptr + start + offs, y.to(y_ptr.dtype.element_ty), mask=valid)
 
 
@@ -170,7 +176,8 @@ def _grid(x, block):
     return triton.cdiv(s, block), c, n
 
 
-def batch_norm_relu_forward(x, weight, bias, eps: float, block: int = BLOCK, num_warps: int = NUM_WARPS):
+def batch_norm_relu_forward(x, weight, bias, eps: float, block: int = BLOCK, num_warps: int = NUM_WARPS,
+                            final_block: int = FINAL_BLOCK):
     """x [N, C, S] contiguous (N·S > 1), weight, bias [C] float32 -> (y [N, C, S] in x's dtype,
     mean [C], invstd [C], unbiased var [C], all float32)."""
     n, c, s = x.shape
@@ -182,13 +189,14 @@ def batch_norm_relu_forward(x, weight, bias, eps: float, block: int = BLOCK, num
     mean = torch.empty(c, device=x.device, dtype=torch.float32)
     invstd, var = torch.empty_like(mean), torch.empty_like(mean)
     stats_final_kernel[(c,)](part_mean, part_m2, mean, invstd, var, s, p, grid[0], float(eps),
-                             BLOCK=block, FINAL_BLOCK=FINAL_BLOCK, num_warps=4)
+                             BLOCK=block, FINAL_BLOCK=final_block, num_warps=4)
     y = torch.empty_like(x)
     forward_apply_kernel[grid](x, y, mean, invstd, weight, bias, s, c, BLOCK=block, num_warps=num_warps)
     return y, mean, invstd, var
 
 
-def batch_norm_relu_backward(dy, x, weight, bias, mean, invstd, block: int = BLOCK, num_warps: int = NUM_WARPS):
+def batch_norm_relu_backward(dy, x, weight, bias, mean, invstd, block: int = BLOCK, num_warps: int = NUM_WARPS,
+                             final_block: int = FINAL_BLOCK):
     """dy, x [N, C, S] contiguous, weight, bias, mean, invstd [C] float32 -> (dx [N, C, S] in x's
     dtype, dweight [C], dbias [C] float32)."""
     n, c, s = x.shape
@@ -200,7 +208,7 @@ def batch_norm_relu_backward(dy, x, weight, bias, mean, invstd, block: int = BLO
                               num_warps=num_warps)
     dweight = torch.empty(c, device=x.device, dtype=torch.float32)
     dbias = torch.empty_like(dweight)
-    grad_final_kernel[(c,)](part_g, part_gx, dweight, dbias, p, FINAL_BLOCK=FINAL_BLOCK, num_warps=4)
+    grad_final_kernel[(c,)](part_g, part_gx, dweight, dbias, p, FINAL_BLOCK=final_block, num_warps=4)
     dx = torch.empty_like(x)
     backward_apply_kernel[grid](x, dy, dx, mean, invstd, weight, bias, dweight, dbias, s, c, 1.0 / (n * s),
                                 BLOCK=block, num_warps=num_warps)
