@@ -24,16 +24,16 @@
 #                                           # .carry/experiment; each run comes back as <run>.tar in $OUT (put them into
 #                                           # .carry/experiment before the next piece's call), and the results JSON once
 #                                           # every run is done
-#   bash benchmarks/device_run.sh tests     # every GPU test (pytest -m gpu), in three processes at once
+#   bash benchmarks/device_run.sh tests     # every GPU test (pytest -m gpu), in four processes at once
 #   bash benchmarks/device_run.sh e2e       # bench_e2e: all six models' inference (fp32, bf16, graphs) and the
 #                                           # training step of PatchmatchNet and CostFormer-PatchmatchNet
 #   bash benchmarks/device_run.sh kernels   # the window-attention and correlation benchmarks (peers, floors, errors)
 #   bash benchmarks/device_run.sh e2e-inference  # bench_e2e: all six models' inference (eager, fused, bf16, graphs)
 #                                           # beside the official module, no training rows
-#   bash benchmarks/device_run.sh train-step  # the training step replayed from CUDA graphs: bench_e2e's training rows
-#                                           # of PatchmatchNet and CostFormer-PatchmatchNet (fused, fused+graph, fp32 and
-#                                           # bf16; why a capture failed, if one did), its GPU tests (50 steps against op
-#                                           # by op, fp32 and bf16; a graphed run resumed) and the graphed step's profile
+#   bash benchmarks/device_run.sh train-step  # the training step: the conv blocks' BatchNorm + ReLU (GPU tests, then
+#                                           # bench_batch_norm against cuDNN, ATen and torch.compile), bench_e2e's training
+#                                           # rows of PatchmatchNet and CostFormer-PatchmatchNet (fused, fused+graph, fp32
+#                                           # and bf16; why a capture failed, if one did) and the graphed step's profile
 #   bash benchmarks/device_run.sh train-six  # bench_e2e's training rows of all six models, each at its backbone's own
 #                                           # batch and views at 640x512 (fused, fused+graph, fp32 and bf16), one table
 #   bash benchmarks/device_run.sh profile   # host time against GPU time, launches and top kernels of PatchmatchNet and
@@ -112,6 +112,8 @@ case "$part" in
       > "$OUT/tests_blocks_correlation.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py tests/test_official_patchmatchnet.py \
       tests/test_graphed.py > "$OUT/tests_models.log" 2>&1 ) &
+    ( step 500 python -m pytest -q -rf --tb=short -s -m gpu tests/test_training_step.py tests/test_batch_norm.py \
+      > "$OUT/tests_training.log" 2>&1 ) &
     wait
     grep -hE "passed|failed|error|rc=" "$OUT"/tests_*.log
     ;;
@@ -129,16 +131,16 @@ case "$part" in
       --reps 10 --out "$OUT/e2e_inference_$card.json" 2>&1 | tee "$OUT/e2e_inference.log" | tail -45
     ;;
   train-step)
-    step 200 python benchmarks/bench_e2e.py --models "" --official "" --train-models patchmatchnet,costformer-patchmatchnet \
-      --bf16 --train-variants eager,fused,fused+graph,fused/bf16,fused+graph/bf16 --train-reps 5 \
+    step 70 python -m pytest -q -rf --tb=short -m gpu tests/test_batch_norm.py > "$OUT/test_batch_norm.log" 2>&1
+    grep -E "passed|failed|Error" "$OUT/test_batch_norm.log" | tail -5
+    step 160 python benchmarks/bench_batch_norm.py --compile 2 --out "$OUT/batch_norm_$card.json" 2>&1 \
+      | tee "$OUT/batch_norm.log" | grep -v -i warn | tail -24
+    step 230 python benchmarks/bench_e2e.py --models "" --official "" --train-models patchmatchnet,costformer-patchmatchnet \
+      --bf16 --train-variants fused,fused+graph,fused/bf16,fused+graph/bf16 --train-reps 5 \
       --out "$OUT/e2e_train_$card.json" 2>&1 | tee "$OUT/e2e_train.log" | grep -E "train|ratio|over|speedup" | tail -16
     capture_errors "$OUT/e2e_train_$card.json"
-    step 200 python -m pytest -q -rf --tb=short -s -m gpu tests/test_training_step.py > "$OUT/test_training_step.log" 2>&1
-    grep -E "graphed|bf16, 50|passed|failed|Error" "$OUT/test_training_step.log" | tail -14
-    for model in patchmatchnet costformer-patchmatchnet; do
-      step 60 python benchmarks/profile_model.py --model $model --train --graphs --rows 25 --out "$OUT/profile.part" \
-        > /dev/null 2>&1; cat "$OUT/profile.part" >> "$OUT/profile_train_graphed_$card.txt"; rm -f "$OUT/profile.part"
-    done
+    step 60 python benchmarks/profile_model.py --model patchmatchnet --train --graphs --rows 25 \
+      --out "$OUT/profile_train_graphed_$card.txt" > /dev/null 2>&1; head -3 "$OUT/profile_train_graphed_$card.txt"
     ;;
   train-six)
     step 560 python benchmarks/bench_e2e.py --models "" --official "" --bf16 --train-reps 5 \
