@@ -30,8 +30,8 @@
 #   bash benchmarks/device_run.sh kernels   # the window-attention and correlation benchmarks (peers, floors, errors)
 #   bash benchmarks/device_run.sh e2e-inference  # bench_e2e: all six models' inference (eager, fused, bf16, graphs)
 #                                           # beside the official module, no training rows
-#   bash benchmarks/device_run.sh train-step  # the training step: the conv blocks' BatchNorm + ReLU (GPU tests, then
-#                                           # bench_batch_norm against cuDNN, ATen and torch.compile), bench_e2e's training
+#   bash benchmarks/device_run.sh train-step  # the training step: the conv blocks' BatchNorm + ReLU and the transformer's
+#                                           # LayerNorm (GPU tests, then bench_norms against cuDNN, ATen and torch.compile), bench_e2e's training
 #                                           # rows of PatchmatchNet and CostFormer-PatchmatchNet (fused, fused+graph, fp32
 #                                           # and bf16; why a capture failed, if one did) and the graphed step's profile
 #   bash benchmarks/device_run.sh train-six  # bench_e2e's training rows of all six models, each at its backbone's own
@@ -113,6 +113,7 @@ case "$part" in
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py tests/test_official_patchmatchnet.py \
       tests/test_graphed.py > "$OUT/tests_models.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -s -m gpu tests/test_training_step.py tests/test_batch_norm.py \
+      tests/test_layer_norm.py \
       > "$OUT/tests_training.log" 2>&1 ) &
     wait
     grep -hE "passed|failed|error|rc=" "$OUT"/tests_*.log
@@ -131,15 +132,17 @@ case "$part" in
       --reps 10 --out "$OUT/e2e_inference_$card.json" 2>&1 | tee "$OUT/e2e_inference.log" | tail -45
     ;;
   train-step)
-    step 70 python -m pytest -q -rf --tb=short -m gpu tests/test_batch_norm.py > "$OUT/test_batch_norm.log" 2>&1
-    grep -E "passed|failed|Error" "$OUT/test_batch_norm.log" | tail -5
-    step 160 python benchmarks/bench_batch_norm.py --compile 2 --out "$OUT/batch_norm_$card.json" 2>&1 \
-      | tee "$OUT/batch_norm.log" | grep -v -i warn | tail -24
+    step 80 python -m pytest -q -rf --tb=short -m gpu tests/test_batch_norm.py tests/test_layer_norm.py \
+      > "$OUT/test_norms.log" 2>&1; grep -E "passed|failed|Error" "$OUT/test_norms.log" | tail -5
     step 230 python benchmarks/bench_e2e.py --models "" --official "" --train-models patchmatchnet,costformer-patchmatchnet \
       --bf16 --train-variants fused,fused+graph,fused/bf16,fused+graph/bf16 --train-reps 5 \
       --out "$OUT/e2e_train_$card.json" 2>&1 | tee "$OUT/e2e_train.log" | grep -E "train|ratio|over|speedup" | tail -16
     capture_errors "$OUT/e2e_train_$card.json"
-    step 60 python benchmarks/profile_model.py --model patchmatchnet --train --graphs --rows 25 \
+    for op in batch_norm layer_norm; do
+      step 100 python benchmarks/bench_norms.py --op $op --compile 1 --out "$OUT/${op}_$card.json" 2>&1 \
+        | tee "$OUT/$op.log" | grep -v -i warn | tail -14
+    done
+    step 60 python benchmarks/profile_model.py --model costformer-patchmatchnet --train --graphs --rows 25 \
       --out "$OUT/profile_train_graphed_$card.txt" > /dev/null 2>&1; head -3 "$OUT/profile_train_graphed_$card.txt"
     ;;
   train-six)

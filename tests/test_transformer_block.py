@@ -270,10 +270,11 @@ def test_patch_ops_fall_back_where_the_kernel_cannot_run(interpret_triton):
     with torch.no_grad(), use_backend("triton"), pytest.raises(RuntimeError):
         patch_embed_norm(cost, torch.randn(4, 30), be, lw, lb, 1e-5, (4, 4))  # K 30 for 32 patch values
     we.requires_grad_()
-    with use_backend("triton"):
+    with use_backend("triton"):  # (the reference's LayerNorm runs its own triton backend)
         tokens = patch_embed_norm(cost, we, be, lw, lb, 1e-5, (4, 4))
+        expect = patch_embed_norm_reference(cost, we, be, lw, lb, 1e-5, (4, 4))
     assert tokens.requires_grad  # the reference ran, with autograd
-    assert rel(tokens, patch_embed_norm_reference(cost, we, be, lw, lb, 1e-5, (4, 4))) == 0
+    assert rel(tokens, expect) == 0
     with torch.no_grad(), use_backend("triton"):
         out = patch_norm_head(tokens.detach(), lw, lb, 1e-5, torch.randn(32, 4), torch.randn(32), cost, (4, 4))
     assert out.shape == cost.shape

@@ -17,11 +17,14 @@
 * :func:`neighbour_correlation` — group correlation of PatchmatchNet's evaluation neighbours with the
   centre pixel (the feature-weight net's input, PatchmatchNet §3.3), fused without the sampled
   [B, C, K, H, W] neighbours
+* :func:`layer_norm` — LayerNorm over a token's few channels (the transformer layers', eqs. 5, 12–18),
+  many rows a program
 * :func:`batch_norm_relu` — a conv block's training-mode BatchNorm and ReLU, spread over the whole
   tensor whatever its channel count
 """
 from .adaptive_aggregation import adaptive_aggregation, adaptive_aggregation_reference
 from .batch_norm import batch_norm_relu, batch_norm_relu_reference
+from .layer_norm import layer_norm, layer_norm_reference
 from .correlation import (
     group_correlation,
     group_correlation_reference,
@@ -91,4 +94,6 @@ __all__ = [
     "neighbour_correlation_reference",
     "batch_norm_relu",
     "batch_norm_relu_reference",
+    "layer_norm",
+    "layer_norm_reference",
 ]

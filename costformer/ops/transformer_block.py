@@ -10,8 +10,9 @@ their LayerNorms; ``norm_head`` — ``[residual +] LN(x) Wᵀ + b``: the final L
 (the patches as index arithmetic, the cost added in the kernel) where H and W are multiples of the patch;
 ``transformer_layer`` — a whole layer of those sub-layers (DATL / DASTL, eqs. 12–15; the RRT's, eq. 17).
 
-The reference is the composition the modules always computed (``F.layer_norm``, ``F.linear``,
-:func:`~costformer.ops.window_attention` through its own backend switch, ``F.linear``, ``+``),
+The reference is the composition the modules always computed (LayerNorm, ``F.linear``,
+:func:`~costformer.ops.window_attention`, ``F.linear``, ``+``; the LayerNorm and the attention
+through their own backend switches, :func:`~costformer.ops.layer_norm.layer_norm`),
 so it serves training and every backend. The fused path (``kernels/window_attention/blocks.py``,
 ``_attn_block_kernel`` / ``_mlp_block_kernel``) makes each sub-layer one pass over memory: at
 E = 4..64 a token's channels sit in registers and LayerNorm, the projections, the attention,
@@ -43,6 +44,7 @@ from ..backend import get_backend
 from .eager import call as call_op
 from .block_launch_table import block_variant
 from .launch_defaults import block_default
+from .layer_norm import layer_norm
 from .window_attention import (
     _check_attention_inputs,
     _triple,
@@ -61,15 +63,14 @@ def attention_block_reference(x, residual, ln_weight, ln_bias, eps, qkv_weight, 
                               bias_table, num_heads, window_size, shift_size=(0, 0, 0), scale=None):
     """``[B, D, H, W, C]`` → ``[B, D, H, W, C]``: ``[residual +] proj(WA(qkv(LN(x))))`` (eqs. 9–13, 17)."""
     c = x.shape[-1]
-    q, k, v = F.linear(F.layer_norm(x, (c,), ln_weight, ln_bias, eps), qkv_weight, qkv_bias).split(c, dim=-1)
+    q, k, v = F.linear(layer_norm(x, ln_weight, ln_bias, eps), qkv_weight, qkv_bias).split(c, dim=-1)
     out = F.linear(window_attention(q, k, v, bias_table, num_heads, window_size, shift_size, scale), proj_weight, proj_bias)
     return out if residual is None else residual + out
 
 
 def mlp_block_reference(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
     """``[..., C]`` → ``x + fc2(gelu(fc1(LN(x))))`` (exact GELU; eqs. 14, 17)."""
-    c = x.shape[-1]
-    return x + F.linear(F.gelu(F.linear(F.layer_norm(x, (c,), ln_weight, ln_bias, eps), fc1_weight, fc1_bias)),
+    return x + F.linear(F.gelu(F.linear(layer_norm(x, ln_weight, ln_bias, eps), fc1_weight, fc1_bias)),
                         fc2_weight, fc2_bias)
 
 
@@ -264,12 +265,12 @@ def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_b
 
 def embed_norm_reference(x, weight, bias, ln_weight, ln_bias, eps):
     """``[B, P, K]`` → ``LN(x Wᵀ + b)`` ``[B, P, N]``."""
-    return F.layer_norm(F.linear(x, weight, bias), (weight.shape[0],), ln_weight, ln_bias, eps)
+    return layer_norm(F.linear(x, weight, bias), ln_weight, ln_bias, eps)
 
 
 def norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, residual=None):
     """``[B, P, K]`` → ``[residual +] LN(x) Wᵀ + b`` ``[B, P, N]``."""
-    y = F.linear(F.layer_norm(x, (x.shape[-1],), ln_weight, ln_bias, eps), weight, bias)
+    y = F.linear(layer_norm(x, ln_weight, ln_bias, eps), weight, bias)
     return y if residual is None else residual + y
 
 
