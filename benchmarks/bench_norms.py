@@ -217,6 +217,14 @@ def main() -> int:
             for name, fn in impls.items():
                 p = copy.deepcopy(params)
                 leaf = x.detach().clone().requires_grad_(True)
+                y = fn(leaf, p)
+                y.backward(dy)
+                outs[name] = (y.detach(), leaf.grad.detach())
+                # drop that autograd graph: alive, it would keep the parameters' gradient accumulators
+                # bound to this (default) stream, which a graph captured on another stream cannot wait on
+                del y
+                p = copy.deepcopy(params)
+                leaf = x.detach().clone().requires_grad_(True)
 
                 def fwd():
                     with torch.no_grad():
@@ -226,9 +234,6 @@ def main() -> int:
                     leaf.grad = None
                     fn(leaf, p).backward(dy)
 
-                y = fn(leaf, p)
-                y.backward(dy)
-                outs[name] = (y.detach(), leaf.grad.detach())
                 for mode, call in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
                     for graph in ((True, False) if cuda else (False,)):
                         key = f"{name}/{dn}/{mode}/{'graphed' if graph else 'op_by_op'}"

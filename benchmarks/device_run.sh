@@ -34,6 +34,8 @@
 #                                           # LayerNorm (GPU tests, then bench_norms against cuDNN, ATen and torch.compile), bench_e2e's training
 #                                           # rows of PatchmatchNet and CostFormer-PatchmatchNet (fused, fused+graph, fp32
 #                                           # and bf16; why a capture failed, if one did) and the graphed step's profile
+#   bash benchmarks/device_run.sh norms     # bench_norms of the BatchNorm + ReLU and the LayerNorm, then CostFormer-
+#                                           # PatchmatchNet's graphed training rows (fp32, bf16)
 #   bash benchmarks/device_run.sh train-six  # bench_e2e's training rows of all six models, each at its backbone's own
 #                                           # batch and views at 640x512 (fused, fused+graph, fp32 and bf16), one table
 #   bash benchmarks/device_run.sh profile   # host time against GPU time, launches and top kernels of PatchmatchNet and
@@ -145,6 +147,15 @@ case "$part" in
     step 60 python benchmarks/profile_model.py --model costformer-patchmatchnet --train --graphs --rows 25 \
       --out "$OUT/profile_train_graphed_$card.txt" > /dev/null 2>&1; head -3 "$OUT/profile_train_graphed_$card.txt"
     ;;
+  norms)
+    for op in batch_norm layer_norm; do
+      step 110 python benchmarks/bench_norms.py --op $op --compile 1 --out "$OUT/${op}_$card.json" 2>&1 \
+        | tee "$OUT/$op.log" | grep -v -i warn | tail -14
+    done
+    step 170 python benchmarks/bench_e2e.py --models "" --official "" --train-models costformer-patchmatchnet \
+      --bf16 --train-variants fused+graph,fused+graph/bf16 --train-reps 5 \
+      --out "$OUT/e2e_train_graphed_$card.json" 2>&1 | tee "$OUT/e2e_train.log" | grep -E "train|ratio|over|speedup" | tail -8
+    ;;
   train-six)
     step 560 python benchmarks/bench_e2e.py --models "" --official "" --bf16 --train-reps 5 \
       --train-models patchmatchnet,costformer-patchmatchnet,casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet \
@@ -164,5 +175,5 @@ case "$part" in
       done
     done
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-six, tests, e2e, e2e-inference, kernels, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, norms, train-six, tests, e2e, e2e-inference, kernels, profile)"; exit 2 ;;
 esac
