@@ -6,7 +6,8 @@ One training-mode forward of the model (``--model``, 640x512, batch 4, 5 views: 
 step) records the shape and count of every BatchNorm call (``--op batch_norm``, PatchmatchNet's) or
 LayerNorm call (``--op layer_norm``, CostFormer-PatchmatchNet's); each distinct shape is then timed
 forward and forward + backward (dx and the affine parameters' gradients), replayed from a CUDA graph
-(GPU time) and op by op (what an ungraphed step pays), float32 and bfloat16, for:
+(GPU time) and op by op (what an ungraphed step pays), float32 and bfloat16 (the LayerNorm's under
+autocast, as the bf16 training step runs it), for:
 
   batch_norm   cudnn    the module itself, ``F.relu(bn(x))`` (PyTorch picks cuDNN on a GPU)
                native   ATen's own CUDA kernels (``torch.batch_norm(..., cudnn_enabled=False)``) + ReLU
@@ -142,12 +143,21 @@ def layer_norm_case(torch, shape, gen, dev, compile_it: bool):
     params = nn.ParameterList([nn.Parameter((1 + 0.3 * torch.randn(e, generator=gen)).to(dev)),
                                nn.Parameter((0.2 * torch.randn(e, generator=gen)).to(dev))])
 
+    def bf16_as_trained(fn):
+        """A bfloat16 x under autocast, as the model's bf16 training runs it (CUDA autocast's LayerNorm
+        reads it as float32 and returns float32; F.layer_norm refuses bf16 x with float32 weights)."""
+        def run(x, p):
+            with torch.autocast(x.device.type, torch.bfloat16, enabled=x.dtype == torch.bfloat16):
+                return fn(x, p)
+        return run
+
     def aten(x, p):
         return F.layer_norm(x, (e,), p[0], p[1], 1e-5)
 
-    impls = {"aten": aten, "fused": lambda x, p: layer_norm(x, p[0], p[1], 1e-5, backend="triton")}
+    impls = {"aten": bf16_as_trained(aten),
+             "fused": bf16_as_trained(lambda x, p: layer_norm(x, p[0], p[1], 1e-5, backend="triton"))}
     if compile_it:
-        impls["compile"] = torch.compile(aten, dynamic=False)
+        impls["compile"] = bf16_as_trained(torch.compile(aten, dynamic=False))
     return params, impls
 
 
@@ -218,7 +228,8 @@ def main() -> int:
                 p = copy.deepcopy(params)
                 leaf = x.detach().clone().requires_grad_(True)
                 y = fn(leaf, p)
-                y.backward(dy)
+                dy_out = dy.to(y.dtype)  # (a LayerNorm under CUDA autocast returns float32)
+                y.backward(dy_out)
                 outs[name] = (y.detach(), leaf.grad.detach())
                 # drop that autograd graph: alive, it would keep the parameters' gradient accumulators
                 # bound to this (default) stream, which a graph captured on another stream cannot wait on
@@ -232,7 +243,7 @@ def main() -> int:
 
                 def fwd_bwd():
                     leaf.grad = None
-                    fn(leaf, p).backward(dy)
+                    fn(leaf, p).backward(dy_out)
 
                 for mode, call in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
                     for graph in ((True, False) if cuda else (False,)):
