@@ -23,7 +23,7 @@ they are beside the fine-tuned runs (``--baselines NAME=PATH``: scored, not trai
 
     python benchmarks/compare_models.py --out runs/finetune --init costformer/weights/patchmatchnet.pt \
         --baselines official-patchmatchnet=costformer/weights/patchmatchnet.pt --width 640 --height 512 \
-        --views 5 --steps 20000 --augment --cuda-graphs --time-limit 480
+        --views 5 --steps 20000 --augment --time-limit 480
 
 With ``--time-limit`` every run trains at most that many seconds per call (``costformer train
 --time-limit``), and a call that leaves a run short of ``--steps`` says how far each is and stops
@@ -183,7 +183,7 @@ def _train_cmd(args, model, seed, out, cache, steps, log_every=None, time_limit=
             "--views", str(args.views), "--workers", str(args.workers), "--checkpoint-every", str(max(steps // 4, 1)),
             "--log-every", str(log_every or min(50, steps)), "--no-progress", *again, "--rig", args.rig] \
         + (["--bf16"] if args.bf16 else []) + (["--augment"] if args.augment else []) \
-        + (["--cuda-graphs"] if args.cuda_graphs else []) + (["--time-limit", str(time_limit)] if time_limit else [])
+        + ([] if args.cuda_graphs else ["--no-cuda-graphs"]) + (["--time-limit", str(time_limit)] if time_limit else [])
 
 
 def probe_steps(args, cache) -> int:
@@ -294,7 +294,8 @@ def main() -> int:
     p.add_argument("--eval-scenes", type=int, default=6)
     p.add_argument("--bf16", action="store_true")
     p.add_argument("--augment", action="store_true", help="photometric augmentation (costformer train --augment)")
-    p.add_argument("--cuda-graphs", action="store_true", help="training steps from CUDA graphs (costformer train --cuda-graphs)")
+    p.add_argument("--cuda-graphs", action=argparse.BooleanOptionalAction, default=True,
+                   help="training steps from CUDA graphs (costformer train's default; --no-cuda-graphs: op by op)")
     p.add_argument("--init", default="", metavar="PATH", help="every run starts from these weights (costformer train --init)")
     p.add_argument("--baselines", nargs="+", default=[], metavar="NAME=PATH",
                    help="weights scored as they are beside the trained runs, e.g. "

@@ -20,7 +20,7 @@
 #                                           # e.g. --models patchmatchnet costformer-patchmatchnet --seeds 0 1 --init
 #                                           # costformer/weights/patchmatchnet.pt --baselines official-patchmatchnet=costformer/
 #                                           # weights/patchmatchnet.pt --width 640 --height 512 --views 5 --steps 4000
-#                                           # --augment --cuda-graphs --time-limit 420): continues the runs in
+#                                           # --augment --time-limit 420): continues the runs in
 #                                           # .carry/experiment; each run comes back as <run>.tar in $OUT (put them into
 #                                           # .carry/experiment before the next piece's call), and the results JSON once
 #                                           # every run is done

@@ -27,8 +27,9 @@ Decided here:
   * **Only where it holds:** a CUDA device, one process (DDP's gradient hooks are not captured
     here), gradients of fixed shapes. A batch of other shapes drops the graphs and runs op by op,
     then is captured anew; after :data:`MAX_RECAPTURES` such changes the run stays op by op (and
-    says so). ``costformer train --cuda-graphs`` turns it on (``COSTFORMER_CUDA_GRAPHS=0`` off
-    again); it is not the default until its speed-up is measured on a GPU (``docs/performance.md``).
+    says so). ``costformer train`` uses it by default (``--no-cuda-graphs`` or
+    ``COSTFORMER_CUDA_GRAPHS=0``: op by op): measured faster for both PatchmatchNet and
+    CostFormer-PatchmatchNet (``docs/performance.md``).
   * **A capture that fails** (a host read of device data in the step, say) warns once and runs
     op by op from then on; :mod:`costformer.capture_guard` keeps the random generators usable.
 

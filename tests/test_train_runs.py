@@ -86,7 +86,7 @@ def test_resume_refuses_every_changed_setting_of_the_run(tmp_path, cache, capsys
     assert set(RESUME_MAY_CHANGE) == {"log_every", "checkpoint_every", "workers", "cache", "time_limit", "cuda_graphs"}
     rc, stdout, err = train(capsys, out, cache, "--resume", "--log-every", "5", "--checkpoint-every", "7",
                             "--workers", "0", "--cache", str(tmp_path / "other_cache"), "--time-limit", "60",
-                            "--cuda-graphs")
+                            "--no-cuda-graphs")
     assert rc == 0 and "is at step 2 of 2" in stdout, err
 
 
