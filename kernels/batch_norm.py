@@ -38,14 +38,21 @@ FINAL_BLOCK = 1024  # partials a channel's final program reads at a time
 
 
 @triton.jit
-def stats_partial_kernel(x_ptr, mean_ptr, m2_ptr, S, C, P, BLOCK: tl.constexpr):
-    """Program (s-block, c, n): partial ``p = n·cdiv(S, BLOCK) + s-block`` of channel c."""
+def _row_block(S, C, BLOCK: tl.constexpr):
+    """Program (s-block, c, n)'s block of row (n, c): (s-block, c, n, offsets in the row, valid, the
+    row's start)."""
     sb = tl.program_id(0)
     c = tl.program_id(1)
     n = tl.program_id(2)
     offs = sb * BLOCK + tl.arange(0, BLOCK)
-    valid = offs < S
-    row = x_ptr + (n.to(tl.int64) * C + c) * S
+    return sb, c, n, offs, offs < S, (n.to(tl.int64) * C + c) * S
+
+
+@triton.jit
+def stats_partial_kernel(x_ptr, mean_ptr, m2_ptr, S, C, P, BLOCK: tl.constexpr):
+    """Program (s-block, c, n): partial ``p = n·cdiv(S, BLOCK) + s-block`` of channel c."""
+    sb, c, n, offs, valid, start = _row_block(S, C, BLOCK)
+    row = x_ptr + start
     pivot = tl.load(row + sb * BLOCK).to(tl.float32)  # the block's first value: sums of x − pivot stay small
     x = tl.load(row + offs, mask=valid, other=0.0).to(tl.float32)
     count = tl.minimum(S - sb * BLOCK, BLOCK).to(tl.float32)
@@ -97,12 +104,7 @@ def stats_final_kernel(mean_ptr, m2_ptr, out_mean_ptr, out_invstd_ptr, out_var_p
 @triton.jit
 def forward_apply_kernel(x_ptr, y_ptr, mean_ptr, invstd_ptr, w_ptr, b_ptr, S, C, BLOCK: tl.constexpr):
     """Program (s-block, c, n): y = relu((x − mean)·invstd·w + b) over one block of row (n, c)."""
-    sb = tl.program_id(0)
-    c = tl.program_id(1)
-    n = tl.program_id(2)
-    offs = sb * BLOCK + tl.arange(0, BLOCK)
-    valid = offs < S
-    start = (n.to(tl.int64) * C + c) * S
+    sb, c, n, offs, valid, start = _row_block(S, C, BLOCK)
     scale = tl.load(invstd_ptr + c) * tl.load(w_ptr + c)
     x = tl.load(x_ptr + start + offs, mask=valid, other=0.0).to(tl.float32)
     y = tl.maximum((x - tl.load(mean_ptr + c)) * scale + tl.load(b_ptr + c), 0.0)  # (not x·scale + shift: mean ≫ std)
@@ -123,12 +125,7 @@ def _masked_grad(x_ptr, dy_ptr, start, offs, valid, mean, invstd, w, b):
 def grad_partial_kernel(x_ptr, dy_ptr, mean_ptr, invstd_ptr, w_ptr, b_ptr, sg_ptr, sgx_ptr, S, C, P,
                         BLOCK: tl.constexpr):
     """Program (s-block, c, n): partial Σg and Σg·x̂ of one block of row (n, c)."""
-    sb = tl.program_id(0)
-    c = tl.program_id(1)
-    n = tl.program_id(2)
-    offs = sb * BLOCK + tl.arange(0, BLOCK)
-    valid = offs < S
-    start = (n.to(tl.int64) * C + c) * S
+    sb, c, n, offs, valid, start = _row_block(S, C, BLOCK)
     xhat, g = _masked_grad(x_ptr, dy_ptr, start, offs, valid, tl.load(mean_ptr + c), tl.load(invstd_ptr + c),
                            tl.load(w_ptr + c), tl.load(b_ptr + c))
     p = n * tl.num_programs(0) + sb
@@ -155,12 +152,7 @@ def grad_final_kernel(sg_ptr, sgx_ptr, dw_ptr, db_ptr, P, FINAL_BLOCK: tl.conste
 def backward_apply_kernel(x_ptr, dy_ptr, dx_ptr, mean_ptr, invstd_ptr, w_ptr, b_ptr, dw_ptr, db_ptr, S, C, inv_m,
                           BLOCK: tl.constexpr):
     """Program (s-block, c, n): dx = w·invstd·(g − dbias/M − x̂·dweight/M) over one block of row (n, c)."""
-    sb = tl.program_id(0)
-    c = tl.program_id(1)
-    n = tl.program_id(2)
-    offs = sb * BLOCK + tl.arange(0, BLOCK)
-    valid = offs < S
-    start = (n.to(tl.int64) * C + c) * S
+    sb, c, n, offs, valid, start = _row_block(S, C, BLOCK)
     invstd = tl.load(invstd_ptr + c)
     w = tl.load(w_ptr + c)
     xhat, g = _masked_grad(x_ptr, dy_ptr, start, offs, valid, tl.load(mean_ptr + c), invstd, w, tl.load(b_ptr + c))

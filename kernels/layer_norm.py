@@ -32,14 +32,19 @@ NUM_WARPS = 4
 
 
 @triton.jit
-def forward_kernel(x_ptr, w_ptr, b_ptr, y_ptr, mean_ptr, rstd_ptr, M, E, eps, ROWS: tl.constexpr, EP: tl.constexpr):
-    """Program i: rows ``i·ROWS …`` of x."""
+def _tile(M, E, ROWS: tl.constexpr, EP: tl.constexpr):
+    """Program i's ``[ROWS, EP]`` tile: (rows, cols, row_ok, col_ok, ok, offsets into x)."""
     rows = tl.program_id(0) * ROWS + tl.arange(0, ROWS)
     cols = tl.arange(0, EP)
     row_ok = rows < M
     col_ok = cols < E
-    ok = row_ok[:, None] & col_ok[None, :]
-    offs = rows.to(tl.int64)[:, None] * E + cols[None, :]
+    return rows, cols, row_ok, col_ok, row_ok[:, None] & col_ok[None, :], rows.to(tl.int64)[:, None] * E + cols[None, :]
+
+
+@triton.jit
+def forward_kernel(x_ptr, w_ptr, b_ptr, y_ptr, mean_ptr, rstd_ptr, M, E, eps, ROWS: tl.constexpr, EP: tl.constexpr):
+    """Program i: rows ``i·ROWS …`` of x."""
+    rows, cols, row_ok, col_ok, ok, offs = _tile(M, E, ROWS, EP)
     x = tl.load(x_ptr + offs, mask=ok, other=0.0).to(tl.float32)
     mean = tl.sum(x, axis=1) / E
     d = tl.where(ok, x - mean[:, None], 0.0)
@@ -57,12 +62,7 @@ def backward_kernel(dy_ptr, x_ptr, w_ptr, mean_ptr, rstd_ptr, dx_ptr, part_ptr, 
                     ROWS: tl.constexpr, EP: tl.constexpr):
     """Program i: dx of rows ``i·ROWS …``; partials ``part[i, 0, :] = Σ dy·x̂``, ``part[i, 1, :] = Σ dy``."""
     pid = tl.program_id(0)
-    rows = pid * ROWS + tl.arange(0, ROWS)
-    cols = tl.arange(0, EP)
-    row_ok = rows < M
-    col_ok = cols < E
-    ok = row_ok[:, None] & col_ok[None, :]
-    offs = rows.to(tl.int64)[:, None] * E + cols[None, :]
+    rows, cols, row_ok, col_ok, ok, offs = _tile(M, E, ROWS, EP)
     x = tl.load(x_ptr + offs, mask=ok, other=0.0).to(tl.float32)
     dy = tl.load(dy_ptr + offs, mask=ok, other=0.0).to(tl.float32)
     mean = tl.load(mean_ptr + rows, mask=row_ok, other=0.0)
@@ -81,7 +81,7 @@ def backward_kernel(dy_ptr, x_ptr, w_ptr, mean_ptr, rstd_ptr, dx_ptr, part_ptr, 
 # --------------------------------------------------------------------------------------------
 # launchers (plain tensors in, tensors out; the torch.library glue is in costformer.ops)
 # --------------------------------------------------------------------------------------------
-def _tile(e: int, tile: int) -> tuple[int, int]:
+def _tile_shape(e: int, tile: int) -> tuple[int, int]:
     ep = triton.next_power_of_2(e)
     return max(1, tile // ep), ep
 
@@ -90,7 +90,7 @@ def layer_norm_forward(x, weight, bias, eps: float, out_dtype, tile: int = TILE,
     """x [M, E] contiguous (E <= MAX_CHANNELS), weight, bias [E] -> (y [M, E] in out_dtype, mean [M],
     rstd [M] float32)."""
     m, e = x.shape
-    rows, ep = _tile(e, tile)
+    rows, ep = _tile_shape(e, tile)
     y = torch.empty((m, e), device=x.device, dtype=out_dtype)
     mean = torch.empty(m, device=x.device, dtype=torch.float32)
     rstd = torch.empty_like(mean)
@@ -104,7 +104,7 @@ def layer_norm_backward(dy, x, weight, mean, rstd, tile: int = TILE, num_warps: 
     """dy, x [M, E] contiguous, weight [E], mean, rstd [M] -> (dx [M, E] in x's dtype, [dweight; dbias]
     [2, E] float32)."""
     m, e = x.shape
-    rows, ep = _tile(e, tile)
+    rows, ep = _tile_shape(e, tile)
     programs = triton.cdiv(m, rows)
     dx = torch.empty_like(x)
     if not m:
