@@ -10,6 +10,8 @@ kernels and what is timed is the code in front of them. Printed side by side:
 * per plug-in layer (a DASTL of RDACT at stage 3 of 1152x864, an RRT at stage 1): the fused ops
   called straight through to their implementations in plain eager code (:mod:`costformer.ops.eager`,
   the default) against through the dispatcher (the custom ops as ``torch.compile`` sees them);
+* training, forward and backward: the DASTL layer and a conv block (its fused BatchNorm + ReLU),
+  the same two ways (straight through: the op's own autograd formula in a plain Function);
 * per model at a tiny size (the backbone's own PyTorch ops still run on the CPU, so this row is an
   upper bound): fused launches and non-view ATen ops per forward, host ms, both ways.
 
@@ -43,6 +45,7 @@ sys.path.insert(0, str(ROOT))
 import costformer.models.patchmatchnet as patchmatchnet  # noqa: E402
 from costformer.models import build_model  # noqa: E402
 from costformer.models.costformer import RRT, CostTransformerLayer  # noqa: E402
+from costformer.models.layers import ConvBnReLU3D  # noqa: E402
 from costformer.ops import eager  # noqa: E402
 from costformer.testing import toy_batch  # noqa: E402
 
@@ -80,14 +83,14 @@ def both_ways(fn, calls: int, batches: int) -> dict:
     """``fn``'s host µs with the fused ops called directly and through the dispatcher: the best
     mean of ``batches`` batches of ``calls`` calls each way, the two ways taking turns (a slow spell
     of a shared machine falls on both)."""
-    real = eager.direct_ok
+    real = eager.direct_ok, eager.direct_autograd_ok
 
     def dispatched():
-        eager.direct_ok = lambda op, args: False
+        eager.direct_ok = eager.direct_autograd_ok = lambda op, args: False
         try:
             return _mean_us(fn, calls)
         finally:
-            eager.direct_ok = real
+            eager.direct_ok, eager.direct_autograd_ok = real
 
     fn()
     times = {"direct_us": [], "dispatched_us": []}
@@ -123,6 +126,16 @@ def main(argv=None) -> int:
         for name, fn in [("RDACT DASTL layer, stage 3 of 1152x864", lambda: layer(tokens)),
                          ("RRT (embed, 2 layers, head), stage 1 of 1152x864", lambda: rrt(cost))]:
             rows.append({"name": name, "launches": launches_of(fn), **both_ways(fn, 200, args.batches)})
+        with torch.enable_grad():  # training: forward and backward, the fused ops' formulas recorded
+            layer_t = CostTransformerLayer(8, 2, (2, 7, 7), shifted=True).train()
+            block = ConvBnReLU3D(8, 8).train()
+            volume = torch.randn(1, 8, 2, 8, 8)
+            few_tokens = torch.randn(1, 4, 14, 14, 8)  # small: the host path, not the CPU's own ops
+            for name, fn in [("RDACT DASTL layer fwd+bwd, [1, 4, 14, 14, 8]",
+                              lambda: layer_t(few_tokens).sum().backward()),
+                             ("conv block (BatchNorm + ReLU) fwd+bwd, [1, 8, 2, 8, 8]",
+                              lambda: block(volume).sum().backward())]:
+                rows.append({"name": name, "launches": launches_of(fn), **both_ways(fn, 20, args.batches)})
         for model_name in ("patchmatchnet", "costformer-patchmatchnet"):
             model = build_model(model_name).eval()
             inputs = toy_batch(1, 5, h, w)

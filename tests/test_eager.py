@@ -1,8 +1,8 @@
-"""costformer.ops.eager: a fused op called in plain eager code without a gradient goes straight to
-its implementation; with a gradient to record, under fake tensors, dispatch or function modes,
-functorch transforms, the profiler or for tensor subclasses it goes through the dispatcher — and
-the results are the same either way (a test op here, and the fused attention block under Triton's
-interpreter)."""
+"""costformer.ops.eager: a fused op called in plain eager code goes straight to its implementation
+(with a gradient to record, inside a plain autograd Function of its own formula); under fake
+tensors, dispatch or function modes, functorch transforms, the profiler or for tensor subclasses it
+goes through the dispatcher — and the results are the same either way (a test op here, the fused
+attention block and a training step through the fused BatchNorm under Triton's interpreter)."""
 from __future__ import annotations
 
 import pytest
@@ -60,13 +60,29 @@ def test_no_grad_goes_straight_to_the_implementation_with_the_same_result(direct
     assert len(direct_calls) == 2
 
 
-def test_a_gradient_to_record_goes_through_autograd(direct_calls):
+def test_a_gradient_to_record_runs_the_ops_own_formula_directly(direct_calls):
     x, w = _inputs(requires_grad=True)
     y = eager.call(_affine, x, w, 0.5)
-    assert not direct_calls
+    assert len(direct_calls) == 1 and y.grad_fn is not None and "Direct" in type(y.grad_fn).__name__
     y.sum().backward()
-    torch.testing.assert_close(x.grad, w.detach())
-    torch.testing.assert_close(w.grad, x.detach())
+    torch.testing.assert_close(x.grad, w.detach(), rtol=0, atol=0)
+    torch.testing.assert_close(w.grad, x.detach(), rtol=0, atol=0)
+    x2, w2 = x.detach().clone().requires_grad_(True), torch.nn.Parameter(w.detach().clone())
+    _affine(x2, w2, 0.5).sum().backward()  # through the dispatcher: the same gradients, bit for bit
+    assert torch.equal(x2.grad, x.grad) and torch.equal(w2.grad, w.grad)
+
+
+@torch.library.custom_op("costformer_test::no_formula", mutates_args=())
+def _no_formula(x: torch.Tensor) -> torch.Tensor:
+    return x * 2
+
+
+def test_an_op_without_a_formula_or_with_defaults_left_out_goes_through_the_dispatcher():
+    x, _ = _inputs(requires_grad=True)
+    assert not eager.direct_autograd_ok(_no_formula, (x,))  # the dispatcher says it has no formula
+    assert eager.direct_autograd_ok(_affine, (x, x, 0.5)) and not eager.direct_autograd_ok(_affine, (x, x))
+    with torch.no_grad():
+        assert not eager.direct_autograd_ok(_affine, (x, x, 0.5))  # nothing to record: direct_ok's case
 
 
 class _Count(TorchDispatchMode):
@@ -129,3 +145,26 @@ def test_fused_attention_block_straight_and_dispatched_agree(monkeypatch):
         dispatched = attention_block(*args)
     assert torch.isfinite(direct).all()
     torch.testing.assert_close(direct, dispatched, rtol=0, atol=0)
+
+
+def test_a_training_step_through_the_fused_batch_norm_straight_and_dispatched_agree(monkeypatch):
+    """A conv block trained a step (Triton's interpreter): the output, every gradient and the running
+    estimates, directly through the op's formula and through the dispatcher, the same bits."""
+    import copy
+
+    from costformer.models.layers import ConvBnReLU3D
+
+    block = ConvBnReLU3D(3, 4).train()
+    x = torch.randn(2, 3, 3, 5, 6)
+    results = []
+    for way in ("direct", "dispatched"):
+        if way == "dispatched":
+            monkeypatch.setattr(eager, "direct_autograd_ok", lambda op, a: False)
+        m = copy.deepcopy(block)
+        with use_backend("triton"):
+            y = m(x)
+        assert ("Direct" in type(y.grad_fn).__name__) == (way == "direct"), type(y.grad_fn).__name__
+        y.square().sum().backward()
+        results.append([y.detach()] + [p.grad for p in m.parameters()] + [m.bn.running_mean, m.bn.running_var])
+    for a, b in zip(*results):
+        assert torch.equal(a, b)

@@ -8,9 +8,12 @@ autograd wrapper that calls the forward under no-grad, a redispatch, the
 (the implementation's own Python up to its kernel's launch is some 50 µs; ``benchmarks/host_path.py``), paid at each
 of the ~80 fused calls of a CostFormer-PatchmatchNet forward, and at each fused backward of a training
 step (autograd runs a backward formula with grad mode off). :func:`call` runs the implementation
-directly when nothing can observe the difference, and the op otherwise:
+directly when nothing can observe the difference, and the op otherwise. With no gradient to record
+(grad mode off, or no input requires grad) it calls the implementation; with one, a plain
+``torch.autograd.Function`` of the op's own implementation, ``setup_context`` and ``backward`` (the
+Function the dispatcher generates, without its redispatch; the op must have its autograd formula
+and be given every argument). Either way only where:
 
-  * no gradient is needed (grad mode off, or no input requires grad);
   * not under ``torch.compile``, ``torch.jit`` tracing or a functorch transform (vmap, grad);
   * no ``TorchDispatchMode`` or ``TorchFunctionMode`` active (fake tensors, FLOP counters,
     ``with torch.device(...)``), no tensor subclass among the inputs (``nn.Parameter`` aside) and
@@ -31,22 +34,61 @@ _PLAIN = (torch.Tensor, torch.nn.Parameter)
 _is_wrapped = torch._C._functorch.is_functorch_wrapped_tensor
 
 
-def direct_ok(op: CustomOpDef, args) -> bool:
-    """Whether ``op(*args)`` may skip the dispatcher (module docstring). The ops take no tensor lists:
-    only the arguments themselves are looked at."""
+def _unobserved(op: CustomOpDef, args) -> bool:
+    """Nothing but plain eager code can see ``op(*args)`` (module docstring, every condition but the
+    gradient's). The ops take no tensor lists: only the arguments themselves are looked at."""
     if (torch.compiler.is_compiling() or torch.jit.is_tracing() or torch._C._len_torch_dispatch_stack()
             or torch._C._is_torch_function_mode_enabled() or torch._C._autograd._profiler_enabled()
             or op._backend_fns.keys() - {None} or op._disabled_kernel or torch._C._has_torch_function(args)):
         return False  # (the last: an argument with its own __torch_function__, an FX proxy say)
-    grad = torch.is_grad_enabled()
-    for t in args:
-        if isinstance(t, torch.Tensor) and (type(t) not in _PLAIN or _is_wrapped(t) or (grad and t.requires_grad)):
-            return False
-    return True
+    return not any(isinstance(t, torch.Tensor) and (type(t) not in _PLAIN or _is_wrapped(t)) for t in args)
+
+
+def _records_grad(args) -> bool:
+    return torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad for t in args)
+
+
+def direct_ok(op: CustomOpDef, args) -> bool:
+    """Whether ``op(*args)`` may skip the dispatcher: unobserved and no gradient to record."""
+    return _unobserved(op, args) and not _records_grad(args)
+
+
+def direct_autograd_ok(op: CustomOpDef, args) -> bool:
+    """Whether ``op(*args)``, with a gradient to record, may skip the dispatcher: unobserved, the op
+    has its autograd formula and every argument is given (the formula sees the inputs the dispatcher
+    would pass)."""
+    schema = op._opoverload._schema
+    return (op._backward_fn is not None and len(args) == len(schema.arguments)
+            and not any(a.kwarg_only for a in schema.arguments) and _records_grad(args) and _unobserved(op, args))
+
+
+_FUNCTIONS: dict = {}
+
+
+def _autograd_function(op: CustomOpDef) -> type:
+    """A plain ``torch.autograd.Function`` of ``op``: its implementation forward, its registered
+    ``setup_context`` and ``backward`` (what the dispatcher's generated Function runs, without the
+    redispatch)."""
+    fn = _FUNCTIONS.get(op)
+    if fn is None:
+        def forward(ctx, *args):
+            out = op._init_fn(*args)
+            if op._setup_context_fn is not None:
+                op._setup_context_fn(ctx=ctx, inputs=args, output=out)
+            return out
+
+        def backward(ctx, *grads):
+            return op._backward_fn(ctx, *grads)
+
+        fn = _FUNCTIONS[op] = type(f"Direct_{op._namespace}_{op._name}", (torch.autograd.Function,),
+                                   {"forward": staticmethod(forward), "backward": staticmethod(backward)})
+    return fn
 
 
 def call(op: CustomOpDef, *args):
     """``op(*args)``, through its implementation directly where that is the same (module docstring)."""
     if direct_ok(op, args):
         return op._init_fn(*args)
+    if direct_autograd_ok(op, args):
+        return _autograd_function(op).apply(*args)
     return op(*args)
