@@ -30,12 +30,11 @@
 #   bash benchmarks/device_run.sh kernels   # the window-attention and correlation benchmarks (peers, floors, errors)
 #   bash benchmarks/device_run.sh e2e-inference  # bench_e2e: all six models' inference (eager, fused, bf16, graphs)
 #                                           # beside the official module, no training rows
-#   bash benchmarks/device_run.sh train-step  # the training step: the conv blocks' BatchNorm + ReLU and the transformer's
-#                                           # LayerNorm (GPU tests, then bench_norms against cuDNN, ATen and torch.compile), bench_e2e's training
-#                                           # rows of PatchmatchNet and CostFormer-PatchmatchNet (fused, fused+graph, fp32
-#                                           # and bf16; why a capture failed, if one did) and the graphed step's profile
-#   bash benchmarks/device_run.sh norms     # bench_norms of the BatchNorm + ReLU and the LayerNorm, then CostFormer-
-#                                           # PatchmatchNet's graphed training rows (fp32, bf16)
+#   bash benchmarks/device_run.sh train-step  # the training step: bench_e2e's training rows of PatchmatchNet and
+#                                           # CostFormer-PatchmatchNet (fused, fused+graph, fp32 and bf16; why a capture
+#                                           # failed, if one did), then both graphed bf16 steps' profiles
+#   bash benchmarks/device_run.sh norms     # the training step's normalisations: their GPU tests, then bench_norms of
+#                                           # the BatchNorm + ReLU and the LayerNorm against cuDNN / ATen and torch.compile
 #   bash benchmarks/device_run.sh train-six  # bench_e2e's training rows of all six models, each at its backbone's own
 #                                           # batch and views at 640x512 (fused, fused+graph, fp32 and bf16), one table
 #   bash benchmarks/device_run.sh profile   # host time against GPU time, launches and top kernels of PatchmatchNet and
@@ -134,27 +133,23 @@ case "$part" in
       --reps 10 --out "$OUT/e2e_inference_$card.json" 2>&1 | tee "$OUT/e2e_inference.log" | tail -45
     ;;
   train-step)
-    step 80 python -m pytest -q -rf --tb=short -m gpu tests/test_batch_norm.py tests/test_layer_norm.py \
-      > "$OUT/test_norms.log" 2>&1; grep -E "passed|failed|Error" "$OUT/test_norms.log" | tail -5
-    step 230 python benchmarks/bench_e2e.py --models "" --official "" --train-models patchmatchnet,costformer-patchmatchnet \
+    step 330 python benchmarks/bench_e2e.py --models "" --official "" --train-models patchmatchnet,costformer-patchmatchnet \
       --bf16 --train-variants fused,fused+graph,fused/bf16,fused+graph/bf16 --train-reps 5 \
       --out "$OUT/e2e_train_$card.json" 2>&1 | tee "$OUT/e2e_train.log" | grep -E "train|ratio|over|speedup" | tail -16
     capture_errors "$OUT/e2e_train_$card.json"
-    for op in batch_norm layer_norm; do
-      step 100 python benchmarks/bench_norms.py --op $op --compile 1 --out "$OUT/${op}_$card.json" 2>&1 \
-        | tee "$OUT/$op.log" | grep -v -i warn | tail -14
+    for model in patchmatchnet costformer-patchmatchnet; do
+      step 70 python benchmarks/profile_model.py --model $model --train --graphs --bf16 --rows 25 --out "$OUT/profile.part" \
+        > /dev/null 2>&1; cat "$OUT/profile.part" >> "$OUT/profile_train_graphed_bf16_$card.txt"; rm -f "$OUT/profile.part"
     done
-    step 60 python benchmarks/profile_model.py --model costformer-patchmatchnet --train --graphs --rows 25 \
-      --out "$OUT/profile_train_graphed_$card.txt" > /dev/null 2>&1; head -3 "$OUT/profile_train_graphed_$card.txt"
+    head -3 "$OUT/profile_train_graphed_bf16_$card.txt"
     ;;
   norms)
+    step 80 python -m pytest -q -rf --tb=short -m gpu tests/test_batch_norm.py tests/test_layer_norm.py \
+      > "$OUT/test_norms.log" 2>&1; grep -E "passed|failed|Error" "$OUT/test_norms.log" | tail -5
     for op in batch_norm layer_norm; do
       step 110 python benchmarks/bench_norms.py --op $op --compile 1 --out "$OUT/${op}_$card.json" 2>&1 \
         | tee "$OUT/$op.log" | grep -v -i warn | tail -14
     done
-    step 170 python benchmarks/bench_e2e.py --models "" --official "" --train-models costformer-patchmatchnet \
-      --bf16 --train-variants fused+graph,fused+graph/bf16 --train-reps 5 \
-      --out "$OUT/e2e_train_graphed_$card.json" 2>&1 | tee "$OUT/e2e_train.log" | grep -E "train|ratio|over|speedup" | tail -8
     ;;
   train-six)
     step 560 python benchmarks/bench_e2e.py --models "" --official "" --bf16 --train-reps 5 \
