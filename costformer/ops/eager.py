@@ -57,9 +57,11 @@ def direct_autograd_ok(op: CustomOpDef, args) -> bool:
     """Whether ``op(*args)``, with a gradient to record, may skip the dispatcher: unobserved, the op
     has its autograd formula and every argument is given (the formula sees the inputs the dispatcher
     would pass)."""
+    if not (_unobserved(op, args) and _records_grad(args)):  # first: torch.compile cannot trace a schema
+        return False
     schema = op._opoverload._schema
     return (op._backward_fn is not None and len(args) == len(schema.arguments)
-            and not any(a.kwarg_only for a in schema.arguments) and _records_grad(args) and _unobserved(op, args))
+            and not any(a.kwarg_only for a in schema.arguments))
 
 
 _FUNCTIONS: dict = {}
