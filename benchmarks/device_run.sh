@@ -35,8 +35,10 @@
 #                                           # failed, if one did), then both graphed bf16 steps' profiles
 #   bash benchmarks/device_run.sh norms     # the training step's normalisations: their GPU tests, then bench_norms of
 #                                           # the BatchNorm + ReLU and the LayerNorm against cuDNN / ATen and torch.compile
-#   bash benchmarks/device_run.sh train-six  # bench_e2e's training rows of all six models, each at its backbone's own
-#                                           # batch and views at 640x512 (fused, fused+graph, fp32 and bf16), one table
+#   bash benchmarks/device_run.sh train-cascades [MODELS]  # bench_e2e's training rows of the cascade models
+#                                           # (default casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet),
+#                                           # each at its backbone's own batch and views at 640x512 (fused, fused+graph,
+#                                           # fused+graph/bf16); each model's rows are kept as it finishes
 #   bash benchmarks/device_run.sh profile   # host time against GPU time, launches and top kernels of PatchmatchNet and
 #                                           # CostFormer-PatchmatchNet: inference (1152x864) and training step (640x512,
 #                                           # batch 4), fp32 and bf16, all in one file
@@ -151,12 +153,13 @@ case "$part" in
         | tee "$OUT/$op.log" | grep -v -i warn | tail -14
     done
     ;;
-  train-six)
-    step 560 python benchmarks/bench_e2e.py --models "" --official "" --bf16 --train-reps 5 \
-      --train-models patchmatchnet,costformer-patchmatchnet,casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet \
-      --train-variants fused,fused+graph,fused/bf16,fused+graph/bf16 \
-      --out "$OUT/e2e_train_six_$card.json" 2>&1 | tee "$OUT/e2e_train_six.log" | grep -E "train|ratio|over|speedup" | tail -40
-    capture_errors "$OUT/e2e_train_six_$card.json"
+  train-cascades)
+    models=${2:-casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet}
+    step 560 python benchmarks/bench_e2e.py --models "" --official "" --bf16 --train-reps 5 --train-models "$models" \
+      --train-variants fused,fused+graph,fused+graph/bf16 \
+      --out "$OUT/e2e_train_cascades_$card.json" 2>&1 | tee "$OUT/e2e_train_cascades.log" \
+      | grep -E "train|ratio|over|speedup" | tail -30
+    capture_errors "$OUT/e2e_train_cascades_$card.json"
     ;;
   profile)
     for model in patchmatchnet costformer-patchmatchnet; do
@@ -170,5 +173,5 @@ case "$part" in
       done
     done
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, norms, train-six, tests, e2e, e2e-inference, kernels, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, norms, train-cascades, tests, e2e, e2e-inference, kernels, profile)"; exit 2 ;;
 esac
