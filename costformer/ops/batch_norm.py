@@ -155,11 +155,10 @@ def batch_norm_relu_triton(x: torch.Tensor, bn: nn.Module) -> torch.Tensor:
     """``triton`` backend of :func:`batch_norm_relu` (training mode): the fused forward, then the
     running estimates' update (``nn.BatchNorm``'s: ``r ← r + momentum·(batch − r)``)."""
     y, mean, _, var = call_op(_forward_op, x, bn.weight, bn.bias, float(bn.eps))
-    if bn.training and bn.track_running_stats:
+    if bn.training and bn.track_running_stats:  # (the running estimates exist exactly then)
         with torch.no_grad():
             bn.num_batches_tracked.add_(1)
-            if bn.running_mean is not None:
-                torch._foreach_lerp_([bn.running_mean, bn.running_var], [mean, var], float(bn.momentum))
+            torch._foreach_lerp_([bn.running_mean, bn.running_var], [mean, var], float(bn.momentum))
     return y
 
 
