@@ -24,7 +24,14 @@
 #                                           # .carry/experiment; each run comes back as <run>.tar in $OUT (put them into
 #                                           # .carry/experiment before the next piece's call), and the results JSON once
 #                                           # every run is done
-#   bash benchmarks/device_run.sh tests     # every GPU test (pytest -m gpu), in four processes at once
+#   bash benchmarks/device_run.sh tests     # the GPU tests (pytest -m gpu) but the window attention's, in three processes
+#                                           # at once (the training steps' with the norms')
+#   bash benchmarks/device_run.sh tests-attention  # the window attention's GPU tests, fp32 and bf16 paper shapes in two
+#                                           # processes (each family on every paper shape: ~8 minutes on an H200)
+#   bash benchmarks/device_run.sh tests-training   # the training step's GPU tests alone (loss curves, resume)
+#   bash benchmarks/device_run.sh train-step-graphed  # the fused MLP block's GPU tests, bench_e2e's training rows of
+#                                           # PatchmatchNet and CostFormer-PatchmatchNet (op by op, graphed fp32 and bf16),
+#                                           # then CostFormer's graphed fp32 profile
 #   bash benchmarks/device_run.sh e2e       # bench_e2e: all six models' inference (fp32, bf16, graphs) and the
 #                                           # training step of PatchmatchNet and CostFormer-PatchmatchNet
 #   bash benchmarks/device_run.sh kernels   # the window-attention and correlation benchmarks (peers, floors, errors)
@@ -109,8 +116,29 @@ case "$part" in
         "$d/metrics.jsonl" "$name" 2>/dev/null
     done
     ;;
+  tests-attention)
+    ( step 560 python -m pytest -q -rf --tb=short -m gpu tests/test_window_attention_triton.py -k "not paper_shapes or fp32" \
+      > "$OUT/tests_attention_fp32.log" 2>&1 ) &
+    ( step 560 python -m pytest -q -rf --tb=short -m gpu tests/test_window_attention_triton.py -k "paper_shapes and bf16" \
+      > "$OUT/tests_attention_bf16.log" 2>&1 ) &
+    wait
+    grep -hE "passed|failed|error|rc=" "$OUT"/tests_attention_*.log
+    ;;
+  tests-training)
+    step 560 python -m pytest -q -rf --tb=short -s -m gpu tests/test_training_step.py > "$OUT/tests_training.log" 2>&1
+    grep -hE "steps|resumed|passed|failed|error|rc=" "$OUT/tests_training.log"
+    ;;
+  train-step-graphed)
+    step 90 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py -k "mlp_block_fused" \
+      > "$OUT/tests_mlp.log" 2>&1; grep -hE "passed|failed|Error" "$OUT/tests_mlp.log" | tail -5
+    step 300 python benchmarks/bench_e2e.py --models "" --official "" --train-models patchmatchnet,costformer-patchmatchnet \
+      --bf16 --train-variants fused,fused+graph,fused+graph/bf16 --train-reps 5 \
+      --out "$OUT/e2e_train_$card.json" 2>&1 | tee "$OUT/e2e_train.log" | grep -E "train|ratio|over|speedup" | tail -16
+    capture_errors "$OUT/e2e_train_$card.json"
+    step 80 python benchmarks/profile_model.py --model costformer-patchmatchnet --train --graphs --rows 30 \
+      --out "$OUT/profile_train_graphed_$card.txt" > /dev/null 2>&1; head -3 "$OUT/profile_train_graphed_$card.txt"
+    ;;
   tests)
-    ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_window_attention_triton.py > "$OUT/tests_attention.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py tests/test_correlation_fused.py \
       > "$OUT/tests_blocks_correlation.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py tests/test_official_patchmatchnet.py \
@@ -173,5 +201,5 @@ case "$part" in
       done
     done
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, norms, train-cascades, tests, e2e, e2e-inference, kernels, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, profile)"; exit 2 ;;
 esac

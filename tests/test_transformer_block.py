@@ -2,8 +2,9 @@
 
 CPU: Triton's interpreter, fp32 (and bf16 under CPU autocast), small shapes — DA-MSA1 windows
 with shift and padding, DA-MSA2 depth windows, the RRT's 2D windows, shrunken windows, batch > 1,
-with and without the residual; the MLP block; when the fused path must not run (gradient
-needed, switched off, reference backend) the composition runs and gradients flow; opcheck;
+with and without the residual; the MLP block, forward and its fused backward; when the fused
+attention block must not run (gradient needed, switched off, reference backend) the composition
+runs and gradients flow; opcheck;
 heavy padding gives no NaN. GPU (``-m gpu``): every paper shape of the attention benchmark, fp32
 and bf16, and whole-model inference with the blocks on vs off.
 """
@@ -443,8 +444,9 @@ def test_no_nan_with_heavy_padding(interpret_triton, dtype):
 
 
 def test_gradients_take_the_composition(interpret_triton, monkeypatch):
-    """With a gradient needed, the switched off flag, or the reference backend, the fused op is not
-    called, and gradients flow as through the modules."""
+    """With a gradient needed, the switched off flag, or the reference backend, the fused attention
+    block is not called, and gradients flow as through the modules (the MLP block's fused backward:
+    the next tests)."""
     attn_p, mlp_p = block_params(8, 2, (2, 7, 7))
     calls = []
     real = tb_mod.call_op
@@ -474,6 +476,100 @@ def test_gradients_take_the_composition(interpret_triton, monkeypatch):
         assert calls == [1]
 
 
+def _mlp_grads(fn, x, p, dy):
+    leaves = [x] + [p[k] for k in ("ln_weight", "ln_bias", "fc1_weight", "fc1_bias", "fc2_weight", "fc2_bias")]
+    out = run_mlp(fn, x, p)
+    return out, torch.autograd.grad(out, leaves, dy)
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 5, 7, 8), (1, 200, 4), (3, 37, 16), (2, 21, 32)])
+def test_mlp_block_fused_backward_matches_reference(interpret_triton, monkeypatch, shape):
+    """Training through the fused MLP block: its output and all seven gradients against autograd of
+    the modules' composition, with several programs each walking several row blocks (their partials
+    summed in the final kernel)."""
+    torch.manual_seed(22)
+    _, mlp_p = block_params(shape[-1], 1, (1, 1, 1))
+    mlp_p = {k: v.requires_grad_() if isinstance(v, torch.Tensor) else v for k, v in mlp_p.items()}
+    x = (torch.randn(shape) * 2 + 0.5).requires_grad_()
+    dy = torch.randn(shape)
+    calls = []
+    real = tb_mod.call_op
+    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: calls.append(op) or real(op, *a))
+    with use_backend("triton"):
+        out, grads = _mlp_grads(mlp_block, x, mlp_p, dy)
+    assert calls == [tb_mod._mlp_block_op, tb_mod._mlp_block_backward_op]
+    ref, ref_grads = _mlp_grads(mlp_block_reference, x, mlp_p, dy)
+    assert rel(out, ref) < 2e-6
+    for name, g, r in zip(("x", "ln_weight", "ln_bias", "fc1_weight", "fc1_bias", "fc2_weight", "fc2_bias"),
+                          grads, ref_grads):
+        assert g.dtype == r.dtype and rel(g, r) < 2e-6, name
+
+
+def test_mlp_block_fused_backward_kernel_is_deterministic_and_reads_no_padding(interpret_triton):
+    """The same gradients bit for bit whatever the number of programs sums them, up to the order of
+    the fp32 sums; rows past M (a partial last block) and padded channels add nothing; no NaN
+    from a constant row (variance 0)."""
+    kernels = tb_mod._triton_kernels("cpu")
+    torch.manual_seed(23)
+    _, p = block_params(8, 1, (1, 1, 1))
+    x = torch.randn(45, 8)
+    x[3] = 1.5  # a constant token
+    dy = torch.randn(45, 8)
+    args = (dy, x, p["ln_weight"], p["ln_bias"], 1e-5, p["fc1_weight"], p["fc1_bias"], p["fc2_weight"], p["fc2_bias"])
+    one = kernels.mlp_block_backward(*args, programs=1)
+    again = kernels.mlp_block_backward(*args, programs=1)
+    four = kernels.mlp_block_backward(*args, programs=4)
+    assert all(torch.equal(a, b) for a, b in zip(one, again))
+    assert all(torch.isfinite(t).all() and rel(a, t) < 1e-6 for a, t in zip(one, four))
+    # appending rows whose dy is zero changes no parameter gradient
+    more = kernels.mlp_block_backward(torch.cat([dy, torch.zeros(19, 8)]), torch.cat([x, torch.randn(19, 8)]), *args[2:],
+                                      programs=1)
+    assert torch.equal(more[0][:45], one[0]) and all(rel(a, b) < 1e-6 for a, b in zip(more[1:], one[1:]))
+
+
+def test_mlp_block_fused_backward_under_bf16_autocast(interpret_triton):
+    """CPU autocast: products in bf16 as ``F.linear``'s; the gradients land in the parameters' fp32
+    and follow the bf16 reference's within bf16 rounding."""
+    torch.manual_seed(24)
+    _, mlp_p = block_params(16, 1, (1, 1, 1))
+    mlp_p = {k: v.requires_grad_() if isinstance(v, torch.Tensor) else v for k, v in mlp_p.items()}
+    x = torch.randn(2, 40, 16, requires_grad=True)
+    dy = torch.randn(2, 40, 16)
+    with use_backend("triton"), torch.autocast("cpu", torch.bfloat16):
+        out, grads = _mlp_grads(mlp_block, x, mlp_p, dy)
+    with torch.autocast("cpu", torch.bfloat16):
+        ref, ref_grads = _mlp_grads(mlp_block_reference, x, mlp_p, dy)
+    assert out.dtype == ref.dtype == torch.float32
+    assert rel(out - x, ref - x) < 2e-2
+    assert all(g.dtype == torch.float32 and rel(g, r) < 3e-2 for g, r in zip(grads, ref_grads))
+
+
+def test_mlp_block_too_wide_for_the_fused_backward_takes_the_composition(interpret_triton, monkeypatch):
+    """E = 64 (the RRT's widest, hidden 256): the fused forward at inference, the composition with a
+    gradient."""
+    _, mlp_p = block_params(64, 1, (1, 1, 1))
+    calls = []
+    real = tb_mod.call_op
+    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: calls.append(op) or real(op, *a))
+    x = torch.randn(1, 5, 64, requires_grad=True)
+    with use_backend("triton"):
+        out = run_mlp(mlp_block, x, mlp_p)
+        with torch.no_grad():
+            run_mlp(mlp_block, x, mlp_p)
+    assert calls == [tb_mod._mlp_block_op] and out.requires_grad
+
+
+def test_mlp_block_reference_gradcheck():
+    """The reference composition's gradients in float64 (``torch.autograd.gradcheck``)."""
+    torch.manual_seed(25)
+    _, p = block_params(4, 1, (1, 1, 1))
+    p = {k: v.double().requires_grad_() if isinstance(v, torch.Tensor) else v for k, v in p.items()}
+    x = torch.randn(2, 3, 4, dtype=torch.float64, requires_grad=True)
+    names = ("ln_weight", "ln_bias", "fc1_weight", "fc1_bias", "fc2_weight", "fc2_bias")
+    assert torch.autograd.gradcheck(
+        lambda x, *t: run_mlp(mlp_block_reference, x, {**p, **dict(zip(names, t))}), (x, *(p[n] for n in names)))
+
+
 def test_fused_blocks_reason_says_why():
     x = torch.randn(1, 2, 3, 4, 8, requires_grad=True)
     with use_backend("triton"):
@@ -495,10 +591,13 @@ def test_opcheck(interpret_triton):
     torch.library.opcheck(torch.ops.costformer.attention_block.default, (
         x, None, p["ln_weight"], p["ln_bias"], 1e-5, p["qkv_weight"], p["qkv_bias"], p["proj_weight"],
         p["proj_bias"], p["bias_table"], 2, [2, 1, 1], [0, 0, 0], 0.5, torch.float32))
-    m = mlp_p
+    m = {k: v.requires_grad_() if isinstance(v, torch.Tensor) else v for k, v in mlp_p.items()}
     torch.library.opcheck(torch.ops.costformer.mlp_block.default, (
-        x, m["ln_weight"], m["ln_bias"], 1e-5, m["fc1_weight"], m["fc1_bias"], m["fc2_weight"], m["fc2_bias"],
-        torch.float32))
+        x.clone().requires_grad_(), m["ln_weight"], m["ln_bias"], 1e-5, m["fc1_weight"], m["fc1_bias"],
+        m["fc2_weight"], m["fc2_bias"], torch.float32))
+    torch.library.opcheck(torch.ops.costformer.mlp_block_backward.default, (
+        torch.randn(x.shape), x, *(m[k].detach() for k in ("ln_weight", "ln_bias")), 1e-5,
+        *(m[k].detach() for k in ("fc1_weight", "fc1_bias", "fc2_weight", "fc2_bias"))))
 
 
 def test_block_launch_table(tmp_path, monkeypatch):
@@ -614,3 +713,28 @@ def test_gpu_patch_embed_head_and_mlp(dtype):
         with torch.no_grad(), use_backend("auto"), torch.autocast("cuda", torch.bfloat16, enabled=dtype == torch.bfloat16):
             out = run_mlp(mlp_block, x, mlp_p)
         assert rel(out - x, ref - x) < tol, shape
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_gpu_mlp_block_fused_backward(dtype):
+    """Training through the fused MLP block at CostFormer-PatchmatchNet's training shapes (640x512,
+    batch 4: RDACT E = 4 and 8, RRT E = 8, 16 and 32): the output and every gradient against the
+    fp32 composition (bf16: under autocast), and the same gradients on a second run (deterministic)."""
+    torch.manual_seed(32)
+    tol = 2e-5 if dtype == torch.float32 else 3e-2
+    for shape in ((4, 8, 64, 80, 4), (4, 64, 16, 20, 8), (4, 1, 256, 320, 8), (4, 1, 128, 160, 16), (4, 1, 64, 80, 32)):
+        _, mlp_p = block_params(shape[-1], 1, (1, 1, 1), device="cuda")
+        mlp_p = {k: v.requires_grad_() if isinstance(v, torch.Tensor) else v for k, v in mlp_p.items()}
+        x = torch.randn(shape, device="cuda", requires_grad=True)
+        dy = torch.randn(shape, device="cuda")
+        ref, ref_grads = _mlp_grads(mlp_block_reference, x, mlp_p, dy)
+        runs = []
+        for _ in range(2):
+            with use_backend("auto"), torch.autocast("cuda", torch.bfloat16, enabled=dtype == torch.bfloat16):
+                runs.append(_mlp_grads(mlp_block, x, mlp_p, dy))
+        (out, grads), (_, again) = runs
+        assert out.grad_fn is not None and "mlp_block" in type(out.grad_fn).__name__.lower(), type(out.grad_fn)
+        assert rel(out - x, ref - x) < tol, shape
+        assert all(rel(g, r) < tol for g, r in zip(grads, ref_grads)), (shape, [rel(g, r) for g, r in zip(grads, ref_grads)])
+        assert all(torch.equal(a, b) for a, b in zip(grads, again)), shape

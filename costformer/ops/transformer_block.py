@@ -1,4 +1,4 @@
-"""The sub-layers of CostFormer's transformer layers as single ops (inference).
+"""The sub-layers of CostFormer's transformer layers as single ops (inference; the MLP block's in training too).
 
 ``attention_block`` — ``out = [residual +] proj(window_attention(qkv(LN(x))))``: DA-MSA2 (no
 residual, eq. 12's inner term), DA-MSA1 and the RRT's MSA (with the residual, eqs. 13 and 17).
@@ -18,18 +18,23 @@ so it serves training and every backend. The fused path (``kernels/window_attent
 E = 4..64 a token's channels sit in registers and LayerNorm, the projections, the attention,
 the bias and the residual never leave the chip. Decided here:
 
-  * **Forward only.** The fused blocks have no backward; they run where no gradient is needed
-    (``torch.no_grad()``, ``inference_mode``, or no input requiring grad) and the Triton
-    attention would run (backend ``triton``, or ``auto`` on a GPU), with E <= 64. Elsewhere the
-    reference composition runs, so training and ``COSTFORMER_BACKEND=triton`` training are
-    unchanged. ``COSTFORMER_FUSED_BLOCKS=0`` turns the fused blocks off (benchmarks compare).
+  * **Where they run.** Where the Triton attention would run (backend ``triton``, or ``auto`` on a
+    GPU), with E <= 64. The attention block, the embeddings and the heads are forward-only: they run
+    where no gradient is needed (``torch.no_grad()``, ``inference_mode``, or no input requiring
+    grad), and training takes the reference composition. The MLP block also has a fused backward
+    (``costformer::mlp_block_backward``): it keeps only x and recomputes LN, fc1 and the GELU
+    from it, the parameters' gradients summed from per-program partials (no atomics), so a
+    training step runs three kernels per MLP where the composition ran some fifteen (E <= 32 at
+    hidden ratio 4; the RRT's E = 64 layers train through the composition).
+    ``COSTFORMER_FUSED_BLOCKS=0`` turns the fused blocks off (benchmarks compare).
   * **Autocast.** Under CUDA/CPU autocast the projections run in the autocast dtype as
     ``F.linear`` would (LayerNorm and softmax in fp32); the result has the dtype the composition
     gives (the residual's promoted with the autocast dtype). The weights' casts are kept between
     calls while the weights are unchanged (:func:`_weight_as`): a bf16 forward of
     CostFormer-PatchmatchNet cast ~290 small weight tensors, one launch each, at every call.
   * Registered as ``torch.library`` custom ops with fake implementations (``torch.compile``
-    and ``opcheck`` accept them); no autograd formula is registered (forward only, above).
+    and ``opcheck`` accept them); the MLP block's op has its autograd formula, the others none
+    (forward only, above).
 """
 from __future__ import annotations
 
@@ -78,11 +83,13 @@ def _needs_grad(*tensors) -> bool:
     return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
 
 
-def _fused_blocks_reason(x: torch.Tensor, *tensors, max_channels: int = MAX_FUSED_CHANNELS) -> Optional[str]:
-    """``None`` when the fused blocks may run for these inputs, else why not (shared by both blocks)."""
+def _fused_blocks_reason(x: torch.Tensor, *tensors, max_channels: int = MAX_FUSED_CHANNELS,
+                         trainable: bool = False) -> Optional[str]:
+    """``None`` when the fused blocks may run for these inputs, else why not (shared by the blocks;
+    ``trainable``: the op has a fused backward, so a gradient does not rule it out)."""
     if os.environ.get("COSTFORMER_FUSED_BLOCKS", "1") == "0":
         return "COSTFORMER_FUSED_BLOCKS=0"
-    if _needs_grad(x, *tensors):
+    if not trainable and _needs_grad(x, *tensors):
         return "a gradient is needed (the fused blocks are forward-only)"
     backend = get_backend()
     if backend not in ("triton", "auto") or (backend == "auto" and not x.is_cuda):
@@ -194,6 +201,45 @@ def _(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, ou
     return x.new_empty(x.shape, dtype=out_dtype)
 
 
+@torch.library.custom_op("costformer::mlp_block_backward", mutates_args=())
+def _mlp_block_backward_op(
+    dy: torch.Tensor, x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float,
+    fc1_weight: torch.Tensor, fc1_bias: torch.Tensor, fc2_weight: torch.Tensor, fc2_bias: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of :func:`_mlp_block_op` from x and dy alone (LN, fc1 and GELU recomputed):
+    ``(dx, dln_weight, dln_bias, dfc1_weight, dfc1_bias, dfc2_weight, dfc2_bias)``, each in its
+    input's dtype; deterministic (program partials summed in a fixed order)."""
+    kernels = _triton_kernels(x.device.type)
+    dy, x = dy.contiguous(), x.contiguous()
+    params = (ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+    if any(_upcast_for_interpreter(kernels, t) for t in (x, dy, fc1_weight)):
+        out = kernels.mlp_block_backward(dy.float(), x.float(), *(t.float() for t in params[:2]), eps,
+                                         *(t.float() for t in params[2:]))
+        return tuple(o.to(t.dtype) for o, t in zip(out, (x,) + params))
+    return kernels.mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+
+
+@_mlp_block_backward_op.register_fake
+def _(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
+    return tuple(t.new_empty(t.shape) for t in (x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias))
+
+
+def _mlp_block_setup_context(ctx, inputs, output):
+    x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, _ = inputs
+    ctx.save_for_backward(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+    ctx.eps = eps
+
+
+def _mlp_block_backward(ctx, dy):
+    x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias = ctx.saved_tensors
+    grads = call_op(_mlp_block_backward_op, dy, x, ln_weight, ln_bias, ctx.eps, fc1_weight, fc1_bias, fc2_weight,
+                    fc2_bias)
+    return (*grads[:3], None, *grads[3:], None)
+
+
+_mlp_block_op.register_autograd(_mlp_block_backward, setup_context=_mlp_block_setup_context)
+
+
 def attention_block(x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight, ln_bias, eps: float,
                     qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table, num_heads: int,
                     window_size: Sequence[int], shift_size: Sequence[int] = (0, 0, 0),
@@ -233,9 +279,11 @@ def attention_block(x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight
 
 
 def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_bias, fc2_weight, fc2_bias) -> torch.Tensor:
-    """``[..., C]`` → ``x + fc2(gelu(fc1(LN(x))))``; fused where it can be, else the reference."""
+    """``[..., C]`` → ``x + fc2(gelu(fc1(LN(x))))``; fused where it can be, else the reference. With a
+    gradient to record, the fused forward and its fused backward where C x HID, padded, fits the
+    backward's tile (``MLP_BWD_MAX_TILE`` in ``kernels/window_attention/blocks.py``: E <= 32 at ratio 4)."""
     tensors = (ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
-    reason = _fused_blocks_reason(x, *tensors)
+    reason = _fused_blocks_reason(x, *tensors, trainable=True)
     if reason is None and any(t is None for t in tensors):
         reason = "missing LayerNorm affine parameters or linear biases"
     if reason is None:
@@ -249,6 +297,11 @@ def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_b
         reason = f"dtype {x.dtype}"
     if reason is None and not x.is_cuda and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
         reason = "not CUDA and TRITON_INTERPRET is not set"
+    if reason is None and _needs_grad(x, *tensors):
+        kernels = _triton_kernels(x.device.type)
+        cp, hidp = kernels.mlp_backward_pads(x.shape[-1], fc1_weight.shape[0])
+        if cp * hidp > kernels.MLP_BWD_MAX_TILE:
+            reason = f"a gradient is needed and C x HID = {x.shape[-1]} x {fc1_weight.shape[0]} exceeds the fused backward"
     if reason is not None:
         return mlp_block_reference(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
     dt = _compute_dtype(x)

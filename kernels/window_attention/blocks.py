@@ -1,6 +1,6 @@
-"""Fused inference sub-layers: the attention block ``[res +] proj(window_attention(qkv(LN(x))))``
-(tile and row-wise kernels) and the MLP block ``x + fc2(gelu(fc1(LN(x))))``, one pass over memory each
-(at E = 4..64 a token's channels sit in registers); forward only."""
+"""Fused sub-layers: the attention block ``[res +] proj(window_attention(qkv(LN(x))))`` (tile and
+row-wise kernels; forward only) and the MLP block ``x + fc2(gelu(fc1(LN(x))))`` (forward, and a
+backward for training), one pass over memory each (at E = 4..64 a token's channels sit in registers)."""
 from __future__ import annotations
 
 import torch
@@ -285,3 +285,151 @@ def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weig
         C=c, CP=_dot_pad(c, fc1_weight.dtype), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=warps,
     )
     return out
+
+
+# ---------------------------------------------------------------------------------------------- MLP backward
+MLP_BWD_MAX_TILE = 4096  # CP·HIDP of the weight-gradient accumulators a program holds (E <= 32 at ratio 4)
+
+
+def mlp_backward_pads(c: int, hid: int) -> tuple[int, int]:
+    """``(CP, HIDP)`` of the backward: powers of two, at least 16 (the weight gradients' products
+    ``dyᵀ·g`` and ``dhᵀ·xn`` put C and HID on a dot's M side)."""
+    return max(16, 1 << max(0, (c - 1).bit_length())), max(16, 1 << max(0, (hid - 1).bit_length()))
+
+
+@triton.jit
+def _mlp_block_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w1_ptr, b1_ptr, w2_ptr, M, eps,
+                          n_blocks, C: tl.constexpr, CP: tl.constexpr, HID: tl.constexpr, HIDP: tl.constexpr,
+                          BM: tl.constexpr, PREC: tl.constexpr):
+    """Backward of :func:`_mlp_block_kernel`, persistent over blocks of BM rows of ``[M, C]``.
+
+    Per block, from x and dy alone (nothing else was kept): LN, ``h = fc1(xn)`` and GELU again,
+    ``dg = dy·W2``, ``dh = dg·gelu'(h)``, ``dxn = dh·W1``, then LN's backward plus the residual's
+    ``dy`` into dx. The parameters' gradients (``dW1 = dhᵀ·xn``, ``dW2 = dyᵀ·g``, the biases', the
+    LN's) add up in registers over the program's blocks and go to its own row of ``part``
+    ``[programs, 2·HIDP·CP + HIDP + 3·CP]`` (fp32; no atomics, summed by
+    :func:`_mlp_block_bwd_final_kernel`). Products in the weights' dtype, accumulated in fp32."""
+    pid = tl.program_id(0)
+    c = tl.arange(0, CP)
+    hh = tl.arange(0, HIDP)
+    cm = c < C
+    hm = hh < HID
+    wdt = w1_ptr.dtype.element_ty
+    lnw = tl.load(lnw_ptr + c, mask=cm, other=0.0).to(tl.float32)
+    lnb = tl.load(lnb_ptr + c, mask=cm, other=0.0).to(tl.float32)
+    b1 = _vec(b1_ptr, 0, HID, HIDP)
+    w1t = _weight_t(w1_ptr, 0, HID, HIDP, C, CP)  # [CP, HIDP] = W1ᵀ
+    w1 = tl.trans(w1t)  # [HIDP, CP]
+    w2 = tl.load(w2_ptr + c[:, None] * HID + hh[None, :], mask=cm[:, None] & hm[None, :], other=0.0)  # [CP, HIDP]
+    acc_w1 = tl.zeros([HIDP, CP], dtype=tl.float32)
+    acc_w2 = tl.zeros([CP, HIDP], dtype=tl.float32)
+    acc_b1 = tl.zeros([HIDP], dtype=tl.float32)
+    acc_b2 = tl.zeros([CP], dtype=tl.float32)
+    acc_lnw = tl.zeros([CP], dtype=tl.float32)
+    acc_lnb = tl.zeros([CP], dtype=tl.float32)
+    for blk in range(pid, n_blocks, tl.num_programs(0)):
+        rows = blk * BM + tl.arange(0, BM)
+        valid = rows < M
+        off = rows.to(tl.int64) * C
+        m2 = valid[:, None] & cm[None, :]
+        x = tl.load(x_ptr + off[:, None] + c[None, :], mask=m2, other=0.0).to(tl.float32)
+        mean = tl.sum(x, 1) / C
+        xc = tl.where(cm[None, :], x - mean[:, None], 0.0)
+        rstd = 1.0 / tl.sqrt(tl.sum(xc * xc, 1) / C + eps)
+        xhat = xc * rstd[:, None]
+        xn = (xhat * lnw[None, :] + lnb[None, :]).to(wdt)
+        h = _mm(xn, w1t, PREC) + b1[None, :]
+        cdf = 0.5 * (1.0 + tl.erf(h * 0.7071067811865476))
+        g = (h * cdf).to(wdt)
+        dgelu = cdf + h * 0.3989422804014327 * tl.exp(-0.5 * h * h)
+        dy = tl.load(dy_ptr + off[:, None] + c[None, :], mask=m2, other=0.0).to(tl.float32)
+        dyw = dy.to(wdt)
+        dh = _mm(dyw, w2, PREC) * dgelu  # rows past M: dy = 0, so dh = 0
+        dhw = dh.to(wdt)
+        dxn = _mm(dhw, w1, PREC)
+        dxhat = dxn * lnw[None, :]
+        mean_d = tl.sum(dxhat, 1) / C
+        mean_dx = tl.sum(dxhat * xhat, 1) / C
+        dx = (dxhat - mean_d[:, None] - xhat * mean_dx[:, None]) * rstd[:, None] + dy
+        tl.store(dx_ptr + off[:, None] + c[None, :], dx.to(dx_ptr.dtype.element_ty), mask=m2)
+        acc_w2 += _mm(tl.trans(dyw), g, PREC)
+        acc_w1 += _mm(tl.trans(dhw), xn, PREC)
+        acc_b1 += tl.sum(dh, 0)
+        acc_b2 += tl.sum(dy, 0)
+        acc_lnw += tl.sum(dxn * xhat, 0)
+        acc_lnb += tl.sum(dxn, 0)
+    T: tl.constexpr = HIDP * CP
+    P: tl.constexpr = 2 * T + HIDP + 3 * CP
+    base = part_ptr + pid.to(tl.int64) * P
+    tl.store(base + hh[:, None] * CP + c[None, :], acc_w1)
+    tl.store(base + T + c[:, None] * HIDP + hh[None, :], acc_w2)
+    tl.store(base + 2 * T + hh, acc_b1)
+    tl.store(base + 2 * T + HIDP + c, acc_b2)
+    tl.store(base + 2 * T + HIDP + CP + c, acc_lnw)
+    tl.store(base + 2 * T + HIDP + 2 * CP + c, acc_lnb)
+
+
+@triton.jit
+def _mlp_block_bwd_final_kernel(part_ptr, n_prog, dw1_ptr, db1_ptr, dw2_ptr, db2_ptr, dlnw_ptr, dlnb_ptr,
+                                C: tl.constexpr, CP: tl.constexpr, HID: tl.constexpr, HIDP: tl.constexpr,
+                                BP: tl.constexpr, BR: tl.constexpr):
+    """The programs' partials summed in a fixed order and written to the six gradients in their
+    dtypes: BP columns of ``part`` a program."""
+    T: tl.constexpr = HIDP * CP
+    P: tl.constexpr = 2 * T + HIDP + 3 * CP
+    j = tl.program_id(0) * BP + tl.arange(0, BP)
+    jm = j < P
+    acc = tl.zeros([BP], dtype=tl.float32)
+    for r0 in range(0, n_prog, BR):
+        rr = r0 + tl.arange(0, BR)
+        acc += tl.sum(tl.load(part_ptr + rr.to(tl.int64)[:, None] * P + j[None, :],
+                              mask=(rr < n_prog)[:, None] & jm[None, :], other=0.0), 0)
+    i = tl.where(j < T, j, 0)  # dW1 [HID, C]
+    tl.store(dw1_ptr + (i // CP) * C + i % CP, acc.to(dw1_ptr.dtype.element_ty),
+             mask=(j < T) & (i // CP < HID) & (i % CP < C))
+    i = tl.where((j >= T) & (j < 2 * T), j - T, 0)  # dW2 [C, HID]
+    tl.store(dw2_ptr + (i // HIDP) * HID + i % HIDP, acc.to(dw2_ptr.dtype.element_ty),
+             mask=(j >= T) & (j < 2 * T) & (i // HIDP < C) & (i % HIDP < HID))
+    i = j - 2 * T
+    tl.store(db1_ptr + tl.where(i >= 0, i, 0), acc.to(db1_ptr.dtype.element_ty), mask=(i >= 0) & (i < HID))
+    i = j - 2 * T - HIDP
+    tl.store(db2_ptr + tl.where(i >= 0, i, 0), acc.to(db2_ptr.dtype.element_ty), mask=(i >= 0) & (i < C))
+    i = j - 2 * T - HIDP - CP
+    tl.store(dlnw_ptr + tl.where(i >= 0, i, 0), acc.to(dlnw_ptr.dtype.element_ty), mask=(i >= 0) & (i < C))
+    i = j - 2 * T - HIDP - 2 * CP
+    tl.store(dlnb_ptr + tl.where(i >= 0, i, 0), acc.to(dlnb_ptr.dtype.element_ty), mask=(i >= 0) & (i < C))
+
+
+def mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, programs=0):
+    """Gradients ``(dx, dln_weight, dln_bias, dfc1_weight, dfc1_bias, dfc2_weight, dfc2_bias)`` of
+    :func:`mlp_block_forward` (contiguous ``[..., C]`` x and dy), each in its input's dtype;
+    ``programs``: the persistent grid (0: two per SM on a GPU, 3 interpreted). Deterministic."""
+    c = x.shape[-1]
+    hid = fc1_weight.shape[0]
+    cp, hidp = mlp_backward_pads(c, hid)
+    if cp * hidp > MLP_BWD_MAX_TILE:
+        raise ValueError(f"the MLP block's backward holds C x HID <= {MLP_BWD_MAX_TILE} padded, got {c} x {hid}")
+    m = x.numel() // c if c else 0
+    dx = torch.empty(x.shape, dtype=x.dtype, device=x.device)
+    grads = [(torch.zeros if m == 0 else torch.empty)(t.shape, dtype=t.dtype, device=t.device)
+             for t in (ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)]
+    if m == 0:
+        return (dx, *grads)
+    bm = 32 if hidp <= 64 else 16
+    n_blocks = -(-m // bm)
+    if not programs:
+        programs = 2 * torch.cuda.get_device_properties(x.device).multi_processor_count if x.is_cuda else 3
+    n_prog = max(1, min(programs, n_blocks))
+    width = 2 * hidp * cp + hidp + 3 * cp
+    part = torch.empty((n_prog, width), dtype=torch.float32, device=x.device)
+    prec = FP32_PRECISION if fc1_weight.dtype == torch.float32 else "tf32"
+    _mlp_block_bwd_kernel[(n_prog,)](
+        x, dy, dx, part, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, m, float(eps), n_blocks,
+        C=c, CP=cp, HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=4 if cp * hidp <= 1024 else 8,
+    )
+    dlnw, dlnb, dw1, db1, dw2, db2 = grads
+    bp = 256
+    _mlp_block_bwd_final_kernel[(-(-width // bp),)](
+        part, n_prog, dw1, db1, dw2, db2, dlnw, dlnb, C=c, CP=cp, HID=hid, HIDP=hidp, BP=bp, BR=8, num_warps=4,
+    )
+    return dx, dlnw, dlnb, dw1, db1, dw2, db2
