@@ -4,6 +4,7 @@ import json
 
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from costformer import build_model
 from costformer.testing import toy_training_batch, training_step
@@ -82,6 +83,37 @@ def test_set_capturable_moves_the_step_counters():
     assert all(not g["capturable"] for g in opt.param_groups)
     steps = [s["step"] for s in opt.state.values()]
     assert steps and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in steps)
+
+
+class _HostValues(TorchDispatchMode):
+    """Counts tensors made from host values (``aten.lift_fresh``: ``t[i] = 1.5``, ``torch.tensor(...)``):
+    on a GPU each is a host-to-device copy, which a CUDA graph capture refuses."""
+
+    def __init__(self):
+        super().__init__()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.count += func is torch.ops.aten.lift_fresh.default
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("name", ["patchmatchnet", "costformer-patchmatchnet", "casmvsnet", "costformer-casmvsnet",
+                                  "unimvsnet", "costformer-unimvsnet"])
+def test_a_warm_training_step_makes_no_tensor_from_host_values(name):
+    """After a first step (which fills the per-device caches: window masks, grids), a step's forward
+    and backward make no tensor from a host value, so the step can be captured in a CUDA graph.
+    80 columns: the cascades pad to 96 and zero the sources' padding. (The cascades' capture
+    failed on an H200 at an item assignment in their projections' half-pixel shift.)"""
+    model = _model(name)
+    batch = toy_training_batch(1, 3, 64, 80)
+    counts = []
+    for _ in range(2):
+        with _HostValues() as host:
+            out = model(batch["images"], batch["intrinsics"], batch["extrinsics"], batch["depth_min"], batch["depth_max"])
+            model.loss(out, batch["depth"], batch["mask"] > 0.5)[0].backward()
+        counts.append(host.count)
+    assert counts[1] == 0, counts
 
 
 def test_costformer_train_says_how_it_runs_the_step(tmp_path, capsys):

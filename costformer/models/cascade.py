@@ -97,8 +97,8 @@ def zero_source_padding(feat: torch.Tensor, h: int, w: int, hp: int, wp: int) ->
     if rows >= hs and cols >= ws or feat.shape[1] < 2:
         return feat
     keep = torch.zeros(1, feat.shape[1], 1, hs, ws, dtype=feat.dtype, device=feat.device)
-    keep[:, 0] = 1
-    keep[:, 1:, :, :rows, :cols] = 1
+    keep[:, 0].fill_(1)  # (fill_: no host-to-device copy under a CUDA graph capture)
+    keep[:, 1:, :, :rows, :cols].fill_(1)
     return feat * keep
 
 
@@ -183,8 +183,11 @@ def half_pixel_shifted(proj: torch.Tensor, h: int, w: int) -> torch.Tensor:
     with ``align_corners=True`` is sampling ``proj`` with ``align_corners=False`` after a grid
     normalised as ``x / ((w − 1) / 2) − 1``."""
     shift = torch.eye(4, dtype=proj.dtype, device=proj.device)
-    shift[0, 0], shift[0, 2] = w / max(w - 1, 1), -0.5
-    shift[1, 1], shift[1, 2] = h / max(h - 1, 1), -0.5
+    # fill_ takes the value as a kernel argument: an item assignment copies a host scalar to the
+    # device, which a CUDA graph capture refuses (the cascades' graphed training step failed so)
+    shift[0, 0].fill_(w / max(w - 1, 1))
+    shift[1, 1].fill_(h / max(h - 1, 1))
+    shift[:2, 2].fill_(-0.5)
     return shift @ proj
 
 
