@@ -29,9 +29,9 @@
 #   bash benchmarks/device_run.sh tests-attention  # the window attention's GPU tests, fp32 and bf16 paper shapes in two
 #                                           # processes (each family on every paper shape: ~8 minutes on an H200)
 #   bash benchmarks/device_run.sh tests-training   # the training step's GPU tests alone (loss curves, resume)
-#   bash benchmarks/device_run.sh train-step-graphed  # the fused MLP block's GPU tests, bench_e2e's training rows of
-#                                           # PatchmatchNet and CostFormer-PatchmatchNet (op by op, graphed fp32 and bf16),
-#                                           # then CostFormer's graphed fp32 profile
+#   bash benchmarks/device_run.sh train-step-graphed  # the fused training ops' GPU tests, bench_e2e's training rows of
+#                                           # all six models (op by op, graphed fp32 and bf16), then CostFormer-PatchmatchNet's
+#                                           # graphed fp32 profile
 #   bash benchmarks/device_run.sh e2e       # bench_e2e: all six models' inference (fp32, bf16, graphs) and the
 #                                           # training step of PatchmatchNet and CostFormer-PatchmatchNet
 #   bash benchmarks/device_run.sh kernels   # the window-attention and correlation benchmarks (peers, floors, errors)
@@ -129,11 +129,12 @@ case "$part" in
     grep -hE "steps|resumed|passed|failed|error|rc=" "$OUT/tests_training.log"
     ;;
   train-step-graphed)
-    step 90 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py -k "mlp_block_fused" \
-      > "$OUT/tests_mlp.log" 2>&1; grep -hE "passed|failed|Error" "$OUT/tests_mlp.log" | tail -5
-    step 300 python benchmarks/bench_e2e.py --models "" --official "" --train-models patchmatchnet,costformer-patchmatchnet \
-      --bf16 --train-variants fused,fused+graph,fused+graph/bf16 --train-reps 5 \
-      --out "$OUT/e2e_train_$card.json" 2>&1 | tee "$OUT/e2e_train.log" | grep -E "train|ratio|over|speedup" | tail -16
+    step 120 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py tests/test_pointwise_net.py \
+      -k "fused_backward or trains_through or training_mode" > "$OUT/tests_training_ops.log" 2>&1
+    grep -hE "passed|failed|Error" "$OUT/tests_training_ops.log" | tail -5
+    step 360 python benchmarks/bench_e2e.py --models "" --official "" --bf16 --train-variants fused,fused+graph,fused+graph/bf16 \
+      --train-models patchmatchnet,costformer-patchmatchnet,casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet \
+      --train-reps 5 --out "$OUT/e2e_train_$card.json" 2>&1 | tee "$OUT/e2e_train.log" | grep -E "train|ratio|over|speedup" | tail -40
     capture_errors "$OUT/e2e_train_$card.json"
     step 80 python benchmarks/profile_model.py --model costformer-patchmatchnet --train --graphs --rows 30 \
       --out "$OUT/profile_train_graphed_$card.txt" > /dev/null 2>&1; head -3 "$OUT/profile_train_graphed_$card.txt"

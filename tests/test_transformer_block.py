@@ -570,6 +570,66 @@ def test_mlp_block_reference_gradcheck():
         lambda x, *t: run_mlp(mlp_block_reference, x, {**p, **dict(zip(names, t))}), (x, *(p[n] for n in names)))
 
 
+def _norm_head_grads(x, p, dy, residual=None):
+    leaves = [x, p["ln_weight"], p["ln_bias"], p["weight"], p["bias"]] + ([residual] if residual is not None else [])
+    out = norm_head(x, p["ln_weight"], p["ln_bias"], 1e-5, p["weight"], p["bias"], residual)
+    return out, torch.autograd.grad(out, leaves, dy)
+
+
+@pytest.mark.parametrize("b,m,k,n,res", [(1, 95, 8, 24, False), (2, 33, 4, 12, False), (1, 70, 32, 96, False),
+                                        (2, 40, 16, 8, True)])
+def test_norm_head_fused_backward_matches_reference(interpret_triton, monkeypatch, b, m, k, n, res):
+    """Training through the fused ``[residual +] LN(x) Wᵀ + b``: the qkv projections (N = 3E at E = 4,
+    8, 32) and an RRT-like head with a transposed residual, output and every gradient against the
+    reference composition; the fused forward and backward ops are the ones called."""
+    torch.manual_seed(26)
+    p = dict(ln_weight=1 + 0.3 * torch.randn(k), ln_bias=0.1 * torch.randn(k), weight=torch.randn(n, k) / k ** 0.5,
+             bias=0.1 * torch.randn(n))
+    p = {key: v.requires_grad_() for key, v in p.items()}
+    x = (torch.randn(b, m, k) * 2 + 0.5).requires_grad_()
+    residual = torch.randn(b, n, m).transpose(1, 2).requires_grad_() if res else None
+    dy = torch.randn(b, m, n)
+    calls = []
+    real = tb_mod.call_op
+    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: calls.append(op) or real(op, *a))
+    with use_backend("triton"):
+        out, grads = _norm_head_grads(x, p, dy, residual)
+    assert calls == [tb_mod._norm_head_op, tb_mod._norm_head_backward_op]
+    with use_backend("reference"):
+        ref, ref_grads = _norm_head_grads(x, p, dy, residual)
+    assert rel(out, ref) < 2e-6
+    for i, (g, r) in enumerate(zip(grads, ref_grads)):
+        assert g.shape == r.shape and g.dtype == r.dtype and rel(g, r) < 2e-6, i
+
+
+def test_attention_block_trains_through_the_fused_norm_and_qkv(interpret_triton, monkeypatch):
+    """The attention block's training composition takes the fused LN + qkv projection both ways, and
+    its gradients (every parameter's, the bias table's) are the reference backend's; at E = 64 the
+    qkv projection (N = 192) is wider than the fused kernels take and the composition runs."""
+    attn_p, _ = block_params(8, 2, (2, 7, 7))
+    attn_p = {key: v.requires_grad_() if isinstance(v, torch.Tensor) else v for key, v in attn_p.items()}
+    x = torch.randn(1, 4, 9, 10, 8, requires_grad=True)
+    leaves = [x] + [attn_p[key] for key in ("ln_weight", "ln_bias", "qkv_weight", "qkv_bias", "proj_weight",
+                                             "proj_bias", "bias_table")]
+    calls = []
+    real = tb_mod.call_op
+    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: calls.append(op) or real(op, *a))
+    grads = {}
+    for backend in ("triton", "reference"):
+        with use_backend(backend):
+            out = run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
+            grads[backend] = torch.autograd.grad(out.square().sum(), leaves)
+        if backend == "triton":
+            assert calls == [tb_mod._norm_head_op, tb_mod._norm_head_backward_op], calls
+    assert all(rel(a, b) < 1e-5 for a, b in zip(*grads.values()))
+    calls.clear()
+    wide, _ = block_params(64, 4, (1, 8, 8))
+    xw = torch.randn(1, 1, 8, 8, 64, requires_grad=True)
+    with use_backend("triton"):
+        run_attention(attention_block, xw, xw, wide, 4, (1, 8, 8), (0, 0, 0))
+    assert tb_mod._norm_head_op not in calls
+
+
 def test_fused_blocks_reason_says_why():
     x = torch.randn(1, 2, 3, 4, 8, requires_grad=True)
     with use_backend("triton"):
@@ -595,6 +655,12 @@ def test_opcheck(interpret_triton):
     torch.library.opcheck(torch.ops.costformer.mlp_block.default, (
         x.clone().requires_grad_(), m["ln_weight"], m["ln_bias"], 1e-5, m["fc1_weight"], m["fc1_bias"],
         m["fc2_weight"], m["fc2_bias"], torch.float32))
+    xs = torch.randn(2, 7, 8)
+    torch.library.opcheck(torch.ops.costformer.norm_head.default, (
+        xs.requires_grad_(), m["ln_weight"], m["ln_bias"], 1e-5, p["qkv_weight"].clone().requires_grad_(),
+        p["qkv_bias"].clone().requires_grad_(), None, torch.float32))
+    torch.library.opcheck(torch.ops.costformer.norm_head_backward.default, (
+        torch.randn(2, 7, 24), xs.detach(), m["ln_weight"].detach(), m["ln_bias"].detach(), 1e-5, p["qkv_weight"]))
     torch.library.opcheck(torch.ops.costformer.mlp_block_backward.default, (
         torch.randn(x.shape), x, *(m[k].detach() for k in ("ln_weight", "ln_bias")), 1e-5,
         *(m[k].detach() for k in ("fc1_weight", "fc1_bias", "fc2_weight", "fc2_bias"))))
@@ -738,3 +804,29 @@ def test_gpu_mlp_block_fused_backward(dtype):
         assert rel(out - x, ref - x) < tol, shape
         assert all(rel(g, r) < tol for g, r in zip(grads, ref_grads)), (shape, [rel(g, r) for g, r in zip(grads, ref_grads)])
         assert all(torch.equal(a, b) for a, b in zip(grads, again)), shape
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_gpu_attention_block_trains_through_the_fused_norm_and_qkv(dtype):
+    """Training shapes of CostFormer-PatchmatchNet (640x512, batch 4): DA-MSA1 at RDACT stage 3 (E 8)
+    and stage 1 (E 4), the RRT's MSA at stage 3 (E 32): the block's gradients with the fused LN + qkv
+    (backend ``auto``) against the reference backend's, the same bits on a second run."""
+    torch.manual_seed(33)
+    tol = 2e-5 if dtype == torch.float32 else 3e-2
+    for shape, heads, window, shift in (((4, 64, 16, 20, 8), 2, (2, 7, 7), (1, 3, 3)),
+                                        ((4, 8, 64, 80, 4), 1, (2, 7, 7), (1, 3, 3)),
+                                        ((4, 1, 64, 80, 32), 2, (1, 8, 8), (0, 4, 4))):
+        attn_p, _ = block_params(shape[-1], heads, window, device="cuda")
+        attn_p = {k: v.requires_grad_() if isinstance(v, torch.Tensor) else v for k, v in attn_p.items()}
+        x = torch.randn(shape, device="cuda", requires_grad=True)
+        leaves = [x] + [attn_p[k] for k in ("ln_weight", "ln_bias", "qkv_weight", "qkv_bias", "proj_weight",
+                                             "proj_bias", "bias_table")]
+        runs = {}
+        for backend in ("auto", "auto", "reference"):
+            with use_backend(backend), torch.autocast("cuda", torch.bfloat16, enabled=dtype == torch.bfloat16):
+                out = run_attention(attention_block, x, x, attn_p, heads, window, shift)
+            runs.setdefault(backend, []).append(torch.autograd.grad(out.float().square().sum(), leaves))
+        (fused, again), (ref,) = runs["auto"], runs["reference"]
+        assert all(torch.equal(a, b) for a, b in zip(fused, again)), shape
+        assert all(rel(a, b) < tol for a, b in zip(fused, ref)), (shape, [rel(a, b) for a, b in zip(fused, ref)])

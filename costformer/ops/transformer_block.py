@@ -1,4 +1,5 @@
-"""The sub-layers of CostFormer's transformer layers as single ops (inference; the MLP block's in training too).
+"""The sub-layers of CostFormer's transformer layers as single ops (inference; the MLP block and the
+LN + linear ``norm_head`` in training too).
 
 ``attention_block`` — ``out = [residual +] proj(window_attention(qkv(LN(x))))``: DA-MSA2 (no
 residual, eq. 12's inner term), DA-MSA1 and the RRT's MSA (with the residual, eqs. 13 and 17).
@@ -19,13 +20,15 @@ E = 4..64 a token's channels sit in registers and LayerNorm, the projections, th
 the bias and the residual never leave the chip. Decided here:
 
   * **Where they run.** Where the Triton attention would run (backend ``triton``, or ``auto`` on a
-    GPU), with E <= 64. The attention block, the embeddings and the heads are forward-only: they run
-    where no gradient is needed (``torch.no_grad()``, ``inference_mode``, or no input requiring
-    grad), and training takes the reference composition. The MLP block also has a fused backward
-    (``costformer::mlp_block_backward``): it keeps only x and recomputes LN, fc1 and the GELU
-    from it, the parameters' gradients summed from per-program partials (no atomics), so a
-    training step runs three kernels per MLP where the composition ran some fifteen (E <= 32 at
-    hidden ratio 4; the RRT's E = 64 layers train through the composition).
+    GPU), with E <= 64. The attention block and the embeddings are forward-only: they run where no
+    gradient is needed (``torch.no_grad()``, ``inference_mode``, or no input requiring grad), and
+    training takes the reference composition. Two have fused backwards, each keeping only x and
+    recomputing what it needs from it, the parameters' gradients summed from per-program partials
+    (no atomics): the MLP block (``costformer::mlp_block_backward``; LN, fc1 and the GELU again: a
+    training step runs three kernels per MLP where the composition ran some fifteen) and
+    ``norm_head`` (``costformer::norm_head_backward``; the RRT's head, and in training the attention
+    block's ``qkv(LN(x))``, which its composition computes through it). Both hold the weight's
+    gradient in a program's registers: E <= 32 (the RRT's E = 64 layers train through the composition).
     ``COSTFORMER_FUSED_BLOCKS=0`` turns the fused blocks off (benchmarks compare).
   * **Autocast.** Under CUDA/CPU autocast the projections run in the autocast dtype as
     ``F.linear`` would (LayerNorm and softmax in fp32); the result has the dtype the composition
@@ -33,8 +36,8 @@ the bias and the residual never leave the chip. Decided here:
     calls while the weights are unchanged (:func:`_weight_as`): a bf16 forward of
     CostFormer-PatchmatchNet cast ~290 small weight tensors, one launch each, at every call.
   * Registered as ``torch.library`` custom ops with fake implementations (``torch.compile``
-    and ``opcheck`` accept them); the MLP block's op has its autograd formula, the others none
-    (forward only, above).
+    and ``opcheck`` accept them); the MLP block's and ``norm_head``'s ops have autograd formulas,
+    the others none (forward only, above).
 """
 from __future__ import annotations
 
@@ -66,9 +69,15 @@ MAX_FUSED_HIDDEN = 256
 
 def attention_block_reference(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias,
                               bias_table, num_heads, window_size, shift_size=(0, 0, 0), scale=None):
-    """``[B, D, H, W, C]`` → ``[B, D, H, W, C]``: ``[residual +] proj(WA(qkv(LN(x))))`` (eqs. 9–13, 17)."""
+    """``[B, D, H, W, C]`` → ``[B, D, H, W, C]``: ``[residual +] proj(WA(qkv(LN(x))))`` (eqs. 9–13, 17).
+    ``qkv(LN(x))`` is :func:`norm_head` (one kernel each way in training where it can be, else
+    ``F.linear(layer_norm(x))``)."""
     c = x.shape[-1]
-    q, k, v = F.linear(layer_norm(x, ln_weight, ln_bias, eps), qkv_weight, qkv_bias).split(c, dim=-1)
+    if qkv_bias is None:
+        qkv = F.linear(layer_norm(x, ln_weight, ln_bias, eps), qkv_weight)
+    else:
+        qkv = norm_head(x.reshape(1, -1, c), ln_weight, ln_bias, eps, qkv_weight, qkv_bias).view(*x.shape[:-1], -1)
+    q, k, v = qkv.split(c, dim=-1)
     out = F.linear(window_attention(q, k, v, bias_table, num_heads, window_size, shift_size, scale), proj_weight, proj_bias)
     return out if residual is None else residual + out
 
@@ -377,12 +386,58 @@ def _(x, ln_weight, ln_bias, eps, weight, bias, residual, out_dtype):
     return x.new_empty((x.shape[0], x.shape[1], weight.shape[0]), dtype=out_dtype)
 
 
+@torch.library.custom_op("costformer::norm_head_backward", mutates_args=())
+def _norm_head_backward_op(dy: torch.Tensor, x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor,
+                           eps: float, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients of :func:`_norm_head_op` from x and dy alone (LN recomputed): ``(dx`` in x's shape and
+    dtype, ``sums`` fp32 ``[N·K + N + 2·K]``: dW row-major, db, d ln_weight, d ln_bias``)``;
+    deterministic (program partials summed by one reduction)."""
+    kernels = _triton_kernels(x.device.type)
+    k = x.shape[-1]
+    xr, dyr = x.reshape(-1, k).contiguous(), dy.reshape(-1, weight.shape[0]).contiguous()
+    if any(_upcast_for_interpreter(kernels, t) for t in (x, dy, weight)):
+        dx, sums = kernels.norm_linear_backward(dyr.float(), xr.float(), ln_weight.float(), ln_bias.float(), eps,
+                                                weight.float())
+        return dx.to(x.dtype).view(x.shape), sums
+    dx, sums = kernels.norm_linear_backward(dyr, xr, ln_weight, ln_bias, eps, weight)
+    return dx.view(x.shape), sums
+
+
+@_norm_head_backward_op.register_fake
+def _(dy, x, ln_weight, ln_bias, eps, weight):
+    n, k = weight.shape
+    return x.new_empty(x.shape), x.new_empty((n * k + n + 2 * k,), dtype=torch.float32)
+
+
+def _norm_head_setup_context(ctx, inputs, output):
+    x, ln_weight, ln_bias, eps, weight, bias, residual, _ = inputs
+    ctx.save_for_backward(x, ln_weight, ln_bias, weight)
+    ctx.eps = eps
+    ctx.dtypes = (ln_weight.dtype, ln_bias.dtype, weight.dtype, bias.dtype,
+                  None if residual is None else residual.dtype)
+
+
+def _norm_head_backward(ctx, dy):
+    x, ln_weight, ln_bias, weight = ctx.saved_tensors
+    dx, sums = call_op(_norm_head_backward_op, dy, x, ln_weight, ln_bias, ctx.eps, weight)
+    n, k = weight.shape
+    lnw_dt, lnb_dt, w_dt, b_dt, res_dt = ctx.dtypes
+    nk = n * k  # the sums are the gradients, laid out one after the other (views, cast where the dtype differs)
+    dres = None if res_dt is None else dy.to(res_dt)
+    return (dx, sums[nk + n:nk + n + k].to(lnw_dt), sums[nk + n + k:].to(lnb_dt), None,
+            sums[:nk].view(n, k).to(w_dt), sums[nk:nk + n].to(b_dt), dres, None)
+
+
+_norm_head_op.register_autograd(_norm_head_backward, setup_context=_norm_head_setup_context)
+
+
 MAX_FUSED_LINEAR = 128  # K and N of the embeddings (RDACT: G·ph·pw = 128 at G = 8)
 
 
-def _linear_reason(x, weight, bias, ln_weight, ln_bias, *residual, norm_input: bool) -> Optional[str]:
+def _linear_reason(x, weight, bias, ln_weight, ln_bias, *residual, norm_input: bool,
+                   trainable: bool = False) -> Optional[str]:
     tensors = (bias, ln_weight, ln_bias, *residual)
-    reason = _fused_blocks_reason(x, weight, *tensors, max_channels=MAX_FUSED_LINEAR)
+    reason = _fused_blocks_reason(x, weight, *tensors, max_channels=MAX_FUSED_LINEAR, trainable=trainable)
     if reason is None and any(t is None for t in tensors):
         reason = "missing LayerNorm affine parameters or bias"
     if reason is None and x.dim() != 3:
@@ -545,9 +600,17 @@ def embed_norm(x: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float) ->
 
 
 def norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, residual=None) -> torch.Tensor:
-    """``[B, P, K]`` → ``[residual +] LN(x) Wᵀ + b`` ``[B, P, N]``; fused where it can be, else the reference."""
-    if _linear_reason(x, weight, bias, ln_weight, ln_bias, *(() if residual is None else (residual,)),
-                      norm_input=True) is not None:
+    """``[B, P, K]`` → ``[residual +] LN(x) Wᵀ + b`` ``[B, P, N]``; fused where it can be, else the
+    reference. With a gradient to record, the fused forward and its fused backward where N x K,
+    padded, fits the backward's tile (``NORM_LINEAR_BWD_MAX_TILE``: the qkv projections up to E = 32)."""
+    others = () if residual is None else (residual,)
+    reason = _linear_reason(x, weight, bias, ln_weight, ln_bias, *others, norm_input=True, trainable=True)
+    if reason is None and _needs_grad(x, weight, bias, ln_weight, ln_bias, *others):
+        kernels = _triton_kernels(x.device.type)
+        kp, np_ = kernels.norm_linear_backward_pads(x.shape[-1], weight.shape[0])
+        if kp * np_ > kernels.NORM_LINEAR_BWD_MAX_TILE:
+            reason = f"a gradient is needed and N x K = {weight.shape[0]} x {x.shape[-1]} exceeds the fused backward"
+    if reason is not None:
         return norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, residual)
     if residual is not None and residual.shape != (x.shape[0], x.shape[1], weight.shape[0]):
         raise ValueError(f"residual {tuple(residual.shape)} does not match the output {(x.shape[0], x.shape[1], weight.shape[0])}")

@@ -89,6 +89,7 @@ from .blocks import (  # noqa: F401
     _weight_t, attention_block_forward, mlp_backward_pads, mlp_block_backward, mlp_block_forward,
 )
 from .linear_norm import (  # noqa: F401
-    LN_GRID_BATCHES, LN_PATCH_HEAD_ROWS, LN_ROWS, _linear_norm_kernel, _linear_norm_rows, _patch_linear_norm_kernel,
-    _patch_offsets, linear_norm_forward, patch_linear_norm_forward,
+    LN_GRID_BATCHES, LN_PATCH_HEAD_ROWS, LN_ROWS, NORM_LINEAR_BWD_MAX_TILE, _linear_norm_kernel, _linear_norm_rows,
+    _norm_linear_bwd_kernel, _patch_linear_norm_kernel, _patch_offsets, linear_norm_forward, norm_linear_backward,
+    norm_linear_backward_pads, patch_linear_norm_forward,
 )

@@ -193,3 +193,96 @@ def _linear_norm_rows(kp: int, np_: int, patch_head: bool = False) -> int:
     while bm > 16 and bm * kp * np_ > 32 * 64 * 64:
         bm //= 2
     return bm
+
+
+# ---------------------------------------------------------------------------------------------- backward
+NORM_LINEAR_BWD_MAX_TILE = 4096  # NP·KP of the weight-gradient accumulator a program holds
+
+
+def norm_linear_backward_pads(k: int, n: int) -> tuple[int, int]:
+    """``(KP, NP)`` of :func:`norm_linear_backward`: powers of two, at least 16 (``dyᵀ·xn`` puts N on
+    a dot's M side)."""
+    return max(16, 1 << max(0, (k - 1).bit_length())), max(16, 1 << max(0, (n - 1).bit_length()))
+
+
+@triton.jit
+def _norm_linear_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w_ptr, M, eps, n_blocks,
+                            K: tl.constexpr, KP: tl.constexpr, N: tl.constexpr, NP: tl.constexpr,
+                            BM: tl.constexpr, PREC: tl.constexpr):
+    """Backward of ``y = LN(x) Wᵀ + b`` (``NORM_IN`` of :func:`_linear_norm_kernel`, no residual),
+    persistent over blocks of BM rows of the contiguous ``[M, K]`` x and ``[M, N]`` dy. Per block:
+    LN again, ``dxn = dy·W``, LN's backward into dx. ``dW = dyᵀ·xn``, ``db``, and the LN's gradients
+    add up in registers over the program's blocks and go to its row of ``part``
+    ``[programs, N·K + N + 2·K]`` fp32, unpadded (dW row-major, then db, d ln_weight, d ln_bias),
+    so that the sum over the programs is the gradients themselves. Products in the weight's dtype."""
+    pid = tl.program_id(0)
+    k = tl.arange(0, KP)
+    nn_ = tl.arange(0, NP)
+    km = k < K
+    nm = nn_ < N
+    wdt = w_ptr.dtype.element_ty
+    lnw = tl.load(lnw_ptr + k, mask=km, other=0.0).to(tl.float32)
+    lnb = tl.load(lnb_ptr + k, mask=km, other=0.0).to(tl.float32)
+    w = tl.load(w_ptr + nn_[:, None] * K + k[None, :], mask=nm[:, None] & km[None, :], other=0.0)  # [NP, KP]
+    acc_w = tl.zeros([NP, KP], dtype=tl.float32)
+    acc_b = tl.zeros([NP], dtype=tl.float32)
+    acc_lnw = tl.zeros([KP], dtype=tl.float32)
+    acc_lnb = tl.zeros([KP], dtype=tl.float32)
+    for blk in range(pid, n_blocks, tl.num_programs(0)):
+        rows = blk * BM + tl.arange(0, BM)
+        valid = rows < M
+        r64 = rows.to(tl.int64)
+        xm = valid[:, None] & km[None, :]
+        x = tl.load(x_ptr + r64[:, None] * K + k[None, :], mask=xm, other=0.0).to(tl.float32)
+        mean = tl.sum(x, 1) / K
+        xc = tl.where(km[None, :], x - mean[:, None], 0.0)
+        rstd = 1.0 / tl.sqrt(tl.sum(xc * xc, 1) / K + eps)
+        xhat = xc * rstd[:, None]
+        xn = (xhat * lnw[None, :] + lnb[None, :]).to(wdt)
+        dy = tl.load(dy_ptr + r64[:, None] * N + nn_[None, :], mask=valid[:, None] & nm[None, :], other=0.0)
+        dy = dy.to(tl.float32)
+        dyw = dy.to(wdt)
+        dxn = _mm(dyw, w, PREC)  # rows past M: dy = 0, so dxn = 0
+        dxhat = dxn * lnw[None, :]
+        mean_d = tl.sum(dxhat, 1) / K
+        mean_dx = tl.sum(dxhat * xhat, 1) / K
+        dx = (dxhat - mean_d[:, None] - xhat * mean_dx[:, None]) * rstd[:, None]
+        tl.store(dx_ptr + r64[:, None] * K + k[None, :], dx.to(dx_ptr.dtype.element_ty), mask=xm)
+        acc_w += _mm(tl.trans(dyw), xn, PREC)
+        acc_b += tl.sum(dy, 0)
+        acc_lnw += tl.sum(dxn * xhat, 0)
+        acc_lnb += tl.sum(dxn, 0)
+    P: tl.constexpr = N * K + N + 2 * K
+    base = part_ptr + pid.to(tl.int64) * P
+    tl.store(base + nn_[:, None] * K + k[None, :], acc_w, mask=nm[:, None] & km[None, :])
+    tl.store(base + N * K + nn_, acc_b, mask=nm)
+    tl.store(base + N * K + N + k, acc_lnw, mask=km)
+    tl.store(base + N * K + N + K + k, acc_lnb, mask=km)
+
+
+def norm_linear_backward(dy, x, ln_weight, ln_bias, eps, weight, programs=0):
+    """Gradients of ``y = LN(x) Wᵀ + b`` over rows (contiguous ``[M, K]`` x, ``[M, N]`` dy):
+    ``(dx`` in x's dtype, ``sums`` fp32 ``[N·K + N + 2·K]`` = dW row-major, db, d ln_weight,
+    d ln_bias``)``; ``programs``: the persistent grid (0: two per SM on a GPU, 3 interpreted).
+    Deterministic: the programs' partials are summed by one ``torch.sum`` (no atomics)."""
+    n, k = weight.shape
+    kp, np_ = norm_linear_backward_pads(k, n)
+    if kp * np_ > NORM_LINEAR_BWD_MAX_TILE:
+        raise ValueError(f"the LN + linear backward holds N x K <= {NORM_LINEAR_BWD_MAX_TILE} padded, got {n} x {k}")
+    m = x.numel() // k if k else 0
+    dx = torch.empty(x.shape, dtype=x.dtype, device=x.device)
+    width = n * k + n + 2 * k
+    if m == 0:
+        return dx, torch.zeros(width, dtype=torch.float32, device=x.device)
+    bm = 32 if np_ <= 64 else 16
+    n_blocks = -(-m // bm)
+    if not programs:
+        programs = 2 * torch.cuda.get_device_properties(x.device).multi_processor_count if x.is_cuda else 3
+    n_prog = max(1, min(programs, n_blocks))
+    part = torch.empty((n_prog, width), dtype=torch.float32, device=x.device)
+    prec = FP32_PRECISION if weight.dtype == torch.float32 else "tf32"
+    _norm_linear_bwd_kernel[(n_prog,)](
+        x, dy, dx, part, ln_weight, ln_bias, weight, m, float(eps), n_blocks,
+        K=k, KP=kp, N=n, NP=np_, BM=bm, PREC=prec, num_warps=4 if kp * np_ <= 1024 else 8,
+    )
+    return dx, part.sum(0)
