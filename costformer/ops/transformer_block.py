@@ -41,6 +41,7 @@ the bias and the residual never leave the chip. Decided here:
 """
 from __future__ import annotations
 
+import math
 import os
 import weakref
 from typing import NamedTuple, Optional, Sequence
@@ -213,37 +214,50 @@ def _(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, ou
 @torch.library.custom_op("costformer::mlp_block_backward", mutates_args=())
 def _mlp_block_backward_op(
     dy: torch.Tensor, x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float,
-    fc1_weight: torch.Tensor, fc1_bias: torch.Tensor, fc2_weight: torch.Tensor, fc2_bias: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Gradients of :func:`_mlp_block_op` from x and dy alone (LN, fc1 and GELU recomputed):
-    ``(dx, dln_weight, dln_bias, dfc1_weight, dfc1_bias, dfc2_weight, dfc2_bias)``, each in its
-    input's dtype; deterministic (program partials summed in a fixed order)."""
+    fc1_weight: torch.Tensor, fc1_bias: torch.Tensor, fc2_weight: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients of :func:`_mlp_block_op` from x and dy alone (LN, fc1 and GELU recomputed): ``(dx``
+    in x's shape and dtype, ``sums`` fp32: dfc1_weight, dfc2_weight, dfc1_bias, dfc2_bias, dln_weight,
+    dln_bias one after the other``)``; deterministic (program partials summed by one reduction)."""
     kernels = _triton_kernels(x.device.type)
     dy, x = dy.contiguous(), x.contiguous()
-    params = (ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+    params = (ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight)
     if any(_upcast_for_interpreter(kernels, t) for t in (x, dy, fc1_weight)):
-        out = kernels.mlp_block_backward(dy.float(), x.float(), *(t.float() for t in params[:2]), eps,
-                                         *(t.float() for t in params[2:]))
-        return tuple(o.to(t.dtype) for o, t in zip(out, (x,) + params))
-    return kernels.mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+        dx, sums = kernels.mlp_block_backward(dy.float(), x.float(), *(t.float() for t in params[:2]), eps,
+                                              *(t.float() for t in params[2:]))
+        return dx.to(x.dtype), sums
+    return kernels.mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight)
 
 
 @_mlp_block_backward_op.register_fake
-def _(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
-    return tuple(t.new_empty(t.shape) for t in (x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias))
+def _(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight):
+    hid, c = fc1_weight.shape
+    return x.new_empty(x.shape), x.new_empty((2 * hid * c + hid + 3 * c,), dtype=torch.float32)
+
+
+def _grads_from_sums(sums: torch.Tensor, layout) -> list:
+    """The parameters' gradients that a fused backward lays out one after the other in ``sums``:
+    views shaped as ``layout``'s ``(shape, dtype)`` pairs, cast where the dtype is not fp32."""
+    grads, at = [], 0
+    for shape, dtype in layout:
+        n = math.prod(shape)
+        grads.append(sums[at:at + n].view(shape).to(dtype))
+        at += n
+    return grads
 
 
 def _mlp_block_setup_context(ctx, inputs, output):
     x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, _ = inputs
-    ctx.save_for_backward(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+    ctx.save_for_backward(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight)
     ctx.eps = eps
+    ctx.layout = [(t.shape, t.dtype) for t in (fc1_weight, fc2_weight, fc1_bias, fc2_bias, ln_weight, ln_bias)]
 
 
 def _mlp_block_backward(ctx, dy):
-    x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias = ctx.saved_tensors
-    grads = call_op(_mlp_block_backward_op, dy, x, ln_weight, ln_bias, ctx.eps, fc1_weight, fc1_bias, fc2_weight,
-                    fc2_bias)
-    return (*grads[:3], None, *grads[3:], None)
+    x, *params = ctx.saved_tensors
+    dx, sums = call_op(_mlp_block_backward_op, dy, x, params[0], params[1], ctx.eps, *params[2:])
+    dw1, dw2, db1, db2, dlnw, dlnb = _grads_from_sums(sums, ctx.layout)
+    return dx, dlnw, dlnb, None, dw1, db1, dw2, db2, None
 
 
 _mlp_block_op.register_autograd(_mlp_block_backward, setup_context=_mlp_block_setup_context)
@@ -290,7 +304,7 @@ def attention_block(x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight
 def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_bias, fc2_weight, fc2_bias) -> torch.Tensor:
     """``[..., C]`` → ``x + fc2(gelu(fc1(LN(x))))``; fused where it can be, else the reference. With a
     gradient to record, the fused forward and its fused backward where C x HID, padded, fits the
-    backward's tile (``MLP_BWD_MAX_TILE`` in ``kernels/window_attention/blocks.py``: E <= 32 at ratio 4)."""
+    backward's tile (``BWD_MAX_TILE`` in ``kernels/window_attention/common.py``: E <= 32 at ratio 4)."""
     tensors = (ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
     reason = _fused_blocks_reason(x, *tensors, trainable=True)
     if reason is None and any(t is None for t in tensors):
@@ -306,11 +320,8 @@ def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_b
         reason = f"dtype {x.dtype}"
     if reason is None and not x.is_cuda and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
         reason = "not CUDA and TRITON_INTERPRET is not set"
-    if reason is None and _needs_grad(x, *tensors):
-        kernels = _triton_kernels(x.device.type)
-        cp, hidp = kernels.mlp_backward_pads(x.shape[-1], fc1_weight.shape[0])
-        if cp * hidp > kernels.MLP_BWD_MAX_TILE:
-            reason = f"a gradient is needed and C x HID = {x.shape[-1]} x {fc1_weight.shape[0]} exceeds the fused backward"
+    if reason is None and _needs_grad(x, *tensors) and not _triton_kernels(x.device.type).bwd_fits(*fc1_weight.shape):
+        reason = f"a gradient is needed and C x HID = {x.shape[-1]} x {fc1_weight.shape[0]} exceeds the fused backward"
     if reason is not None:
         return mlp_block_reference(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
     dt = _compute_dtype(x)
@@ -413,19 +424,16 @@ def _norm_head_setup_context(ctx, inputs, output):
     x, ln_weight, ln_bias, eps, weight, bias, residual, _ = inputs
     ctx.save_for_backward(x, ln_weight, ln_bias, weight)
     ctx.eps = eps
-    ctx.dtypes = (ln_weight.dtype, ln_bias.dtype, weight.dtype, bias.dtype,
-                  None if residual is None else residual.dtype)
+    ctx.layout = [(t.shape, t.dtype) for t in (weight, bias, ln_weight, ln_bias)]
+    ctx.residual_dtype = None if residual is None else residual.dtype
 
 
 def _norm_head_backward(ctx, dy):
     x, ln_weight, ln_bias, weight = ctx.saved_tensors
     dx, sums = call_op(_norm_head_backward_op, dy, x, ln_weight, ln_bias, ctx.eps, weight)
-    n, k = weight.shape
-    lnw_dt, lnb_dt, w_dt, b_dt, res_dt = ctx.dtypes
-    nk = n * k  # the sums are the gradients, laid out one after the other (views, cast where the dtype differs)
-    dres = None if res_dt is None else dy.to(res_dt)
-    return (dx, sums[nk + n:nk + n + k].to(lnw_dt), sums[nk + n + k:].to(lnb_dt), None,
-            sums[:nk].view(n, k).to(w_dt), sums[nk:nk + n].to(b_dt), dres, None)
+    dw, db, dlnw, dlnb = _grads_from_sums(sums, ctx.layout)
+    dres = None if ctx.residual_dtype is None else dy.to(ctx.residual_dtype)
+    return dx, dlnw, dlnb, None, dw, db, dres, None
 
 
 _norm_head_op.register_autograd(_norm_head_backward, setup_context=_norm_head_setup_context)
@@ -602,14 +610,12 @@ def embed_norm(x: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float) ->
 def norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, residual=None) -> torch.Tensor:
     """``[B, P, K]`` → ``[residual +] LN(x) Wᵀ + b`` ``[B, P, N]``; fused where it can be, else the
     reference. With a gradient to record, the fused forward and its fused backward where N x K,
-    padded, fits the backward's tile (``NORM_LINEAR_BWD_MAX_TILE``: the qkv projections up to E = 32)."""
+    padded, fits the backward's tile (``BWD_MAX_TILE``: the qkv projections up to E = 32)."""
     others = () if residual is None else (residual,)
     reason = _linear_reason(x, weight, bias, ln_weight, ln_bias, *others, norm_input=True, trainable=True)
-    if reason is None and _needs_grad(x, weight, bias, ln_weight, ln_bias, *others):
-        kernels = _triton_kernels(x.device.type)
-        kp, np_ = kernels.norm_linear_backward_pads(x.shape[-1], weight.shape[0])
-        if kp * np_ > kernels.NORM_LINEAR_BWD_MAX_TILE:
-            reason = f"a gradient is needed and N x K = {weight.shape[0]} x {x.shape[-1]} exceeds the fused backward"
+    if (reason is None and _needs_grad(x, weight, bias, ln_weight, ln_bias, *others)
+            and not _triton_kernels(x.device.type).bwd_fits(*weight.shape)):
+        reason = f"a gradient is needed and N x K = {weight.shape[0]} x {x.shape[-1]} exceeds the fused backward"
     if reason is not None:
         return norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, residual)
     if residual is not None and residual.shape != (x.shape[0], x.shape[1], weight.shape[0]):

@@ -66,10 +66,10 @@ blocks), :mod:`.linear_norm` (the embeddings and heads). Launch choices come fro
 from __future__ import annotations
 
 from .common import (  # noqa: F401
-    FP32_PRECISION, MAX_TOKENS, _BWD_PARTIAL_BYTES, _GEOM, _MIN_BLOCK, _NOSPEC_BWD, _NOSPEC_FWD, _ROWS, _bias,
-    _bias_constexpr, _bias_index, _bias_operand, _bwd_programs, _common_args, _dot_pad, _finish, _freeze,
+    BWD_MAX_TILE, FP32_PRECISION, MAX_TOKENS, _BWD_PARTIAL_BYTES, _GEOM, _MIN_BLOCK, _NOSPEC_BWD, _NOSPEC_FWD, _ROWS,
+    _bias, _bias_constexpr, _bias_index, _bias_operand, _bwd_programs, _common_args, _dot_pad, _finish, _freeze,
     _load_heads, _min_dot_k, _mm, _next_pow2, _num_sms, _online_step, _plan, _probs, _roll_axis, _round_iters,
-    _sm_count, _store_heads, _store_heads_t, _tokens, dense_bias,
+    _sm_count, _store_heads, _store_heads_t, _tokens, bwd_fits, bwd_pads, dense_bias,
 )
 from .tiles import (  # noqa: F401
     _bwd_kernel, _dbias_kernel, _fwd_kernel, is_interpreted,
@@ -85,11 +85,10 @@ from .attention import (  # noqa: F401
 )
 from .blocks import (  # noqa: F401
     _attn_block_kernel, _attn_block_rows_kernel, _head_keys_t, _head_proj, _layer_norm_rows, _load_rows,
-    MLP_BWD_MAX_TILE, _mlp_block_bwd_final_kernel, _mlp_block_bwd_kernel, _mlp_block_kernel, _vec, _weight_cols_t,
-    _weight_t, attention_block_forward, mlp_backward_pads, mlp_block_backward, mlp_block_forward,
+    _mlp_block_bwd_kernel, _mlp_block_kernel, _vec, _weight_cols_t, _weight_t, attention_block_forward,
+    mlp_block_backward, mlp_block_forward,
 )
 from .linear_norm import (  # noqa: F401
-    LN_GRID_BATCHES, LN_PATCH_HEAD_ROWS, LN_ROWS, NORM_LINEAR_BWD_MAX_TILE, _linear_norm_kernel, _linear_norm_rows,
-    _norm_linear_bwd_kernel, _patch_linear_norm_kernel, _patch_offsets, linear_norm_forward, norm_linear_backward,
-    norm_linear_backward_pads, patch_linear_norm_forward,
+    LN_GRID_BATCHES, LN_PATCH_HEAD_ROWS, LN_ROWS, _linear_norm_kernel, _linear_norm_rows, _norm_linear_bwd_kernel,
+    _patch_linear_norm_kernel, _patch_offsets, linear_norm_forward, norm_linear_backward, patch_linear_norm_forward,
 )

@@ -7,7 +7,7 @@ import torch
 import triton
 import triton.language as tl
 
-from .common import FP32_PRECISION, _GEOM, _bias_operand, _common_args, _dot_pad, _finish, _freeze, _mm, _online_step, _plan, _probs, _tokens
+from .common import BWD_MAX_TILE, FP32_PRECISION, _GEOM, _bias_operand, _common_args, _dot_pad, _finish, _freeze, _mm, _online_step, _plan, _probs, _tokens, bwd_fits, bwd_pads
 from .rows import _rows_chunk_width, _rows_grid, _rows_head, _rows_lin, _rows_load, _rows_put, _rows_tokens, _rows_window_base
 
 
@@ -288,15 +288,6 @@ def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weig
 
 
 # ---------------------------------------------------------------------------------------------- MLP backward
-MLP_BWD_MAX_TILE = 4096  # CP·HIDP of the weight-gradient accumulators a program holds (E <= 32 at ratio 4)
-
-
-def mlp_backward_pads(c: int, hid: int) -> tuple[int, int]:
-    """``(CP, HIDP)`` of the backward: powers of two, at least 16 (the weight gradients' products
-    ``dyᵀ·g`` and ``dhᵀ·xn`` put C and HID on a dot's M side)."""
-    return max(16, 1 << max(0, (c - 1).bit_length())), max(16, 1 << max(0, (hid - 1).bit_length()))
-
-
 @triton.jit
 def _mlp_block_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w1_ptr, b1_ptr, w2_ptr, M, eps,
                           n_blocks, C: tl.constexpr, CP: tl.constexpr, HID: tl.constexpr, HIDP: tl.constexpr,
@@ -306,9 +297,10 @@ def _mlp_block_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w1_
     Per block, from x and dy alone (nothing else was kept): LN, ``h = fc1(xn)`` and GELU again,
     ``dg = dy·W2``, ``dh = dg·gelu'(h)``, ``dxn = dh·W1``, then LN's backward plus the residual's
     ``dy`` into dx. The parameters' gradients (``dW1 = dhᵀ·xn``, ``dW2 = dyᵀ·g``, the biases', the
-    LN's) add up in registers over the program's blocks and go to its own row of ``part``
-    ``[programs, 2·HIDP·CP + HIDP + 3·CP]`` (fp32; no atomics, summed by
-    :func:`_mlp_block_bwd_final_kernel`). Products in the weights' dtype, accumulated in fp32."""
+    LN's) add up in registers over the program's blocks and go to its row of ``part``
+    ``[programs, 2·HID·C + HID + 3·C]`` fp32, unpadded (dW1, dW2 row-major, db1, db2, d ln_weight,
+    d ln_bias), so that the sum over the programs is the gradients themselves (no atomics).
+    Products in the weights' dtype, accumulated in fp32."""
     pid = tl.program_id(0)
     c = tl.arange(0, CP)
     hh = tl.arange(0, HIDP)
@@ -358,78 +350,41 @@ def _mlp_block_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w1_
         acc_b2 += tl.sum(dy, 0)
         acc_lnw += tl.sum(dxn * xhat, 0)
         acc_lnb += tl.sum(dxn, 0)
-    T: tl.constexpr = HIDP * CP
-    P: tl.constexpr = 2 * T + HIDP + 3 * CP
+    T: tl.constexpr = HID * C
+    P: tl.constexpr = 2 * T + HID + 3 * C
     base = part_ptr + pid.to(tl.int64) * P
-    tl.store(base + hh[:, None] * CP + c[None, :], acc_w1)
-    tl.store(base + T + c[:, None] * HIDP + hh[None, :], acc_w2)
-    tl.store(base + 2 * T + hh, acc_b1)
-    tl.store(base + 2 * T + HIDP + c, acc_b2)
-    tl.store(base + 2 * T + HIDP + CP + c, acc_lnw)
-    tl.store(base + 2 * T + HIDP + 2 * CP + c, acc_lnb)
+    tl.store(base + hh[:, None] * C + c[None, :], acc_w1, mask=hm[:, None] & cm[None, :])
+    tl.store(base + T + c[:, None] * HID + hh[None, :], acc_w2, mask=cm[:, None] & hm[None, :])
+    tl.store(base + 2 * T + hh, acc_b1, mask=hm)
+    tl.store(base + 2 * T + HID + c, acc_b2, mask=cm)
+    tl.store(base + 2 * T + HID + C + c, acc_lnw, mask=cm)
+    tl.store(base + 2 * T + HID + 2 * C + c, acc_lnb, mask=cm)
 
 
-@triton.jit
-def _mlp_block_bwd_final_kernel(part_ptr, n_prog, dw1_ptr, db1_ptr, dw2_ptr, db2_ptr, dlnw_ptr, dlnb_ptr,
-                                C: tl.constexpr, CP: tl.constexpr, HID: tl.constexpr, HIDP: tl.constexpr,
-                                BP: tl.constexpr, BR: tl.constexpr):
-    """The programs' partials summed in a fixed order and written to the six gradients in their
-    dtypes: BP columns of ``part`` a program."""
-    T: tl.constexpr = HIDP * CP
-    P: tl.constexpr = 2 * T + HIDP + 3 * CP
-    j = tl.program_id(0) * BP + tl.arange(0, BP)
-    jm = j < P
-    acc = tl.zeros([BP], dtype=tl.float32)
-    for r0 in range(0, n_prog, BR):
-        rr = r0 + tl.arange(0, BR)
-        acc += tl.sum(tl.load(part_ptr + rr.to(tl.int64)[:, None] * P + j[None, :],
-                              mask=(rr < n_prog)[:, None] & jm[None, :], other=0.0), 0)
-    i = tl.where(j < T, j, 0)  # dW1 [HID, C]
-    tl.store(dw1_ptr + (i // CP) * C + i % CP, acc.to(dw1_ptr.dtype.element_ty),
-             mask=(j < T) & (i // CP < HID) & (i % CP < C))
-    i = tl.where((j >= T) & (j < 2 * T), j - T, 0)  # dW2 [C, HID]
-    tl.store(dw2_ptr + (i // HIDP) * HID + i % HIDP, acc.to(dw2_ptr.dtype.element_ty),
-             mask=(j >= T) & (j < 2 * T) & (i // HIDP < C) & (i % HIDP < HID))
-    i = j - 2 * T
-    tl.store(db1_ptr + tl.where(i >= 0, i, 0), acc.to(db1_ptr.dtype.element_ty), mask=(i >= 0) & (i < HID))
-    i = j - 2 * T - HIDP
-    tl.store(db2_ptr + tl.where(i >= 0, i, 0), acc.to(db2_ptr.dtype.element_ty), mask=(i >= 0) & (i < C))
-    i = j - 2 * T - HIDP - CP
-    tl.store(dlnw_ptr + tl.where(i >= 0, i, 0), acc.to(dlnw_ptr.dtype.element_ty), mask=(i >= 0) & (i < C))
-    i = j - 2 * T - HIDP - 2 * CP
-    tl.store(dlnb_ptr + tl.where(i >= 0, i, 0), acc.to(dlnb_ptr.dtype.element_ty), mask=(i >= 0) & (i < C))
-
-
-def mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, programs=0):
-    """Gradients ``(dx, dln_weight, dln_bias, dfc1_weight, dfc1_bias, dfc2_weight, dfc2_bias)`` of
-    :func:`mlp_block_forward` (contiguous ``[..., C]`` x and dy), each in its input's dtype;
-    ``programs``: the persistent grid (0: two per SM on a GPU, 3 interpreted). Deterministic."""
+def mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, programs=0):
+    """Gradients of :func:`mlp_block_forward` (contiguous ``[..., C]`` x and dy): ``(dx`` in x's dtype,
+    ``sums`` fp32 ``[2·HID·C + HID + 3·C]`` = dW1 and dW2 row-major, db1, db2, d ln_weight,
+    d ln_bias``)``; ``programs``: the persistent grid (0: two per SM on a GPU, 3 interpreted).
+    Deterministic: the programs' partials are summed by one ``torch.sum`` (no atomics)."""
     c = x.shape[-1]
     hid = fc1_weight.shape[0]
-    cp, hidp = mlp_backward_pads(c, hid)
-    if cp * hidp > MLP_BWD_MAX_TILE:
-        raise ValueError(f"the MLP block's backward holds C x HID <= {MLP_BWD_MAX_TILE} padded, got {c} x {hid}")
+    if not bwd_fits(hid, c):
+        raise ValueError(f"the MLP block's backward holds C x HID <= {BWD_MAX_TILE} padded, got {c} x {hid}")
+    cp, hidp = bwd_pads(c, hid)
     m = x.numel() // c if c else 0
     dx = torch.empty(x.shape, dtype=x.dtype, device=x.device)
-    grads = [(torch.zeros if m == 0 else torch.empty)(t.shape, dtype=t.dtype, device=t.device)
-             for t in (ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)]
+    width = 2 * hid * c + hid + 3 * c
     if m == 0:
-        return (dx, *grads)
+        return dx, torch.zeros(width, dtype=torch.float32, device=x.device)
     bm = 32 if hidp <= 64 else 16
     n_blocks = -(-m // bm)
     if not programs:
         programs = 2 * torch.cuda.get_device_properties(x.device).multi_processor_count if x.is_cuda else 3
     n_prog = max(1, min(programs, n_blocks))
-    width = 2 * hidp * cp + hidp + 3 * cp
     part = torch.empty((n_prog, width), dtype=torch.float32, device=x.device)
     prec = FP32_PRECISION if fc1_weight.dtype == torch.float32 else "tf32"
     _mlp_block_bwd_kernel[(n_prog,)](
         x, dy, dx, part, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, m, float(eps), n_blocks,
         C=c, CP=cp, HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=4 if cp * hidp <= 1024 else 8,
     )
-    dlnw, dlnb, dw1, db1, dw2, db2 = grads
-    bp = 256
-    _mlp_block_bwd_final_kernel[(-(-width // bp),)](
-        part, n_prog, dw1, db1, dw2, db2, dlnw, dlnb, C=c, CP=cp, HID=hid, HIDP=hidp, BP=bp, BR=8, num_warps=4,
-    )
-    return dx, dlnw, dlnb, dw1, db1, dw2, db2
+    return dx, part.sum(0)

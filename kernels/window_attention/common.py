@@ -212,6 +212,21 @@ def _next_pow2(n: int) -> int:
     return 1 << max(0, (int(n) - 1).bit_length())
 
 
+BWD_MAX_TILE = 4096  # padded elements of the weight gradient a program of a fused backward holds in registers
+
+
+def bwd_pads(*sizes: int) -> tuple:
+    """The fused backwards' padded sizes: powers of two, at least 16 (their weight gradients'
+    products ``dyᵀ·a`` put an output size on a dot's M side)."""
+    return tuple(max(16, _next_pow2(n)) for n in sizes)
+
+
+def bwd_fits(rows: int, cols: int) -> bool:
+    """Whether a ``[rows, cols]`` weight's gradient, padded, fits a fused backward's program."""
+    rp, cp = bwd_pads(rows, cols)
+    return rp * cp <= BWD_MAX_TILE
+
+
 @functools.lru_cache(maxsize=4)
 def _min_dot_k(bits: int) -> int:
     """The smallest inner size ``K`` of ``tl.dot`` on NVIDIA GPUs for inputs of ``bits`` bits, as

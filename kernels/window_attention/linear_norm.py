@@ -6,7 +6,7 @@ import torch
 import triton
 import triton.language as tl
 
-from .common import FP32_PRECISION, _dot_pad, _mm
+from .common import BWD_MAX_TILE, FP32_PRECISION, _dot_pad, _mm, bwd_fits, bwd_pads
 from .blocks import _layer_norm_rows, _vec, _weight_t
 
 
@@ -196,15 +196,6 @@ def _linear_norm_rows(kp: int, np_: int, patch_head: bool = False) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- backward
-NORM_LINEAR_BWD_MAX_TILE = 4096  # NP·KP of the weight-gradient accumulator a program holds
-
-
-def norm_linear_backward_pads(k: int, n: int) -> tuple[int, int]:
-    """``(KP, NP)`` of :func:`norm_linear_backward`: powers of two, at least 16 (``dyᵀ·xn`` puts N on
-    a dot's M side)."""
-    return max(16, 1 << max(0, (k - 1).bit_length())), max(16, 1 << max(0, (n - 1).bit_length()))
-
-
 @triton.jit
 def _norm_linear_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w_ptr, M, eps, n_blocks,
                             K: tl.constexpr, KP: tl.constexpr, N: tl.constexpr, NP: tl.constexpr,
@@ -266,9 +257,9 @@ def norm_linear_backward(dy, x, ln_weight, ln_bias, eps, weight, programs=0):
     d ln_bias``)``; ``programs``: the persistent grid (0: two per SM on a GPU, 3 interpreted).
     Deterministic: the programs' partials are summed by one ``torch.sum`` (no atomics)."""
     n, k = weight.shape
-    kp, np_ = norm_linear_backward_pads(k, n)
-    if kp * np_ > NORM_LINEAR_BWD_MAX_TILE:
-        raise ValueError(f"the LN + linear backward holds N x K <= {NORM_LINEAR_BWD_MAX_TILE} padded, got {n} x {k}")
+    if not bwd_fits(n, k):
+        raise ValueError(f"the LN + linear backward holds N x K <= {BWD_MAX_TILE} padded, got {n} x {k}")
+    kp, np_ = bwd_pads(k, n)
     m = x.numel() // k if k else 0
     dx = torch.empty(x.shape, dtype=x.dtype, device=x.device)
     width = n * k + n + 2 * k
