@@ -4,8 +4,7 @@
 CPU: the reference equals the module (BatchNorm in eval mode, and folded); the Triton kernel
 under TRITON_INTERPRET=1 (set below before the kernel is first imported) on small odd shapes,
 float32 and bfloat16; float64 gradcheck of the reference; opcheck of the custom op; input
-checks and the backend switch; training mode's 1x1x1 convolutions as matmuls against the
-convolutions. GPU (pytest -m gpu): a PatchmatchNet stage-1 shape, and training mode at stage 1.
+checks and the backend switch. GPU (pytest -m gpu): a PatchmatchNet stage-1 shape.
 """
 from __future__ import annotations
 
@@ -181,68 +180,6 @@ def test_opcheck():
 # --------------------------------------------------------------------------------------------
 # GPU: the compiled kernel
 # --------------------------------------------------------------------------------------------
-def _conv_path(net: PointwiseNet3D, x: torch.Tensor) -> torch.Tensor:
-    """The training forward as the modules compute it with cuDNN / ATen convolutions."""
-    from costformer.ops import batch_norm_relu
-
-    h = batch_norm_relu(net.conv0.conv(x), net.conv0.bn)
-    h = batch_norm_relu(net.conv1.conv(h), net.conv1.bn)
-    return getattr(net, net.last)(h).squeeze(1)
-
-
-@pytest.mark.parametrize("groups,last", [(4, "similarity"), (8, "conv2")])
-def test_training_mode_convolutions_as_matmuls(groups, last, monkeypatch):
-    """Training mode: the three 1x1x1 convolutions run as matmuls on the volume (no convolution
-    call), and the output, every parameter's gradient and the BatchNorms' running statistics are
-    those of the convolutions; eval mode calls the convolutions."""
-    from costformer.models.layers import is_pointwise_conv3d
-
-    torch.manual_seed(3)
-    net = random_net(groups, last).train()
-    twin = random_net(groups, last).train()
-    twin.load_state_dict(net.state_dict())
-    x = torch.randn(2, groups, 3, 5, 7, requires_grad=True)
-    x2 = x.detach().clone().requires_grad_()
-    calls = []
-    real = torch.nn.Conv3d._conv_forward
-    monkeypatch.setattr(torch.nn.Conv3d, "_conv_forward", lambda self, *a: calls.append(1) or real(self, *a))
-    out = net(x)
-    assert not calls
-    ref = _conv_path(twin, x2)
-    assert len(calls) == 3
-    g = torch.randn_like(out)
-    out.backward(g)
-    ref.backward(g)
-    assert rel(out, ref) < 1e-6 and rel(x.grad, x2.grad) < 1e-6
-    for (name, p), (_, q) in zip(net.named_parameters(), twin.named_parameters()):
-        assert rel(p.grad, q.grad) < 1e-5, name
-    for (name, b), (_, c) in zip(net.named_buffers(), twin.named_buffers()):
-        assert torch.allclose(b.float(), c.float(), rtol=1e-6, atol=1e-7), name
-    calls.clear()
-    with torch.no_grad():
-        net.eval()(x)
-    assert calls  # eval: the modules (the official numerics)
-    assert not is_pointwise_conv3d(torch.nn.Conv3d(4, 8, 3, padding=1))
-    assert not is_pointwise_conv3d(torch.nn.Conv3d(4, 8, 1, stride=2))
-    assert is_pointwise_conv3d(net.conv0.conv) and is_pointwise_conv3d(getattr(net, last))
-
-
-def test_training_matmul_gradcheck_float64():
-    """The matmul form's gradients in float64 (``torch.autograd.gradcheck``), with a bias."""
-    from costformer.models.layers import pointwise_conv3d
-
-    x = torch.randn(2, 3, 2, 3, 4, dtype=torch.float64, requires_grad=True)
-    w = torch.randn(5, 3, 1, 1, 1, dtype=torch.float64, requires_grad=True)
-    b = torch.randn(5, dtype=torch.float64, requires_grad=True)
-
-    def conv(x, w, b):
-        class _Conv:  # what pointwise_conv3d reads of a Conv3d, holding the tensors gradcheck perturbs
-            weight, bias, out_channels = w, b, w.shape[0]
-        return pointwise_conv3d(x, _Conv)
-
-    assert torch.autograd.gradcheck(conv, (x, w, b))
-
-
 @pytest.mark.gpu
 @pytest.mark.parametrize("groups", [4, 8])
 def test_gpu_stage_shape(groups):
@@ -259,28 +196,3 @@ def test_gpu_stage_shape(groups):
         assert got.dtype == dtype and torch.isfinite(got).all()
         assert rel(got, expect) <= tol
     torch.library.opcheck(torch.ops.costformer.pointwise_net.default, (x32[:, :, :2, :20, :30].contiguous(), *params))
-
-
-@pytest.mark.gpu
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
-def test_gpu_training_mode_at_stage_1(dtype):
-    """Training mode at PatchmatchNet's stage 1 of a 640x512 batch of 4 ([4, 4, 8, 256, 320]): the
-    matmuls' output and gradients against the convolutions' (IEEE fp32; bf16 under autocast)."""
-    from costformer.testing import ieee_fp32
-
-    torch.manual_seed(4)
-    net = random_net(4).cuda().train()
-    twin = random_net(4).cuda().train()
-    twin.load_state_dict(net.state_dict())
-    x = torch.randn(4, 4, 8, 256, 320, device="cuda", requires_grad=True)
-    x2 = x.detach().clone().requires_grad_()
-    g = torch.randn(4, 8, 256, 320, device="cuda")
-    with ieee_fp32(), torch.autocast("cuda", torch.bfloat16, enabled=dtype == torch.bfloat16):
-        out = net(x)
-        ref = _conv_path(twin, x2)
-    (out.float() * g).sum().backward()
-    (ref.float() * g).sum().backward()
-    tol = 1e-5 if dtype == torch.float32 else 3e-2
-    assert rel(out, ref) < tol and rel(x.grad, x2.grad) < tol
-    for (name, p), (_, q) in zip(net.named_parameters(), twin.named_parameters()):
-        assert rel(p.grad, q.grad) < tol, name

@@ -50,7 +50,7 @@ import torch.nn.functional as F
 from ..backend import resolve
 from ..ops import adaptive_aggregation, batch_norm_relu, group_correlation, neighbour_correlation, pointwise_net_params, view_weighted_correlation
 from ..ops.correlation import VIEW_WEIGHT_EPS
-from .layers import ConvBnReLU, ConvBnReLU3D, pointwise_conv3d
+from .layers import ConvBnReLU, ConvBnReLU3D
 from .loss import patchmatchnet_loss
 
 STAGES = (3, 2, 1)  # coarse to fine; stage s runs at 1 / 2**s of the image
@@ -114,8 +114,7 @@ class PointwiseNet3D(nn.Module):
     ``"similarity"`` (similarity and feature-weight nets) or ``"conv2"`` (pixel-wise view-weight net).
     Inference (eval mode, no autograd) on a GPU runs :func:`costformer.ops.pointwise_net`, one kernel
     that stores no hidden activation (the 16- and 8-channel volumes were the largest tensors alive at
-    the forward's memory peak); elsewhere the modules run as the official network's, in training
-    mode with each 1x1x1 convolution as a matmul on the volume (:func:`~costformer.models.layers.pointwise_conv3d`)."""
+    the forward's memory peak); elsewhere the modules run as the official network's."""
 
     def __init__(self, groups: int, last: str = "similarity"):
         super().__init__()
@@ -130,10 +129,7 @@ class PointwiseNet3D(nn.Module):
             backend, fn = resolve("pointwise_net", x, *params)
             if backend != "reference":  # (the reference path is the modules below, bit for bit the official)
                 return fn(x, *params)
-        hidden = self.conv1(self.conv0(x))
-        last = getattr(self, self.last)
-        out = pointwise_conv3d(hidden, last) if self.training else last(hidden)
-        return out.squeeze(1)
+        return getattr(self, self.last)(self.conv1(self.conv0(x))).squeeze(1)
 
 
 class Evaluation(nn.Module):
