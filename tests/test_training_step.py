@@ -85,35 +85,47 @@ def test_set_capturable_moves_the_step_counters():
     assert steps and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in steps)
 
 
-class _HostValues(TorchDispatchMode):
-    """Counts tensors made from host values (``aten.lift_fresh``: ``t[i] = 1.5``, ``torch.tensor(...)``):
-    on a GPU each is a host-to-device copy, which a CUDA graph capture refuses."""
+class _HostTraffic(TorchDispatchMode):
+    """The ops of a step that a CUDA graph capture refuses on a GPU, by name: tensors made from host
+    values (``aten.lift_fresh``: ``t[i] = 1.5``, ``torch.tensor(...)``, a host-to-device copy there) and
+    reads of the device by the host (``.item()``, ``bool(t)``, boolean-mask selection, ``nonzero``)."""
+
+    READS = {torch.ops.aten._local_scalar_dense.default, torch.ops.aten.nonzero.default,
+             torch.ops.aten.masked_select.default}
 
     def __init__(self):
         super().__init__()
-        self.count = 0
+        self.ops = []
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        self.count += func is torch.ops.aten.lift_fresh.default
+        bool_index = func is torch.ops.aten.index.Tensor and any(
+            isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1])
+        if func is torch.ops.aten.lift_fresh.default or func in self.READS or bool_index:
+            self.ops.append(str(func))
         return func(*args, **(kwargs or {}))
 
 
 @pytest.mark.parametrize("name", ["patchmatchnet", "costformer-patchmatchnet", "casmvsnet", "costformer-casmvsnet",
                                   "unimvsnet", "costformer-unimvsnet"])
-def test_a_warm_training_step_makes_no_tensor_from_host_values(name):
-    """After a first step (which fills the per-device caches: window masks, grids), a step's forward
-    and backward make no tensor from a host value, so the step can be captured in a CUDA graph.
-    80 columns: the cascades pad to 96 and zero the sources' padding. (The cascades' capture
-    failed on an H200 at an item assignment in their projections' half-pixel shift.)"""
+def test_a_warm_training_step_neither_copies_to_nor_reads_from_the_device(name, monkeypatch):
+    """After a first step (which fills the per-device caches: window masks, grids), a step's forward,
+    loss and backward make no tensor from a host value and read nothing back, so the step can be
+    captured in a CUDA graph (the input checks told they are under a capture, as on a GPU, where they
+    skip their value checks). 80 columns: the cascades pad to 96 and zero the sources' padding.
+    (On an H200 the cascades' capture failed at an item assignment in their projections' half-pixel
+    shift, and UniMVSNet's on an H100 at its loss's test for an empty mask.)"""
+    import costformer.models.patchmatchnet as pmn
+
+    monkeypatch.setattr(pmn, "_capturing", lambda t: True)
     model = _model(name)
     batch = toy_training_batch(1, 3, 64, 80)
-    counts = []
+    seen = []
     for _ in range(2):
-        with _HostValues() as host:
+        with _HostTraffic() as host:
             out = model(batch["images"], batch["intrinsics"], batch["extrinsics"], batch["depth_min"], batch["depth_max"])
             model.loss(out, batch["depth"], batch["mask"] > 0.5)[0].backward()
-        counts.append(host.count)
-    assert counts[1] == 0, counts
+        seen.append(host.ops)
+    assert not seen[1], seen[1]
 
 
 def test_costformer_train_says_how_it_runs_the_step(tmp_path, capsys):

@@ -96,18 +96,18 @@ def unified_focal_loss(logits, target, q_plus, mask, gamma: float, alpha: float)
     """Mean UFL (module docstring) over the valid voxels.
 
     ``logits``, ``target`` ``[B, D, h, w]``; ``q_plus`` and ``mask`` (bool) ``[B, 1, h, w]``.
-    Zero (with a graph) when the mask is empty.
+    Zero (with a graph) when the mask is empty. The mask weighs the voxels rather than selecting them:
+    a selection, or a test of whether the mask is empty, reads the GPU from the host, which a CUDA
+    graph capture of the training step refuses.
     """
     logits = logits.float()
-    voxels = mask.to(torch.bool).expand_as(logits)
-    if not bool(voxels.any()):
-        return logits.sum() * 0.0
+    voxels = mask.to(logits.dtype).expand_as(logits)
     p = torch.sigmoid(logits)
     bce = target * F.softplus(-logits) + (1.0 - target) * F.softplus(logits)
     positive_w = (1.0 + 4.0 * (_sigmoid_base((target - p).abs() / q_plus) - 0.5)).pow(gamma)
     negative_w = alpha * (2.0 * (_sigmoid_base(p / q_plus) - 0.5)).pow(gamma)
     weight = torch.where(target > 0, positive_w, negative_w)
-    return (bce * weight)[voxels].sum() / voxels.sum()
+    return (bce * weight * voxels).sum() / voxels.sum().clamp_min(1.0)
 
 
 class AggregationWeightNet(nn.Module):
