@@ -1,4 +1,5 @@
 import importlib
+import importlib.util
 import os
 
 import pytest
@@ -25,6 +26,21 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "gpu" in item.keywords:
             item.add_marker(skip)
+
+
+HAS_TRITON = importlib.util.find_spec("triton") is not None
+
+# the fused ops' CPU tests: Triton's interpreter on the CPU (the GPU tests cover the compiled kernels)
+interpreter_only = pytest.mark.skipif(
+    torch.cuda.is_available() or not HAS_TRITON or os.environ.get("TRITON_INTERPRET") != "1",
+    reason="CPU interpreter tests (the GPU tests cover the compiled kernels)",
+)
+
+
+def rel(a, b) -> float:
+    """‖a − b‖ / ‖b‖ in float64 (the fused-against-reference measure)."""
+    a, b = a.detach().double(), b.detach().double()
+    return ((a - b).norm() / b.norm()).item()
 
 
 @pytest.fixture(autouse=True)

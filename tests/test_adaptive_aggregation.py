@@ -9,7 +9,6 @@ GPU (pytest -m gpu): a PatchmatchNet stage-1 shape.
 """
 from __future__ import annotations
 
-import importlib.util
 import os
 
 import pytest
@@ -22,17 +21,9 @@ if not torch.cuda.is_available():
 from costformer import backend as bk  # noqa: E402
 from costformer.ops import adaptive_aggregation, adaptive_aggregation_reference  # noqa: E402
 
-HAS_TRITON = importlib.util.find_spec("triton") is not None
-interp = pytest.mark.skipif(
-    torch.cuda.is_available() or not HAS_TRITON or os.environ.get("TRITON_INTERPRET") != "1",
-    reason="CPU interpreter tests (the GPU tests cover the compiled kernel)",
-)
+from conftest import interpreter_only as interp, rel  # noqa: E402
+
 SCALE = 0.025  # PatchmatchNet's interval scale of stage 1
-
-
-def rel(a, b):
-    a, b = a.detach().double(), b.detach().double()
-    return ((a - b).norm() / b.norm()).item()
 
 
 def base_offsets(k: int) -> list[tuple[int, int]]:

@@ -13,7 +13,6 @@ and the forward and backward captured in a CUDA graph.
 from __future__ import annotations
 
 import copy
-import importlib.util
 import os
 
 import pytest
@@ -27,16 +26,7 @@ from costformer import backend as bk  # noqa: E402
 from costformer.ops import batch_norm_relu, batch_norm_relu_reference  # noqa: E402
 from costformer.ops import batch_norm as bnop  # noqa: E402
 
-HAS_TRITON = importlib.util.find_spec("triton") is not None
-interp = pytest.mark.skipif(
-    torch.cuda.is_available() or not HAS_TRITON or os.environ.get("TRITON_INTERPRET") != "1",
-    reason="CPU interpreter tests (the GPU tests cover the compiled kernels)",
-)
-
-
-def rel(a, b):
-    a, b = a.detach().double(), b.detach().double()
-    return ((a - b).norm() / b.norm()).item()
+from conftest import interpreter_only as interp, rel  # noqa: E402
 
 
 def make_bn(c: int, dims: int, seed: int = 0, device="cpu") -> nn.Module:

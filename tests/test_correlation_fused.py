@@ -9,7 +9,6 @@ sources. GPU (pytest -m gpu): every benchmark shape, float32 and bfloat16, trito
 """
 from __future__ import annotations
 
-import importlib.util
 import math
 import os
 import shutil
@@ -20,7 +19,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import benchmark_module, force_correlation_modes
+from conftest import benchmark_module, force_correlation_modes, interpreter_only as interp, rel
 
 if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")
@@ -30,16 +29,6 @@ from costformer.ops import correlation as corr  # noqa: E402
 from costformer.ops.warp import source_pixel_coords  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-HAS_TRITON = importlib.util.find_spec("triton") is not None
-interp = pytest.mark.skipif(
-    torch.cuda.is_available() or not HAS_TRITON or os.environ.get("TRITON_INTERPRET") != "1",
-    reason="CPU interpreter tests (the GPU tests cover the compiled kernels)",
-)
-
-
-def rel(a, b):
-    a, b = a.detach().double(), b.detach().double()
-    return ((a - b).norm() / b.norm()).item()
 
 
 def _rot(a):

@@ -10,7 +10,7 @@ GPU (pytest -m gpu): CostFormer-PatchmatchNet's training shapes, fp32 and bf16, 
 """
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import os
 
 import pytest
@@ -23,17 +23,9 @@ if not torch.cuda.is_available():
 from costformer import backend as bk  # noqa: E402
 from costformer.ops import layer_norm, layer_norm_reference  # noqa: E402
 
-HAS_TRITON = importlib.util.find_spec("triton") is not None
-interp = pytest.mark.skipif(
-    torch.cuda.is_available() or not HAS_TRITON or os.environ.get("TRITON_INTERPRET") != "1",
-    reason="CPU interpreter tests (the GPU tests cover the compiled kernels)",
-)
+from conftest import interpreter_only as interp, rel  # noqa: E402
+
 lnmod = importlib.import_module("costformer.ops.layer_norm")  # (costformer.ops.layer_norm is the function)
-
-
-def rel(a, b):
-    a, b = a.detach().double(), b.detach().double()
-    return ((a - b).norm() / b.norm()).item()
 
 
 def inputs(shape, seed=0, device="cpu"):

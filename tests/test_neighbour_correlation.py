@@ -10,7 +10,6 @@ PatchmatchNet stage-1 shape.
 """
 from __future__ import annotations
 
-import importlib.util
 import os
 
 import pytest
@@ -23,16 +22,7 @@ if not torch.cuda.is_available():
 from costformer import backend as bk  # noqa: E402
 from costformer.ops import neighbour_correlation, neighbour_correlation_reference  # noqa: E402
 
-HAS_TRITON = importlib.util.find_spec("triton") is not None
-interp = pytest.mark.skipif(
-    torch.cuda.is_available() or not HAS_TRITON or os.environ.get("TRITON_INTERPRET") != "1",
-    reason="CPU interpreter tests (the GPU tests cover the compiled kernel)",
-)
-
-
-def rel(a, b):
-    a, b = a.detach().double(), b.detach().double()
-    return ((a - b).norm() / b.norm()).item()
+from conftest import interpreter_only as interp, rel  # noqa: E402
 
 
 def model_similarity(feat, grid, groups):

@@ -8,7 +8,6 @@ checks and the backend switch. GPU (pytest -m gpu): a PatchmatchNet stage-1 shap
 """
 from __future__ import annotations
 
-import importlib.util
 import os
 
 import pytest
@@ -23,16 +22,7 @@ from costformer.models.patchmatchnet import PointwiseNet3D  # noqa: E402
 from costformer.ops import pointwise_net, pointwise_net_params, pointwise_net_reference  # noqa: E402
 from costformer.ops import pointwise_net as pn  # noqa: E402
 
-HAS_TRITON = importlib.util.find_spec("triton") is not None
-interp = pytest.mark.skipif(
-    torch.cuda.is_available() or not HAS_TRITON or os.environ.get("TRITON_INTERPRET") != "1",
-    reason="CPU interpreter tests (the GPU tests cover the compiled kernel)",
-)
-
-
-def rel(a, b):
-    a, b = a.detach().double(), b.detach().double()
-    return ((a - b).norm() / b.norm()).item()
+from conftest import interpreter_only as interp, rel  # noqa: E402
 
 
 def random_net(groups: int, last: str = "similarity") -> PointwiseNet3D:
