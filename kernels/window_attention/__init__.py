@@ -69,7 +69,7 @@ from .common import (  # noqa: F401
     BWD_MAX_TILE, FP32_PRECISION, MAX_TOKENS, _BWD_PARTIAL_BYTES, _GEOM, _MIN_BLOCK, _NOSPEC_BWD, _NOSPEC_FWD, _ROWS,
     _bias, _bias_constexpr, _bias_index, _bias_operand, _bwd_programs, _common_args, _dot_pad, _finish, _freeze,
     _load_heads, _min_dot_k, _mm, _next_pow2, _num_sms, _online_step, _plan, _probs, _roll_axis, _round_iters,
-    _sm_count, _store_heads, _store_heads_t, _tokens, bwd_fits, bwd_pads, dense_bias,
+    _sm_count, _store_heads, _store_heads_t, _tokens, bwd_fits, bwd_grid, bwd_pads, dense_bias,
 )
 from .tiles import (  # noqa: F401
     _bwd_kernel, _dbias_kernel, _fwd_kernel, is_interpreted,

@@ -7,7 +7,7 @@ import torch
 import triton
 import triton.language as tl
 
-from .common import BWD_MAX_TILE, FP32_PRECISION, _GEOM, _bias_operand, _common_args, _dot_pad, _finish, _freeze, _mm, _online_step, _plan, _probs, _tokens, bwd_fits, bwd_pads
+from .common import BWD_MAX_TILE, FP32_PRECISION, _GEOM, _bias_operand, _common_args, _dot_pad, _finish, _freeze, _mm, _online_step, _plan, _probs, _tokens, bwd_fits, bwd_grid, bwd_pads
 from .rows import _rows_chunk_width, _rows_grid, _rows_head, _rows_lin, _rows_load, _rows_put, _rows_tokens, _rows_window_base
 
 
@@ -376,11 +376,7 @@ def mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2
     width = 2 * hid * c + hid + 3 * c
     if m == 0:
         return dx, torch.zeros(width, dtype=torch.float32, device=x.device)
-    bm = 32 if hidp <= 64 else 16
-    n_blocks = -(-m // bm)
-    if not programs:
-        programs = 2 * torch.cuda.get_device_properties(x.device).multi_processor_count if x.is_cuda else 3
-    n_prog = max(1, min(programs, n_blocks))
+    bm, n_blocks, n_prog = bwd_grid(m, hidp, x.device, programs)
     part = torch.empty((n_prog, width), dtype=torch.float32, device=x.device)
     prec = FP32_PRECISION if fc1_weight.dtype == torch.float32 else "tf32"
     _mlp_block_bwd_kernel[(n_prog,)](

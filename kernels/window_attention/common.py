@@ -227,6 +227,17 @@ def bwd_fits(rows: int, cols: int) -> bool:
     return rp * cp <= BWD_MAX_TILE
 
 
+def bwd_grid(m: int, wide: int, device: torch.device, programs: int = 0) -> tuple:
+    """``(BM, blocks, programs)`` of a fused backward over ``m`` rows: blocks of 32 rows (16 where
+    the padded wide side passes 64), walked by persistent programs, two per SM on a GPU (``programs``
+    overrides; three interpreted), never more programs than blocks."""
+    bm = 32 if wide <= 64 else 16
+    n_blocks = -(-m // bm)
+    if not programs:
+        programs = 2 * _num_sms(device) if device.type == "cuda" else 3
+    return bm, n_blocks, max(1, min(programs, n_blocks))
+
+
 @functools.lru_cache(maxsize=4)
 def _min_dot_k(bits: int) -> int:
     """The smallest inner size ``K`` of ``tl.dot`` on NVIDIA GPUs for inputs of ``bits`` bits, as

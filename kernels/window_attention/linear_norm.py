@@ -6,7 +6,7 @@ import torch
 import triton
 import triton.language as tl
 
-from .common import BWD_MAX_TILE, FP32_PRECISION, _dot_pad, _mm, bwd_fits, bwd_pads
+from .common import BWD_MAX_TILE, FP32_PRECISION, _dot_pad, _mm, bwd_fits, bwd_grid, bwd_pads
 from .blocks import _layer_norm_rows, _vec, _weight_t
 
 
@@ -265,11 +265,7 @@ def norm_linear_backward(dy, x, ln_weight, ln_bias, eps, weight, programs=0):
     width = n * k + n + 2 * k
     if m == 0:
         return dx, torch.zeros(width, dtype=torch.float32, device=x.device)
-    bm = 32 if np_ <= 64 else 16
-    n_blocks = -(-m // bm)
-    if not programs:
-        programs = 2 * torch.cuda.get_device_properties(x.device).multi_processor_count if x.is_cuda else 3
-    n_prog = max(1, min(programs, n_blocks))
+    bm, n_blocks, n_prog = bwd_grid(m, np_, x.device, programs)
     part = torch.empty((n_prog, width), dtype=torch.float32, device=x.device)
     prec = FP32_PRECISION if weight.dtype == torch.float32 else "tf32"
     _norm_linear_bwd_kernel[(n_prog,)](
