@@ -1,6 +1,8 @@
 import importlib
 import importlib.util
 import os
+import shutil
+import tempfile
 
 import pytest
 import torch
@@ -10,6 +12,18 @@ import torch
 # imports triton (a fixture would be too late for `pytest tests/test_compiled_layers.py` alone).
 if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")
+
+# torch.compile's on-disk caches do not key a custom op's backward formula (pytorch/pytorch#144344):
+# a cache left by another checkout replays that checkout's backward, so each test session (each
+# xdist worker) compiles into its own directory
+_INDUCTOR_DIR = None
+if "TORCHINDUCTOR_CACHE_DIR" not in os.environ:
+    _INDUCTOR_DIR = os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="costformer-tests-inductor-")
+
+
+def pytest_unconfigure(config):
+    if _INDUCTOR_DIR is not None:
+        shutil.rmtree(_INDUCTOR_DIR, ignore_errors=True)
 
 # pytest-xdist (the README's test command runs two workers, CI has two cores): one torch thread
 # per worker, and per process a test starts (the commands run end to end), so the workers do not

@@ -18,6 +18,9 @@ Decisions:
     the geometry, with no data-dependent branch; tests/test_window_attention.py).
   * Whether this pays is measured, not assumed: ``bench_e2e.py --compile`` times the
     ``fused+fold+compiled`` variant beside the others.
+  * torch.compile's on-disk caches do not key a custom op's backward formula (pytorch/pytorch#144344):
+    after an upgrade of this package that changed one, a kept ``TORCHINDUCTOR_CACHE_DIR`` replays the
+    old backward (an op called with the old arguments fails). Clear it after upgrading.
 """
 from __future__ import annotations
 
