@@ -45,6 +45,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import os
+import traceback
 import warnings
 from typing import Callable, Optional
 
@@ -239,6 +240,11 @@ class TrainingStep:
         except Exception as e:  # noqa: BLE001 - any capture failure: op by op from here on, said once
             self.capture_error = describe_failure(e)
             message = f"{exception_chain(e)[0]!r:.300}"
+            # the tracebacks' frames hold the failed capture's tensors and graph (its private pool):
+            # cleared, release() below gives the memory back, where it stayed held until the next
+            # garbage collection (25.7 GiB in private pools ran a later model out of memory on an H100)
+            for x in exception_chain(e):
+                traceback.clear_frames(x.__traceback__)
             graph = None
             with torch.no_grad():
                 for b, saved in buffers:

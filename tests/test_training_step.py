@@ -230,9 +230,13 @@ def test_costformer_train_graphed_resumes_on_the_same_curve(tmp_path, capsys):
 @pytest.mark.gpu
 def test_a_failed_capture_leaves_an_op_by_op_step_that_works():
     """A forward that reads the GPU from the host cannot be captured: one warning, the step runs op
-    by op, and the random generator (PatchmatchNet's hypotheses) still works after the failure."""
+    by op, the random generator (PatchmatchNet's hypotheses) still works after the failure, and the
+    failed capture's memory is given back (a later model ran out of memory on an H100 with 25.7 GiB
+    left in private pools after failed captures)."""
     model = _model("patchmatchnet", "cuda")
     batch = toy_training_batch(1, 3, 64, 64, "cuda")
+    torch.cuda.synchronize()
+    base = torch.cuda.memory_allocated()
     opt = torch.optim.Adam(model.parameters(), capturable=True)
 
     def forward_loss(bt):
@@ -248,6 +252,12 @@ def test_a_failed_capture_leaves_an_op_by_op_step_that_works():
             stepper.update()
     assert not stepper.graphed and stepper.capture_error and torch.isfinite(loss)
     assert torch.isfinite(torch.rand(4, device="cuda")).all()
+    del loss
+    stepper.opt.zero_grad(set_to_none=True)
+    torch.cuda.synchronize()
+    held = torch.cuda.memory_allocated() - base  # Adam's moments are all that may stay
+    moments = 2 * sum(p.numel() * p.element_size() for p in model.parameters())
+    assert held <= moments + (8 << 20), (held, moments)
 
 
 @cuda
