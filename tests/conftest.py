@@ -14,7 +14,7 @@ if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")
 
 # torch.compile's on-disk caches do not key a custom op's backward formula (pytorch/pytorch#144344):
-# a cache left by another checkout replays that checkout's backward, so each test session (each
+# a cache left by another checkout replays that checkout's backward, so each pytest process (each
 # xdist worker) compiles into its own directory
 _INDUCTOR_DIR = None
 if "TORCHINDUCTOR_CACHE_DIR" not in os.environ:

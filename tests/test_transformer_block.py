@@ -30,6 +30,15 @@ def rel(a, b) -> float:
     return ((a.double() - b.double()).norm() / b.double().norm().clamp_min(1e-30)).item()
 
 
+@pytest.fixture
+def op_calls(monkeypatch):
+    """The fused ops this module's dispatch calls (``call_op``), in order."""
+    calls = []
+    real = tb_mod.call_op
+    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: calls.append(op) or real(op, *a))
+    return calls
+
+
 def block_params(c: int, heads: int, window, device="cpu"):
     """Random LayerNorm, qkv, proj, bias-table and MLP parameters (nothing zero, nothing trivial)."""
     def r(*shape, s=1.0):
@@ -483,7 +492,7 @@ def _mlp_grads(fn, x, p, dy):
 
 
 @pytest.mark.parametrize("shape", [(2, 3, 5, 7, 8), (1, 200, 4), (3, 37, 16), (2, 21, 32)])
-def test_mlp_block_fused_backward_matches_reference(interpret_triton, monkeypatch, shape):
+def test_mlp_block_fused_backward_matches_reference(interpret_triton, op_calls, shape):
     """Training through the fused MLP block: its output and all seven gradients against autograd of
     the modules' composition, with several programs each walking several row blocks (their partials
     summed in the final kernel)."""
@@ -492,12 +501,9 @@ def test_mlp_block_fused_backward_matches_reference(interpret_triton, monkeypatc
     mlp_p = {k: v.requires_grad_() if isinstance(v, torch.Tensor) else v for k, v in mlp_p.items()}
     x = (torch.randn(shape) * 2 + 0.5).requires_grad_()
     dy = torch.randn(shape)
-    calls = []
-    real = tb_mod.call_op
-    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: calls.append(op) or real(op, *a))
     with use_backend("triton"):
         out, grads = _mlp_grads(mlp_block, x, mlp_p, dy)
-    assert calls == [tb_mod._mlp_block_op, tb_mod._mlp_block_backward_op]
+    assert op_calls == [tb_mod._mlp_block_op, tb_mod._mlp_block_backward_op]
     ref, ref_grads = _mlp_grads(mlp_block_reference, x, mlp_p, dy)
     assert rel(out, ref) < 2e-6
     for name, g, r in zip(("x", "ln_weight", "ln_bias", "fc1_weight", "fc1_bias", "fc2_weight", "fc2_bias"),
@@ -544,19 +550,16 @@ def test_mlp_block_fused_backward_under_bf16_autocast(interpret_triton):
     assert all(g.dtype == torch.float32 and rel(g, r) < 3e-2 for g, r in zip(grads, ref_grads))
 
 
-def test_mlp_block_too_wide_for_the_fused_backward_takes_the_composition(interpret_triton, monkeypatch):
+def test_mlp_block_too_wide_for_the_fused_backward_takes_the_composition(interpret_triton, op_calls):
     """E = 64 (the RRT's widest, hidden 256): the fused forward at inference, the composition with a
     gradient."""
     _, mlp_p = block_params(64, 1, (1, 1, 1))
-    calls = []
-    real = tb_mod.call_op
-    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: calls.append(op) or real(op, *a))
     x = torch.randn(1, 5, 64, requires_grad=True)
     with use_backend("triton"):
         out = run_mlp(mlp_block, x, mlp_p)
         with torch.no_grad():
             run_mlp(mlp_block, x, mlp_p)
-    assert calls == [tb_mod._mlp_block_op] and out.requires_grad
+    assert op_calls == [tb_mod._mlp_block_op] and out.requires_grad
 
 
 def test_mlp_block_reference_gradcheck():
@@ -578,7 +581,7 @@ def _norm_head_grads(x, p, dy, residual=None):
 
 @pytest.mark.parametrize("b,m,k,n,res", [(1, 95, 8, 24, False), (2, 33, 4, 12, False), (1, 70, 32, 96, False),
                                         (2, 40, 16, 8, True)])
-def test_norm_head_fused_backward_matches_reference(interpret_triton, monkeypatch, b, m, k, n, res):
+def test_norm_head_fused_backward_matches_reference(interpret_triton, op_calls, b, m, k, n, res):
     """Training through the fused ``[residual +] LN(x) Wᵀ + b``: the qkv projections (N = 3E at E = 4,
     8, 32) and an RRT-like head with a transposed residual, output and every gradient against the
     reference composition; the fused forward and backward ops are the ones called."""
@@ -589,12 +592,9 @@ def test_norm_head_fused_backward_matches_reference(interpret_triton, monkeypatc
     x = (torch.randn(b, m, k) * 2 + 0.5).requires_grad_()
     residual = torch.randn(b, n, m).transpose(1, 2).requires_grad_() if res else None
     dy = torch.randn(b, m, n)
-    calls = []
-    real = tb_mod.call_op
-    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: calls.append(op) or real(op, *a))
     with use_backend("triton"):
         out, grads = _norm_head_grads(x, p, dy, residual)
-    assert calls == [tb_mod._norm_head_op, tb_mod._norm_head_backward_op]
+    assert op_calls == [tb_mod._norm_head_op, tb_mod._norm_head_backward_op]
     with use_backend("reference"):
         ref, ref_grads = _norm_head_grads(x, p, dy, residual)
     assert rel(out, ref) < 2e-6
@@ -602,7 +602,7 @@ def test_norm_head_fused_backward_matches_reference(interpret_triton, monkeypatc
         assert g.shape == r.shape and g.dtype == r.dtype and rel(g, r) < 2e-6, i
 
 
-def test_attention_block_trains_through_the_fused_norm_and_qkv(interpret_triton, monkeypatch):
+def test_attention_block_trains_through_the_fused_norm_and_qkv(interpret_triton, op_calls):
     """The attention block's training composition takes the fused LN + qkv projection both ways, and
     its gradients (every parameter's, the bias table's) are the reference backend's; at E = 64 the
     qkv projection (N = 192) is wider than the fused kernels take and the composition runs."""
@@ -611,23 +611,20 @@ def test_attention_block_trains_through_the_fused_norm_and_qkv(interpret_triton,
     x = torch.randn(1, 4, 9, 10, 8, requires_grad=True)
     leaves = [x] + [attn_p[key] for key in ("ln_weight", "ln_bias", "qkv_weight", "qkv_bias", "proj_weight",
                                              "proj_bias", "bias_table")]
-    calls = []
-    real = tb_mod.call_op
-    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: calls.append(op) or real(op, *a))
     grads = {}
     for backend in ("triton", "reference"):
         with use_backend(backend):
             out = run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
             grads[backend] = torch.autograd.grad(out.square().sum(), leaves)
         if backend == "triton":
-            assert calls == [tb_mod._norm_head_op, tb_mod._norm_head_backward_op], calls
+            assert op_calls == [tb_mod._norm_head_op, tb_mod._norm_head_backward_op], op_calls
     assert all(rel(a, b) < 1e-5 for a, b in zip(*grads.values()))
-    calls.clear()
+    op_calls.clear()
     wide, _ = block_params(64, 4, (1, 8, 8))
     xw = torch.randn(1, 1, 8, 8, 64, requires_grad=True)
     with use_backend("triton"):
         run_attention(attention_block, xw, xw, wide, 4, (1, 8, 8), (0, 0, 0))
-    assert tb_mod._norm_head_op not in calls
+    assert tb_mod._norm_head_op not in op_calls
 
 
 def test_fused_blocks_reason_says_why():

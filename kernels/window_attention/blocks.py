@@ -25,6 +25,26 @@ def _layer_norm_rows(x, lnw_ptr, lnb_ptr, eps, C: tl.constexpr, CP: tl.constexpr
 
 
 @triton.jit
+def _layer_norm_stats(x, eps, C: tl.constexpr, CP: tl.constexpr):
+    """``(x̂, rstd)`` over the first C of CP columns of ``x`` (fp32): the backwards' LayerNorm again;
+    x̂ is zero past C."""
+    cm = (tl.arange(0, CP) < C)[None, :]
+    mean = tl.sum(x, 1) / C
+    xc = tl.where(cm, x - mean[:, None], 0.0)
+    rstd = 1.0 / tl.sqrt(tl.sum(xc * xc, 1) / C + eps)
+    return xc * rstd[:, None], rstd
+
+
+@triton.jit
+def _layer_norm_backward_rows(dxn, lnw, xhat, rstd, C: tl.constexpr):
+    """dx of ``xn = x̂·w + b`` from ``dxn`` (rows of fp32; ``lnw`` zero past C)."""
+    dxhat = dxn * lnw[None, :]
+    mean_d = tl.sum(dxhat, 1) / C
+    mean_dx = tl.sum(dxhat * xhat, 1) / C
+    return (dxhat - mean_d[:, None] - xhat * mean_dx[:, None]) * rstd[:, None]
+
+
+@triton.jit
 def _load_rows(ptr, off, sc, valid, C: tl.constexpr, CP: tl.constexpr):
     c = tl.arange(0, CP)
     return tl.load(ptr + off[:, None] + c[None, :] * sc, mask=valid[:, None] & (c < C)[None, :], other=0.0).to(tl.float32)
@@ -325,10 +345,7 @@ def _mlp_block_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w1_
         off = rows.to(tl.int64) * C
         m2 = valid[:, None] & cm[None, :]
         x = tl.load(x_ptr + off[:, None] + c[None, :], mask=m2, other=0.0).to(tl.float32)
-        mean = tl.sum(x, 1) / C
-        xc = tl.where(cm[None, :], x - mean[:, None], 0.0)
-        rstd = 1.0 / tl.sqrt(tl.sum(xc * xc, 1) / C + eps)
-        xhat = xc * rstd[:, None]
+        xhat, rstd = _layer_norm_stats(x, eps, C, CP)
         xn = (xhat * lnw[None, :] + lnb[None, :]).to(wdt)
         h = _mm(xn, w1t, PREC) + b1[None, :]
         cdf = 0.5 * (1.0 + tl.erf(h * 0.7071067811865476))
@@ -339,10 +356,7 @@ def _mlp_block_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w1_
         dh = _mm(dyw, w2, PREC) * dgelu  # rows past M: dy = 0, so dh = 0
         dhw = dh.to(wdt)
         dxn = _mm(dhw, w1, PREC)
-        dxhat = dxn * lnw[None, :]
-        mean_d = tl.sum(dxhat, 1) / C
-        mean_dx = tl.sum(dxhat * xhat, 1) / C
-        dx = (dxhat - mean_d[:, None] - xhat * mean_dx[:, None]) * rstd[:, None] + dy
+        dx = _layer_norm_backward_rows(dxn, lnw, xhat, rstd, C) + dy
         tl.store(dx_ptr + off[:, None] + c[None, :], dx.to(dx_ptr.dtype.element_ty), mask=m2)
         acc_w2 += _mm(tl.trans(dyw), g, PREC)
         acc_w1 += _mm(tl.trans(dhw), xn, PREC)

@@ -7,7 +7,7 @@ import triton
 import triton.language as tl
 
 from .common import BWD_MAX_TILE, FP32_PRECISION, _dot_pad, _mm, bwd_fits, bwd_grid, bwd_pads
-from .blocks import _layer_norm_rows, _vec, _weight_t
+from .blocks import _layer_norm_backward_rows, _layer_norm_rows, _layer_norm_stats, _vec, _weight_t
 
 
 # the pixel and channel strides are specialised (a stride of 1 becomes a constant), so that with the
@@ -225,19 +225,13 @@ def _norm_linear_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w
         r64 = rows.to(tl.int64)
         xm = valid[:, None] & km[None, :]
         x = tl.load(x_ptr + r64[:, None] * K + k[None, :], mask=xm, other=0.0).to(tl.float32)
-        mean = tl.sum(x, 1) / K
-        xc = tl.where(km[None, :], x - mean[:, None], 0.0)
-        rstd = 1.0 / tl.sqrt(tl.sum(xc * xc, 1) / K + eps)
-        xhat = xc * rstd[:, None]
+        xhat, rstd = _layer_norm_stats(x, eps, K, KP)
         xn = (xhat * lnw[None, :] + lnb[None, :]).to(wdt)
         dy = tl.load(dy_ptr + r64[:, None] * N + nn_[None, :], mask=valid[:, None] & nm[None, :], other=0.0)
         dy = dy.to(tl.float32)
         dyw = dy.to(wdt)
         dxn = _mm(dyw, w, PREC)  # rows past M: dy = 0, so dxn = 0
-        dxhat = dxn * lnw[None, :]
-        mean_d = tl.sum(dxhat, 1) / K
-        mean_dx = tl.sum(dxhat * xhat, 1) / K
-        dx = (dxhat - mean_d[:, None] - xhat * mean_dx[:, None]) * rstd[:, None]
+        dx = _layer_norm_backward_rows(dxn, lnw, xhat, rstd, K)
         tl.store(dx_ptr + r64[:, None] * K + k[None, :], dx.to(dx_ptr.dtype.element_ty), mask=xm)
         acc_w += _mm(tl.trans(dyw), xn, PREC)
         acc_b += tl.sum(dy, 0)
