@@ -30,7 +30,8 @@
 #                                           # processes (each family on every paper shape: ~8 minutes on an H200)
 #   bash benchmarks/device_run.sh tests-training   # the training step's GPU tests alone (loss curves, resume)
 #   bash benchmarks/device_run.sh sanitize  # the window kernels' token arithmetic at RDACT's training launches
-#                                           # (tests/test_window_tokens.py), then the row-wise attention backward there under
+#                                           # (tests/test_window_tokens.py), the row-wise attention backward there against
+#                                           # the reference, 20 repeats a launch (sanitize_window_attention.py --compare), then under
 #                                           # compute-sanitizer's memory checker (benchmarks/sanitize_window_attention.py)
 #   bash benchmarks/device_run.sh train-step-graphed  # the fused training ops' GPU tests, bench_e2e's training rows of
 #                                           # all six models (op by op, graphed fp32 and bf16), then CostFormer-PatchmatchNet's
@@ -131,6 +132,9 @@ case "$part" in
   sanitize)
     step 120 python -m pytest -q -rf --tb=short -m gpu tests/test_window_tokens.py > "$OUT/tests_window_tokens.log" 2>&1
     grep -hE "passed|failed|outside|missing|rc=" "$OUT/tests_window_tokens.log" | tail -12
+    step 150 python benchmarks/sanitize_window_attention.py --compare 20 > "$OUT/compare_window_attention.log" 2>&1
+    python -c "import re,sys; [print(l.rstrip()) for l in open(sys.argv[1]) if not l.startswith('ok') or 'False' in l or max(map(float, re.findall(r'd\w+ ([0-9.e+-]+)', l)) or [0]) > 0.05]" \
+      "$OUT/compare_window_attention.log" | head -24; grep -c "^ok" "$OUT/compare_window_attention.log"
     PYTORCH_NO_CUDA_MEMORY_CACHING=1 step 400 compute-sanitizer --tool memcheck --error-exitcode 3 --print-limit 10 \
       python benchmarks/sanitize_window_attention.py > "$OUT/sanitize_window_attention.log" 2>&1
     grep -vE "Host Frame|^ok" "$OUT/sanitize_window_attention.log" | head -40; grep -c "^ok" "$OUT/sanitize_window_attention.log"
