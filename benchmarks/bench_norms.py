@@ -1,28 +1,35 @@
-"""The training step's normalisations at the calls of one training forward: the conv blocks'
-BatchNorm + ReLU (``costformer.ops.batch_norm_relu``) and the transformer layers' LayerNorm
-(``costformer.ops.layer_norm``).
+"""The training step's per-layer ops at the calls of one training forward: the conv blocks'
+BatchNorm + ReLU (``costformer.ops.batch_norm_relu``), the transformer layers' LayerNorm
+(``costformer.ops.layer_norm``) and the pointwise nets' last 1x1x1 conv to one channel
+(``costformer.ops.channel_projection``).
 
 One training-mode forward of the model (``--model``, 640x512, batch 4, 5 views: bench_e2e's training
-step) records the shape and count of every BatchNorm call (``--op batch_norm``, PatchmatchNet's) or
-LayerNorm call (``--op layer_norm``, CostFormer-PatchmatchNet's); each distinct shape is then timed
-forward and forward + backward (dx and the affine parameters' gradients), replayed from a CUDA graph
-(GPU time) and op by op (what an ungraphed step pays), float32 and bfloat16 (the LayerNorm's under
-autocast, as the bf16 training step runs it), for:
+step) records the shape and count of every BatchNorm call (``--op batch_norm``, PatchmatchNet's),
+LayerNorm call (``--op layer_norm``, CostFormer-PatchmatchNet's) or one-channel 1x1x1 conv
+(``--op channel_projection``, PatchmatchNet's); each distinct shape is then timed forward and
+forward + backward (dx and the parameters' gradients), replayed from a CUDA graph (GPU time) and
+op by op (what an ungraphed step pays), float32 and bfloat16 (under autocast where the bf16
+training step runs the op so), for:
 
-  batch_norm   cudnn    the module itself, ``F.relu(bn(x))`` (PyTorch picks cuDNN on a GPU)
-               native   ATen's own CUDA kernels (``torch.batch_norm(..., cudnn_enabled=False)``) + ReLU
-  layer_norm   aten     ``F.layer_norm``
-  both         compile  ``torch.compile`` of the reference (Inductor's generated kernels; the
-                        ``--compile`` largest shapes only, each compiles twice)
-               fused    the Triton kernels (``kernels/batch_norm.py``, ``kernels/layer_norm.py``)
+  batch_norm          cudnn    the module itself, ``F.relu(bn(x))`` (PyTorch picks cuDNN on a GPU)
+                      native   ATen's own CUDA kernels (``torch.batch_norm(..., cudnn_enabled=False)``) + ReLU
+  layer_norm          aten     ``F.layer_norm``
+  channel_projection  cudnn    the ``nn.Conv3d`` itself (cuDNN)
+                      eager    the reference, ``(x · w).sum(1) + b``
+  all                 compile  ``torch.compile`` of the reference (Inductor's generated kernels; the
+                               ``--compile`` largest shapes only, each compiles twice)
+                      fused    the Triton kernels (``kernels/batch_norm.py``, ``kernels/layer_norm.py``,
+                               ``kernels/channel_projection.py``)
 
-with the floor (forward: x read and y written once; forward + backward: that and x, dy read, dx
-written once, over the card's measured copy bandwidth), each result's error against the first
-implementation's (y and dx, relative L2) and the card. The totals weigh each shape by its calls in
-one step. Writes JSON with the command.
+with the floor (the bytes each must move once: a normalisation's forward reads x and writes y, its
+backward reads x and dy and writes dx; the projection's output is 1/C of x; over the card's
+measured copy bandwidth), each result's error against the first implementation's (y and dx,
+relative L2) and the card. The totals weigh each shape by its calls in one step. Writes JSON with
+the command.
 
     python benchmarks/bench_norms.py --op batch_norm --out benchmarks/results/batch_norm_<card>.json
     python benchmarks/bench_norms.py --op layer_norm --out benchmarks/results/layer_norm_<card>.json
+    python benchmarks/bench_norms.py --op channel_projection --out benchmarks/results/channel_projection_<card>.json
     python benchmarks/bench_norms.py --device cpu --height 32 --width 40 --batch 1 --views 2  # smoke (interpreter)
 """
 from __future__ import annotations
@@ -39,7 +46,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-DEFAULT_MODEL = {"batch_norm": "patchmatchnet", "layer_norm": "costformer-patchmatchnet"}
+DEFAULT_MODEL = {"batch_norm": "patchmatchnet", "layer_norm": "costformer-patchmatchnet",
+                 "channel_projection": "patchmatchnet"}
 
 
 def _training_forward(model_name, height, width, batch, views, device):
@@ -101,6 +109,28 @@ def record_layer_norm(model_name, height, width, batch, views, device) -> list[d
     return _largest_first(seen)
 
 
+def record_channel_projection(model_name, height, width, batch, views, device) -> list[dict]:
+    """``[{"shape", "count"}]`` of the input of every 1x1x1 conv to one channel (the pointwise nets'
+    last layers) of one training forward, largest first."""
+    import torch
+
+    model, run = _training_forward(model_name, height, width, batch, views, device)
+    seen: dict = {}
+
+    def hook(module, inputs, _):
+        key = tuple(inputs[0].shape)
+        seen[key] = seen.get(key, 0) + 1
+
+    handles = [m.register_forward_hook(hook) for m in model.modules()
+               if isinstance(m, torch.nn.Conv3d) and m.out_channels == 1 and tuple(m.kernel_size) == (1, 1, 1)]
+    try:
+        run()
+    finally:
+        for h in handles:
+            h.remove()
+    return _largest_first(seen)
+
+
 def _largest_first(seen: dict) -> list[dict]:
     import math
 
@@ -143,22 +173,53 @@ def layer_norm_case(torch, shape, gen, dev, compile_it: bool):
     params = nn.ParameterList([nn.Parameter((1 + 0.3 * torch.randn(e, generator=gen)).to(dev)),
                                nn.Parameter((0.2 * torch.randn(e, generator=gen)).to(dev))])
 
-    def bf16_as_trained(fn):
-        """A bfloat16 x under autocast, as the model's bf16 training runs it (CUDA autocast's LayerNorm
-        reads it as float32 and returns float32; F.layer_norm refuses bf16 x with float32 weights)."""
-        def run(x, p):
-            with torch.autocast(x.device.type, torch.bfloat16, enabled=x.dtype == torch.bfloat16):
-                return fn(x, p)
-        return run
-
+    # bf16 x under autocast, as the model's bf16 training runs it (CUDA autocast's LayerNorm reads it
+    # as float32 and returns float32; F.layer_norm refuses bf16 x with float32 weights)
     def aten(x, p):
         return F.layer_norm(x, (e,), p[0], p[1], 1e-5)
 
-    impls = {"aten": bf16_as_trained(aten),
-             "fused": bf16_as_trained(lambda x, p: layer_norm(x, p[0], p[1], 1e-5, backend="triton"))}
+    impls = {"aten": _under_autocast(torch, aten),
+             "fused": _under_autocast(torch, lambda x, p: layer_norm(x, p[0], p[1], 1e-5, backend="triton"))}
     if compile_it:
-        impls["compile"] = bf16_as_trained(torch.compile(aten, dynamic=False))
+        impls["compile"] = _under_autocast(torch, torch.compile(aten, dynamic=False))
     return params, impls
+
+
+def _under_autocast(torch, fn):
+    """``fn`` under autocast for a bfloat16 x, as the model's bf16 training step runs it."""
+    def run(x, p):
+        with torch.autocast(x.device.type, torch.bfloat16, enabled=x.dtype == torch.bfloat16):
+            return fn(x, p)
+    return run
+
+
+def channel_projection_case(torch, shape, gen, dev, compile_it: bool):
+    """(params, implementations): a random ``nn.Conv3d(C, 1, 1)``; name -> fn(x, conv) → ``[N, *]``."""
+    from costformer.ops.channel_projection import channel_projection, channel_projection_reference
+
+    c = shape[1]
+    conv = torch.nn.Conv3d(c, 1, kernel_size=1).to(dev)
+    with torch.no_grad():
+        conv.weight.copy_((0.5 * torch.randn(c, generator=gen)).view(1, c, 1, 1, 1))
+        conv.bias.fill_(0.1)
+
+    def eager(x, m):
+        return channel_projection_reference(x, m.weight.view(-1), m.bias)
+
+    impls = {"cudnn": _under_autocast(torch, lambda x, m: m(x).squeeze(1)), "eager": eager,
+             "fused": lambda x, m: channel_projection(x, m.weight.view(-1), m.bias, backend="triton")}
+    if compile_it:
+        impls["compile"] = torch.compile(eager, dynamic=False)
+    return conv, impls
+
+
+def floors(op: str, x, bw: float) -> dict:
+    """Milliseconds to move each pass's bytes once at ``bw`` bytes/s (module doc)."""
+    nbytes = x.numel() * x.element_size()
+    if op == "channel_projection":
+        out = nbytes / x.shape[1]
+        return dict(fwd=(nbytes + out) / bw * 1e3, fwd_bwd=(nbytes + out + 2 * nbytes + out) / bw * 1e3)
+    return dict(fwd=2 * nbytes / bw * 1e3, fwd_bwd=5 * nbytes / bw * 1e3)
 
 
 def main() -> int:
@@ -203,7 +264,8 @@ def main() -> int:
             return (time.perf_counter() - t0) * 1e3
 
     record, make_case = {"batch_norm": (record_batch_norm, batch_norm_case),
-                         "layer_norm": (record_layer_norm, layer_norm_case)}[args.op]
+                         "layer_norm": (record_layer_norm, layer_norm_case),
+                         "channel_projection": (record_channel_projection, channel_projection_case)}[args.op]
     rows = record(args.model, args.height, args.width, args.batch, args.views, dev)
     result = dict(card=card, command=" ".join([sys.executable] + sys.argv), **run_metadata(), settings=vars(args),
                   copy_bandwidth_GBps=bw / 1e9 if cuda else None, rows=rows)
@@ -213,16 +275,15 @@ def main() -> int:
         shape = row["shape"]
         g = torch.Generator(device="cpu").manual_seed(i)
         x32 = (torch.randn(shape, generator=g) * 1.5 + 0.3).to(dev)
-        dy32 = torch.randn(shape, generator=g).to(dev)
+        out_shape = shape[:1] + shape[2:] if args.op == "channel_projection" else shape
+        dy32 = torch.randn(out_shape, generator=g).to(dev)
         params, impls = make_case(torch, shape, g, dev, cuda and i < args.compile)
         first = next(iter(impls))
         row["ms"], row["err"] = {}, {}
         for dtype in dtypes:
             dn = str(dtype).replace("torch.", "")
             x, dy = x32.to(dtype), dy32.to(dtype)
-            nbytes = x.numel() * x.element_size()
-            row.setdefault("floor_ms", {})[dn] = dict(fwd=2 * nbytes / bw * 1e3, fwd_bwd=5 * nbytes / bw * 1e3) \
-                if cuda else None
+            row.setdefault("floor_ms", {})[dn] = floors(args.op, x, bw) if cuda else None
             outs = {}
             for name, fn in impls.items():
                 p = copy.deepcopy(params)
