@@ -1,12 +1,11 @@
 """The training step's per-layer ops at the calls of one training forward: the conv blocks'
 BatchNorm + ReLU (``costformer.ops.batch_norm_relu``), the transformer layers' LayerNorm
-(``costformer.ops.layer_norm``) and the pointwise nets' last 1x1x1 conv to one channel
-(``costformer.ops.channel_projection``).
+(``costformer.ops.layer_norm``) and the pointwise nets' 1x1x1 convs (``costformer.ops.pointwise_conv``).
 
 One training-mode forward of the model (``--model``, 640x512, batch 4, 5 views: bench_e2e's training
 step) records the shape and count of every BatchNorm call (``--op batch_norm``, PatchmatchNet's),
-LayerNorm call (``--op layer_norm``, CostFormer-PatchmatchNet's) or one-channel 1x1x1 conv
-(``--op channel_projection``, PatchmatchNet's); each distinct shape is then timed forward and
+LayerNorm call (``--op layer_norm``, CostFormer-PatchmatchNet's) or 1x1x1 3D conv
+(``--op pointwise_conv``, PatchmatchNet's); each distinct shape is then timed forward and
 forward + backward (dx and the parameters' gradients), replayed from a CUDA graph (GPU time) and
 op by op (what an ungraphed step pays), float32 and bfloat16 (under autocast where the bf16
 training step runs the op so), for:
@@ -14,22 +13,22 @@ training step runs the op so), for:
   batch_norm          cudnn    the module itself, ``F.relu(bn(x))`` (PyTorch picks cuDNN on a GPU)
                       native   ATen's own CUDA kernels (``torch.batch_norm(..., cudnn_enabled=False)``) + ReLU
   layer_norm          aten     ``F.layer_norm``
-  channel_projection  cudnn    the ``nn.Conv3d`` itself (cuDNN)
-                      eager    the reference, ``(x · w).sum(1) + b``
+  pointwise_conv      cudnn    the ``nn.Conv3d`` itself (cuDNN)
+                      eager    the reference, an ``einsum`` over the channels
   all                 compile  ``torch.compile`` of the reference (Inductor's generated kernels; the
                                ``--compile`` largest shapes only, each compiles twice)
                       fused    the Triton kernels (``kernels/batch_norm.py``, ``kernels/layer_norm.py``,
-                               ``kernels/channel_projection.py``)
+                               ``kernels/pointwise_conv.py``)
 
 with the floor (the bytes each must move once: a normalisation's forward reads x and writes y, its
-backward reads x and dy and writes dx; the projection's output is 1/C of x; over the card's
+backward reads x and dy and writes dx; a conv's output has Cout/Cin of x's bytes; over the card's
 measured copy bandwidth), each result's error against the first implementation's (y and dx,
 relative L2) and the card. The totals weigh each shape by its calls in one step. Writes JSON with
 the command.
 
     python benchmarks/bench_norms.py --op batch_norm --out benchmarks/results/batch_norm_<card>.json
     python benchmarks/bench_norms.py --op layer_norm --out benchmarks/results/layer_norm_<card>.json
-    python benchmarks/bench_norms.py --op channel_projection --out benchmarks/results/channel_projection_<card>.json
+    python benchmarks/bench_norms.py --op pointwise_conv --out benchmarks/results/pointwise_conv_<card>.json
     python benchmarks/bench_norms.py --device cpu --height 32 --width 40 --batch 1 --views 2  # smoke (interpreter)
 """
 from __future__ import annotations
@@ -47,7 +46,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 DEFAULT_MODEL = {"batch_norm": "patchmatchnet", "layer_norm": "costformer-patchmatchnet",
-                 "channel_projection": "patchmatchnet"}
+                 "pointwise_conv": "patchmatchnet"}
 
 
 def _training_forward(model_name, height, width, batch, views, device):
@@ -109,26 +108,28 @@ def record_layer_norm(model_name, height, width, batch, views, device) -> list[d
     return _largest_first(seen)
 
 
-def record_channel_projection(model_name, height, width, batch, views, device) -> list[dict]:
-    """``[{"shape", "count"}]`` of the input of every 1x1x1 conv to one channel (the pointwise nets'
-    last layers) of one training forward, largest first."""
-    import torch
+def record_pointwise_conv(model_name, height, width, batch, views, device) -> list[dict]:
+    """``[{"shape", "count", "conv"}]`` of the input of every 1x1x1 3D conv (the pointwise nets'
+    layers; ``conv``: its output channels and bias) of one training forward, largest first."""
+    import math
+
+    from costformer.ops.pointwise_conv import _is_pointwise
 
     model, run = _training_forward(model_name, height, width, batch, views, device)
     seen: dict = {}
 
     def hook(module, inputs, _):
-        key = tuple(inputs[0].shape)
+        key = (tuple(inputs[0].shape), module.out_channels, module.bias is not None)
         seen[key] = seen.get(key, 0) + 1
 
-    handles = [m.register_forward_hook(hook) for m in model.modules()
-               if isinstance(m, torch.nn.Conv3d) and m.out_channels == 1 and tuple(m.kernel_size) == (1, 1, 1)]
+    handles = [m.register_forward_hook(hook) for m in model.modules() if _is_pointwise(m)]
     try:
         run()
     finally:
         for h in handles:
             h.remove()
-    return _largest_first(seen)
+    rows = [dict(shape=list(shape), count=n, conv=dict(cout=cout, bias=bias)) for (shape, cout, bias), n in seen.items()]
+    return sorted(rows, key=lambda r: -r["count"] * math.prod(r["shape"]))
 
 
 def _largest_first(seen: dict) -> list[dict]:
@@ -193,31 +194,32 @@ def _under_autocast(torch, fn):
     return run
 
 
-def channel_projection_case(torch, shape, gen, dev, compile_it: bool):
-    """(params, implementations): a random ``nn.Conv3d(C, 1, 1)``; name -> fn(x, conv) → ``[N, *]``."""
-    from costformer.ops.channel_projection import channel_projection, channel_projection_reference
+def pointwise_conv_case(torch, shape, gen, dev, compile_it: bool, cout: int = 1, bias: bool = True):
+    """(params, implementations): a random ``nn.Conv3d(Cin, cout, 1)``; name -> fn(x, conv) → y."""
+    from costformer.ops.pointwise_conv import pointwise_conv, pointwise_conv_reference
 
-    c = shape[1]
-    conv = torch.nn.Conv3d(c, 1, kernel_size=1).to(dev)
+    cin = shape[1]
+    conv = torch.nn.Conv3d(cin, cout, kernel_size=1, bias=bias).to(dev)
     with torch.no_grad():
-        conv.weight.copy_((0.5 * torch.randn(c, generator=gen)).view(1, c, 1, 1, 1))
-        conv.bias.fill_(0.1)
+        conv.weight.copy_((torch.randn(cout, cin, generator=gen) * cin ** -0.5).view(cout, cin, 1, 1, 1))
+        if bias:
+            conv.bias.fill_(0.1)
 
     def eager(x, m):
-        return channel_projection_reference(x, m.weight.view(-1), m.bias)
+        return pointwise_conv_reference(x, m.weight.view(m.out_channels, -1), m.bias)
 
-    impls = {"cudnn": _under_autocast(torch, lambda x, m: m(x).squeeze(1)), "eager": eager,
-             "fused": lambda x, m: channel_projection(x, m.weight.view(-1), m.bias, backend="triton")}
+    impls = {"cudnn": _under_autocast(torch, lambda x, m: m(x)), "eager": eager,
+             "fused": lambda x, m: pointwise_conv(x, m.weight.view(m.out_channels, -1), m.bias, backend="triton")}
     if compile_it:
         impls["compile"] = torch.compile(eager, dynamic=False)
     return conv, impls
 
 
-def floors(op: str, x, bw: float) -> dict:
+def floors(op: str, x, bw: float, cout: int = 0) -> dict:
     """Milliseconds to move each pass's bytes once at ``bw`` bytes/s (module doc)."""
     nbytes = x.numel() * x.element_size()
-    if op == "channel_projection":
-        out = nbytes / x.shape[1]
+    if op == "pointwise_conv":
+        out = nbytes * cout / x.shape[1]
         return dict(fwd=(nbytes + out) / bw * 1e3, fwd_bwd=(nbytes + out + 2 * nbytes + out) / bw * 1e3)
     return dict(fwd=2 * nbytes / bw * 1e3, fwd_bwd=5 * nbytes / bw * 1e3)
 
@@ -265,7 +267,7 @@ def main() -> int:
 
     record, make_case = {"batch_norm": (record_batch_norm, batch_norm_case),
                          "layer_norm": (record_layer_norm, layer_norm_case),
-                         "channel_projection": (record_channel_projection, channel_projection_case)}[args.op]
+                         "pointwise_conv": (record_pointwise_conv, pointwise_conv_case)}[args.op]
     rows = record(args.model, args.height, args.width, args.batch, args.views, dev)
     result = dict(card=card, command=" ".join([sys.executable] + sys.argv), **run_metadata(), settings=vars(args),
                   copy_bandwidth_GBps=bw / 1e9 if cuda else None, rows=rows)
@@ -275,15 +277,16 @@ def main() -> int:
         shape = row["shape"]
         g = torch.Generator(device="cpu").manual_seed(i)
         x32 = (torch.randn(shape, generator=g) * 1.5 + 0.3).to(dev)
-        out_shape = shape[:1] + shape[2:] if args.op == "channel_projection" else shape
+        conv = row.get("conv", {})
+        out_shape = [shape[0], conv["cout"]] + shape[2:] if conv else shape
         dy32 = torch.randn(out_shape, generator=g).to(dev)
-        params, impls = make_case(torch, shape, g, dev, cuda and i < args.compile)
+        params, impls = make_case(torch, shape, g, dev, cuda and i < args.compile, **conv)
         first = next(iter(impls))
         row["ms"], row["err"] = {}, {}
         for dtype in dtypes:
             dn = str(dtype).replace("torch.", "")
             x, dy = x32.to(dtype), dy32.to(dtype)
-            row.setdefault("floor_ms", {})[dn] = floors(args.op, x, bw) if cuda else None
+            row.setdefault("floor_ms", {})[dn] = floors(args.op, x, bw, conv.get("cout", 0)) if cuda else None
             outs = {}
             for name, fn in impls.items():
                 p = copy.deepcopy(params)
@@ -321,7 +324,8 @@ def main() -> int:
         fb = "graphed" if cuda else "op_by_op"
         times = "  ".join(f"{n} {row['ms'][f'{n}/float32/fwd_bwd/{fb}']:.3f}" for n in impls)
         floor = f"floor {row['floor_ms']['float32']['fwd_bwd']:.3f}  " if cuda else ""
-        print(f"x{row['count']:<3} {shape}  fp32 fwd+bwd {fb} ms: {floor}{times}  "
+        to = f" -> {conv['cout']}" if conv else ""
+        print(f"x{row['count']:<3} {shape}{to}  fp32 fwd+bwd {fb} ms: {floor}{times}  "
               f"fused err y {row['err']['fused/float32']['y']:.1e} dx {row['err']['fused/float32']['dx']:.1e}", flush=True)
     result["totals_ms"] = totals
     result["floor_total_ms"] = {

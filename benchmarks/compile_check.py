@@ -293,12 +293,12 @@ def _embedding_cfgs(kern, prec: str, dtype=torch.float32) -> list[tuple]:
 def patchmatchnet_configurations() -> list[tuple]:
     """``(kernel file, kernel, consts, ptr, pointers, warps, options)`` of PatchmatchNet's own fused ops at
     its shapes (stages 1-3: C = 16 / 32 / 64 channels in G = 4 / 8 / 8 groups, K = 9 evaluation
-    neighbours; the training nets' last layer of 8 channels), with fp32 and bf16 activations, at the
+    neighbours; the training nets' 1x1x1 convs), with fp32 and bf16 activations, at the
     launchers' block sizes."""
     pw = _load(ROOT / "kernels" / "pointwise_net.py", "_compile_check_pointwise_net")
     nc = _load(ROOT / "kernels" / "neighbour_correlation.py", "_compile_check_neighbour_correlation")
     aa = _load(ROOT / "kernels" / "adaptive_aggregation.py", "_compile_check_adaptive_aggregation")
-    cp = _load(ROOT / "kernels" / "channel_projection.py", "_compile_check_channel_projection")
+    pc = _load(ROOT / "kernels" / "pointwise_conv.py", "_compile_check_pointwise_conv")
     fp32 = "*fp32"
     out = []
     for act in (fp32, "*bf16"):
@@ -312,11 +312,13 @@ def patchmatchnet_configurations() -> list[tuple]:
         out.append((aa, "adaptive_aggregation_kernel", dict(K=9, BLOCK=aa.BLOCK), act,
                     {"inv_ptr": fp32, "grid_ptr": fp32, "fw_ptr": fp32, "out_ptr": fp32}, aa.NUM_WARPS,
                     {"enable_fp_fusion": False}))
-        # the nets' last layer in training (8 channels in, one out), forward and backward
-        out.append((cp, "channel_projection_fwd_kernel", dict(C=8, BLOCK=cp.BLOCK), act,
-                    {"w_ptr": fp32, "b_ptr": fp32}, cp.NUM_WARPS, {}))
-        out.append((cp, "channel_projection_bwd_kernel", dict(C=8, BLOCK=cp.BLOCK), act,
-                    {"w_ptr": fp32, "part_ptr": fp32}, cp.NUM_WARPS, {}))
+        # the nets' layers in training (G → 16 → 8 → 1), forward and backward
+        for cin, cout, bias in ((4, 16, False), (8, 16, False), (16, 8, False), (8, 1, True)):
+            consts = dict(CIN=cin, COUT=cout, COUTP=cout, BLOCK=pc.block_for(cout))
+            out.append((pc, "pointwise_conv_fwd_kernel", dict(consts, HAS_BIAS=bias), act,
+                        {"w_ptr": fp32, "b_ptr": fp32}, pc.NUM_WARPS, {}))
+            out.append((pc, "pointwise_conv_bwd_kernel", dict(consts, NEED_DX=True), act,
+                        {"w_ptr": fp32, "part_ptr": fp32}, pc.NUM_WARPS, {}))
     return out
 
 

@@ -45,7 +45,7 @@
 #                                           # CostFormer-PatchmatchNet (fused, fused+graph, fp32 and bf16; why a capture
 #                                           # failed, if one did), then both graphed bf16 steps' profiles
 #   bash benchmarks/device_run.sh norms     # the training step's per-layer ops: their GPU tests, then bench_norms of the
-#                                           # BatchNorm + ReLU, the LayerNorm and the one-channel 1x1x1 conv against
+#                                           # BatchNorm + ReLU, the LayerNorm and the pointwise nets' 1x1x1 convs against
 #                                           # cuDNN / ATen and torch.compile
 #   bash benchmarks/device_run.sh train-cascades [MODELS]  # bench_e2e's training rows of the cascade models
 #                                           # (default casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet),
@@ -192,8 +192,8 @@ case "$part" in
     ;;
   norms)
     step 80 python -m pytest -q -rf --tb=short -m gpu tests/test_batch_norm.py tests/test_layer_norm.py \
-      tests/test_channel_projection.py > "$OUT/test_norms.log" 2>&1; grep -E "passed|failed|Error" "$OUT/test_norms.log" | tail -5
-    for op in batch_norm layer_norm channel_projection; do
+      tests/test_pointwise_conv.py > "$OUT/test_norms.log" 2>&1; grep -E "passed|failed|Error" "$OUT/test_norms.log" | tail -5
+    for op in batch_norm layer_norm pointwise_conv; do
       step 110 python benchmarks/bench_norms.py --op $op --compile 1 --out "$OUT/${op}_$card.json" 2>&1 \
         | tee "$OUT/$op.log" | grep -v -i warn | tail -14
     done

@@ -50,6 +50,7 @@ import torch.nn.functional as F
 from ..backend import resolve
 from ..ops import adaptive_aggregation, batch_norm_relu, group_correlation, neighbour_correlation, pointwise_net_params, view_weighted_correlation
 from ..ops.correlation import VIEW_WEIGHT_EPS
+from ..ops.pointwise_conv import conv3d
 from .layers import ConvBnReLU, ConvBnReLU3D
 from .loss import patchmatchnet_loss
 
@@ -114,8 +115,9 @@ class PointwiseNet3D(nn.Module):
     ``"similarity"`` (similarity and feature-weight nets) or ``"conv2"`` (pixel-wise view-weight net).
     Inference (eval mode, no autograd) on a GPU runs :func:`costformer.ops.pointwise_net`, one kernel
     that stores no hidden activation (the 16- and 8-channel volumes were the largest tensors alive at
-    the forward's memory peak). Training on a GPU, the last conv is :func:`costformer.ops.channel_projection`
-    (cuDNN ran it as a slow ``gemv``); elsewhere the modules run as the official network's."""
+    the forward's memory peak). Training on a GPU, each conv is :func:`costformer.ops.pointwise_conv`
+    (cuDNN ran them on NDHWC copies, the last as a slow ``gemv``); elsewhere the modules run as the
+    official network's."""
 
     def __init__(self, groups: int, last: str = "similarity"):
         super().__init__()
@@ -130,14 +132,7 @@ class PointwiseNet3D(nn.Module):
             backend, fn = resolve("pointwise_net", x, *params)
             if backend != "reference":  # (the reference path is the modules below, bit for bit the official)
                 return fn(x, *params)
-        hidden = self.conv1(self.conv0(x))
-        last = getattr(self, self.last)
-        if last.bias is not None:
-            weight = last.weight.view(-1)
-            backend, fn = resolve("channel_projection", hidden, weight, last.bias)
-            if backend != "reference":  # (the reference path is the conv, bit for bit the official)
-                return fn(hidden, weight, last.bias)
-        return last(hidden).squeeze(1)
+        return conv3d(getattr(self, self.last), self.conv1(self.conv0(x))).squeeze(1)
 
 
 class Evaluation(nn.Module):

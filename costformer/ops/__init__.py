@@ -21,12 +21,11 @@
   many rows a program
 * :func:`batch_norm_relu` — a conv block's training-mode BatchNorm and ReLU, spread over the whole
   tensor whatever its channel count
-* :func:`channel_projection` — a 1x1 convolution to one channel (the pointwise nets' last layer in
-  training), one pass each way
+* :func:`pointwise_conv` — a 1x1x1 convolution of few channels on its NCDHW volume (the pointwise
+  nets' layers in training), one pass each way
 """
 from .adaptive_aggregation import adaptive_aggregation, adaptive_aggregation_reference
 from .batch_norm import batch_norm_relu, batch_norm_relu_reference
-from .channel_projection import channel_projection, channel_projection_reference
 from .layer_norm import layer_norm, layer_norm_reference
 from .correlation import (
     group_correlation,
@@ -37,6 +36,7 @@ from .correlation import (
     view_weighted_correlation_reference,
 )
 from .neighbour_correlation import neighbour_correlation, neighbour_correlation_reference
+from .pointwise_conv import pointwise_conv, pointwise_conv_reference
 from .pointwise_net import pointwise_net, pointwise_net_params, pointwise_net_reference
 from .transformer_block import (
     AttentionParams,
@@ -97,8 +97,8 @@ __all__ = [
     "neighbour_correlation_reference",
     "batch_norm_relu",
     "batch_norm_relu_reference",
-    "channel_projection",
-    "channel_projection_reference",
+    "pointwise_conv",
+    "pointwise_conv_reference",
     "layer_norm",
     "layer_norm_reference",
 ]

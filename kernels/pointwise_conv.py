@@ -1,0 +1,115 @@
+"""Triton kernels: a 1x1x1 convolution of few channels on an NCDHW volume (PatchmatchNet's
+similarity, pixel-wise view-weight and feature-weight nets in training: 4 or 8 → 16 → 8 → 1),
+forward and backward. Installed as ``costformer._kernels.pointwise_conv``.
+
+    y[n, o, s] = Σ_c w[o, c] · x[n, c, s] + b[o]
+    dx[n, c, s] = Σ_o w[o, c] · dy[n, o, s],   dw[o, c] = Σ_{n,s} dy[n, o, s] · x[n, c, s],   db[o] = Σ_{n,s} dy[n, o, s]
+
+Layouts (contiguous): ``x [N, Cin, S]`` (S = D·H·W) float32 or 16-bit; ``w [Cout, Cin]`` and ``b
+[Cout]`` read as float32; ``y [N, Cout, S]`` and ``dx`` in x's dtype. Accumulation in float32. A
+program takes BLOCK voxels of one n and every channel: the forward holds y as a ``[COUTP,
+BLOCK]`` tile built by Cin rank-1 updates; the backward holds dy as one, writes dx a channel at a
+time, and stores its partial sums of ``dy·xᵀ`` and ``dy`` (``[Cout·Cin + Cout]``), which the
+caller sums (no atomics: the same bits on every run). Nothing is read on the host, so the
+launches can be captured in a CUDA graph.
+
+cuDNN runs these convolutions on NDHWC copies of x and y (NCDHW↔NDHWC copies around each one, both
+ways) and the one to one channel as a ``gemv`` (206 µs a call in the graphed training step on an
+H200, 12 calls a step); here each pass reads and writes every tensor once, in its own layout.
+
+Import lazily: Triton reads ``TRITON_INTERPRET`` when these ``@triton.jit`` functions are created.
+"""
+from __future__ import annotations
+
+import torch
+import triton
+import triton.language as tl
+
+MAX_CHANNELS = 64  # the input-channel loop is unrolled; the output channels are a register tile
+NUM_WARPS = 4
+
+
+def block_for(cout: int) -> int:
+    """Voxels per program: a ``[COUTP, BLOCK]`` tile of at most 4096 values (32 a thread)."""
+    return max(128, min(1024, 4096 // triton.next_power_of_2(cout)))
+
+
+@triton.jit
+def pointwise_conv_fwd_kernel(x_ptr, w_ptr, b_ptr, y_ptr, S, CIN: tl.constexpr, COUT: tl.constexpr,
+                              COUTP: tl.constexpr, HAS_BIAS: tl.constexpr, BLOCK: tl.constexpr):
+    """Program (s-block, n): ``y[n, :, s-block·BLOCK …]``."""
+    pid_s = tl.program_id(0)
+    n = tl.program_id(1).to(tl.int64)
+    offs = pid_s * BLOCK + tl.arange(0, BLOCK)
+    valid = offs < S
+    o = tl.arange(0, COUTP)
+    o_ok = o < COUT
+    row = x_ptr + n * CIN * S  # pointer steps of S: no 32-bit overflow of c·S
+    acc = tl.zeros((COUTP, BLOCK), dtype=tl.float32)
+    for c in tl.static_range(CIN):
+        wc = tl.load(w_ptr + o * CIN + c, mask=o_ok, other=0.0).to(tl.float32)
+        acc += wc[:, None] * tl.load(row + offs, mask=valid, other=0.0).to(tl.float32)[None, :]
+        row += S
+    if HAS_BIAS:
+        acc += tl.load(b_ptr + o, mask=o_ok, other=0.0).to(tl.float32)[:, None]
+    out = y_ptr + n * COUT * S + o[:, None].to(tl.int64) * S + offs[None, :]
+    tl.store(out, acc.to(y_ptr.dtype.element_ty), mask=o_ok[:, None] & valid[None, :])
+
+
+@triton.jit
+def pointwise_conv_bwd_kernel(x_ptr, w_ptr, dy_ptr, dx_ptr, part_ptr, S, CIN: tl.constexpr, COUT: tl.constexpr,
+                              COUTP: tl.constexpr, NEED_DX: tl.constexpr, BLOCK: tl.constexpr):
+    """Program (s-block, n): ``dx`` of its voxels (with NEED_DX) and its partials
+    ``part[p, o·CIN + c]`` = Σ dy[o]·x[c], ``part[p, COUT·CIN + o]`` = Σ dy[o], with
+    ``p = n·cdiv(S, BLOCK) + s-block``."""
+    pid_s = tl.program_id(0)
+    n = tl.program_id(1).to(tl.int64)
+    offs = pid_s * BLOCK + tl.arange(0, BLOCK)
+    valid = offs < S
+    o = tl.arange(0, COUTP)
+    o_ok = o < COUT
+    g = tl.load(dy_ptr + n * COUT * S + o[:, None].to(tl.int64) * S + offs[None, :],
+                mask=o_ok[:, None] & valid[None, :], other=0.0).to(tl.float32)
+    part = part_ptr + (n * tl.num_programs(0) + pid_s) * ((CIN + 1) * COUT)
+    row = n * CIN * S
+    for c in tl.static_range(CIN):
+        x = tl.load(x_ptr + row + offs, mask=valid, other=0.0).to(tl.float32)
+        if NEED_DX:
+            wc = tl.load(w_ptr + o * CIN + c, mask=o_ok, other=0.0).to(tl.float32)
+            tl.store(dx_ptr + row + offs, tl.sum(wc[:, None] * g, axis=0).to(dx_ptr.dtype.element_ty), mask=valid)
+        tl.store(part + o * CIN + c, tl.sum(g * x[None, :], axis=1), mask=o_ok)
+        row += S
+    tl.store(part + CIN * COUT + o, tl.sum(g, axis=1), mask=o_ok)
+
+
+# --------------------------------------------------------------------------------------------
+# launchers (plain tensors in, tensors out; the torch.library glue is in costformer.ops)
+# --------------------------------------------------------------------------------------------
+def pointwise_conv_forward(x, w, b=None, num_warps: int = NUM_WARPS):
+    """x [N, Cin, S] contiguous, w [Cout, Cin], b [Cout] or None (contiguous) -> y [N, Cout, S] in x's dtype."""
+    n, cin, s = x.shape
+    cout = w.shape[0]
+    y = torch.empty((n, cout, s), device=x.device, dtype=x.dtype)
+    if y.numel() == 0:
+        return y
+    block = block_for(cout)
+    pointwise_conv_fwd_kernel[(triton.cdiv(s, block), n)](
+        x, w, w if b is None else b, y, s, CIN=cin, COUT=cout, COUTP=triton.next_power_of_2(cout),
+        HAS_BIAS=b is not None, BLOCK=block, num_warps=num_warps)
+    return y
+
+
+def pointwise_conv_backward(dy, x, w, need_dx: bool = True, num_warps: int = NUM_WARPS):
+    """dy [N, Cout, S], x [N, Cin, S] contiguous, w [Cout, Cin] -> (dx [N, Cin, S] in x's dtype
+    (uninitialised without need_dx), ``[dw [Cout, Cin], db [Cout]]`` flat, float32)."""
+    n, cin, s = x.shape
+    cout = w.shape[0]
+    dx = torch.empty_like(x)
+    if x.numel() == 0:
+        return dx, torch.zeros((cin + 1) * cout, device=x.device, dtype=torch.float32)
+    block = block_for(cout)
+    grid = (triton.cdiv(s, block), n)
+    part = torch.empty((grid[0] * n, (cin + 1) * cout), device=x.device, dtype=torch.float32)
+    pointwise_conv_bwd_kernel[grid](x, w, dy, dx, part, s, CIN=cin, COUT=cout, COUTP=triton.next_power_of_2(cout),
+                                    NEED_DX=bool(need_dx), BLOCK=block, num_warps=num_warps)
+    return dx, part.sum(0)
