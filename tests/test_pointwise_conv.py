@@ -164,6 +164,21 @@ def test_training_pointwise_net_through_the_fused_convs(last):
         torch.testing.assert_close(v, expect_state[k], rtol=1e-5, atol=1e-6, msg=k)
 
 
+@interp
+def test_conv3d_under_autocast_gives_the_autocast_dtype():
+    """As ``nn.Conv3d`` under autocast: a float32 x comes out bfloat16; the weight's gradient float32."""
+    from costformer.ops.pointwise_conv import conv3d
+
+    conv = nn.Conv3d(8, 4, 1, bias=False)
+    x = torch.randn(2, 8, 2, 3, 5)
+    with bk.use_backend("triton"), torch.autocast("cpu", torch.bfloat16):
+        y = conv3d(conv, x)
+    assert y.dtype == torch.bfloat16
+    assert rel(y, conv(x)) <= 1e-2
+    y.float().sum().backward()
+    assert conv.weight.grad.dtype == torch.float32 and torch.isfinite(conv.weight.grad).all()
+
+
 # --------------------------------------------------------------------------------------------
 # GPU: the compiled kernels
 # --------------------------------------------------------------------------------------------

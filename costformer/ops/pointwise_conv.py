@@ -175,11 +175,15 @@ def _is_pointwise(conv: nn.Module) -> bool:
 
 def conv3d(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
     """``conv(x)``, through :func:`pointwise_conv` where ``conv`` is 1x1x1 and a fused backend runs
-    (on a GPU); else the module itself (cuDNN on a GPU, the official bits on the CPU)."""
+    (on a GPU); else the module itself (cuDNN on a GPU, the official bits on the CPU). Under
+    autocast x goes in the autocast dtype, so y comes out in it as the conv's would; the weights
+    stay float32 (the kernels accumulate in float32 either way)."""
     if _is_pointwise(conv):
         w = conv.weight.view(conv.out_channels, conv.in_channels)
         backend, fn = resolve(OP, x, w, conv.bias)
         if backend != "reference":
+            if torch.is_autocast_enabled(x.device.type):
+                x = x.to(torch.get_autocast_dtype(x.device.type))
             return fn(x, w, conv.bias)
     return conv(x)
 
