@@ -381,6 +381,40 @@ def test_gpu_16bit_with_gradients():
 
 
 @pytest.mark.gpu
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-4), (torch.bfloat16, 1e-2)], ids=["fp32", "bf16"])
+def test_gpu_rows_backward_matches_the_reference_at_rdact_training_shapes(dtype, tol):
+    """The row-wise backward of RDACT's four DA-MSA1 training calls (640x512, batch 4; the
+    model's q, k, v split from one qkv), shifted and not, with and without the bias gradient, at
+    4 and 8 programs per SM: every gradient within tol of the float32 reference, finite, and the
+    same bits on a second call (bf16 without the bias gradient once gave inf at stage 1)."""
+    from costformer.ops import effective_window
+    from costformer.ops.launch_defaults import attention_variant
+
+    kernels = wa_mod._triton_kernels("cuda")
+    for shape, heads in (((4, 64, 16, 20), 2), ((4, 32, 16, 20), 2), ((4, 16, 32, 40), 2), ((4, 8, 64, 80), 1)):
+        c = heads * 4
+        qkv = torch.randn(*shape, 3 * c, device="cuda").to(dtype)
+        q, k, v = qkv.split(c, -1)
+        grad_out = torch.randn(q.shape, device="cuda").to(dtype)
+        for shift in ((1, 3, 3), (0, 0, 0)):
+            table = (torch.randn(bias_table_size((2, 7, 7)), heads, device="cuda") * 0.5).to(dtype)
+            leaves = [t.detach().float().requires_grad_() for t in (q, k, v, table)]
+            want = torch.autograd.grad(window_attention_reference(*leaves, heads, (2, 7, 7), shift),
+                                       leaves, grad_out.float())
+            win, sh = effective_window(shape[1:], (2, 7, 7), shift)
+            for per_sm in (4, 8):
+                for need_dbias in (True, False):
+                    variant = {**dict(attention_variant(win, 4)), "rows_per_sm": per_sm}
+                    got = [kernels.backward(grad_out, q, k, v, table, heads, win, sh, [2, 7, 7], 0.5, need_dbias,
+                                            variant) for _ in range(2)]
+                    case = f"{shape} shift {shift} per_sm {per_sm} dbias {need_dbias}"
+                    for i in range(4 if need_dbias else 3):
+                        assert torch.isfinite(got[0][i]).all(), case
+                        assert torch.equal(got[0][i], got[1][i]), case
+                        assert rel(got[0][i], want[i]) <= tol, (case, i, rel(got[0][i], want[i]))
+
+
+@pytest.mark.gpu
 def test_gpu_rows_backward_reads_only_its_tensors():
     """The row-wise backward at RDACT's training shapes and several program counts, under
     compute-sanitizer's memory checker (``benchmarks/sanitize_window_attention.py --quick``): no

@@ -535,9 +535,15 @@ def _bwd_rows(pl, q, k, v, grad_out, dq, dk, dv, bias_arg, bias_kind, n_windows,
     c = q.shape[-1]
     hd = c // num_heads
     g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, q.device)
-    if need_dbias:
+    # 16-bit inputs always take the kernel with the bias partial: its DBIAS=False build gave wrong,
+    # non-finite and run-to-run different gradients in bf16 at RDACT stage 1 (H100, [4, 8, 64, 80],
+    # 1 head of 4, 2x7x7 shifted, at 528 to 1,056 programs), where the DBIAS=True build of the same
+    # launch matched the reference (sanitize_window_attention.py --compare; docs/performance.md).
+    dbias_kernel = bool(need_dbias) or q.dtype != torch.float32
+    if dbias_kernel:
         n_prog = max(1, min(n_prog, _BWD_PARTIAL_BYTES // (4 * num_heads * block * block)))
-    part = torch.zeros((n_prog, num_heads, block, block) if need_dbias else (1,), dtype=torch.float32, device=q.device)
+    part = torch.zeros((n_prog, num_heads, block, block) if dbias_kernel else (1,), dtype=torch.float32,
+                       device=q.device)
     scr = torch.empty((n_prog, 4, block, c), dtype=torch.float32, device=q.device)
     tags = torch.empty((n_prog, 2, block), dtype=torch.int32, device=q.device)
     stat = torch.empty((n_prog, 2 * num_heads, block), dtype=torch.float32, device=q.device)
@@ -546,6 +552,6 @@ def _bwd_rows(pl, q, k, v, grad_out, dq, dk, dv, bias_arg, bias_kind, n_windows,
         *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(),
         *args, n_tiles, **geom, BIAS=bias_kind,
         NH=num_heads, HD=hd, CW=_rows_chunk_width(hd), C=c, CP=_next_pow2(c), N_PAD=pl["n_pad"], G=g,
-        DBIAS=bool(need_dbias), num_warps=pl["rows_warps"], num_stages=1,
+        DBIAS=dbias_kernel, num_warps=pl["rows_warps"], num_stages=1,
     )
     return part, g
