@@ -9,12 +9,19 @@ writes out what it computes, tells whether the coordinates themselves come out w
 """
 from __future__ import annotations
 
+import importlib
+
 import pytest
 import torch
 import triton
 import triton.language as tl
 
-from costformer._kernels.window_attention.common import _common_args, _freeze, _plan, _tokens
+wa = importlib.import_module("costformer.ops.window_attention")  # (the package's name is the op)
+
+# the kernels as the op loads them (the installed package, or kernels/ of a source checkout on
+# PYTHONPATH, as on the device), compiled on a GPU and interpreted on the CPU
+_common = wa._triton_kernels("cuda" if torch.cuda.is_available() else "cpu").common
+_common_args, _freeze, _plan, _tokens = _common._common_args, _common._freeze, _common._plan, _common._tokens
 
 
 @triton.jit
