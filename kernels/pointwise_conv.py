@@ -35,15 +35,20 @@ def block_for(cout: int) -> int:
 
 
 @triton.jit
+def _program_block(S, COUT: tl.constexpr, COUTP: tl.constexpr, BLOCK: tl.constexpr):
+    """Program (s-block, n)'s voxels and the output channels: (s-block, n as int64, voxel offsets,
+    their validity, output channels ``[COUTP]``, their validity)."""
+    pid_s = tl.program_id(0)
+    offs = pid_s * BLOCK + tl.arange(0, BLOCK)
+    o = tl.arange(0, COUTP)
+    return pid_s, tl.program_id(1).to(tl.int64), offs, offs < S, o, o < COUT
+
+
+@triton.jit
 def pointwise_conv_fwd_kernel(x_ptr, w_ptr, b_ptr, y_ptr, S, CIN: tl.constexpr, COUT: tl.constexpr,
                               COUTP: tl.constexpr, HAS_BIAS: tl.constexpr, BLOCK: tl.constexpr):
     """Program (s-block, n): ``y[n, :, s-block·BLOCK …]``."""
-    pid_s = tl.program_id(0)
-    n = tl.program_id(1).to(tl.int64)
-    offs = pid_s * BLOCK + tl.arange(0, BLOCK)
-    valid = offs < S
-    o = tl.arange(0, COUTP)
-    o_ok = o < COUT
+    pid_s, n, offs, valid, o, o_ok = _program_block(S, COUT, COUTP, BLOCK)
     row = x_ptr + n * CIN * S  # pointer steps of S: no 32-bit overflow of c·S
     acc = tl.zeros((COUTP, BLOCK), dtype=tl.float32)
     for c in tl.static_range(CIN):
@@ -62,12 +67,7 @@ def pointwise_conv_bwd_kernel(x_ptr, w_ptr, dy_ptr, dx_ptr, part_ptr, S, CIN: tl
     """Program (s-block, n): ``dx`` of its voxels (with NEED_DX) and its partials
     ``part[p, o·CIN + c]`` = Σ dy[o]·x[c], ``part[p, COUT·CIN + o]`` = Σ dy[o], with
     ``p = n·cdiv(S, BLOCK) + s-block``."""
-    pid_s = tl.program_id(0)
-    n = tl.program_id(1).to(tl.int64)
-    offs = pid_s * BLOCK + tl.arange(0, BLOCK)
-    valid = offs < S
-    o = tl.arange(0, COUTP)
-    o_ok = o < COUT
+    pid_s, n, offs, valid, o, o_ok = _program_block(S, COUT, COUTP, BLOCK)
     g = tl.load(dy_ptr + n * COUT * S + o[:, None].to(tl.int64) * S + offs[None, :],
                 mask=o_ok[:, None] & valid[None, :], other=0.0).to(tl.float32)
     part = part_ptr + (n * tl.num_programs(0) + pid_s) * ((CIN + 1) * COUT)
