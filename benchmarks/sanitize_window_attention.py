@@ -17,8 +17,9 @@ the worst relative error of dq, dk, dv and the table gradient over the repeats, 
 repeats gave the same bits, and whether any value was not finite. A wrong token offset that stays
 inside the tensor reads the wrong row instead of faulting, and shows here.
 
-What it found is in ``docs/performance.md`` ("An out-of-bounds read in the row-wise backward");
-``tests/test_window_attention_triton.py`` runs this script under the checker.
+What they found is in ``docs/performance.md`` ("An out-of-bounds read in the row-wise backward",
+"The row-wise backward against the reference on a GPU"); ``tests/test_window_attention_triton.py``
+runs this script under the checker, and the same comparison as a GPU test.
 """
 from __future__ import annotations
 
