@@ -43,6 +43,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="stage 3 (D 64) and stage 1 only, bf16 only")
     ap.add_argument("--programs-per-sm", default="4,5,8", help="comma-separated rows_per_sm values")
+    ap.add_argument("--locate", action="store_true",
+                    help="where the errors of the fp32 stage-2 shifted launch lie (no checker needed)")
     ap.add_argument("--compare", type=int, default=0, metavar="N",
                     help="run each launch N times and compare with the reference (no checker needed)")
     args = ap.parse_args()
@@ -50,6 +52,8 @@ def main() -> int:
         print("needs a CUDA GPU", file=sys.stderr)
         return 2
     kernels = _triton_kernels("cuda")
+    if args.locate:
+        return locate(kernels)
     shapes = [TRAINING_SHAPES[0], TRAINING_SHAPES[3]] if args.quick else TRAINING_SHAPES
     dtypes = (torch.bfloat16,) if args.quick else (torch.bfloat16, torch.float32)
     torch.manual_seed(0)
@@ -84,6 +88,67 @@ def reference_gradients(grad_out, q, k, v, table, heads, window, shift):
     leaves = [t.detach().float().requires_grad_() for t in (q, k, v, table)]
     out = window_attention_reference(*leaves, heads, window, shift)
     return torch.autograd.grad(out, leaves, grad_out.float())
+
+
+def _rel(a, b) -> float:
+    return float((a.double().cpu() - b.double().cpu()).norm() / b.double().cpu().norm())
+
+
+def locate(kernels, shape=(4, 16, 32, 40), heads=2, head_dim=4, window=(2, 7, 7), shift=(1, 3, 3), device="cuda") -> int:
+    """Print where the row-wise backward's gradients differ from a float64 CPU reference (see the docstring)."""
+    torch.manual_seed(0)
+    c = heads * head_dim
+    for batch in (shape[0], 1):
+        for layout in ("views", "contiguous"):
+            qkv = torch.randn(batch, *shape[1:], 3 * c, device=device)
+            q, k, v = qkv.split(c, -1)
+            if layout == "contiguous":
+                q, k, v = (t.contiguous() for t in (q, k, v))
+            grad_out = torch.randn(q.shape, device=device)
+            table = torch.randn(bias_table_size(window), heads, device=device) * 0.5
+            win, sh = effective_window(shape[1:], window, shift)
+            variant = dict(attention_variant(win, head_dim))
+            got = kernels.backward(grad_out, q, k, v, table, heads, win, sh, list(window), head_dim**-0.5, True, variant)
+            gpu_ref = reference_gradients(grad_out, q, k, v, table, heads, window, shift)
+            leaves = [t.detach().cpu().double().requires_grad_() for t in (q, k, v, table)]
+            out = window_attention_reference(*leaves, heads, window, shift)
+            cpu_ref = torch.autograd.grad(out, leaves, grad_out.cpu().double())
+            names = ("dq", "dk", "dv", "dtable")
+            print(f"batch {batch} {layout}: kernel vs cpu64",
+                  " ".join(f"{n} {_rel(g, w):.2e}" for n, g, w in zip(names, got, cpu_ref)),
+                  "| gpu reference vs cpu64", " ".join(f"{n} {_rel(g, w):.2e}" for n, g, w in zip(names, gpu_ref, cpu_ref)),
+                  flush=True)
+            if batch != shape[0] or layout != "views":
+                continue
+            for extra in ({"bwd": "tiles"}, {"rows_warps": 2}, {"rows_warps": 8}, {"rows_block": 256}):
+                alt = kernels.backward(grad_out, q, k, v, table, heads, win, sh, list(window), head_dim**-0.5, True,
+                                       {**variant, **extra})
+                print(f"  variant {extra}: kernel vs cpu64",
+                      " ".join(f"{n} {_rel(g, w):.2e}" for n, g, w in zip(names, alt, cpu_ref)), flush=True)
+            err = (got[2].double().cpu() - cpu_ref[2]).norm(dim=-1)  # [B, D, H, W] per-token error of dv
+            scale_ = cpu_ref[2].norm(dim=-1).mean()
+            bad = err > 1e-3 * scale_
+            print(f"tokens with a wrong dv: {int(bad.sum())} of {bad.numel()}", flush=True)
+            size = shape[1:]
+            for axis, (n, wn, s) in enumerate(zip(size, win, sh)):
+                p = n + (-n) % wn
+                coord = torch.arange(n)
+                rolled = (coord - s) % p  # the token's position in the rolled, padded volume
+                last = rolled >= p - wn
+                region = torch.where(last, torch.where(rolled >= p - s, 2, 1), 0) if s else torch.zeros_like(coord)
+                dims = [1] * 4
+                dims[axis + 1] = n
+                counts = [(int(r), int((bad & (region.view(dims) == r)).sum()), int((region == r).sum()))
+                          for r in range(3)]
+                inwin = rolled % wn
+                by_index = [int((bad & (inwin.view(dims) == i)).sum()) for i in range(wn)]
+                print(f"axis {'DHW'[axis]} (size {n}, padded {p}, window {wn}, shift {s}): wrong by region "
+                      f"(region, wrong, of) {counts}; wrong by in-window index {by_index}", flush=True)
+            worst = torch.topk(err.flatten(), 12).indices
+            coords = torch.stack(torch.unravel_index(worst, err.shape), -1)
+            print("worst tokens (b, d, h, w):", [tuple(int(x) for x in cc) for cc in coords], flush=True)
+            print("per batch:", [int(bad[i].sum()) for i in range(err.shape[0])], flush=True)
+    return 0
 
 
 def compared(got, want, need_dbias) -> str:
