@@ -77,8 +77,9 @@ def kernel_totals(prof, reps: int) -> dict:
 
 def kernels_by_launcher(prof, reps: int, rows: int) -> str:
     """A table of GPU time by what launched it: the op that made each kernel's launch, with its
-    autograd node in a backward (``ConvolutionBackward0``) or the model part in a forward, and the
-    kernel's name. Op by op only: a CUDA graph's replay has one launcher."""
+    autograd node in a backward (``ConvolutionBackward0``) or the model part in a forward (a
+    convolution with its first two operands' shapes: input and weight forward, output gradient and
+    input backward), and the kernel's name. Op by op only: a CUDA graph's replay has one launcher."""
     totals: dict[tuple[str, str, str], list[float]] = {}
     for e in prof.events():
         if not getattr(e, "kernels", None):
@@ -91,13 +92,16 @@ def kernels_by_launcher(prof, reps: int, rows: int) -> str:
             if parent.name.startswith("module:") and where == "forward":
                 where = parent.name
             parent = parent.cpu_parent
+        op = e.name
+        if "conv" in op and getattr(e, "input_shapes", None):  # which convolution: its first two operands' shapes
+            op += " " + " ".join("x".join(map(str, shape)) for shape in e.input_shapes[:2])
         for k in e.kernels:
-            t = totals.setdefault((where, e.name, k.name[:60]), [0.0, 0])
+            t = totals.setdefault((where, op, k.name[:60]), [0.0, 0])
             t[0] += k.duration / reps / 1e3
             t[1] += 1 / reps
-    lines = [f"{'ms/call':>8} {'launches':>8}  {'where':44} {'op':32} kernel"]
+    lines = [f"{'ms/call':>8} {'launches':>8}  {'where':44} {'op (a convolution: its first two operands)':60} kernel"]
     for (where, op, kernel), (ms, n) in sorted(totals.items(), key=lambda kv: -kv[1][0])[:rows]:
-        lines.append(f"{ms:8.3f} {n:8.1f}  {where[:44]:44} {op[:32]:32} {kernel}")
+        lines.append(f"{ms:8.3f} {n:8.1f}  {where[:44]:44} {op[:60]:60} {kernel}")
     return "\n".join(lines)
 
 
@@ -154,7 +158,7 @@ def main() -> int:
     if on_cuda:
         torch.cuda.synchronize()
         activities.append(torch.profiler.ProfilerActivity.CUDA)
-    with torch.profiler.profile(activities=activities) as prof:
+    with torch.profiler.profile(activities=activities, record_shapes=not args.graphs) as prof:
         for _ in range(args.reps):
             call()
         if on_cuda:
