@@ -44,7 +44,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="stage 3 (D 64) and stage 1 only, bf16 only")
     ap.add_argument("--programs-per-sm", default="4,5,8", help="comma-separated rows_per_sm values")
     ap.add_argument("--locate", action="store_true",
-                    help="where the errors of the fp32 stage-2 shifted launch lie (no checker needed)")
+                    help="take stage 2's shifted fp32 launch apart on fresh inputs (no checker needed)")
     ap.add_argument("--compare", type=int, default=0, metavar="N",
                     help="run each launch N times and compare with the reference (no checker needed)")
     args = ap.parse_args()
@@ -53,10 +53,11 @@ def main() -> int:
         return 2
     kernels = _triton_kernels("cuda")
     if args.locate:
-        return locate(kernels)
+        return locate_stage2(kernels)
     shapes = [TRAINING_SHAPES[0], TRAINING_SHAPES[3]] if args.quick else TRAINING_SHAPES
     dtypes = (torch.bfloat16,) if args.quick else (torch.bfloat16, torch.float32)
     torch.manual_seed(0)
+    located = False  # the first wrong launch is taken apart (locate), once per run
     for dtype in dtypes:
         for shape, heads, head_dim in shapes:
             c = heads * head_dim
@@ -77,9 +78,15 @@ def main() -> int:
                         torch.cuda.synchronize()
                         line = ["ok", str(dtype).removeprefix("torch."), shape, window, shift, f"rows_per_sm {per_sm}",
                                 f"dbias {need_dbias}"]
+                        wrong = False
                         if want is not None:
-                            line.append(compared(got, want, need_dbias))
+                            text, wrong = compared(got, want, need_dbias, dtype)
+                            line.append(text)
                         print(*line, flush=True)
+                        if wrong and not located:
+                            locate(kernels, grad_out, q, k, v, table, heads, window, shift,
+                                   {**variant, "rows_per_sm": per_sm})
+                            located = True
     return 0
 
 
@@ -94,70 +101,78 @@ def _rel(a, b) -> float:
     return float((a.double().cpu() - b.double().cpu()).norm() / b.double().cpu().norm())
 
 
-def locate(kernels, shape=(4, 16, 32, 40), heads=2, head_dim=4, window=(2, 7, 7), shift=(1, 3, 3), device="cuda") -> int:
-    """Print where the row-wise backward's gradients differ from a float64 CPU reference (see the docstring)."""
+def locate(kernels, grad_out, q, k, v, table, heads, window, shift, variant) -> None:
+    """Print where one launch's gradients differ from a float64 reference computed on the CPU from
+    the same inputs (and the GPU float32 reference's own distance to it): the same launch with
+    contiguous copies of q, k, v and in other variants (the tile backward, other warp counts, two
+    windows a tile); then where the wrong values of dv lie: by window position along each axis,
+    by in-window index and shift region, by batch, and the worst tokens' coordinates."""
+    head_dim = q.shape[-1] // heads
+    win, sh = effective_window(q.shape[1:4], window, shift)
+    names = ("dq", "dk", "dv", "dtable")
+    leaves = [t.detach().cpu().double().requires_grad_() for t in (q, k, v, table)]
+    want = torch.autograd.grad(window_attention_reference(*leaves, heads, window, shift), leaves,
+                               grad_out.cpu().double())
+
+    def errors(got):
+        return " ".join(f"{n} {_rel(g, w):.2e}" for n, g, w in zip(names, got, want))
+
+    def launch(q_, k_, v_, extra=None):
+        return kernels.backward(grad_out, q_, k_, v_, table, heads, win, sh, list(window), head_dim**-0.5, True,
+                                {**variant, **(extra or {})})
+
+    got = launch(q, k, v)
+    print("  locate: kernel vs cpu64", errors(got), "| gpu float32 reference vs cpu64",
+          errors(reference_gradients(grad_out, q, k, v, table, heads, window, shift)), flush=True)
+    print("  contiguous q, k, v:", errors(launch(*(t.contiguous() for t in (q, k, v)))), flush=True)
+    for extra in ({"bwd": "tiles"}, {"rows_warps": 2}, {"rows_warps": 8}, {"rows_block": 256}):
+        print(f"  variant {extra}:", errors(launch(q, k, v, extra)), flush=True)
+    err = (got[2].double().cpu() - want[2]).norm(dim=-1)  # [B, D, H, W]: each token's dv error
+    bad = err > 1e-3 * want[2].norm(dim=-1).mean()
+    print(f"  tokens with a wrong dv: {int(bad.sum())} of {bad.numel()}; by batch {[int(x.sum()) for x in bad]}",
+          flush=True)
+    for axis, (n, wn, s) in enumerate(zip(q.shape[1:4], win, sh)):
+        p = n + (-n) % wn
+        rolled = (torch.arange(n) - s) % p  # each coordinate's position in the rolled, padded volume
+        last = rolled >= p - wn
+        region = torch.where(last, torch.where(rolled >= p - s, 2, 1), 0) if s else torch.zeros(n, dtype=torch.long)
+        dims = [1, 1, 1, 1]
+        dims[axis + 1] = n
+        by_region = [(r, int((bad & (region.view(dims) == r)).sum()), int((region == r).sum())) for r in range(3)]
+        by_index = [int((bad & ((rolled % wn).view(dims) == i)).sum()) for i in range(wn)]
+        print(f"  axis {'DHW'[axis]} (size {n}, padded {p}, window {wn}, shift {s}): wrong tokens by region "
+              f"(region, wrong, coordinates) {by_region}, by in-window index {by_index}", flush=True)
+    worst = torch.topk(err.flatten(), 12).indices
+    coords = torch.stack(torch.unravel_index(worst, err.shape), -1)
+    print("  worst tokens (b, d, h, w):", [tuple(int(x) for x in c) for c in coords], flush=True)
+
+
+def locate_stage2(kernels, device="cuda", shape=(4, 16, 32, 40), heads=2, head_dim=4) -> int:
+    """:func:`locate` of stage 2's shifted fp32 launch on fresh inputs, at batch 4 and 1."""
     torch.manual_seed(0)
     c = heads * head_dim
+    window, shift = (2, 7, 7), (1, 3, 3)
     for batch in (shape[0], 1):
-        for layout in ("views", "contiguous"):
-            qkv = torch.randn(batch, *shape[1:], 3 * c, device=device)
-            q, k, v = qkv.split(c, -1)
-            if layout == "contiguous":
-                q, k, v = (t.contiguous() for t in (q, k, v))
-            grad_out = torch.randn(q.shape, device=device)
-            table = torch.randn(bias_table_size(window), heads, device=device) * 0.5
-            win, sh = effective_window(shape[1:], window, shift)
-            variant = dict(attention_variant(win, head_dim))
-            got = kernels.backward(grad_out, q, k, v, table, heads, win, sh, list(window), head_dim**-0.5, True, variant)
-            gpu_ref = reference_gradients(grad_out, q, k, v, table, heads, window, shift)
-            leaves = [t.detach().cpu().double().requires_grad_() for t in (q, k, v, table)]
-            out = window_attention_reference(*leaves, heads, window, shift)
-            cpu_ref = torch.autograd.grad(out, leaves, grad_out.cpu().double())
-            names = ("dq", "dk", "dv", "dtable")
-            print(f"batch {batch} {layout}: kernel vs cpu64",
-                  " ".join(f"{n} {_rel(g, w):.2e}" for n, g, w in zip(names, got, cpu_ref)),
-                  "| gpu reference vs cpu64", " ".join(f"{n} {_rel(g, w):.2e}" for n, g, w in zip(names, gpu_ref, cpu_ref)),
-                  flush=True)
-            if batch != shape[0] or layout != "views":
-                continue
-            for extra in ({"bwd": "tiles"}, {"rows_warps": 2}, {"rows_warps": 8}, {"rows_block": 256}):
-                alt = kernels.backward(grad_out, q, k, v, table, heads, win, sh, list(window), head_dim**-0.5, True,
-                                       {**variant, **extra})
-                print(f"  variant {extra}: kernel vs cpu64",
-                      " ".join(f"{n} {_rel(g, w):.2e}" for n, g, w in zip(names, alt, cpu_ref)), flush=True)
-            err = (got[2].double().cpu() - cpu_ref[2]).norm(dim=-1)  # [B, D, H, W] per-token error of dv
-            scale_ = cpu_ref[2].norm(dim=-1).mean()
-            bad = err > 1e-3 * scale_
-            print(f"tokens with a wrong dv: {int(bad.sum())} of {bad.numel()}", flush=True)
-            size = shape[1:]
-            for axis, (n, wn, s) in enumerate(zip(size, win, sh)):
-                p = n + (-n) % wn
-                coord = torch.arange(n)
-                rolled = (coord - s) % p  # the token's position in the rolled, padded volume
-                last = rolled >= p - wn
-                region = torch.where(last, torch.where(rolled >= p - s, 2, 1), 0) if s else torch.zeros_like(coord)
-                dims = [1] * 4
-                dims[axis + 1] = n
-                counts = [(int(r), int((bad & (region.view(dims) == r)).sum()), int((region == r).sum()))
-                          for r in range(3)]
-                inwin = rolled % wn
-                by_index = [int((bad & (inwin.view(dims) == i)).sum()) for i in range(wn)]
-                print(f"axis {'DHW'[axis]} (size {n}, padded {p}, window {wn}, shift {s}): wrong by region "
-                      f"(region, wrong, of) {counts}; wrong by in-window index {by_index}", flush=True)
-            worst = torch.topk(err.flatten(), 12).indices
-            coords = torch.stack(torch.unravel_index(worst, err.shape), -1)
-            print("worst tokens (b, d, h, w):", [tuple(int(x) for x in cc) for cc in coords], flush=True)
-            print("per batch:", [int(bad[i].sum()) for i in range(err.shape[0])], flush=True)
+        q, k, v = torch.randn(batch, *shape[1:], 3 * c, device=device).split(c, -1)
+        grad_out = torch.randn(q.shape, device=device)
+        table = torch.randn(bias_table_size(window), heads, device=device) * 0.5
+        win, _ = effective_window(shape[1:], window, shift)
+        print(f"batch {batch}", flush=True)
+        locate(kernels, grad_out, q, k, v, table, heads, window, shift, dict(attention_variant(win, head_dim)))
     return 0
 
 
-def compared(got, want, need_dbias) -> str:
-    """Worst ‖got−want‖/‖want‖ of each gradient over the repeats, bit-equality of the repeats, finiteness."""
+def compared(got, want, need_dbias, dtype) -> tuple[str, bool]:
+    """Worst ‖got−want‖/‖want‖ of each gradient over the repeats, bit-equality of the repeats,
+    finiteness; and whether the launch is wrong (an error above 1e-4 in fp32, 1e-2 in 16 bits, a
+    non-finite value or repeats that differ)."""
     names = ("dq", "dk", "dv", "dtable") if need_dbias else ("dq", "dk", "dv")
     worst = [max(float((g[i].float() - want[i]).norm() / want[i].norm()) for g in got) for i in range(len(names))]
     same = all(torch.equal(g[i], got[0][i]) for g in got[1:] for i in range(len(names)))
     finite = all(bool(torch.isfinite(g[i]).all()) for g in got for i in range(len(names)))
-    return " ".join(f"{n} {e:.2e}" for n, e in zip(names, worst)) + f" repeats_equal {same} finite {finite}"
+    tol = 1e-4 if dtype == torch.float32 else 1e-2
+    wrong = not (same and finite and max(worst) <= tol)  # (a NaN error fails the comparison: wrong)
+    return " ".join(f"{n} {e:.2e}" for n, e in zip(names, worst)) + f" repeats_equal {same} finite {finite}", wrong
 
 
 if __name__ == "__main__":
