@@ -54,6 +54,10 @@
 #   bash benchmarks/device_run.sh profile   # host time against GPU time, launches and top kernels of PatchmatchNet and
 #                                           # CostFormer-PatchmatchNet: inference (1152x864) and training step (640x512,
 #                                           # batch 4), fp32 and bf16, all in one file
+# Triton's compiled kernels can travel between calls, which saves the cold compile (PatchmatchNet's graphed training
+# fp32 row did not finish in 130 s cold on an H200; its bf16 row, with the cache, took a 26 s call): with .carry/triton-cache/cache.tgz.* here (carry
+# ".carry/triton-cache"), the cache is unpacked before the part runs; with PACK_TRITON_CACHE=1 it is packed again into
+# $OUT/cache.tgz.* (pieces of 15 MiB, two of the 8 files that come back) to be put into .carry/triton-cache.
 # The published PatchmatchNet files live beside the checkout (../shared/peers/patchmatchnet); the device copy
 # has only the repository, so carry them: `cp -r ../shared/peers .carry/` here, `carry: [".carry"]` in the call.
 # Logs and JSON land in $OUT (8 files come back at most); copy the JSON into benchmarks/results/.
@@ -63,6 +67,12 @@ OUT=${OUT:-device-out}
 export PYTHONUNBUFFERED=1 PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 mkdir -p "$OUT"
 if [ ! -e ../shared/peers ] && [ -d .carry/peers ]; then mkdir -p ../shared && ln -s "$PWD/.carry/peers" ../shared/peers; fi
+export TRITON_CACHE_DIR=${TRITON_CACHE_DIR:-/tmp/triton-cache}
+if ls .carry/triton-cache/cache.tgz.* > /dev/null 2>&1; then
+  mkdir -p "$TRITON_CACHE_DIR" && cat .carry/triton-cache/cache.tgz.* | tar -xz -C "$TRITON_CACHE_DIR"
+fi
+pack_cache() { [ "${PACK_TRITON_CACHE:-0}" = 1 ] && tar -czf - -C "$TRITON_CACHE_DIR" . | split -b 15m - "$OUT/cache.tgz."; }
+trap pack_cache EXIT
 nvidia-smi --query-gpu=name,memory.used,memory.total,clocks.sm --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__, torch.cuda.get_device_name(0))"
 step() {  # step LIMIT CMD...: CMD under a time limit of LIMIT seconds
