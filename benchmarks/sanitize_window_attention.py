@@ -171,7 +171,7 @@ def compared(got, want, need_dbias, dtype) -> tuple[str, bool]:
     same = all(torch.equal(g[i], got[0][i]) for g in got[1:] for i in range(len(names)))
     finite = all(bool(torch.isfinite(g[i]).all()) for g in got for i in range(len(names)))
     tol = 1e-4 if dtype == torch.float32 else 1e-2
-    wrong = not (same and finite and max(worst) <= tol)  # (a NaN error fails the comparison: wrong)
+    wrong = not (same and finite and all(e <= tol for e in worst))  # (a NaN error fails its comparison)
     return " ".join(f"{n} {e:.2e}" for n, e in zip(names, worst)) + f" repeats_equal {same} finite {finite}", wrong
 
 
