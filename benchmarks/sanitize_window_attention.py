@@ -101,11 +101,14 @@ def _rel(a, b) -> float:
     return float((a.double().cpu() - b.double().cpu()).norm() / b.double().cpu().norm())
 
 
-def locate(kernels, grad_out, q, k, v, table, heads, window, shift, variant) -> None:
+OTHER_VARIANTS = ({"bwd": "tiles"}, {"rows_warps": 2}, {"rows_warps": 8}, {"rows_block": 256})
+
+
+def locate(kernels, grad_out, q, k, v, table, heads, window, shift, variant, others=OTHER_VARIANTS) -> None:
     """Print where one launch's gradients differ from a float64 reference computed on the CPU from
     the same inputs (and the GPU float32 reference's own distance to it): the same launch with
-    contiguous copies of q, k, v and in other variants (the tile backward, other warp counts, two
-    windows a tile); then where the wrong values of dv lie: by window position along each axis,
+    contiguous copies of q, k, v and in ``others`` (variants: the tile backward, other warp counts,
+    two windows a tile); then where the wrong values of dv lie: by window position along each axis,
     by in-window index and shift region, by batch, and the worst tokens' coordinates."""
     head_dim = q.shape[-1] // heads
     win, sh = effective_window(q.shape[1:4], window, shift)
@@ -125,7 +128,7 @@ def locate(kernels, grad_out, q, k, v, table, heads, window, shift, variant) -> 
     print("  locate: kernel vs cpu64", errors(got), "| gpu float32 reference vs cpu64",
           errors(reference_gradients(grad_out, q, k, v, table, heads, window, shift)), flush=True)
     print("  contiguous q, k, v:", errors(launch(*(t.contiguous() for t in (q, k, v)))), flush=True)
-    for extra in ({"bwd": "tiles"}, {"rows_warps": 2}, {"rows_warps": 8}, {"rows_block": 256}):
+    for extra in others:
         print(f"  variant {extra}:", errors(launch(q, k, v, extra)), flush=True)
     err = (got[2].double().cpu() - want[2]).norm(dim=-1)  # [B, D, H, W]: each token's dv error
     bad = err > 1e-3 * want[2].norm(dim=-1).mean()

@@ -380,6 +380,53 @@ def test_gpu_16bit_with_gradients():
     assert max(errs.values()) < GPU_TOL[torch.bfloat16], errs
 
 
+def _sanitize_script():
+    """``benchmarks/sanitize_window_attention.py`` as a module (it is a script, not part of the package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "sanitize_window_attention.py"
+    spec = importlib.util.spec_from_file_location("sanitize_window_attention", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_sanitize_compare_flags_wrong_launches_and_locate_finds_the_wrong_token(capsys):
+    """The GPU check's own logic, on the CPU: ``compared`` calls a launch wrong past its dtype's
+    tolerance, on a non-finite value or on repeats that differ; ``locate`` finds the one token a
+    broken backward gets wrong, and no other."""
+    script = _sanitize_script()
+    want = tuple(torch.randn(2, 3) for _ in range(3))
+    close = tuple(w * (1 + 1e-6) for w in want)
+    assert not script.compared([close, close], want, False, torch.float32)[1]
+    assert script.compared([tuple(w * 1.01 for w in want)], want, False, torch.float32)[1]
+    assert not script.compared([tuple(w * 1.001 for w in want)], want, False, torch.bfloat16)[1]
+    assert script.compared([close, want], want, False, torch.float32)[1]  # repeats differ
+    nan = (want[0], want[1], torch.full_like(want[2], float("nan")))
+    assert script.compared([nan], want, False, torch.float32)[1]
+
+    kernels = wa_mod._triton_kernels("cpu")
+
+    class OneWrongToken:
+        def backward(self, *args):
+            dq, dk, dv, dtable = kernels.backward(*args)
+            dv = dv.clone()
+            dv[0, 1, 2, 3] += 10.0
+            return dq, dk, dv, dtable
+
+    shape, heads, head_dim, window, shift = (1, 3, 5, 4), 2, 4, (2, 3, 3), (1, 1, 1)
+    q, k, v, table, _ = make_inputs(shape, heads, head_dim, window)
+    q, k, v, table = (t.detach() for t in (q, k, v, table))
+    grad_out = torch.randn(q.shape)
+    win, _ = wa_mod.effective_window(shape[1:], window, shift)
+    variant = dict(wa_mod.attention_variant(win, head_dim))
+    script.locate(OneWrongToken(), grad_out, q, k, v, table, heads, window, shift, variant, others=())
+    printed = capsys.readouterr().out
+    assert "tokens with a wrong dv: 1 of 60" in printed, printed
+    assert "worst tokens (b, d, h, w): [(0, 1, 2, 3)," in printed, printed
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-4), (torch.bfloat16, 1e-2)], ids=["fp32", "bf16"])
 def test_gpu_rows_backward_matches_the_reference_at_rdact_training_shapes(dtype, tol):
