@@ -260,7 +260,7 @@ def bench_official(args, log) -> dict:
 OFFICIAL_DEPTH: dict = {}
 
 
-def bench_inference(name, args, log) -> dict:
+def bench_inference(name, args, log, keep=lambda row: None) -> dict:
     from costformer.models.inference import fold_batchnorm
 
     _empty_cache()
@@ -316,6 +316,7 @@ def bench_inference(name, args, log) -> dict:
         except Exception as e:  # report and go on
             rec["error"] = f"{type(e).__name__}: {str(e)[:300]}"
         row["variants"][label] = rec
+        keep(row)
         log(f"  {name:26s} {label:18s} " + (f"{rec['median_ms']:8.2f} ms  {rec['peak_MiB']:8.0f} MiB  err {rec['err_depth_vs_eager']:.1e}"
                                              if "median_ms" in rec else rec.get("error", "")))
         _empty_cache()
@@ -340,6 +341,7 @@ def bench_inference(name, args, log) -> dict:
             except Exception as e:
                 rec["error"] = f"{type(e).__name__}: {str(e)[:300]}"
             row["variants"][label] = rec
+            keep(row)
             log(f"  {name:26s} {label:18s} " + (f"{rec['median_ms']:8.2f} ms  (graph pool)    err {rec['err_depth_vs_eager']:.1e}"
                                                  if "median_ms" in rec else rec.get("error", "")))
             _empty_cache()
@@ -362,10 +364,11 @@ def train_setting(name: str, args) -> tuple[int, int]:
     return args.train_batch or batch, args.train_views or views
 
 
-def bench_train_step(name, args, log) -> dict:
+def bench_train_step(name, args, log, keep=lambda row: None) -> dict:
     """One training step (forward, loss, backward, the host's read of the loss, Adam) on a fixed toy
     batch: eager, fused, and fused replayed from CUDA graphs (``costformer.training_step``, what
-    ``costformer train`` runs on one GPU), each in fp32 and bf16 autocast."""
+    ``costformer train`` runs on one GPU), each in fp32 and bf16 autocast. ``keep(row)`` after each
+    variant (the caller saves what finished)."""
     torch.manual_seed(0)
     model = build_model(name).to(DEVICE).train()
     perturb_plugins(model)
@@ -401,6 +404,7 @@ def bench_train_step(name, args, log) -> dict:
         except Exception as e:
             rec["error"] = f"{type(e).__name__}: {str(e)[:300]}"
         row["variants"][label] = rec
+        keep(row)
         log(f"  train {name:20s} {label:18s} " + (f"{rec['median_ms']:8.2f} ms  {rec['peak_MiB']:8.0f} MiB"
                                                   + ("  (graphed)" if rec.get("graphed") else "")
                                                   if "median_ms" in rec else rec.get("error", "")))
@@ -530,15 +534,20 @@ def main() -> int:
     if args.official and Path(args.official).is_file():
         doc["inference"].append(bench_official(args, log))
         save()
+    def keeper(kind):  # each model's row is saved as each of its variants finishes (a time limit keeps them)
+        def keep(row):
+            if not doc[kind] or doc[kind][-1] is not row:
+                doc[kind].append(row)
+            save()
+        return keep
+
     for name in filter(None, args.models.split(",")):
-        doc["inference"].append(bench_inference(name, args, log))
-        save()
+        keeper("inference")(bench_inference(name, args, log, keeper("inference")))
     own = "each backbone's own"
     log(f"training step {args.train_width}x{args.train_height}, batch {args.train_batch or own}, "
         f"views {args.train_views or own}")
     for name in filter(None, args.train_models.split(",")):
-        doc["train_step"].append(bench_train_step(name, args, log))
-        save()
+        keeper("train_step")(bench_train_step(name, args, log, keeper("train_step")))
     save()
     log("\nsummary:")
     for k, v in doc["summary"].items():
