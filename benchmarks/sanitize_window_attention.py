@@ -33,7 +33,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from costformer.ops import bias_table_size, effective_window, window_attention_reference  # noqa: E402
 from costformer.ops.launch_defaults import attention_variant  # noqa: E402
-from costformer.ops.window_attention import _triton_kernels  # noqa: E402
+from costformer.ops.window_attention import _triton_kernels, clear_reference_caches  # noqa: E402
 
 # (B, D, h', w'), heads, head dim: RDACT's tokens at stages 3 (D 64, 32), 2 and 1
 TRAINING_SHAPES = [((4, 64, 16, 20), 2, 4), ((4, 32, 16, 20), 2, 4), ((4, 16, 32, 40), 2, 4), ((4, 8, 64, 80), 1, 4)]
@@ -91,7 +91,10 @@ def main() -> int:
 
 
 def reference_gradients(grad_out, q, k, v, table, heads, window, shift):
-    """``(dq, dk, dv, dtable)`` of the float32 reference on the same (maybe bf16) inputs."""
+    """``(dq, dk, dv, dtable)`` of the float32 reference on the same (maybe bf16) inputs, with
+    its masks built anew (a cached mask that an earlier launch wrote over would pose as a kernel
+    fault: the likely story of the H100 stage-2 result, docs/performance.md)."""
+    clear_reference_caches()
     leaves = [t.detach().float().requires_grad_() for t in (q, k, v, table)]
     out = window_attention_reference(*leaves, heads, window, shift)
     return torch.autograd.grad(out, leaves, grad_out.float())

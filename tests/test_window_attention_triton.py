@@ -446,6 +446,7 @@ def test_gpu_rows_backward_matches_the_reference_at_rdact_training_shapes(dtype,
         for shift in ((1, 3, 3), (0, 0, 0)):
             table = (torch.randn(bias_table_size((2, 7, 7)), heads, device="cuda") * 0.5).to(dtype)
             leaves = [t.detach().float().requires_grad_() for t in (q, k, v, table)]
+            wa_mod.clear_reference_caches()  # its masks built anew: an earlier launch's stray write would pose as a fault
             want = torch.autograd.grad(window_attention_reference(*leaves, heads, (2, 7, 7), shift),
                                        leaves, grad_out.float())
             win, sh = effective_window(shape[1:], (2, 7, 7), shift)
