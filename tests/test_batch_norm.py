@@ -5,7 +5,8 @@ CPU: the kernels under TRITON_INTERPRET=1 (set below before they are first impor
 shapes (1D, 2D and 3D maps; rows shorter and longer than a program's block; more partials than the
 final program reads at once), float32 and bfloat16: output, the gradients of x, weight and bias, the
 running estimates and the step count; a mean far from zero (no cancellation); a constant channel
-(no NaN); float64 gradcheck of the reference; opcheck of both custom ops; a conv block and
+(no NaN); channels-last maps (2D, 3D) read and returned channels last; float64 gradcheck of the
+reference; opcheck of both custom ops (contiguous and channels-last input); a conv block and
 PatchmatchNet's refinement trained a step through either backend; the backend switch and its reasons.
 GPU (pytest -m gpu): PatchmatchNet's largest training shapes, fp32 and bf16, against cuDNN, opcheck,
 and the forward and backward captured in a CUDA graph.
@@ -71,6 +72,53 @@ def test_fused_equals_the_module_fp32(shape, dims):
     for key in ("y", "dx", "dw", "db", "rm", "rv"):
         assert rel(fused[key], ref[key]) <= 2e-6, key
     assert fused["steps"] == ref["steps"] == 1
+
+
+@interp
+@pytest.mark.parametrize("shape,fmt", [((2, 3, 5, 7), torch.channels_last), ((2, 16, 3, 4, 9), torch.channels_last_3d),
+                                       ((3, 8, 33, 65), torch.channels_last)], ids=["2d", "3d", "2d-many-blocks"])
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 2e-6), (torch.bfloat16, 1e-2)], ids=["fp32", "bf16"])
+def test_channels_last_maps_are_read_and_returned_channels_last(shape, fmt, dtype, tol):
+    """A channels-last map (a conv's output in that memory format) goes through the kernels in
+    place: y and dx come back channels last, with the module's values, gradients and running
+    estimates (bf16: against the float32 module on the same rounded values). The incoming
+    gradient is contiguous NCHW, as a loss's is."""
+    torch.manual_seed(5)
+    x = (torch.randn(shape) * 2 + 0.5).to(dtype).float().contiguous(memory_format=fmt)
+    grad = torch.randn(shape).to(dtype).float()
+    bn = make_bn(shape[1], len(shape) - 2)
+    fused, _ = run_both(x, bn, grad, dtype=dtype)
+    _, ref = run_both(x.contiguous(), bn, grad)
+    for key in ("y", "dx"):
+        assert fused[key].is_contiguous(memory_format=fmt) and not fused[key].is_contiguous(), key
+        assert fused[key].dtype == dtype
+    for key in ("y", "dx"):
+        assert rel(fused[key], ref[key]) <= tol, key
+    for key in ("dw", "db", "rm", "rv"):  # accumulated in float32
+        assert rel(fused[key], ref[key]) <= 2e-5, key
+
+
+@interp
+def test_channels_last_kernels_merge_many_partials():
+    """Channels last at small blocks: 2 rows of 8 channels a program, 5 x 7 x 9 rows (the last
+    block half full), partials merged 4 at a time; against float64, forward and backward."""
+    kern = bnop._triton()
+    torch.manual_seed(6)
+    rows = torch.randn(5 * 7 * 9, 6) * 3 + 1  # [M, C]: C = 6 padded to 8 in the kernels
+    w, b = 0.5 + torch.rand(6), 0.3 * torch.randn(6)
+    y, mean, invstd, var = kern.batch_norm_relu_forward(rows, w, b, 1e-5, block=16, final_block=4, channels_last=True)
+    x64 = rows.double()
+    assert rel(mean, x64.mean(0)) <= 1e-6 and rel(var, x64.var(0)) <= 1e-6
+    assert rel(invstd, 1 / torch.sqrt(x64.var(0, unbiased=False) + 1e-5)) <= 1e-6
+    leaf = x64.t()[None].clone().requires_grad_(True)  # [1, C, M] for nn.functional.batch_norm
+    w64, b64 = w.double().requires_grad_(True), b.double().requires_grad_(True)
+    out = torch.relu(torch.nn.functional.batch_norm(leaf, None, None, w64, b64, True, 0.1, 1e-5))
+    assert rel(y, out[0].t()) <= 1e-6
+    dy = torch.randn_like(rows)
+    dx, dw, db = kern.batch_norm_relu_backward(dy, rows, w, b, mean, invstd, block=16, final_block=4,
+                                               channels_last=True)
+    ex, ew, eb = torch.autograd.grad(out, (leaf, w64, b64), dy.double().t()[None])
+    assert rel(dx, ex[0].t()) <= 1e-5 and rel(dw, ew) <= 1e-5 and rel(db, eb) <= 1e-5
 
 
 @interp
@@ -162,6 +210,10 @@ def test_opcheck():
     _, mean, invstd, _ = torch.ops.costformer.batch_norm_relu(x.detach(), w.detach(), b.detach(), 1e-5)
     torch.library.opcheck(torch.ops.costformer.batch_norm_relu_backward.default,
                           (torch.randn(2, 3, 5, 6), x.detach(), w.detach(), b.detach(), mean, invstd))
+    xc = x.detach().contiguous(memory_format=torch.channels_last).requires_grad_(True)  # the fake's layout too
+    torch.library.opcheck(torch.ops.costformer.batch_norm_relu.default, (xc, w, b, 1e-5))
+    torch.library.opcheck(torch.ops.costformer.batch_norm_relu_backward.default,
+                          (torch.randn(2, 3, 5, 6), xc.detach(), w.detach(), b.detach(), mean, invstd))
 
 
 @interp
@@ -227,10 +279,13 @@ def test_bad_input_is_refused_clearly():
 # --------------------------------------------------------------------------------------------
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("channels_last", [False, True], ids=["nchw", "channels-last"])
 @pytest.mark.parametrize("shape", [(4, 8, 512, 640), (4, 16, 9, 256, 320), (4, 64, 64, 80)])
-def test_gpu_patchmatchnet_training_shapes_against_cudnn(shape):
+def test_gpu_patchmatchnet_training_shapes_against_cudnn(shape, channels_last):
     torch.manual_seed(10)
     x = torch.randn(shape, device="cuda") * 1.5 + 0.3
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last if x.dim() == 4 else torch.channels_last_3d)
     grad = torch.randn(shape, device="cuda")
     bn = make_bn(shape[1], len(shape) - 2, device="cuda")
     assert bk.resolve("batch_norm_relu", x, bn)[0] == "triton"

@@ -3,7 +3,8 @@
 
     y = relu((x − mean[c]) / sqrt(var[c] + eps) · weight[c] + bias[c])
 
-``x`` is ``[N, C, *]`` (2D or 3D maps); ``bn`` the block's ``nn.BatchNorm{1,2,3}d`` (or the
+``x`` is ``[N, C, *]`` (2D or 3D maps; a ``channels_last`` / ``channels_last_3d`` map is read and
+returned channels last, without a copy); ``bn`` the block's ``nn.BatchNorm{1,2,3}d`` (or the
 ``nn.Identity`` that :func:`costformer.models.fold_batchnorm` left in its place). In training mode the
 statistics are the batch's (mean and biased variance over N and the spatial dims) and the running
 estimates move by ``momentum`` towards the batch mean and unbiased variance, as ``nn.BatchNorm``
@@ -61,9 +62,39 @@ def _triton():
     return _KERNELS.module()
 
 
+def _channels_last(x: torch.Tensor) -> bool:
+    """Whether ``x [N, C, *]`` is kept channels last (a ``channels_last`` / ``channels_last_3d`` map
+    that is not also plain contiguous): the kernels then read it as ``[M, C]`` in place."""
+    fmt = {4: torch.channels_last, 5: torch.channels_last_3d}.get(x.dim())
+    return fmt is not None and x.shape[1] > 1 and x.is_contiguous(memory_format=fmt) and not x.is_contiguous()
+
+
+def _layout_like(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``t`` (x's shape) in the layout the kernels take for ``x``: channels last, or contiguous."""
+    if _channels_last(x):
+        return t.contiguous(memory_format=torch.channels_last if x.dim() == 4 else torch.channels_last_3d)
+    return t.contiguous()
+
+
 def _rows(x: torch.Tensor) -> torch.Tensor:
-    """``[N, C, *]`` as contiguous ``[N, C, S]``."""
+    """``x`` as the kernels read it: ``[M, C]`` channels last (:func:`_channels_last`), else
+    contiguous ``[N, C, S]``. ``x`` must already be in that layout (:func:`_layout_like`)."""
+    if _channels_last(x):
+        return x.movedim(1, -1).reshape(-1, x.shape[1])
     return x.contiguous().view(x.shape[0], x.shape[1], -1)
+
+
+def _unrows(rows: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """The kernels' output ``rows`` (:func:`_rows` of ``like``'s layout) as ``like``'s shape and layout."""
+    if _channels_last(like):
+        shape = (like.shape[0], *like.shape[2:], like.shape[1])
+        return rows.view(shape).movedim(-1, 1)
+    return rows.view(like.shape)
+
+
+def _empty_like_layout(x: torch.Tensor) -> torch.Tensor:
+    """An uninitialised tensor of x's shape in the layout the op returns for ``x`` (its fake kernels)."""
+    return _layout_like(x, x.new_empty(x.shape))
 
 
 def _check(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> None:
@@ -80,33 +111,36 @@ def _check(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> None:
 @torch.library.custom_op("costformer::batch_norm_relu", mutates_args=())
 def _forward_op(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
                 eps: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``x [N, C, *]``, ``weight``, ``bias [C]`` float32 → (y, contiguous, x's shape and dtype;
-    batch mean, invstd, unbiased variance ``[C]`` float32)."""
+    """``x [N, C, *]``, ``weight``, ``bias [C]`` float32 → (y in x's shape and dtype, channels last
+    where x is, else contiguous; batch mean, invstd, unbiased variance ``[C]`` float32)."""
     _check(x, weight, bias)
-    y, mean, invstd, var = _triton().batch_norm_relu_forward(_rows(x), weight.contiguous(), bias.contiguous(), eps)
-    return y.view(x.shape), mean, invstd, var
+    y, mean, invstd, var = _triton().batch_norm_relu_forward(_rows(x), weight.contiguous(), bias.contiguous(), eps,
+                                                             channels_last=_channels_last(x))
+    return _unrows(y, x), mean, invstd, var
 
 
 @_forward_op.register_fake
 def _(x, weight, bias, eps):
     _check(x, weight, bias)
     stat = x.new_empty((x.shape[1],), dtype=torch.float32)
-    return x.new_empty(x.shape), stat, stat.clone(), stat.clone()
+    return _empty_like_layout(x), stat, stat.clone(), stat.clone()
 
 
 @torch.library.custom_op("costformer::batch_norm_relu_backward", mutates_args=())
 def _backward_op(dy: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, mean: torch.Tensor,
                  invstd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``dy``, ``x [N, C, *]``, ``weight``, ``bias``, ``mean``, ``invstd [C]`` float32 → (dx in x's
-    shape and dtype, dweight, dbias ``[C]`` float32)."""
-    dx, dw, db = _triton().batch_norm_relu_backward(_rows(dy.to(x.dtype)), _rows(x), weight.contiguous(),
-                                                    bias.contiguous(), mean, invstd)
-    return dx.view(x.shape), dw, db
+    shape, dtype and layout (channels last or contiguous, as the forward's y), dweight, dbias
+    ``[C]`` float32)."""
+    dx, dw, db = _triton().batch_norm_relu_backward(_rows(_layout_like(x, dy.to(x.dtype))), _rows(x),
+                                                    weight.contiguous(), bias.contiguous(), mean, invstd,
+                                                    channels_last=_channels_last(x))
+    return _unrows(dx, x), dw, db
 
 
 @_backward_op.register_fake
 def _(dy, x, weight, bias, mean, invstd):
-    return x.new_empty(x.shape), weight.new_empty(weight.shape), bias.new_empty(bias.shape)
+    return _empty_like_layout(x), weight.new_empty(weight.shape), bias.new_empty(bias.shape)
 
 
 def _setup_context(ctx, inputs, output):
