@@ -24,7 +24,8 @@ with the floor (the bytes each must move once: a normalisation's forward reads x
 backward reads x and dy and writes dx; a conv's output has Cout/Cin of x's bytes; over the card's
 measured copy bandwidth), each result's error against the first implementation's (y and dx,
 relative L2) and the card. The totals weigh each shape by its calls in one step. Writes JSON with
-the command.
+the command. ``--channels-last`` keeps the 2D / 3D maps and their gradients channels last (what
+channels-last convolutions would hand the BatchNorm; the fused op reads them in place).
 
     python benchmarks/bench_norms.py --op batch_norm --out benchmarks/results/batch_norm_<card>.json
     python benchmarks/bench_norms.py --op layer_norm --out benchmarks/results/layer_norm_<card>.json
@@ -236,6 +237,8 @@ def main() -> int:
     ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
     ap.add_argument("--compile", type=int, default=3, help="time torch.compile on the N largest shapes (0: none)")
     ap.add_argument("--no-bf16", action="store_true", help="float32 only")
+    ap.add_argument("--channels-last", action="store_true",
+                    help="2D / 3D maps and their gradients in channels-last memory (as channels-last convolutions give them)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     args.model = args.model or DEFAULT_MODEL[args.op]
@@ -280,6 +283,9 @@ def main() -> int:
         conv = row.get("conv", {})
         out_shape = [shape[0], conv["cout"]] + shape[2:] if conv else shape
         dy32 = torch.randn(out_shape, generator=g).to(dev)
+        if args.channels_last and x32.dim() in (4, 5):
+            fmt = torch.channels_last if x32.dim() == 4 else torch.channels_last_3d
+            x32, dy32 = x32.contiguous(memory_format=fmt), dy32.contiguous(memory_format=fmt)
         params, impls = make_case(torch, shape, g, dev, cuda and i < args.compile, **conv)
         first = next(iter(impls))
         row["ms"], row["err"] = {}, {}

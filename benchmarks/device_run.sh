@@ -46,7 +46,7 @@
 #                                           # failed, if one did), then both graphed bf16 steps' profiles
 #   bash benchmarks/device_run.sh norms     # the training step's per-layer ops: their GPU tests, then bench_norms of the
 #                                           # BatchNorm + ReLU, the LayerNorm and the pointwise nets' 1x1x1 convs against
-#                                           # cuDNN / ATen and torch.compile
+#                                           # cuDNN / ATen and torch.compile, and the BatchNorm on channels-last maps
 #   bash benchmarks/device_run.sh train-cascades [MODELS]  # bench_e2e's training rows of the cascade models
 #                                           # (default casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet),
 #                                           # each at its backbone's own batch and views at 640x512 (fused, fused+graph,
@@ -207,6 +207,8 @@ case "$part" in
       step 110 python benchmarks/bench_norms.py --op $op --compile 1 --out "$OUT/${op}_$card.json" 2>&1 \
         | tee "$OUT/$op.log" | grep -v -i warn | tail -14
     done
+    step 110 python benchmarks/bench_norms.py --op batch_norm --channels-last --compile 1 \
+      --out "$OUT/batch_norm_channels_last_$card.json" 2>&1 | tee "$OUT/batch_norm_channels_last.log" | grep -v -i warn | tail -14
     ;;
   train-cascades)
     models=${2:-casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet}
