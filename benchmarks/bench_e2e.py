@@ -541,13 +541,15 @@ def main() -> int:
             save()
         return keep
 
+    keep = keeper("inference")
     for name in filter(None, args.models.split(",")):
-        keeper("inference")(bench_inference(name, args, log, keeper("inference")))
+        keep(bench_inference(name, args, log, keep))
     own = "each backbone's own"
     log(f"training step {args.train_width}x{args.train_height}, batch {args.train_batch or own}, "
         f"views {args.train_views or own}")
+    keep = keeper("train_step")
     for name in filter(None, args.train_models.split(",")):
-        keeper("train_step")(bench_train_step(name, args, log, keeper("train_step")))
+        keep(bench_train_step(name, args, log, keep))
     save()
     log("\nsummary:")
     for k, v in doc["summary"].items():

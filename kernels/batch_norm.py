@@ -21,8 +21,8 @@ backward  ``grad_partial``   each program's Σg and Σg·x̂ with g = dy · [x̂
           ``grad_final``     per channel: dbias = Σg, dweight = Σg·x̂ (float32)
           ``backward_apply`` dx = weight · invstd · (g − dbias / M − x̂ · dweight / M), M = N·S
 
-Channels last, a program takes ``BR`` whole rows of ``[M, C]`` (all channels of BR voxels, about
-BLOCK elements), so that its loads and stores are contiguous; its partials are per channel, and
+Channels last, a program takes ``BR`` whole rows of ``[M, C]`` (all channels of BR voxels, BR a
+power of two, at most BLOCK elements), so that its loads and stores are contiguous; its partials are per channel, and
 the final kernels are the same (one row of M voxels in P blocks of BR).
 
 No atomics: the sums are the same, bit for bit, on every run. Nothing is read on the host, so the
@@ -118,7 +118,8 @@ def forward_apply_kernel(x_ptr, y_ptr, mean_ptr, invstd_ptr, w_ptr, b_ptr, S, C,
 
 @triton.jit
 def _masked_grad(x_ptr, dy_ptr, start, offs, valid, mean, invstd, w, b):
-    """(x̂, g) of one block: g = dy where the ReLU passed (x̂·w + b > 0), else 0; 0 off the row."""
+    """(x̂, g) of one block (a row's, or channels last a [BR, CP] tile's with ``start`` 0): g = dy
+    where the ReLU passed (x̂·w + b > 0), else 0; 0 off the tensor."""
     x = tl.load(x_ptr + start + offs, mask=valid, other=0.0).to(tl.float32)
     dy = tl.load(dy_ptr + start + offs, mask=valid, other=0.0).to(tl.float32)
     xhat = (x - mean) * invstd
@@ -207,22 +208,12 @@ def forward_apply_cl_kernel(x_ptr, y_ptr, mean_ptr, invstd_ptr, w_ptr, b_ptr, M,
 
 
 @triton.jit
-def _cl_masked_grad(x_ptr, dy_ptr, offs, valid, mean, invstd, w, b):
-    """(x̂, g) of a block of rows (see :func:`_masked_grad`)."""
-    x = tl.load(x_ptr + offs, mask=valid, other=0.0).to(tl.float32)
-    dy = tl.load(dy_ptr + offs, mask=valid, other=0.0).to(tl.float32)
-    xhat = (x - mean) * invstd
-    return xhat, tl.where(valid & (xhat * w + b > 0.0), dy, 0.0)
-
-
-@triton.jit
 def grad_partial_cl_kernel(x_ptr, dy_ptr, mean_ptr, invstd_ptr, w_ptr, b_ptr, sg_ptr, sgx_ptr, M, C, P,
                            BR: tl.constexpr, CP: tl.constexpr):
     """Program p: each channel's partial Σg and Σg·x̂ over rows ``p·BR …``."""
     p, offs, ch, valid, ch_ok, count = _cl_block(M, C, BR, CP)
-    xhat, g = _cl_masked_grad(x_ptr, dy_ptr, offs, valid, _cl_params(mean_ptr, ch, ch_ok),
-                              _cl_params(invstd_ptr, ch, ch_ok), _cl_params(w_ptr, ch, ch_ok),
-                              _cl_params(b_ptr, ch, ch_ok))
+    xhat, g = _masked_grad(x_ptr, dy_ptr, 0, offs, valid, _cl_params(mean_ptr, ch, ch_ok),
+                           _cl_params(invstd_ptr, ch, ch_ok), _cl_params(w_ptr, ch, ch_ok), _cl_params(b_ptr, ch, ch_ok))
     tl.store(sg_ptr + ch * P + p, tl.sum(g, axis=0), mask=ch_ok)
     tl.store(sgx_ptr + ch * P + p, tl.sum(g * xhat, axis=0), mask=ch_ok)
 
@@ -234,8 +225,8 @@ def backward_apply_cl_kernel(x_ptr, dy_ptr, dx_ptr, mean_ptr, invstd_ptr, w_ptr,
     p, offs, ch, valid, ch_ok, count = _cl_block(M, C, BR, CP)
     invstd = _cl_params(invstd_ptr, ch, ch_ok)
     w = _cl_params(w_ptr, ch, ch_ok)
-    xhat, g = _cl_masked_grad(x_ptr, dy_ptr, offs, valid, _cl_params(mean_ptr, ch, ch_ok), invstd, w,
-                              _cl_params(b_ptr, ch, ch_ok))
+    xhat, g = _masked_grad(x_ptr, dy_ptr, 0, offs, valid, _cl_params(mean_ptr, ch, ch_ok), invstd, w,
+                           _cl_params(b_ptr, ch, ch_ok))
     dx = (w * invstd) * (g - _cl_params(db_ptr, ch, ch_ok) * inv_m - xhat * (_cl_params(dw_ptr, ch, ch_ok) * inv_m))
     tl.store(dx_ptr + offs, dx.to(dx_ptr.dtype.element_ty), mask=valid)
 
