@@ -293,8 +293,8 @@ def bench_inference(name, args, log, keep=lambda row: None) -> dict:
     if args.bf16:
         variants += [("eager/bf16", model, "reference", True), ("fused+fold/bf16", folded, "auto", True)]
     if args.variants:
-        keep = set(args.variants.split(","))
-        variants = [v for v in variants if v[0] in keep]
+        chosen = set(args.variants.split(","))
+        variants = [v for v in variants if v[0] in chosen]
     for label, m, backend, bf16 in variants:
         rec = {}
         try:

@@ -55,6 +55,18 @@ def test_bench_e2e_cpu_smoke_and_tables(tmp_path):
     assert "fused+fold/no-blocks" in t.stdout
 
 
+def test_bench_e2e_runs_the_chosen_variants_only(tmp_path):
+    out = tmp_path / "e2e.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_e2e.py"), "--device", "cpu", "--official", "",
+           "--models", "patchmatchnet", "--variants", "eager,fused+fold", "--train-models", "", "--height", "32",
+           "--width", "40", "--views", "3", "--reps", "1", "--warmup", "0", "--no-graphs", "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads(out.read_text())
+    assert [row["model"] for row in doc["inference"]] == ["patchmatchnet"]
+    assert sorted(doc["inference"][0]["variants"]) == ["eager", "fused+fold"]
+
+
 @pytest.mark.parametrize("mode", ["forward", "training step"])
 def test_profile_model_cpu_smoke(tmp_path, mode):
     out = tmp_path / "prof.txt"

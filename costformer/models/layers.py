@@ -1,8 +1,9 @@
 """Small building blocks shared by the backbones: conv + batch-norm + ReLU in 2D and 3D (the last two
 one op, :func:`costformer.ops.batch_norm_relu`; a 1x1x1 3D conv through
-:func:`costformer.ops.pointwise_conv.conv3d`)."""
+:func:`costformer.ops.pointwise_conv.conv3d`), and 2D nets whose weights are channels-last on a GPU."""
 from __future__ import annotations
 
+import torch
 import torch.nn as nn
 
 from ..ops import batch_norm_relu
@@ -32,3 +33,26 @@ class ConvBnReLU3D(nn.Module):
 
     def forward(self, x):
         return batch_norm_relu(conv3d(self.conv, x), self.bn)
+
+
+class ChannelsLastOnCuda(nn.Module):
+    """A 2D net whose 4D weights are channels-last (NHWC) on a GPU and contiguous elsewhere.
+
+    The layout follows the device on every ``.to()`` / ``.cuda()`` (``_apply``), before an
+    optimiser, DDP or a checkpoint sees the parameters (the same ``Parameter`` objects; a state
+    dict loads into either layout). With NHWC weights cuDNN runs the convolutions on NHWC maps:
+    an NCHW input is read as NHWC inside each conv (no copy kept for backward) and every map after
+    it stays NHWC, where cuDNN otherwise wrapped each conv of these few-channel maps in NCHW↔NHWC
+    copies both ways (about 8 ms of a 69 ms PatchmatchNet training step, H100;
+    ``docs/performance.md``). The fused BatchNorm + ReLU reads NHWC maps in place. On the CPU the
+    weights stay contiguous: the official network's bits. A subclass hands its outputs on
+    contiguous (NCHW), as the ops after it read them."""
+
+    def _apply(self, fn, recurse=True):
+        super()._apply(fn, recurse)
+        cuda = any(p.is_cuda for p in self.parameters())
+        layout = torch.channels_last if cuda else torch.contiguous_format
+        for p in self.parameters():
+            if p.dim() == 4 and not p.is_contiguous(memory_format=layout):
+                p.data = p.data.contiguous(memory_format=layout)
+        return self

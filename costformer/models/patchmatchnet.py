@@ -51,7 +51,7 @@ from ..backend import resolve
 from ..ops import adaptive_aggregation, batch_norm_relu, group_correlation, neighbour_correlation, pointwise_net_params, view_weighted_correlation
 from ..ops.correlation import VIEW_WEIGHT_EPS
 from ..ops.pointwise_conv import conv3d
-from .layers import ConvBnReLU, ConvBnReLU3D
+from .layers import ChannelsLastOnCuda, ConvBnReLU, ConvBnReLU3D
 from .loss import patchmatchnet_loss
 
 STAGES = (3, 2, 1)  # coarse to fine; stage s runs at 1 / 2**s of the image
@@ -68,8 +68,9 @@ def _per_stage(values: Sequence, name: str) -> dict[int, object]:
     return {1: values[0], 2: values[1], 3: values[2]}
 
 
-class FeatureNet(nn.Module):
-    """Feature pyramid: ``[B, 3, H, W]`` → ``{3: [B,64,H/8,W/8], 2: [B,32,H/4,W/4], 1: [B,16,H/2,W/2]}``."""
+class FeatureNet(ChannelsLastOnCuda):
+    """Feature pyramid: ``[B, 3, H, W]`` → ``{3: [B,64,H/8,W/8], 2: [B,32,H/4,W/4], 1: [B,16,H/2,W/2]}``
+    (contiguous; NHWC inside on a GPU, :class:`ChannelsLastOnCuda`)."""
 
     def __init__(self):
         super().__init__()
@@ -106,7 +107,7 @@ class FeatureNet(nn.Module):
             for r0 in range(0, top.shape[-2], rows):
                 top[..., r0 : r0 + rows, :] += self.inner2(half[..., r0 : r0 + rows, :])
         out[1] = self.output3(top)
-        return out
+        return {s: f.contiguous() for s, f in out.items()}
 
 
 class PointwiseNet3D(nn.Module):
@@ -146,11 +147,12 @@ class Evaluation(nn.Module):
         self.similarity_net = PointwiseNet3D(groups, last="similarity")
 
 
-class Refinement(nn.Module):
+class Refinement(ChannelsLastOnCuda):
     """Depth residual at full resolution from the image and the half-resolution depth.
 
-    ``image`` ``[B, 3, H, W]``, ``depth`` ``[B, 1, H/2, W/2]`` → ``[B, 1, H, W]``; depth is
-    normalised to [0, 1] by the depth range before the net and mapped back after it.
+    ``image`` ``[B, 3, H, W]``, ``depth`` ``[B, 1, H/2, W/2]`` → ``[B, 1, H, W]`` (contiguous;
+    NHWC inside on a GPU, :class:`ChannelsLastOnCuda`); depth is normalised to [0, 1] by the depth
+    range before the net and mapped back after it.
     """
 
     def __init__(self):
@@ -169,7 +171,7 @@ class Refinement(nn.Module):
         normed = (depth - lo) / span
         up = batch_norm_relu(self.deconv(self.conv2(self.conv1(normed))), self.bn)
         res = self.res(self.conv3(torch.cat((up, self.conv0(image)), 1)))
-        return (F.interpolate(normed, scale_factor=2.0, mode="nearest") + res) * span + lo
+        return ((F.interpolate(normed, scale_factor=2.0, mode="nearest") + res) * span + lo).contiguous()
 
 
 def neighbour_offsets(kind: str, count: int, spacing: int) -> list[tuple[int, int]]:

@@ -1,0 +1,118 @@
+"""The 2D nets' layout (:class:`costformer.models.layers.ChannelsLastOnCuda`): NHWC weights on a GPU,
+contiguous on the CPU, the same results either way, and contiguous outputs for the ops after them."""
+import copy
+
+import pytest
+import torch
+
+from costformer.models import build_model
+from costformer.models.layers import ChannelsLastOnCuda
+from costformer.models.patchmatchnet import FeatureNet, Refinement
+from costformer.testing import toy_batch
+
+CL = torch.channels_last
+
+
+def nets(model):
+    return [m for m in model.modules() if isinstance(m, ChannelsLastOnCuda)]
+
+
+def as_channels_last(model):
+    """The weights of the model's 2D nets in NHWC by hand (what a GPU gets from ``.cuda()``)."""
+    for net in nets(model):
+        for p in net.parameters():
+            if p.dim() == 4:
+                p.data = p.data.contiguous(memory_format=CL)
+    return model
+
+
+def rel(a, b):
+    return ((a - b).norm() / b.norm()).item()
+
+
+def weights_4d(model):
+    return [p for net in nets(model) for p in net.parameters() if p.dim() == 4]
+
+
+def test_patchmatchnet_layout_nets_are_the_feature_pyramid_and_refinement():
+    model = build_model("costformer-patchmatchnet")
+    kinds = sorted(type(n).__name__ for n in nets(model))
+    assert kinds == ["FeatureNet", "Refinement"]
+    assert all(p.is_contiguous() for p in weights_4d(model))
+
+
+def test_cpu_conversions_bring_nhwc_weights_back_to_contiguous_and_keep_the_parameters():
+    model = as_channels_last(build_model("patchmatchnet"))
+    params = [id(p) for p in model.parameters()]
+    assert all(p.is_contiguous(memory_format=CL) and not p.is_contiguous() for p in weights_4d(model)
+               if p.shape[1] > 1 and p.shape[2] * p.shape[3] > 1)
+    model.to("cpu")
+    assert all(p.is_contiguous() for p in weights_4d(model))
+    assert [id(p) for p in model.parameters()] == params  # an optimiser built before still holds them
+    state = as_channels_last(copy.deepcopy(model)).state_dict()  # NHWC tensors load into NCHW weights
+    fresh = build_model("patchmatchnet")
+    fresh.load_state_dict(state)
+    for (name, a), b in zip(fresh.state_dict().items(), model.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
+@pytest.mark.parametrize("train", [False, True], ids=["inference", "training"])
+def test_nhwc_weights_give_the_same_maps_gradients_and_contiguous_outputs(train):
+    torch.manual_seed(3)
+    feat = FeatureNet().train(train)
+    ref = copy.deepcopy(feat)
+    as_channels_last(feat)
+    x = torch.randn(2, 3, 64, 80)
+    xs = [x.clone().requires_grad_(train) for _ in range(2)]
+    with torch.set_grad_enabled(train):
+        out, expected = feat(xs[0]), ref(xs[1])
+    for s in expected:
+        assert out[s].is_contiguous()
+        assert rel(out[s], expected[s]) <= 2e-5, s
+    if train:
+        sum(o.square().sum() for o in out.values()).backward()
+        sum(o.square().sum() for o in expected.values()).backward()
+        assert rel(xs[0].grad, xs[1].grad) <= 1e-4
+        for (name, p), q in zip(feat.named_parameters(), ref.parameters()):
+            assert rel(p.grad, q.grad) <= 1e-4, name
+
+    refine = Refinement().train(train)
+    ref = copy.deepcopy(refine)
+    as_channels_last(refine)
+    image, depth = torch.randn(2, 3, 64, 80), 2 + torch.rand(2, 1, 32, 40)
+    dmin, dmax = torch.full((2,), 1.5), torch.full((2,), 6.0)
+    with torch.set_grad_enabled(train):
+        out, expected = refine(image, depth, dmin, dmax), ref(image, depth, dmin, dmax)
+    assert out.shape == (2, 1, 64, 80) and out.is_contiguous()
+    assert rel(out, expected) <= 2e-5
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_gpu_weights_are_nhwc_and_a_training_step_matches_nchw(monkeypatch):
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)  # both layouts' convs in full fp32
+    torch.manual_seed(4)
+    model = build_model("patchmatchnet").train()
+    ref = copy.deepcopy(model)
+    model.cuda()
+    assert all(p.is_contiguous(memory_format=CL) for p in weights_4d(model))
+    ref.cuda()
+    for net in nets(ref):  # the NCHW twin: the weights contiguous again on the GPU
+        for p in net.parameters():
+            p.data = p.data.contiguous()
+    images, k, e, dmin, dmax = toy_batch(2, 3, 128, 160, device="cuda", seed=4)
+
+    def step(net):
+        net.zero_grad(set_to_none=True)
+        torch.manual_seed(5)
+        out = net(images, k, e, dmin, dmax)
+        assert out["depth"].is_contiguous() and torch.isfinite(out["depth"]).all()
+        loss = sum(d.mean() for ds in out["stage_depths"].values() for d in ds) + out["depth"].mean()
+        loss.backward()
+        return loss.item(), [p.grad.clone() for p in net.feature.parameters()]
+
+    (loss, grads), (loss_ref, grads_ref), (_, grads_again) = step(model), step(ref), step(ref)
+    assert abs(loss - loss_ref) <= 1e-4 * abs(loss_ref)
+    # the correlation backward scatters with atomics: the NCHW net's own gradients vary run to run
+    for (name, _), g, r, r2 in zip(model.feature.named_parameters(), grads, grads_ref, grads_again):
+        assert torch.isfinite(g).all() and rel(g, r) <= max(10 * rel(r2, r), 1e-3), name
