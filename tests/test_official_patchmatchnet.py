@@ -5,6 +5,8 @@ start too; the real motorcycle pair through infer → evaluate gives the officia
 Needs ``../shared/peers/patchmatchnet/`` (the published checkpoint and TorchScript module); skipped
 with the reason where that folder is absent, as in a user's clone.
 """
+import contextlib
+import copy
 import os
 import subprocess
 import sys
@@ -183,7 +185,10 @@ def test_fused_build_on_the_gpu_matches_the_official_module_on_the_gpu(tmp_path,
     """Our build with the official weights against the TorchScript module on the same GPU, the same
     seed, both in IEEE fp32 (:func:`costformer.testing.ieee_fp32`: no TF32 convolutions).
 
-    * Our network op by op (the reference ops, batch norm as it is): the module's depth to 1e-6.
+    * Our network op by op (the reference ops, batch norm as it is) with its 2D nets' weights NCHW,
+      as the module's: the module's depth to 1e-6 (the same ops). On a GPU those nets keep their
+      weights NHWC (:class:`costformer.models.layers.ChannelsLastOnCuda`), where cuDNN rounds
+      otherwise: op by op in NHWC is held to the module's own spread, as the fused build is.
     * The fused build (Triton / CUDA warp + correlation, the fused pointwise nets, batch norm
       folded; also replayed from a CUDA graph): within the module's own spread. PatchMatch's
       discrete steps (the sort of the hypotheses, their selection) amplify rounding, so the
@@ -215,15 +220,20 @@ def test_fused_build_on_the_gpu_matches_the_official_module_on_the_gpu(tmp_path,
             spread, official_share = rel_and_share(_official_output(module, *inputs, seed=2)[0], depth)
             torch.backends.cudnn.benchmark = False
             model = load_model(PARAMS, map_location="cuda")
+            official_layout = copy.deepcopy(model)  # the 2D nets' weights NCHW, as the module's
+            for net in (official_layout.feature, official_layout.upsample_net):
+                for p in net.parameters():
+                    p.data = p.data.contiguous()
             torch.manual_seed(2)
             with torch.no_grad(), use_backend("reference"):
-                op_by_op = model(*inputs)["depth"]
+                op_by_op = official_layout(*inputs)["depth"]
             folded = fold_batchnorm(model)
             graphed = GraphedInference(folded)
             runs = {}
-            for label, run in (("fused+fold", folded), ("graph: eager first call", graphed), ("graph: replay", graphed)):
+            for label, run in (("op by op, NHWC", model), ("fused+fold", folded), ("graph: eager first call", graphed),
+                               ("graph: replay", graphed)):
                 torch.manual_seed(2)
-                with torch.no_grad():
+                with torch.no_grad(), (use_backend("reference") if label.startswith("op by op") else contextlib.nullcontext()):
                     runs[label] = run(*inputs)["depth"]
     finally:
         torch.backends.cudnn.benchmark = benchmark

@@ -58,6 +58,9 @@ STAGES = (3, 2, 1)  # coarse to fine; stage s runs at 1 / 2**s of the image
 RANDOM_SAMPLES = 48  # stratified random hypotheses of the very first iteration (the official constant)
 SIZE_MULTIPLE = 8  # the network runs on sides that are multiples of this (images are resized to them)
 LATERAL_BANDS = 4  # the feature pyramid's last lateral convolution runs in this many bands of rows at inference
+BANDED_FROM = 1 << 20  # ... where its output map has at least this many values. On the CPU PyTorch runs a 1x1 conv
+# of more than 20480 input values through oneDNN (with more than one thread) and a smaller one natively, and the two
+# round differently: bands of a small map would leave the official network's bits; 2^20 keeps every band above it.
 
 
 def _per_stage(values: Sequence, name: str) -> dict[int, object]:
@@ -100,7 +103,7 @@ class FeatureNet(ChannelsLastOnCuda):
         top += self.inner1(quarter)  # in place: the same sum, one 64-channel map less alive
         out[2] = self.output2(top)
         top = F.interpolate(top, scale_factor=2.0, mode="bilinear", align_corners=False)
-        if torch.is_grad_enabled():
+        if torch.is_grad_enabled() or top.numel() < BANDED_FROM:
             top += self.inner2(half)
         else:  # the 1x1 lateral in bands of rows (the same sums): a quarter of a 64-channel map
             rows = -(-top.shape[-2] // LATERAL_BANDS)  # at 1/2 scale alive besides top, not a whole one
