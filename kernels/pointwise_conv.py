@@ -34,7 +34,7 @@ def block_for(cout: int) -> int:
     BLOCK]`` tile of at most 16384 values. Measured on an H100 at the training step's shapes (4 to
     16 channels, 0.3-0.7 M voxels), the tiles of 4096 values this replaced (2 voxels a thread at 16
     output channels, 4 at 8) made the backward 3.9-5.4x as slow in bf16 and 1.1-1.6x in fp32, the
-    forward 1.0-1.3x (``docs/performance.md``)."""
+    forward up to 1.3x (one shape 6 % faster; ``docs/performance.md``)."""
     return max(256, min(1024, 16384 // triton.next_power_of_2(cout)))
 
 

@@ -220,6 +220,7 @@ def test_fused_build_on_the_gpu_matches_the_official_module_on_the_gpu(tmp_path,
             spread, official_share = rel_and_share(_official_output(module, *inputs, seed=2)[0], depth)
             torch.backends.cudnn.benchmark = False
             model = load_model(PARAMS, map_location="cuda")
+            assert model.feature.conv0.conv.weight.is_contiguous(memory_format=torch.channels_last)
             official_layout = copy.deepcopy(model)  # the 2D nets' weights NCHW, as the module's
             for net in (official_layout.feature, official_layout.upsample_net):
                 for p in net.parameters():
