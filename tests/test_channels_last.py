@@ -1,5 +1,6 @@
 """The 2D nets' layout (:class:`costformer.models.layers.ChannelsLastOnCuda`): NHWC weights on a GPU,
-contiguous on the CPU, the same results either way, and contiguous outputs for the ops after them."""
+contiguous on the CPU, the same results either way, and contiguous features and depth for the ops
+after them."""
 import copy
 
 import pytest
@@ -57,7 +58,7 @@ def test_cpu_conversions_bring_nhwc_weights_back_to_contiguous_and_keep_the_para
 
 
 @pytest.mark.parametrize("train", [False, True], ids=["inference", "training"])
-def test_nhwc_weights_give_the_same_maps_gradients_and_contiguous_outputs(train):
+def test_nhwc_weights_give_the_same_maps_gradients_and_contiguous_stacks(train):
     """In float64: in fp32 the layouts' rounding flips a few ReLUs of the small batch, whose batch
     statistics then move the input gradient by up to 1 % (with one CPU thread)."""
     torch.manual_seed(3)
@@ -69,7 +70,6 @@ def test_nhwc_weights_give_the_same_maps_gradients_and_contiguous_outputs(train)
     with torch.set_grad_enabled(train):
         out, expected = feat(xs[0]), ref(xs[1])
     for s in expected:
-        assert out[s].is_contiguous()
         assert rel(out[s], expected[s]) <= 1e-12, s
     if train:
         grads = {s: torch.randn_like(f) for s, f in expected.items()}
@@ -78,6 +78,13 @@ def test_nhwc_weights_give_the_same_maps_gradients_and_contiguous_outputs(train)
         assert rel(xs[0].grad, xs[1].grad) <= 1e-10
         for (name, p), q in zip(feat.named_parameters(), ref.parameters()):
             assert rel(p.grad, q.grad) <= 1e-10, name
+
+    model = as_channels_last(build_model("patchmatchnet").double().train(train))
+    views = torch.randn(2, 3, 3, 64, 80, dtype=torch.float64)
+    with torch.set_grad_enabled(train):
+        stacks = model.view_features(views)
+    for s, f in stacks.items():  # the stacks the stages read: contiguous, NHWC maps or not
+        assert f.is_contiguous() and f.shape[:2] == (2, 3), s
 
     refine = Refinement().double().train(train)
     ref = copy.deepcopy(refine)
@@ -113,7 +120,7 @@ def test_gpu_nets_in_nhwc_give_the_nchw_maps_and_gradients(monkeypatch):
     out, expected = feat(xs[0]), twin(xs[1])
     grads = {s: torch.randn_like(f) for s, f in expected.items()}
     for s in expected:
-        assert out[s].is_contiguous() and rel(out[s], expected[s]) <= 1e-5, s
+        assert rel(out[s], expected[s]) <= 1e-5, s
     torch.autograd.backward([out[s] for s in grads], [grads[s] for s in grads])
     torch.autograd.backward([expected[s] for s in grads], [grads[s] for s in grads])
     assert rel(xs[0].grad, xs[1].grad) <= 1e-5

@@ -45,8 +45,9 @@ class ChannelsLastOnCuda(nn.Module):
     it stays NHWC, where cuDNN otherwise wrapped each conv of these few-channel maps in NCHW↔NHWC
     copies both ways (about 8 ms of a 69 ms PatchmatchNet training step, H100;
     ``docs/performance.md``). The fused BatchNorm + ReLU reads NHWC maps in place. On the CPU the
-    weights stay contiguous: the official network's bits. A subclass hands its outputs on
-    contiguous (NCHW), as the ops after it read them."""
+    weights stay contiguous: the official network's bits. The ops after these nets read
+    contiguous maps: whoever takes an NHWC output makes it contiguous once (PatchmatchNet's
+    ``view_features`` as it stacks the views)."""
 
     def _apply(self, fn, recurse=True):
         super()._apply(fn, recurse)

@@ -73,7 +73,8 @@ def _per_stage(values: Sequence, name: str) -> dict[int, object]:
 
 class FeatureNet(ChannelsLastOnCuda):
     """Feature pyramid: ``[B, 3, H, W]`` → ``{3: [B,64,H/8,W/8], 2: [B,32,H/4,W/4], 1: [B,16,H/2,W/2]}``
-    (contiguous; NHWC inside on a GPU, :class:`ChannelsLastOnCuda`)."""
+    (NHWC on a GPU, :class:`ChannelsLastOnCuda`; :meth:`PatchmatchNet.view_features` stacks them
+    contiguous)."""
 
     def __init__(self):
         super().__init__()
@@ -110,7 +111,7 @@ class FeatureNet(ChannelsLastOnCuda):
             for r0 in range(0, top.shape[-2], rows):
                 top[..., r0 : r0 + rows, :] += self.inner2(half[..., r0 : r0 + rows, :])
         out[1] = self.output3(top)
-        return {s: f.contiguous() for s, f in out.items()}
+        return out
 
 
 class PointwiseNet3D(nn.Module):
@@ -593,13 +594,14 @@ class PatchmatchNet(nn.Module):
         return patchmatchnet_loss(outputs, depth_gt, mask)
 
     def view_features(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
-        """``{s: [B, N, C_s, H_s, W_s]}``: the feature pyramid of each view, one view a call as the
-        official network runs it (its batch statistics in training too). Without autograd each
-        view's maps are copied into the stacks as they come (one view's maps alive besides them)."""
+        """``{s: [B, N, C_s, H_s, W_s]}`` contiguous: the feature pyramid of each view, one view a
+        call as the official network runs it (its batch statistics in training too). Without
+        autograd each view's maps are copied into the stacks as they come (one view's maps alive
+        besides them; the copy also takes them out of NHWC)."""
         n = images.shape[1]
         if torch.is_grad_enabled():
             per_view = [self.feature(images[:, i]) for i in range(n)]
-            return {s: torch.stack([f[s] for f in per_view], 1) for s in STAGES}
+            return {s: torch.stack([f[s].contiguous() for f in per_view], 1) for s in STAGES}
         feats = {}
         for i in range(n):
             view = self.feature(images[:, i])
