@@ -28,3 +28,16 @@ def test_bench_norms_cpu_smoke(tmp_path, op, impls, calls):
         assert {k.split("/")[0] for k in row["ms"]} == impls
         err = row["err"]["fused/float32"]
         assert err["y"] <= 1e-5 and err["dx"] <= 1e-4, (row["shape"], err)
+
+
+def test_sweep_pointwise_conv_cpu_smoke(tmp_path):
+    """The launch sweep of the 1x1x1 conv kernels runs and checks each launch against the reference."""
+    out = tmp_path / "sweep.json"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sweep_pointwise_conv.py"), "--device", "cpu",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    doc = json.loads(out.read_text())
+    assert doc["card"] == "cpu" and {row["dtype"] for row in doc["rows"]} == {"float32", "bfloat16"}
+    for row in doc["rows"]:
+        bound = 1e-5 if row["dtype"] == "float32" else 1e-2
+        assert max(row["err_y"], row["err_dx"], row["err_dw"]) <= bound, row
