@@ -153,6 +153,71 @@ __device__ __forceinline__ void scatter_cl(float* __restrict__ base, const Corne
   }
 }
 
+// A thread's pending bilinear scatter into one source view's gradient: the four corners of one
+// source cell (i00 and the corner masks) and what the hypotheses that fell into that cell add to
+// each of their kMaxK channels. PatchmatchNet's hypotheses are sorted by depth, so a pixel's
+// consecutive hypotheses often project into the same cell (65-92 % of them at the correlations of a
+// 640x512 forward of the published weights on the benchmarks' training batch): they are summed in
+// registers and leave in one set of atomics when the cell changes, not one set each. Two cells share
+// i00 only across a row's end ((y, Ws - 1) and (y + 1, -1)), and their in-image corners differ, so
+// the masks are compared too.
+template <int kMaxK>
+struct PendingScatter {
+  int i00 = 0, i10 = 0, mask = -1;  // mask -1: nothing pending
+  float a[4][kMaxK];
+};
+
+__device__ __forceinline__ int corner_mask(const Corners& c) {
+  return (int)c.m[0] | (int)c.m[1] << 1 | (int)c.m[2] << 2 | (int)c.m[3] << 3;
+}
+
+// The pending sums' atomics: channel planes plane apart (NCHW), or channels-last with row pitch C
+// and four channels a vector atomic (CL; n, the base's channel and C multiples of 4).
+template <bool CL, int kMaxK>
+__device__ __forceinline__ void flush_scatter(PendingScatter<kMaxK>& q, float* __restrict__ base, int Ws, int C,
+                                              int plane, int n) {
+  if (q.mask < 0) return;
+  if (CL) {
+    float* const q00 = base + (long long)q.i00 * C;
+    float* const q10 = q00 + Ws * C;
+    float* const qs[4] = {q00, q00 + C, q10, q10 + C};
+#pragma unroll
+    for (int m = 0; m < 4; ++m) {
+      if (!(q.mask >> m & 1)) continue;
+#pragma unroll
+      for (int k = 0; k < kMaxK; k += 4)
+        if (k < n) add4(qs[m] + k, q.a[m][k], q.a[m][k + 1], q.a[m][k + 2], q.a[m][k + 3]);
+    }
+  } else {
+    const int offs[4] = {q.i00, q.i00 + 1, q.i10, q.i10 + 1};
+#pragma unroll
+    for (int m = 0; m < 4; ++m) {
+      if (!(q.mask >> m & 1)) continue;
+#pragma unroll
+      for (int k = 0; k < kMaxK; ++k)
+        if (k < n) atomicAdd(base + (offs[m] + k * plane), q.a[m][k]);
+    }
+  }
+  q.mask = -1;
+}
+
+// Adds t[k]·w[m] of the cell of c (which must have a corner inside the image) to q, after
+// flushing what was pending for another cell.
+template <bool CL, int kMaxK>
+__device__ __forceinline__ void merge_scatter(PendingScatter<kMaxK>& q, float* __restrict__ base, const Corners& c,
+                                              int Ws, int C, int plane, const float (&t)[kMaxK], int n) {
+  const int mask = corner_mask(c);
+  if (q.mask >= 0 && (q.i00 != c.i00 || q.mask != mask)) flush_scatter<CL>(q, base, Ws, C, plane, n);
+  const bool add = q.mask >= 0;  // add to the pending sums, or start them
+  q.i00 = c.i00;
+  q.i10 = c.i10;
+  q.mask = mask;
+#pragma unroll
+  for (int m = 0; m < 4; ++m)
+#pragma unroll
+    for (int k = 0; k < kMaxK; ++k) q.a[m][k] = (add ? q.a[m][k] : 0.f) + t[k] * c.w[m];
+}
+
 // out[b,g,d,p] = Σ_v w_v S_v / (Σ_v w_v + ε), or S_0 unweighted (eq. 2).
 template <typename T, bool WEIGHTED, int kMaxK>
 __global__ void __launch_bounds__(kThreads, 1) corr_fwd_kernel(
@@ -323,6 +388,7 @@ __global__ void __launch_bounds__(kThreads, 1) corr_bwd_kernel(
     const T* sp = in_registers(src + sbase);
     float* gp = CL ? gsrc + ((long long)b * V + v) * HWs * C + (long long)g * cpg : gsrc + sbase;
     float gwacc = 0.f;
+    PendingScatter<kMaxK> pending;
     for (int d = d0; d < d1; ++d) {
       const long long oidx = (((long long)b * G + g) * D + d) * HW + p;
       const float go = ld(gout + oidx);
@@ -331,24 +397,21 @@ __global__ void __launch_bounds__(kThreads, 1) corr_bwd_kernel(
       float dot = 0.f;
       if (cr.any) {
         const float gs = go * scale;
+        float tk[kMaxK];
 #pragma unroll
         for (int k = 0; k < kMaxK; ++k) {
+          tk[k] = gs * r[k];
           if (k < cpg) {
             const float s = sample(sp, cr, k * HWs32);
             dot += r[k] * s;
             gr[k] += gs * s;
-            if (!CL) scatter(gp, cr, k * HWs32, gs * r[k]);
           }
         }
-        if (CL) {
-          float tk[kMaxK];
-#pragma unroll
-          for (int k = 0; k < kMaxK; ++k) tk[k] = gs * r[k];
-          scatter_cl(gp, cr, Ws, C, tk, cpg);
-        }
+        merge_scatter<CL>(pending, gp, cr, Ws, C, HWs32, tk, cpg);
       }
       if (WEIGHTED) gwacc += go * dot;
     }
+    flush_scatter<CL>(pending, gp, Ws, C, HWs32, cpg);
     if (WEIGHTED) {
       float* gwp = gw + (((long long)g * B + b) * V + v) * HW + p;
       if (atomic_gw) atomicAdd(gwp, gwacc * (inv_cpg * inv_den));

@@ -178,6 +178,50 @@ def test_backward_modes(host_cuda, op, bwd):
     check_against_reference(op, t, g, "cuda", *TOL[torch.float32], ref_t=ref_t)
 
 
+def consecutive_same_cell_fraction(t) -> float:
+    """Of the (view, pixel, hypothesis > 0) samples with a corner in the image, the fraction whose
+    source cell (top-left corner) is the previous hypothesis' cell: what the backward sums in
+    registers before it scatters (csrc/correlation_kernels.cu, ``PendingScatter``)."""
+    proj = corr._projections(t["src_projs"], t["ref_proj"]).view(*t["src_projs"].shape[:2], 3, 4)
+    depth = t["depth"]
+    h, w = depth.shape[-2:]
+    hs, ws = t["srcs"].shape[-2:]
+    yy, xx = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+    pix = torch.stack([xx, yy, torch.ones_like(xx)])  # [3, h, w]
+    ray = torch.einsum("bvij,jhw->bvihw", proj[..., :3], pix)  # [B, V, 3, h, w]
+    pts = ray[:, :, :, None] * depth[:, None, None] + proj[..., 3][..., None, None, None]  # [B, V, 3, D, h, w]
+    z = pts[:, :, 2]
+    x = torch.floor(pts[:, :, 0] / z.clamp_min(1e-3)).clamp(-2, ws + 1)
+    y = torch.floor(pts[:, :, 1] / z.clamp_min(1e-3)).clamp(-2, hs + 1)
+    inside = (z > 1e-3) & (x >= -1) & (x < ws) & (y >= -1) & (y < hs)
+    same = inside[:, :, 1:] & inside[:, :, :-1] & (x[:, :, 1:] == x[:, :, :-1]) & (y[:, :, 1:] == y[:, :, :-1])
+    return same.sum().item() / max(inside[:, :, 1:].sum().item(), 1)
+
+
+@pytest.mark.parametrize("bwd", ["plain", "cl"])
+@pytest.mark.parametrize("op", ["group", "view_weighted"])
+def test_backward_sums_hypotheses_of_one_source_cell(host_cuda, op, bwd):
+    """Sorted hypotheses close together (as PatchmatchNet's after its first iteration) fall into the
+    same source cell one after the other; the backward adds them up before its atomics, and where
+    the cell or its in-image corners change (the image's border, points behind the camera) it
+    scatters what it holds. Each case of that against the reference."""
+    force_correlation_modes(host_cuda, bwd)
+    t, ref_t, g = _case((2, 3, 16, 4, 7, 9, 8, 10, 12), torch.float32)
+    base = torch.rand(2, 1, 7, 9) * 3.0 + 0.2
+    offsets = torch.sort(torch.randn(2, 12, 7, 9) * 0.01, dim=1)[0]
+    t["depth"] = (base * (1 + offsets)).contiguous()
+    # the first row's hypotheses straddle the depth at which the point reaches the first source
+    # view's limit (z = 1e-3): its first ones sample nothing there, the later ones do
+    proj = corr._projections(t["src_projs"], t["ref_proj"]).view(2, 3, 3, 4)[:, 0]
+    xs = torch.arange(9, dtype=torch.float32)
+    slope = proj[:, 2, 0, None] * xs + proj[:, 2, 2, None]  # z = slope · depth + proj[2, 3] on row 0
+    limit = (1e-3 - proj[:, 2, 3, None]) / slope
+    t["depth"][:, :, 0] = limit[:, None] + torch.linspace(-1e-3, 1e-3, 12).view(1, 12, 1) / slope.abs()[:, None]
+    ref_t["depth"] = t["depth"].clone()
+    assert consecutive_same_cell_fraction(t) > 0.5  # the sums run (and so do the changes of cell)
+    check_against_reference(op, t, g, "cuda", *TOL[torch.float32], ref_t=ref_t)
+
+
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
 # the forward mode picks the correlation kernel only: the variance cost has one
 @pytest.mark.parametrize("op,fwd", [("view_weighted", "group"), ("view_weighted", "all_groups"),
