@@ -44,8 +44,7 @@ __device__ __forceinline__ const T* in_registers(const T* p) {
 }
 
 struct Corners {
-  int x0, y0;       // the top-left corner
-  int i00;          // its flat index, y0 * Ws + x0
+  int i00;          // flat index of the top-left corner
   int i10;          // i00 + Ws: the corner below it
   float w[4];       // bilinear weights: (y0,x0), (y0,x1), (y1,x0), (y1,x1)
   bool m[4];        // corner inside the source image (and the point in front of the camera)
@@ -70,8 +69,6 @@ __device__ __forceinline__ Corners project(const float* __restrict__ P, float px
   const bool vx0 = x0 >= 0 && x0 < Ws, vx1 = x0 >= -1 && x0 < Ws - 1;
   const bool vy0 = valid && y0 >= 0 && y0 < Hs, vy1 = valid && y0 >= -1 && y0 < Hs - 1;
   Corners c;
-  c.x0 = x0;
-  c.y0 = y0;
   c.i00 = y0 * Ws + x0;
   c.i10 = c.i00 + Ws;
   c.w[0] = (1.f - fx) * (1.f - fy);
@@ -157,116 +154,64 @@ __device__ __forceinline__ void scatter_cl(float* __restrict__ base, const Corne
 }
 
 // A thread's pending bilinear scatter into one source view's gradient: the four corners of one
-// source cell (top-left corner (x0, y0), flat index i00) with their in-image mask, and what the
-// hypotheses so far add to each corner's kMaxK channels. PatchmatchNet's hypotheses are sorted by
-// depth, so a pixel's consecutive hypotheses walk along the epipolar line by a pixel or less: into
-// the same cell (at the correlations of a 640x512 forward of the published weights, 14-63 % of them
-// on the synthetic scenes, 65-92 % on the benchmarks' training batch), or into a neighbouring one,
-// which shares two corners or one. Those corners' sums stay in registers; only the corners that the
-// walk leaves are scattered with atomics, so a run of hypotheses costs one set of atomics per corner
-// it touches instead of four per hypothesis. (Whether a corner is inside the image depends on that
-// pixel alone, so a corner kept keeps its mask.)
+// source cell (i00 and the corner masks) and what the hypotheses that fell into that cell add to
+// each of their kMaxK channels. PatchmatchNet's hypotheses are sorted by depth, so a pixel's
+// consecutive hypotheses often project into the same cell (65-92 % of them at the correlations of a
+// 640x512 forward of the published weights on the benchmarks' training batch): they are summed in
+// registers and leave in one set of atomics when the cell changes, not one set each. Two cells share
+// i00 only across a row's end ((y, Ws - 1) and (y + 1, -1)), and their in-image corners differ, so
+// the masks are compared too.
 template <int kMaxK>
 struct PendingScatter {
-  int x0 = 0, y0 = 0, i00 = 0, mask = -1;  // mask -1: nothing pending
-  float a[4][kMaxK];                         // corners (y0,x0), (y0,x0+1), (y0+1,x0), (y0+1,x0+1)
+  int i00 = 0, i10 = 0, mask = -1;  // mask -1: nothing pending
+  float a[4][kMaxK];
 };
 
 __device__ __forceinline__ int corner_mask(const Corners& c) {
   return (int)c.m[0] | (int)c.m[1] << 1 | (int)c.m[2] << 2 | (int)c.m[3] << 3;
 }
 
-// The atomics of pending corner M (0-3, as the bilinear weights): channel planes plane apart (NCHW),
-// or channels-last with pixel pitch C and four channels a vector atomic (CL; n, the base's channel
-// and C multiples of 4).
-template <int M, bool CL, int kMaxK>
-__device__ __forceinline__ void flush_corner(const PendingScatter<kMaxK>& q, float* __restrict__ base, int Ws, int C,
-                                             int plane, int n) {
-  if (!(q.mask >> M & 1)) return;
-  const int pix = q.i00 + (M & 1) + (M >> 1) * Ws;
-  if (CL) {
-    float* const qp = base + (long long)pix * C;
-#pragma unroll
-    for (int k = 0; k < kMaxK; k += 4)
-      if (k < n) add4(qp + k, q.a[M][k], q.a[M][k + 1], q.a[M][k + 2], q.a[M][k + 3]);
-  } else {
-#pragma unroll
-    for (int k = 0; k < kMaxK; ++k)
-      if (k < n) atomicAdd(base + (pix + k * plane), q.a[M][k]);
-  }
-}
-
+// The pending sums' atomics: channel planes plane apart (NCHW), or channels-last with row pitch C
+// and four channels a vector atomic (CL; n, the base's channel and C multiples of 4).
 template <bool CL, int kMaxK>
 __device__ __forceinline__ void flush_scatter(PendingScatter<kMaxK>& q, float* __restrict__ base, int Ws, int C,
                                               int plane, int n) {
   if (q.mask < 0) return;
-  flush_corner<0, CL>(q, base, Ws, C, plane, n);
-  flush_corner<1, CL>(q, base, Ws, C, plane, n);
-  flush_corner<2, CL>(q, base, Ws, C, plane, n);
-  flush_corner<3, CL>(q, base, Ws, C, plane, n);
+  if (CL) {
+    float* const q00 = base + (long long)q.i00 * C;
+    float* const q10 = q00 + Ws * C;
+    float* const qs[4] = {q00, q00 + C, q10, q10 + C};
+#pragma unroll
+    for (int m = 0; m < 4; ++m) {
+      if (!(q.mask >> m & 1)) continue;
+#pragma unroll
+      for (int k = 0; k < kMaxK; k += 4)
+        if (k < n) add4(qs[m] + k, q.a[m][k], q.a[m][k + 1], q.a[m][k + 2], q.a[m][k + 3]);
+    }
+  } else {
+    const int offs[4] = {q.i00, q.i00 + 1, q.i10, q.i10 + 1};
+#pragma unroll
+    for (int m = 0; m < 4; ++m) {
+      if (!(q.mask >> m & 1)) continue;
+#pragma unroll
+      for (int k = 0; k < kMaxK; ++k)
+        if (k < n) atomicAdd(base + (offs[m] + k * plane), q.a[m][k]);
+    }
+  }
   q.mask = -1;
 }
 
-// Pending corner M of a cell moved by (DX, DY) from the old one: the old corner it was (or zeros).
-template <int M, int DX, int DY, int kMaxK>
-__device__ __forceinline__ void carried_corner(const float (&old)[4][kMaxK], float (&a)[kMaxK]) {
-  constexpr int ox = (M & 1) + DX, oy = (M >> 1) + DY;
-  constexpr bool kept = ox >= 0 && ox <= 1 && oy >= 0 && oy <= 1;
-#pragma unroll
-  for (int k = 0; k < kMaxK; ++k) a[k] = kept ? old[kept ? oy * 2 + ox : 0][k] : 0.f;
-}
-
-// The pending cell moves by (DX, DY) (each -1, 0 or 1, not both 0): the old corners it leaves are
-// scattered, the shared ones carried to their place in the new cell, the others start at zero.
-template <int DX, int DY, bool CL, int kMaxK>
-__device__ __forceinline__ void shift_pending(PendingScatter<kMaxK>& q, float* __restrict__ base, int Ws, int C,
-                                              int plane, int n) {
-#define COSTFORMER_LEAVES(M) ((M & 1) - DX < 0 || (M & 1) - DX > 1 || (M >> 1) - DY < 0 || (M >> 1) - DY > 1)
-  if (COSTFORMER_LEAVES(0)) flush_corner<0, CL>(q, base, Ws, C, plane, n);
-  if (COSTFORMER_LEAVES(1)) flush_corner<1, CL>(q, base, Ws, C, plane, n);
-  if (COSTFORMER_LEAVES(2)) flush_corner<2, CL>(q, base, Ws, C, plane, n);
-  if (COSTFORMER_LEAVES(3)) flush_corner<3, CL>(q, base, Ws, C, plane, n);
-#undef COSTFORMER_LEAVES
-  float a[4][kMaxK];
-  carried_corner<0, DX, DY>(q.a, a[0]);
-  carried_corner<1, DX, DY>(q.a, a[1]);
-  carried_corner<2, DX, DY>(q.a, a[2]);
-  carried_corner<3, DX, DY>(q.a, a[3]);
-#pragma unroll
-  for (int m = 0; m < 4; ++m)
-#pragma unroll
-    for (int k = 0; k < kMaxK; ++k) q.a[m][k] = a[m][k];
-}
-
-// Adds t[k]·w[m] of the cell of c (which must have a corner inside the image) to q: in place in
-// the same cell, after a shift to a neighbouring cell, or after scattering all of a farther one.
+// Adds t[k]·w[m] of the cell of c (which must have a corner inside the image) to q, after
+// flushing what was pending for another cell.
 template <bool CL, int kMaxK>
 __device__ __forceinline__ void merge_scatter(PendingScatter<kMaxK>& q, float* __restrict__ base, const Corners& c,
                                               int Ws, int C, int plane, const float (&t)[kMaxK], int n) {
-  bool add = q.mask >= 0;
-  if (add) {
-    const int dx = c.x0 - q.x0, dy = c.y0 - q.y0;
-    if (dx < -1 || dx > 1 || dy < -1 || dy > 1) {
-      flush_scatter<CL>(q, base, Ws, C, plane, n);
-      add = false;
-    } else {
-      switch ((dy + 1) * 3 + dx + 1) {
-        case 0: shift_pending<-1, -1, CL>(q, base, Ws, C, plane, n); break;
-        case 1: shift_pending<0, -1, CL>(q, base, Ws, C, plane, n); break;
-        case 2: shift_pending<1, -1, CL>(q, base, Ws, C, plane, n); break;
-        case 3: shift_pending<-1, 0, CL>(q, base, Ws, C, plane, n); break;
-        case 5: shift_pending<1, 0, CL>(q, base, Ws, C, plane, n); break;
-        case 6: shift_pending<-1, 1, CL>(q, base, Ws, C, plane, n); break;
-        case 7: shift_pending<0, 1, CL>(q, base, Ws, C, plane, n); break;
-        case 8: shift_pending<1, 1, CL>(q, base, Ws, C, plane, n); break;
-        default: break;  // the same cell
-      }
-    }
-  }
-  q.x0 = c.x0;
-  q.y0 = c.y0;
+  const int mask = corner_mask(c);
+  if (q.mask >= 0 && (q.i00 != c.i00 || q.mask != mask)) flush_scatter<CL>(q, base, Ws, C, plane, n);
+  const bool add = q.mask >= 0;  // add to the pending sums, or start them
   q.i00 = c.i00;
-  q.mask = corner_mask(c);
+  q.i10 = c.i10;
+  q.mask = mask;
 #pragma unroll
   for (int m = 0; m < 4; ++m)
 #pragma unroll

@@ -178,11 +178,10 @@ def test_backward_modes(host_cuda, op, bwd):
     check_against_reference(op, t, g, "cuda", *TOL[torch.float32], ref_t=ref_t)
 
 
-def consecutive_cell_steps(t) -> tuple[float, float]:
-    """Of the (view, pixel, hypothesis > 0) samples with a corner in the image whose previous
-    hypothesis has one too, the fractions whose source cell (top-left corner) is the previous one's,
-    and whose cell is a neighbour of it (one step in x, y or both): what the backward keeps in
-    registers (csrc/correlation_kernels.cu, ``PendingScatter``)."""
+def consecutive_same_cell_fraction(t) -> float:
+    """Of the (view, pixel, hypothesis > 0) samples with a corner in the image, the fraction whose
+    source cell (top-left corner) is the previous hypothesis' cell: what the backward sums in
+    registers before it scatters (csrc/correlation_kernels.cu, ``PendingScatter``)."""
     proj = corr._projections(t["src_projs"], t["ref_proj"]).view(*t["src_projs"].shape[:2], 3, 4)
     depth = t["depth"]
     h, w = depth.shape[-2:]
@@ -195,27 +194,22 @@ def consecutive_cell_steps(t) -> tuple[float, float]:
     x = torch.floor(pts[:, :, 0] / z.clamp_min(1e-3)).clamp(-2, ws + 1)
     y = torch.floor(pts[:, :, 1] / z.clamp_min(1e-3)).clamp(-2, hs + 1)
     inside = (z > 1e-3) & (x >= -1) & (x < ws) & (y >= -1) & (y < hs)
-    both = inside[:, :, 1:] & inside[:, :, :-1]
-    dx, dy = (x[:, :, 1:] - x[:, :, :-1]).abs(), (y[:, :, 1:] - y[:, :, :-1]).abs()
-    n = max(both.sum().item(), 1)
-    same = (both & (dx == 0) & (dy == 0)).sum().item()
-    near = (both & (dx <= 1) & (dy <= 1)).sum().item() - same
-    return same / n, near / n
+    same = inside[:, :, 1:] & inside[:, :, :-1] & (x[:, :, 1:] == x[:, :, :-1]) & (y[:, :, 1:] == y[:, :, :-1])
+    return same.sum().item() / max(inside[:, :, 1:].sum().item(), 1)
 
 
 @pytest.mark.parametrize("bwd", ["plain", "cl"])
 @pytest.mark.parametrize("op", ["group", "view_weighted"])
 def test_backward_sums_hypotheses_of_one_source_cell(host_cuda, op, bwd):
     """Sorted hypotheses close together (as PatchmatchNet's after its first iteration) fall into the
-    same source cell or a neighbouring one one after the other; the backward adds them up in the
-    corners they share before its atomics, and scatters the corners it leaves (at the image's
-    border, for points behind the camera, on longer steps). Each case of that against the reference."""
+    same source cell one after the other; the backward adds them up before its atomics, and where
+    the cell or its in-image corners change (the image's border, points behind the camera) it
+    scatters what it holds. Each case of that against the reference."""
     force_correlation_modes(host_cuda, bwd)
-    t, ref_t, g = _case((2, 3, 16, 4, 7, 9, 24, 30, 12), torch.float32)
+    t, ref_t, g = _case((2, 3, 16, 4, 7, 9, 8, 10, 12), torch.float32)
     base = torch.rand(2, 1, 7, 9) * 3.0 + 0.2
-    close = base * (1 + 0.2 * torch.randn(2, 12, 7, 9))  # most pixels: hypotheses about one depth
-    spread = torch.rand(2, 12, 7, 9) * 3.3 + 0.2  # a third: over the whole range (longer steps)
-    t["depth"] = torch.sort(torch.where(torch.rand(2, 1, 7, 9) < 0.3, spread, close), dim=1)[0].contiguous()
+    offsets = torch.sort(torch.randn(2, 12, 7, 9) * 0.01, dim=1)[0]
+    t["depth"] = (base * (1 + offsets)).contiguous()
     # the first row's hypotheses straddle the depth at which the point reaches the first source
     # view's limit (z = 1e-3): its first ones sample nothing there, the later ones do
     proj = corr._projections(t["src_projs"], t["ref_proj"]).view(2, 3, 3, 4)[:, 0]
@@ -224,8 +218,7 @@ def test_backward_sums_hypotheses_of_one_source_cell(host_cuda, op, bwd):
     limit = (1e-3 - proj[:, 2, 3, None]) / slope
     t["depth"][:, :, 0] = limit[:, None] + torch.linspace(-1e-3, 1e-3, 12).view(1, 12, 1) / slope.abs()[:, None]
     ref_t["depth"] = t["depth"].clone()
-    same, near = consecutive_cell_steps(t)
-    assert same > 0.3 and near > 0.1 and same + near < 0.98  # each case runs
+    assert consecutive_same_cell_fraction(t) > 0.5  # the sums run (and so do the changes of cell)
     check_against_reference(op, t, g, "cuda", *TOL[torch.float32], ref_t=ref_t)
 
 
