@@ -156,11 +156,12 @@ __device__ __forceinline__ void scatter_cl(float* __restrict__ base, const Corne
 // A thread's pending bilinear scatter into one source view's gradient: the four corners of one
 // source cell (i00 and the corner masks) and what the hypotheses that fell into that cell add to
 // each of their kMaxK channels. PatchmatchNet's hypotheses are sorted by depth, so a pixel's
-// consecutive hypotheses often project into the same cell (65-92 % of them at the correlations of a
-// 640x512 forward of the published weights on the benchmarks' training batch): they are summed in
-// registers and leave in one set of atomics when the cell changes, not one set each. Two cells share
-// i00 only across a row's end ((y, Ws - 1) and (y + 1, -1)), and their in-image corners differ, so
-// the masks are compared too.
+// consecutive hypotheses often project into the same cell (at the correlations of a 640x512 forward
+// of the published weights: 14-63 % of them on the synthetic scenes, 65-92 % on the benchmarks'
+// training batch): they are summed in registers and leave in one set of atomics when the cell
+// changes, not one set each. Two cells share i00 only across a row's end ((y, Ws - 1) and (y + 1, -1)),
+// and their in-image corners differ, so the masks are compared too. (Carrying the shared corners
+// into a neighbouring cell as well was slower: docs/performance.md.)
 template <int kMaxK>
 struct PendingScatter {
   int i00 = 0, i10 = 0, mask = -1;  // mask -1: nothing pending

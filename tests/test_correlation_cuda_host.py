@@ -206,10 +206,11 @@ def test_backward_sums_hypotheses_of_one_source_cell(host_cuda, op, bwd):
     the cell or its in-image corners change (the image's border, points behind the camera) it
     scatters what it holds. Each case of that against the reference."""
     force_correlation_modes(host_cuda, bwd)
-    t, ref_t, g = _case((2, 3, 16, 4, 7, 9, 8, 10, 12), torch.float32)
+    t, ref_t, g = _case((2, 3, 16, 4, 7, 9, 24, 30, 12), torch.float32)
     base = torch.rand(2, 1, 7, 9) * 3.0 + 0.2
-    offsets = torch.sort(torch.randn(2, 12, 7, 9) * 0.01, dim=1)[0]
-    t["depth"] = (base * (1 + offsets)).contiguous()
+    close = base * (1 + 0.2 * torch.randn(2, 12, 7, 9))  # most pixels: hypotheses about one depth
+    spread = torch.rand(2, 12, 7, 9) * 3.3 + 0.2  # a third: over the whole range (more changes of cell)
+    t["depth"] = torch.sort(torch.where(torch.rand(2, 1, 7, 9) < 0.3, spread, close), dim=1)[0].contiguous()
     # the first row's hypotheses straddle the depth at which the point reaches the first source
     # view's limit (z = 1e-3): its first ones sample nothing there, the later ones do
     proj = corr._projections(t["src_projs"], t["ref_proj"]).view(2, 3, 3, 4)[:, 0]
@@ -218,7 +219,7 @@ def test_backward_sums_hypotheses_of_one_source_cell(host_cuda, op, bwd):
     limit = (1e-3 - proj[:, 2, 3, None]) / slope
     t["depth"][:, :, 0] = limit[:, None] + torch.linspace(-1e-3, 1e-3, 12).view(1, 12, 1) / slope.abs()[:, None]
     ref_t["depth"] = t["depth"].clone()
-    assert consecutive_same_cell_fraction(t) > 0.5  # the sums run (and so do the changes of cell)
+    assert 0.3 < consecutive_same_cell_fraction(t) < 0.9  # the sums run, and so do the changes of cell
     check_against_reference(op, t, g, "cuda", *TOL[torch.float32], ref_t=ref_t)
 
 
