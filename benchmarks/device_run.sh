@@ -51,6 +51,10 @@
 #                                           # (default casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet),
 #                                           # each at its backbone's own batch and views at 640x512 (fused, fused+graph,
 #                                           # fused+graph/bf16); each model's rows are kept as it finishes
+#   bash benchmarks/device_run.sh ab-csrc DIR [ARGS...]  # this checkout's CUDA extension against the csrc tree DIR
+#                                           # (e.g. `git archive REV csrc | tar -x -C .carry/before`, carried): the
+#                                           # correlation kernels' time in a training step and the graphed steps, each
+#                                           # extension in turn (benchmarks/ab_csrc.py ARGS, e.g. --batch FILE)
 #   bash benchmarks/device_run.sh profile   # host time against GPU time, launches and top kernels of PatchmatchNet and
 #                                           # CostFormer-PatchmatchNet: inference (1152x864) and training step (640x512,
 #                                           # batch 4), fp32 and bf16, all in one file
@@ -218,6 +222,12 @@ case "$part" in
       | grep -E "train|ratio|over|speedup" | tail -30
     capture_errors "$OUT/e2e_train_cascades_$card.json"
     ;;
+  ab-csrc)
+    shift
+    before=${1:?ab-csrc needs the other csrc tree}; shift
+    step 560 python benchmarks/ab_csrc.py --before "$before" --out "$OUT/ab_csrc_$card.json" "$@" 2>&1 \
+      | tee "$OUT/ab_csrc.log" | grep -E "kernels|train|wrote|rror" | tail -40
+    ;;
   profile)
     for model in patchmatchnet costformer-patchmatchnet; do
       for mode in "" --train; do
@@ -230,5 +240,5 @@ case "$part" in
       done
     done
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, ab-csrc, profile)"; exit 2 ;;
 esac
