@@ -8,11 +8,12 @@ the fused correlation kernels' GPU time in one op-by-op training step, and the g
 
 The other tree is built with its namespace renamed (``-Dcostformer=costformer_before``), so both
 load into one process; each timing alternates the two, ``--repeats`` times. The kernel profile runs
-on the benchmarks' toy batch (``costformer.testing.toy_training_batch``, randomly initialised model,
-as ``bench_e2e``) and, with ``--batch``, on a batch of real training samples with the published
-PatchmatchNet weights: what the backward scatters depends on where the hypotheses fall, which
-depends on the data and the weights. ``--save-batch FILE --scenes DIR...`` writes such a batch (four
-samples of the scene folders, 640x512, 5 views; images as uint8) on a machine that has the scenes.
+each backbone of ``--models`` on the benchmarks' toy batch at its own training batch and views
+(``costformer.testing.toy_training_batch``, randomly initialised, as ``bench_e2e``) and, with
+``--batch``, PatchmatchNet on a batch of real training samples with its published weights: what
+the backward scatters depends on where the hypotheses fall, which depends on the data and the
+weights. ``--save-batch FILE --scenes DIR...`` writes such a batch (four samples of the scene
+folders, 640x512, 5 views; images as uint8) on a machine that has the scenes.
 """
 from __future__ import annotations
 
@@ -131,13 +132,18 @@ def main() -> int:
         Path(out).write_text(json.dumps(doc, indent=1))
 
     order = ["before", "this"] * args.repeats
-    datasets = [("toy", None)] + ([("batch", args.batch)] if args.batch else [])
-    for data, path in datasets:
+    models = [m for m in args.models.split(",") if m]
+    backbones = list(dict.fromkeys(m.removeprefix("costformer-") for m in models))
+    datasets = [(name, "toy", None) for name in backbones]
+    if args.batch:
+        datasets.append(("patchmatchnet", "batch", args.batch))
+    for name, data, path in datasets:
         torch.manual_seed(0)
-        if path is None:
-            model = build_model("patchmatchnet").cuda().train()
+        if path is None:  # the backbone at its own training batch and views, as bench_e2e's rows
+            b, n = be.PAPER_TRAINING[name]
+            model = build_model(name).cuda().train()
             be.perturb_plugins(model)
-            batch = toy_training_batch(4, 5, 512, 640, "cuda", seed=1)
+            batch = toy_training_batch(b, n, 512, 640, "cuda", seed=1)
         else:
             from costformer.checkpoint import load_model
 
@@ -148,16 +154,17 @@ def main() -> int:
                 corr._CUDA["module"] = exts[label]
                 k = kernel_times(model, batch, bf16)
                 total = sum(r["ms"] for r in k.values())
-                doc["kernels"].append({"model": "patchmatchnet", "data": data, "bf16": bf16, "csrc": label,
+                doc["kernels"].append({"model": name, "data": data, "bf16": bf16, "csrc": label,
                                        "total_ms": round(total, 4), "per_kernel": k})
                 save()
-                print(f"kernels  {data:5s} {'bf16' if bf16 else 'fp32'}  {label:6s} {total:8.3f} ms", flush=True)
+                print(f"kernels  {name:14s} {data:5s} {'bf16' if bf16 else 'fp32'}  {label:6s} {total:8.3f} ms",
+                      flush=True)
         del model, batch
     if not args.no_steps:
         be.DEVICE = "cuda"
         targs = argparse.Namespace(train_height=512, train_width=640, train_batch=4, train_views=5, bf16=True,
                                    train_variants="fused+graph,fused+graph/bf16", train_reps=args.train_reps)
-        for name in [m for m in args.models.split(",") if m]:
+        for name in models:
             for label in order:
                 corr._CUDA["module"] = exts[label]
                 row = be.bench_train_step(name, targs, lambda m, label=label: print(f"{label:6s} {m}", flush=True))
