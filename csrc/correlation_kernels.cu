@@ -172,7 +172,7 @@ __device__ __forceinline__ int corner_mask(const Corners& c) {
   return (int)c.m[0] | (int)c.m[1] << 1 | (int)c.m[2] << 2 | (int)c.m[3] << 3;
 }
 
-// The pending sums' atomics: channel planes plane apart (NCHW), or channels-last with row pitch C
+// The pending sums' atomics: channel planes plane apart (NCHW), or channels-last with pixel pitch C
 // and four channels a vector atomic (CL; n, the base's channel and C multiples of 4).
 template <bool CL, int kMaxK>
 __device__ __forceinline__ void flush_scatter(PendingScatter<kMaxK>& q, float* __restrict__ base, int Ws, int C,
