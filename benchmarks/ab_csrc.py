@@ -40,18 +40,10 @@ PUBLISHED = ROOT / "costformer" / "weights" / "patchmatchnet.pt"
 
 def build_other(src: Path, tag: str = "before"):
     """The extension of the ``csrc`` tree ``src``, its namespace renamed to ``costformer_<tag>``."""
-    from torch.utils import cpp_extension
-
     missing = [f for f in ("correlation.cpp", "correlation.h", "correlation_kernels.cu") if not (src / f).is_file()]
     if missing:
         raise SystemExit(f"--before {src}: not a csrc tree (missing {', '.join(missing)})")
-    build = Path(os.environ.get("COSTFORMER_BUILD_DIR", Path.home() / ".cache" / "costformer" / "ext")) / f"ab_{tag}"
-    build.mkdir(parents=True, exist_ok=True)
-    flag = f"-Dcostformer=costformer_{tag}"
-    return cpp_extension.load(name=f"costformer_correlation_cuda_{tag}",
-                              sources=[str(src / "correlation.cpp"), str(src / "correlation_kernels.cu")],
-                              extra_include_paths=[str(src)], extra_cflags=["-O3", flag],
-                              extra_cuda_cflags=["-O3", "-lineinfo", flag], build_directory=str(build))
+    return corr.load_extension(src, name=f"costformer_correlation_cuda_{tag}", flags=(f"-Dcostformer=costformer_{tag}",))
 
 
 def save_batch(path: str, scenes: list[str]) -> None:

@@ -243,6 +243,27 @@ def test_an_interrupted_cuda_build_records_nothing(monkeypatch):
     assert corr.cuda_extension() is None and corr._CUDA["error"] == "no CUDA GPU"
 
 
+def test_extensions_of_other_trees_build_apart(tmp_path, monkeypatch):
+    """The package's extension and one of another csrc tree under another module name (as
+    benchmarks/ab_csrc.py builds) get build folders of their own, the other tree's flags on both
+    compilers, and the package's its plain flags."""
+    from torch.utils import cpp_extension
+
+    calls = []
+    monkeypatch.setattr(cpp_extension, "load", lambda **kw: calls.append(kw) or kw["name"])
+    monkeypatch.setenv("COSTFORMER_BUILD_DIR", str(tmp_path))
+    assert corr.load_extension(corr._csrc_dir()) == "costformer_correlation_cuda"
+    other = tmp_path / "csrc"
+    assert corr.load_extension(other, name="cf_other", flags=("-Dcostformer=cf_other",)) == "cf_other"
+    own, theirs = calls
+    assert Path(own["build_directory"]).parent == tmp_path and Path(own["build_directory"]).is_dir()
+    assert theirs["build_directory"] == own["build_directory"] + "_cf_other"
+    assert own["extra_cflags"] == ["-O3"] and own["extra_cuda_cflags"] == ["-O3", "-lineinfo"]
+    assert theirs["extra_cflags"][-1] == theirs["extra_cuda_cflags"][-1] == "-Dcostformer=cf_other"
+    assert theirs["sources"] == [str(other / "correlation.cpp"), str(other / "correlation_kernels.cu")]
+    assert theirs["extra_include_paths"] == [str(other)]
+
+
 def test_a_stale_cuda_build_lock_is_removed(tmp_path):
     import os
     import time

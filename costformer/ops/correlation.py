@@ -220,26 +220,36 @@ def _build_cuda_extension():
         error = "no CUDA compiler found (set CUDA_HOME or put nvcc on PATH)"
         warnings.warn(f"costformer: cuda correlation backend disabled: {error}; using Triton or the reference")
         return None, error
-    src = _csrc_dir()
-    tag = f"torch{torch.__version__.split('+')[0]}_cuda{torch.version.cuda}".replace(".", "")
-    build = Path(os.environ.get("COSTFORMER_BUILD_DIR", Path.home() / ".cache" / "costformer" / "ext")) / tag
-    build.mkdir(parents=True, exist_ok=True)
-    remove_stale_build_lock(build)
     try:
-        module = cpp_extension.load(
-            name="costformer_correlation_cuda",
-            sources=[str(src / "correlation.cpp"), str(src / "correlation_kernels.cu")],
-            extra_include_paths=[str(src)],
-            extra_cflags=["-O3"],
-            extra_cuda_cflags=["-O3", "-lineinfo"],
-            build_directory=str(build),
-            verbose=os.environ.get("COSTFORMER_VERBOSE_BUILD") == "1",
-        )
+        module = load_extension(_csrc_dir())
     except Exception as exc:  # compiler error, missing ninja, ...
         error = f"building the CUDA extension failed ({type(exc).__name__}: {exc})"
         warnings.warn(f"costformer: cuda correlation backend disabled: {error}; using Triton or the reference")
         return None, error
     return module, None
+
+
+def load_extension(src: Path, name: str = "costformer_correlation_cuda", flags: tuple = ()):
+    """``torch.utils.cpp_extension.load`` of the csrc tree ``src`` as module ``name`` (``flags``: more
+    compiler flags for both compilers), built in ``$COSTFORMER_BUILD_DIR`` (default
+    ``~/.cache/costformer/ext``) under a folder of the torch and CUDA versions (and of ``name``)."""
+    from torch.utils import cpp_extension
+
+    tag = f"torch{torch.__version__.split('+')[0]}_cuda{torch.version.cuda}".replace(".", "")
+    if name != "costformer_correlation_cuda":
+        tag += "_" + name
+    build = Path(os.environ.get("COSTFORMER_BUILD_DIR", Path.home() / ".cache" / "costformer" / "ext")) / tag
+    build.mkdir(parents=True, exist_ok=True)
+    remove_stale_build_lock(build)
+    return cpp_extension.load(
+        name=name,
+        sources=[str(src / "correlation.cpp"), str(src / "correlation_kernels.cu")],
+        extra_include_paths=[str(src)],
+        extra_cflags=["-O3", *flags],
+        extra_cuda_cflags=["-O3", "-lineinfo", *flags],
+        build_directory=str(build),
+        verbose=os.environ.get("COSTFORMER_VERBOSE_BUILD") == "1",
+    )
 
 
 def remove_stale_build_lock(build: Path, max_age_s: float = STALE_LOCK_S) -> bool:
