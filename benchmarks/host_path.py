@@ -15,11 +15,15 @@ kernels and what is timed is the code in front of them. Printed side by side:
 * per model at a tiny size (the backbone's own PyTorch ops still run on the CPU, so this row is an
   upper bound): fused launches and non-view ATen ops per forward, host ms, both ways.
 
-Not a GPU figure: the real Triton launcher and the CUDA driver add their own cost per launch
-(``benchmarks/profile_model.py`` on a GPU measures host against GPU time). Each figure is the best
-of several batches of calls, the two ways taking turns (a shared 2-core machine is noisy)::
+On the CPU not a GPU figure: the real Triton launcher and the CUDA driver add their own cost per
+launch. ``--device cuda`` runs the same rows on a GPU with the kernels launched for real (nothing
+waits for them: the host's time is what is timed) and says how much of each row is Triton's own
+launcher (``JITFunction.run``: binding the arguments, the compiled kernel's lookup, the driver
+call); ``benchmarks/profile_model.py`` measures a forward's host against its GPU time. Each figure
+is the best of several batches of calls, the two ways taking turns (a shared machine is noisy)::
 
     python benchmarks/host_path.py --batches 15 --json benchmarks/results/host_path_cpu.json
+    python benchmarks/host_path.py --device cuda --size 1152x864 --json benchmarks/results/host_path_<card>.json
 """
 from __future__ import annotations
 
@@ -32,11 +36,14 @@ import sys
 import time
 from pathlib import Path
 
-os.environ["TRITON_INTERPRET"] = "1"
+ON_CUDA = "--device=cuda" in sys.argv or any(a == "--device" and b == "cuda" for a, b in zip(sys.argv, sys.argv[1:]))
+if not ON_CUDA:  # the fused ops' Triton path under the interpreter, its launches stubbed (main)
+    os.environ["TRITON_INTERPRET"] = "1"
 os.environ["COSTFORMER_BACKEND"] = "triton"
 
 import torch  # noqa: E402
 import triton.runtime.interpreter as interpreter  # noqa: E402
+import triton.runtime.jit as triton_jit  # noqa: E402
 from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,11 +59,25 @@ from costformer.testing import toy_batch  # noqa: E402
 from run_info import run_metadata  # noqa: E402
 
 LAUNCHES: collections.Counter = collections.Counter()
+LAUNCHER_S = [0.0]  # seconds spent in Triton's own launcher (``--device cuda``)
 
 
 def _count_launch(self, *args, grid, warmup, **kwargs):
     """Stands in for a Triton kernel's launch: counts it, runs nothing."""
     LAUNCHES[self.fn.__name__] += 1
+
+
+_jit_run = triton_jit.JITFunction.run
+
+
+def _timed_launch(self, *args, grid, warmup, **kwargs):
+    """Triton's launcher, counted and timed (a real launch, on a GPU)."""
+    LAUNCHES[self.fn.__name__] += 1
+    t0 = time.perf_counter()
+    try:
+        return _jit_run(self, *args, grid=grid, warmup=warmup, **kwargs)
+    finally:
+        LAUNCHER_S[0] += time.perf_counter() - t0
 
 
 class _AtenOps(TorchDispatchMode):
@@ -106,54 +127,83 @@ def launches_of(fn) -> int:
     return sum(LAUNCHES.values())
 
 
+def launcher_us(fn, calls: int) -> float:
+    """Mean µs per call of ``fn`` spent inside Triton's launcher."""
+    LAUNCHER_S[0] = 0.0
+    for _ in range(calls):
+        fn()
+    return round(LAUNCHER_S[0] / calls * 1e6, 1)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", default="64x64", help="WxH of the whole-model rows (default 64x64)")
     ap.add_argument("--batches", type=int, default=9)
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                    help="cuda: real launches on a GPU, Triton's launcher timed apart")
     ap.add_argument("--json", default="", help="also write the rows here")
     args = ap.parse_args(argv)
     w, h = (int(v) for v in args.size.lower().split("x"))
+    dev = args.device
+    if dev == "cuda" and not torch.cuda.is_available():
+        print("--device cuda needs a CUDA GPU", file=sys.stderr)
+        return 2
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    interpreter.InterpretedFunction.run = _count_launch
-    patchmatchnet._capturing = lambda t: True  # skip the depth-range value check: the images are random
+    if dev == "cuda":
+        triton_jit.JITFunction.run = _timed_launch
+    else:
+        interpreter.InterpretedFunction.run = _count_launch
+        patchmatchnet._capturing = lambda t: True  # skip the depth-range value check: the images are random
     rows = []
+
+    def row(name, fn, calls):
+        r = {"name": name, "launches": launches_of(fn), **both_ways(fn, calls, args.batches)}
+        if dev == "cuda":
+            r["triton_launcher_us"] = launcher_us(fn, calls)
+            torch.cuda.synchronize()
+        return r
+
     with torch.no_grad():
-        layer = CostTransformerLayer(8, 2, (2, 7, 7), shifted=True).eval()
-        tokens = torch.randn(1, 48, 27, 36, 8)  # RDACT stage 3 of 1152x864: D 48, 108x144 / 4
-        rrt = RRT(8, 8).eval()
-        cost = torch.randn(1, 8, 432, 576)  # stage 1 of 1152x864
+        layer = CostTransformerLayer(8, 2, (2, 7, 7), shifted=True).eval().to(dev)
+        tokens = torch.randn(1, 48, 27, 36, 8, device=dev)  # RDACT stage 3 of 1152x864: D 48, 108x144 / 4
+        rrt = RRT(8, 8).eval().to(dev)
+        cost = torch.randn(1, 8, 432, 576, device=dev)  # stage 1 of 1152x864
         for name, fn in [("RDACT DASTL layer, stage 3 of 1152x864", lambda: layer(tokens)),
                          ("RRT (embed, 2 layers, head), stage 1 of 1152x864", lambda: rrt(cost))]:
-            rows.append({"name": name, "launches": launches_of(fn), **both_ways(fn, 200, args.batches)})
+            rows.append(row(name, fn, 200))
         with torch.enable_grad():  # training: forward and backward, the fused ops' formulas recorded
-            layer_t = CostTransformerLayer(8, 2, (2, 7, 7), shifted=True).train()
-            block = ConvBnReLU3D(8, 8).train()
-            volume = torch.randn(1, 8, 2, 8, 8)
-            few_tokens = torch.randn(1, 4, 14, 14, 8)  # small: the host path, not the CPU's own ops
+            layer_t = CostTransformerLayer(8, 2, (2, 7, 7), shifted=True).train().to(dev)
+            block = ConvBnReLU3D(8, 8).train().to(dev)
+            volume = torch.randn(1, 8, 2, 8, 8, device=dev)
+            few_tokens = torch.randn(1, 4, 14, 14, 8, device=dev)  # small: the host path, not the CPU's own ops
             for name, fn in [("RDACT DASTL layer fwd+bwd, [1, 4, 14, 14, 8]",
                               lambda: layer_t(few_tokens).sum().backward()),
                              ("conv block (BatchNorm + ReLU) fwd+bwd, [1, 8, 2, 8, 8]",
                               lambda: block(volume).sum().backward())]:
-                rows.append({"name": name, "launches": launches_of(fn), **both_ways(fn, 20, args.batches)})
+                rows.append(row(name, fn, 20))
         for model_name in ("patchmatchnet", "costformer-patchmatchnet"):
-            model = build_model(model_name).eval()
-            inputs = toy_batch(1, 5, h, w)
+            model = build_model(model_name).eval().to(dev)
+            inputs = toy_batch(1, 5, h, w, dev)
             fn = (lambda m=model, x=inputs: m(*x))
+            fn()
             with _AtenOps() as mode:
                 n_launch = launches_of(fn)
-            rows.append({"name": f"{model_name} forward {w}x{h}, 5 views", "launches": n_launch,
-                         "aten_ops": mode.count, **both_ways(fn, 5, args.batches)})
-    print(f"host path, fused launches stubbed, on {platform.processor() or platform.machine()} "
+            rows.append({**row(f"{model_name} forward {w}x{h}, 5 views", fn, 5), "launches": n_launch,
+                         "aten_ops": mode.count})
+    where = torch.cuda.get_device_name() + " (real launches)" if dev == "cuda" else "fused launches stubbed"
+    print(f"host path, {where}, on {platform.processor() or platform.machine()} "
           f"({os.cpu_count()} cores), torch {torch.__version__}")
-    print(f"{'call':<52} {'launches':>8} {'aten ops':>8} {'direct':>11} {'dispatched':>11}")
+    print(f"{'call':<52} {'launches':>8} {'aten ops':>8} {'direct':>11} {'dispatched':>11} {'in Triton':>11}")
     for r in rows:
         unit = 1e3 if r["direct_us"] > 1e4 else 1
         u = "ms" if unit > 1 else "us"
+        launcher = f"{r['triton_launcher_us'] / unit:>8.1f} {u}" if "triton_launcher_us" in r else ""
         print(f"{r['name']:<52} {r['launches']:>8} {r.get('aten_ops', ''):>8} "
-              f"{r['direct_us'] / unit:>8.1f} {u} {r['dispatched_us'] / unit:>8.1f} {u}")
+              f"{r['direct_us'] / unit:>8.1f} {u} {r['dispatched_us'] / unit:>8.1f} {u} {launcher:>11}")
     if args.json:
         doc = {"command": "python benchmarks/host_path.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+               "card": torch.cuda.get_device_name() if dev == "cuda" else "cpu",
                **run_metadata(), "cpu_count": os.cpu_count(), "rows": rows}
         Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
     return 0
