@@ -32,11 +32,17 @@ def rel(a, b) -> float:
 
 @pytest.fixture
 def op_calls(monkeypatch):
-    """The fused ops this module's dispatch calls (``call_op``), in order."""
+    """The fused ops this module's dispatch calls (``call_op`` / ``call_known_plain``), in order."""
     calls = []
-    real = tb_mod.call_op
-    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: calls.append(op) or real(op, *a))
+    count_op_calls(monkeypatch, calls.append)
     return calls
+
+
+def count_op_calls(monkeypatch, seen):
+    """``seen(op)`` at each fused op the module calls, through either of its two dispatch functions."""
+    for name in ("call_op", "call_known_plain"):
+        real = getattr(tb_mod, name)
+        monkeypatch.setattr(tb_mod, name, lambda op, *a, real=real: seen(op) or real(op, *a))
 
 
 def block_params(c: int, heads: int, window, device="cpu"):
@@ -458,8 +464,7 @@ def test_gradients_take_the_composition(interpret_triton, monkeypatch):
     the next tests)."""
     attn_p, mlp_p = block_params(8, 2, (2, 7, 7))
     calls = []
-    real = tb_mod.call_op
-    monkeypatch.setattr(tb_mod, "call_op", lambda op, *a: (op is tb_mod._attention_block_op and calls.append(1)) or real(op, *a))
+    count_op_calls(monkeypatch, lambda op: op is tb_mod._attention_block_op and calls.append(1))
     x = torch.randn(1, 4, 9, 10, 8, requires_grad=True)
     with use_backend("triton"):
         out = run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))

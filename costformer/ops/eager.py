@@ -34,14 +34,24 @@ _PLAIN = (torch.Tensor, torch.nn.Parameter)
 _is_wrapped = torch._C._functorch.is_functorch_wrapped_tensor
 
 
+def _quiet(op: CustomOpDef) -> bool:
+    """The conditions of the module docstring that do not depend on the arguments."""
+    return not (torch.compiler.is_compiling() or torch.jit.is_tracing() or torch._C._len_torch_dispatch_stack()
+                or torch._C._is_torch_function_mode_enabled() or torch._C._autograd._profiler_enabled()
+                or op._backend_fns.keys() - {None} or op._disabled_kernel)
+
+
+def plain(t) -> bool:
+    """``t`` is no tensor, or a plain (unwrapped) ``Tensor`` / ``Parameter``."""
+    return not isinstance(t, torch.Tensor) or (type(t) in _PLAIN and not _is_wrapped(t))
+
+
 def _unobserved(op: CustomOpDef, args) -> bool:
     """Nothing but plain eager code can see ``op(*args)`` (module docstring, every condition but the
     gradient's). The ops take no tensor lists: only the arguments themselves are looked at."""
-    if (torch.compiler.is_compiling() or torch.jit.is_tracing() or torch._C._len_torch_dispatch_stack()
-            or torch._C._is_torch_function_mode_enabled() or torch._C._autograd._profiler_enabled()
-            or op._backend_fns.keys() - {None} or op._disabled_kernel or torch._C._has_torch_function(args)):
+    if not _quiet(op) or torch._C._has_torch_function(args):
         return False  # (the last: an argument with its own __torch_function__, an FX proxy say)
-    return not any(isinstance(t, torch.Tensor) and (type(t) not in _PLAIN or _is_wrapped(t)) for t in args)
+    return all(map(plain, args))
 
 
 def _records_grad(args) -> bool:
@@ -94,3 +104,10 @@ def call(op: CustomOpDef, *args):
     if direct_autograd_ok(op, args):
         return _autograd_function(op).apply(*args)
     return op(*args)
+
+
+def call_known_plain(op: CustomOpDef, *args):
+    """:func:`call` for arguments whose caller knows that every tensor among them is plain (:func:`plain`)
+    and that no gradient is recorded (``costformer.ops.prepared``'s signature says both): only the
+    global conditions are looked at."""
+    return op._init_fn(*args) if _quiet(op) else op(*args)

@@ -50,7 +50,10 @@ import torch
 import torch.nn.functional as F
 
 from ..backend import get_backend
+from . import prepared
 from .eager import call as call_op
+from .eager import call_known_plain
+from .eager import plain as plain_tensor
 from .block_launch_table import block_variant
 from .launch_defaults import block_default
 from .layer_norm import layer_norm
@@ -268,9 +271,16 @@ def attention_block(x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight
                     window_size: Sequence[int], shift_size: Sequence[int] = (0, 0, 0),
                     scale: Optional[float] = None) -> torch.Tensor:
     """``[B, D, H, W, C]`` → ``[residual +] proj(window_attention(qkv(LN(x))))``; fused where it can
-    be (module docstring), else the reference composition. ``qkv_bias`` may be None."""
-    window_size = _triple(window_size, "window_size")
-    shift_size = _triple(shift_size, "shift_size")
+    be (module docstring), else the reference composition. ``qkv_bias`` may be None. The decision
+    is kept per input signature (:mod:`~costformer.ops.prepared`)."""
+    scalars = (eps, num_heads, _triple(window_size, "window_size"), _triple(shift_size, "shift_size"), scale)
+    return prepared.run("attention_block", (x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight,
+                                            proj_bias, bias_table), scalars, _prepare_attention_block)
+
+
+def _prepare_attention_block(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias,
+                             bias_table, eps, num_heads, window_size, shift_size, scale):
+    """:func:`attention_block`'s decision for these inputs: a call of its tensors."""
     c = x.shape[-1]
     tensors = (residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table)
     reason = _fused_blocks_reason(x, *tensors)
@@ -284,27 +294,45 @@ def attention_block(x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight
     if reason is None:
         reason = _triton_can_run(x, x, x, bias_table, num_heads, window_size, shift_size)
     if reason is not None:
-        return attention_block_reference(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight,
-                                         proj_bias, bias_table, num_heads, window_size, shift_size, scale)
+        return lambda x, residual, *params: attention_block_reference(
+            x, residual, *params[:2], eps, *params[2:], num_heads, window_size, shift_size, scale)
     if residual is not None and residual.shape != x.shape:
         raise ValueError(f"residual {tuple(residual.shape)} and x {tuple(x.shape)} differ")
     dt = _compute_dtype(x)
     out_dtype = dt if residual is None or residual.dtype == dt else torch.promote_types(residual.dtype, dt)
     scale = (c // num_heads) ** -0.5 if scale is None else float(scale)
-    qkv_bias = qkv_bias if qkv_bias is not None else qkv_weight.new_zeros(3 * c)
-    x = x if x.stride(-1) == 1 else x.contiguous()
-    if residual is not None and residual.stride(-1) != 1:
-        residual = residual.contiguous()
-    return call_op(_attention_block_op, 
-        x, residual, ln_weight, ln_bias, float(eps), _weight_as(qkv_weight, dt), _weight_as(qkv_bias, dt),
-        _weight_as(proj_weight, dt), _weight_as(proj_bias, dt), bias_table, int(num_heads),
-        list(window_size), list(shift_size), scale, out_dtype)
+    eps, num_heads, window, shift = float(eps), int(num_heads), list(window_size), list(shift_size)
+    known_plain = _known_plain(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table)
+    copy_x, copy_res = x.stride(-1) != 1, residual is not None and residual.stride(-1) != 1
+
+    def fused(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table):
+        if qkv_bias is None:
+            qkv_bias = qkv_weight.new_zeros(3 * c)
+        return (call_known_plain if known_plain else call_op)(_attention_block_op, x.contiguous() if copy_x else x, residual.contiguous() if copy_res else residual,
+                  ln_weight, ln_bias, eps, _weight_as(qkv_weight, dt), _weight_as(qkv_bias, dt),
+                  _weight_as(proj_weight, dt), _weight_as(proj_bias, dt), bias_table, num_heads, window, shift, scale,
+                  out_dtype)
+    return fused
+
+
+def _known_plain(*tensors) -> bool:
+    """Whether a prepared call may call its op through :func:`~costformer.ops.eager.call_known_plain`
+    (every tensor plain and no gradient recorded: the signature fixes both), else
+    :func:`~costformer.ops.eager.call` (``call_op``)."""
+    return all(map(plain_tensor, tensors)) and not _needs_grad(*tensors)
 
 
 def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_bias, fc2_weight, fc2_bias) -> torch.Tensor:
     """``[..., C]`` → ``x + fc2(gelu(fc1(LN(x))))``; fused where it can be, else the reference. With a
     gradient to record, the fused forward and its fused backward where C x HID, padded, fits the
-    backward's tile (``BWD_MAX_TILE`` in ``kernels/window_attention/common.py``: E <= 32 at ratio 4)."""
+    backward's tile (``BWD_MAX_TILE`` in ``kernels/window_attention/common.py``: E <= 32 at ratio 4).
+    The decision is kept per input signature (:mod:`~costformer.ops.prepared`)."""
+    return prepared.run("mlp_block", (x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias), (eps,),
+                        _prepare_mlp_block)
+
+
+def _prepare_mlp_block(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, eps):
+    """:func:`mlp_block`'s decision for these inputs: a call of its tensors."""
     tensors = (ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
     reason = _fused_blocks_reason(x, *tensors, trainable=True)
     if reason is None and any(t is None for t in tensors):
@@ -323,12 +351,17 @@ def mlp_block(x: torch.Tensor, ln_weight, ln_bias, eps: float, fc1_weight, fc1_b
     if reason is None and _needs_grad(x, *tensors) and not _triton_kernels(x.device.type).bwd_fits(*fc1_weight.shape):
         reason = f"a gradient is needed and C x HID = {x.shape[-1]} x {fc1_weight.shape[0]} exceeds the fused backward"
     if reason is not None:
-        return mlp_block_reference(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+        return lambda x, *params: mlp_block_reference(x, *params[:2], eps, *params[2:])
     dt = _compute_dtype(x)
-    return call_op(_mlp_block_op, 
-        x.contiguous(), ln_weight, ln_bias, float(eps), _weight_as(fc1_weight, dt), _weight_as(fc1_bias, dt),
-        _weight_as(fc2_weight, dt), _weight_as(fc2_bias, dt),
-        x.dtype if x.dtype == dt else torch.promote_types(x.dtype, dt))
+    out_dtype = x.dtype if x.dtype == dt else torch.promote_types(x.dtype, dt)
+    eps = float(eps)
+    known_plain = _known_plain(x, *tensors)
+    copy_x = not x.is_contiguous()
+
+    def fused(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
+        return (call_known_plain if known_plain else call_op)(_mlp_block_op, x.contiguous() if copy_x else x, ln_weight, ln_bias, eps, _weight_as(fc1_weight, dt),
+                  _weight_as(fc1_bias, dt), _weight_as(fc2_weight, dt), _weight_as(fc2_bias, dt), out_dtype)
+    return fused
 
 
 # ----------------------------------------------------------------------------------------------
@@ -563,25 +596,42 @@ def _patch_reason(cost, patch, weight, bias, ln_weight, ln_bias, k_tokens, *othe
 
 def patch_embed_norm(cost: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float, patch) -> torch.Tensor:
     """``[B, G, D, H, W]`` → ``LN(patches · Wᵀ + b)`` ``[B, D, H/ph, W/pw, E]`` (eq. 5; ``weight``
-    ``[E, G·ph·pw]``): one fused kernel reading the volume in place where it can be, else the reference."""
-    patch = [int(p) for p in patch]
+    ``[E, G·ph·pw]``): one fused kernel reading the volume in place where it can be, else the reference.
+    The decision is kept per input signature (:mod:`~costformer.ops.prepared`)."""
+    return prepared.run("patch_embed_norm", (cost, weight, bias, ln_weight, ln_bias), (eps, tuple(int(p) for p in patch)),
+                        _prepare_patch_embed_norm)
+
+
+def _prepare_patch_embed_norm(cost, weight, bias, ln_weight, ln_bias, eps, patch):
+    """:func:`patch_embed_norm`'s decision for these inputs: a call of its tensors."""
+    patch = list(patch)
     g = cost.shape[1] if cost.dim() == 5 else 0
     k = g * patch[0] * patch[1] if len(patch) == 2 else 0
     if (_patch_reason(cost, patch, weight, bias, ln_weight, ln_bias, k) is not None
             or tuple(weight.shape)[1:] != (k,) or tuple(ln_weight.shape) != (weight.shape[0],)
             or tuple(bias.shape) != (weight.shape[0],) or tuple(ln_bias.shape) != (weight.shape[0],)):
-        return patch_embed_norm_reference(cost, weight, bias, ln_weight, ln_bias, eps, patch)
+        return lambda cost, *params: patch_embed_norm_reference(cost, *params, eps, patch)
     dt = _compute_dtype(cost)
     out_dtype = torch.float32 if torch.is_autocast_enabled(cost.device.type) else cost.dtype
-    return call_op(_patch_embed_norm_op, cost, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight,
-                                                 ln_bias, float(eps), patch, out_dtype)
+    eps = float(eps)
+    known_plain = _known_plain(cost, weight, bias, ln_weight, ln_bias)
+    return lambda cost, weight, bias, ln_weight, ln_bias: (call_known_plain if known_plain else call_op)(
+        _patch_embed_norm_op, cost, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight, ln_bias, eps, patch,
+        out_dtype)
 
 
 def patch_norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, cost: torch.Tensor,
                     patch) -> torch.Tensor:
     """Tokens ``[B, D, H/ph, W/pw, E]`` → ``cost + REC(LN(x))`` ``[B, G, D, H, W]`` (eq. 6; ``weight``
-    ``[G·ph·pw, E]``): one fused kernel writing the volume where it can be, else the reference."""
-    patch = [int(p) for p in patch]
+    ``[G·ph·pw, E]``): one fused kernel writing the volume where it can be, else the reference.
+    The decision is kept per input signature (:mod:`~costformer.ops.prepared`)."""
+    return prepared.run("patch_norm_head", (x, ln_weight, ln_bias, weight, bias, cost),
+                        (eps, tuple(int(p) for p in patch)), _prepare_patch_norm_head)
+
+
+def _prepare_patch_norm_head(x, ln_weight, ln_bias, weight, bias, cost, eps, patch):
+    """:func:`patch_norm_head`'s decision for these inputs: a call of its tensors."""
+    patch = list(patch)
     g = cost.shape[1] if cost.dim() == 5 else 0
     k = g * patch[0] * patch[1] if len(patch) == 2 else 0
     e = x.shape[-1]
@@ -590,40 +640,61 @@ def patch_norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bia
             or tuple(weight.shape) != (k, e) or tuple(bias.shape) != (k,)
             or tuple(ln_weight.shape) != (e,) or tuple(ln_bias.shape) != (e,)
             or tuple(x.shape) != (b, d, h // max(patch[0], 1), w // max(patch[1], 1), e) or e > MAX_FUSED_LINEAR):
-        return patch_norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, cost, patch)
+        return lambda x, ln_weight, ln_bias, weight, bias, cost: patch_norm_head_reference(
+            x, ln_weight, ln_bias, eps, weight, bias, cost, patch)
     dt = _compute_dtype(x)
     out_dtype = dt if cost.dtype == dt else torch.promote_types(cost.dtype, dt)
-    return call_op(_patch_norm_head_op, x, ln_weight, ln_bias, float(eps), _weight_as(weight, dt),
-                                                _weight_as(bias, dt), cost, patch, out_dtype)
+    eps = float(eps)
+    known_plain = _known_plain(x, ln_weight, ln_bias, weight, bias, cost)
+    return lambda x, ln_weight, ln_bias, weight, bias, cost: (call_known_plain if known_plain else call_op)(
+        _patch_norm_head_op, x, ln_weight, ln_bias, eps, _weight_as(weight, dt), _weight_as(bias, dt), cost, patch,
+        out_dtype)
 
 
 def embed_norm(x: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float) -> torch.Tensor:
-    """``[B, P, K]`` → ``LN(x Wᵀ + b)`` ``[B, P, N]``; one fused kernel where it can be, else the reference."""
+    """``[B, P, K]`` → ``LN(x Wᵀ + b)`` ``[B, P, N]``; one fused kernel where it can be, else the reference.
+    The decision is kept per input signature (:mod:`~costformer.ops.prepared`)."""
+    return prepared.run("embed_norm", (x, weight, bias, ln_weight, ln_bias), (eps,), _prepare_embed_norm)
+
+
+def _prepare_embed_norm(x, weight, bias, ln_weight, ln_bias, eps):
+    """:func:`embed_norm`'s decision for these inputs: a call of its tensors."""
     if _linear_reason(x, weight, bias, ln_weight, ln_bias, norm_input=False) is not None:
-        return embed_norm_reference(x, weight, bias, ln_weight, ln_bias, eps)
+        return lambda x, *params: embed_norm_reference(x, *params, eps)
     dt = _compute_dtype(x)
     out_dtype = torch.float32 if torch.is_autocast_enabled(x.device.type) else x.dtype  # layer_norm autocasts to fp32
-    return call_op(_embed_norm_op, x, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight,
-                                           ln_bias, float(eps), out_dtype)
+    eps = float(eps)
+    known_plain = _known_plain(x, weight, bias, ln_weight, ln_bias)
+    return lambda x, weight, bias, ln_weight, ln_bias: (call_known_plain if known_plain else call_op)(
+        _embed_norm_op, x, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight, ln_bias, eps, out_dtype)
 
 
 def norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, residual=None) -> torch.Tensor:
     """``[B, P, K]`` → ``[residual +] LN(x) Wᵀ + b`` ``[B, P, N]``; fused where it can be, else the
     reference. With a gradient to record, the fused forward and its fused backward where N x K,
-    padded, fits the backward's tile (``BWD_MAX_TILE``: the qkv projections up to E = 32)."""
+    padded, fits the backward's tile (``BWD_MAX_TILE``: the qkv projections up to E = 32).
+    The decision is kept per input signature (:mod:`~costformer.ops.prepared`)."""
+    return prepared.run("norm_head", (x, ln_weight, ln_bias, weight, bias, residual), (eps,), _prepare_norm_head)
+
+
+def _prepare_norm_head(x, ln_weight, ln_bias, weight, bias, residual, eps):
+    """:func:`norm_head`'s decision for these inputs: a call of its tensors."""
     others = () if residual is None else (residual,)
     reason = _linear_reason(x, weight, bias, ln_weight, ln_bias, *others, norm_input=True, trainable=True)
     if (reason is None and _needs_grad(x, weight, bias, ln_weight, ln_bias, *others)
             and not _triton_kernels(x.device.type).bwd_fits(*weight.shape)):
         reason = f"a gradient is needed and N x K = {weight.shape[0]} x {x.shape[-1]} exceeds the fused backward"
     if reason is not None:
-        return norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, residual)
+        return lambda x, ln_weight, ln_bias, weight, bias, residual: norm_head_reference(
+            x, ln_weight, ln_bias, eps, weight, bias, residual)
     if residual is not None and residual.shape != (x.shape[0], x.shape[1], weight.shape[0]):
         raise ValueError(f"residual {tuple(residual.shape)} does not match the output {(x.shape[0], x.shape[1], weight.shape[0])}")
     dt = _compute_dtype(x)
     out_dtype = dt if residual is None or residual.dtype == dt else torch.promote_types(residual.dtype, dt)
-    return call_op(_norm_head_op, x, ln_weight, ln_bias, float(eps), _weight_as(weight, dt),
-                                          _weight_as(bias, dt), residual, out_dtype)
+    eps = float(eps)
+    known_plain = _known_plain(x, ln_weight, ln_bias, weight, bias, residual)
+    return lambda x, ln_weight, ln_bias, weight, bias, residual: (call_known_plain if known_plain else call_op)(
+        _norm_head_op, x, ln_weight, ln_bias, eps, _weight_as(weight, dt), _weight_as(bias, dt), residual, out_dtype)
 
 
 # ----------------------------------------------------------------------------------------------
