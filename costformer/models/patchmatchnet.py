@@ -48,7 +48,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..backend import resolve
-from ..ops import adaptive_aggregation, batch_norm_relu, group_correlation, neighbour_correlation, pointwise_net_params, view_weighted_correlation
+from ..ops import adaptive_aggregation, batch_norm_relu, group_correlation, neighbour_correlation, pointwise_net_params, pyramid_merge, view_weighted_correlation
 from ..ops.correlation import VIEW_WEIGHT_EPS
 from ..ops.pointwise_conv import conv3d
 from .layers import ChannelsLastOnCuda, ConvBnReLU, ConvBnReLU3D
@@ -57,10 +57,6 @@ from .loss import patchmatchnet_loss
 STAGES = (3, 2, 1)  # coarse to fine; stage s runs at 1 / 2**s of the image
 RANDOM_SAMPLES = 48  # stratified random hypotheses of the very first iteration (the official constant)
 SIZE_MULTIPLE = 8  # the network runs on sides that are multiples of this (images are resized to them)
-LATERAL_BANDS = 4  # the feature pyramid's last lateral convolution runs in this many bands of rows at inference
-BANDED_FROM = 1 << 20  # ... where its output map has at least this many values. On the CPU PyTorch runs a 1x1 conv
-# of more than 20480 input values through oneDNN (with more than one thread) and a smaller one natively, and the two
-# round differently: bands of a small map would leave the official network's bits; 2^20 keeps every band above it.
 
 
 def _per_stage(values: Sequence, name: str) -> dict[int, object]:
@@ -100,17 +96,10 @@ class FeatureNet(ChannelsLastOnCuda):
         quarter = self.conv7(self.conv6(self.conv5(half)))
         eighth = self.conv10(self.conv9(self.conv8(quarter)))
         out = {3: self.output1(eighth)}
-        top = F.interpolate(eighth, scale_factor=2.0, mode="bilinear", align_corners=False)
-        top += self.inner1(quarter)  # in place: the same sum, one 64-channel map less alive
-        out[2] = self.output2(top)
-        top = F.interpolate(top, scale_factor=2.0, mode="bilinear", align_corners=False)
-        if torch.is_grad_enabled() or top.numel() < BANDED_FROM:
-            top += self.inner2(half)
-        else:  # the 1x1 lateral in bands of rows (the same sums): a quarter of a 64-channel map
-            rows = -(-top.shape[-2] // LATERAL_BANDS)  # at 1/2 scale alive besides top, not a whole one
-            for r0 in range(0, top.shape[-2], rows):
-                top[..., r0 : r0 + rows, :] += self.inner2(half[..., r0 : r0 + rows, :])
-        out[1] = self.output3(top)
+        # the top-down steps (up2 + lateral 1x1, then the output 1x1): one fused kernel each at inference
+        out[2], top = pyramid_merge(eighth, quarter, self.inner1.weight, self.inner1.bias, self.output2.weight,
+                                    keep_merged=True)
+        out[1], _ = pyramid_merge(top, half, self.inner2.weight, self.inner2.bias, self.output3.weight)
         return out
 
 

@@ -17,6 +17,8 @@
 * :func:`neighbour_correlation` — group correlation of PatchmatchNet's evaluation neighbours with the
   centre pixel (the feature-weight net's input, PatchmatchNet §3.3), fused without the sampled
   [B, C, K, H, W] neighbours
+* :func:`pyramid_merge` — one top-down step of PatchmatchNet's feature pyramid (bilinear up2, the lateral
+  and output 1x1 convolutions), fused at inference without the merged map
 * :func:`layer_norm` — LayerNorm over a token's few channels (the transformer layers', eqs. 5, 12–18),
   many rows a program
 * :func:`batch_norm_relu` — a conv block's training-mode BatchNorm and ReLU, spread over the whole
@@ -38,6 +40,7 @@ from .correlation import (
 from .neighbour_correlation import neighbour_correlation, neighbour_correlation_reference
 from .pointwise_conv import pointwise_conv, pointwise_conv_reference
 from .pointwise_net import pointwise_net, pointwise_net_params, pointwise_net_reference
+from .pyramid_merge import pyramid_merge, pyramid_merge_reference
 from .transformer_block import (
     AttentionParams,
     MlpParams,
@@ -95,6 +98,8 @@ __all__ = [
     "adaptive_aggregation_reference",
     "neighbour_correlation",
     "neighbour_correlation_reference",
+    "pyramid_merge",
+    "pyramid_merge_reference",
     "batch_norm_relu",
     "batch_norm_relu_reference",
     "pointwise_conv",
