@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -211,3 +212,28 @@ def test_host_path_counts_the_fused_launches(tmp_path):
     pmn, cf = rows["patchmatchnet forward 64x64"], rows["costformer-patchmatchnet forward 64x64"]
     assert cf["launches"] > pmn["launches"] > 0 and abs(cf["aten_ops"] - pmn["aten_ops"]) < 0.05 * pmn["aten_ops"]
     assert all(row["direct_us"] > 0 and row["dispatched_us"] > 0 for row in rows.values())
+
+
+def test_bf16_account_cpu_smoke(tmp_path):
+    """benchmarks/bf16_account.py on the CPU at a tiny size: both dtypes profiled, every group with
+    its two times, the unmoved and moved shares adding up to fp32's total, a bound computed."""
+    out = tmp_path / "bf16.json"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bf16_account.py"), "--device", "cpu", "--height",
+                        "32", "--width", "40", "--views", "2", "--reps", "1", "--json", str(out)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    (res,) = json.loads(out.read_text())["results"]
+    assert res["groups"] and all({"fp32_ms", "bf16_ms"} <= set(g) for g in res["groups"])
+    total = res["unmoved_fp32_ms"] + res["moved_fp32_ms"]
+    assert abs(total - res["fp32_kernel_busy_ms"]) < 0.01 * res["fp32_kernel_busy_ms"] + 0.002
+    assert res["bound_if_moved_halve"] > 0
+
+
+@pytest.mark.parametrize("script,args", [("bench_pyramid_merge.py", []), ("bf16_account.py", []),
+                                         ("host_path.py", ["--device", "cuda"])])
+def test_gpu_benchmarks_say_they_need_a_gpu(script, args):
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is here")
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and "GPU" in r.stderr, r.stderr[-1000:]
