@@ -11,9 +11,10 @@ same signature runs it straight away. Tensors' values never enter a decision, so
 make a kept call wrong. What the call itself does each time: the weights' casts (their own cache,
 ``_weight_as``, sees a changed weight), the copies a stride asks for, and the op's call.
 
-Not kept: under ``torch.compile`` or ``torch.jit`` tracing (their shapes may be symbolic; the key is
-None, and the wrapper decides afresh). At most :data:`MAX_ENTRIES` signatures are kept (then all are
-dropped and kept anew); :func:`clear` drops them.
+Not kept: under ``torch.compile`` or ``torch.jit`` tracing (their shapes may be symbolic) and inside
+a functorch transform (its wrapped tensors look plain): the key is None and the wrapper decides
+afresh. At most :data:`MAX_ENTRIES` signatures are kept (then all are dropped and kept anew);
+:func:`clear` drops them.
 """
 from __future__ import annotations
 

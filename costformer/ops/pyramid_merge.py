@@ -15,9 +15,14 @@ values bit for bit on the CPU, and a quarter of the merged map's memory); ``trit
 output convolution in registers, never writing the merged map unless it is kept (at 1/2 scale it
 is the pyramid's largest tensor: 64 channels). The fused forward is the ``torch.library`` custom
 op ``costformer::pyramid_merge`` with a fake kernel; its gradient recomputes the reference (exact,
-saves nothing), so ``auto`` takes the reference itself where a gradient is recorded. Decided here: the 1x1 products take TF32 in float32 where cuDNN's convolutions
-may (``torch.backends.cudnn.allow_tf32``, PyTorch's default), as the composition's do on a GPU;
-under autocast they take the autocast dtype, and the output has the dtype the composition gives.
+saves nothing), so ``auto`` takes the reference itself where a gradient is recorded.
+
+Measured (H100, ``benchmarks/bench_pyramid_merge.py``): the 1/2-scale step of a 1152x864 view
+0.126 ms fused against 0.325 eager in fp32 (0.110 against 0.362 in bf16). Decided here: the 1x1
+products take TF32 in float32 where cuDNN's convolutions may (``torch.backends.cudnn.allow_tf32``,
+PyTorch's default), as the composition's do on a GPU; under autocast they take the autocast dtype,
+and the outputs have the dtypes the composition gives (out in the autocast dtype, merged in
+coarse's).
 """
 from __future__ import annotations
 

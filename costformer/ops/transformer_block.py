@@ -308,10 +308,12 @@ def _prepare_attention_block(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bi
     def fused(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table):
         if qkv_bias is None:
             qkv_bias = qkv_weight.new_zeros(3 * c)
-        return (call_known_plain if known_plain else call_op)(_attention_block_op, x.contiguous() if copy_x else x, residual.contiguous() if copy_res else residual,
-                  ln_weight, ln_bias, eps, _weight_as(qkv_weight, dt), _weight_as(qkv_bias, dt),
-                  _weight_as(proj_weight, dt), _weight_as(proj_bias, dt), bias_table, num_heads, window, shift, scale,
-                  out_dtype)
+        x = x.contiguous() if copy_x else x
+        residual = residual.contiguous() if copy_res else residual
+        return (call_known_plain if known_plain else call_op)(
+            _attention_block_op, x, residual, ln_weight, ln_bias, eps, _weight_as(qkv_weight, dt),
+            _weight_as(qkv_bias, dt), _weight_as(proj_weight, dt), _weight_as(proj_bias, dt), bias_table, num_heads,
+            window, shift, scale, out_dtype)
     return fused
 
 
@@ -359,8 +361,9 @@ def _prepare_mlp_block(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, 
     copy_x = not x.is_contiguous()
 
     def fused(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
-        return (call_known_plain if known_plain else call_op)(_mlp_block_op, x.contiguous() if copy_x else x, ln_weight, ln_bias, eps, _weight_as(fc1_weight, dt),
-                  _weight_as(fc1_bias, dt), _weight_as(fc2_weight, dt), _weight_as(fc2_bias, dt), out_dtype)
+        return (call_known_plain if known_plain else call_op)(
+            _mlp_block_op, x.contiguous() if copy_x else x, ln_weight, ln_bias, eps, _weight_as(fc1_weight, dt),
+            _weight_as(fc1_bias, dt), _weight_as(fc2_weight, dt), _weight_as(fc2_bias, dt), out_dtype)
     return fused
 
 
