@@ -320,7 +320,10 @@ def _prepare_attention_block(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bi
 def _known_plain(*tensors) -> bool:
     """Whether a prepared call may call its op through :func:`~costformer.ops.eager.call_known_plain`
     (every tensor plain and no gradient recorded: the signature fixes both), else
-    :func:`~costformer.ops.eager.call` (``call_op``)."""
+    :func:`~costformer.ops.eager.call` (``call_op``; always under ``torch.compile`` or tracing, where
+    nothing is kept and the op must be seen)."""
+    if torch.compiler.is_compiling() or torch.jit.is_tracing():
+        return False
     return all(map(plain_tensor, tensors)) and not _needs_grad(*tensors)
 
 
