@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from costformer import build_model, use_backend  # noqa: E402
 from costformer.models.inference import fold_batchnorm  # noqa: E402
 from costformer.testing import toy_batch, toy_training_batch, training_step  # noqa: E402
-from profile_model import annotate_modules  # noqa: E402
+from profile_model import annotate_modules, host_and_gpu_ms  # noqa: E402
 from run_info import run_metadata  # noqa: E402
 
 UNMOVED = 0.9  # bf16 / fp32 at or above this: the group did not get faster
@@ -79,26 +79,10 @@ def profile_groups(call, reps: int, on_cuda: bool) -> tuple[dict, float]:
 
 
 def timed_ms(call, reps: int, on_cuda: bool) -> float:
-    """Median ms of ``call``: replayed from a CUDA graph on a GPU (inference), else CUDA events /
-    the host clock around the call."""
-    import statistics
-    import time
-
-    times = []
-    for _ in range(reps):
-        if on_cuda:
-            torch.cuda.synchronize()
-            a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            a.record()
-            call()
-            b.record()
-            b.synchronize()
-            times.append(a.elapsed_time(b))
-        else:
-            t0 = time.perf_counter()
-            call()
-            times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
+    """Median ms of ``call`` (:func:`profile_model.host_and_gpu_ms`: CUDA events on a GPU, the host
+    clock on the CPU)."""
+    times = host_and_gpu_ms(call, reps, on_cuda)
+    return times["gpu_ms"] if on_cuda else times["host_ms"]
 
 
 def make_call(model_name: str, train: bool, bf16: bool, size, batch: int, views: int, device: str, graphs: bool):
