@@ -38,7 +38,10 @@
 #                                           # graphed fp32 profile
 #   bash benchmarks/device_run.sh e2e       # bench_e2e: all six models' inference (fp32, bf16, graphs) and the
 #                                           # training step of PatchmatchNet and CostFormer-PatchmatchNet
-#   bash benchmarks/device_run.sh kernels   # the window-attention and correlation benchmarks (peers, floors, errors)
+#   bash benchmarks/device_run.sh kernels   # the window-attention, correlation and pyramid-merge benchmarks (peers,
+#                                           # floors, errors)
+#   bash benchmarks/device_run.sh bf16-account  # fp32 against bf16 part by part (bf16_account.py): PatchmatchNet's and
+#                                           # CostFormer-PatchmatchNet's inference, then each one's training step
 #   bash benchmarks/device_run.sh e2e-inference  # bench_e2e: all six models' inference (eager, fused, bf16, graphs)
 #                                           # beside the official module, no training rows
 #   bash benchmarks/device_run.sh train-step  # the training step: bench_e2e's training rows of PatchmatchNet and
@@ -188,6 +191,16 @@ case "$part" in
     step 300 python benchmarks/bench_window_attention.py --quick --budget-s 200 --out "$OUT/window_attention_$card.json" 2>&1 \
       | tail -40
     step 220 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation_$card.json" 2>&1 | tail -30
+    step 100 python benchmarks/bench_pyramid_merge.py --compile --out "$OUT/pyramid_merge_$card.json" 2>&1 | tail -8
+    ;;
+  bf16-account)
+    step 90 python benchmarks/bf16_account.py --model patchmatchnet,costformer-patchmatchnet --rows 25 \
+      --json "$OUT/bf16_account_inference_$card.json" 2>&1 | grep -v USDT | tee "$OUT/bf16_account.log" | head -70
+    for model in patchmatchnet costformer-patchmatchnet; do
+      step 150 python benchmarks/bf16_account.py --train --model $model --rows 25 \
+        --json "$OUT/bf16_account_train_${model}_$card.json" 2>&1 | grep -v USDT | tee "$OUT/bf16_account_train_$model.log" \
+        | head -36
+    done
     ;;
   e2e-inference)
     step 400 python benchmarks/bench_e2e.py --bf16 --train-models "" --variants eager,fused+fold,fused+fold/bf16 \
@@ -240,5 +253,5 @@ case "$part" in
       done
     done
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, ab-csrc, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, bf16-account, ab-csrc, profile)"; exit 2 ;;
 esac
