@@ -72,18 +72,29 @@ def test_reference_is_the_model_computation(keep):
     assert (merged is None) != keep and (merged is None or torch.equal(merged, top))
 
 
-def test_reference_bands_the_last_step_at_inference_only():
-    """The last step (merged map not kept) of a map of 2^20 values or more: the lateral in bands at
-    inference, whole with a gradient; the kept step never banded. Each equals the model's."""
+def test_reference_bands_the_last_step_at_inference_only(monkeypatch):
+    """The last step (merged map not kept) of a map of 2^20 values or more: the lateral in 4 bands at
+    inference (5 convolutions with the output's), whole with a gradient; the kept step never banded.
+    Each equals the model's."""
     inner, output = layers(16, 16, 16)
     coarse, lateral = rnd(1, 16, 128, 130), rnd(1, 16, 256, 260)  # 16·256·260 > 2^20
+    convs = []
+    real = F.conv2d
+    monkeypatch.setattr(pm_mod.F, "conv2d", lambda *a, **k: convs.append(1) or real(*a, **k))
+
+    def reference(keep):
+        convs.clear()
+        out, _ = pyramid_merge_reference(*args_of(coarse, lateral, inner, output), keep)
+        return out, len(convs)
+
     with torch.no_grad():
-        out, _ = pyramid_merge_reference(*args_of(coarse, lateral, inner, output), False)
-        assert torch.equal(out, model_step(coarse, lateral, inner, output, banded=True)[0])
-        out, _ = pyramid_merge_reference(*args_of(coarse, lateral, inner, output), True)
-        assert torch.equal(out, model_step(coarse, lateral, inner, output, banded=False)[0])
-    out, _ = pyramid_merge_reference(*args_of(coarse, lateral, inner, output), False)
-    assert out.requires_grad and torch.equal(out.detach(), model_step(coarse, lateral, inner, output, banded=False)[0].detach())
+        out, n = reference(False)
+        assert n == 5 and torch.equal(out, model_step(coarse, lateral, inner, output, banded=True)[0])
+        out, n = reference(True)
+        assert n == 2 and torch.equal(out, model_step(coarse, lateral, inner, output, banded=False)[0])
+    out, n = reference(False)
+    assert n == 2 and out.requires_grad
+    assert torch.equal(out.detach(), model_step(coarse, lateral, inner, output, banded=False)[0].detach())
 
 
 def test_gradcheck_reference_float64():
