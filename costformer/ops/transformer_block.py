@@ -763,6 +763,6 @@ def transformer_layer(x: torch.Tensor, depth: Optional[AttentionParams], attn: A
     kernel where it can be. (One kernel for the whole layer, DA-MSA2's depth windows inside
     DA-MSA1's, was measured no faster graphed on an H100 and an H200: 128-180 registers against
     the row-wise block's 80-116, the two attentions of a tile one after the other in one program.
-    Op by op it was faster, 33.6 against 37.7 ms a CostFormer forward on an H100, by its fewer
-    launches: the host, not the GPU, bounds an ungraphed forward, ``docs/performance.md``.)"""
+    Op by op it was faster, 33.6 ms a CostFormer forward against 35.8-38.6 for the sub-layer ops on
+    an H100, by its fewer launches: the host bounds an ungraphed forward, ``docs/performance.md``.)"""
     return _layer_composition(x, depth, attn, mlp, _triple(shift_size, "shift_size"), attention_block, mlp_block)
