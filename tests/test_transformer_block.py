@@ -378,7 +378,7 @@ def test_weight_casts_are_kept_until_the_weight_changes():
     a weight autograd tracks, or one already in the dtype, is never cached."""
     import gc
 
-    from costformer.ops.transformer_block import _CAST_CACHE, _weight_as
+    from costformer.ops.weight_cast import _CAST_CACHE, weight_as as _weight_as
 
     w = torch.randn(24, 8, requires_grad=True)
     with torch.no_grad():
@@ -398,7 +398,7 @@ def test_weight_casts_are_kept_until_the_weight_changes():
         torch.nn.utils.vector_to_parameters(vec, lin.parameters())
         assert torch.equal(_weight_as(lin.weight, torch.bfloat16), vec[:192].view(24, 8).to(torch.bfloat16))
         # an in-place write through .data is invisible to the cache: clear_weight_cache is the way
-        from costformer.ops.transformer_block import clear_weight_cache
+        from costformer.ops.weight_cast import clear_weight_cache
 
         w.data.mul_(3.0)
         clear_weight_cache()

@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from ..backend import always, register, resolve, set_auto_chooser, set_auto_order
 from .eager import call as call_op
 from .triton_kernels import TritonKernels
+from .weight_cast import weight_as
 
 OP = "pyramid_merge"
 BANDS = 4  # the last step's lateral convolution at inference in this many bands of rows (reference) ...
@@ -197,8 +198,8 @@ def pyramid_merge_triton(coarse, lateral, lateral_weight, lateral_bias, out_weig
     else:
         prec = "ieee"  # (the precision applies to fp32 operands only)
     m, cl = lateral_weight.shape[:2]
-    out, merged = call_op(_pyramid_merge_op, coarse, lateral, lateral_weight.reshape(m, cl).to(dt),
-                          lateral_bias.to(torch.float32), out_weight.reshape(out_weight.shape[0], m).to(dt),
+    out, merged = call_op(_pyramid_merge_op, coarse, lateral, weight_as(lateral_weight, dt).view(m, cl),
+                          weight_as(lateral_bias, torch.float32), weight_as(out_weight, dt).view(out_weight.shape[0], m),
                           bool(keep_merged), dt, prec)
     return out, (merged if keep_merged else None)
 

@@ -33,7 +33,7 @@ the bias and the residual never leave the chip. Decided here:
   * **Autocast.** Under CUDA/CPU autocast the projections run in the autocast dtype as
     ``F.linear`` would (LayerNorm and softmax in fp32); the result has the dtype the composition
     gives (the residual's promoted with the autocast dtype). The weights' casts are kept between
-    calls while the weights are unchanged (:func:`_weight_as`): a bf16 forward of
+    calls while the weights are unchanged (:func:`~costformer.ops.weight_cast.weight_as`): a bf16 forward of
     CostFormer-PatchmatchNet cast ~290 small weight tensors, one launch each, at every call.
   * Registered as ``torch.library`` custom ops with fake implementations (``torch.compile``
     and ``opcheck`` accept them); the MLP block's and ``norm_head``'s ops have autograd formulas,
@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import math
 import os
-import weakref
 from typing import NamedTuple, Optional, Sequence
 
 import torch
@@ -57,6 +56,7 @@ from .eager import plain as plain_tensor
 from .block_launch_table import block_variant
 from .launch_defaults import block_default
 from .layer_norm import layer_norm
+from .weight_cast import weight_as as _weight_as
 from .window_attention import (
     _check_attention_inputs,
     _triple,
@@ -122,38 +122,6 @@ def _shapes_reason(*expected) -> Optional[str]:
         if t is not None and tuple(t.shape) != tuple(shape):
             return f"{name} is {tuple(t.shape)}, expected {tuple(shape)}"
     return None
-
-
-# (id(weight), dtype) -> (weakref to the weight, (version, data_ptr, device), the cast copy)
-_CAST_CACHE: dict = {}
-
-
-def clear_weight_cache() -> None:
-    """Drop every cached cast weight (:func:`_weight_as`): needed only after writing a weight in
-    place through ``.data`` (``p.data.copy_(...)``), the one change the cache cannot see."""
-    _CAST_CACHE.clear()
-
-
-def _weight_as(t: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
-    """``t`` in ``dt``, contiguous. Where no gradient flows to ``t``, the cast copy is kept and
-    reused while ``t`` lives and is unchanged: same version counter (an optimiser step or
-    ``load_state_dict`` bumps it), same storage and device (``Module.to``, ``.data = ...`` and
-    ``vector_to_parameters`` swap them), so inference does not re-cast its weights at every call.
-    An in-place write through ``.data`` changes none of these: call :func:`clear_weight_cache` then.
-    With autograd, under ``torch.compile`` or for fake / inference tensors: a plain ``.to``."""
-    if t.dtype == dt and t.is_contiguous():
-        return t
-    if (t.requires_grad and torch.is_grad_enabled()) or torch.compiler.is_compiling() or \
-            isinstance(t, torch._subclasses.FakeTensor) or t.is_inference():
-        return t.to(dt).contiguous()
-    key = (id(t), dt)
-    state = (t._version, t.data_ptr(), t.device)
-    hit = _CAST_CACHE.get(key)
-    if hit is not None and hit[0]() is t and hit[1] == state:
-        return hit[2]
-    out = t.detach().to(dt).contiguous()
-    _CAST_CACHE[key] = (weakref.ref(t, lambda _, key=key: _CAST_CACHE.pop(key, None)), state, out)
-    return out
 
 
 def _compute_dtype(x: torch.Tensor) -> torch.dtype:
