@@ -37,6 +37,7 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from .launch import launch
 
 MAX_K = 32  # neighbours are unrolled (tl.static_range), their geometry held in registers
 BLOCK = 128  # pixels per program: one per thread at 4 warps (≈ 8·K registers of geometry each)
@@ -140,7 +141,6 @@ def adaptive_aggregation_forward(sim, inv, grid, fw, interval_scale: float, heig
     out = torch.empty((b, d, s), device=sim.device, dtype=torch.float32)
     if out.numel() == 0:
         return out
-    launch = (triton.cdiv(s, block), b)
-    adaptive_aggregation_kernel[launch](sim, inv, grid, fw, out, d, height, width, float(interval_scale),
-                                        K=k, BLOCK=block, num_warps=num_warps, enable_fp_fusion=False)
+    launch(adaptive_aggregation_kernel, (triton.cdiv(s, block), b), sim, inv, grid, fw, out, d, height, width,
+           float(interval_scale), K=k, BLOCK=block, num_warps=num_warps, enable_fp_fusion=False)
     return out

@@ -36,6 +36,7 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from .launch import launch
 
 BLOCK = 2048  # elements of one (n, c) row per program
 NUM_WARPS = 8
@@ -262,18 +263,18 @@ def batch_norm_relu_forward(x, weight, bias, eps: float, block: int = BLOCK, num
     part_mean = torch.empty((c, p), device=x.device, dtype=torch.float32)
     part_m2 = torch.empty_like(part_mean)
     if channels_last:
-        stats_partial_cl_kernel[(p,)](x, part_mean, part_m2, m, c, p, BR=br, CP=cp, num_warps=num_warps)
+        launch(stats_partial_cl_kernel, (p,), x, part_mean, part_m2, m, c, p, BR=br, CP=cp, num_warps=num_warps)
     else:
-        stats_partial_kernel[grid](x, part_mean, part_m2, s, c, p, BLOCK=block, num_warps=num_warps)
+        launch(stats_partial_kernel, grid, x, part_mean, part_m2, s, c, p, BLOCK=block, num_warps=num_warps)
     mean = torch.empty(c, device=x.device, dtype=torch.float32)
     invstd, var = torch.empty_like(mean), torch.empty_like(mean)
-    stats_final_kernel[(c,)](part_mean, part_m2, mean, invstd, var, s, p, sb, float(eps),
+    launch(stats_final_kernel, (c,), part_mean, part_m2, mean, invstd, var, s, p, sb, float(eps),
                              BLOCK=blk, FINAL_BLOCK=final_block, num_warps=4)
     y = torch.empty_like(x)
     if channels_last:
-        forward_apply_cl_kernel[(p,)](x, y, mean, invstd, weight, bias, m, c, BR=br, CP=cp, num_warps=num_warps)
+        launch(forward_apply_cl_kernel, (p,), x, y, mean, invstd, weight, bias, m, c, BR=br, CP=cp, num_warps=num_warps)
     else:
-        forward_apply_kernel[grid](x, y, mean, invstd, weight, bias, s, c, BLOCK=block, num_warps=num_warps)
+        launch(forward_apply_kernel, grid, x, y, mean, invstd, weight, bias, s, c, BLOCK=block, num_warps=num_warps)
     return y, mean, invstd, var
 
 
@@ -294,19 +295,19 @@ def batch_norm_relu_backward(dy, x, weight, bias, mean, invstd, block: int = BLO
     part_g = torch.empty((c, p), device=x.device, dtype=torch.float32)
     part_gx = torch.empty_like(part_g)
     if channels_last:
-        grad_partial_cl_kernel[(p,)](x, dy, mean, invstd, weight, bias, part_g, part_gx, m, c, p, BR=br, CP=cp,
+        launch(grad_partial_cl_kernel, (p,), x, dy, mean, invstd, weight, bias, part_g, part_gx, m, c, p, BR=br, CP=cp,
                                      num_warps=num_warps)
     else:
-        grad_partial_kernel[grid](x, dy, mean, invstd, weight, bias, part_g, part_gx, s, c, p, BLOCK=block,
+        launch(grad_partial_kernel, grid, x, dy, mean, invstd, weight, bias, part_g, part_gx, s, c, p, BLOCK=block,
                                   num_warps=num_warps)
     dweight = torch.empty(c, device=x.device, dtype=torch.float32)
     dbias = torch.empty_like(dweight)
-    grad_final_kernel[(c,)](part_g, part_gx, dweight, dbias, p, FINAL_BLOCK=final_block, num_warps=4)
+    launch(grad_final_kernel, (c,), part_g, part_gx, dweight, dbias, p, FINAL_BLOCK=final_block, num_warps=4)
     dx = torch.empty_like(x)
     if channels_last:
-        backward_apply_cl_kernel[(p,)](x, dy, dx, mean, invstd, weight, bias, dweight, dbias, m, c, 1.0 / count,
+        launch(backward_apply_cl_kernel, (p,), x, dy, dx, mean, invstd, weight, bias, dweight, dbias, m, c, 1.0 / count,
                                        BR=br, CP=cp, num_warps=num_warps)
     else:
-        backward_apply_kernel[grid](x, dy, dx, mean, invstd, weight, bias, dweight, dbias, s, c, 1.0 / count,
+        launch(backward_apply_kernel, grid, x, dy, dx, mean, invstd, weight, bias, dweight, dbias, s, c, 1.0 / count,
                                     BLOCK=block, num_warps=num_warps)
     return dx, dweight, dbias

@@ -19,6 +19,7 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from .launch import launch
 
 MIN_SOURCE_DEPTH = 1e-3
 VIEW_WEIGHT_EPS = 1e-5
@@ -317,7 +318,7 @@ def corr_forward(ref, srcs, proj, depth, weights, groups: int, block_p: int | No
     bg, bk = _p2(groups), _p2(cpg)
     bp = block_p or _block_p(bg * bk, 2048)
     grid = (triton.cdiv(h * w, bp), d, b)
-    corr_fwd_kernel[grid](ref, srcs, proj, depth, weights if weights is not None else depth, out,
+    launch(corr_fwd_kernel, grid, ref, srcs, proj, depth, weights if weights is not None else depth, out,
                           c, h, w, hs, ws, cpg, 1.0 / cpg,
                           D=d, V=v, G=groups, BLOCK_P=bp, BLOCK_G=bg, BLOCK_K=bk, WEIGHTED=weights is not None,
                           num_warps=num_warps)
@@ -340,7 +341,7 @@ def corr_backward(gout, ref, srcs, proj, depth, weights, groups: int,
     bk = _p2(cpg)
     bp = block_p or _block_p(bk, 1024)
     grid = (triton.cdiv(h * w, bp), groups, b)
-    corr_bwd_kernel[grid](gout, ref, srcs, proj, depth, weights if weighted else depth,
+    launch(corr_bwd_kernel, grid, gout, ref, srcs, proj, depth, weights if weighted else depth,
                           gref, gsrc, gw,
                           b, c, h, w, hs, ws, cpg, 1.0 / cpg,
                           D=d, V=v, G=groups, BLOCK_P=bp, BLOCK_K=bk, WEIGHTED=weighted, num_warps=num_warps)
@@ -360,7 +361,7 @@ def var_forward(ref, srcs, proj, depth, block_p: int | None = None, num_warps: i
     out = torch.empty((b, c, d, h, w), device=ref.device, dtype=ref.dtype)
     bc, ncb, bp = _var_blocks(c, 2048, block_p)
     grid = (triton.cdiv(h * w, bp), d, b * ncb)
-    var_fwd_kernel[grid](ref, srcs, proj, depth, out, c, h, w, hs, ws, ncb, 1.0 / (v + 1),
+    launch(var_fwd_kernel, grid, ref, srcs, proj, depth, out, c, h, w, hs, ws, ncb, 1.0 / (v + 1),
                          D=d, V=v, BLOCK_P=bp, BLOCK_C=bc, num_warps=num_warps)
     return out
 
@@ -374,6 +375,6 @@ def var_backward(gout, ref, srcs, proj, depth, block_p: int | None = None, num_w
     gsrc = torch.zeros(srcs.shape, device=ref.device, dtype=torch.float32)
     bc, ncb, bp = _var_blocks(c, 1024, block_p)
     grid = (triton.cdiv(h * w, bp), b * ncb)
-    var_bwd_kernel[grid](gout, ref, srcs, proj, depth, gref, gsrc, c, h, w, hs, ws, ncb,
+    launch(var_bwd_kernel, grid, gout, ref, srcs, proj, depth, gref, gsrc, c, h, w, hs, ws, ncb,
                          1.0 / (v + 1), D=d, V=v, BLOCK_P=bp, BLOCK_C=bc, num_warps=num_warps)
     return gref, gsrc

@@ -25,6 +25,7 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from .launch import launch
 
 MAX_CHANNELS = 128
 TILE = 4096  # elements of a program's [ROWS, EP] tile
@@ -95,7 +96,7 @@ def layer_norm_forward(x, weight, bias, eps: float, out_dtype, tile: int = TILE,
     mean = torch.empty(m, device=x.device, dtype=torch.float32)
     rstd = torch.empty_like(mean)
     if m:
-        forward_kernel[(triton.cdiv(m, rows),)](x, weight, bias, y, mean, rstd, m, e, float(eps), ROWS=rows, EP=ep,
+        launch(forward_kernel, (triton.cdiv(m, rows),), x, weight, bias, y, mean, rstd, m, e, float(eps), ROWS=rows, EP=ep,
                                                 num_warps=num_warps)
     return y, mean, rstd
 
@@ -110,5 +111,5 @@ def layer_norm_backward(dy, x, weight, mean, rstd, tile: int = TILE, num_warps: 
     if not m:
         return dx, torch.zeros((2, e), device=x.device, dtype=torch.float32)
     part = torch.empty((programs, 2, e), device=x.device, dtype=torch.float32)  # every program writes its row
-    backward_kernel[(programs,)](dy, x, weight, mean, rstd, dx, part, m, e, ROWS=rows, EP=ep, num_warps=num_warps)
+    launch(backward_kernel, (programs,), dy, x, weight, mean, rstd, dx, part, m, e, ROWS=rows, EP=ep, num_warps=num_warps)
     return dx, part.sum(0)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from .launch import launch
 
 BLOCK = 256  # pixels per program
 NUM_WARPS = 8  # two pixels a thread: sm_90 ptxas gives 128 registers at G = 8 (254 at 4 warps), 80 at G = 4
@@ -109,8 +110,6 @@ def neighbour_correlation_forward(feat, grid, groups: int, out_dtype=torch.float
     out = torch.empty((b, groups, k, h, w), device=feat.device, dtype=out_dtype)
     if out.numel() == 0:
         return out
-    launch = (triton.cdiv(h * w, block), b)
-    neighbour_correlation_kernel[launch](feat, grid, out, h, w,
-                                         C=c, G=groups, GP=triton.next_power_of_2(groups), K=k, BLOCK=block,
-                                         num_warps=num_warps)
+    launch(neighbour_correlation_kernel, (triton.cdiv(h * w, block), b), feat, grid, out, h, w,
+           C=c, G=groups, GP=triton.next_power_of_2(groups), K=k, BLOCK=block, num_warps=num_warps)
     return out

@@ -24,6 +24,7 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from .launch import launch
 
 MAX_CHANNELS = 64  # the input-channel loop is unrolled; the output channels are a register tile
 NUM_WARPS = 4
@@ -97,7 +98,7 @@ def pointwise_conv_forward(x, w, b=None, num_warps: int = NUM_WARPS):
     if y.numel() == 0:
         return y
     block = block_for(cout)
-    pointwise_conv_fwd_kernel[(triton.cdiv(s, block), n)](
+    launch(pointwise_conv_fwd_kernel, (triton.cdiv(s, block), n),
         x, w, w if b is None else b, y, s, CIN=cin, COUT=cout, COUTP=triton.next_power_of_2(cout),
         HAS_BIAS=b is not None, BLOCK=block, num_warps=num_warps)
     return y
@@ -114,6 +115,6 @@ def pointwise_conv_backward(dy, x, w, need_dx: bool = True, num_warps: int = NUM
     block = block_for(cout)
     grid = (triton.cdiv(s, block), n)
     part = torch.empty((grid[0] * n, (cin + 1) * cout), device=x.device, dtype=torch.float32)
-    pointwise_conv_bwd_kernel[grid](x, w, dy, dx, part, s, CIN=cin, COUT=cout, COUTP=triton.next_power_of_2(cout),
+    launch(pointwise_conv_bwd_kernel, grid, x, w, dy, dx, part, s, CIN=cin, COUT=cout, COUTP=triton.next_power_of_2(cout),
                                     NEED_DX=bool(need_dx), BLOCK=block, num_warps=num_warps)
     return dx, part.sum(0)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import torch
 import triton
 import triton.language as tl
+from .launch import launch
 
 MAX_GROUPS = 64  # the first layer is unrolled over the G input channels
 BLOCK = 512  # voxels per program
@@ -73,7 +74,7 @@ def pointwise_net_forward(x, w0, b0, w1, b1, w2, b2, block: int = BLOCK, num_war
     if out.numel() == 0:
         return out
     grid = (triton.cdiv(s, block), b)
-    pointwise_net_kernel[grid](x, w0, b0, w1, b1, w2, b2, out, s,
+    launch(pointwise_net_kernel, grid, x, w0, b0, w1, b1, w2, b2, out, s,
                                G=g, C1=c1, C1P=triton.next_power_of_2(c1), C2=c2, BLOCK=block,
                                num_warps=num_warps)
     return out

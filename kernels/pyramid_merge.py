@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import triton
 import triton.language as tl
+from .launch import launch
 
 BLOCK = 64  # output pixels per program
 NUM_WARPS = 8  # [BLOCK, M] fp32 tiles: 16 values a thread at M = 64
@@ -100,7 +101,7 @@ def pyramid_merge_forward(coarse, lateral, lateral_weight, lateral_bias, out_wei
         return
     keep = merged is not None
     mref = merged if keep else out
-    pyramid_merge_kernel[(triton.cdiv(n_pix, block),)](
+    launch(pyramid_merge_kernel, (triton.cdiv(n_pix, block),),
         coarse, lateral, lateral_weight, lateral_bias, out_weight, out, mref, n_pix, h, w,
         *coarse.stride(), *lateral.stride(), *out.stride(), *(mref.stride() if keep else (0, 0, 0, 0)),
         M=m, CL=cl, CO=co, KEEP=keep, PREC=prec, BLOCK=block, num_warps=num_warps)

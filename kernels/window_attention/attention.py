@@ -9,6 +9,7 @@ import triton.language as tl
 from .common import _bias_operand, _bwd_programs, _common_args, _freeze, _next_pow2, _num_sms, _plan
 from .tiles import _bwd_kernel, _dbias_kernel, _fwd_kernel
 from .rows import _bwd_rows, _fwd_rows
+from ..launch import launch
 
 
 def forward(q, k, v, bias_table, num_heads, window, shift, table_window, scale, variant=()):
@@ -26,7 +27,7 @@ def forward(q, k, v, bias_table, num_heads, window, shift, table_window, scale, 
         _fwd_rows(pl, q, k, v, out, bias_arg, bias_kind, n_windows, args, geom, num_heads)
         return out
     n_tiles = -(-n_windows // pl["g"])
-    _fwd_kernel[(n_tiles, pl["fwd_qsplit"], pl["fwd_hsplit"])](
+    launch(_fwd_kernel, (n_tiles, pl["fwd_qsplit"], pl["fwd_hsplit"]),
         q, k, v, out, bias_arg,
         *q.stride(), *k.stride(), *v.stride(), *out.stride(),
         *args, **geom, BIAS=bias_kind,
@@ -64,7 +65,7 @@ def backward(grad_out, q, k, v, bias_table, num_heads, window, shift, table_wind
     iters, n_prog = _bwd_programs(pl, n_tiles, num_heads, need_dbias, sms)
     part = torch.empty((n_prog, num_heads, block, block) if need_dbias else (1,), dtype=torch.float32, device=q.device)
     dx = dq.stride()
-    _bwd_kernel[(n_prog,)](
+    launch(_bwd_kernel, (n_prog,),
         q, k, v, grad_out, bias_arg, dq, dk, dv, part,
         *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dx,
         *args, **geom, BIAS=bias_kind,
@@ -86,7 +87,7 @@ def _table_grad(part, dtable, pl, g, window, table_window):
     block = g * pl["n_pad"]
     n_rows = dtable.shape[0]
     bt = _dbias_rows_per_program(n_rows, block)
-    _dbias_kernel[(-(-n_rows // bt), num_heads)](
+    launch(_dbias_kernel, (-(-n_rows // bt), num_heads),
         part, dtable, *dtable.stride(), n_rows, pl["n"], *window,
         pl["tsd"], pl["tsh"], td - 1, th - 1, tw - 1,
         NH=num_heads, G=g, N_PAD=pl["n_pad"], BT=bt,

@@ -9,6 +9,7 @@ import triton.language as tl
 
 from .common import BWD_MAX_TILE, FP32_PRECISION, _GEOM, _bias_operand, _common_args, _dot_pad, _finish, _freeze, _mm, _online_step, _plan, _probs, _tokens, bwd_fits, bwd_grid, bwd_pads
 from .rows import _rows_chunk_width, _rows_grid, _rows_head, _rows_lin, _rows_load, _rows_put, _rows_tokens, _rows_window_base
+from ..launch import launch
 
 
 @triton.jit
@@ -255,7 +256,7 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
         g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, x.device, forward=True)
         scr = torch.empty((n_prog, 4, block, c), dtype=torch.float32, device=x.device)
         tags = torch.empty((n_prog, block), dtype=torch.int32, device=x.device)
-        _attn_block_rows_kernel[(n_prog,)](
+        launch(_attn_block_rows_kernel, (n_prog,),
             x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_arg, scr, tags,
             *x.stride()[:4], *res.stride()[:4], *args, float(eps), n_tiles, **geom, BIAS=bias_kind,
             NH=num_heads, HD=hd, HDP=pl["hdp"], CW=_rows_chunk_width(hd), C=c,
@@ -271,7 +272,7 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
         raise ValueError(f"the attention block's tile kernel at {pl['block_warps']} warps with {pl['block_bm']}-row "
                          "query chunks faulted on the H100 (Triton 3.6); use fewer warps or smaller chunks")
     n_tiles = -(-n_windows // pl["g"])
-    _attn_block_kernel[(n_tiles, pl["block_qsplit"])](
+    launch(_attn_block_kernel, (n_tiles, pl["block_qsplit"]),
         x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias,
         bias_arg,
         *x.stride()[:4], *res.stride()[:4],
@@ -300,7 +301,7 @@ def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weig
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
     prec = FP32_PRECISION if fc1_weight.dtype == torch.float32 else "tf32"
-    _mlp_block_kernel[(-(-m // bm),)](
+    launch(_mlp_block_kernel, (-(-m // bm),),
         x, out, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, m, float(eps),
         C=c, CP=_dot_pad(c, fc1_weight.dtype), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=warps,
     )
@@ -393,7 +394,7 @@ def mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2
     bm, n_blocks, n_prog = bwd_grid(m, hidp, x.device, programs)
     part = torch.empty((n_prog, width), dtype=torch.float32, device=x.device)
     prec = FP32_PRECISION if fc1_weight.dtype == torch.float32 else "tf32"
-    _mlp_block_bwd_kernel[(n_prog,)](
+    launch(_mlp_block_bwd_kernel, (n_prog,),
         x, dy, dx, part, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, m, float(eps), n_blocks,
         C=c, CP=cp, HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=4 if cp * hidp <= 1024 else 8,
     )

@@ -8,6 +8,7 @@ import triton.language as tl
 
 from .common import BWD_MAX_TILE, FP32_PRECISION, _dot_pad, _mm, bwd_fits, bwd_grid, bwd_pads
 from .blocks import _layer_norm_backward_rows, _layer_norm_rows, _layer_norm_stats, _vec, _weight_t
+from ..launch import launch
 
 
 # the pixel and channel strides are specialised (a stride of 1 becomes a constant), so that with the
@@ -136,7 +137,7 @@ def patch_linear_norm_forward(x, out, cost, patch, weight, bias, ln_weight, ln_b
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
     prec = FP32_PRECISION if weight.dtype == torch.float32 else "tf32"
-    _patch_linear_norm_kernel[(-(-m // bm),)](
+    launch(_patch_linear_norm_kernel, (-(-m // bm),),
         x, out, cost, weight, bias, ln_weight, ln_bias, m, d, hq, wq, *strides, float(eps),
         G=g, PH=ph, PW=pw, K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), PREC=prec,
         I64=max(sum((s - 1) * st for s, st in zip(t.shape, t.stride())) + 1 for t in (x, out, cost)) >= 2 ** 31 - 1,
@@ -162,7 +163,7 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
     batches = m // rows_per_batch
     per_batch = batches <= LN_GRID_BATCHES  # programs over each batch entry's pixels (measured); else over all rows
     grid = (-(-rows_per_batch // bm), batches) if per_batch else (-(-m // bm),)
-    _linear_norm_kernel[grid](
+    launch(_linear_norm_kernel, grid,
         x, out, residual if residual is not None else out, weight, bias, ln_weight, ln_bias, m, rows_per_batch,
         *x_strides, *out_strides, float(eps),
         K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), HAS_RES=residual is not None, PREC=prec,
@@ -262,7 +263,7 @@ def norm_linear_backward(dy, x, ln_weight, ln_bias, eps, weight, programs=0):
     bm, n_blocks, n_prog = bwd_grid(m, np_, x.device, programs)
     part = torch.empty((n_prog, width), dtype=torch.float32, device=x.device)
     prec = FP32_PRECISION if weight.dtype == torch.float32 else "tf32"
-    _norm_linear_bwd_kernel[(n_prog,)](
+    launch(_norm_linear_bwd_kernel, (n_prog,),
         x, dy, dx, part, ln_weight, ln_bias, weight, m, float(eps), n_blocks,
         K=k, KP=kp, N=n, NP=np_, BM=bm, PREC=prec, num_warps=4 if kp * np_ <= 1024 else 8,
     )

@@ -19,6 +19,7 @@ import triton
 import triton.language as tl
 
 from .common import _BWD_PARTIAL_BYTES, _NOSPEC_BWD, _NOSPEC_FWD, _ROWS, _next_pow2, _num_sms, _tokens
+from ..launch import launch
 
 
 @triton.jit
@@ -517,7 +518,7 @@ def _fwd_rows(pl, q, k, v, out, bias_arg, bias_kind, n_windows, args, geom, num_
     ks = torch.empty((n_prog, block, c), dtype=torch.float32, device=q.device)  # fp32: no unpacking per key
     vs = torch.empty_like(ks)
     tags = torch.empty((n_prog, block), dtype=torch.int32, device=q.device)
-    _fwd_rows_kernel[(n_prog,)](
+    launch(_fwd_rows_kernel, (n_prog,),
         q, k, v, out, bias_arg, ks, vs, tags,
         *q.stride(), *k.stride(), *v.stride(), *out.stride(),
         *args, n_tiles, **geom, BIAS=bias_kind,
@@ -547,7 +548,7 @@ def _bwd_rows(pl, q, k, v, grad_out, dq, dk, dv, bias_arg, bias_kind, n_windows,
     scr = torch.empty((n_prog, 4, block, c), dtype=torch.float32, device=q.device)
     tags = torch.empty((n_prog, 2, block), dtype=torch.int32, device=q.device)
     stat = torch.empty((n_prog, 2 * num_heads, block), dtype=torch.float32, device=q.device)
-    _bwd_rows_kernel[(n_prog,)](
+    launch(_bwd_rows_kernel, (n_prog,),
         q, k, v, grad_out, bias_arg, dq, dk, dv, part, scr, tags, stat,
         *q.stride(), *k.stride(), *v.stride(), *grad_out.stride(), *dq.stride(),
         *args, n_tiles, **geom, BIAS=bias_kind,
