@@ -31,9 +31,17 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _load(path: Path, name: str):
-    """A module from a file, or a package from a folder (its modules loaded anew under ``name``)."""
+    """A module from a file, or a package from a folder (its modules loaded anew under ``name``), as a
+    submodule of a package over kernels/ (the kernels import its ``launch`` module relatively)."""
     import sys
 
+    parent = "_compile_check"
+    if parent not in sys.modules:
+        init = ROOT / "kernels" / "__init__.py"
+        spec = importlib.util.spec_from_file_location(parent, init, submodule_search_locations=[str(init.parent)])
+        sys.modules[parent] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(sys.modules[parent])
+    name = f"{parent}.{name}"
     if path.is_dir():
         spec = importlib.util.spec_from_file_location(name, path / "__init__.py", submodule_search_locations=[str(path)])
     else:

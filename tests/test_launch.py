@@ -23,6 +23,9 @@ import triton  # noqa: E402
 import triton.language as tl  # noqa: E402
 from triton.runtime.jit import JITFunction  # noqa: E402
 
+from costformer.ops.triton_kernels import kernel_package  # noqa: E402
+
+kernel_package()  # kernels/ as costformer._kernels in a source checkout too
 from costformer._kernels import launch as launch_mod  # noqa: E402
 from costformer._kernels.launch import _arg_key, _Kernel, _Unkeyable, launch  # noqa: E402
 

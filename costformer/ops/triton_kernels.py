@@ -3,7 +3,7 @@ launch it (``correlation``, ``pointwise_net``; the window-attention kernels keep
 interpreted copy and load themselves, ``costformer/ops/window_attention.py``).
 
 The installed package has the kernels as ``costformer._kernels.<name>``; a source checkout has
-them in ``kernels/<name>.py``. Triton reads ``TRITON_INTERPRET`` when a ``@triton.jit`` function
+them in ``kernels/<name>.py``, imported under the same names (:func:`kernel_package`). Triton reads ``TRITON_INTERPRET`` when a ``@triton.jit`` function
 is defined, so the module records the mode it was imported in and :meth:`TritonKernels.reason`
 refuses tensors of the other device type.
 """
@@ -19,6 +19,26 @@ from typing import Optional
 _REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
+def kernel_package():
+    """``costformer._kernels``: the installed package, or in a source checkout (``PYTHONPATH``, no
+    install) ``kernels/`` registered under that name, so that its modules import as
+    ``costformer._kernels.<name>`` and import each other (``kernels/launch.py``) relatively."""
+    name = "costformer._kernels"
+    if name in sys.modules:
+        return sys.modules[name]
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        init = _REPO_ROOT / "kernels" / "__init__.py"
+        if not init.is_file():
+            raise
+        spec = importlib.util.spec_from_file_location(name, init, submodule_search_locations=[str(init.parent)])
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+        return module
+
+
 class TritonKernels:
     """``kernels/<name>.py``: :meth:`module` (None when Triton cannot be imported, :attr:`error`
     says why) and :meth:`reason` (why it cannot run on CPU / CUDA tensors, or None)."""
@@ -32,19 +52,8 @@ class TritonKernels:
         self.error: Optional[str] = None
 
     def _load(self):
-        try:
-            return importlib.import_module(self.qualified)
-        except ImportError:
-            if self.qualified in sys.modules:
-                return sys.modules[self.qualified]
-            path = _REPO_ROOT / "kernels" / f"{self.name}.py"
-            if not path.is_file():
-                raise
-            spec = importlib.util.spec_from_file_location(self.qualified, path)
-            module = importlib.util.module_from_spec(spec)
-            sys.modules[self.qualified] = module
-            spec.loader.exec_module(module)
-            return module
+        kernel_package()
+        return importlib.import_module(self.qualified)
 
     def module(self):
         """The kernel module, imported on first use (None: Triton is unavailable)."""

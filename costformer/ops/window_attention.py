@@ -296,25 +296,21 @@ _KERNEL_MODULE = "costformer._kernels.window_attention"
 
 
 def _load_kernels(name: str):
-    """The kernel package as module ``name``: the installed one for :data:`_KERNEL_MODULE` where it
-    imports, else a fresh copy of its files (the installed package's, or kernels/ of a source
-    checkout) under ``name``, its modules loaded anew (their ``triton.jit`` reads
-    ``TRITON_INTERPRET`` when they are defined)."""
+    """The kernel package as module ``name``: :data:`_KERNEL_MODULE` itself (installed, or kernels/ of
+    a source checkout, :func:`~costformer.ops.triton_kernels.kernel_package`), or a fresh copy of its
+    files under ``name``, its modules loaded anew (their ``triton.jit`` reads ``TRITON_INTERPRET``
+    when they are defined)."""
     import importlib
     import importlib.util
     import pathlib
     import sys
 
+    from .triton_kernels import kernel_package
+
+    kernel_package()  # the kernels' shared modules (kernels/launch.py) import from it
     if name == _KERNEL_MODULE:
-        try:
-            return importlib.import_module(name)
-        except ModuleNotFoundError:
-            pass
-    try:  # the installed package's files, else kernels/ of a source checkout
-        spec0 = importlib.util.find_spec(_KERNEL_MODULE)
-        path = pathlib.Path(spec0.origin)
-    except (ModuleNotFoundError, AttributeError, TypeError, ValueError):
-        path = pathlib.Path(__file__).resolve().parents[2] / "kernels" / "window_attention" / "__init__.py"
+        return importlib.import_module(name)
+    path = pathlib.Path(importlib.util.find_spec(_KERNEL_MODULE).origin)
     spec = importlib.util.spec_from_file_location(name, path, submodule_search_locations=[str(path.parent)])
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
