@@ -16,8 +16,8 @@ The key is at least as fine as Triton's own specialization (``specialize_impl`` 
 * every keyword (constexprs, ``num_warps``, ``num_stages``, …): its value;
 * the current CUDA device.
 
-Anything else among the positional arguments (a tuple, a dtype, a descriptor) and any active launch
-hook of Triton's (a profiler such as proton) take Triton's own path every time. Positional arguments are
+Anything else among the positional arguments (a tuple, a dtype, a descriptor) and any launch hook of
+Triton's that would run (a profiler such as proton) take Triton's own path every time. Positional arguments are
 the kernel's leading parameters in order; the rest (constexprs, defaulted parameters) are keywords or
 their defaults. Under ``TRITON_INTERPRET=1`` kernels are Triton's interpreted functions and always take
 Triton's path. The kept launcher reads the current stream at each call, so launches inside a CUDA
@@ -40,6 +40,12 @@ _I64_MAX = 2 ** 63 - 1
 _OPTIONS = {"num_warps", "num_stages", "num_ctas", "maxnreg", "enable_fp_fusion", "launch_cooperative_grid",
             "launch_pdl", "debug", "num_buffers_warp_spec", "num_consumer_groups", "reg_dec_producer",
             "reg_inc_consumer"}
+
+
+def _hooked(hook) -> bool:
+    """Whether a launch hook of Triton's knobs would run: set, and where it is a chain of hooks
+    (``HookChain``, Triton >= 3.5: never None), not empty."""
+    return hook is not None and bool(getattr(hook, "calls", True))
 
 
 class _Unkeyable(Exception):
@@ -115,7 +121,7 @@ def launch(kernel, grid, *args, **kwargs) -> None:
     if kernel.__class__ is not JITFunction and not isinstance(kernel, JITFunction):
         kernel[grid](*args, **kwargs)  # the interpreter, an autotuner
         return
-    if _knobs is not None and _knobs.runtime.launch_enter_hook is not None:
+    if _knobs is not None and (_hooked(_knobs.runtime.launch_enter_hook) or _hooked(_knobs.runtime.launch_exit_hook)):
         kernel[grid](*args, **kwargs)
         return
     info = _KERNELS.get(id(kernel))

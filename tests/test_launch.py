@@ -3,7 +3,8 @@
 CPU: the key separates every argument Triton's specialization separates (dtype, 16-byte alignment,
 ints 1 / multiples of 16 / integer range, bool against int, float, None) and refuses what it does not
 know; the parameters after the positional ones come from the keywords or the defaults, and a tensor
-or an unknown keyword is refused; under TRITON_INTERPRET=1 ``launch`` runs the kernel as
+or an unknown keyword is refused; only a launch hook that would run (not an empty chain) sends a
+launch through Triton; under TRITON_INTERPRET=1 ``launch`` runs the kernel as
 ``kernel[grid]`` and keeps nothing. GPU (pytest -m gpu): a kernel launched through its kept launcher
 over changing alignments, sizes (1, multiples of 16, others), dtypes and constexprs gives the same
 output as Triton's launch, and a kept launch inside a CUDA graph's capture and on a side stream
@@ -101,6 +102,21 @@ def test_parameters_after_the_positional_ones():
         info.tail(5, {})  # SQUARE has no default
 
 
+def test_only_hooks_that_would_run_take_tritons_path():
+    from costformer._kernels.launch import _hooked
+
+    assert not _hooked(None)
+    assert _hooked(lambda *a: None)
+    try:
+        from triton.knobs import HookChain
+    except ImportError:  # Triton < 3.5: hooks are plain callables or None
+        return
+    chain = HookChain()
+    assert not _hooked(chain)
+    chain.add(print)
+    assert _hooked(chain)
+
+
 @interp
 def test_interpreter_takes_tritons_path():
     launch_mod.clear_kept_launchers()
@@ -113,8 +129,21 @@ def test_interpreter_takes_tritons_path():
 
 
 # ------------------------------------------------------------------------------------------------ GPU
+def _count_triton_launches(monkeypatch) -> list:
+    """From here on, ``JITFunction.run`` (Triton's own launch) counts its calls into the list returned."""
+    calls = [0]
+    run = JITFunction.run
+
+    def counted(self, *args, **kwargs):
+        calls[0] += 1
+        return run(self, *args, **kwargs)
+
+    monkeypatch.setattr(JITFunction, "run", counted)
+    return calls
+
+
 @pytest.mark.gpu
-def test_kept_launcher_matches_tritons_launch():
+def test_kept_launcher_matches_tritons_launch(monkeypatch):
     launch_mod.clear_kept_launchers()
     torch.manual_seed(1)
     buf = torch.randn(4096, device="cuda")
@@ -129,7 +158,11 @@ def test_kept_launcher_matches_tritons_launch():
         for x, y, n, square in cases:
             alpha = 0.25 + n / 4096.0
             out = torch.empty(n, device="cuda", dtype=x.dtype)
+            tritons = _count_triton_launches(monkeypatch)
             launch(_scaled_add_kernel, _grid(n), x, y, out, n, alpha, SQUARE=square)
+            if rounds == 1:
+                assert tritons[0] == 0, "a second launch of the same specialization went through JITFunction.run"
+            monkeypatch.undo()
             want = torch.empty_like(out)
             _scaled_add_kernel[_grid(n)](x, y, want, n, alpha, SQUARE=square)
             torch.testing.assert_close(out, want, rtol=0, atol=0)
@@ -152,6 +185,7 @@ def test_kept_launcher_in_a_graph_and_on_a_side_stream():
     x, y = torch.randn(n, device="cuda"), torch.randn(n, device="cuda")
     out = torch.empty(n, device="cuda")
     launch(_scaled_add_kernel, _grid(n), x, y, out, n, 2.0, SQUARE=True)  # kept from here
+    assert launch_mod.kept_launchers() == 1
     side = torch.cuda.Stream()
     side.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(side):
