@@ -19,7 +19,9 @@ On the CPU not a GPU figure: the real Triton launcher and the CUDA driver add th
 launch. ``--device cuda`` runs the same rows on a GPU with the kernels launched for real (nothing
 waits for them: the host's time is what is timed) and says how much of each row is Triton's own
 launcher (``JITFunction.run``: binding the arguments, the compiled kernel's lookup, the driver
-call); ``benchmarks/profile_model.py`` measures a forward's host against its GPU time. Each figure
+call). A launch whose specialization ran before skips it (``costformer._kernels.launch``): the
+column holds what still goes through it, and the launch counts are taken with the kept launchers
+forgotten. ``benchmarks/profile_model.py`` measures a forward's host against its GPU time. Each figure
 is the best of several batches of calls, the two ways taking turns (a shared machine is noisy)::
 
     python benchmarks/host_path.py --batches 15 --json benchmarks/results/host_path_cpu.json
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import importlib
 import json
 import os
 import platform
@@ -122,6 +125,10 @@ def both_ways(fn, calls: int, batches: int) -> dict:
 
 
 def launches_of(fn) -> int:
+    """Fused launches of one call of ``fn``: the kept launchers are forgotten first
+    (``costformer._kernels.launch``), so that each launch goes through Triton's, where it is counted."""
+    if ON_CUDA:
+        importlib.import_module("costformer._kernels.launch").clear_kept_launchers()
     LAUNCHES.clear()
     fn()
     return sum(LAUNCHES.values())
