@@ -88,6 +88,8 @@ def force_kernel_family(monkeypatch, family: str) -> None:
         monkeypatch.setattr(wa, "attention_variant", lambda window, head_dim: (("bwd", "rows"), ("fwd", "rows")))
         monkeypatch.setattr(tb, "block_default", lambda window, head_dim: (("block", "rows"),))
     monkeypatch.setattr(tb, "block_variant", lambda *args: ())
+    # the prepared calls keep the kernel chosen at their first call: none kept from before, none left after
+    monkeypatch.setattr(importlib.import_module("costformer.ops.prepared"), "_KEPT", {})
 
 
 def force_correlation_modes(monkeypatch, backward: str | None = None, forward: str | None = None) -> None:

@@ -44,9 +44,9 @@ def test_the_ops_pass_the_choice_to_the_kernels(monkeypatch):
             return torch.zeros_like(q), torch.zeros_like(q), torch.zeros_like(q), torch.zeros_like(args[2])
 
         @staticmethod
-        def attention_block_forward(x, *args):
+        def attention_block_runner(x, *args):
             seen.append(("block", args[-1]))
-            return torch.zeros_like(x)
+            return lambda x, *tensors: torch.zeros_like(x)
 
     monkeypatch.setattr(wa, "_triton_kernels", lambda device_type="cuda": Fake)
     monkeypatch.setattr(tb, "_triton_kernels", lambda device_type="cuda": Fake)

@@ -34,7 +34,7 @@ _PLAIN = (torch.Tensor, torch.nn.Parameter)
 _is_wrapped = torch._C._functorch.is_functorch_wrapped_tensor
 
 
-def _quiet(op: CustomOpDef) -> bool:
+def quiet(op: CustomOpDef) -> bool:
     """The conditions of the module docstring that do not depend on the arguments."""
     return not (torch.compiler.is_compiling() or torch.jit.is_tracing() or torch._C._len_torch_dispatch_stack()
                 or torch._C._is_torch_function_mode_enabled() or torch._C._autograd._profiler_enabled()
@@ -49,7 +49,7 @@ def plain(t) -> bool:
 def _unobserved(op: CustomOpDef, args) -> bool:
     """Nothing but plain eager code can see ``op(*args)`` (module docstring, every condition but the
     gradient's). The ops take no tensor lists: only the arguments themselves are looked at."""
-    if not _quiet(op) or torch._C._has_torch_function(args):
+    if not quiet(op) or torch._C._has_torch_function(args):
         return False  # (the last: an argument with its own __torch_function__, an FX proxy say)
     return all(map(plain, args))
 
@@ -110,4 +110,4 @@ def call_known_plain(op: CustomOpDef, *args):
     """:func:`call` for arguments whose caller knows that every tensor among them is plain (:func:`plain`)
     and that no gradient is recorded (``costformer.ops.prepared``'s signature says both): only the
     global conditions are looked at."""
-    return op._init_fn(*args) if _quiet(op) else op(*args)
+    return op._init_fn(*args) if quiet(op) else op(*args)

@@ -49,9 +49,9 @@ import torch
 import torch.nn.functional as F
 
 from ..backend import get_backend
-from . import prepared
+from . import eager, prepared
 from .eager import call as call_op
-from .eager import call_known_plain
+from .eager import call_known_plain, quiet
 from .eager import plain as plain_tensor
 from .block_launch_table import block_variant
 from .launch_defaults import block_default
@@ -140,21 +140,33 @@ def _attention_block_op(
     out_dtype: torch.dtype,
 ) -> torch.Tensor:
     """Fused ``[residual +] proj(WA(qkv(LN(x))))``; weights in the products' dtype, x channel-contiguous."""
+    run = _attention_block_runner(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias,
+                                  bias_table, num_heads, window_size, shift_size, scale, out_dtype)
+    return run(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table)
+
+
+def _attention_block_runner(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias,
+                            bias_table, num_heads, window_size, shift_size, scale, out_dtype):
+    """What :func:`_attention_block_op` runs for every call whose tensors have these shapes, strides,
+    dtypes and devices: ``run(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight,
+    proj_bias, bias_table)``, the kernel's choice and launch computed once (a prepared call keeps it)."""
     win, shift = effective_window(tuple(x.shape[1:4]), window_size, shift_size)
     kernels = _triton_kernels(x.device.type)
     head_dim = x.shape[-1] // num_heads
     if _upcast_for_interpreter(kernels, qkv_weight) or _upcast_for_interpreter(kernels, x):
         f = (lambda t: None if t is None else t.float())
-        out = kernels.attention_block_forward(
-            f(x), f(residual), f(ln_weight), f(ln_bias), eps, f(qkv_weight), f(qkv_bias), f(proj_weight), f(proj_bias),
-            bias_table, num_heads, list(win), list(shift), list(window_size), scale, torch.float32,
-            block_default(win, head_dim))
-        return out.to(out_dtype)
+
+        def upcast(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table):
+            out = kernels.attention_block_forward(
+                f(x), f(residual), f(ln_weight), f(ln_bias), eps, f(qkv_weight), f(qkv_bias), f(proj_weight),
+                f(proj_bias), bias_table, num_heads, list(win), list(shift), list(window_size), scale, torch.float32,
+                block_default(win, head_dim))
+            return out.to(out_dtype)
+        return upcast
     # a measured table entry for this shape and card, else the measured rule (launch_defaults.py)
     variant = block_variant(x, win, num_heads, head_dim, qkv_weight.dtype) or block_default(win, head_dim)
-    return kernels.attention_block_forward(
-        x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table,
-        num_heads, list(win), list(shift), list(window_size), scale, out_dtype, variant)
+    return kernels.attention_block_runner(x, residual, qkv_weight.dtype, bias_table, eps, num_heads, list(win),
+                                          list(shift), list(window_size), scale, out_dtype, variant)
 
 
 @_attention_block_op.register_fake
@@ -169,12 +181,21 @@ def _mlp_block_op(
     fc1_bias: torch.Tensor, fc2_weight: torch.Tensor, fc2_bias: torch.Tensor, out_dtype: torch.dtype,
 ) -> torch.Tensor:
     """Fused ``x + fc2(gelu(fc1(LN(x))))``; x contiguous, weights in the products' dtype."""
+    run = _mlp_block_runner(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype)
+    return run(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+
+
+def _mlp_block_runner(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype):
+    """What :func:`_mlp_block_op` runs for every call whose tensors have these shapes, dtypes and
+    devices: ``run(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)``."""
     kernels = _triton_kernels(x.device.type)
     if _upcast_for_interpreter(kernels, fc1_weight) or _upcast_for_interpreter(kernels, x):
-        out = kernels.mlp_block_forward(x.float(), ln_weight.float(), ln_bias.float(), eps, fc1_weight.float(),
-                                        fc1_bias.float(), fc2_weight.float(), fc2_bias.float(), torch.float32)
-        return out.to(out_dtype)
-    return kernels.mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype)
+        def upcast(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
+            out = kernels.mlp_block_forward(x.float(), ln_weight.float(), ln_bias.float(), eps, fc1_weight.float(),
+                                            fc1_bias.float(), fc2_weight.float(), fc2_bias.float(), torch.float32)
+            return out.to(out_dtype)
+        return upcast
+    return kernels.mlp_block_runner(x, fc1_weight.shape[0], fc1_weight.dtype, eps, out_dtype)
 
 
 @_mlp_block_op.register_fake
@@ -273,16 +294,32 @@ def _prepare_attention_block(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bi
     known_plain = _known_plain(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table)
     copy_x, copy_res = x.stride(-1) != 1, residual is not None and residual.stride(-1) != 1
 
+    runner = []  # the op's runner, kept at the first plain call (the signature fixes what it depends on)
+
     def fused(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table):
         if qkv_bias is None:
             qkv_bias = qkv_weight.new_zeros(3 * c)
         x = x.contiguous() if copy_x else x
         residual = residual.contiguous() if copy_res else residual
-        return (call_known_plain if known_plain else call_op)(
-            _attention_block_op, x, residual, ln_weight, ln_bias, eps, _weight_as(qkv_weight, dt),
-            _weight_as(qkv_bias, dt), _weight_as(proj_weight, dt), _weight_as(proj_bias, dt), bias_table, num_heads,
-            window, shift, scale, out_dtype)
+        tensors = (x, residual, ln_weight, ln_bias, _weight_as(qkv_weight, dt), _weight_as(qkv_bias, dt),
+                   _weight_as(proj_weight, dt), _weight_as(proj_bias, dt), bias_table)
+        return call_kept(_attention_block_op, runner, _attention_block_runner, known_plain, tensors,
+                         (*tensors[:4], eps, *tensors[4:], num_heads, window, shift, scale, out_dtype))
     return fused
+
+
+def call_kept(op, runner: list, make_runner, known_plain: bool, tensors: tuple, args: tuple):
+    """A prepared call's ``op(*args)``. Where the call is plain (``known_plain``: the signature says every
+    tensor is plain and no gradient is recorded) and nothing observes it (:func:`~costformer.ops.eager.quiet`),
+    through the op's runner: ``make_runner(*args)`` builds it at the first such call into ``runner`` (the
+    prepared call's own list), and it runs ``tensors``, the op's tensor arguments; what it computed once (the
+    kernel's choice, its grid and constants) depends only on what the signature fixes. Otherwise through
+    :func:`~costformer.ops.eager.call_known_plain` or :func:`~costformer.ops.eager.call`."""
+    if known_plain and quiet(op):
+        if not runner:
+            runner.append(make_runner(*args))
+        return runner[0](*tensors)
+    return (eager.call_known_plain if known_plain else eager.call)(op, *args)
 
 
 def _known_plain(*tensors) -> bool:
@@ -331,10 +368,13 @@ def _prepare_mlp_block(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, 
     known_plain = _known_plain(x, *tensors)
     copy_x = not x.is_contiguous()
 
+    runner = []  # as in _prepare_attention_block
+
     def fused(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
-        return (call_known_plain if known_plain else call_op)(
-            _mlp_block_op, x.contiguous() if copy_x else x, ln_weight, ln_bias, eps, _weight_as(fc1_weight, dt),
-            _weight_as(fc1_bias, dt), _weight_as(fc2_weight, dt), _weight_as(fc2_bias, dt), out_dtype)
+        tensors = (x.contiguous() if copy_x else x, ln_weight, ln_bias, _weight_as(fc1_weight, dt),
+                   _weight_as(fc1_bias, dt), _weight_as(fc2_weight, dt), _weight_as(fc2_bias, dt))
+        return call_kept(_mlp_block_op, runner, _mlp_block_runner, known_plain, tensors,
+                         (*tensors[:3], eps, *tensors[3:], out_dtype))
     return fused
 
 

@@ -87,7 +87,7 @@ from .attention import (  # noqa: F401
 from .blocks import (  # noqa: F401
     _attn_block_kernel, _attn_block_rows_kernel, _head_keys_t, _head_proj, _layer_norm_rows, _load_rows,
     _mlp_block_bwd_kernel, _mlp_block_kernel, _vec, _weight_cols_t, _weight_t, attention_block_forward,
-    mlp_block_backward, mlp_block_forward,
+    attention_block_runner, mlp_block_backward, mlp_block_forward, mlp_block_runner,
 )
 from .linear_norm import (  # noqa: F401
     LN_GRID_BATCHES, LN_PATCH_HEAD_ROWS, LN_ROWS, _linear_norm_kernel, _linear_norm_rows, _norm_linear_bwd_kernel,

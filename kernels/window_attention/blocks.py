@@ -7,7 +7,7 @@ import torch
 import triton
 import triton.language as tl
 
-from .common import BWD_MAX_TILE, FP32_PRECISION, _GEOM, _bias_operand, _common_args, _dot_pad, _finish, _freeze, _mm, _online_step, _plan, _probs, _tokens, bwd_fits, bwd_grid, bwd_pads
+from .common import BWD_MAX_TILE, FP32_PRECISION, _GEOM, _bias_constexpr, _common_args, _dot_pad, _finish, _freeze, _mm, _online_step, _plan, _probs, _tokens, bwd_fits, bwd_grid, bwd_pads, dense_bias
 from .rows import _rows_chunk_width, _rows_grid, _rows_head, _rows_lin, _rows_load, _rows_put, _rows_tokens, _rows_window_base
 from ..launch import launch
 
@@ -242,70 +242,98 @@ def attention_block_forward(x, residual, ln_weight, ln_bias, eps, qkv_weight, qk
                             bias_table, num_heads, window, shift, table_window, scale, out_dtype, variant=()):
     """``[B, D, H, W, C]`` x (channel stride 1) → contiguous ``[B, D, H, W, C]`` of ``out_dtype``;
     the weights' dtype is the products' dtype; ``window``/``shift`` already shrunk."""
+    run = attention_block_runner(x, residual, qkv_weight.dtype, bias_table, eps, num_heads, window, shift,
+                                 table_window, scale, out_dtype, variant)
+    return run(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table)
+
+
+def attention_block_runner(x, residual, weight_dtype, bias_table, eps, num_heads, window, shift, table_window, scale,
+                           out_dtype, variant=()):
+    """:func:`attention_block_forward` for every call whose x and residual have these shapes, strides,
+    dtypes and device, weights of ``weight_dtype`` and a bias table of ``bias_table``'s shape: ``run(x,
+    residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table) → out``. What
+    depends on those alone (the plan, the grid, the launch's scalars and constexprs) is computed here,
+    once; ``run`` allocates the output and the scratch, reads the bias table and launches."""
     b, d, h, w, c = x.shape
+    shape, device = (b, d, h, w, c), x.device
     hd = c // num_heads
-    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, qkv_weight.dtype,
-               _freeze(variant, x.device))
-    out = torch.empty((b, d, h, w, c), dtype=out_dtype, device=x.device)
-    if out.numel() == 0:
-        return out
+    pl = _plan((d, h, w), tuple(window), tuple(shift), tuple(table_window), num_heads, hd, weight_dtype,
+               _freeze(variant, device))
+    if x.numel() == 0:
+        return lambda *tensors: torch.empty(shape, dtype=out_dtype, device=device)
     res = residual if residual is not None else x
+    out = torch.empty(shape, dtype=out_dtype, device="meta")  # the output's strides, for the offsets' reach
     n_windows, args, geom = _common_args(pl, b, (d, h, w), window, shift, num_heads, scale, (x, res, out))
-    bias_arg, bias_kind = _bias_operand(pl, bias_table, window, table_window)
+    bias_kind = _bias_constexpr(pl, bias_table.shape[1], window)
+    dense = (tuple(int(v) for v in window), tuple(int(v) for v in table_window), pl["n_pad"]) if bias_kind[0] != 1 else None
+    has_res = residual is not None
+    cp = _dot_pad(c, weight_dtype, dict(variant).get("min_k", 0))
+    strides = (*x.stride()[:4], *res.stride()[:4])
     if pl["block_impl"] == "rows":
-        g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, x.device, forward=True)
-        scr = torch.empty((n_prog, 4, block, c), dtype=torch.float32, device=x.device)
-        tags = torch.empty((n_prog, block), dtype=torch.int32, device=x.device)
-        launch(_attn_block_rows_kernel, (n_prog,),
-            x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_arg, scr, tags,
-            *x.stride()[:4], *res.stride()[:4], *args, float(eps), n_tiles, **geom, BIAS=bias_kind,
-            NH=num_heads, HD=hd, HDP=pl["hdp"], CW=_rows_chunk_width(hd), C=c,
-            CP=_dot_pad(c, qkv_weight.dtype, dict(variant).get("min_k", 0)),
-            N_PAD=pl["n_pad"], G=g, RS=pl["rows_rs"], BLOCK=block, PREC=pl["prec"], HAS_RES=residual is not None,
-            num_warps=pl["rows_fwd_warps"], num_stages=1, maxnreg=pl["rows_maxnreg"],
-        )
+        g, block, n_tiles, n_prog = _rows_grid(pl, n_windows, device, forward=True)
+        kernel, grid = _attn_block_rows_kernel, (n_prog,)
+        scalars = (*strides, *args, float(eps), n_tiles)
+        consts = dict(**geom, BIAS=bias_kind, NH=num_heads, HD=hd, HDP=pl["hdp"], CW=_rows_chunk_width(hd), C=c, CP=cp,
+                      N_PAD=pl["n_pad"], G=g, RS=pl["rows_rs"], BLOCK=block, PREC=pl["prec"], HAS_RES=has_res,
+                      num_warps=pl["rows_fwd_warps"], num_stages=1, maxnreg=pl["rows_maxnreg"])
+        scratch = ((n_prog, 4, block, c), (n_prog, block))
+    else:
+        if device.type == "cuda" and pl["block_warps"] >= 8 and pl["block_bm"] >= 64:
+            # a fault of the block sweep (H100, Triton 3.6): the tile block at 8 warps and
+            # 64-row query chunks stopped with an illegal address at RDACT stage 1 (fp32, shifted 2x7x7, E 4); each
+            # knob alone ran clean
+            raise ValueError(f"the attention block's tile kernel at {pl['block_warps']} warps with {pl['block_bm']}-row "
+                             "query chunks faulted on the H100 (Triton 3.6); use fewer warps or smaller chunks")
+        kernel, grid = _attn_block_kernel, (-(-n_windows // pl["g"]), pl["block_qsplit"])
+        scalars = (*strides, *args, float(eps))
+        consts = dict(**geom, BIAS=bias_kind, NH=num_heads, HD=hd, HDP=pl["hdp"], C=c, CP=cp, N_PAD=pl["n_pad"],
+                      G=pl["g"], BM=pl["block_bm"], BN=pl["bn"], PREC=pl["prec"], HAS_RES=has_res,
+                      QS=pl["block_qsplit"], KVW=pl["block_kv"] == "window", num_warps=pl["block_warps"],
+                      num_stages=pl["fwd_stages"], maxnreg=pl["block_maxnreg"])
+        scratch = ()
+
+    def run(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias, bias_table):
+        out = torch.empty(shape, dtype=out_dtype, device=device)
+        bias_arg = bias_table.contiguous() if dense is None else dense_bias(bias_table, *dense)
+        bufs = (torch.empty(scratch[0], dtype=torch.float32, device=device),
+                torch.empty(scratch[1], dtype=torch.int32, device=device)) if scratch else ()
+        launch(kernel, grid, x, residual if has_res else x, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight,
+               proj_bias, bias_arg, *bufs, *scalars, **consts)
         return out
-    if x.device.type == "cuda" and pl["block_warps"] >= 8 and pl["block_bm"] >= 64:
-        # a fault of the block sweep (H100, Triton 3.6): the tile block at 8 warps and
-        # 64-row query chunks stopped with an illegal address at RDACT stage 1 (fp32, shifted 2x7x7, E 4); each
-        # knob alone ran clean
-        raise ValueError(f"the attention block's tile kernel at {pl['block_warps']} warps with {pl['block_bm']}-row "
-                         "query chunks faulted on the H100 (Triton 3.6); use fewer warps or smaller chunks")
-    n_tiles = -(-n_windows // pl["g"])
-    launch(_attn_block_kernel, (n_tiles, pl["block_qsplit"]),
-        x, res, out, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias,
-        bias_arg,
-        *x.stride()[:4], *res.stride()[:4],
-        *args, float(eps), **geom, BIAS=bias_kind,
-        NH=num_heads, HD=hd, HDP=pl["hdp"], C=c, CP=_dot_pad(c, qkv_weight.dtype, dict(variant).get("min_k", 0)),
-        N_PAD=pl["n_pad"], G=pl["g"],
-        BM=pl["block_bm"], BN=pl["bn"], PREC=pl["prec"], HAS_RES=residual is not None, QS=pl["block_qsplit"],
-        KVW=pl["block_kv"] == "window", num_warps=pl["block_warps"],
-        num_stages=pl["fwd_stages"], maxnreg=pl["block_maxnreg"],
-    )
-    return out
+    return run
 
 
 def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype):
     """Contiguous ``[..., C]`` x → ``x + fc2(gelu(fc1(LN(x))))`` of ``out_dtype``."""
-    c = x.shape[-1]
-    hid = fc1_weight.shape[0]
-    out = torch.empty(x.shape, dtype=out_dtype, device=x.device)
+    run = mlp_block_runner(x, fc1_weight.shape[0], fc1_weight.dtype, eps, out_dtype)
+    return run(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
+
+
+def mlp_block_runner(x, hid, weight_dtype, eps, out_dtype):
+    """:func:`mlp_block_forward` for every call whose x has this shape, dtype and device (contiguous),
+    a hidden size ``hid`` and weights of ``weight_dtype``: ``run(x, ln_weight, ln_bias, fc1_weight,
+    fc1_bias, fc2_weight, fc2_bias) → out``, the launch's grid and constants computed once."""
+    shape, device = x.shape, x.device
+    c = shape[-1]
     m = x.numel() // c if c else 0
     if m == 0:
-        return out
-    hidp = _dot_pad(hid, fc1_weight.dtype)
+        return lambda *tensors: torch.empty(shape, dtype=out_dtype, device=device)
+    hidp = _dot_pad(hid, weight_dtype)
     # no spills (ptxas -v, sm_90a): 32 rows up to a hidden size of 64, 16 rows above, 8 warps at 256
     bm = 32 if hidp <= 64 else 16
     warps = 8 if hidp >= 256 else 4
-    if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
+    if device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
-    prec = FP32_PRECISION if fc1_weight.dtype == torch.float32 else "tf32"
-    launch(_mlp_block_kernel, (-(-m // bm),),
-        x, out, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias, m, float(eps),
-        C=c, CP=_dot_pad(c, fc1_weight.dtype), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=warps,
-    )
-    return out
+    prec = FP32_PRECISION if weight_dtype == torch.float32 else "tf32"
+    grid, scalars = (-(-m // bm),), (m, float(eps))
+    consts = dict(C=c, CP=_dot_pad(c, weight_dtype), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=warps)
+
+    def run(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
+        out = torch.empty(shape, dtype=out_dtype, device=device)
+        launch(_mlp_block_kernel, grid, x, out, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias,
+               *scalars, **consts)
+        return out
+    return run
 
 
 # ---------------------------------------------------------------------------------------------- MLP backward
