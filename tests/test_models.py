@@ -305,3 +305,32 @@ def test_patchmatch_geometry_stays_float32_under_bf16_autocast():
     inv = 1.0 / samples
     u = (inv - 1 / 935.0) / (1 / 425.0 - 1 / 935.0) * 48 - torch.arange(48).view(1, 48, 1, 1)
     assert u.min() > -1e-3 and u.max() < 1 + 1e-3 and len(torch.unique((u[:, 40:] * 1e4).round())) > 100
+
+
+def test_transformer_layer_reads_parametrized_weights():
+    """A transformer layer reads its parameters from the modules' registered parameters where they are,
+    else as attributes: a parametrized qkv weight (torch.nn.utils.parametrize) and a bias-free linear
+    give the same output as the same layer with those values as plain parameters."""
+    from torch.nn.utils import parametrize
+
+    from costformer.models.costformer import CostTransformerLayer, _param
+
+    class Doubled(torch.nn.Module):
+        def forward(self, w):
+            return 2 * w
+
+    torch.manual_seed(3)
+    layer = CostTransformerLayer(8, 2, (2, 3, 3), shifted=True).eval()
+    plain = CostTransformerLayer(8, 2, (2, 3, 3), shifted=True).eval()
+    plain.load_state_dict(layer.state_dict())
+    parametrize.register_parametrization(layer.attn.qkv, "weight", Doubled())
+    layer.attn.proj.bias = None
+    with torch.no_grad():
+        plain.attn.qkv.weight.mul_(2)
+        plain.attn.proj.bias.zero_()
+    assert _param(layer.attn.proj, "bias") is None
+    assert torch.equal(_param(layer.attn.qkv, "weight"), plain.attn.qkv.weight)
+    assert _param(plain.attn.qkv, "weight") is plain.attn.qkv.weight
+    x = torch.randn(1, 4, 6, 6, 8)
+    with torch.no_grad():
+        torch.testing.assert_close(layer(x), plain(x), rtol=1e-6, atol=1e-6)

@@ -95,14 +95,25 @@ class CostTransformerLayer(nn.Module):
         composition exactly."""
         mlp, norm = self.mlp, self.norm2
         depth = _attention_params(self.norm_depth, self.depth_attn) if self.depth_attention else None
+        fc1, fc2 = mlp.fc1, mlp.fc2
         return transformer_layer(x, depth, _attention_params(self.norm1, self.attn), MlpParams(
-            norm.weight, norm.bias, norm.eps, mlp.fc1.weight, mlp.fc1.bias, mlp.fc2.weight, mlp.fc2.bias), self.shift_size)
+            _param(norm, "weight"), _param(norm, "bias"), norm.eps, _param(fc1, "weight"), _param(fc1, "bias"),
+            _param(fc2, "weight"), _param(fc2, "bias")), self.shift_size)
+
+
+def _param(module: nn.Module, name: str):
+    """``getattr(module, name)`` for a parameter, from ``module._parameters`` where it is registered there
+    (``nn.Module.__getattr__``'s slow path is a measurable share of a layer's host time without a CUDA
+    graph), else through ``getattr`` (a parametrization or weight norm puts the weight elsewhere)."""
+    t = module._parameters.get(name)
+    return t if t is not None else getattr(module, name)
 
 
 def _attention_params(norm: nn.LayerNorm, attn: WindowAttention3D) -> AttentionParams:
-    return AttentionParams(norm.weight, norm.bias, norm.eps, attn.qkv.weight, attn.qkv.bias, attn.proj.weight,
-                           attn.proj.bias, attn.relative_position_bias_table, attn.num_heads, attn.window_size,
-                           attn.scale)
+    qkv, proj = attn.qkv, attn.proj
+    return AttentionParams(_param(norm, "weight"), _param(norm, "bias"), norm.eps, _param(qkv, "weight"),
+                           _param(qkv, "bias"), _param(proj, "weight"), _param(proj, "bias"),
+                           _param(attn, "relative_position_bias_table"), attn.num_heads, attn.window_size, attn.scale)
 
 
 class RDACT(nn.Module):
