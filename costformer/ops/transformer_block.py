@@ -712,12 +712,8 @@ def _prepare_norm_head(x, ln_weight, ln_bias, weight, bias, residual, eps):
 
 
 # ----------------------------------------------------------------------------------------------
-# A whole transformer layer as one kernel at inference: DATL / DASTL (DA-MSA2, DA-MSA1 and the MLP;
-# eqs. 12–15) and the RRT's RT / RST (MSA and the MLP; eq. 17). DA-MSA2's depth-only windows share
-# DA-MSA1's depth partition and shift, so each token's depth partners lie in its own DA-MSA1 window
-# and the sub-layers need nothing from another tile: x is read once and the layer's output written
-# once, where the separate ops read and write the token volume once each (RDACT: 46,656 tokens of 8
-# channels at stage 3 of 1152x864, so each of those launches is latency, not bandwidth).
+# A transformer layer as its sub-layer ops: DATL / DASTL (DA-MSA2, DA-MSA1 and the MLP; eqs. 12–15)
+# and the RRT's RT / RST (MSA and the MLP; eq. 17), each an attention_block or mlp_block above.
 
 
 class AttentionParams(NamedTuple):
