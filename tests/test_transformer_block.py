@@ -32,15 +32,15 @@ def rel(a, b) -> float:
 
 @pytest.fixture
 def op_calls(monkeypatch):
-    """The fused ops this module's dispatch calls (``call_op`` / ``call_known_plain`` / ``call_kept``), in order."""
+    """The fused ops this module's dispatch calls (``call_op`` / ``call_kept``), in order."""
     calls = []
     count_op_calls(monkeypatch, calls.append)
     return calls
 
 
 def count_op_calls(monkeypatch, seen):
-    """``seen(op)`` at each fused op the module calls, through any of its three dispatch functions."""
-    for name in ("call_op", "call_known_plain", "call_kept"):
+    """``seen(op)`` at each fused op the module calls, through either of its two dispatch functions."""
+    for name in ("call_op", "call_kept"):
         real = getattr(tb_mod, name)
         monkeypatch.setattr(tb_mod, name, lambda op, *a, real=real: seen(op) or real(op, *a))
 

@@ -51,7 +51,7 @@ import torch.nn.functional as F
 from ..backend import get_backend
 from . import eager, prepared
 from .eager import call as call_op
-from .eager import call_known_plain, quiet
+from .eager import quiet
 from .eager import plain as plain_tensor
 from .block_launch_table import block_variant
 from .launch_defaults import block_default
@@ -398,14 +398,31 @@ def norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, residual=None)
 def _embed_norm_op(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, ln_weight: torch.Tensor,
                    ln_bias: torch.Tensor, eps: float, out_dtype: torch.dtype) -> torch.Tensor:
     """Fused ``LN(x Wᵀ + b)``: ``[B, P, K]`` (any strides) → contiguous ``[B, P, N]``."""
+    return _embed_norm_runner(x, weight, bias, ln_weight, ln_bias, eps, out_dtype)(x, weight, bias, ln_weight, ln_bias)
+
+
+def _embed_norm_runner(x, weight, bias, ln_weight, ln_bias, eps, out_dtype):
+    """What :func:`_embed_norm_op` runs for every call whose tensors have these shapes, strides, dtypes and
+    devices: ``run(x, weight, bias, ln_weight, ln_bias)``."""
     kernels = _triton_kernels(x.device.type)
     up = _upcast_for_interpreter(kernels, weight) or _upcast_for_interpreter(kernels, x)
-    f = (lambda t: t.float()) if up else (lambda t: t)
     b, p, _ = x.shape
-    out = torch.empty((b, p, weight.shape[0]), dtype=torch.float32 if up else out_dtype, device=x.device)
-    kernels.linear_norm_forward(f(x), p, x.stride(), out, out.stride(), f(weight), f(bias), f(ln_weight), f(ln_bias),
-                                eps, norm_input=False)
-    return out.to(out_dtype) if up else out
+    shape, device = (b, p, weight.shape[0]), x.device
+    if up:
+        def upcast(x, weight, bias, ln_weight, ln_bias):
+            out = torch.empty(shape, dtype=torch.float32, device=device)
+            kernels.linear_norm_forward(x.float(), p, x.stride(), out, out.stride(), weight.float(), bias.float(),
+                                        ln_weight.float(), ln_bias.float(), eps, norm_input=False)
+            return out.to(out_dtype)
+        return upcast
+    launch = kernels.linear_norm_runner(x, p, x.stride(), torch.empty(shape, device="meta").stride(),
+                                        tuple(weight.shape), weight.dtype, eps, False, False)
+
+    def run(x, weight, bias, ln_weight, ln_bias):
+        out = torch.empty(shape, dtype=out_dtype, device=device)
+        launch(x, out, weight, bias, ln_weight, ln_bias, None)
+        return out
+    return run
 
 
 @_embed_norm_op.register_fake
@@ -423,18 +440,41 @@ def _like_residual(residual: torch.Tensor, dtype) -> torch.Tensor:
 def _norm_head_op(x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float, weight: torch.Tensor,
                   bias: torch.Tensor, residual: Optional[torch.Tensor], out_dtype: torch.dtype) -> torch.Tensor:
     """Fused ``[residual +] LN(x) Wᵀ + b``: ``[B, P, K]`` → ``[B, P, N]`` (the residual's strides, else contiguous)."""
+    run = _norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, residual, out_dtype)
+    return run(x, ln_weight, ln_bias, weight, bias, residual)
+
+
+def _norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, residual, out_dtype):
+    """What :func:`_norm_head_op` runs for every call whose tensors have these shapes, strides, dtypes and
+    devices: ``run(x, ln_weight, ln_bias, weight, bias, residual)``."""
     kernels = _triton_kernels(x.device.type)
     up = _upcast_for_interpreter(kernels, weight) or _upcast_for_interpreter(kernels, x)
-    f = (lambda t: None if t is None else t.float()) if up else (lambda t: t)
     b, p, _ = x.shape
-    dt = torch.float32 if up else out_dtype
-    out = _like_residual(residual, dt) if residual is not None else torch.empty((b, p, weight.shape[0]), dtype=dt,
-                                                                                 device=x.device)
-    if residual is not None and residual.stride() != out.stride():
-        residual = residual.contiguous()  # the kernel reads the residual with the output's strides
-    kernels.linear_norm_forward(f(x), p, x.stride(), out, out.stride(), f(weight), f(bias), f(ln_weight), f(ln_bias),
-                                eps, norm_input=True, residual=f(residual))
-    return out.to(out_dtype) if up else out
+    shape, device = (b, p, weight.shape[0]), x.device
+
+    def output(residual, dtype):
+        return _like_residual(residual, dtype) if residual is not None else torch.empty(shape, dtype=dtype,
+                                                                                     device=device)
+    out_strides = (torch.empty_like(residual, dtype=out_dtype, device="meta") if residual is not None
+                   else torch.empty(shape, device="meta")).stride()
+    copy_res = residual is not None and residual.stride() != out_strides  # the kernel reads it with the output's
+
+    if up:
+        def upcast(x, ln_weight, ln_bias, weight, bias, residual):
+            out = output(residual, torch.float32)
+            res = None if residual is None else (residual.contiguous() if copy_res else residual).float()
+            kernels.linear_norm_forward(x.float(), p, x.stride(), out, out.stride(), weight.float(), bias.float(),
+                                        ln_weight.float(), ln_bias.float(), eps, norm_input=True, residual=res)
+            return out.to(out_dtype)
+        return upcast
+    launch = kernels.linear_norm_runner(x, p, x.stride(), out_strides, tuple(weight.shape), weight.dtype, eps, True,
+                                        residual is not None)
+
+    def run(x, ln_weight, ln_bias, weight, bias, residual):
+        out = output(residual, out_dtype)
+        launch(x, out, weight, bias, ln_weight, ln_bias, residual.contiguous() if copy_res else residual)
+        return out
+    return run
 
 
 @_norm_head_op.register_fake
@@ -549,16 +589,33 @@ def patch_norm_head_reference(x, ln_weight, ln_bias, eps, weight, bias, cost, pa
 def _patch_embed_norm_op(cost: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, ln_weight: torch.Tensor,
                          ln_bias: torch.Tensor, eps: float, patch: list[int], out_dtype: torch.dtype) -> torch.Tensor:
     """Fused eq. 5 on ``[B, G, D, H, W]`` (any strides) → contiguous ``[B, D, H/ph, W/pw, E]``."""
+    run = _patch_embed_norm_runner(cost, weight, bias, ln_weight, ln_bias, eps, patch, out_dtype)
+    return run(cost, weight, bias, ln_weight, ln_bias)
+
+
+def _patch_embed_norm_runner(cost, weight, bias, ln_weight, ln_bias, eps, patch, out_dtype):
+    """What :func:`_patch_embed_norm_op` runs for every call whose tensors have these shapes, strides,
+    dtypes and devices: ``run(cost, weight, bias, ln_weight, ln_bias)``."""
     kernels = _triton_kernels(cost.device.type)
     up = _upcast_for_interpreter(kernels, weight) or _upcast_for_interpreter(kernels, cost)
-    f = (lambda t: t.float()) if up else (lambda t: t)
     b, g, d, h, w = cost.shape
     ph, pw = patch
-    out = torch.empty((b, d, h // ph, w // pw, weight.shape[0]), dtype=torch.float32 if up else out_dtype,
-                      device=cost.device)
-    kernels.patch_linear_norm_forward(f(cost), out, f(cost), (ph, pw), f(weight), f(bias), f(ln_weight), f(ln_bias),
-                                      eps, norm_input=False)
-    return out.to(out_dtype) if up else out
+    shape, device = (b, d, h // ph, w // pw, weight.shape[0]), cost.device
+    if up:
+        def upcast(cost, weight, bias, ln_weight, ln_bias):
+            out, c = torch.empty(shape, dtype=torch.float32, device=device), cost.float()
+            kernels.patch_linear_norm_forward(c, out, c, (ph, pw), weight.float(), bias.float(), ln_weight.float(),
+                                              ln_bias.float(), eps, norm_input=False)
+            return out.to(out_dtype)
+        return upcast
+    launch = kernels.patch_linear_norm_runner(cost, torch.empty(shape, device="meta"), cost, (ph, pw),
+                                              tuple(weight.shape), weight.dtype, eps, False)
+
+    def run(cost, weight, bias, ln_weight, ln_bias):
+        out = torch.empty(shape, dtype=out_dtype, device=device)
+        launch(cost, out, cost, weight, bias, ln_weight, ln_bias)
+        return out
+    return run
 
 
 @_patch_embed_norm_op.register_fake
@@ -572,14 +629,33 @@ def _patch_norm_head_op(x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch
                         weight: torch.Tensor, bias: torch.Tensor, cost: torch.Tensor, patch: list[int],
                         out_dtype: torch.dtype) -> torch.Tensor:
     """Fused eq. 6: tokens ``[B, D, H/ph, W/pw, E]`` → contiguous ``cost + REC(LN(x))`` ``[B, G, D, H, W]``."""
+    run = _patch_norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, cost, patch, out_dtype)
+    return run(x, ln_weight, ln_bias, weight, bias, cost)
+
+
+def _patch_norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, cost, patch, out_dtype):
+    """What :func:`_patch_norm_head_op` runs for every call whose tensors have these shapes, strides,
+    dtypes and devices: ``run(x, ln_weight, ln_bias, weight, bias, cost)``."""
     kernels = _triton_kernels(x.device.type)
     up = _upcast_for_interpreter(kernels, weight) or _upcast_for_interpreter(kernels, x)
-    f = (lambda t: t.float()) if up else (lambda t: t)
-    res = cost.contiguous()
-    out = torch.empty(cost.shape, dtype=torch.float32 if up else out_dtype, device=cost.device)
-    kernels.patch_linear_norm_forward(f(x.contiguous()), out, f(res), tuple(patch), f(weight), f(bias), f(ln_weight),
-                                      f(ln_bias), eps, norm_input=True)
-    return out.to(out_dtype) if up else out
+    shape, device, patch = cost.shape, cost.device, tuple(patch)
+    if up:
+        def upcast(x, ln_weight, ln_bias, weight, bias, cost):
+            out = torch.empty(shape, dtype=torch.float32, device=device)
+            kernels.patch_linear_norm_forward(x.contiguous().float(), out, cost.contiguous().float(), patch,
+                                              weight.float(), bias.float(), ln_weight.float(), ln_bias.float(), eps,
+                                              norm_input=True)
+            return out.to(out_dtype)
+        return upcast
+    meta = torch.empty(shape, device="meta")  # the output's and the contiguous cost's strides
+    launch = kernels.patch_linear_norm_runner(torch.empty(x.shape, device="meta"), meta, meta, patch,
+                                              tuple(weight.shape), weight.dtype, eps, True)
+
+    def run(x, ln_weight, ln_bias, weight, bias, cost):
+        out = torch.empty(shape, dtype=out_dtype, device=device)
+        launch(x.contiguous(), out, cost.contiguous(), weight, bias, ln_weight, ln_bias)
+        return out
+    return run
 
 
 @_patch_norm_head_op.register_fake
@@ -629,9 +705,13 @@ def _prepare_patch_embed_norm(cost, weight, bias, ln_weight, ln_bias, eps, patch
     out_dtype = torch.float32 if torch.is_autocast_enabled(cost.device.type) else cost.dtype
     eps = float(eps)
     known_plain = _known_plain(cost, weight, bias, ln_weight, ln_bias)
-    return lambda cost, weight, bias, ln_weight, ln_bias: (call_known_plain if known_plain else call_op)(
-        _patch_embed_norm_op, cost, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight, ln_bias, eps, patch,
-        out_dtype)
+    runner = []  # as in _prepare_attention_block
+
+    def fused(cost, weight, bias, ln_weight, ln_bias):
+        tensors = (cost, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight, ln_bias)
+        return call_kept(_patch_embed_norm_op, runner, _patch_embed_norm_runner, known_plain, tensors,
+                         (*tensors, eps, patch, out_dtype))
+    return fused
 
 
 def patch_norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, cost: torch.Tensor,
@@ -660,9 +740,13 @@ def _prepare_patch_norm_head(x, ln_weight, ln_bias, weight, bias, cost, eps, pat
     out_dtype = dt if cost.dtype == dt else torch.promote_types(cost.dtype, dt)
     eps = float(eps)
     known_plain = _known_plain(x, ln_weight, ln_bias, weight, bias, cost)
-    return lambda x, ln_weight, ln_bias, weight, bias, cost: (call_known_plain if known_plain else call_op)(
-        _patch_norm_head_op, x, ln_weight, ln_bias, eps, _weight_as(weight, dt), _weight_as(bias, dt), cost, patch,
-        out_dtype)
+    runner = []  # as in _prepare_attention_block
+
+    def fused(x, ln_weight, ln_bias, weight, bias, cost):
+        tensors = (x, ln_weight, ln_bias, _weight_as(weight, dt), _weight_as(bias, dt), cost)
+        return call_kept(_patch_norm_head_op, runner, _patch_norm_head_runner, known_plain, tensors,
+                         (*tensors[:3], eps, *tensors[3:], patch, out_dtype))
+    return fused
 
 
 def embed_norm(x: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float) -> torch.Tensor:
@@ -679,8 +763,12 @@ def _prepare_embed_norm(x, weight, bias, ln_weight, ln_bias, eps):
     out_dtype = torch.float32 if torch.is_autocast_enabled(x.device.type) else x.dtype  # layer_norm autocasts to fp32
     eps = float(eps)
     known_plain = _known_plain(x, weight, bias, ln_weight, ln_bias)
-    return lambda x, weight, bias, ln_weight, ln_bias: (call_known_plain if known_plain else call_op)(
-        _embed_norm_op, x, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight, ln_bias, eps, out_dtype)
+    runner = []  # as in _prepare_attention_block
+
+    def fused(x, weight, bias, ln_weight, ln_bias):
+        tensors = (x, _weight_as(weight, dt), _weight_as(bias, dt), ln_weight, ln_bias)
+        return call_kept(_embed_norm_op, runner, _embed_norm_runner, known_plain, tensors, (*tensors, eps, out_dtype))
+    return fused
 
 
 def norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, residual=None) -> torch.Tensor:
@@ -707,8 +795,13 @@ def _prepare_norm_head(x, ln_weight, ln_bias, weight, bias, residual, eps):
     out_dtype = dt if residual is None or residual.dtype == dt else torch.promote_types(residual.dtype, dt)
     eps = float(eps)
     known_plain = _known_plain(x, ln_weight, ln_bias, weight, bias, residual)
-    return lambda x, ln_weight, ln_bias, weight, bias, residual: (call_known_plain if known_plain else call_op)(
-        _norm_head_op, x, ln_weight, ln_bias, eps, _weight_as(weight, dt), _weight_as(bias, dt), residual, out_dtype)
+    runner = []  # as in _prepare_attention_block
+
+    def fused(x, ln_weight, ln_bias, weight, bias, residual):
+        tensors = (x, ln_weight, ln_bias, _weight_as(weight, dt), _weight_as(bias, dt), residual)
+        return call_kept(_norm_head_op, runner, _norm_head_runner, known_plain, tensors,
+                         (*tensors[:3], eps, *tensors[3:], out_dtype))
+    return fused
 
 
 # ----------------------------------------------------------------------------------------------

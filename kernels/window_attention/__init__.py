@@ -91,5 +91,6 @@ from .blocks import (  # noqa: F401
 )
 from .linear_norm import (  # noqa: F401
     LN_GRID_BATCHES, LN_PATCH_HEAD_ROWS, LN_ROWS, _linear_norm_kernel, _linear_norm_rows, _norm_linear_bwd_kernel,
-    _patch_linear_norm_kernel, _patch_offsets, linear_norm_forward, norm_linear_backward, patch_linear_norm_forward,
+    _patch_linear_norm_kernel, _patch_offsets, linear_norm_forward, linear_norm_runner, norm_linear_backward,
+    patch_linear_norm_forward, patch_linear_norm_runner,
 )

@@ -115,7 +115,16 @@ def patch_linear_norm_forward(x, out, cost, patch, weight, bias, ln_weight, ln_b
     ``[B, G, D, H, W]`` cost, ``out`` contiguous ``[B·D·H'·W', E]``. Head: ``x`` contiguous
     ``[B·D·H'·W', E]``, ``out`` and ``cost`` ``[B, G, D, H, W]`` with equal strides. H and W are
     multiples of the patch ``(PH, PW)``."""
-    n, k = weight.shape
+    run = patch_linear_norm_runner(x, out, cost, patch, tuple(weight.shape), weight.dtype, eps, norm_input)
+    run(x, out, cost, weight, bias, ln_weight, ln_bias)
+    return out
+
+
+def patch_linear_norm_runner(x, out, cost, patch, weight_shape, weight_dtype, eps, norm_input):
+    """:func:`patch_linear_norm_forward` for every call whose ``x``, ``out`` and ``cost`` have these
+    shapes, strides and device (meta tensors will do) and whose weight has this shape and dtype:
+    ``run(x, out, cost, weight, bias, ln_weight, ln_bias)``, the checks, grid and constants done once."""
+    n, k = weight_shape
     b, g, d, h, w = cost.shape
     ph, pw = patch
     if h % ph or w % pw:
@@ -123,53 +132,66 @@ def patch_linear_norm_forward(x, out, cost, patch, weight, bias, ln_weight, ln_b
     hq, wq = h // ph, w // pw
     m = b * d * hq * wq
     if (g * ph * pw) != (n if norm_input else k):
-        raise ValueError(f"weight {tuple(weight.shape)} does not match G·PH·PW = {g * ph * pw}")
+        raise ValueError(f"weight {tuple(weight_shape)} does not match G·PH·PW = {g * ph * pw}")
     if m == 0:
-        return out
+        return lambda *tensors: None
     strides = cost.stride() if not norm_input else out.stride()
     if norm_input and any(so != sc for so, sc, size in zip(out.stride(), cost.stride(), cost.shape) if size > 1):
         raise ValueError("the head's output and the cost must share their strides")
-    kp, np_ = _dot_pad(k, weight.dtype), _dot_pad(n, weight.dtype)
+    kp, np_ = _dot_pad(k, weight_dtype), _dot_pad(n, weight_dtype)
     if any(v & (v - 1) for v in (g, ph, pw)) or (k if not norm_input else n) != (kp if not norm_input else np_):
         raise ValueError(f"G, PH and PW must be powers of two with G·PH·PW a dot size, got {g}, {ph}, {pw}")
     bm = _linear_norm_rows(kp, np_, patch_head=bool(norm_input))
     warps = 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
-    prec = FP32_PRECISION if weight.dtype == torch.float32 else "tf32"
-    launch(_patch_linear_norm_kernel, (-(-m // bm),),
-        x, out, cost, weight, bias, ln_weight, ln_bias, m, d, hq, wq, *strides, float(eps),
-        G=g, PH=ph, PW=pw, K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), PREC=prec,
-        I64=max(sum((s - 1) * st for s, st in zip(t.shape, t.stride())) + 1 for t in (x, out, cost)) >= 2 ** 31 - 1,
-        num_warps=warps,
-    )
-    return out
+    prec = FP32_PRECISION if weight_dtype == torch.float32 else "tf32"
+    grid, scalars = (-(-m // bm),), (m, d, hq, wq, *strides, float(eps))
+    consts = dict(G=g, PH=ph, PW=pw, K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), PREC=prec,
+                  I64=max(sum((s - 1) * st for s, st in zip(t.shape, t.stride())) + 1 for t in (x, out, cost))
+                  >= 2 ** 31 - 1, num_warps=warps)
+
+    def run(x, out, cost, weight, bias, ln_weight, ln_bias):
+        launch(_patch_linear_norm_kernel, grid, x, out, cost, weight, bias, ln_weight, ln_bias, *scalars, **consts)
+    return run
 
 
 def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, bias, ln_weight, ln_bias, eps,
                         norm_input, residual=None):
     """Launch :func:`_linear_norm_kernel` over ``M = out rows``; ``x_strides`` / ``out_strides`` are
     ``(batch, pixel, channel)`` element strides, ``rows_per_batch`` the pixels per batch entry."""
-    n, k = weight.shape
+    run = linear_norm_runner(x, rows_per_batch, x_strides, out_strides, tuple(weight.shape), weight.dtype, eps,
+                             norm_input, residual is not None)
+    run(x, out, weight, bias, ln_weight, ln_bias, residual)
+    return out
+
+
+def linear_norm_runner(x, rows_per_batch, x_strides, out_strides, weight_shape, weight_dtype, eps, norm_input,
+                       has_residual):
+    """:func:`linear_norm_forward` for every call whose ``x`` has this shape and device, with these
+    strides, a weight of this shape and dtype and a residual or not: ``run(x, out, weight, bias,
+    ln_weight, ln_bias, residual)``, the grid and constants computed once."""
+    n, k = weight_shape
     m = x.numel() // k if k else 0
     if m == 0:
-        return out
-    kp, np_ = _dot_pad(k, weight.dtype), _dot_pad(n, weight.dtype)
+        return lambda *tensors: None
+    kp, np_ = _dot_pad(k, weight_dtype), _dot_pad(n, weight_dtype)
     bm = _linear_norm_rows(kp, np_)
     warps = 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
-    prec = FP32_PRECISION if weight.dtype == torch.float32 else "tf32"
+    prec = FP32_PRECISION if weight_dtype == torch.float32 else "tf32"
     batches = m // rows_per_batch
     per_batch = batches <= LN_GRID_BATCHES  # programs over each batch entry's pixels (measured); else over all rows
     grid = (-(-rows_per_batch // bm), batches) if per_batch else (-(-m // bm),)
-    launch(_linear_norm_kernel, grid,
-        x, out, residual if residual is not None else out, weight, bias, ln_weight, ln_bias, m, rows_per_batch,
-        *x_strides, *out_strides, float(eps),
-        K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), HAS_RES=residual is not None, PREC=prec,
-        PER_BATCH=per_batch, num_warps=warps,
-    )
-    return out
+    scalars = (m, rows_per_batch, *x_strides, *out_strides, float(eps))
+    consts = dict(K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), HAS_RES=bool(has_residual), PREC=prec,
+                  PER_BATCH=per_batch, num_warps=warps)
+
+    def run(x, out, weight, bias, ln_weight, ln_bias, residual):
+        launch(_linear_norm_kernel, grid, x, out, residual if has_residual else out, weight, bias, ln_weight, ln_bias,
+               *scalars, **consts)
+    return run
 
 
 # The embeddings' and heads' launches, from bench_linear_norm.py on an H200 (fp32, the 16
