@@ -5,7 +5,8 @@
 of a specialization goes through Triton (which compiles or loads the kernel and launches it) and keeps
 the compiled kernel's launcher. A later call whose arguments specialize the same way calls that launcher
 directly: the argument binding, the cache-key string, the globals check and the launch-metadata step of
-``JITFunction.run`` are skipped (about 60 µs a launch on the H200's host, ``benchmarks/host_path.py``).
+``JITFunction.run`` are skipped. On an H100's host ``JITFunction.run`` took ~47 µs a launch and a kept
+launch ~20 µs less than it (``benchmarks/host_path.py --device cuda``, ``docs/performance.md``).
 
 The key is at least as fine as Triton's own specialization (``specialize_impl`` and the CUDA backend's
 ``specialize_extra``), so a kept launcher only ever runs arguments its kernel was compiled for:
@@ -21,7 +22,9 @@ Triton's that would run (a profiler such as proton) take Triton's own path every
 the kernel's leading parameters in order; the rest (constexprs, defaulted parameters) are keywords or
 their defaults. Under ``TRITON_INTERPRET=1`` kernels are Triton's interpreted functions and always take
 Triton's path. The kept launcher reads the current stream at each call, so launches inside a CUDA
-graph's capture go to the capture stream as Triton's would.
+graph's capture go to the capture stream as Triton's would. Triton's compile-time knobs (``debug``,
+instrumentation) are those of the specialization's first launch: changing them later recompiles nothing
+that is kept (:func:`clear_kept_launchers` does).
 """
 from __future__ import annotations
 
@@ -130,6 +133,8 @@ def launch(kernel, grid, *args, **kwargs) -> None:
     device = torch._C._cuda_getDevice()
     k = info.first_constexpr
     try:
+        if len(args) > k and any(isinstance(a, torch.Tensor) for a in args[k:]):
+            raise _Unkeyable("a tensor where the key holds values")
         key = (device, tuple(map(_arg_key, args[:k])), args[k:], tuple(kwargs.items()))
         kept = info.kept.get(key)
     except (_Unkeyable, TypeError):  # TypeError: an unhashable value
