@@ -58,6 +58,11 @@
 #                                           # (e.g. `git archive REV csrc | tar -x -C .carry/before`, carried): the
 #                                           # correlation kernels' time in a training step and the graphed steps, each
 #                                           # extension in turn (benchmarks/ab_csrc.py ARGS, e.g. --batch FILE)
+#   bash benchmarks/device_run.sh ab-inference DIR  # the host path and PatchmatchNet's / CostFormer-PatchmatchNet's
+#                                           # inference (op by op and graphed, fp32 and bf16) of this checkout against
+#                                           # the tree DIR (e.g. `git archive REV costformer kernels benchmarks csrc | tar
+#                                           # -x -C .carry/ab/old`, carried), taking turns, after the GPU tests of the
+#                                           # fused blocks and launches; each tree its own PYTHONPATH and extension build
 #   bash benchmarks/device_run.sh profile   # host time against GPU time, launches and top kernels of PatchmatchNet and
 #                                           # CostFormer-PatchmatchNet: inference (1152x864) and training step (640x512,
 #                                           # batch 4), fp32 and bf16, all in one file
@@ -241,6 +246,23 @@ case "$part" in
     step 560 python benchmarks/ab_csrc.py --before "$before" --out "$OUT/ab_csrc_$card.json" "$@" 2>&1 \
       | tee "$OUT/ab_csrc.log" | grep -E "kernels|train|wrote|rror" | tail -40
     ;;
+  ab-inference)
+    other=$(cd "${2:?ab-inference needs the other tree}" && pwd)
+    export COSTFORMER_BUILD_DIR=/tmp/ext-this
+    step 200 python -m pytest -q -rf --tb=line -m gpu tests/test_launch.py tests/test_transformer_block.py \
+      tests/test_prepared.py tests/test_graphed.py > "$OUT/tests_ab.log" 2>&1; grep -E "passed|failed" "$OUT/tests_ab.log"
+    ( cd "$other" && COSTFORMER_BUILD_DIR=/tmp/ext-other PYTHONPATH="$other" python -c \
+      "from costformer.ops.correlation import cuda_extension; print('other tree extension:', cuda_extension() is not None)" )
+    for tree in this other this other; do
+      if [ $tree = this ]; then root=$PWD; else root=$other; fi
+      COSTFORMER_BUILD_DIR=/tmp/ext-$tree PYTHONPATH="$root" step 60 python "$root/benchmarks/host_path.py" --device cuda \
+        --size 1152x864 --batches 5 --json "$OUT/host_path_${tree}_$card.json" 2>&1 | grep -E "layer|RRT|forward|==="
+      COSTFORMER_BUILD_DIR=/tmp/ext-$tree PYTHONPATH="$root" step 90 python "$root/benchmarks/bench_e2e.py" \
+        --models patchmatchnet,costformer-patchmatchnet --train-models "" --official "" --bf16 \
+        --variants fused+fold,fused+fold/bf16 --reps 10 --out "$OUT/e2e_${tree}_$SECONDS.json" 2>&1 \
+        | grep -E "^  (patchmatchnet|costformer)|==="
+    done
+    ;;
   profile)
     for model in patchmatchnet costformer-patchmatchnet; do
       for mode in "" --train; do
@@ -253,5 +275,5 @@ case "$part" in
       done
     done
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, bf16-account, ab-csrc, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, bf16-account, ab-csrc, ab-inference, profile)"; exit 2 ;;
 esac
