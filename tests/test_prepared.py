@@ -1,5 +1,6 @@
 """costformer.ops.prepared: a fused block's decision kept per input signature, decided afresh
-where anything it reads changes, and the kept call computing what a fresh decision does."""
+where anything it reads changes, the kept call computing what a fresh decision does, and each op's
+kept runner (its launch worked out once) reading every call's own tensors."""
 import torch
 
 import costformer.ops.transformer_block as tb_mod
@@ -60,3 +61,62 @@ def test_no_signature_under_tracing_or_a_functorch_transform():
     assert seen == [None]
     torch.jit.trace(lambda t: seen.append(prepared.signature("op", (t,), ())) or t * 2, (x,), check_trace=False)
     assert seen[-1] is None
+
+
+def test_a_kept_runner_reads_each_calls_tensors(interpret_triton, monkeypatch):
+    """Every prepared op keeps its runner (the launch worked out once) and runs it on each call's own
+    tensors: three calls with the same signature and fresh values of every input and weight each give
+    their own reference's output, and each op's runner is built once."""
+    from costformer.ops import attention_block_reference, bias_table_size
+    from costformer.ops.transformer_block import (
+        attention_block, embed_norm, embed_norm_reference, norm_head, norm_head_reference, patch_embed_norm,
+        patch_embed_norm_reference, patch_norm_head, patch_norm_head_reference)
+
+    prepared.clear()
+    built = []
+    for name in ("_attention_block_runner", "_mlp_block_runner", "_embed_norm_runner", "_norm_head_runner",
+                 "_patch_embed_norm_runner", "_patch_norm_head_runner"):
+        real = getattr(tb_mod, name)
+        monkeypatch.setattr(tb_mod, name, lambda *a, real=real, name=name: built.append(name) or real(*a))
+    g = torch.Generator().manual_seed(7)
+
+    def r(*shape, s=1.0, o=0.0):
+        return o + s * torch.randn(*shape, generator=g)
+
+    def cases():
+        """(fused op, its reference, the arguments) with fresh values, the same signatures each time."""
+        c, heads, window = 8, 2, (2, 7, 7)
+        x, res = r(1, 4, 9, 10, c), r(1, 4, 9, 10, c)
+        attn = (r(c, s=0.3, o=1), r(c, s=0.1), 1e-5, r(3 * c, c, s=c ** -0.5), r(3 * c, s=0.1), r(c, c, s=c ** -0.5),
+                r(c, s=0.1), r(bias_table_size(window), heads, s=0.5), heads, window, (1, 3, 3), None)
+        mlp = (r(c, s=0.3, o=1), r(c, s=0.1), 1e-5, r(32, c, s=c ** -0.5), r(32, s=0.1), r(c, 32, s=32 ** -0.5),
+               r(c, s=0.1))
+        tokens = r(2, 48, 5, 7).flatten(2).transpose(1, 2)  # [B, H·W, D], strided, as RRT's
+        k = 48
+        emb = (r(32, k, s=k ** -0.5), r(32, s=0.1), r(32, s=0.3, o=1), r(32, s=0.1), 1e-5)
+        head_x = r(2, 35, 32)
+        head = (r(32, s=0.3, o=1), r(32, s=0.1), 1e-5, r(48, 32, s=32 ** -0.5), r(48, s=0.1), tokens)
+        cost = r(2, 3, 4, 8, 12).transpose(1, 2)  # [B, G, D, H, W], not contiguous
+        kp, e, patch = 4 * 4 * 4, 8, (4, 4)
+        pe = (r(e, kp, s=kp ** -0.5), r(e, s=0.1), r(e, s=0.3, o=1), r(e, s=0.1), 1e-5, patch)
+        ptok = r(2, 3, 2, 3, e)
+        ph = (r(e, s=0.3, o=1), r(e, s=0.1), 1e-5, r(kp, e, s=e ** -0.5), r(kp, s=0.1), cost, patch)
+        return [(attention_block, attention_block_reference, (x, res, *attn)),
+                (mlp_block, mlp_block_reference, (x, *mlp)),
+                (embed_norm, embed_norm_reference, (tokens, *emb)),
+                (norm_head, norm_head_reference, (head_x, *head)),
+                (patch_embed_norm, patch_embed_norm_reference, (cost, *pe)),
+                (patch_norm_head, patch_norm_head_reference, (ptok, *ph))]
+
+    outs = []
+    with torch.no_grad():
+        for _ in range(3):
+            for fused, reference, args in cases():
+                with use_backend("triton"):
+                    out = fused(*args)
+                with use_backend("reference"):  # (the attention block's reference projects through norm_head)
+                    ref = reference(*args)
+                assert (out - ref).norm() / ref.norm() < 2e-6, fused.__name__
+                outs.append(out)
+    assert sorted(built) == sorted(set(built)) and len(built) == 6, built
+    assert not torch.equal(outs[0], outs[6])  # fresh values gave a fresh output
