@@ -21,11 +21,12 @@ one-time warning), so one switch serves a whole model whose ops have different f
 from __future__ import annotations
 
 import contextlib
-import os
 import threading
 import warnings
 from dataclasses import dataclass
 from typing import Callable, Optional
+
+from .environment import getenv
 
 BACKENDS = ("auto", "reference", "triton", "cuda")
 ENV_VAR = "COSTFORMER_BACKEND"
@@ -66,7 +67,7 @@ def get_backend() -> str:
     override = getattr(_state, "backend", None)
     if override is not None:
         return override
-    env = os.environ.get(ENV_VAR)
+    env = getenv(ENV_VAR)
     if env:
         try:
             return _check(env)

@@ -18,12 +18,12 @@ afresh. At most :data:`MAX_ENTRIES` signatures are kept (then all are dropped an
 """
 from __future__ import annotations
 
-import os
 from typing import Callable, Optional, Sequence
 
 import torch
 
 from ..backend import get_backend
+from ..environment import getenv
 
 MAX_ENTRIES = 2048
 
@@ -45,9 +45,8 @@ def signature(name: str, tensors: Sequence[Optional[torch.Tensor]], scalars: tup
     if torch.compiler.is_compiling() or torch.jit.is_tracing() or _functorch_level() is not None:
         return None
     dev = tensors[0].device.type
-    env = os.environ
     return (name, scalars, torch.is_grad_enabled(), torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev)
-            else None, get_backend(), env.get("COSTFORMER_FUSED_BLOCKS"), dev == "cuda" or env.get("TRITON_INTERPRET"),
+            else None, get_backend(), getenv("COSTFORMER_FUSED_BLOCKS"), dev == "cuda" or getenv("TRITON_INTERPRET"),
             *[None if t is None else (type(t), t.shape, t.stride(), t.dtype, t.device, t.requires_grad) for t in tensors])
 
 
