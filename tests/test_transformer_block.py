@@ -832,3 +832,21 @@ def test_gpu_attention_block_trains_through_the_fused_norm_and_qkv(dtype):
         (fused, again), (ref,) = runs["auto"], runs["reference"]
         assert all(torch.equal(a, b) for a, b in zip(fused, again)), shape
         assert all(rel(a, b) < tol for a, b in zip(fused, ref)), (shape, [rel(a, b) for a, b in zip(fused, ref)])
+
+
+def test_a_patch_head_runner_launches_for_its_device(monkeypatch):
+    """The patch head's runner is built from meta tensors (their shapes and strides alone): its launch
+    takes the rows a program of the device it is given (a GPU's measured 32, the interpreter's 256),
+    never the meta tensors' device's."""
+    import sys
+
+    kernels = tb_mod._triton_kernels("cpu")
+    ln = sys.modules[kernels.__name__ + ".linear_norm"]
+    seen = []
+    monkeypatch.setattr(ln, "launch", lambda kernel, grid, *args, **kw: seen.append((grid, kw["BM"])))
+    cost = torch.empty(1, 4, 2, 8, 8, device="meta")  # [B, G, D, H, W], patch 4x4: K = G·16 = 64
+    tokens = torch.empty(1, 2, 2, 2, 8, device="meta")
+    for device in (torch.device("cuda"), torch.device("cpu")):
+        run = kernels.patch_linear_norm_runner(tokens, cost, cost, (4, 4), (64, 8), torch.float32, 1e-5, True, device)
+        run(*[None] * 7)
+    assert seen == [((1,), ln.LN_PATCH_HEAD_ROWS), ((1,), 256)]

@@ -609,7 +609,7 @@ def _patch_embed_norm_runner(cost, weight, bias, ln_weight, ln_bias, eps, patch,
             return out.to(out_dtype)
         return upcast
     launch = kernels.patch_linear_norm_runner(cost, torch.empty(shape, device="meta"), cost, (ph, pw),
-                                              tuple(weight.shape), weight.dtype, eps, False)
+                                              tuple(weight.shape), weight.dtype, eps, False, device)
 
     def run(cost, weight, bias, ln_weight, ln_bias):
         out = torch.empty(shape, dtype=out_dtype, device=device)
@@ -649,7 +649,7 @@ def _patch_norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, cost, patc
         return upcast
     meta = torch.empty(shape, device="meta")  # the output's and the contiguous cost's strides
     launch = kernels.patch_linear_norm_runner(torch.empty(x.shape, device="meta"), meta, meta, patch,
-                                              tuple(weight.shape), weight.dtype, eps, True)
+                                              tuple(weight.shape), weight.dtype, eps, True, device)
 
     def run(x, ln_weight, ln_bias, weight, bias, cost):
         out = torch.empty(shape, dtype=out_dtype, device=device)

@@ -115,14 +115,14 @@ def patch_linear_norm_forward(x, out, cost, patch, weight, bias, ln_weight, ln_b
     ``[B, G, D, H, W]`` cost, ``out`` contiguous ``[B·D·H'·W', E]``. Head: ``x`` contiguous
     ``[B·D·H'·W', E]``, ``out`` and ``cost`` ``[B, G, D, H, W]`` with equal strides. H and W are
     multiples of the patch ``(PH, PW)``."""
-    run = patch_linear_norm_runner(x, out, cost, patch, tuple(weight.shape), weight.dtype, eps, norm_input)
+    run = patch_linear_norm_runner(x, out, cost, patch, tuple(weight.shape), weight.dtype, eps, norm_input, x.device)
     run(x, out, cost, weight, bias, ln_weight, ln_bias)
     return out
 
 
-def patch_linear_norm_runner(x, out, cost, patch, weight_shape, weight_dtype, eps, norm_input):
-    """:func:`patch_linear_norm_forward` for every call whose ``x``, ``out`` and ``cost`` have these
-    shapes, strides and device (meta tensors will do) and whose weight has this shape and dtype:
+def patch_linear_norm_runner(x, out, cost, patch, weight_shape, weight_dtype, eps, norm_input, device):
+    """:func:`patch_linear_norm_forward` for every call on ``device`` whose ``x``, ``out`` and ``cost``
+    have these shapes and strides (meta tensors will do) and whose weight has this shape and dtype:
     ``run(x, out, cost, weight, bias, ln_weight, ln_bias)``, the checks, grid and constants done once."""
     n, k = weight_shape
     b, g, d, h, w = cost.shape
@@ -143,7 +143,7 @@ def patch_linear_norm_runner(x, out, cost, patch, weight_shape, weight_dtype, ep
         raise ValueError(f"G, PH and PW must be powers of two with G·PH·PW a dot size, got {g}, {ph}, {pw}")
     bm = _linear_norm_rows(kp, np_, patch_head=bool(norm_input))
     warps = 4
-    if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
+    if device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
     prec = FP32_PRECISION if weight_dtype == torch.float32 else "tf32"
     grid, scalars = (-(-m // bm),), (m, d, hq, wq, *strides, float(eps))
