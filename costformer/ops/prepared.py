@@ -9,7 +9,9 @@ read goes into :func:`signature`; the wrapper's ``prepare`` turns the decision i
 tensors alone (the fused launch or the reference), kept under that key, and the next call with the
 same signature runs it straight away. Tensors' values never enter a decision, so nothing else can
 make a kept call wrong. What the call itself does each time: the weights' casts (their own cache,
-``weight_cast.weight_as``, sees a changed weight), the copies a stride asks for, and the op's call.
+``weight_cast.weight_as``, sees a changed weight), the copies a stride asks for, and the op's call:
+where the call is plain and unobserved, through the op's runner, its launch worked out at the first
+such call and kept with the decision (``transformer_block.call_kept``), else through the op.
 
 Not kept: under ``torch.compile`` or ``torch.jit`` tracing (their shapes may be symbolic) and inside
 a functorch transform (its wrapped tensors look plain): the key is None and the wrapper decides
