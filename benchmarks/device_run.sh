@@ -62,7 +62,8 @@
 #                                           # inference (op by op and graphed, fp32 and bf16) of this checkout against
 #                                           # the tree DIR (e.g. `git archive REV costformer kernels benchmarks csrc | tar
 #                                           # -x -C .carry/ab/old`, carried), taking turns, after the GPU tests of the
-#                                           # fused blocks and launches; each tree its own PYTHONPATH and extension build
+#                                           # fused blocks and launches; each tree its own PYTHONPATH and extension build;
+#                                           # the JSONs come back in one ab_inference_<card>.tar
 #   bash benchmarks/device_run.sh profile   # host time against GPU time, launches and top kernels of PatchmatchNet and
 #                                           # CostFormer-PatchmatchNet: inference (1152x864) and training step (640x512,
 #                                           # batch 4), fp32 and bf16, all in one file
@@ -249,19 +250,24 @@ case "$part" in
   ab-inference)
     other=$(cd "${2:?ab-inference needs the other tree}" && pwd)
     export COSTFORMER_BUILD_DIR=/tmp/ext-this
-    step 200 python -m pytest -q -rf --tb=line -m gpu tests/test_launch.py tests/test_transformer_block.py \
-      tests/test_prepared.py tests/test_graphed.py > "$OUT/tests_ab.log" 2>&1; grep -E "passed|failed" "$OUT/tests_ab.log"
+    ( step 300 python -m pytest -q -rf --tb=short -m gpu tests/test_launch.py > "$OUT/tests_ab_1.log" 2>&1 ) &
+    ( step 300 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py > "$OUT/tests_ab_2.log" 2>&1 ) &
+    ( step 300 python -m pytest -q -rf --tb=short -m gpu tests/test_prepared.py tests/test_graphed.py \
+      > "$OUT/tests_ab_3.log" 2>&1 ) &
+    wait; cat "$OUT"/tests_ab_?.log > "$OUT/tests_ab.log"; rm "$OUT"/tests_ab_?.log; grep -E "passed|failed|rc=" "$OUT/tests_ab.log"
     ( cd "$other" && COSTFORMER_BUILD_DIR=/tmp/ext-other PYTHONPATH="$other" python -c \
       "from costformer.ops.correlation import cuda_extension; print('other tree extension:', cuda_extension() is not None)" )
+    mkdir -p "$OUT/ab"
     for tree in this other this other; do
       if [ $tree = this ]; then root=$PWD; else root=$other; fi
       COSTFORMER_BUILD_DIR=/tmp/ext-$tree PYTHONPATH="$root" step 60 python "$root/benchmarks/host_path.py" --device cuda \
-        --size 1152x864 --batches 5 --json "$OUT/host_path_${tree}_$card.json" 2>&1 | grep -E "layer|RRT|forward|==="
+        --size 1152x864 --batches 5 --json "$OUT/ab/host_path_${tree}_$SECONDS.json" 2>&1 | grep -E "layer|RRT|forward|===|Error"
       COSTFORMER_BUILD_DIR=/tmp/ext-$tree PYTHONPATH="$root" step 90 python "$root/benchmarks/bench_e2e.py" \
         --models patchmatchnet,costformer-patchmatchnet --train-models "" --official "" --bf16 \
-        --variants fused+fold,fused+fold/bf16 --reps 10 --out "$OUT/e2e_${tree}_$SECONDS.json" 2>&1 \
-        | grep -E "^  (patchmatchnet|costformer)|==="
+        --variants fused+fold,fused+fold/bf16 --reps 10 --out "$OUT/ab/e2e_${tree}_$SECONDS.json" 2>&1 \
+        | grep -E "^  (patchmatchnet|costformer)|===|Error"
     done
+    tar -cf "$OUT/ab_inference_$card.tar" -C "$OUT" ab && rm -r "$OUT/ab"  # one file: at most 8 come back
     ;;
   profile)
     for model in patchmatchnet costformer-patchmatchnet; do

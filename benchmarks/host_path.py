@@ -57,6 +57,7 @@ from costformer.models import build_model  # noqa: E402
 from costformer.models.costformer import RRT, CostTransformerLayer  # noqa: E402
 from costformer.models.layers import ConvBnReLU3D  # noqa: E402
 from costformer.ops import eager  # noqa: E402
+from costformer.ops.triton_kernels import kernel_package  # noqa: E402
 from costformer.testing import toy_batch  # noqa: E402
 
 from run_info import run_metadata  # noqa: E402
@@ -128,6 +129,7 @@ def launches_of(fn) -> int:
     """Fused launches of one call of ``fn``: the kept launchers are forgotten first
     (``costformer._kernels.launch``), so that each launch goes through Triton's, where it is counted."""
     if ON_CUDA:
+        kernel_package()  # a source checkout registers kernels/ as costformer._kernels first
         importlib.import_module("costformer._kernels.launch").clear_kept_launchers()
     LAUNCHES.clear()
     fn()
