@@ -120,3 +120,96 @@ def test_a_kept_runner_reads_each_calls_tensors(interpret_triton, monkeypatch):
                 outs.append(out)
     assert sorted(built) == sorted(set(built)) and len(built) == 6, built
     assert not torch.equal(outs[0], outs[6])  # fresh values gave a fresh output
+
+
+def _layer_and_tokens(depth_attention=True, shape=(1, 4, 7, 7, 8), seed=5):
+    from costformer.models.costformer import CostTransformerLayer
+    torch.manual_seed(seed)
+    layer = CostTransformerLayer(8, 2, (2, 7, 7), shifted=True, depth_attention=depth_attention).eval()
+    with torch.no_grad():
+        for p in layer.parameters():
+            p.add_(0.05 * torch.randn_like(p))  # zero-initialised tables and biases would hide a misread operand
+    return layer, torch.randn(*shape)
+
+
+def _reference_layer(layer, x):
+    from costformer.ops.transformer_block import transformer_layer_reference
+    mods = layer._modules
+    from costformer.models.costformer import _attention_params
+    from costformer.ops.transformer_block import MlpParams
+    n, m = mods["norm2"], mods["mlp"]
+    depth = _attention_params(mods["norm_depth"], mods["depth_attn"]) if layer.depth_attention else None
+    return transformer_layer_reference(x, depth, _attention_params(mods["norm1"], mods["attn"]),
+                                       MlpParams(n.weight, n.bias, n.eps, m.fc1.weight, m.fc1.bias, m.fc2.weight,
+                                                 m.fc2.bias), layer.shift_size)
+
+
+def test_a_layers_site_runs_its_kept_calls_without_their_signatures(interpret_triton, monkeypatch):
+    """The second call of a layer with inputs like the first's takes no signature (the site's guard
+    instead) and computes what the composition does on fresh values; new shapes, dtypes, strides, a
+    gradient or a changed weight are served afresh and right."""
+    prepared.clear()
+    signatures = []
+    real = prepared.signature
+    monkeypatch.setattr(prepared, "signature", lambda *a: signatures.append(a[0]) or real(*a))
+    for depth_attention in (True, False):
+        layer, x = _layer_and_tokens(depth_attention)
+        with torch.no_grad(), use_backend("triton"):
+            layer(x)
+            assert len(signatures) == (3 if depth_attention else 2)
+            signatures.clear()
+            for _ in range(2):
+                fresh = torch.randn_like(x)
+                out = layer(fresh)
+                assert not signatures, signatures
+                ref = _reference_layer(layer, fresh)  # (its own prepared calls take signatures)
+                signatures.clear()
+                assert (out - ref).norm() / ref.norm() < 1e-5
+            for other in (torch.randn(1, 4, 14, 7, 8), torch.randn(1, 7, 7, 4, 8).permute(0, 3, 1, 2, 4),
+                          torch.randn(2, 4, 7, 7, 8)):
+                out = layer(other)
+                assert signatures, "a new layout must be decided by its signatures"
+                ref = _reference_layer(layer, other)
+                signatures.clear()
+                assert (out - ref).norm() / ref.norm() < 1e-5
+            layer.mlp.fc1.weight.mul_(1.5)  # in place, same layout: the kept calls read the new values
+            out = layer(x)
+            assert not signatures
+            ref = _reference_layer(layer, x)
+            signatures.clear()
+            assert (out - ref).norm() / ref.norm() < 1e-5
+        with use_backend("triton"):
+            out = layer(x.clone().requires_grad_())  # a gradient: another state, decided afresh
+            assert signatures and out.requires_grad
+            out.sum().backward()
+        signatures.clear()
+
+
+def test_a_site_is_dropped_by_clear_and_starts_empty_in_a_copy(interpret_triton, monkeypatch):
+    import copy
+    import pickle
+    layer, x = _layer_and_tokens()
+    with torch.no_grad(), use_backend("triton"):
+        layer(x)
+        assert layer.kept_calls.find((x,), ()) is None  # other scalars: nothing found
+        signatures = []
+        real = prepared.signature
+        monkeypatch.setattr(prepared, "signature", lambda *a: signatures.append(a[0]) or real(*a))
+        layer(x)
+        assert not signatures
+        prepared.clear()
+        layer(x)
+        assert len(signatures) == 3
+        for twin in (copy.deepcopy(layer), pickle.loads(pickle.dumps(layer))):
+            assert not twin.kept_calls._entries
+            signatures.clear()
+            ref = layer(x)
+            assert torch.equal(twin(x), ref)
+        half = copy.deepcopy(layer)
+        half(x)
+        half.bfloat16()  # the parameters' dtype changes under the same module: decided afresh
+        signatures.clear()
+        out = half(x.bfloat16())
+        assert len(signatures) == 3
+        ref = _reference_layer(layer, x)
+    assert out.dtype == torch.bfloat16 and (out.float() - ref).norm() / ref.norm() < 3e-2

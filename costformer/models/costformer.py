@@ -44,6 +44,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..ops.prepared import Site
 from ..ops.transformer_block import (
     AttentionParams,
     MlpParams,
@@ -88,17 +89,19 @@ class CostTransformerLayer(nn.Module):
         self.attn = WindowAttention3D(dim, self.window_size, num_heads)  # DA-MSA1
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
+        self.kept_calls = Site()  # the sub-layers' kept calls, under a guard of this layer's inputs
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """One op, :func:`~costformer.ops.transformer_layer`: its sub-layers as ops, each one fused
         kernel where no gradient is needed and the Triton attention runs, else the modules'
-        composition exactly."""
-        mlp, norm = self.mlp, self.norm2
-        depth = _attention_params(self.norm_depth, self.depth_attn) if self.depth_attention else None
-        fc1, fc2 = mlp.fc1, mlp.fc2
-        return transformer_layer(x, depth, _attention_params(self.norm1, self.attn), MlpParams(
+        composition exactly; their decisions kept in :attr:`kept_calls` for inputs like these."""
+        mods = self._modules  # not nn.Module.__getattr__: its slow path is a share of a layer's host time
+        mlp, norm = mods["mlp"]._modules, mods["norm2"]
+        depth = _attention_params(mods["norm_depth"], mods["depth_attn"]) if self.depth_attention else None
+        fc1, fc2 = mlp["fc1"], mlp["fc2"]
+        return transformer_layer(x, depth, _attention_params(mods["norm1"], mods["attn"]), MlpParams(
             _param(norm, "weight"), _param(norm, "bias"), norm.eps, _param(fc1, "weight"), _param(fc1, "bias"),
-            _param(fc2, "weight"), _param(fc2, "bias")), self.shift_size)
+            _param(fc2, "weight"), _param(fc2, "bias")), self.shift_size, self.kept_calls)
 
 
 def _param(module: nn.Module, name: str):
@@ -110,7 +113,7 @@ def _param(module: nn.Module, name: str):
 
 
 def _attention_params(norm: nn.LayerNorm, attn: WindowAttention3D) -> AttentionParams:
-    qkv, proj = attn.qkv, attn.proj
+    qkv, proj = attn._modules["qkv"], attn._modules["proj"]
     return AttentionParams(_param(norm, "weight"), _param(norm, "bias"), norm.eps, _param(qkv, "weight"),
                            _param(qkv, "bias"), _param(proj, "weight"), _param(proj, "bias"),
                            _param(attn, "relative_position_bias_table"), attn.num_heads, attn.window_size, attn.scale)

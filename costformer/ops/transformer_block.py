@@ -853,13 +853,52 @@ def _layer_composition(x, depth, attn, mlp, shift_size, attention, mlp_fn) -> to
 
 
 def transformer_layer(x: torch.Tensor, depth: Optional[AttentionParams], attn: AttentionParams, mlp: MlpParams,
-                      shift_size: Sequence[int] = (0, 0, 0)) -> torch.Tensor:
+                      shift_size: Sequence[int] = (0, 0, 0), site: Optional[prepared.Site] = None) -> torch.Tensor:
     """A transformer layer ``[B, D, H, W, C]`` → ``[B, D, H, W, C]``: DATL / DASTL with ``depth``
     (DA-MSA2's parameters; eqs. 12–15), the RRT's RT / RST without (eq. 17); shifted by
     ``shift_size``. Its sub-layer ops (:func:`attention_block`, :func:`mlp_block`), each one fused
-    kernel where it can be. (One kernel for the whole layer, DA-MSA2's depth windows inside
-    DA-MSA1's, was measured no faster graphed on an H100 and an H200: 128-180 registers against
-    the row-wise block's 80-116, the two attentions of a tile one after the other in one program.
-    Op by op it was faster, 33.6 ms a CostFormer forward against 35.8-38.6 for the sub-layer ops on
-    an H100, by its fewer launches: the host bounds an ungraphed forward, ``docs/performance.md``.)"""
-    return _layer_composition(x, depth, attn, mlp, _triple(shift_size, "shift_size"), attention_block, mlp_block)
+    kernel where it can be. With ``site`` (the layer's own, :class:`~costformer.ops.prepared.Site`),
+    the sub-layers' kept calls are kept there under a guard of the layer's inputs, and a later call
+    like it runs them without their signatures. (One kernel for the whole layer, DA-MSA2's depth
+    windows inside DA-MSA1's, was measured no faster graphed on an H100 and an H200: 128-180
+    registers against the row-wise block's 80-116, the two attentions of a tile one after the other
+    in one program. Op by op it was faster, 33.6 ms a CostFormer forward against 35.8-38.6 for the
+    sub-layer ops on an H100, by its fewer launches: the host bounds an ungraphed forward,
+    ``docs/performance.md``.)"""
+    shift_size = _triple(shift_size, "shift_size")
+    if site is None:
+        return _layer_composition(x, depth, attn, mlp, shift_size, attention_block, mlp_block)
+    d = _attention_tensors(depth) if depth is not None else ()
+    a = _attention_tensors(attn)
+    m = (mlp.ln_weight, mlp.ln_bias, mlp.fc1_weight, mlp.fc1_bias, mlp.fc2_weight, mlp.fc2_bias)
+    tensors = (x, *d, *a, *m)
+    scalars = (_attention_scalars(depth, (shift_size[0], 0, 0)) if depth is not None else None,
+               _attention_scalars(attn, shift_size), mlp.eps)
+    calls = site.find(tensors, scalars)
+    if calls is not None:  # what the sub-layers' signatures would read is what the guard checked
+        depth_call, attn_call, mlp_call = calls
+        y = depth_call(x, None, *d) if depth_call is not None else x
+        return mlp_call(attn_call(y, x, *a), *m)
+    kept = True
+    depth_call = None
+    y = x
+    if depth is not None:
+        depth_call, k = prepared.lookup("attention_block", (x, None, *d), scalars[0], _prepare_attention_block)
+        y, kept = depth_call(x, None, *d), kept and k
+    attn_call, k = prepared.lookup("attention_block", (y, x, *a), scalars[1], _prepare_attention_block)
+    z, kept = attn_call(y, x, *a), kept and k
+    mlp_call, k = prepared.lookup("mlp_block", (z, *m), (mlp.eps,), _prepare_mlp_block)
+    out, kept = mlp_call(z, *m), kept and k
+    if kept:
+        site.keep(tensors, scalars, (depth_call, attn_call, mlp_call))
+    return out
+
+
+def _attention_tensors(p: AttentionParams) -> tuple:
+    """An :class:`AttentionParams`' tensors in :func:`attention_block`'s order (after x and the residual)."""
+    return p.ln_weight, p.ln_bias, p.qkv_weight, p.qkv_bias, p.proj_weight, p.proj_bias, p.bias_table
+
+
+def _attention_scalars(p: AttentionParams, shift_size) -> tuple:
+    """:func:`attention_block`'s scalars (its signature's) for ``p`` shifted by ``shift_size``."""
+    return p.eps, p.num_heads, _triple(p.window_size, "window_size"), _triple(shift_size, "shift_size"), p.scale
