@@ -213,3 +213,30 @@ def test_a_site_is_dropped_by_clear_and_starts_empty_in_a_copy(interpret_triton,
         assert len(signatures) == 3
         ref = _reference_layer(layer, x)
     assert out.dtype == torch.bfloat16 and (out.float() - ref).norm() / ref.norm() < 3e-2
+
+
+def test_the_plugins_take_no_signature_once_their_inputs_repeat(interpret_triton, monkeypatch):
+    """RDACT (patches in place, and padded) and RRT: every fused call of a second forward with inputs
+    like the first's is found in a site, and the forward computes what the reference does on fresh values."""
+    from costformer.models.costformer import RDACT, RRT
+    torch.manual_seed(2)
+    signatures = []
+    real = prepared.signature
+    monkeypatch.setattr(prepared, "signature", lambda *a: signatures.append(a[0]) or real(*a))
+    cases = [(RDACT(4, 8, 2), (1, 4, 3, 8, 12)), (RDACT(4, 8, 2), (1, 4, 3, 10, 9)), (RRT(6, 8), (1, 6, 16, 12))]
+    for module, shape in cases:
+        module.eval()
+        with torch.no_grad():
+            for p in module.parameters():
+                p.add_(0.05 * torch.randn_like(p))  # REC / RER start at zero: a misread head would not show
+            with use_backend("triton"):
+                module(torch.randn(shape))
+                assert signatures
+                signatures.clear()
+                fresh = torch.randn(shape)
+                out = module(fresh)
+                assert not signatures, (type(module).__name__, shape, signatures)
+            with use_backend("reference"):
+                ref = module(fresh)
+            signatures.clear()
+        assert (out - ref).norm() / ref.norm() < 1e-5, (type(module).__name__, shape)

@@ -157,6 +157,7 @@ class RDACT(nn.Module):
         self.rec = nn.ConvTranspose3d(embed_dim, groups, kernel_size=self.patch_size, stride=self.patch_size)
         nn.init.zeros_(self.rec.weight)
         nn.init.zeros_(self.rec.bias)
+        self.kept_calls = Site()  # the embedding's and REC's kept calls (ops.prepared.Site)
 
     def forward(self, cost: torch.Tensor) -> torch.Tensor:
         """The embedding and REC are the ``embed`` / ``rec`` convolutions, computed as one matmul
@@ -165,27 +166,29 @@ class RDACT(nn.Module):
         b, g, d, h, w = cost.shape
         _, ph, pw = self.patch_size
         pad_h, pad_w = (-h) % ph, (-w) % pw
-        e = self.embed.out_channels
-        en = self.embed_norm
+        mods = self._modules  # not nn.Module.__getattr__ (as in CostTransformerLayer.forward)
+        embed, en, norm, rec = mods["embed"], mods["embed_norm"], mods["norm"], mods["rec"]
+        e = embed.out_channels
         if not (pad_h or pad_w):  # the patches as index arithmetic on the volume (fused where it can be)
-            x = patch_embed_norm(cost, self.embed.weight.reshape(e, -1), self.embed.bias, en.weight, en.bias, en.eps,
-                                 (ph, pw))  # [B, D, h', w', E]
-            for layer in self.layers:
+            x = patch_embed_norm(cost, _param(embed, "weight").reshape(e, -1), _param(embed, "bias"),
+                                 _param(en, "weight"), _param(en, "bias"), en.eps, (ph, pw),
+                                 self.kept_calls)  # [B, D, h', w', E]
+            for layer in mods["layers"]:
                 x = layer(x)
-            rec_bias = self.rec.bias.repeat_interleave(ph * pw)
-            return patch_norm_head(x, self.norm.weight, self.norm.bias, self.norm.eps,
-                                   self.rec.weight.reshape(e, -1).t(), rec_bias, cost, (ph, pw))
+            rec_bias = _param(rec, "bias").repeat_interleave(ph * pw)
+            return patch_norm_head(x, _param(norm, "weight"), _param(norm, "bias"), norm.eps,
+                                   _param(rec, "weight").reshape(e, -1).t(), rec_bias, cost, (ph, pw), self.kept_calls)
         x = F.pad(cost, (0, pad_w, 0, pad_h))
         hq, wq = x.shape[3] // ph, x.shape[4] // pw
         x = x.reshape(b, g, d, hq, ph, wq, pw).permute(0, 2, 3, 5, 1, 4, 6).reshape(b, d, hq, wq, g * ph * pw)
         k = g * ph * pw
-        x = embed_norm(x.reshape(1, -1, k), self.embed.weight.reshape(e, k), self.embed.bias, en.weight, en.bias,
-                       en.eps).view(b, d, hq, wq, e)  # [B, D, h', w', E]
-        for layer in self.layers:
+        x = embed_norm(x.reshape(1, -1, k), _param(embed, "weight").reshape(e, k), _param(embed, "bias"),
+                       _param(en, "weight"), _param(en, "bias"), en.eps, self.kept_calls).view(b, d, hq, wq, e)
+        for layer in mods["layers"]:  # [B, D, h', w', E]
             x = layer(x)
-        rec_bias = self.rec.bias.repeat_interleave(ph * pw)  # per output column (g, a, c): the bias of g
-        y = norm_head(x.reshape(1, -1, e), self.norm.weight, self.norm.bias, self.norm.eps,
-                      self.rec.weight.reshape(e, k).t(), rec_bias)  # [1, B·D·h'·w', G·ph·pw]
+        rec_bias = _param(rec, "bias").repeat_interleave(ph * pw)  # per output column (g, a, c): the bias of g
+        y = norm_head(x.reshape(1, -1, e), _param(norm, "weight"), _param(norm, "bias"), norm.eps,
+                      _param(rec, "weight").reshape(e, k).t(), rec_bias, site=self.kept_calls)  # [1, B·D·h'·w', G·ph·pw]
         y = y.view(b, d, hq, wq, g, ph, pw).permute(0, 4, 1, 2, 5, 3, 6)  # [B, G, D, h', ph, w', pw], a view
         return y.reshape(b, g, d, hq * ph, wq * pw)[..., :h, :w] + cost
 
@@ -215,22 +218,25 @@ class RRT(nn.Module):
         self.rer = nn.Conv2d(embed_dim, depth, kernel_size=1)
         nn.init.zeros_(self.rer.weight)
         nn.init.zeros_(self.rer.bias)
+        self.kept_calls = Site()  # the embedding's and RER's kept calls (ops.prepared.Site)
 
     def forward(self, cost: torch.Tensor) -> torch.Tensor:
         if cost.shape[1] != self.depth:
             raise ValueError(f"this RRT serves D={self.depth} hypotheses, got a cost with D={cost.shape[1]}")
         # the 1x1 convolutions ``embed`` / ``rer`` as matmuls on channels-last tokens (as in RDACT)
-        e, d = self.embed.out_channels, self.depth
+        mods = self._modules  # not nn.Module.__getattr__ (as in CostTransformerLayer.forward)
+        embed, en, norm, rer = mods["embed"], mods["embed_norm"], mods["norm"], mods["rer"]
+        e, d = embed.out_channels, self.depth
         b, _, h, w = cost.shape
         tokens = cost.flatten(2).transpose(1, 2)  # [B, H·W, D], a view
-        en = self.embed_norm
-        x = embed_norm(tokens, self.embed.weight.reshape(e, d), self.embed.bias, en.weight, en.bias, en.eps)
+        x = embed_norm(tokens, _param(embed, "weight").reshape(e, d), _param(embed, "bias"), _param(en, "weight"),
+                       _param(en, "bias"), en.eps, self.kept_calls)
         x = x.view(b, 1, h, w, e)  # [B, 1, H, W, E]
-        for layer in self.layers:
+        for layer in mods["layers"]:
             x = layer(x)
         # eq. 18 with the residual inside the op; the fused op writes in the cost's layout
-        y = norm_head(x.reshape(b, h * w, e), self.norm.weight, self.norm.bias, self.norm.eps,
-                      self.rer.weight.reshape(d, e), self.rer.bias, residual=tokens)  # [B, H·W, D]
+        y = norm_head(x.reshape(b, h * w, e), _param(norm, "weight"), _param(norm, "bias"), norm.eps,
+                      _param(rer, "weight").reshape(d, e), _param(rer, "bias"), tokens, self.kept_calls)  # [B, H·W, D]
         return y.transpose(1, 2).reshape(b, d, h, w)
 
 

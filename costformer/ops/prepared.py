@@ -91,9 +91,17 @@ def lookup(name: str, tensors: Sequence[Optional[torch.Tensor]], scalars: tuple,
 
 
 def run(name: str, tensors: Sequence[Optional[torch.Tensor]], scalars: tuple,
-        prepare: Callable[..., Callable[..., torch.Tensor]]) -> torch.Tensor:
-    """``prepare(*tensors, *scalars)(*tensors)``, the prepared call kept under the inputs' signature."""
-    return lookup(name, tensors, scalars, prepare)[0](*tensors)
+        prepare: Callable[..., Callable[..., torch.Tensor]], site: Optional["Site"] = None) -> torch.Tensor:
+    """``prepare(*tensors, *scalars)(*tensors)``, the prepared call kept under the inputs' signature;
+    with ``site`` (the caller's own :class:`Site`), kept there too, found by its guard."""
+    if site is None:
+        return lookup(name, tensors, scalars, prepare)[0](*tensors)
+    call = site.find(tensors, (name, scalars))
+    if call is None:
+        call, kept = lookup(name, tensors, scalars, prepare)
+        if kept:
+            site.keep(tensors, (name, scalars), call)
+    return call(*tensors)
 
 
 class Site:

@@ -684,12 +684,13 @@ def _patch_reason(cost, patch, weight, bias, ln_weight, ln_bias, k_tokens, *othe
     return reason or _linear_kernel_reason(cost, weight)
 
 
-def patch_embed_norm(cost: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float, patch) -> torch.Tensor:
+def patch_embed_norm(cost: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float, patch,
+                     site: Optional[prepared.Site] = None) -> torch.Tensor:
     """``[B, G, D, H, W]`` → ``LN(patches · Wᵀ + b)`` ``[B, D, H/ph, W/pw, E]`` (eq. 5; ``weight``
     ``[E, G·ph·pw]``): one fused kernel reading the volume in place where it can be, else the reference.
-    The decision is kept per input signature (:mod:`~costformer.ops.prepared`)."""
+    The decision is kept per input signature (:mod:`~costformer.ops.prepared`), and in ``site``."""
     return prepared.run("patch_embed_norm", (cost, weight, bias, ln_weight, ln_bias), (eps, tuple(int(p) for p in patch)),
-                        _prepare_patch_embed_norm)
+                        _prepare_patch_embed_norm, site)
 
 
 def _prepare_patch_embed_norm(cost, weight, bias, ln_weight, ln_bias, eps, patch):
@@ -715,12 +716,12 @@ def _prepare_patch_embed_norm(cost, weight, bias, ln_weight, ln_bias, eps, patch
 
 
 def patch_norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, cost: torch.Tensor,
-                    patch) -> torch.Tensor:
+                    patch, site: Optional[prepared.Site] = None) -> torch.Tensor:
     """Tokens ``[B, D, H/ph, W/pw, E]`` → ``cost + REC(LN(x))`` ``[B, G, D, H, W]`` (eq. 6; ``weight``
     ``[G·ph·pw, E]``): one fused kernel writing the volume where it can be, else the reference.
-    The decision is kept per input signature (:mod:`~costformer.ops.prepared`)."""
+    The decision is kept per input signature (:mod:`~costformer.ops.prepared`), and in ``site``."""
     return prepared.run("patch_norm_head", (x, ln_weight, ln_bias, weight, bias, cost),
-                        (eps, tuple(int(p) for p in patch)), _prepare_patch_norm_head)
+                        (eps, tuple(int(p) for p in patch)), _prepare_patch_norm_head, site)
 
 
 def _prepare_patch_norm_head(x, ln_weight, ln_bias, weight, bias, cost, eps, patch):
@@ -749,10 +750,11 @@ def _prepare_patch_norm_head(x, ln_weight, ln_bias, weight, bias, cost, eps, pat
     return fused
 
 
-def embed_norm(x: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float) -> torch.Tensor:
+def embed_norm(x: torch.Tensor, weight, bias, ln_weight, ln_bias, eps: float,
+               site: Optional[prepared.Site] = None) -> torch.Tensor:
     """``[B, P, K]`` → ``LN(x Wᵀ + b)`` ``[B, P, N]``; one fused kernel where it can be, else the reference.
-    The decision is kept per input signature (:mod:`~costformer.ops.prepared`)."""
-    return prepared.run("embed_norm", (x, weight, bias, ln_weight, ln_bias), (eps,), _prepare_embed_norm)
+    The decision is kept per input signature (:mod:`~costformer.ops.prepared`), and in ``site``."""
+    return prepared.run("embed_norm", (x, weight, bias, ln_weight, ln_bias), (eps,), _prepare_embed_norm, site)
 
 
 def _prepare_embed_norm(x, weight, bias, ln_weight, ln_bias, eps):
@@ -771,12 +773,14 @@ def _prepare_embed_norm(x, weight, bias, ln_weight, ln_bias, eps):
     return fused
 
 
-def norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, residual=None) -> torch.Tensor:
+def norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, residual=None,
+              site: Optional[prepared.Site] = None) -> torch.Tensor:
     """``[B, P, K]`` → ``[residual +] LN(x) Wᵀ + b`` ``[B, P, N]``; fused where it can be, else the
     reference. With a gradient to record, the fused forward and its fused backward where N x K,
     padded, fits the backward's tile (``BWD_MAX_TILE``: the qkv projections up to E = 32).
-    The decision is kept per input signature (:mod:`~costformer.ops.prepared`)."""
-    return prepared.run("norm_head", (x, ln_weight, ln_bias, weight, bias, residual), (eps,), _prepare_norm_head)
+    The decision is kept per input signature (:mod:`~costformer.ops.prepared`), and in ``site``."""
+    return prepared.run("norm_head", (x, ln_weight, ln_bias, weight, bias, residual), (eps,), _prepare_norm_head,
+                        site)
 
 
 def _prepare_norm_head(x, ln_weight, ln_bias, weight, bias, residual, eps):
