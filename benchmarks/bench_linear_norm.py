@@ -53,7 +53,7 @@ def record_calls(model_name: str, height: int, width: int, views: int, device, b
             if key in seen:
                 seen[key]["count"] += 1
             else:
-                seen[key] = dict(op=name, args=[keep(a) for a in args], kwargs={k: keep(v) for k, v in kwargs.items()},
+                seen[key] = dict(op=name, args=[keep(a) for a in args], kwargs={k: keep(v) for k, v in kwargs.items() if k != "site"},
                                  count=1)
                 calls.append(seen[key])
             return originals[name](*args, **kwargs)

@@ -172,23 +172,25 @@ class RDACT(nn.Module):
         if not (pad_h or pad_w):  # the patches as index arithmetic on the volume (fused where it can be)
             x = patch_embed_norm(cost, _param(embed, "weight").reshape(e, -1), _param(embed, "bias"),
                                  _param(en, "weight"), _param(en, "bias"), en.eps, (ph, pw),
-                                 self.kept_calls)  # [B, D, h', w', E]
+                                 site=self.kept_calls)  # [B, D, h', w', E]
             for layer in mods["layers"]:
                 x = layer(x)
             rec_bias = _param(rec, "bias").repeat_interleave(ph * pw)
             return patch_norm_head(x, _param(norm, "weight"), _param(norm, "bias"), norm.eps,
-                                   _param(rec, "weight").reshape(e, -1).t(), rec_bias, cost, (ph, pw), self.kept_calls)
+                                   _param(rec, "weight").reshape(e, -1).t(), rec_bias, cost, (ph, pw),
+                                   site=self.kept_calls)
         x = F.pad(cost, (0, pad_w, 0, pad_h))
         hq, wq = x.shape[3] // ph, x.shape[4] // pw
         x = x.reshape(b, g, d, hq, ph, wq, pw).permute(0, 2, 3, 5, 1, 4, 6).reshape(b, d, hq, wq, g * ph * pw)
         k = g * ph * pw
         x = embed_norm(x.reshape(1, -1, k), _param(embed, "weight").reshape(e, k), _param(embed, "bias"),
-                       _param(en, "weight"), _param(en, "bias"), en.eps, self.kept_calls).view(b, d, hq, wq, e)
+                       _param(en, "weight"), _param(en, "bias"), en.eps, site=self.kept_calls).view(b, d, hq, wq, e)
         for layer in mods["layers"]:  # [B, D, h', w', E]
             x = layer(x)
         rec_bias = _param(rec, "bias").repeat_interleave(ph * pw)  # per output column (g, a, c): the bias of g
         y = norm_head(x.reshape(1, -1, e), _param(norm, "weight"), _param(norm, "bias"), norm.eps,
-                      _param(rec, "weight").reshape(e, k).t(), rec_bias, site=self.kept_calls)  # [1, B·D·h'·w', G·ph·pw]
+                      _param(rec, "weight").reshape(e, k).t(), rec_bias,
+                      site=self.kept_calls)  # [1, B·D·h'·w', G·ph·pw]
         y = y.view(b, d, hq, wq, g, ph, pw).permute(0, 4, 1, 2, 5, 3, 6)  # [B, G, D, h', ph, w', pw], a view
         return y.reshape(b, g, d, hq * ph, wq * pw)[..., :h, :w] + cost
 
@@ -230,13 +232,14 @@ class RRT(nn.Module):
         b, _, h, w = cost.shape
         tokens = cost.flatten(2).transpose(1, 2)  # [B, H·W, D], a view
         x = embed_norm(tokens, _param(embed, "weight").reshape(e, d), _param(embed, "bias"), _param(en, "weight"),
-                       _param(en, "bias"), en.eps, self.kept_calls)
+                       _param(en, "bias"), en.eps, site=self.kept_calls)
         x = x.view(b, 1, h, w, e)  # [B, 1, H, W, E]
         for layer in mods["layers"]:
             x = layer(x)
         # eq. 18 with the residual inside the op; the fused op writes in the cost's layout
         y = norm_head(x.reshape(b, h * w, e), _param(norm, "weight"), _param(norm, "bias"), norm.eps,
-                      _param(rer, "weight").reshape(d, e), _param(rer, "bias"), tokens, self.kept_calls)  # [B, H·W, D]
+                      _param(rer, "weight").reshape(d, e), _param(rer, "bias"), residual=tokens,
+                      site=self.kept_calls)  # [B, H·W, D]
         return y.transpose(1, 2).reshape(b, d, h, w)
 
 
