@@ -20,9 +20,9 @@ launch. ``--device cuda`` runs the same rows on a GPU with the kernels launched 
 waits for them: the host's time is what is timed) and says how much of each row is Triton's own
 launcher (``JITFunction.run``: binding the arguments, the compiled kernel's lookup, the driver
 call). A launch whose specialization ran before skips it (``costformer._kernels.launch``): the
-column holds what still goes through it, and the launch counts are taken with the kept launchers
-forgotten. ``benchmarks/profile_model.py`` measures a forward's host against its GPU time. Each figure
-is the best of several batches of calls, the two ways taking turns (a shared machine is noisy)::
+column holds what still goes through it, and the launch counts are taken with none kept.
+``benchmarks/profile_model.py`` measures a forward's host against its GPU time. Each figure is the
+best of several batches of calls, the two ways taking turns (a shared machine is noisy)::
 
     python benchmarks/host_path.py --batches 15 --json benchmarks/results/host_path_cpu.json
     python benchmarks/host_path.py --device cuda --size 1152x864 --json benchmarks/results/host_path_<card>.json
@@ -126,13 +126,25 @@ def both_ways(fn, calls: int, batches: int) -> dict:
 
 
 def launches_of(fn) -> int:
-    """Fused launches of one call of ``fn``: the kept launchers are forgotten first
-    (``costformer._kernels.launch``), so that each launch goes through Triton's, where it is counted."""
-    if ON_CUDA:
-        kernel_package()  # a source checkout registers kernels/ as costformer._kernels first
-        importlib.import_module("costformer._kernels.launch").clear_kept_launchers()
-    LAUNCHES.clear()
-    fn()
+    """Fused launches of one call of ``fn``: the kept launchers are forgotten first and none is kept
+    during the call (``costformer._kernels.launch``), so that each launch goes through Triton's, where
+    it is counted (a launch kept earlier in the same call would skip it)."""
+    if not ON_CUDA:
+        LAUNCHES.clear()
+        fn()
+        return sum(LAUNCHES.values())
+    kernel_package()  # a source checkout registers kernels/ as costformer._kernels first
+    launch = importlib.import_module("costformer._kernels.launch")
+    launch.clear_kept_launchers()
+    most = launch._MAX_KEPT
+    launch._MAX_KEPT = 0
+    try:
+        LAUNCHES.clear()
+        fn()
+        torch.cuda.synchronize()
+    finally:
+        launch._MAX_KEPT = most
+        launch.clear_kept_launchers()
     return sum(LAUNCHES.values())
 
 

@@ -262,9 +262,14 @@ def attention_block(x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight
     """``[B, D, H, W, C]`` → ``[residual +] proj(window_attention(qkv(LN(x))))``; fused where it can
     be (module docstring), else the reference composition. ``qkv_bias`` may be None. The decision
     is kept per input signature (:mod:`~costformer.ops.prepared`)."""
-    scalars = (eps, num_heads, _triple(window_size, "window_size"), _triple(shift_size, "shift_size"), scale)
+    scalars = _attention_scalars(eps, num_heads, window_size, shift_size, scale)
     return prepared.run("attention_block", (x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight,
                                             proj_bias, bias_table), scalars, _prepare_attention_block)
+
+
+def _attention_scalars(eps, num_heads, window_size, shift_size, scale) -> tuple:
+    """:func:`attention_block`'s scalars, as its signature holds them."""
+    return eps, num_heads, _triple(window_size, "window_size"), _triple(shift_size, "shift_size"), scale
 
 
 def _prepare_attention_block(x, residual, ln_weight, ln_bias, qkv_weight, qkv_bias, proj_weight, proj_bias,
@@ -876,8 +881,9 @@ def transformer_layer(x: torch.Tensor, depth: Optional[AttentionParams], attn: A
     a = _attention_tensors(attn)
     m = (mlp.ln_weight, mlp.ln_bias, mlp.fc1_weight, mlp.fc1_bias, mlp.fc2_weight, mlp.fc2_bias)
     tensors = (x, *d, *a, *m)
-    scalars = (_attention_scalars(depth, (shift_size[0], 0, 0)) if depth is not None else None,
-               _attention_scalars(attn, shift_size), mlp.eps)
+    scalars = (_attention_scalars(depth.eps, depth.num_heads, depth.window_size, (shift_size[0], 0, 0), depth.scale)
+               if depth is not None else None,
+               _attention_scalars(attn.eps, attn.num_heads, attn.window_size, shift_size, attn.scale), mlp.eps)
     calls = site.find(tensors, scalars)
     if calls is not None:  # what the sub-layers' signatures would read is what the guard checked
         depth_call, attn_call, mlp_call = calls
@@ -901,8 +907,3 @@ def transformer_layer(x: torch.Tensor, depth: Optional[AttentionParams], attn: A
 def _attention_tensors(p: AttentionParams) -> tuple:
     """An :class:`AttentionParams`' tensors in :func:`attention_block`'s order (after x and the residual)."""
     return p.ln_weight, p.ln_bias, p.qkv_weight, p.qkv_bias, p.proj_weight, p.proj_bias, p.bias_table
-
-
-def _attention_scalars(p: AttentionParams, shift_size) -> tuple:
-    """:func:`attention_block`'s scalars (its signature's) for ``p`` shifted by ``shift_size``."""
-    return p.eps, p.num_heads, _triple(p.window_size, "window_size"), _triple(shift_size, "shift_size"), p.scale
