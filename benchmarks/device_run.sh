@@ -261,7 +261,7 @@ case "$part" in
     for tree in this other this other; do
       if [ $tree = this ]; then root=$PWD; else root=$other; fi
       COSTFORMER_BUILD_DIR=/tmp/ext-$tree PYTHONPATH="$root" step 60 python "$root/benchmarks/host_path.py" --device cuda \
-        --size 1152x864 --batches 5 --json "$OUT/ab/host_path_${tree}_$SECONDS.json" 2>&1 | grep -E "layer|RRT|forward|===|Error"
+        --size 1152x864 --batches 5 --json "$OUT/ab/host_path_${tree}_$SECONDS.json" 2>&1 | grep -E "layer|RRT|forward|share|===|Error"
       COSTFORMER_BUILD_DIR=/tmp/ext-$tree PYTHONPATH="$root" step 90 python "$root/benchmarks/bench_e2e.py" \
         --models patchmatchnet,costformer-patchmatchnet --train-models "" --official "" --bf16 \
         --variants fused+fold,fused+fold/bf16 --reps 10 --out "$OUT/ab/e2e_${tree}_$SECONDS.json" 2>&1 \

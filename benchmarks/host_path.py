@@ -222,10 +222,14 @@ def main(argv=None) -> int:
         launcher = f"{r['triton_launcher_us'] / unit:>8.1f} {u}" if "triton_launcher_us" in r else ""
         print(f"{r['name']:<52} {r['launches']:>8} {r.get('aten_ops', ''):>8} "
               f"{r['direct_us'] / unit:>8.1f} {u} {r['dispatched_us'] / unit:>8.1f} {u} {launcher:>11}")
+    pmn, cf = rows[-2]["direct_us"], rows[-1]["direct_us"]
+    plugins = {"plugins_host_ms": round((cf - pmn) / 1e3, 2), "costformer_over_patchmatchnet_host": round(cf / pmn, 3)}
+    print(f"the plug-ins' host share of a forward: {plugins['plugins_host_ms']:.2f} ms; CostFormer-PatchmatchNet over "
+          f"PatchmatchNet, host: {plugins['costformer_over_patchmatchnet_host']:.3f}x (direct)")
     if args.json:
         doc = {"command": "python benchmarks/host_path.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                "card": torch.cuda.get_device_name() if dev == "cuda" else "cpu",
-               **run_metadata(), "cpu_count": os.cpu_count(), "rows": rows}
+               **run_metadata(), "cpu_count": os.cpu_count(), "rows": rows, **plugins}
         Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
     return 0
 

@@ -212,6 +212,9 @@ def test_host_path_counts_the_fused_launches(tmp_path):
     pmn, cf = rows["patchmatchnet forward 64x64"], rows["costformer-patchmatchnet forward 64x64"]
     assert cf["launches"] > pmn["launches"] > 0 and abs(cf["aten_ops"] - pmn["aten_ops"]) < 0.05 * pmn["aten_ops"]
     assert all(row["direct_us"] > 0 and row["dispatched_us"] > 0 for row in rows.values())
+    doc = json.loads(out.read_text())
+    assert doc["plugins_host_ms"] == round((cf["direct_us"] - pmn["direct_us"]) / 1e3, 2)
+    assert doc["costformer_over_patchmatchnet_host"] == round(cf["direct_us"] / pmn["direct_us"], 3)
 
 
 def test_bf16_account_cpu_smoke(tmp_path):
