@@ -75,10 +75,10 @@ def signature(name: str, tensors: Sequence[Optional[torch.Tensor]], scalars: tup
 
 
 def lookup(name: str, tensors: Sequence[Optional[torch.Tensor]], scalars: tuple,
-           prepare: Callable[..., Callable[..., torch.Tensor]]) -> tuple[Callable[..., torch.Tensor], bool]:
-    """``(call, kept)``: the call ``prepare(*tensors, *scalars)`` made for the inputs' signature (kept
-    from an earlier call, or prepared now and kept), and whether it is kept (False where no signature
-    is taken: ``torch.compile``, tracing, functorch)."""
+           prepare: Callable[..., Callable[..., torch.Tensor]]) -> Callable[..., torch.Tensor]:
+    """The call ``prepare(*tensors, *scalars)`` made for the inputs' signature: kept from an earlier
+    call, or prepared now and kept (where a signature is taken: not under ``torch.compile``, tracing
+    or functorch)."""
     key = signature(name, tensors, scalars)
     call = _KEPT.get(key) if key is not None else None
     if call is None:
@@ -87,20 +87,18 @@ def lookup(name: str, tensors: Sequence[Optional[torch.Tensor]], scalars: tuple,
             if len(_KEPT) >= MAX_ENTRIES:
                 _KEPT.clear()
             _KEPT[key] = call
-    return call, key is not None
+    return call
 
 
 def run(name: str, tensors: Sequence[Optional[torch.Tensor]], scalars: tuple,
         prepare: Callable[..., Callable[..., torch.Tensor]], site: Optional["Site"] = None) -> torch.Tensor:
     """``prepare(*tensors, *scalars)(*tensors)``, the prepared call kept under the inputs' signature;
     with ``site`` (the caller's own :class:`Site`), kept there too, found by its guard."""
-    if site is None:
-        return lookup(name, tensors, scalars, prepare)[0](*tensors)
-    call = site.find(tensors, (name, scalars))
+    call = site.find(tensors, (name, scalars)) if site is not None else None
     if call is None:
-        call, kept = lookup(name, tensors, scalars, prepare)
-        if kept:
-            site.keep(tensors, (name, scalars), call)
+        call = lookup(name, tensors, scalars, prepare)
+        if site is not None:
+            site.keep(tensors, (name, scalars), call)  # (nothing where no signature is taken)
     return call(*tensors)
 
 

@@ -889,18 +889,15 @@ def transformer_layer(x: torch.Tensor, depth: Optional[AttentionParams], attn: A
         depth_call, attn_call, mlp_call = calls
         y = depth_call(x, None, *d) if depth_call is not None else x
         return mlp_call(attn_call(y, x, *a), *m)
-    kept = True
-    depth_call = None
-    y = x
+    depth_call, y = None, x  # each sub-layer's call as its signature finds it, then kept in the site
     if depth is not None:
-        depth_call, k = prepared.lookup("attention_block", (x, None, *d), scalars[0], _prepare_attention_block)
-        y, kept = depth_call(x, None, *d), kept and k
-    attn_call, k = prepared.lookup("attention_block", (y, x, *a), scalars[1], _prepare_attention_block)
-    z, kept = attn_call(y, x, *a), kept and k
-    mlp_call, k = prepared.lookup("mlp_block", (z, *m), (mlp.eps,), _prepare_mlp_block)
-    out, kept = mlp_call(z, *m), kept and k
-    if kept:
-        site.keep(tensors, scalars, (depth_call, attn_call, mlp_call))
+        depth_call = prepared.lookup("attention_block", (x, None, *d), scalars[0], _prepare_attention_block)
+        y = depth_call(x, None, *d)
+    attn_call = prepared.lookup("attention_block", (y, x, *a), scalars[1], _prepare_attention_block)
+    z = attn_call(y, x, *a)
+    mlp_call = prepared.lookup("mlp_block", (z, *m), (mlp.eps,), _prepare_mlp_block)
+    out = mlp_call(z, *m)
+    site.keep(tensors, scalars, (depth_call, attn_call, mlp_call))  # (nothing where no signature is taken)
     return out
 
 
