@@ -1,5 +1,6 @@
 """Small building blocks shared by the backbones: conv + batch-norm + ReLU in 2D and 3D (the last two
-one op, :func:`costformer.ops.batch_norm_relu`; a 1x1x1 3D conv through
+one op, :func:`costformer.ops.batch_norm_relu`; a folded 2D block one cuDNN call,
+:func:`costformer.ops.conv_relu.conv_bias_relu`; a 1x1x1 3D conv through
 :func:`costformer.ops.pointwise_conv.conv3d`), and 2D nets whose weights are channels-last on a GPU."""
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import torch
 import torch.nn as nn
 
 from ..ops import batch_norm_relu
+from ..ops.conv_relu import conv_bias_relu
 from ..ops.pointwise_conv import conv3d
 
 
@@ -19,6 +21,8 @@ class ConvBnReLU(nn.Module):
         self.bn = nn.BatchNorm2d(out_channels)
 
     def forward(self, x):
+        if isinstance(self.bn, nn.Identity):  # folded (fold_batchnorm): conv + bias + ReLU, one cuDNN call on a GPU
+            return conv_bias_relu(self.conv, x)
         return batch_norm_relu(self.conv(x), self.bn)
 
 

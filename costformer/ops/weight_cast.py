@@ -7,7 +7,7 @@ import weakref
 
 import torch
 
-# (id(weight), dtype) -> (weakref to the weight, (version, data_ptr, device), the cast copy)
+# (id(weight), dtype, memory format) -> (weakref to the weight, (version, data_ptr, device), the cast copy)
 _CAST_CACHE: dict = {}
 
 
@@ -17,23 +17,24 @@ def clear_weight_cache() -> None:
     _CAST_CACHE.clear()
 
 
-def weight_as(t: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
-    """``t`` in ``dt``, contiguous. Where no gradient flows to ``t``, the cast copy is kept and
+def weight_as(t: torch.Tensor, dt: torch.dtype,
+              memory_format: torch.memory_format = torch.contiguous_format) -> torch.Tensor:
+    """``t`` in ``dt``, contiguous in ``memory_format``. Where no gradient flows to ``t``, the cast copy is kept and
     reused while ``t`` lives and is unchanged: same version counter (an optimiser step or
     ``load_state_dict`` bumps it), same storage and device (``Module.to``, ``.data = ...`` and
     ``vector_to_parameters`` swap them), so inference does not re-cast its weights at every call.
     An in-place write through ``.data`` changes none of these: call :func:`clear_weight_cache` then.
     With autograd, under ``torch.compile`` or for fake / inference tensors: a plain ``.to``."""
-    if t.dtype == dt and t.is_contiguous():
+    if t.dtype == dt and t.is_contiguous(memory_format=memory_format):
         return t
     if (t.requires_grad and torch.is_grad_enabled()) or torch.compiler.is_compiling() or \
             isinstance(t, torch._subclasses.FakeTensor) or t.is_inference():
-        return t.to(dt).contiguous()
-    key = (id(t), dt)
+        return t.to(dt).contiguous(memory_format=memory_format)
+    key = (id(t), dt, memory_format)
     state = (t._version, t.data_ptr(), t.device)
     hit = _CAST_CACHE.get(key)
     if hit is not None and hit[0]() is t and hit[1] == state:
         return hit[2]
-    out = t.detach().to(dt).contiguous()
+    out = t.detach().to(dt).contiguous(memory_format=memory_format)
     _CAST_CACHE[key] = (weakref.ref(t, lambda _, key=key: _CAST_CACHE.pop(key, None)), state, out)
     return out
