@@ -1,8 +1,8 @@
 """PatchmatchNet's folded 2D conv blocks (``costformer.ops.conv_relu``) at their shapes in a forward:
 the eager reference (the module's convolution with its bias, then the ReLU in place: cuDNN, then two
 elementwise passes), ``torch.compile`` of it (``--compile``), and cuDNN's fused convolution + bias +
-ReLU, side by side, fp32 and bf16 autocast, inference; under bf16 also the fused op in fp32 (the
-input left in fp32). The floor: input read and output written once at the card's measured copy
+ReLU, side by side, fp32 and bf16 autocast, inference; under bf16 also the fused op in fp32. The
+bf16 rows feed each block the dtype a bf16 forward gives it. The floor: input read and output written once at the card's measured copy
 bandwidth. The error against the fp32 reference. Each block is timed on its own, once per call a
 forward makes of it (the shapes are taken from one forward of the folded model, hooks on its
 ``ConvBnReLU`` blocks); the totals are per forward. Median of ``triton.testing.do_bench`` over
@@ -47,11 +47,21 @@ def blocks_of_a_forward(model_name: str, width: int, height: int, views: int):
         return record
 
     handles = [m.register_forward_pre_hook(hook(n)) for n, m in model.named_modules() if isinstance(m, ConvBnReLU)]
+    inputs = toy_batch(1, views, height, width, "cuda", seed=0)
     with torch.no_grad():
-        model(*toy_batch(1, views, height, width, "cuda", seed=0))
+        model(*inputs)
     for h in handles:
         h.remove()
-    return [(name, m, shape, nhwc, calls) for (name, shape), (m, nhwc, calls) in seen.items()]
+    dtypes = {}  # each block's input dtype in a bf16 autocast forward: the bf16 rows time the block on it
+
+    def record_dtype(name):
+        return lambda module, args: dtypes.setdefault(name, args[0].dtype)
+    handles = [m.register_forward_pre_hook(record_dtype(n)) for n, m in model.named_modules() if isinstance(m, ConvBnReLU)]
+    with torch.no_grad(), torch.autocast("cuda", torch.bfloat16):
+        model(*inputs)
+    for h in handles:
+        h.remove()
+    return [(name, m, shape, nhwc, calls, dtypes[name]) for (name, shape), (m, nhwc, calls) in seen.items()]
 
 
 def main(argv=None) -> int:
@@ -73,7 +83,7 @@ def main(argv=None) -> int:
     print(f"{card}: copy bandwidth {bw / 1e9:.0f} GB/s")
     rows = []
     totals: dict = {}
-    for name, block, shape, nhwc, calls in blocks_of_a_forward(args.model, width, height, args.views):
+    for name, block, shape, nhwc, calls, bf16_input in blocks_of_a_forward(args.model, width, height, args.views):
         conv = block.conv
         fmt = torch.channels_last if nhwc else torch.contiguous_format
         per_set = 4 * torch.Size(shape).numel()
@@ -91,15 +101,18 @@ def main(argv=None) -> int:
             if dtype == "bf16":  # the fused op left in fp32 inside a bf16 forward
                 cases["fused-in-fp32"] = impls["fused"]
             row = {"block": name, "input": list(shape), "nhwc": nhwc, "calls": calls, "dtype": dtype,
+                   "input_dtype": str(torch.float32 if dtype == "fp32" else bf16_input).replace("torch.", ""),
                    "out": list(ref.shape)}
             esize = 2 if dtype == "bf16" else 4
-            row["floor_ms"] = (per_set + out_numel * esize) / bw * 1e3
+            in_bytes = per_set if dtype == "fp32" else per_set // 4 * bf16_input.itemsize
+            row["floor_ms"] = (in_bytes + out_numel * esize) / bw * 1e3
             for label, fn in cases.items():
                 bf16 = dtype == "bf16" and label != "fused-in-fp32"
                 i = [0]
+                inputs = sets if not bf16 else [x.to(bf16_input) for x in sets]
 
-                def run(fn=fn, bf16=bf16):
-                    x = sets[i[0] % len(sets)]
+                def run(fn=fn, bf16=bf16, inputs=inputs):
+                    x = inputs[i[0] % len(inputs)]
                     i[0] += 1
                     with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=bf16):
                         return fn(x)

@@ -53,6 +53,8 @@ def conv_bias_relu_cudnn(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
     dt = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else x.dtype
     if os.environ.get("COSTFORMER_CONV_RELU") == "2" and torch.is_autocast_enabled("cuda") and conv.in_channels <= 8:
         dt = torch.float32
+    if os.environ.get("COSTFORMER_CONV_RELU") == "3" and torch.is_autocast_enabled("cuda"):
+        dt = torch.float32
     fmt = torch.channels_last if conv.weight.is_contiguous(memory_format=torch.channels_last) else torch.contiguous_format
     weight = weight_as(conv.weight, dt, memory_format=fmt)
     bias = weight_as(conv.bias, dt)
