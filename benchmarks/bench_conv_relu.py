@@ -1,8 +1,9 @@
 """PatchmatchNet's folded 2D conv blocks (``costformer.ops.conv_relu``) at their shapes in a forward:
 the eager reference (the module's convolution with its bias, then the ReLU in place: cuDNN, then two
 elementwise passes), ``torch.compile`` of it (``--compile``), and cuDNN's fused convolution + bias +
-ReLU, side by side, fp32 and bf16 autocast, inference; under bf16 also the fused op in fp32. The
-bf16 rows feed each block the dtype a bf16 forward gives it. The floor: input read and output written once at the card's measured copy
+ReLU as the op dispatches it (under autocast, its dtype rule: ``FP32_MAX_IN_CHANNELS``), side by
+side, fp32 and bf16 autocast, inference; under bf16 also the fused op in fp32 whatever the rule
+says. The bf16 rows feed each block the dtype a bf16 forward gives it. The floor: input read and output written once at the card's measured copy
 bandwidth. The error against the fp32 reference. Each block is timed on its own, once per call a
 forward makes of it (the shapes are taken from one forward of the folded model, hooks on its
 ``ConvBnReLU`` blocks); the totals are per forward. Median of ``triton.testing.do_bench`` over
@@ -55,7 +56,9 @@ def blocks_of_a_forward(model_name: str, width: int, height: int, views: int):
     dtypes = {}  # each block's input dtype in a bf16 autocast forward: the bf16 rows time the block on it
 
     def record_dtype(name):
-        return lambda module, args: dtypes.setdefault(name, args[0].dtype)
+        def record(module, args):
+            dtypes.setdefault(name, args[0].dtype)  # (a pre-hook that returns something replaces the input)
+        return record
     handles = [m.register_forward_pre_hook(record_dtype(n)) for n, m in model.named_modules() if isinstance(m, ConvBnReLU)]
     with torch.no_grad(), torch.autocast("cuda", torch.bfloat16):
         model(*inputs)

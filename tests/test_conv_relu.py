@@ -1,5 +1,6 @@
 """The folded conv block's op (costformer.ops.conv_relu): the reference is the block as it was, the
-cuDNN path agrees with it on a GPU (fp32, bf16 autocast, NCHW and NHWC maps), and the dispatch
+cuDNN path agrees with it on a GPU (fp32, bf16 autocast, NCHW and NHWC maps; under autocast the
+blocks of few input channels in fp32), and the dispatch
 falls back wherever the fused op cannot run."""
 import pytest
 import torch
@@ -10,7 +11,7 @@ from costformer import use_backend
 from costformer.backend import BackendUnavailable
 from costformer.models import fold_batchnorm
 from costformer.models.layers import ConvBnReLU
-from costformer.ops.conv_relu import conv_bias_relu, conv_bias_relu_reference
+from costformer.ops.conv_relu import FP32_MAX_IN_CHANNELS, conv_bias_relu, conv_bias_relu_reference
 
 
 def rel(a, b):
@@ -81,7 +82,9 @@ def test_cudnn_fused_block_matches_the_reference(shape, nhwc):
             ref16 = conv_bias_relu_reference(folded.conv, x.clone())
             got16 = conv_bias_relu(folded.conv, x, backend="cuda")
             again = conv_bias_relu(folded.conv, x, backend="cuda")  # the kept bf16 weights
-    assert got16.dtype == ref16.dtype
+    # the op's dtype rule under autocast: few input channels in fp32, the others in bf16
+    assert got16.dtype == (torch.float32 if cin <= FP32_MAX_IN_CHANNELS else torch.bfloat16)
+    assert ref16.dtype == torch.bfloat16
     assert torch.isfinite(got16).all()
     assert rel(got16.float(), ref) < 2e-2 and rel(ref16.float(), ref) < 2e-2
     assert torch.equal(got16, again)
