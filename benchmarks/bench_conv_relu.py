@@ -81,6 +81,7 @@ def main(argv=None) -> int:
         print("bench_conv_relu needs a CUDA GPU", file=sys.stderr)
         return 2
     width, height = (int(v) for v in args.size.lower().split("x"))
+    torch.backends.cudnn.benchmark = True  # as bench_e2e times the forwards
     bw = copy_bandwidth()
     card = torch.cuda.get_device_name()
     print(f"{card}: copy bandwidth {bw / 1e9:.0f} GB/s")
