@@ -23,11 +23,13 @@
   many rows a program
 * :func:`batch_norm_relu` — a conv block's training-mode BatchNorm and ReLU, spread over the whole
   tensor whatever its channel count
+* :func:`conv_bias_relu` — a folded 2D conv block (convolution, bias, ReLU) at inference, one cuDNN call
 * :func:`pointwise_conv` — a 1x1x1 convolution of few channels on its NCDHW volume (the pointwise
   nets' layers in training), one pass each way
 """
 from .adaptive_aggregation import adaptive_aggregation, adaptive_aggregation_reference
 from .batch_norm import batch_norm_relu, batch_norm_relu_reference
+from .conv_relu import conv_bias_relu, conv_bias_relu_reference
 from .layer_norm import layer_norm, layer_norm_reference
 from .correlation import (
     group_correlation,
@@ -65,6 +67,8 @@ from .window_attention import (
 )
 
 __all__ = [
+    "conv_bias_relu",
+    "conv_bias_relu_reference",
     "homography_warp",
     "homography_warp_reference",
     "source_pixel_coords",
