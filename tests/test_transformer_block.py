@@ -406,7 +406,7 @@ def test_weight_casts_are_kept_until_the_weight_changes():
         b = c
     tracked = _weight_as(w, torch.bfloat16)  # grad enabled, w requires grad: a differentiable cast
     assert tracked.requires_grad and tracked is not b
-    key = (id(w), torch.bfloat16)
+    key = (id(w), torch.bfloat16, torch.contiguous_format)
     assert key in _CAST_CACHE
     del w, a, b, c, tracked
     gc.collect()
