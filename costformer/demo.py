@@ -117,9 +117,10 @@ def run(args) -> int:
     from .data.synthetic import write_scene
     from .eval.score import score_scene
 
-    from .devices import parse_device
+    from .devices import autotune_convolutions, parse_device
 
     device = str(parse_device(args.device))  # a bad --device fails before anything is rendered
+    autotune_convolutions(device)
     ckpt = args.checkpoint or shipped_weights(args.model)
     blob = load_checkpoint(ckpt)
     model = load_model(ckpt, map_location="cpu")  # weights that do not fit fail before OUT is touched

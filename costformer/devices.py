@@ -27,3 +27,13 @@ def parse_device(device: Optional[str], flag: str = "--device") -> torch.device:
         if dev.index is not None and dev.index >= count:
             raise ValueError(f"{flag} {device!r}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
     return dev
+
+
+def autotune_convolutions(device: torch.device | str) -> None:
+    """On a CUDA device, let cuDNN time its convolution algorithms for each new input shape and keep
+    the fastest (``torch.backends.cudnn.benchmark``), as every benchmark of ``benchmarks/`` times the
+    forwards; inference runs each image size many times (one CUDA graph per size), so the one-off
+    timing is paid once. The official module's outputs with it on and off differ within their own
+    spread (``benchmarks/official_spread.py``). Nothing on the CPU."""
+    if torch.device(device).type == "cuda":
+        torch.backends.cudnn.benchmark = True

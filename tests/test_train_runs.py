@@ -464,3 +464,17 @@ def test_ctrl_c_between_updates_writes_the_last_completed_step(tmp_path, cache, 
     monkeypatch.setattr(torch.optim.Adam, "step", step)
     rc, _, err = train(capsys, tmp_path / "mid", cache, "--checkpoint-every", "100", steps=4)
     assert rc == 130 and "interrupted during an update" in err and not (tmp_path / "mid" / "last.pt").exists()
+
+
+def test_inference_on_a_gpu_autotunes_convolutions_as_the_benchmarks_time_them():
+    from costformer.devices import autotune_convolutions
+
+    saved = torch.backends.cudnn.benchmark
+    try:
+        torch.backends.cudnn.benchmark = False
+        autotune_convolutions("cpu")
+        assert torch.backends.cudnn.benchmark is False
+        autotune_convolutions(torch.device("cuda", 0))  # (a device object needs no GPU)
+        assert torch.backends.cudnn.benchmark is True
+    finally:
+        torch.backends.cudnn.benchmark = saved

@@ -284,9 +284,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from ..checkpoint import load_model
 
-    from ..devices import parse_device
+    from ..devices import autotune_convolutions, parse_device
 
     device = str(parse_device(args.device))  # a bad --device fails before the model is loaded
+    autotune_convolutions(device)
     if args.checkpoint:
         model = load_model(args.checkpoint, map_location="cpu")
     else:
