@@ -38,8 +38,8 @@
 #                                           # graphed fp32 profile
 #   bash benchmarks/device_run.sh e2e       # bench_e2e: all six models' inference (fp32, bf16, graphs) and the
 #                                           # training step of PatchmatchNet and CostFormer-PatchmatchNet
-#   bash benchmarks/device_run.sh kernels   # the window-attention, correlation and pyramid-merge benchmarks (peers,
-#                                           # floors, errors)
+#   bash benchmarks/device_run.sh kernels   # the window-attention, correlation, pyramid-merge and folded conv block
+#                                           # benchmarks (peers, floors, errors)
 #   bash benchmarks/device_run.sh bf16-account  # fp32 against bf16 part by part (bf16_account.py): PatchmatchNet's and
 #                                           # CostFormer-PatchmatchNet's inference, then each one's training step
 #   bash benchmarks/device_run.sh e2e-inference  # bench_e2e: all six models' inference (eager, fused, bf16, graphs)
@@ -182,7 +182,7 @@ case "$part" in
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py tests/test_correlation_fused.py \
       > "$OUT/tests_blocks_correlation.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py tests/test_official_patchmatchnet.py \
-      tests/test_graphed.py tests/test_channels_last.py > "$OUT/tests_models.log" 2>&1 ) &
+      tests/test_graphed.py tests/test_channels_last.py tests/test_conv_relu.py > "$OUT/tests_models.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -s -m gpu tests/test_training_step.py tests/test_batch_norm.py \
       tests/test_layer_norm.py \
       > "$OUT/tests_training.log" 2>&1 ) &
@@ -198,6 +198,7 @@ case "$part" in
       | tail -40
     step 220 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation_$card.json" 2>&1 | tail -30
     step 100 python benchmarks/bench_pyramid_merge.py --compile --out "$OUT/pyramid_merge_$card.json" 2>&1 | tail -8
+    step 90 python benchmarks/bench_conv_relu.py --out "$OUT/conv_relu_$card.json" 2>&1 | grep -v -i warn | tail -8
     ;;
   bf16-account)
     step 90 python benchmarks/bf16_account.py --model patchmatchnet,costformer-patchmatchnet --rows 25 \
