@@ -3,8 +3,8 @@ the eager reference (the module's convolution with its bias, then the ReLU in pl
 elementwise passes), ``torch.compile`` of it (``--compile``), and cuDNN's fused convolution + bias +
 ReLU as the op dispatches it (under autocast, its dtype rule: ``FP32_MAX_IN_CHANNELS``), side by
 side, fp32 and bf16 autocast, inference; under bf16 also the fused op in fp32 whatever the rule
-says. The bf16 rows feed each block the dtype a bf16 forward gives it. The floor: input read and output written once at the card's measured copy
-bandwidth. The error against the fp32 reference. Each block is timed on its own, once per call a
+says. The bf16 rows feed each block the dtype a bf16 forward gives it. The floor: input read and
+output written once at the card's measured copy bandwidth. The error against the fp32 reference. Each block is timed on its own, once per call a
 forward makes of it (the shapes are taken from one forward of the folded model, hooks on its
 ``ConvBnReLU`` blocks); the totals are per forward. Median of ``triton.testing.do_bench`` over
 inputs rotated among sets larger than the L2 cache.
@@ -34,8 +34,8 @@ from bench_pyramid_merge import copy_bandwidth, rel  # noqa: E402
 
 
 def blocks_of_a_forward(model_name: str, width: int, height: int, views: int):
-    """``[(name, block, input shape, calls)]``: the folded model's ConvBnReLU blocks as one forward
-    calls them (on the GPU, fp32)."""
+    """``[(name, block, input shape, NHWC input, calls, input dtype under bf16 autocast)]``: the folded
+    model's ConvBnReLU blocks as one forward calls them on the GPU."""
     model = fold_batchnorm(build_model(model_name).cuda().eval())
     seen: dict = {}
 

@@ -50,8 +50,10 @@ def test_dispatch_falls_back_where_the_fused_op_cannot_run():
         assert torch.equal(conv_bias_relu(folded.conv, x), want)  # the CPU: the reference
         with pytest.raises(BackendUnavailable, match="CUDA"):
             conv_bias_relu(folded.conv, x, backend="cuda")
-    with pytest.raises(BackendUnavailable):  # a conv without a bias is not a folded block
+    with pytest.raises(BackendUnavailable, match="bias"):  # a conv without a bias is not a folded block
         conv_bias_relu(nn.Conv2d(8, 4, 3, bias=False), x, backend="cuda")
+    with pytest.raises(BackendUnavailable, match="padding"):
+        conv_bias_relu(nn.Conv2d(8, 4, 3, padding="same"), x, backend="cuda")
 
 
 def test_gradients_flow_through_the_reference():

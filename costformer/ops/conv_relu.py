@@ -44,14 +44,14 @@ FP32_MAX_IN_CHANNELS = 8  # under autocast, blocks of at most this many input ch
 
 
 def _can_run_cudnn(conv: nn.Conv2d, x: torch.Tensor) -> Optional[str]:
-    if not x.is_cuda:
-        return "needs a CUDA tensor"
     if not isinstance(conv, nn.Conv2d) or x.dim() != 4:
         return "needs an nn.Conv2d on a 4D map"
     if conv.bias is None:
         return "needs a conv with a bias (a folded block)"
     if conv.padding_mode != "zeros" or isinstance(conv.padding, str):
         return "needs numeric zero padding"
+    if not x.is_cuda:
+        return "needs a CUDA tensor"
     if torch.is_grad_enabled():
         return "inference only (no autograd through cuDNN's fused op)"
     return None
