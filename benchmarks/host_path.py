@@ -12,8 +12,9 @@ kernels and what is timed is the code in front of them. Printed side by side:
   the default) against through the dispatcher (the custom ops as ``torch.compile`` sees them);
 * training, forward and backward: the DASTL layer and a conv block (its fused BatchNorm + ReLU),
   the same two ways (straight through: the op's own autograd formula in a plain Function);
-* per model at a tiny size (the backbone's own PyTorch ops still run on the CPU, so this row is an
-  upper bound): fused launches and non-view ATen ops per forward, host ms, both ways.
+* per model at a tiny size, batch norm folded as ``costformer infer`` runs it (the backbone's own
+  PyTorch ops still run on the CPU, so this row is an upper bound): fused launches and non-view ATen
+  ops per forward, host ms, both ways.
 
 On the CPU not a GPU figure: the real Triton launcher and the CUDA driver add their own cost per
 launch. ``--device cuda`` runs the same rows on a GPU with the kernels launched for real (nothing
@@ -53,7 +54,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import costformer.models.patchmatchnet as patchmatchnet  # noqa: E402
-from costformer.models import build_model  # noqa: E402
+from costformer.models import build_model, fold_batchnorm  # noqa: E402
 from costformer.models.costformer import RRT, CostTransformerLayer  # noqa: E402
 from costformer.models.layers import ConvBnReLU3D  # noqa: E402
 from costformer.ops import eager  # noqa: E402
@@ -204,7 +205,7 @@ def main(argv=None) -> int:
                               lambda: block(volume).sum().backward())]:
                 rows.append(row(name, fn, 20))
         for model_name in ("patchmatchnet", "costformer-patchmatchnet"):
-            model = build_model(model_name).eval().to(dev)
+            model = fold_batchnorm(build_model(model_name).eval()).to(dev)  # as infer and bench_e2e run it
             inputs = toy_batch(1, 5, h, w, dev)
             fn = (lambda m=model, x=inputs: m(*x))
             fn()
