@@ -1,7 +1,6 @@
 """The folded conv block's op (costformer.ops.conv_relu): the reference is the block as it was, the
 cuDNN path agrees with it on a GPU (fp32, bf16 autocast, NCHW and NHWC maps; under autocast the
-blocks of few input channels in fp32), and the dispatch
-falls back wherever the fused op cannot run."""
+blocks of few input channels in fp32), and the dispatch falls back wherever the fused op cannot run."""
 import pytest
 import torch
 import torch.nn as nn
