@@ -98,7 +98,8 @@ def main(argv=None) -> int:
         out_numel = ref.numel()
         impls = {"eager": lambda x: conv_bias_relu_reference(conv, x),
                  "fused": lambda x: conv_bias_relu(conv, x, backend="cuda")}
-        if args.compile:
+        if args.compile:  # (a fresh cache per block: past dynamo's recompile limit a block would run eager)
+            torch._dynamo.reset()
             impls["compile"] = torch.compile(lambda x: conv_bias_relu_reference(conv, x), dynamic=False)
         for dtype in ("fp32", "bf16"):
             cases = dict(impls)

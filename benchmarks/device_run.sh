@@ -198,7 +198,7 @@ case "$part" in
       | tail -40
     step 220 python benchmarks/bench_correlation.py --quick --compile fp32 --out "$OUT/correlation_$card.json" 2>&1 | tail -30
     step 100 python benchmarks/bench_pyramid_merge.py --compile --out "$OUT/pyramid_merge_$card.json" 2>&1 | tail -8
-    step 90 python benchmarks/bench_conv_relu.py --out "$OUT/conv_relu_$card.json" 2>&1 | grep -v -i warn | tail -8
+    step 150 python benchmarks/bench_conv_relu.py --compile --out "$OUT/conv_relu_$card.json" 2>&1 | grep -v -i warn | tail -8
     ;;
   bf16-account)
     step 90 python benchmarks/bf16_account.py --model patchmatchnet,costformer-patchmatchnet --rows 25 \
