@@ -63,7 +63,7 @@ sys.path.insert(0, HERE)
 
 from costformer.checkpoint import load_checkpoint, load_model, save_checkpoint  # noqa: E402
 from costformer.data import MVSSceneDataset  # noqa: E402
-from costformer.data.synthetic import is_current_scene, write_scene  # noqa: E402
+from costformer.data.synthetic import is_current_scene  # noqa: E402
 from costformer.eval.metrics import DepthMetrics  # noqa: E402
 from costformer.eval.score import OFFICIAL_MOTORCYCLE, score_motorcycle, score_scene  # noqa: E402
 from run_info import run_metadata  # noqa: E402
@@ -71,15 +71,29 @@ from run_info import run_metadata  # noqa: E402
 HELD_OUT_SEED = 900_000  # training scenes use seeds seed * 100003 + i; these never collide
 
 
-def held_out_scenes(root: str, count: int, views: int, width: int, height: int, rig: str = "random") -> list[tuple[str, str]]:
-    out = []
+def held_out_scenes(root: str, count: int, views: int, width: int, height: int, rig: str = "random",
+                    workers: int = 0) -> list[tuple[str, str]]:
+    """``count`` held-out scenes under ``root`` as ``[(folder, kind)]``, odd ones repetitive, rendered once
+    (``workers`` > 1: in that many processes; 0: one per CPU core)."""
+    from costformer.train import _render_one
+
+    out, jobs = [], []
     tag = "" if rig == "fixed" else f"_{rig}rig"
     for i in range(count):
         kind = "repetitive" if i % 2 else "mixed"
         d = os.path.join(root, f"heldout{i:03d}_{kind}_{width}x{height}{tag}")
         if not is_current_scene(d):
-            write_scene(d, seed=HELD_OUT_SEED + i, num_views=views, width=width, height=height, kind=kind, rig=rig)
+            jobs.append((d, HELD_OUT_SEED + i, views, width, height, kind, rig))
         out.append((d, kind))
+    workers = min(workers or os.cpu_count() or 1, len(jobs))
+    if workers > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers) as pool:
+            pool.map(_render_one, jobs)
+    else:
+        for job in jobs:
+            _render_one(job)
     return out
 
 
@@ -179,7 +193,7 @@ def _train_cmd(args, model, seed, out, cache, steps, log_every=None, time_limit=
     again = ["--init", args.init, "--overwrite"] if args.init and fresh else ["--resume"]
     return [sys.executable, "-m", "costformer.cli", "train", "--model", model, "--seed", str(seed), "--out", out,
             "--cache", cache, "--scenes", str(args.train_scenes), "--steps", str(steps),
-            "--batch-size", str(args.batch_size), "--width", str(args.width), "--height", str(args.height),
+            "--batch-size", str(args.batch_size), "--lr", str(args.lr), "--width", str(args.width), "--height", str(args.height),
             "--views", str(args.views), "--workers", str(args.workers), "--checkpoint-every", str(max(steps // 4, 1)),
             "--log-every", str(log_every or min(50, steps)), "--no-progress", *again, "--rig", args.rig] \
         + (["--bf16"] if args.bf16 else []) + (["--augment"] if args.augment else []) \
@@ -286,6 +300,9 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=2000, help="training steps; 0 = as many as --time-budget allows (probed)")
     p.add_argument("--time-budget", type=float, default=5.0, help="minutes of training wall time when --steps 0")
     p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--lr", type=float, default=1e-3,
+                   help="Adam learning rate of every run (costformer train --lr; default 1e-3, PatchmatchNet's from scratch; "
+                        "a fine-tune from --init takes less, e.g. 1e-4)")
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=256)
     p.add_argument("--views", type=int, default=3, help="views per training sample")
