@@ -32,8 +32,8 @@ def parse_device(device: Optional[str], flag: str = "--device") -> torch.device:
 def autotune_convolutions(device: torch.device | str) -> None:
     """On a CUDA device, let cuDNN time its convolution algorithms for each new input shape and keep
     the fastest (``torch.backends.cudnn.benchmark``), as every benchmark of ``benchmarks/`` times the
-    forwards; inference runs each image size many times (one CUDA graph per size), so the one-off
-    timing is paid once. The official module's outputs with it on and off differ within their own
+    forwards and training steps; inference runs each image size many times (one CUDA graph per size)
+    and training one size for every step, so the one-off timing is paid once. The official module's outputs with it on and off differ within their own
     spread (``benchmarks/official_spread.py``). Nothing on the CPU."""
     if torch.device(device).type == "cuda":
         torch.backends.cudnn.benchmark = True

@@ -85,7 +85,7 @@ import torch.distributed as dist
 
 from .checkpoint import CheckpointError, checkpoint_temp_files, load_checkpoint, save_checkpoint
 from .data.augment import augment_seed, photometric_augment
-from .devices import parse_device
+from .devices import autotune_convolutions, parse_device
 from .models import build_model
 from .models.window_report import record_windows, unshifted_warning
 from .training_step import TrainingStep, graphs_possible, set_capturable
@@ -803,6 +803,7 @@ def _set_up(cfg: TrainConfig, out: str, resume: bool, overwrite: bool, device: O
         raise ValueError("--init starts a new run from given weights, --resume continues the run in --out "
                          "(which keeps the --init it was started with): give one of them")
     d = init_distributed(device)
+    autotune_convolutions(d.device)  # cuDNN times its algorithms per shape once, as bench_e2e's training rows run
     last_path = os.path.join(out, "last.pt")
     seed_everything(cfg.seed + d.rank)
     model = build_train_model(cfg).to(d.device)
@@ -965,6 +966,7 @@ def train(cfg: TrainConfig, out: str, resume: bool = False, device: Optional[str
     if d.main:
         print(f"training step: {'CUDA graphs (from the second step)' if run.graphs else 'op by op'}, "
               f"{'bf16 autocast' if cfg.bf16 else 'fp32'}, on {d.device}"
+              + (", cuDNN autotuning" if torch.backends.cudnn.benchmark and d.device.type == "cuda" else "")
               + ("" if run.graphs or d.device.type != "cuda" else
                  " (graphs off: " + ("--no-cuda-graphs" if not cfg.cuda_graphs else
                                       "several processes" if d.world > 1 else "COSTFORMER_CUDA_GRAPHS=0") + ")"),
