@@ -406,11 +406,30 @@ def test_weight_casts_are_kept_until_the_weight_changes():
         b = c
     tracked = _weight_as(w, torch.bfloat16)  # grad enabled, w requires grad: a differentiable cast
     assert tracked.requires_grad and tracked is not b
-    key = (id(w), torch.bfloat16, torch.contiguous_format)
+    key = (id(w), (torch.bfloat16, torch.contiguous_format))
     assert key in _CAST_CACHE
     del w, a, b, c, tracked
     gc.collect()
     assert key not in _CAST_CACHE  # the entry goes with its weight
+
+
+def test_a_repeated_bias_is_kept_until_the_bias_changes():
+    """RDACT's reconstruction bias per output column: ``repeat_interleave`` once, again after a change;
+    with autograd on a tracked bias, a differentiable repeat each call."""
+    from costformer.ops.weight_cast import weight_repeated
+
+    b = torch.randn(6, requires_grad=True)
+    with torch.no_grad():
+        r = weight_repeated(b, 16)
+        assert weight_repeated(b, 16) is r and torch.equal(r, b.repeat_interleave(16))
+        assert weight_repeated(b, 4) is not r and torch.equal(weight_repeated(b, 4), b.repeat_interleave(4))
+        b.add_(1.0)
+        r2 = weight_repeated(b, 16)
+        assert r2 is not r and torch.equal(r2, b.repeat_interleave(16))
+    tracked = weight_repeated(b, 16)
+    assert tracked.requires_grad and tracked is not r2
+    tracked.sum().backward()
+    assert torch.equal(b.grad, torch.full((6,), 16.0))
 
 
 def test_bf16_blocks_cast_weights_once(interpret_triton):

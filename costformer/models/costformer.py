@@ -54,6 +54,7 @@ from ..ops.transformer_block import (
     patch_norm_head,
     transformer_layer,
 )
+from ..ops.weight_cast import weight_repeated
 from .attention import WindowAttention3D
 
 
@@ -175,7 +176,7 @@ class RDACT(nn.Module):
                                  site=self.kept_calls)  # [B, D, h', w', E]
             for layer in mods["layers"]:
                 x = layer(x)
-            rec_bias = _param(rec, "bias").repeat_interleave(ph * pw)
+            rec_bias = weight_repeated(_param(rec, "bias"), ph * pw)
             return patch_norm_head(x, _param(norm, "weight"), _param(norm, "bias"), norm.eps,
                                    _param(rec, "weight").reshape(e, -1).t(), rec_bias, cost, (ph, pw),
                                    site=self.kept_calls)
@@ -187,7 +188,7 @@ class RDACT(nn.Module):
                        _param(en, "weight"), _param(en, "bias"), en.eps, site=self.kept_calls).view(b, d, hq, wq, e)
         for layer in mods["layers"]:  # [B, D, h', w', E]
             x = layer(x)
-        rec_bias = _param(rec, "bias").repeat_interleave(ph * pw)  # per output column (g, a, c): the bias of g
+        rec_bias = weight_repeated(_param(rec, "bias"), ph * pw)  # per output column (g, a, c): the bias of g
         y = norm_head(x.reshape(1, -1, e), _param(norm, "weight"), _param(norm, "bias"), norm.eps,
                       _param(rec, "weight").reshape(e, k).t(), rec_bias,
                       site=self.kept_calls)  # [1, B·D·h'·w', G·ph·pw]
