@@ -25,8 +25,9 @@ they are beside the fine-tuned runs (``--baselines NAME=PATH``: scored, not trai
         --baselines official-patchmatchnet=costformer/weights/patchmatchnet.pt --width 640 --height 512 \
         --views 5 --steps 20000 --augment --time-limit 480
 
-With ``--time-limit`` every run trains at most that many seconds per call (``costformer train
---time-limit``), and a call that leaves a run short of ``--steps`` says how far each is and stops
+With ``--time-limit`` a call takes at most that many seconds until its runs stop: the training scenes'
+rendering counts, and every run trains for what is left (``costformer train --time-limit``, at least a
+second), so a device call of fixed length is not cut off before the runs' checkpoints; a call that leaves a run short of ``--steps`` says how far each is and stops
 before evaluating: the same command continues them (a device call of fixed length per piece;
 ``benchmarks/device_run.sh experiment``).
 
@@ -318,8 +319,9 @@ def main() -> int:
                    help="weights scored as they are beside the trained runs, e.g. "
                         "official-patchmatchnet=costformer/weights/patchmatchnet.pt")
     p.add_argument("--time-limit", type=float, default=0.0, metavar="SECONDS",
-                   help="seconds each run may train in this call; runs left short of --steps are continued by the "
-                        "same command, and nothing is evaluated until every run is done")
+                   help="seconds this call may take until its runs stop, the scenes' rendering included (each run "
+                        "trains for what is left); runs left short of --steps are continued by the same command, and "
+                        "nothing is evaluated until every run is done")
     p.add_argument("--no-points", action="store_true", help="skip the fused clouds' metrics on the held-out scenes")
     p.add_argument("--no-motorcycle", action="store_true", help="skip the real motorcycle pair")
     p.add_argument("--rig", choices=["random", "fixed"], default="random",
@@ -348,7 +350,7 @@ def main() -> int:
     unknown = sorted(set(args.export_models) - set(args.models))
     if args.export and unknown:
         raise SystemExit(f"--export-models {' '.join(unknown)}: not among the trained --models ({' '.join(args.models)})")
-    timings = {}
+    timings, call_start = {}, time.time()
     if not args.skip_train:
         # Render every seed's training scenes once, before the runs start side by side.
         from costformer.train import synthetic_scene_dirs
@@ -360,10 +362,11 @@ def main() -> int:
         if args.steps <= 0:
             args.steps = probe_steps(args, cache)
         procs, trains = {}, {}
+        left = max(args.time_limit - (time.time() - call_start), 1.0) if args.time_limit else 0.0  # rendering counts
         for (m, s), ckpt in runs.items():
             out = os.path.dirname(ckpt)
             trains[(m, s)] = _checkpoint_step(ckpt) < args.steps  # False: finished earlier, reused
-            cmd = _train_cmd(args, m, s, out, cache, args.steps, time_limit=args.time_limit)
+            cmd = _train_cmd(args, m, s, out, cache, args.steps, time_limit=left)
             log = open(out + ".log", "w")
             procs[(m, s)] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT), time.time(), log)
         pending = dict(procs)

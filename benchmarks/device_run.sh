@@ -16,7 +16,8 @@
 #                                           # continues .carry/train-run for at most 480 s (--resume --time-limit), says how
 #                                           # far the run is; last.pt, metrics.jsonl and tensorboard.tar come back in $OUT
 #                                           # (put them into .carry/train-run before the next piece's call)
-#   bash benchmarks/device_run.sh experiment ARGS...  # one piece of benchmarks/compare_models.py ARGS (give --time-limit,
+#   bash benchmarks/device_run.sh experiment ARGS...  # one piece of benchmarks/compare_models.py ARGS (give --time-limit:
+#                                           # the seconds until the runs stop, rendering included, well under the 570 s here,
 #                                           # e.g. --models patchmatchnet costformer-patchmatchnet --seeds 0 1 --init
 #                                           # costformer/weights/patchmatchnet.pt --baselines official-patchmatchnet=costformer/
 #                                           # weights/patchmatchnet.pt --width 640 --height 512 --views 5 --steps 4000
