@@ -145,6 +145,37 @@ def memory(doc) -> str:
     return "\n".join(lines)
 
 
+COMPARE_COLUMNS = (  # (scene set, metric, header, format)
+    ("all", "abs_error", "held-out depth error (mm)", "{:.2f}"),
+    ("all", "within_2_%", "within 2 mm (%)", "{:.1f}"),
+    ("all", "e1_%", "e1: > 1 interval (%)", "{:.1f}"),
+    ("points", "overall", "clouds: overall (mm)", "{:.3f}"),
+    ("points", "f_score_1mm_%", "F-score 1 mm (%)", "{:.1f}"),
+    ("motorcycle", "within_1%_rel_%", "motorcycle: within 1 % (%)", "{:.1f}"),
+    ("motorcycle", "within_5%_rel_%", "within 5 % (%)", "{:.1f}"),
+    ("motorcycle", "median_rel_error_%", "median error (%)", "{:.2f}"),
+)
+
+
+def compare(doc) -> str:
+    """compare_models: per model, mean ± spread (population std) over its seeds of the held-out synthetic
+    scenes' depth and fused clouds and of the real motorcycle pair; baselines are scored once."""
+    s = doc["settings"]
+    lines = [f"{s['steps']} steps at {s['width']}x{s['height']}, batch {s['batch_size']}, {s['views']} views, lr {s['lr']:g}"
+             f"{', from ' + s['init'] if s.get('init') else ''}; scored on {doc['card']}, mean ± spread over the seeds", "",
+             "| model | seeds | " + " | ".join(c[2] for c in COMPARE_COLUMNS) + " |",
+             "|---|---|" + "---|" * len(COMPARE_COLUMNS)]
+    for m, sets in doc["summary"].items():
+        cells = []
+        for kind, key, _, fmt in COMPARE_COLUMNS:
+            x = sets.get(kind, {}).get(key)
+            cells.append("–" if x is None else fmt.format(x["mean"]) + ("" if m in doc.get("baselines", {}) else
+                                                                        " ± " + fmt.format(x["std"])))
+        seeds = "as they are" if m in doc.get("baselines", {}) else str(len(doc["per_seed"][m]))
+        lines.append(f"| {m} | {seeds} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def table(doc) -> str:
     """The tables of one benchmark file, by its kind."""
     if "cases" in doc:
@@ -156,7 +187,9 @@ def table(doc) -> str:
         return e2e(doc)
     if "sizes" in doc:
         return memory(doc)
-    raise ValueError("not a benchmark file this script knows (window attention, correlation, e2e, memory)")
+    if "per_seed" in doc:
+        return compare(doc)
+    raise ValueError("not a benchmark file this script knows (window attention, correlation, e2e, memory, compare_models)")
 
 
 BLOCK = re.compile(r"(<!-- table: (?P<path>[^ ]+) -->\n)(?P<body>.*?)(<!-- end table -->)", re.S)
@@ -174,7 +207,7 @@ def rewrite_blocks(text: str, root: Path) -> str:
 def main(argv) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("paths", nargs="*", metavar="JSON", help="benchmark result files (window attention, correlation, "
-                    "e2e, memory)")
+                    "e2e, memory, compare_models)")
     ap.add_argument("--readme", default="", help="rewrite this Markdown file's generated tables from their JSON")
     ap.add_argument("--check", action="store_true", help="with --readme: only check that they are up to date")
     a = ap.parse_args(argv)

@@ -47,3 +47,19 @@ def test_a_graphed_training_row_whose_capture_failed_is_marked():
     assert tables._train_cell("fused+graph", {**ok, "graphed": False}).endswith("(capture failed: op by op)")
     assert tables._train_cell("fused", {**ok, "graphed": False}) == "214.6 / 9226"
     assert tables._train_cell("fused", None) == "–" and tables._train_cell("fused", {"error": "x"}) == "err"
+
+
+def test_a_comparison_gives_each_trained_model_its_spread_and_a_baseline_its_figure():
+    tables = _tables()
+    scored = lambda err, moto: {"all": {"abs_error": err, "within_2_%": 10.0, "e1_%": 50.0},  # noqa: E731
+                                "motorcycle": {"within_1%_rel_%": moto, "within_5%_rel_%": 90.0, "median_rel_error_%": 0.6}}
+    per_seed = {"cf": {"0": scored(2.0, 68.0), "1": scored(4.0, 70.0)}, "official": {"0": scored(5.0, 67.1)}}
+    summary = {m: {kind: {k: {"mean": sum(per_seed[m][s][kind][k] for s in per_seed[m]) / len(per_seed[m]),
+                              "std": 1.0 if m == "cf" else 0.0} for k in per_seed[m]["0"][kind]}
+                   for kind in per_seed[m]["0"]} for m in per_seed}
+    doc = {"card": "Test Card", "settings": {"steps": 10, "width": 64, "height": 64, "batch_size": 1, "views": 3,
+                                             "lr": 1e-4, "init": "w.pt"},
+           "baselines": {"official": "w.pt"}, "per_seed": per_seed, "summary": summary}
+    text = tables.table(doc)
+    assert "| cf | 2 | 3.00 ± 1.00 | 10.0 ± 1.0 | 50.0 ± 1.0 | – | – | 69.0 ± 1.0 |" in text
+    assert "| official | as they are | 5.00 | 10.0 | 50.0 | – | – | 67.1 |" in text
