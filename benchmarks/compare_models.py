@@ -10,8 +10,9 @@ are exported, optimiser stripped, to ``--export`` (the package ships them).
 
 Runs are trained with ``--resume``: the same command again continues killed runs and reuses
 finished ones, so a seed can be added to an earlier comparison without retraining the others.
-Each run's training wall time is kept in ``<run>/train_seconds.json`` (summed over the calls that
-finished training it), so a reused run still reports the time it took.
+Each run's training wall time and the cards it trained on are kept in ``<run>/train_seconds.json``
+(summed over the calls that finished training it; the results' ``train_runs``), so a reused run still
+reports the time it took.
 
 Depth metrics (:class:`costformer.eval.metrics.DepthMetrics`) pooled over the ground-truth-valid
 pixels of every reference view: mean absolute error (mm), RMSE, % within 1 / 2 / 4 mm, and EPE /
@@ -167,21 +168,30 @@ def _checkpoint_step(ckpt: str) -> int:
     return int(load_checkpoint(ckpt)["step"]) if os.path.isfile(ckpt) else 0
 
 
-def _stored_seconds(run_dir: str):
-    """The training wall time recorded for a run (``train_seconds.json``), or None."""
+def _train_record(run_dir: str) -> dict:
+    """What a run's ``train_seconds.json`` holds: training wall time summed over the calls that trained
+    it (``seconds``), ``steps`` and the ``cards`` it trained on; ``{}`` when there is none."""
     path = os.path.join(run_dir, "train_seconds.json")
     if not os.path.isfile(path):
-        return None
+        return {}
     with open(path) as f:
-        return float(json.load(f)["seconds"])
+        return json.load(f)
 
 
-def _add_seconds(run_dir: str, seconds: float, steps: int) -> float:
-    """Add one call's training wall time to the run's record; returns the total."""
-    total = (_stored_seconds(run_dir) or 0.0) + seconds
+def _stored_seconds(run_dir: str):
+    """The training wall time recorded for a run, or None."""
+    seconds = _train_record(run_dir).get("seconds")
+    return None if seconds is None else float(seconds)
+
+
+def _add_seconds(run_dir: str, seconds: float, steps: int, card: str) -> float:
+    """Add one call's training wall time (on ``card``) to the run's record; returns the total."""
+    record = _train_record(run_dir)
+    total = float(record.get("seconds", 0.0)) + seconds
+    cards = sorted(set(record.get("cards", [])) | {card})
     path = os.path.join(run_dir, "train_seconds.json")
     with open(path + ".tmp", "w") as f:
-        json.dump({"seconds": total, "steps": steps}, f)
+        json.dump({"seconds": total, "steps": steps, "cards": cards}, f)
     os.replace(path + ".tmp", path)
     return total
 
@@ -381,7 +391,7 @@ def main() -> int:
                 if rc != 0:
                     print(open(run_dir + ".log").read()[-3000:])
                     raise SystemExit(f"training {key} failed with exit code {rc}")
-                timings[f"{key[0]}_seed{key[1]}"] = (_add_seconds(run_dir, time.time() - start, args.steps)
+                timings[f"{key[0]}_seed{key[1]}"] = (_add_seconds(run_dir, time.time() - start, args.steps, card)
                                                      if trains[key] else _stored_seconds(run_dir))
             time.sleep(1)
         print("training wall times (s):", json.dumps(timings), flush=True)
@@ -435,6 +445,7 @@ def main() -> int:
     record = {"command": " ".join([os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:]), "card": card,
               "processor": _processor(),
               **run_metadata(), "settings": vars(args), "train_seconds": timings, "baselines": baselines,
+              "train_runs": {f"{m}_seed{s}": _train_record(os.path.dirname(c)) for (m, s), c in runs.items()},
               "exported": exported, "official_patchmatchnet_motorcycle": OFFICIAL_MOTORCYCLE,
               "per_seed": {m: {str(s): r for s, r in v.items()} for m, v in results.items()}, "summary": summary}
     path = os.path.join(args.results, f"{args.name}_{name}.json")
