@@ -44,7 +44,7 @@ command, the commit and the training settings as provenance.
 Controls, overall only: ``swapped_sources`` (each sample's source images from another held-out
 scene, cameras kept: what is left when matching is impossible), ``fixed_rig`` (the held-out scenes
 on the fixed rig of ``costformer render``) and ``<2W>x<2H>`` (the held-out scenes at twice the
-training size).
+training size); ``--no-controls`` skips the three (they take most of the evaluation's time).
 """
 from __future__ import annotations
 
@@ -100,12 +100,12 @@ def held_out_scenes(root: str, count: int, views: int, width: int, height: int, 
 
 
 @torch.no_grad()
-def evaluate_model(model: torch.nn.Module, scene_sets: dict, views: int, device) -> dict:
+def evaluate_model(model: torch.nn.Module, scene_sets: dict, views: int, device, swapped: bool = True) -> dict:
     """Depth metrics of ``model``, pooled over the pixels of every view: per scene kind and
-    overall on the main held-out set (``scene_sets["main"]``), overall on every other set, and the
-    control ``swapped_sources``: the main set with each sample's source images taken from the next
-    held-out scene (cameras kept). A network that matches across views must fail the control; one
-    that has learnt depth from image content and position alone keeps its score."""
+    overall on the main held-out set (``scene_sets["main"]``), overall on every other set, and
+    (``swapped``) the control ``swapped_sources``: the main set with each sample's source images taken
+    from the next held-out scene (cameras kept). A network that matches across views must fail the
+    control; one that has learnt depth from image content and position alone keeps its score."""
     model.eval()
     acc = {}
 
@@ -124,7 +124,7 @@ def evaluate_model(model: torch.nn.Module, scene_sets: dict, views: int, device)
             for i in range(len(ds)):
                 s = ds[i]
                 run(s, s["images"], ["all", kind] if set_name == "main" else [set_name])
-                if set_name == "main" and len(sets) > 1:
+                if swapped and set_name == "main" and len(sets) > 1:
                     run(s, torch.cat([s["images"][:1], other[i % len(other)]["images"][1:]]), ["swapped_sources"])
     return {k: m.result() for k, m in acc.items()}
 
@@ -154,7 +154,7 @@ def score_checkpoint(ckpt: str, scene_sets: dict, args, eval_dir: str, device) -
     """Every figure of one checkpoint: the depth metrics per scene set (:func:`evaluate_model`), ``points``
     on the main held-out scenes and ``motorcycle`` (the real pair), unless switched off."""
     model = load_model(ckpt, map_location="cpu")
-    result = evaluate_model(model.to(device), scene_sets, args.eval_views, device)
+    result = evaluate_model(model.to(device), scene_sets, args.eval_views, device, swapped=not args.no_controls)
     if not args.no_points:
         result["points"] = score_points(model, scene_sets["main"], os.path.join(eval_dir, "points"), args.eval_views, device)
     if not args.no_motorcycle:
@@ -337,7 +337,7 @@ def main() -> int:
     p.add_argument("--rig", choices=["random", "fixed"], default="random",
                    help="cameras of the training and held-out scenes (costformer train --rig; default random)")
     p.add_argument("--no-controls", action="store_true",
-                   help="skip the control sets: held-out scenes on the fixed rig, at twice the size")
+                   help="skip the controls: swapped sources, the held-out scenes on the fixed rig and at twice the size")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--skip-train", action="store_true", help="evaluate the checkpoints already in --out")
     p.add_argument("--checkpoints", nargs="+", default=[],
