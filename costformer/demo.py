@@ -129,6 +129,8 @@ def run(args) -> int:
     args.width = args.width or int(trained.get("width", 320))
     args.height = args.height or int(trained.get("height", 256))
     args.rig = args.rig or trained.get("rig", "fixed")  # runs from before --rig trained on the fixed rig
+    if blob.get("trained"):
+        print(provenance(blob["trained"]))
     if args.real:
         from .data.motorcycle import data_dir
 
@@ -170,6 +172,20 @@ def run(args) -> int:
     write_text(os.path.join(args.out, "results.json"), json.dumps(result, indent=1, default=_jsonable) + "\n")
     print(f"\ntotal {sum(times.values()):.1f} s; results in {os.path.join(args.out, 'results.json')}")
     return 0
+
+
+def provenance(info: dict) -> str:
+    """One line on how shipped weights were made (``benchmarks/compare_models.py --export``'s record):
+    steps, data, start and seed, and their figure on the motorcycle pair when they were chosen."""
+    cfg = info.get("train_config") or {}
+    line = (f"weights: {info.get('steps', '?')} steps of {cfg.get('data', '?')} scenes at {cfg.get('width', '?')}x"
+            f"{cfg.get('height', '?')}, seed {info.get('seed', '?')}" + (f", from {info['init']}" if info.get("init") else "")
+            + (f", commit {info['commit']}" if info.get("commit") else ""))
+    moto = (info.get("heldout_metrics") or {}).get("motorcycle")
+    if moto:
+        line += (f"; the motorcycle pair within 1 %: {moto['within_1%_rel_%']:.1f} % "
+                 f"(official PatchmatchNet {OFFICIAL_MOTORCYCLE['within_1%_rel_%']:.1f} %)")
+    return line
 
 
 def run_real(args, model, ckpt: str, device: str) -> int:

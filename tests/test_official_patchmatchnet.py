@@ -94,7 +94,7 @@ def test_official_numerics_on_a_rendered_scene(official, rendered, n_views, size
 @needs_peers
 def test_costformer_from_the_official_init_is_the_official_model(official, rendered, tmp_path, capsys):
     """``train --init`` with the published file: RDACT / RRT at their identity start, the output is
-    the official one; the shipped CostFormer weights are that model."""
+    the official one (the shipped CostFormer weights were fine-tuned from this start)."""
     from costformer.train import init_weights
 
     cf = build_model("costformer-patchmatchnet")
@@ -102,11 +102,10 @@ def test_costformer_from_the_official_init_is_the_official_model(official, rende
     assert "initialised 242 of" in report
     images, k, e, dmin, dmax = _sample(rendered, 3)
     depth, conf = _official_output(official, images, k, e, dmin, dmax, seed=1)
-    for model in (cf.eval(), load_model(SHIPPED / "costformer-patchmatchnet.pt")):
-        torch.manual_seed(1)
-        with torch.no_grad():
-            out = model(images, k, e, dmin, dmax)
-        assert torch.equal(out["depth"], depth) and torch.equal(out["confidence"][:, 0], conf)
+    torch.manual_seed(1)
+    with torch.no_grad():
+        out = cf.eval()(images, k, e, dmin, dmax)
+    assert torch.equal(out["depth"], depth) and torch.equal(out["confidence"][:, 0], conf)
 
 
 @needs_peers
