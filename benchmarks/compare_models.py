@@ -28,9 +28,9 @@ they are beside the fine-tuned runs (``--baselines NAME=PATH``: scored, not trai
 
 With ``--time-limit`` a call takes at most that many seconds until its runs stop: the training scenes'
 rendering counts, and every run trains for what is left (``costformer train --time-limit``, at least a
-second), so a device call of fixed length is not cut off before the runs' checkpoints; a call that leaves a run short of ``--steps`` says how far each is and stops
-before evaluating: the same command continues them (a device call of fixed length per piece;
-``benchmarks/device_run.sh experiment``).
+second), so a device call of fixed length is not cut off before the runs' checkpoints. A call that
+leaves a run short of ``--steps`` says how far each is and stops before evaluating: the same command
+continues them (a device call of fixed length per piece; ``benchmarks/device_run.sh experiment``).
 
 Besides the depth metrics every checkpoint is scored (:mod:`costformer.eval.score`, as ``costformer
 demo`` scores) on the main held-out scenes' fused point clouds (DTU accuracy / completeness /
@@ -435,7 +435,8 @@ def main() -> int:
             blob = load_checkpoint(src)
             info = {"command": " ".join(sys.argv), "card": card, "commit": commit, "steps": blob["step"], "seed": seed,
                     "init": args.init, "train_config": blob.get("train_config"), "heldout_metrics": results[m][seed],
-                    "train_seconds": timings.get(f"{m}_seed{seed}"), "chosen": why}
+                    "train_seconds": timings.get(f"{m}_seed{seed}"), "train_run": _train_record(os.path.dirname(src)),
+                    "chosen": why}
             info = json.loads(json.dumps(info, default=float))  # plain types only: weights_only loading
             save_checkpoint(os.path.join(args.export, f"{m}.pt"), model, m, blob["config"], trained=info)
             exported[m] = {"exported": True, "seed": seed, "why": why}
