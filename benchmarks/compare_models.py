@@ -77,7 +77,7 @@ def held_out_scenes(root: str, count: int, views: int, width: int, height: int, 
                     workers: int = 0) -> list[tuple[str, str]]:
     """``count`` held-out scenes under ``root`` as ``[(folder, kind)]``, odd ones repetitive, rendered once
     (``workers`` > 1: in that many processes; 0: one per CPU core)."""
-    from costformer.train import _render_one
+    from costformer.train import render_scenes
 
     out, jobs = [], []
     tag = "" if rig == "fixed" else f"_{rig}rig"
@@ -87,15 +87,7 @@ def held_out_scenes(root: str, count: int, views: int, width: int, height: int, 
         if not is_current_scene(d):
             jobs.append((d, HELD_OUT_SEED + i, views, width, height, kind, rig))
         out.append((d, kind))
-    workers = min(workers or os.cpu_count() or 1, len(jobs))
-    if workers > 1:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers) as pool:
-            pool.map(_render_one, jobs)
-    else:
-        for job in jobs:
-            _render_one(job)
+    render_scenes(jobs, workers or os.cpu_count() or 1)
     return out
 
 

@@ -303,6 +303,13 @@ def synthetic_scene_dirs(cache: str, count: int, seed: int, views: int, width: i
         if not is_current_scene(d):  # complete (scene.json is written last) and of this generator version
             jobs.append((d, seed * 100003 + i, views, width, height, kind, rig))
         dirs.append(d)
+    render_scenes(jobs, workers)
+    return dirs
+
+
+def render_scenes(jobs: list, workers: int = 0) -> None:
+    """Write each scene of ``jobs`` (``(folder, seed, views, width, height, kind, rig)``), in ``workers``
+    processes when more than one (spawned: no fork of a process that holds CUDA)."""
     if workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
 
@@ -311,7 +318,6 @@ def synthetic_scene_dirs(cache: str, count: int, seed: int, views: int, width: i
     else:
         for job in jobs:
             _render_one(job)
-    return dirs
 
 
 def build_dataset(cfg: TrainConfig, main_process: bool = True):
