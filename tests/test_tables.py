@@ -61,5 +61,5 @@ def test_a_comparison_gives_each_trained_model_its_spread_and_a_baseline_its_fig
                                              "lr": 1e-4, "init": "w.pt"},
            "baselines": {"official": "w.pt"}, "per_seed": per_seed, "summary": summary}
     text = tables.table(doc)
-    assert "| cf | 2 | 3.00 ± 1.00 | 10.0 ± 1.0 | 50.0 ± 1.0 | – | – | 69.0 ± 1.0 |" in text
-    assert "| official | as they are | 5.00 | 10.0 | 50.0 | – | – | 67.1 |" in text
+    assert "| cf | 2 | 3.00 ± 1.00 | 10.0 ± 1.0 | 50.0 ± 1.0 | – | – | – | – | 69.0 ± 1.0 |" in text
+    assert "| official | as they are | 5.00 | 10.0 | 50.0 | – | – | – | – | 67.1 |" in text
