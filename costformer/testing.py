@@ -3,6 +3,7 @@ for that, :mod:`costformer.data.synthetic`)."""
 from __future__ import annotations
 
 import contextlib
+from typing import Optional
 
 import torch
 
@@ -34,14 +35,16 @@ def toy_training_batch(b: int = 4, n: int = 5, h: int = 512, w: int = 640, devic
 
 
 def training_step(model, batch: dict, lr: float = 1e-4, bf16: bool = False, cuda_graphs: bool = False,
-                  grad_clip: float = 0.0):
-    """A :class:`~costformer.training_step.TrainingStep` of ``model`` (Adam at ``lr``, capturable
-    where graphed) on ``batch``, and ``step()``: one whole step that returns the loss (a tensor)."""
+                  grad_clip: float = 0.0, capturable: Optional[bool] = None):
+    """A :class:`~costformer.training_step.TrainingStep` of ``model`` (Adam at ``lr``; ``capturable``,
+    default: where graphed) on ``batch``, and ``step()``: one whole step that returns the loss (a tensor).
+    An op-by-op step with ``capturable=True`` computes a graphed run's update (Adam's step counter and
+    bias correction on the device), the like-for-like baseline of a replay."""
     from .train import float_outputs
     from .training_step import TrainingStep
 
     device = batch["images"].device
-    opt = torch.optim.Adam(model.parameters(), lr=lr, capturable=cuda_graphs)
+    opt = torch.optim.Adam(model.parameters(), lr=lr, capturable=cuda_graphs if capturable is None else capturable)
 
     def forward_loss(bt):
         with torch.autocast(device.type, torch.bfloat16, enabled=bf16):

@@ -139,13 +139,13 @@ def test_costformer_train_says_how_it_runs_the_step(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------- GPU
-def _curves(name, steps, bf16, graphs, seed=0, size=(128, 160)):
+def _curves(name, steps, bf16, graphs, seed=0, size=(128, 160), capturable=None):
     """The loss of ``steps`` steps on one fixed batch from the same initial weights (seed 0);
-    ``seed``: the generator the random hypotheses draw from."""
+    ``seed``: the generator the random hypotheses draw from; ``capturable``: Adam's (default: where graphed)."""
     h, w = size
     batch = toy_training_batch(2, 3, h, w, "cuda", seed=1)
     model = _model(name, "cuda", 0)
-    stepper, step = training_step(model, batch, lr=1e-4, bf16=bf16, cuda_graphs=graphs)
+    stepper, step = training_step(model, batch, lr=1e-4, bf16=bf16, cuda_graphs=graphs, capturable=capturable)
     torch.manual_seed(seed)
     losses = [float(step()) for _ in range(steps)]
     return losses, stepper
@@ -155,8 +155,12 @@ def _curves(name, steps, bf16, graphs, seed=0, size=(128, 160)):
 @pytest.mark.gpu
 @pytest.mark.parametrize("name", ["patchmatchnet", "costformer-patchmatchnet"])
 def test_graphed_step_follows_the_op_by_op_loss_curve_fp32(name):
-    eager, _ = _curves(name, 50, False, False)
-    repeats = [_curves(name, 50, False, False)[0] for _ in range(2)]
+    # the op-by-op baseline with the graphed run's capturable Adam (its step counter and bias correction on
+    # the device): the plain Adam rounds the update otherwise, a last-bit difference at the first step that
+    # PatchMatch's discrete choices amplify (H200: the graphed curve 4.4e-4 from the plain Adam's within 5
+    # steps, where two repeats of that curve drifted 7.5e-5)
+    eager, _ = _curves(name, 50, False, False, capturable=True)
+    repeats = [_curves(name, 50, False, False, capturable=True)[0] for _ in range(2)]
     graphed, stepper = _curves(name, 50, False, True)
     assert stepper.captures == 1 and stepper.graphed
     rel = [abs(g - e) / abs(e) for g, e in zip(graphed, eager)]
