@@ -103,19 +103,60 @@ def _train_cell(variant: str, x) -> str:
     return f"{x['median_ms']:.1f} / {x['peak_MiB']:.0f}{failed}"
 
 
+def _inference_cell(x) -> str:
+    """An inference cell: ms / peak MiB above the inputs (a graphed variant's memory is its graph's pool: ms only)."""
+    if x is None:
+        return "–"
+    if "median_ms" not in x:
+        return "err"
+    peak = x.get("peak_above_inputs_MiB", x.get("peak_MiB"))
+    return f"{x['median_ms']:.1f}" + ("" if peak is None or peak != peak else f" / {peak:.0f}")
+
+
+RATIO_COLUMNS = (("bf16 speed-up, op by op", "bf16", "fused+fold"), ("bf16 speed-up, graphed", "bf16", "fused+fold+graph"),
+                 ("over its backbone, op by op", "backbone", "fused+fold"),
+                 ("over its backbone, graphed", "backbone", "fused+fold+graph"),
+                 ("over its backbone, graphed bf16", "backbone", "fused+fold+graph/bf16"),
+                 ("speed-up over the official module, graphed", "official", "fused+fold+graph"))
+
+
+def inference_ratios(doc) -> dict:
+    """Per model of an e2e file's inference rows, :data:`RATIO_COLUMNS`: its bf16 speed-up (fp32 ms / bf16
+    ms), a CostFormer model's time over its backbone's, and the official PatchmatchNet module's time over
+    our two PatchmatchNet models'."""
+    ms = {(r["model"], v): x["median_ms"] for r in doc["inference"] for v, x in r["variants"].items() if "median_ms" in x}
+    official = ms.get(("official-patchmatchnet", "torchscript"))
+    out = {}
+    for model in dict.fromkeys(m for m, _ in ms):
+        backbone = model[len("costformer-"):] if model.startswith("costformer-") else None
+        row = {}
+        for title, kind, v in RATIO_COLUMNS:
+            if (model, v) not in ms:
+                continue
+            other = {"bf16": ms.get((model, v + "/bf16")), "backbone": ms.get((backbone, v)),
+                     "official": official if model.endswith("patchmatchnet") else None}[kind]
+            if other:
+                row[title] = ms[model, v] / other if kind != "official" else other / ms[model, v]
+        if row:
+            out[model] = row
+    return out
+
+
 def e2e(doc) -> str:
     s = doc["settings"]
     columns = list(dict.fromkeys(v for r in doc["inference"] for v in r["variants"]))  # every model's, in order
-    lines = [f"End to end on {doc['card']}: inference {s['width']}x{s['height']}, {s['views']} views; ms (median) / peak MiB",
+    lines = [f"End to end on {doc['card']}: inference {s['width']}x{s['height']}, {s['views']} views, batch 1; "
+             "ms (median) / peak MiB above the inputs (graphed: ms; their memory is the graph's pool)",
              "", "| model | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)] if columns else \
         [f"End to end on {doc['card']}"]
     for r in doc["inference"]:
-        cells = []
-        for v in columns:
-            x = r["variants"].get(v)
-            cells.append("–" if x is None else f"{x['median_ms']:.1f} / {x.get('peak_MiB', float('nan')):.0f}"
-                         if "median_ms" in x else "err")
-        lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
+        lines.append(f"| {r['model']} | " + " | ".join(_inference_cell(r["variants"].get(v)) for v in columns) + " |")
+    if columns and not doc.get("train_step"):  # inference only: the ratios from the rows, not the summary's every key
+        ratios = inference_ratios(doc)
+        lines += ["", "| model | " + " | ".join(c[0] for c in RATIO_COLUMNS) + " |", "|---|" + "---|" * len(RATIO_COLUMNS)]
+        lines += [f"| {m} | " + " | ".join(_f(row.get(c[0]), "{:.2f}x") for c in RATIO_COLUMNS) + " |"
+                  for m, row in ratios.items()]
+        return "\n".join(lines)
     if doc.get("train_step"):
         columns = list(dict.fromkeys(v for r in doc["train_step"] for v in r["variants"]))
         lines += ["", f"Training step {s['train_width']}x{s['train_height']}: ms / peak MiB", "",

@@ -63,3 +63,24 @@ def test_a_comparison_gives_each_trained_model_its_spread_and_a_baseline_its_fig
     text = tables.table(doc)
     assert "| cf | 2 | 3.00 ± 1.00 | 10.0 ± 1.0 | 50.0 ± 1.0 | – | – | – | – | 69.0 ± 1.0 |" in text
     assert "| official | as they are | 5.00 | 10.0 | 50.0 | – | – | – | – | 67.1 |" in text
+
+
+def test_inference_ratios_are_taken_from_the_rows_each_against_its_own_twin():
+    tables = _tables()
+    row = lambda model, **ms: {"model": model, "variants": {v.replace("_", "+").replace("+bf16", "/bf16"):  # noqa: E731
+                                                           {"median_ms": x} for v, x in ms.items()}}
+    doc = {"card": "Test Card", "settings": {"width": 64, "height": 48, "views": 3},
+           "inference": [{"model": "official-patchmatchnet", "variants": {"torchscript": {"median_ms": 80.0}}},
+                         row("patchmatchnet", fused_fold=20.0, fused_fold_graph=10.0, fused_fold_graph_bf16=8.0),
+                         row("costformer-patchmatchnet", fused_fold=30.0, fused_fold_graph=12.5, fused_fold_graph_bf16=10.0),
+                         {"model": "casmvsnet", "variants": {"fused+fold+graph": {"median_ms": 40.0}, "eager": {"error": "x"}}}]}
+    r = tables.inference_ratios(doc)
+    assert r["patchmatchnet"] == {"bf16 speed-up, graphed": 1.25, "speed-up over the official module, graphed": 8.0}
+    assert r["costformer-patchmatchnet"]["over its backbone, op by op"] == 1.5
+    assert r["costformer-patchmatchnet"]["over its backbone, graphed"] == 1.25
+    assert r["costformer-patchmatchnet"]["over its backbone, graphed bf16"] == 1.25
+    assert "casmvsnet" not in r  # no twin, and no official module of its own
+    text = tables.e2e(doc)
+    casmvsnet = next(line for line in text.splitlines() if line.startswith("| casmvsnet |"))
+    assert "40.0" in casmvsnet and casmvsnet.endswith("| err |")  # its failed eager row, the last column
+    assert "| costformer-patchmatchnet | – | 1.25x | 1.50x | 1.25x | 1.25x | 6.40x |" in text
