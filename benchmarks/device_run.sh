@@ -43,6 +43,8 @@
 #                                           # benchmarks (peers, floors, errors)
 #   bash benchmarks/device_run.sh bf16-account  # fp32 against bf16 part by part (bf16_account.py): PatchmatchNet's and
 #                                           # CostFormer-PatchmatchNet's inference, then each one's training step
+#   bash benchmarks/device_run.sh bf16-account-cascades  # the same for the cascades' inference (CasMVSNet, UniMVSNet,
+#                                           # with and without the plug-ins)
 #   bash benchmarks/device_run.sh e2e-inference  # bench_e2e: all six models' inference (eager, fused, bf16, graphs)
 #                                           # beside the official module, no training rows
 #   bash benchmarks/device_run.sh train-step  # the training step: bench_e2e's training rows of PatchmatchNet and
@@ -210,6 +212,11 @@ case "$part" in
         | head -36
     done
     ;;
+  bf16-account-cascades)
+    step 300 python benchmarks/bf16_account.py --model casmvsnet,costformer-casmvsnet,unimvsnet,costformer-unimvsnet \
+      --rows 25 --json "$OUT/bf16_account_inference_cascades_$card.json" 2>&1 | grep -v USDT \
+      | tee "$OUT/bf16_account_cascades.log" | head -120
+    ;;
   e2e-inference)
     step 400 python benchmarks/bench_e2e.py --bf16 --train-models "" --variants eager,fused+fold,fused+fold/bf16 \
       --reps 10 --out "$OUT/e2e_inference_$card.json" 2>&1 | tee "$OUT/e2e_inference.log" | tail -45
@@ -283,5 +290,5 @@ case "$part" in
       done
     done
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, bf16-account, ab-csrc, ab-inference, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, bf16-account, bf16-account-cascades, ab-csrc, ab-inference, profile)"; exit 2 ;;
 esac
