@@ -36,7 +36,7 @@ Decided here:
 Numerics: a replay runs the kernels the op-by-op step runs, on the same inputs; PatchmatchNet's
 random hypotheses come from the same generator (PyTorch's graph-safe Philox offsets). The GPU
 tests check 50 steps of a fixed batch against the op-by-op step with the same capturable Adam
-(the plain Adam rounds its update otherwise): fp32 within 1e-4 relative or 3x the drift of two
+(the plain Adam computes its update another way): fp32 within 1e-4 relative or 3x the drift of two
 op-by-op repeats, over the first five steps and over all fifty (the backward passes add with
 atomics: two op-by-op runs were 1.9e-3 apart after 50 steps on an H100); bf16 within the
 seed-to-seed spread.

@@ -156,9 +156,9 @@ def _curves(name, steps, bf16, graphs, seed=0, size=(128, 160), capturable=None)
 @pytest.mark.parametrize("name", ["patchmatchnet", "costformer-patchmatchnet"])
 def test_graphed_step_follows_the_op_by_op_loss_curve_fp32(name):
     # the op-by-op baseline with the graphed run's capturable Adam (its step counter and bias correction on
-    # the device): the plain Adam rounds the update otherwise, a last-bit difference at the first step that
-    # PatchMatch's discrete choices amplify (H200: the graphed curve 4.4e-4 from the plain Adam's within 5
-    # steps, where two repeats of that curve drifted 7.5e-5)
+    # the device), so that the two differ only by the replay: the plain Adam computes its update another way
+    # (on an H200 the graphed curve sat 4.4e-4 from the plain Adam's within 5 steps, where two repeats of
+    # that curve drifted 7.5e-5; PatchMatch's discrete choices amplify any last-bit difference)
     eager, _ = _curves(name, 50, False, False, capturable=True)
     repeats = [_curves(name, 50, False, False, capturable=True)[0] for _ in range(2)]
     graphed, stepper = _curves(name, 50, False, True)
