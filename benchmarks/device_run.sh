@@ -183,7 +183,7 @@ case "$part" in
     ;;
   tests)
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py tests/test_correlation_fused.py \
-      > "$OUT/tests_blocks_correlation.log" 2>&1 ) &
+      tests/test_view_adaptive_cost.py > "$OUT/tests_blocks_correlation.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -m gpu tests/test_cascade_models.py tests/test_official_patchmatchnet.py \
       tests/test_graphed.py tests/test_channels_last.py tests/test_conv_relu.py > "$OUT/tests_models.log" 2>&1 ) &
     ( step 500 python -m pytest -q -rf --tb=short -s -m gpu tests/test_training_step.py tests/test_batch_norm.py \

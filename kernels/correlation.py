@@ -1,5 +1,5 @@
 """Triton kernels: fused homography warping (eq. 1) + group-wise correlation (eq. 2) and the
-CasMVSNet variance cost, forward and backward. Installed as ``costformer._kernels.correlation``.
+CasMVSNet variance cost, forward and backward; UniMVSNet's adaptive cost, forward. Installed as ``costformer._kernels.correlation``.
 
 Layouts (all contiguous): features NCHW, ``ref [B, C, H, W]``, ``src [B, V, C, Hs, Ws]``;
 ``proj [B, V, 12]`` float32 = rows of ``(src_proj @ inv(ref_proj))[:3, :4]``; ``depth [B, D, H, W]``
@@ -296,6 +296,49 @@ def var_bwd_kernel(gout_ptr, ref_ptr, src_ptr, proj_ptr, depth_ptr, gref_ptr, gs
 
 
 # --------------------------------------------------------------------------------------------
+# UniMVSNet's adaptive cost: Σ_v (1 + w(e_v)) · e_v / V with e_v = (ref − warped source v)²
+# --------------------------------------------------------------------------------------------
+@triton.jit
+def view_adaptive_fwd_kernel(ref_ptr, src_ptr, proj_ptr, depth_ptr, par_ptr, out_ptr,
+                             C, H, W, Hs, Ws, inv_v,
+                             D: tl.constexpr, V: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr):
+    """out[b, :, d, p] = mean_v (1 + w_v) e_v, e_v = (ref − f_v)² per channel, w_v = relu(a2 · relu(a1 · e_v
+    + b1) + b2); ``par`` = (a1[0..C−1], b1, a2, b2) float32. One program holds every channel of its pixels."""
+    pid_p = tl.program_id(0)
+    d = tl.program_id(1)
+    b = tl.program_id(2).to(tl.int64)
+    HW = H * W
+    HWs = Hs * Ws
+    p = pid_p * BLOCK_P + tl.arange(0, BLOCK_P)
+    pm = p < HW
+    px = (p % W).to(tl.float32)
+    py = (p // W).to(tl.float32)
+    ch = tl.arange(0, BLOCK_C)
+    cm = ch < C
+    m2 = cm[:, None] & pm[None, :]                              # [BC, BP]
+    ref = tl.load(ref_ptr + b * C * HW + ch[:, None] * HW + p[None, :], mask=m2, other=0.0).to(tl.float32)
+    dep = tl.load(depth_ptr + (b * D + d) * HW + p, mask=pm, other=1.0)
+    a1 = tl.load(par_ptr + ch, mask=cm, other=0.0)
+    b1 = tl.load(par_ptr + C)
+    a2 = tl.load(par_ptr + C + 1)
+    b2 = tl.load(par_ptr + C + 2)
+    acc = tl.zeros([BLOCK_C, BLOCK_P], dtype=tl.float32)
+    coff = ch[:, None] * HWs
+    for v in range(V):
+        i00, w00, k00, w01, k01, w10, k10, w11, k11 = _bilinear_setup(
+            proj_ptr, (b * V + v) * 12, px, py, dep, Hs, Ws)
+        s = _sample_tile(src_ptr + (b * V + v) * C * HWs + coff, i00, w00, k00, w01, k01, w10, k10,
+                         w11, k11, m2, Ws)
+        e = ref - s
+        e = e * e                                                 # 0 in the masked channels
+        hidden = tl.maximum(tl.sum(a1[:, None] * e, axis=0) + b1, 0.0)
+        wgt = tl.maximum(a2 * hidden + b2, 0.0)
+        acc += (1.0 + wgt)[None, :] * e
+    optr = out_ptr + ((b * C + ch[:, None]) * D + d) * HW + p[None, :]
+    tl.store(optr, (acc * inv_v).to(out_ptr.dtype.element_ty), mask=m2)
+
+
+# --------------------------------------------------------------------------------------------
 # launchers (plain tensors in, tensors out; the torch.library glue is in costformer.ops)
 # --------------------------------------------------------------------------------------------
 def _p2(n: int) -> int:
@@ -378,3 +421,23 @@ def var_backward(gout, ref, srcs, proj, depth, block_p: int | None = None, num_w
     launch(var_bwd_kernel, grid, gout, ref, srcs, proj, depth, gref, gsrc, c, h, w, hs, ws, ncb,
                          1.0 / (v + 1), D=d, V=v, BLOCK_P=bp, BLOCK_C=bc, num_warps=num_warps)
     return gref, gsrc
+
+
+VIEW_ADAPTIVE_MAX_CHANNELS = 64  # one program holds every channel of its pixels (the weight net's dot)
+
+
+def view_adaptive_forward(ref, srcs, proj, depth, params, out_dtype, block_p: int | None = None, num_warps: int = 4):
+    """ref [B,C,H,W], srcs [B,V,C,Hs,Ws], proj [B,V,12] f32, depth [B,D,H,W] f32, params [C+3] f32
+    -> [B,C,D,H,W] of ``out_dtype``."""
+    b, c, h, w = ref.shape
+    v, hs, ws = srcs.shape[1], srcs.shape[3], srcs.shape[4]
+    d = depth.shape[1]
+    out = torch.empty((b, c, d, h, w), device=ref.device, dtype=out_dtype)
+    if out.numel() == 0:
+        return out
+    bc = _p2(c)
+    bp = block_p or _block_p(bc, 2048)
+    grid = (triton.cdiv(h * w, bp), d, b)
+    launch(view_adaptive_fwd_kernel, grid, ref, srcs, proj, depth, params, out, c, h, w, hs, ws, 1.0 / v,
+           D=d, V=v, BLOCK_P=bp, BLOCK_C=bc, num_warps=num_warps)
+    return out

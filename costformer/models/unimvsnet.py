@@ -33,7 +33,9 @@ Decisions where UniMVSNet's code is silent, inconsistent, or differs from this i
     warped source ``e_i`` ``[B, C, D, h, w]``, a learned weight ``w_i = weight_net(e_i)`` (two 1x1x1
     conv-BN-ReLU, C → 1 → 1), and the cost ``Σ_i (1 + w_i) · e_i / (N − 1)``; ``aggregation="variance"``
     takes the cascade's variance cost instead (UniMVSNet's ``agg_mode="variance"``, fused on a GPU).
-    The adaptive cost warps each source on its own (the reference warp, no fused kernel).
+    In training the adaptive cost warps each source on its own (the reference warp, the weight net's
+    modules: their BatchNorms take the batch's statistics); in eval mode, where the weight net is an
+    affine map, it is :func:`~costformer.ops.view_adaptive_cost.view_adaptive_cost`, fused on a GPU.
   * Hypothesis spacing ``Δ_s``: stage 1 ``(dmax − dmin) / (48 − 1)``, stage k > 1
     ``n · ratio · Δ / (n − 1)`` — UniMVSNet's ``interval`` values. A later stage's window is built
     around the previous depth resampled bilinearly (``align_corners=False``) to this stage's grid,
@@ -50,6 +52,7 @@ import torch.nn.functional as F
 import torch.nn as nn
 
 from ..ops import homography_warp
+from ..ops.view_adaptive_cost import view_adaptive_cost, weight_net_params
 from .cascade import BASE_DIVISIONS, FEATURE_CHANNELS, STAGES, CascadeMVSNet, per_stage
 from .layers import ConvBnReLU3D
 from .casmvsnet import check_ground_truth, stage_ground_truth
@@ -130,6 +133,10 @@ class AdaptiveAggregation(nn.Module):
         self.weight_net = nn.ModuleList(AggregationWeightNet(FEATURE_CHANNELS[s]) for s in STAGES)
 
     def forward(self, stage: int, ref_feat, src_feats, ref_proj, src_projs, hypotheses) -> torch.Tensor:
+        first, second = self.weight_net[stage - 1].w_net
+        if not (first.bn.training or second.bn.training):  # eval (or folded): the weight net is affine, one op
+            params = weight_net_params(first.conv, first.bn, second.conv, second.bn)
+            return view_adaptive_cost(ref_feat, src_feats, src_projs, ref_proj, hypotheses, params)
         ref = ref_feat.unsqueeze(2)  # [B, C, 1, h, w]
         total = 0.0
         for i in range(src_feats.shape[1]):

@@ -5,6 +5,8 @@
 * :func:`group_correlation` — warping + group-wise correlation, eq. (2)
 * :func:`view_weighted_correlation` — eq. (2) aggregated over source views with pixel-wise weights
 * :func:`variance_cost` — CasMVSNet's variance cost volume over the reference and warped sources
+* :func:`view_adaptive_cost` — UniMVSNet's adaptive cost volume (squared errors weighted per view), fused
+  at inference without the per-view volumes
 * :func:`window_attention` — (shifted) 3D window attention with relative-position bias, eqs. (9), (11)
 * :func:`attention_block`, :func:`mlp_block` — a transformer layer's sub-layers around it (LayerNorm,
   projections, residual; eqs. 12–17), one fused kernel each at inference
@@ -43,6 +45,7 @@ from .neighbour_correlation import neighbour_correlation, neighbour_correlation_
 from .pointwise_conv import pointwise_conv, pointwise_conv_reference
 from .pointwise_net import pointwise_net, pointwise_net_params, pointwise_net_reference
 from .pyramid_merge import pyramid_merge, pyramid_merge_reference
+from .view_adaptive_cost import view_adaptive_cost, view_adaptive_cost_reference, weight_net_params
 from .transformer_block import (
     AttentionParams,
     MlpParams,
@@ -78,6 +81,9 @@ __all__ = [
     "view_weighted_correlation_reference",
     "variance_cost",
     "variance_cost_reference",
+    "view_adaptive_cost",
+    "view_adaptive_cost_reference",
+    "weight_net_params",
     "window_attention",
     "window_attention_reference",
     "bias_table_size",
