@@ -1,9 +1,12 @@
-"""Benchmark of the fused homography warp + correlation ops (eqs. 1-2) and the variance cost.
+"""Benchmark of the fused homography warp + correlation ops (eqs. 1-2), the variance cost and UniMVSNet's
+adaptive cost.
 
 Cases (1152x864 input, 5 views = reference + 4 sources):
   PatchmatchNet view-weighted group correlation at stages 3 (1/8, C64 G8, D32 and D48),
   2 (1/4, C32 G8 D16), 1 (1/2, C16 G4 D8); one single-view group correlation (stage 3);
-  CasMVSNet variance cost at 1/4 (C32 D48), 1/2 (C16 D32), full resolution (C8 D8).
+  CasMVSNet variance cost at 1/4 (C32 D48), 1/2 (C16 D32), full resolution (C8 D8);
+  UniMVSNet's adaptive cost (``view_adaptive_cost``, Triton only, its backward the reference's) at the same
+  three shapes, with a random weight net.
 Implementations: eager reference (grid_sample + reduce), torch.compile of it, fused triton,
 fused cuda (its default backward), ``cuda[mode]`` for each backward mode of ``--bwd-modes``
 (``COSTFORMER_CORR_BWD``: plain / split / cl; the forward is the same kernel) and
@@ -33,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from costformer.ops import correlation as corr  # noqa: E402
+from costformer.ops.view_adaptive_cost import view_adaptive_cost, view_adaptive_cost_reference  # noqa: E402
 from run_info import run_metadata  # noqa: E402
 
 IMG_H, IMG_W, N_VIEWS = 864, 1152, 5
@@ -47,7 +51,11 @@ CASES = [
     ("cas_stage1", "variance", 4, 32, None, 48, "planes"),
     ("cas_stage2", "variance", 2, 16, None, 32, "local"),
     ("cas_stage3", "variance", 1, 8, None, 8, "local"),
+    ("uni_stage1", "adaptive", 4, 32, None, 48, "planes"),
+    ("uni_stage2", "adaptive", 2, 16, None, 32, "local"),
+    ("uni_stage3", "adaptive", 1, 8, None, 8, "local"),
 ]
+CUDA_OPS = ("view_weighted", "group", "variance")  # the ops with a CUDA backend
 
 
 def _rot(yaw: float, pitch: float, roll: float) -> torch.Tensor:
@@ -106,8 +114,11 @@ def make_inputs(case, dtype, device, seed):
     src_projs, ref_proj = make_cameras(v, h, w, gen)
     depth = make_depth(hyp, d, h, w, gen)
     weights = torch.rand(1, v, h, w, generator=gen) + 0.05
+    # the adaptive cost's weight net (a1 [C], b1, a2, b2): mixed signs, both sides of each ReLU
+    params = torch.cat([torch.randn(c, generator=gen) * 0.3, torch.tensor([0.1, 0.8, -0.2])])
     t = dict(ref=ref.to(device, dtype), srcs=srcs.to(device, dtype), src_projs=src_projs.to(device),
-             ref_proj=ref_proj.to(device), depth=depth.to(device), weights=weights.to(device), groups=g)
+             ref_proj=ref_proj.to(device), depth=depth.to(device), weights=weights.to(device), groups=g,
+             params=params.to(device, torch.float64 if dtype == torch.float64 else torch.float32))
     return t
 
 
@@ -118,12 +129,15 @@ def call(op, t, backend=None, fn=None):
     elif op == "group":
         args = (t["ref"], t["srcs"][:, 0], t["src_projs"][:, 0], t["ref_proj"], t["depth"], t["groups"])
         f = fn or corr.group_correlation_reference
+    elif op == "adaptive":
+        args = (t["ref"], t["srcs"], t["src_projs"], t["ref_proj"], t["depth"], t["params"])
+        f = fn or view_adaptive_cost_reference
     else:
         args = (t["ref"], t["srcs"], t["src_projs"], t["ref_proj"], t["depth"])
         f = fn or corr.variance_cost_reference
     if backend is not None:
         f = {"view_weighted": corr.view_weighted_correlation, "group": corr.group_correlation,
-             "variance": corr.variance_cost}[op]
+             "variance": corr.variance_cost, "adaptive": view_adaptive_cost}[op]
         return f(*args, backend=backend)
     return f(*args)
 
@@ -135,7 +149,10 @@ def grad_inputs(op, t):
     return xs
 
 
-OP_NAMES = {"view_weighted": "view_weighted_correlation", "group": "group_correlation", "variance": "variance_cost"}
+OP_NAMES = {"view_weighted": "view_weighted_correlation", "group": "group_correlation", "variance": "variance_cost",
+            "adaptive": "view_adaptive_cost"}
+REFERENCES = {"view_weighted": corr.view_weighted_correlation_reference, "group": corr.group_correlation_reference,
+              "variance": corr.variance_cost_reference, "adaptive": view_adaptive_cost_reference}
 
 
 def auto_entries(results) -> list:
@@ -147,7 +164,7 @@ def auto_entries(results) -> list:
         if e["shape"].get("G"):
             size["G"] = e["shape"]["G"]
         fused = {b: r for b, r in e["impls"].items() if b in ("triton", "cuda") and "fwd_ms" in r}
-        if fused:
+        if fused and e["op"] in CUDA_OPS:  # the auto table orders the backends of ops that have two
             entries.append({"op": OP_NAMES[e["op"]], "dtype": e["dtype"], "size": size, "case": e["case"],
                             "fwd_ms": {b: r["fwd_ms"] for b, r in fused.items()},
                             "fwdbwd_ms": {b: r["fwdbwd_ms"] for b, r in fused.items()}})
@@ -275,9 +292,11 @@ def main():
             impls = [("eager", None, None)]
             if args.compile == "all" or (args.compile == "fp32" and dtype == torch.float32):
                 impls.append(("compile", None, "compile"))
-            impls += [("triton", "triton", None), ("cuda", "cuda", None)]
-            impls += [(f"cuda[{m}]", "cuda", m) for m in filter(None, args.bwd_modes.split(";"))]
-            if op != "variance":
+            impls += [("triton", "triton", None)]
+            if op in CUDA_OPS:
+                impls += [("cuda", "cuda", None)]
+                impls += [(f"cuda[{m}]", "cuda", m) for m in filter(None, args.bwd_modes.split(";"))]
+            if op in ("view_weighted", "group"):
                 impls += [(f"cuda{{fwd={m}}}", "cuda", f"fwd={m}") for m in filter(None, args.fwd_modes.split(";"))]
             impls = [i for i in impls if i[0] not in args.skip.split(",")]
             for iname, backend, special in impls:
@@ -290,11 +309,8 @@ def main():
                         if special == "compile":
                             key = (name, dname)  # one compile per case and dtype (static shapes)
                             if key not in compiled:
-                                ref_fn = {"view_weighted": corr.view_weighted_correlation_reference,
-                                          "group": corr.group_correlation_reference,
-                                          "variance": corr.variance_cost_reference}[op]
                                 torch._dynamo.reset()
-                                compiled[key] = torch.compile(ref_fn, dynamic=False)  # static, as the others
+                                compiled[key] = torch.compile(REFERENCES[op], dynamic=False)  # static, as the others
                             fn = compiled[key]
                         counter = [0]
 

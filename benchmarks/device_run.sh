@@ -45,6 +45,10 @@
 #                                           # CostFormer-PatchmatchNet's inference, then each one's training step
 #   bash benchmarks/device_run.sh bf16-account-cascades  # the same for the cascades' inference (CasMVSNet, UniMVSNet,
 #                                           # with and without the plug-ins)
+#   bash benchmarks/device_run.sh unimvsnet-cost [DIR]  # UniMVSNet's fused adaptive cost: its GPU tests, bench_correlation's
+#                                           # uni_* cases, then bench_e2e of UniMVSNet and CostFormer-UniMVSNet (fused, bf16,
+#                                           # graphed); with DIR (another tree, e.g. `git archive REV costformer kernels
+#                                           # benchmarks csrc | tar -x -C .carry/ab/old`, carried) the two trees take turns
 #   bash benchmarks/device_run.sh e2e-inference  # bench_e2e: all six models' inference (eager, fused, bf16, graphs)
 #                                           # beside the official module, no training rows
 #   bash benchmarks/device_run.sh train-step  # the training step: bench_e2e's training rows of PatchmatchNet and
@@ -217,6 +221,19 @@ case "$part" in
       --rows 25 --json "$OUT/bf16_account_inference_cascades_$card.json" 2>&1 | grep -v USDT \
       | tee "$OUT/bf16_account_cascades.log" | head -120
     ;;
+  unimvsnet-cost)
+    step 150 python -m pytest -q -rf --tb=short -m gpu tests/test_view_adaptive_cost.py 2>&1 | tail -3
+    step 200 python benchmarks/bench_correlation.py --quick --compile fp32 --cases uni_stage1,uni_stage2,uni_stage3 \
+      --out "$OUT/correlation_adaptive_$card.json" 2>&1 | tail -12
+    other=${2:+$(cd "$2" && pwd)}
+    for tree in this ${other:+other this other}; do
+      if [ $tree = this ]; then root=$PWD; else root=$other; fi
+      COSTFORMER_BUILD_DIR=/tmp/ext-$tree PYTHONPATH="$root" step 120 python "$root/benchmarks/bench_e2e.py" \
+        --models unimvsnet,costformer-unimvsnet --train-models "" --official "" --bf16 \
+        --variants fused+fold,fused+fold/bf16 --reps 10 --out "$OUT/e2e_unimvsnet_${tree}_$SECONDS.json" 2>&1 \
+        | grep -E "^  (unimvsnet|costformer)|===|Error"
+    done
+    ;;
   e2e-inference)
     step 400 python benchmarks/bench_e2e.py --bf16 --train-models "" --variants eager,fused+fold,fused+fold/bf16 \
       --reps 10 --out "$OUT/e2e_inference_$card.json" 2>&1 | tee "$OUT/e2e_inference.log" | tail -45
@@ -290,5 +307,5 @@ case "$part" in
       done
     done
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, bf16-account, bf16-account-cascades, ab-csrc, ab-inference, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, bf16-account, bf16-account-cascades, unimvsnet-cost, ab-csrc, ab-inference, profile)"; exit 2 ;;
 esac
