@@ -1,5 +1,6 @@
 """Triton kernels: fused homography warping (eq. 1) + group-wise correlation (eq. 2) and the
-CasMVSNet variance cost, forward and backward; UniMVSNet's adaptive cost, forward. Installed as ``costformer._kernels.correlation``.
+CasMVSNet variance cost, forward and backward; UniMVSNet's adaptive cost, forward. Installed as
+``costformer._kernels.correlation``.
 
 Layouts (all contiguous): features NCHW, ``ref [B, C, H, W]``, ``src [B, V, C, Hs, Ws]``;
 ``proj [B, V, 12]`` float32 = rows of ``(src_proj @ inv(ref_proj))[:3, :4]``; ``depth [B, D, H, W]``
