@@ -103,7 +103,7 @@ def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_st
             sig[p] = "*i32"
         elif p.endswith("_ptr"):
             sig[p] = (pointers or {}).get(p) or ("*fp32" if p in _FP32_POINTERS else ptr)
-        elif p in ("scale", "eps", "scale_d", "eps_d", "eps1", "eps2", "interval_scale"):
+        elif p in ("scale", "eps", "scale_d", "eps_d", "eps1", "eps2", "interval_scale", "inv_n", "inv_v"):
             sig[p] = "fp32"
         else:
             sig[p] = "i32"
@@ -330,6 +330,26 @@ def patchmatchnet_configurations() -> list[tuple]:
     return out
 
 
+def cascade_configurations() -> list[tuple]:
+    """``(kernel file, kernel, consts, ptr, pointers, warps, options)`` of the cascades' cost kernels at their
+    three stages of a 1152x864 image with 4 source views (C 32 / 16 / 8 channels, D 48 / 32 / 8 hypotheses):
+    CasMVSNet's variance forward and backward and UniMVSNet's adaptive cost, fp32 and bf16 features, at
+    the launchers' block sizes (``kernels/correlation.py``)."""
+    corr = _load(ROOT / "kernels" / "correlation.py", "_compile_check_correlation")
+    fp32 = "*fp32"
+    out = []
+    for act in (fp32, "*bf16"):
+        for c, d in ((32, 48), (16, 32), (8, 8)):
+            for kname, target in (("var_fwd_kernel", 2048), ("var_bwd_kernel", 1024)):
+                bc, _, bp = corr._var_blocks(c, target, None)
+                pointers = {"proj_ptr": fp32, "depth_ptr": fp32, "gsrc_ptr": fp32}
+                out.append((corr, kname, dict(D=d, V=4, BLOCK_P=bp, BLOCK_C=bc), act, pointers, 4, {}))
+            bc = corr._p2(c)
+            out.append((corr, "view_adaptive_fwd_kernel", dict(D=d, V=4, BLOCK_P=corr._block_p(bc, 1024), BLOCK_C=bc),
+                        act, {"proj_ptr": fp32, "depth_ptr": fp32, "par_ptr": fp32}, 4, {}))
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", type=int, default=90)
@@ -343,6 +363,8 @@ def main() -> int:
                     "--sass counts the instructions a thread executes")
     ap.add_argument("--patchmatchnet", action="store_true", help="PatchmatchNet's kernels (pointwise net, neighbour "
                     "correlation, adaptive aggregation) instead of the window-attention ones")
+    ap.add_argument("--cascades", action="store_true", help="the cascades' cost kernels (CasMVSNet's variance, "
+                    "UniMVSNet's adaptive cost) instead of the window-attention ones")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     nvdisasm = ""
@@ -360,9 +382,10 @@ def main() -> int:
     sys.path.insert(0, str(ROOT))
     # Triton decides at definition time: interpreted kernels (TRITON_INTERPRET=1, as CI sets) cannot compile
     os.environ.pop("TRITON_INTERPRET", None)
-    if args.patchmatchnet:
+    if args.patchmatchnet or args.cascades:
         todo = [(kern, kname, consts, ptr, warps, 1, pointers, options)
-                for kern, kname, consts, ptr, pointers, warps, options in patchmatchnet_configurations()]
+                for kern, kname, consts, ptr, pointers, warps, options in
+                (patchmatchnet_configurations() if args.patchmatchnet else cascade_configurations())]
     else:
         kern = _load(_unrolled_source(Path(args.kernels)) if args.unroll else Path(args.kernels), "_compile_check_kernels")
         bench = _load(ROOT / "benchmarks" / "bench_window_attention.py", "_compile_check_bench")

@@ -437,7 +437,9 @@ def view_adaptive_forward(ref, srcs, proj, depth, params, out_dtype, block_p: in
     if out.numel() == 0:
         return out
     bc = _p2(c)
-    bp = block_p or _block_p(bc, 2048)
+    # 1024 values a program: 119-128 registers at 4 warps (sm_90a, compile_check.py --cascades), as many as
+    # the variance forward takes at its 2048 (2048 here took 168-213); not timed on a GPU yet
+    bp = block_p or _block_p(bc, 1024)
     grid = (triton.cdiv(h * w, bp), d, b)
     launch(view_adaptive_fwd_kernel, grid, ref, srcs, proj, depth, params, out, c, h, w, hs, ws, 1.0 / v,
            D=d, V=v, BLOCK_P=bp, BLOCK_C=bc, num_warps=num_warps)

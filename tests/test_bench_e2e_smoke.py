@@ -158,6 +158,22 @@ def test_patchmatchnet_kernels_compile_for_sm90a():
     assert "2 configurations for sm_90a: 0 failed to compile, 0 spill" in r.stdout
 
 
+def test_unimvsnet_adaptive_cost_kernel_compiles_for_sm90a():
+    """UniMVSNet's fused adaptive cost compiles for sm_90a offline at its three stages, fp32 and bf16,
+    without spilling (the JSON in benchmarks/results has the cascades' variance kernels beside it)."""
+    import os
+
+    import pytest
+    import triton
+
+    if not os.path.exists(os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")):
+        pytest.skip("this Triton has no bundled ptxas")
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "compile_check.py"), "--cascades", "--only",
+                        "view_adaptive_fwd_kernel"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "6 configurations for sm_90a: 0 failed to compile, 0 spill" in r.stdout
+
+
 def test_bench_blocks_cpu_smoke(tmp_path):
     """``bench_blocks.py`` runs in the interpreter (one tiny layer, three launch variants, the MLP)
     and every fused path matches the eager composition."""
