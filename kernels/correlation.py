@@ -424,9 +424,6 @@ def var_backward(gout, ref, srcs, proj, depth, block_p: int | None = None, num_w
     return gref, gsrc
 
 
-VIEW_ADAPTIVE_MAX_CHANNELS = 64  # one program holds every channel of its pixels (the weight net's dot)
-
-
 def view_adaptive_forward(ref, srcs, proj, depth, params, out_dtype, block_p: int | None = None, num_warps: int = 4):
     """ref [B,C,H,W], srcs [B,V,C,Hs,Ws], proj [B,V,12] f32, depth [B,D,H,W] f32, params [C+3] f32
     -> [B,C,D,H,W] of ``out_dtype``."""

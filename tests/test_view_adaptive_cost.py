@@ -5,7 +5,7 @@ CPU: the reference equals UniMVSNet's per-view loop through its weight-net modul
 random statistics, and folded ones); the weight net's affine parameters; the Triton kernel under
 TRITON_INTERPRET=1 (set below before the kernel is first imported) on small odd shapes with samples
 outside the image and behind the camera, float32 and bf16 features; float64 gradcheck of the reference;
-opcheck of the custom op; input checks; UniMVSNet in eval mode through the kernel against the reference
+opcheck of the custom op; torch.compile(fullgraph) and its gradient; input checks and the channel limit; UniMVSNet in eval mode through the kernel against the reference
 backend, and in training through its modules. GPU (pytest -m gpu): UniMVSNet's stage-3 shape.
 """
 from __future__ import annotations
@@ -121,6 +121,19 @@ def test_triton_interpreter_matches_reference(shape, monkeypatch):
 
 
 @interp
+def test_the_kernel_refuses_more_channels_than_it_holds_and_auto_on_the_cpu_is_the_reference(monkeypatch):
+    from costformer.ops.view_adaptive_cost import MAX_CHANNELS, OP
+
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    fits = make_case(1, 2, 8, 4, 5, 4, 5, 2)
+    wide = make_case(1, 2, MAX_CHANNELS + 8, 4, 5, 4, 5, 2)
+    assert bk.resolve(OP, *_args(fits, torch.zeros(11)), backend="triton")[0] == "triton"
+    assert bk.resolve(OP, *_args(fits, torch.zeros(11)), backend="auto")[0] == "reference"
+    with pytest.raises(bk.BackendUnavailable, match=f"C = {MAX_CHANNELS + 8} channels > {MAX_CHANNELS}"):
+        bk.resolve(OP, *_args(wide, torch.zeros(MAX_CHANNELS + 11)), backend="triton")
+
+
+@interp
 def test_triton_opcheck(monkeypatch):
     monkeypatch.setenv("TRITON_INTERPRET", "1")
     torch.manual_seed(3)
@@ -130,6 +143,31 @@ def test_triton_opcheck(monkeypatch):
     leaves = [x.clone().requires_grad_(x.is_floating_point()) for x in (t["ref"], t["srcs"])]
     torch.library.opcheck(_view_adaptive_cost_op, (*leaves, t["src_projs"], t["ref_proj"], t["depth"],
                                                    params.clone().requires_grad_()))
+
+
+@interp
+def test_triton_compile_fullgraph_and_its_gradient(monkeypatch):
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    torch.manual_seed(7)
+    t = make_case(1, 2, 4, 4, 5, 5, 6, 3)
+    net = _weight_net(4)
+    leaves = (t["ref"].requires_grad_(), t["srcs"].requires_grad_())
+
+    def f(ref, srcs, src_projs, ref_proj, depth):
+        params = _params(net)  # the weight net's parameters, differentiable, as the model builds them
+        return (view_adaptive_cost(ref, srcs, src_projs, ref_proj, depth, params, backend="triton") ** 2).sum()
+
+    args = (*leaves, t["src_projs"], t["ref_proj"], t["depth"])
+    compiled = torch.compile(f, fullgraph=True, backend="aot_eager")
+    wrt = (*leaves, net.w_net[0].conv.weight, net.w_net[0].bn.weight)
+    loss_c = compiled(*args)
+    grads_c = torch.autograd.grad(loss_c, wrt)
+    with bk.use_backend("reference"):
+        loss_r = f(*args)
+    grads_r = torch.autograd.grad(loss_r, wrt)
+    assert rel(loss_c, loss_r) < 1e-6
+    for a, b in zip(grads_c, grads_r):
+        assert b.abs().sum() > 0 and rel(a, b) < 1e-5
 
 
 def test_gradcheck_reference_float64():

@@ -34,6 +34,7 @@ from .recompute import recomputed_gradients
 from .warp import homography_warp_reference
 
 OP = "view_adaptive_cost"
+MAX_CHANNELS = 64  # the kernel holds every channel of a block of pixels (the weight net's dot over them)
 _TRITON_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 
 
@@ -135,9 +136,8 @@ def _can_run_triton(ref_feat, src_feats, src_projs, ref_proj, depth, params) -> 
     devices = {t.device for t in (ref_feat, src_feats, src_projs, ref_proj, depth, params)}
     if len(devices) != 1:
         return f"inputs on several devices: {sorted(map(str, devices))}"
-    limit = _CORRELATION_KERNELS.module().VIEW_ADAPTIVE_MAX_CHANNELS if _CORRELATION_KERNELS.module() else 0
-    if ref_feat.dim() == 4 and ref_feat.shape[1] > limit:
-        return f"C = {ref_feat.shape[1]} channels > {limit} (one program holds every channel of its pixels)"
+    if ref_feat.dim() == 4 and ref_feat.shape[1] > MAX_CHANNELS:
+        return f"C = {ref_feat.shape[1]} channels > {MAX_CHANNELS} (one program holds every channel of its pixels)"
     return _triton_reason(ref_feat.is_cuda)
 
 
