@@ -5,8 +5,9 @@ CPU: the reference equals UniMVSNet's per-view loop through its weight-net modul
 random statistics, and folded ones); the weight net's affine parameters; the Triton kernel under
 TRITON_INTERPRET=1 (set below before the kernel is first imported) on small odd shapes with samples
 outside the image and behind the camera, float32 and bf16 features; float64 gradcheck of the reference;
-opcheck of the custom op; torch.compile(fullgraph) and its gradient; input checks and the channel limit; UniMVSNet in eval mode through the kernel against the reference
-backend, and in training through its modules. GPU (pytest -m gpu): UniMVSNet's stage-3 shape.
+opcheck of the custom op; ``torch.compile(fullgraph=True)`` and its gradient; input checks and the channel
+limit; UniMVSNet in eval mode through the kernel against the reference backend, and in training through
+its modules. GPU (pytest -m gpu): UniMVSNet's stage-3 shape.
 """
 from __future__ import annotations
 
