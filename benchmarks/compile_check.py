@@ -246,7 +246,7 @@ def configurations(kern, bench) -> list[tuple]:
                 hid = 4 * c
                 hidp = pad(hid, dtype)
                 cfgs.append(("_mlp_block_kernel", dict(C=c, CP=cp, HID=hid, HIDP=hidp, BM=32 if hidp <= 64 else 16,
-                                                       PREC=pl["prec"]), 8 if hidp >= 256 else 4, 3))
+                                                       PREC=pl["prec"], WDT=_tl_dtype(dtype)), 8 if hidp >= 256 else 4, 3))
             for kname, consts, warps, stages in cfgs + _embedding_cfgs(kern, pl["prec"], dtype):
                 key = (kname, tuple(sorted(consts.items())), ptr, warps, stages)
                 if key not in seen:
@@ -290,11 +290,52 @@ def _embedding_cfgs(kern, prec: str, dtype=torch.float32) -> list[tuple]:
         k, n, norm_in, has_res = shape
         kp, np_ = _dot_pad(kern)(k, dtype), _dot_pad(kern)(n, dtype)
         base = dict(K=k, KP=kp, N=n, NP=np_, BM=32 if kp * np_ <= 64 * 64 else 16, NORM_IN=norm_in, HAS_RES=has_res,
-                    PREC=prec, PER_BATCH=False)  # (dropped for a kernel file without the knob)
+                    PREC=prec, WDT=_tl_dtype(dtype), PER_BATCH=False)  # (dropped for a kernel file without the knob)
         out.append(("_linear_norm_kernel", base, 4, 3))
         if "PER_BATCH" in inspect.signature(kern._linear_norm_kernel.fn).parameters and not norm_in:
             # COSTFORMER_LN_GRID=batch on RRT's pixel-contiguous cost (pixel stride 1 specialised)
             out.append(("_linear_norm_kernel", dict(base, PER_BATCH=True, sxp=1), 4, 3))
+    return out
+
+
+def _tl_dtype(dtype: torch.dtype):
+    """A torch dtype as Triton's (the kernels' ``WDT`` constexpr: the products' dtype)."""
+    import triton.language as tl
+
+    return {torch.float32: tl.float32, torch.bfloat16: tl.bfloat16, torch.float16: tl.float16}[dtype]
+
+
+def training_configurations() -> list[tuple]:
+    """``(kernel file, kernel, consts, ptr, pointers, warps, options)`` of the transformer ops that train
+    fused, at CostFormer-PatchmatchNet's widths (RDACT E = 4 / 8, the RRT's E = 8 / 16 / 32): the MLP
+    block and the LN + qkv projection (``norm_head``), forward and backward, in fp32 and as bf16
+    autocast trains them (fp32 activations and weights, products in bf16: ``WDT``), at the launchers'
+    block sizes."""
+    kern = _load(ROOT / "kernels" / "window_attention", "_compile_check_training")
+    fp32 = "*fp32"
+    out = []
+    for dtype in (torch.float32, torch.bfloat16):
+        wdt, prec = _tl_dtype(dtype), ("tf32x3" if dtype == torch.float32 else "tf32")
+        out_ptr = {"o_ptr": "*bf16"} if dtype == torch.bfloat16 else {}  # norm_head's qkv out under autocast
+        for e in (4, 8, 16, 32):
+            hid = 4 * e
+            cp, hidp = kern._dot_pad(e, dtype), kern._dot_pad(hid, dtype)
+            out.append((kern, "_mlp_block_kernel", dict(C=e, CP=cp, HID=hid, HIDP=hidp, BM=32 if hidp <= 64 else 16,
+                                                        PREC=prec, WDT=wdt), fp32, {}, 8 if hidp >= 256 else 4, {}))
+            bcp, bhidp = kern.bwd_pads(e, hid)
+            out.append((kern, "_mlp_block_bwd_kernel", dict(C=e, CP=bcp, HID=hid, HIDP=bhidp,
+                                                            BM=32 if bhidp <= 64 else 16, PREC=prec, WDT=wdt),
+                        fp32, {}, 4 if bcp * bhidp <= 1024 else 8, {}))
+            k, n = e, 3 * e
+            kp, np_ = kern._dot_pad(k, dtype), kern._dot_pad(n, dtype)
+            out.append((kern, "_linear_norm_kernel", dict(K=k, KP=kp, N=n, NP=np_, BM=kern._linear_norm_rows(kp, np_),
+                                                          NORM_IN=True, HAS_RES=False, PREC=prec, WDT=wdt,
+                                                          PER_BATCH=True), fp32, out_ptr, 4, {}))
+            bkp, bnp = kern.bwd_pads(k, n)
+            out.append((kern, "_norm_linear_bwd_kernel", dict(K=k, KP=bkp, N=n, NP=bnp, BM=32 if bnp <= 64 else 16,
+                                                              PREC=prec, WDT=wdt),
+                        fp32, {"dy_ptr": "*bf16"} if dtype == torch.bfloat16 else {},
+                        4 if bkp * bnp <= 1024 else 8, {}))
     return out
 
 
@@ -365,6 +406,8 @@ def main() -> int:
                     "correlation, adaptive aggregation) instead of the window-attention ones")
     ap.add_argument("--cascades", action="store_true", help="the cascades' cost kernels (CasMVSNet's variance, "
                     "UniMVSNet's adaptive cost) instead of the window-attention ones")
+    ap.add_argument("--training", action="store_true", help="the transformer ops that train fused (MLP block, LN + "
+                    "qkv), forward and backward, fp32 and bf16 autocast, instead of the inference configurations")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     nvdisasm = ""
@@ -382,10 +425,11 @@ def main() -> int:
     sys.path.insert(0, str(ROOT))
     # Triton decides at definition time: interpreted kernels (TRITON_INTERPRET=1, as CI sets) cannot compile
     os.environ.pop("TRITON_INTERPRET", None)
-    if args.patchmatchnet or args.cascades:
+    if args.patchmatchnet or args.cascades or args.training:
+        sets = (patchmatchnet_configurations() if args.patchmatchnet else
+                cascade_configurations() if args.cascades else training_configurations())
         todo = [(kern, kname, consts, ptr, warps, 1, pointers, options)
-                for kern, kname, consts, ptr, pointers, warps, options in
-                (patchmatchnet_configurations() if args.patchmatchnet else cascade_configurations())]
+                for kern, kname, consts, ptr, pointers, warps, options in sets]
     else:
         kern = _load(_unrolled_source(Path(args.kernels)) if args.unroll else Path(args.kernels), "_compile_check_kernels")
         bench = _load(ROOT / "benchmarks" / "bench_window_attention.py", "_compile_check_bench")
@@ -400,13 +444,14 @@ def main() -> int:
         rows.append(row)
         shown = {k: v for k, v in consts.items() if k not in ("PREC",)}
         result = _describe(row)
-        print(f"{kname:20s} {ptr:6s} w{warps} s{stages} {json.dumps(shown):90s} {result}", flush=True)
+        print(f"{kname:20s} {ptr:6s} w{warps} s{stages} {json.dumps(shown, default=str):90s} {result}", flush=True)
     errors = [r for r in rows if "error" in r]
     spilling = [r for r in rows if (r.get("spill_bytes") or 0) > 0]
     print(f"{len(rows)} configurations for sm_{args.arch}a: {len(errors)} failed to compile, {len(spilling)} spill")
     if args.out:
         command = " ".join(["python", os.path.relpath(sys.argv[0], ROOT)] + sys.argv[1:])
-        Path(args.out).write_text(json.dumps({"command": command, "arch": f"sm_{args.arch}a", "rows": rows}, indent=1))
+        Path(args.out).write_text(json.dumps({"command": command, "arch": f"sm_{args.arch}a", "rows": rows}, indent=1,
+                                              default=str))
     return 1 if errors else 0
 
 

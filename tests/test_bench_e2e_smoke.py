@@ -174,6 +174,24 @@ def test_unimvsnet_adaptive_cost_kernel_compiles_for_sm90a():
     assert "6 configurations for sm_90a: 0 failed to compile, 0 spill" in r.stdout
 
 
+def test_trainable_transformer_kernels_compile_for_sm90a():
+    """The fused backwards of the MLP block and the LN + qkv projection compile for sm_90a offline as
+    bf16 autocast trains them: fp32 activations and weights, the products in bf16 (``WDT``), without
+    spilling (the JSON in benchmarks/results has the forwards and fp32 beside them)."""
+    import os
+
+    import pytest
+    import triton
+
+    if not os.path.exists(os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")):
+        pytest.skip("this Triton has no bundled ptxas")
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "compile_check.py"), "--training", "--only",
+                        "_norm_linear_bwd_kernel"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "8 configurations for sm_90a: 0 failed to compile, 0 spill" in r.stdout
+    assert r.stdout.count('"WDT": "bf16"') == 4
+
+
 def test_bench_blocks_cpu_smoke(tmp_path):
     """``bench_blocks.py`` runs in the interpreter (one tiny layer, three launch variants, the MLP)
     and every fused path matches the eager composition."""

@@ -204,7 +204,8 @@ def test_embed_norm_and_norm_head(interpret_triton, monkeypatch, grid):
     assert rel(out_plain, norm_head_reference(x, lw, lb, 1e-5, w, b)) < 2e-6
     torch.library.opcheck(torch.ops.costformer.embed_norm.default, (tokens, torch.randn(32, 48), torch.randn(32),
                                                                     lw, lb, 1e-5, torch.float32))
-    torch.library.opcheck(torch.ops.costformer.norm_head.default, (x, lw, lb, 1e-5, w, b, tokens.clone().transpose(1, 2).contiguous().transpose(1, 2), torch.float32))
+    torch.library.opcheck(torch.ops.costformer.norm_head.default, (x, lw, lb, 1e-5, w, b, tokens.clone().transpose(1, 2).contiguous().transpose(1, 2), torch.float32,
+                                                                    torch.float32))
 
 
 @pytest.mark.parametrize("grid", ["flat", "batch"])
@@ -219,7 +220,8 @@ def test_norm_head_with_an_expanded_residual(interpret_triton, monkeypatch, grid
     with torch.no_grad(), use_backend("triton"):
         out = norm_head(x, lw, lb, 1e-5, w, b, residual=residual)
     assert rel(out, norm_head_reference(x, lw, lb, 1e-5, w, b, residual)) < 2e-6
-    torch.library.opcheck(torch.ops.costformer.norm_head.default, (x, lw, lb, 1e-5, w, b, residual, torch.float32))
+    torch.library.opcheck(torch.ops.costformer.norm_head.default, (x, lw, lb, 1e-5, w, b, residual, torch.float32,
+                                                                    torch.float32))
 
 
 @pytest.mark.parametrize("shape,patch", [((2, 4, 3, 8, 12), (4, 4)), ((1, 8, 2, 6, 8), (2, 4)), ((1, 2, 1, 8, 8), (2, 4))])
@@ -574,6 +576,55 @@ def test_mlp_block_fused_backward_under_bf16_autocast(interpret_triton):
     assert all(g.dtype == torch.float32 and rel(g, r) < 3e-2 for g, r in zip(grads, ref_grads))
 
 
+def test_trainable_blocks_take_the_weights_uncast_under_autocast(interpret_triton):
+    """A DASTL's training step under bf16 autocast: the fused MLP block and LN + qkv projections take
+    the fp32 weights themselves (rounded to bf16 in the kernel), so the only parameters cast are the
+    output projections' (``F.linear``'s autocast, weight and bias of DA-MSA2 and DA-MSA1), and their
+    fused backwards' gradients come back fp32 with no cast; the step's gradients are as close to the
+    fp32 step's as the composition's under the same autocast."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from costformer.models.costformer import CostTransformerLayer
+
+    torch.manual_seed(27)
+    layer = CostTransformerLayer(8, 2, (2, 7, 7), shifted=True)
+    for t in layer.parameters():
+        t.data.normal_(0, 0.2)
+    params = dict(layer.named_parameters())
+    by_ptr = {t.data_ptr(): name for name, t in params.items()}
+    x = torch.randn(1, 4, 14, 14, 8, requires_grad=True)
+    dy = torch.randn(x.shape)
+
+    class Casts(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.cast, self.total = [], 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func.overloadpacket is torch.ops.aten._to_copy:
+                self.total += 1
+                if args[0].data_ptr() in by_ptr:
+                    self.cast.append(by_ptr[args[0].data_ptr()])
+            return func(*args, **(kwargs or {}))
+
+    def step(backend, autocast=True):
+        with use_backend(backend):
+            with torch.autocast("cpu", torch.bfloat16, enabled=autocast):
+                out = layer(x)
+            return torch.autograd.grad(out.float(), [x, *params.values()], dy)
+
+    step("triton")  # the signatures and kept calls made once
+    with Casts() as casts:
+        grads = step("triton")
+    assert sorted(casts.cast) == sorted(f"{a}.proj.{b}" for a in ("depth_attn", "attn") for b in ("weight", "bias"))
+    assert casts.total == 9  # the four parameters, their gradients back, the projection's incoming gradient
+    ref, exact = step("reference"), step("reference", autocast=False)
+    errs = {n: (rel(g, e), rel(r, e)) for n, g, r, e in zip(["x", *params], grads, ref, exact)}
+    assert all(g.dtype == torch.float32 for g in grads)
+    # as close to the fp32 step as the composition under autocast is (the bias tables' sums: 4-6 %)
+    assert all(fused <= 1.5 * composed + 1e-3 for fused, composed in errs.values()), errs
+
+
 def test_mlp_block_too_wide_for_the_fused_backward_takes_the_composition(interpret_triton, op_calls):
     """E = 64 (the RRT's widest, hidden 256): the fused forward at inference, the composition with a
     gradient."""
@@ -675,16 +726,17 @@ def test_opcheck(interpret_triton):
     m = {k: v.requires_grad_() if isinstance(v, torch.Tensor) else v for k, v in mlp_p.items()}
     torch.library.opcheck(torch.ops.costformer.mlp_block.default, (
         x.clone().requires_grad_(), m["ln_weight"], m["ln_bias"], 1e-5, m["fc1_weight"], m["fc1_bias"],
-        m["fc2_weight"], m["fc2_bias"], torch.float32))
+        m["fc2_weight"], m["fc2_bias"], torch.float32, torch.float32))
     xs = torch.randn(2, 7, 8)
     torch.library.opcheck(torch.ops.costformer.norm_head.default, (
         xs.requires_grad_(), m["ln_weight"], m["ln_bias"], 1e-5, p["qkv_weight"].clone().requires_grad_(),
-        p["qkv_bias"].clone().requires_grad_(), None, torch.float32))
+        p["qkv_bias"].clone().requires_grad_(), None, torch.float32, torch.float32))
     torch.library.opcheck(torch.ops.costformer.norm_head_backward.default, (
-        torch.randn(2, 7, 24), xs.detach(), m["ln_weight"].detach(), m["ln_bias"].detach(), 1e-5, p["qkv_weight"]))
+        torch.randn(2, 7, 24), xs.detach(), m["ln_weight"].detach(), m["ln_bias"].detach(), 1e-5, p["qkv_weight"],
+        torch.float32))
     torch.library.opcheck(torch.ops.costformer.mlp_block_backward.default, (
         torch.randn(x.shape), x, *(m[k].detach() for k in ("ln_weight", "ln_bias")), 1e-5,
-        *(m[k].detach() for k in ("fc1_weight", "fc1_bias", "fc2_weight"))))
+        *(m[k].detach() for k in ("fc1_weight", "fc1_bias", "fc2_weight")), torch.float32))
 
 
 def test_block_launch_table(tmp_path, monkeypatch):

@@ -34,7 +34,10 @@ the bias and the residual never leave the chip. Decided here:
     ``F.linear`` would (LayerNorm and softmax in fp32); the result has the dtype the composition
     gives (the residual's promoted with the autocast dtype). The weights' casts are kept between
     calls while the weights are unchanged (:func:`~costformer.ops.weight_cast.weight_as`): a bf16 forward of
-    CostFormer-PatchmatchNet cast ~290 small weight tensors, one launch each, at every call.
+    CostFormer-PatchmatchNet cast ~290 small weight tensors, one launch each, at every call. In
+    training the two trainable ops take the fp32 weights themselves and round them to the autocast
+    dtype in the kernel (``product_dtype``), as the cast would; their gradients are the kernels' fp32
+    sums, where a cast weight's were rounded to bf16 and cast back (three launches a weight).
   * Registered as ``torch.library`` custom ops with fake implementations (``torch.compile``
     and ``opcheck`` accept them); the MLP block's and ``norm_head``'s ops have autograd formulas,
     the others none (forward only, above).
@@ -132,6 +135,17 @@ def _compute_dtype(x: torch.Tensor) -> torch.dtype:
     return x.dtype
 
 
+def _product_weight(w: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
+    """What a trainable fused op (the MLP block, ``norm_head``) takes of a weight whose products run in
+    ``dt``: where a gradient flows to it, the weight itself, rounded to ``dt`` in the kernel, so that
+    neither the cast nor its backward is a launch and the fp32 sums come back as its gradient (under
+    bf16 autocast a transformer layer's step made 24 such casts); else the kept cast copy
+    (:func:`~costformer.ops.weight_cast.weight_as`)."""
+    if w.requires_grad and torch.is_grad_enabled():
+        return w
+    return _weight_as(w, dt)
+
+
 @torch.library.custom_op("costformer::attention_block", mutates_args=())
 def _attention_block_op(
     x: torch.Tensor, residual: Optional[torch.Tensor], ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float,
@@ -178,35 +192,46 @@ def _(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, p
 @torch.library.custom_op("costformer::mlp_block", mutates_args=())
 def _mlp_block_op(
     x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float, fc1_weight: torch.Tensor,
-    fc1_bias: torch.Tensor, fc2_weight: torch.Tensor, fc2_bias: torch.Tensor, out_dtype: torch.dtype,
+    fc1_bias: torch.Tensor, fc2_weight: torch.Tensor, fc2_bias: torch.Tensor, product_dtype: torch.dtype,
+    out_dtype: torch.dtype,
 ) -> torch.Tensor:
-    """Fused ``x + fc2(gelu(fc1(LN(x))))``; x contiguous, weights in the products' dtype."""
-    run = _mlp_block_runner(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype)
+    """Fused ``x + fc2(gelu(fc1(LN(x))))``; x contiguous, the products in ``product_dtype`` (the
+    weights, of any float dtype, rounded to it in the kernel)."""
+    run = _mlp_block_runner(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, product_dtype,
+                            out_dtype)
     return run(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
 
 
-def _mlp_block_runner(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype):
+def _mlp_block_runner(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, product_dtype,
+                      out_dtype):
     """What :func:`_mlp_block_op` runs for every call whose tensors have these shapes, dtypes and
     devices: ``run(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)``."""
     kernels = _triton_kernels(x.device.type)
-    if _upcast_for_interpreter(kernels, fc1_weight) or _upcast_for_interpreter(kernels, x):
+    if _interpreted_bf16(kernels, product_dtype, x, fc1_weight):
         def upcast(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
             out = kernels.mlp_block_forward(x.float(), ln_weight.float(), ln_bias.float(), eps, fc1_weight.float(),
                                             fc1_bias.float(), fc2_weight.float(), fc2_bias.float(), torch.float32)
             return out.to(out_dtype)
         return upcast
-    return kernels.mlp_block_runner(x, fc1_weight.shape[0], fc1_weight.dtype, eps, out_dtype)
+    return kernels.mlp_block_runner(x, fc1_weight.shape[0], product_dtype, eps, out_dtype)
+
+
+def _interpreted_bf16(kernels, product_dtype: torch.dtype, *tensors) -> bool:
+    """Whether Triton's interpreter would meet bf16 here (products or tensors): then the kernel runs in
+    fp32 (:func:`~costformer.ops.window_attention._upcast_for_interpreter`)."""
+    return ((product_dtype == torch.bfloat16 and kernels.is_interpreted())
+            or any(_upcast_for_interpreter(kernels, t) for t in tensors))
 
 
 @_mlp_block_op.register_fake
-def _(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype):
+def _(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, product_dtype, out_dtype):
     return x.new_empty(x.shape, dtype=out_dtype)
 
 
 @torch.library.custom_op("costformer::mlp_block_backward", mutates_args=())
 def _mlp_block_backward_op(
     dy: torch.Tensor, x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float,
-    fc1_weight: torch.Tensor, fc1_bias: torch.Tensor, fc2_weight: torch.Tensor,
+    fc1_weight: torch.Tensor, fc1_bias: torch.Tensor, fc2_weight: torch.Tensor, product_dtype: torch.dtype,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradients of :func:`_mlp_block_op` from x and dy alone (LN, fc1 and GELU recomputed): ``(dx``
     in x's shape and dtype, ``sums`` fp32: dfc1_weight, dfc2_weight, dfc1_bias, dfc2_bias, dln_weight,
@@ -214,15 +239,16 @@ def _mlp_block_backward_op(
     kernels = _triton_kernels(x.device.type)
     dy, x = dy.contiguous(), x.contiguous()
     params = (ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight)
-    if any(_upcast_for_interpreter(kernels, t) for t in (x, dy, fc1_weight)):
+    if _interpreted_bf16(kernels, product_dtype, x, dy, fc1_weight):
         dx, sums = kernels.mlp_block_backward(dy.float(), x.float(), *(t.float() for t in params[:2]), eps,
                                               *(t.float() for t in params[2:]))
         return dx.to(x.dtype), sums
-    return kernels.mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight)
+    return kernels.mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight,
+                                      product_dtype=product_dtype)
 
 
 @_mlp_block_backward_op.register_fake
-def _(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight):
+def _(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, product_dtype):
     hid, c = fc1_weight.shape
     return x.new_empty(x.shape), x.new_empty((2 * hid * c + hid + 3 * c,), dtype=torch.float32)
 
@@ -239,17 +265,17 @@ def _grads_from_sums(sums: torch.Tensor, layout) -> list:
 
 
 def _mlp_block_setup_context(ctx, inputs, output):
-    x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, _ = inputs
+    x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, product_dtype, _ = inputs
     ctx.save_for_backward(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight)
-    ctx.eps = eps
+    ctx.eps, ctx.product_dtype = eps, product_dtype
     ctx.layout = [(t.shape, t.dtype) for t in (fc1_weight, fc2_weight, fc1_bias, fc2_bias, ln_weight, ln_bias)]
 
 
 def _mlp_block_backward(ctx, dy):
     x, *params = ctx.saved_tensors
-    dx, sums = call_op(_mlp_block_backward_op, dy, x, params[0], params[1], ctx.eps, *params[2:])
+    dx, sums = call_op(_mlp_block_backward_op, dy, x, params[0], params[1], ctx.eps, *params[2:], ctx.product_dtype)
     dw1, dw2, db1, db2, dlnw, dlnb = _grads_from_sums(sums, ctx.layout)
-    return dx, dlnw, dlnb, None, dw1, db1, dw2, db2, None
+    return dx, dlnw, dlnb, None, dw1, db1, dw2, db2, None, None
 
 
 _mlp_block_op.register_autograd(_mlp_block_backward, setup_context=_mlp_block_setup_context)
@@ -376,10 +402,10 @@ def _prepare_mlp_block(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, 
     runner = []  # as in _prepare_attention_block
 
     def fused(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
-        tensors = (x.contiguous() if copy_x else x, ln_weight, ln_bias, _weight_as(fc1_weight, dt),
-                   _weight_as(fc1_bias, dt), _weight_as(fc2_weight, dt), _weight_as(fc2_bias, dt))
+        tensors = (x.contiguous() if copy_x else x, ln_weight, ln_bias, _product_weight(fc1_weight, dt),
+                   _product_weight(fc1_bias, dt), _product_weight(fc2_weight, dt), _product_weight(fc2_bias, dt))
         return call_kept(_mlp_block_op, runner, _mlp_block_runner, known_plain, tensors,
-                         (*tensors[:3], eps, *tensors[3:], out_dtype))
+                         (*tensors[:3], eps, *tensors[3:], dt, out_dtype))
     return fused
 
 
@@ -443,17 +469,19 @@ def _like_residual(residual: torch.Tensor, dtype) -> torch.Tensor:
 
 @torch.library.custom_op("costformer::norm_head", mutates_args=())
 def _norm_head_op(x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float, weight: torch.Tensor,
-                  bias: torch.Tensor, residual: Optional[torch.Tensor], out_dtype: torch.dtype) -> torch.Tensor:
-    """Fused ``[residual +] LN(x) Wᵀ + b``: ``[B, P, K]`` → ``[B, P, N]`` (the residual's strides, else contiguous)."""
-    run = _norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, residual, out_dtype)
+                  bias: torch.Tensor, residual: Optional[torch.Tensor], product_dtype: torch.dtype,
+                  out_dtype: torch.dtype) -> torch.Tensor:
+    """Fused ``[residual +] LN(x) Wᵀ + b``: ``[B, P, K]`` → ``[B, P, N]`` (the residual's strides, else
+    contiguous); the product in ``product_dtype`` (the weight and bias, of any float dtype, rounded to it)."""
+    run = _norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, residual, product_dtype, out_dtype)
     return run(x, ln_weight, ln_bias, weight, bias, residual)
 
 
-def _norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, residual, out_dtype):
+def _norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, residual, product_dtype, out_dtype):
     """What :func:`_norm_head_op` runs for every call whose tensors have these shapes, strides, dtypes and
     devices: ``run(x, ln_weight, ln_bias, weight, bias, residual)``."""
     kernels = _triton_kernels(x.device.type)
-    up = _upcast_for_interpreter(kernels, weight) or _upcast_for_interpreter(kernels, x)
+    up = _interpreted_bf16(kernels, product_dtype, weight, x)
     b, p, _ = x.shape
     shape, device = (b, p, weight.shape[0]), x.device
 
@@ -472,7 +500,7 @@ def _norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, residual, out_dt
                                         ln_weight.float(), ln_bias.float(), eps, norm_input=True, residual=res)
             return out.to(out_dtype)
         return upcast
-    launch = kernels.linear_norm_runner(x, p, x.stride(), out_strides, tuple(weight.shape), weight.dtype, eps, True,
+    launch = kernels.linear_norm_runner(x, p, x.stride(), out_strides, tuple(weight.shape), product_dtype, eps, True,
                                         residual is not None)
 
     def run(x, ln_weight, ln_bias, weight, bias, residual):
@@ -483,7 +511,7 @@ def _norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, residual, out_dt
 
 
 @_norm_head_op.register_fake
-def _(x, ln_weight, ln_bias, eps, weight, bias, residual, out_dtype):
+def _(x, ln_weight, ln_bias, eps, weight, bias, residual, product_dtype, out_dtype):
     if residual is not None:
         return _like_residual(residual, out_dtype)
     return x.new_empty((x.shape[0], x.shape[1], weight.shape[0]), dtype=out_dtype)
@@ -491,41 +519,42 @@ def _(x, ln_weight, ln_bias, eps, weight, bias, residual, out_dtype):
 
 @torch.library.custom_op("costformer::norm_head_backward", mutates_args=())
 def _norm_head_backward_op(dy: torch.Tensor, x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor,
-                           eps: float, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                           eps: float, weight: torch.Tensor, product_dtype: torch.dtype
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradients of :func:`_norm_head_op` from x and dy alone (LN recomputed): ``(dx`` in x's shape and
     dtype, ``sums`` fp32 ``[N·K + N + 2·K]``: dW row-major, db, d ln_weight, d ln_bias``)``;
     deterministic (program partials summed by one reduction)."""
     kernels = _triton_kernels(x.device.type)
     k = x.shape[-1]
     xr, dyr = x.reshape(-1, k).contiguous(), dy.reshape(-1, weight.shape[0]).contiguous()
-    if any(_upcast_for_interpreter(kernels, t) for t in (x, dy, weight)):
+    if _interpreted_bf16(kernels, product_dtype, x, dy, weight):
         dx, sums = kernels.norm_linear_backward(dyr.float(), xr.float(), ln_weight.float(), ln_bias.float(), eps,
                                                 weight.float())
         return dx.to(x.dtype).view(x.shape), sums
-    dx, sums = kernels.norm_linear_backward(dyr, xr, ln_weight, ln_bias, eps, weight)
+    dx, sums = kernels.norm_linear_backward(dyr, xr, ln_weight, ln_bias, eps, weight, product_dtype=product_dtype)
     return dx.view(x.shape), sums
 
 
 @_norm_head_backward_op.register_fake
-def _(dy, x, ln_weight, ln_bias, eps, weight):
+def _(dy, x, ln_weight, ln_bias, eps, weight, product_dtype):
     n, k = weight.shape
     return x.new_empty(x.shape), x.new_empty((n * k + n + 2 * k,), dtype=torch.float32)
 
 
 def _norm_head_setup_context(ctx, inputs, output):
-    x, ln_weight, ln_bias, eps, weight, bias, residual, _ = inputs
+    x, ln_weight, ln_bias, eps, weight, bias, residual, product_dtype, _ = inputs
     ctx.save_for_backward(x, ln_weight, ln_bias, weight)
-    ctx.eps = eps
+    ctx.eps, ctx.product_dtype = eps, product_dtype
     ctx.layout = [(t.shape, t.dtype) for t in (weight, bias, ln_weight, ln_bias)]
     ctx.residual_dtype = None if residual is None else residual.dtype
 
 
 def _norm_head_backward(ctx, dy):
     x, ln_weight, ln_bias, weight = ctx.saved_tensors
-    dx, sums = call_op(_norm_head_backward_op, dy, x, ln_weight, ln_bias, ctx.eps, weight)
+    dx, sums = call_op(_norm_head_backward_op, dy, x, ln_weight, ln_bias, ctx.eps, weight, ctx.product_dtype)
     dw, db, dlnw, dlnb = _grads_from_sums(sums, ctx.layout)
     dres = None if ctx.residual_dtype is None else dy.to(ctx.residual_dtype)
-    return dx, dlnw, dlnb, None, dw, db, dres, None
+    return dx, dlnw, dlnb, None, dw, db, dres, None, None
 
 
 _norm_head_op.register_autograd(_norm_head_backward, setup_context=_norm_head_setup_context)
@@ -807,9 +836,9 @@ def _prepare_norm_head(x, ln_weight, ln_bias, weight, bias, residual, eps):
     runner = []  # as in _prepare_attention_block
 
     def fused(x, ln_weight, ln_bias, weight, bias, residual):
-        tensors = (x, ln_weight, ln_bias, _weight_as(weight, dt), _weight_as(bias, dt), residual)
+        tensors = (x, ln_weight, ln_bias, _product_weight(weight, dt), _product_weight(bias, dt), residual)
         return call_kept(_norm_head_op, runner, _norm_head_runner, known_plain, tensors,
-                         (*tensors[:3], eps, *tensors[3:], out_dtype))
+                         (*tensors[:3], eps, *tensors[3:], dt, out_dtype))
     return fused
 
 

@@ -7,7 +7,7 @@ import torch
 import triton
 import triton.language as tl
 
-from .common import BWD_MAX_TILE, FP32_PRECISION, _GEOM, _bias_constexpr, _common_args, _dot_pad, _finish, _freeze, _mm, _online_step, _plan, _probs, _tokens, bwd_fits, bwd_grid, bwd_pads, dense_bias
+from .common import BWD_MAX_TILE, FP32_PRECISION, TL_DTYPES, _GEOM, _bias_constexpr, _common_args, _dot_pad, _finish, _freeze, _mm, _online_step, _plan, _probs, _tokens, bwd_fits, bwd_grid, bwd_pads, dense_bias
 from .rows import _rows_chunk_width, _rows_grid, _rows_head, _rows_lin, _rows_load, _rows_put, _rows_tokens, _rows_window_base
 from ..launch import launch
 
@@ -73,6 +73,13 @@ def _weight_cols_t(w_ptr, col0, ROWS: tl.constexpr, ROWSP: tl.constexpr, K: tl.c
 def _vec(ptr, off0, R: tl.constexpr, RP: tl.constexpr):
     r = tl.arange(0, RP)
     return tl.load(ptr + off0 + r, mask=r < R, other=0.0).to(tl.float32)
+
+
+@triton.jit
+def _vec_as(ptr, off0, R: tl.constexpr, RP: tl.constexpr, WDT: tl.constexpr):
+    """:func:`_vec` of a bias rounded to the products' dtype WDT first, as a cast weight would be."""
+    r = tl.arange(0, RP)
+    return tl.load(ptr + off0 + r, mask=r < R, other=0.0).to(WDT).to(tl.float32)
 
 
 @triton.jit
@@ -223,17 +230,19 @@ def _attn_block_rows_kernel(
 @triton.jit(do_not_specialize=["M", "eps"])
 def _mlp_block_kernel(x_ptr, o_ptr, lnw_ptr, lnb_ptr, w1_ptr, b1_ptr, w2_ptr, b2_ptr, M, eps,
                       C: tl.constexpr, CP: tl.constexpr, HID: tl.constexpr, HIDP: tl.constexpr, BM: tl.constexpr,
-                      PREC: tl.constexpr):
-    """``out = x + fc2(gelu(fc1(LN(x))))`` on BM rows of a contiguous ``[M, C]`` token matrix (exact GELU)."""
+                      PREC: tl.constexpr, WDT: tl.constexpr):
+    """``out = x + fc2(gelu(fc1(LN(x))))`` on BM rows of a contiguous ``[M, C]`` token matrix (exact GELU);
+    the weights (any float dtype) rounded to WDT, the products' dtype, as they are loaded."""
     rows = tl.program_id(0) * BM + tl.arange(0, BM)
     valid = rows < M
     off = rows.to(tl.int64) * C
     x = _load_rows(x_ptr, off, 1, valid, C, CP)
-    xn = _layer_norm_rows(x, lnw_ptr, lnb_ptr, eps, C, CP).to(w1_ptr.dtype.element_ty)
-    hid = _mm(xn, _weight_t(w1_ptr, 0, HID, HIDP, C, CP), PREC) + _vec(b1_ptr, 0, HID, HIDP)[None, :]
+    xn = _layer_norm_rows(x, lnw_ptr, lnb_ptr, eps, C, CP).to(WDT)
+    hid = _mm(xn, _weight_t(w1_ptr, 0, HID, HIDP, C, CP).to(WDT), PREC)
+    hid += _vec_as(b1_ptr, 0, HID, HIDP, WDT)[None, :]
     hid = 0.5 * hid * (1.0 + tl.erf(hid * 0.7071067811865476))
-    y = _mm(hid.to(w2_ptr.dtype.element_ty), _weight_t(w2_ptr, 0, C, CP, HID, HIDP), PREC)
-    y += _vec(b2_ptr, 0, C, CP)[None, :] + x
+    y = _mm(hid.to(WDT), _weight_t(w2_ptr, 0, C, CP, HID, HIDP).to(WDT), PREC)
+    y += _vec_as(b2_ptr, 0, C, CP, WDT)[None, :] + x
     cc = tl.arange(0, CP)
     tl.store(o_ptr + off[:, None] + cc[None, :], y.to(o_ptr.dtype.element_ty), mask=valid[:, None] & (cc < C)[None, :])
 
@@ -303,16 +312,20 @@ def attention_block_runner(x, residual, weight_dtype, bias_table, eps, num_heads
     return run
 
 
-def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype):
-    """Contiguous ``[..., C]`` x → ``x + fc2(gelu(fc1(LN(x))))`` of ``out_dtype``."""
-    run = mlp_block_runner(x, fc1_weight.shape[0], fc1_weight.dtype, eps, out_dtype)
+def mlp_block_forward(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias, out_dtype,
+                      product_dtype=None):
+    """Contiguous ``[..., C]`` x → ``x + fc2(gelu(fc1(LN(x))))`` of ``out_dtype``; the products in
+    ``product_dtype`` (default the weights' dtype), the weights rounded to it in the kernel."""
+    run = mlp_block_runner(x, fc1_weight.shape[0], product_dtype or fc1_weight.dtype, eps, out_dtype)
     return run(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias)
 
 
-def mlp_block_runner(x, hid, weight_dtype, eps, out_dtype):
+def mlp_block_runner(x, hid, product_dtype, eps, out_dtype):
     """:func:`mlp_block_forward` for every call whose x has this shape, dtype and device (contiguous),
-    a hidden size ``hid`` and weights of ``weight_dtype``: ``run(x, ln_weight, ln_bias, fc1_weight,
-    fc1_bias, fc2_weight, fc2_bias) → out``, the launch's grid and constants computed once."""
+    a hidden size ``hid`` and products in ``product_dtype`` (weights of any float dtype): ``run(x,
+    ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias) → out``, the launch's grid and
+    constants computed once."""
+    weight_dtype = product_dtype
     shape, device = x.shape, x.device
     c = shape[-1]
     m = x.numel() // c if c else 0
@@ -326,7 +339,8 @@ def mlp_block_runner(x, hid, weight_dtype, eps, out_dtype):
         bm = 256
     prec = FP32_PRECISION if weight_dtype == torch.float32 else "tf32"
     grid, scalars = (-(-m // bm),), (m, float(eps))
-    consts = dict(C=c, CP=_dot_pad(c, weight_dtype), HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=warps)
+    consts = dict(C=c, CP=_dot_pad(c, weight_dtype), HID=hid, HIDP=hidp, BM=bm, PREC=prec,
+                  WDT=TL_DTYPES[weight_dtype], num_warps=warps)
 
     def run(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
         out = torch.empty(shape, dtype=out_dtype, device=device)
@@ -340,7 +354,7 @@ def mlp_block_runner(x, hid, weight_dtype, eps, out_dtype):
 @triton.jit
 def _mlp_block_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w1_ptr, b1_ptr, w2_ptr, M, eps,
                           n_blocks, C: tl.constexpr, CP: tl.constexpr, HID: tl.constexpr, HIDP: tl.constexpr,
-                          BM: tl.constexpr, PREC: tl.constexpr):
+                          BM: tl.constexpr, PREC: tl.constexpr, WDT: tl.constexpr):
     """Backward of :func:`_mlp_block_kernel`, persistent over blocks of BM rows of ``[M, C]``.
 
     Per block, from x and dy alone (nothing else was kept): LN, ``h = fc1(xn)`` and GELU again,
@@ -349,19 +363,20 @@ def _mlp_block_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w1_
     LN's) add up in registers over the program's blocks and go to its row of ``part``
     ``[programs, 2·HID·C + HID + 3·C]`` fp32, unpadded (dW1, dW2 row-major, db1, db2, d ln_weight,
     d ln_bias), so that the sum over the programs is the gradients themselves (no atomics).
-    Products in the weights' dtype, accumulated in fp32."""
+    Products in WDT (the weights, of any float dtype, rounded to it), accumulated in fp32."""
     pid = tl.program_id(0)
     c = tl.arange(0, CP)
     hh = tl.arange(0, HIDP)
     cm = c < C
     hm = hh < HID
-    wdt = w1_ptr.dtype.element_ty
+    wdt: tl.constexpr = WDT
     lnw = tl.load(lnw_ptr + c, mask=cm, other=0.0).to(tl.float32)
     lnb = tl.load(lnb_ptr + c, mask=cm, other=0.0).to(tl.float32)
-    b1 = _vec(b1_ptr, 0, HID, HIDP)
-    w1t = _weight_t(w1_ptr, 0, HID, HIDP, C, CP)  # [CP, HIDP] = W1ᵀ
+    b1 = _vec_as(b1_ptr, 0, HID, HIDP, WDT)
+    w1t = _weight_t(w1_ptr, 0, HID, HIDP, C, CP).to(wdt)  # [CP, HIDP] = W1ᵀ
     w1 = tl.trans(w1t)  # [HIDP, CP]
-    w2 = tl.load(w2_ptr + c[:, None] * HID + hh[None, :], mask=cm[:, None] & hm[None, :], other=0.0)  # [CP, HIDP]
+    w2 = tl.load(w2_ptr + c[:, None] * HID + hh[None, :], mask=cm[:, None] & hm[None, :],
+                 other=0.0).to(wdt)  # [CP, HIDP]
     acc_w1 = tl.zeros([HIDP, CP], dtype=tl.float32)
     acc_w2 = tl.zeros([CP, HIDP], dtype=tl.float32)
     acc_b1 = tl.zeros([HIDP], dtype=tl.float32)
@@ -404,10 +419,12 @@ def _mlp_block_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w1_
     tl.store(base + 2 * T + HID + 2 * C + c, acc_lnb, mask=cm)
 
 
-def mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, programs=0):
+def mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, programs=0,
+                       product_dtype=None):
     """Gradients of :func:`mlp_block_forward` (contiguous ``[..., C]`` x and dy): ``(dx`` in x's dtype,
     ``sums`` fp32 ``[2·HID·C + HID + 3·C]`` = dW1 and dW2 row-major, db1, db2, d ln_weight,
-    d ln_bias``)``; ``programs``: the persistent grid (0: two per SM on a GPU, 3 interpreted).
+    d ln_bias``)``; ``programs``: the persistent grid (0: two per SM on a GPU, 3 interpreted);
+    ``product_dtype``: as the forward's (default the weights' dtype).
     Deterministic: the programs' partials are summed by one ``torch.sum`` (no atomics)."""
     c = x.shape[-1]
     hid = fc1_weight.shape[0]
@@ -421,9 +438,11 @@ def mlp_block_backward(dy, x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2
         return dx, torch.zeros(width, dtype=torch.float32, device=x.device)
     bm, n_blocks, n_prog = bwd_grid(m, hidp, x.device, programs)
     part = torch.empty((n_prog, width), dtype=torch.float32, device=x.device)
-    prec = FP32_PRECISION if fc1_weight.dtype == torch.float32 else "tf32"
+    product_dtype = product_dtype or fc1_weight.dtype
+    prec = FP32_PRECISION if product_dtype == torch.float32 else "tf32"
     launch(_mlp_block_bwd_kernel, (n_prog,),
         x, dy, dx, part, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, m, float(eps), n_blocks,
-        C=c, CP=cp, HID=hid, HIDP=hidp, BM=bm, PREC=prec, num_warps=4 if cp * hidp <= 1024 else 8,
+        C=c, CP=cp, HID=hid, HIDP=hidp, BM=bm, PREC=prec, WDT=TL_DTYPES[product_dtype],
+        num_warps=4 if cp * hidp <= 1024 else 8,
     )
     return dx, part.sum(0)

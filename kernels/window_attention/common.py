@@ -20,6 +20,9 @@ _MIN_BLOCK = 32
 # ``fp32`` takes "tf32" or "ieee" for comparisons
 FP32_PRECISION = "tf32x3"
 
+# a torch dtype as the kernels' ``WDT`` constexpr (the products' dtype where the weights come in another)
+TL_DTYPES = {torch.float32: tl.float32, torch.bfloat16: tl.bfloat16, torch.float16: tl.float16}
+
 
 @triton.jit
 def _roll_axis(a, i, P, WN: tl.constexpr, S: tl.constexpr):

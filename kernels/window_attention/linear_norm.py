@@ -6,8 +6,8 @@ import torch
 import triton
 import triton.language as tl
 
-from .common import BWD_MAX_TILE, FP32_PRECISION, _dot_pad, _mm, bwd_fits, bwd_grid, bwd_pads
-from .blocks import _layer_norm_backward_rows, _layer_norm_rows, _layer_norm_stats, _vec, _weight_t
+from .common import BWD_MAX_TILE, FP32_PRECISION, TL_DTYPES, _dot_pad, _mm, bwd_fits, bwd_grid, bwd_pads
+from .blocks import _layer_norm_backward_rows, _layer_norm_rows, _layer_norm_stats, _vec, _vec_as, _weight_t
 from ..launch import launch
 
 
@@ -16,14 +16,15 @@ from ..launch import launch
 @triton.jit(do_not_specialize=["M", "P", "sxb", "sob", "eps"])
 def _linear_norm_kernel(x_ptr, o_ptr, res_ptr, w_ptr, b_ptr, lnw_ptr, lnb_ptr, M, P, sxb, sxp, sxk, sob, sop, son, eps,
                         K: tl.constexpr, KP: tl.constexpr, N: tl.constexpr, NP: tl.constexpr, BM: tl.constexpr,
-                        NORM_IN: tl.constexpr, HAS_RES: tl.constexpr, PREC: tl.constexpr,
+                        NORM_IN: tl.constexpr, HAS_RES: tl.constexpr, PREC: tl.constexpr, WDT: tl.constexpr,
                         PER_BATCH: tl.constexpr = False):
     """A plug-in's embedding or re-embedding on BM token rows: ``LN(x Wᵀ + b)`` (NORM_IN False) or
     ``[res +] LN(x) Wᵀ + b`` (NORM_IN True). Row ``m`` is (``m // P``, ``m % P``) with strides
     (``sxb``, ``sxp``) and channel stride ``sxk`` (so a ``[B, D, H, W]`` cost read as ``[B·H·W, D]``
     needs no copy); the output (and residual) use (``sob``, ``sop``, ``son``). Flat grid: program
     ``i`` takes rows ``i·BM …``; PER_BATCH: program ``(i, b)`` takes pixels ``i·BM …`` of batch
-    entry ``b`` (affine in the program's pixels, so a pixel stride of 1 is seen as contiguous)."""
+    entry ``b`` (affine in the program's pixels, so a pixel stride of 1 is seen as contiguous).
+    Products in WDT: the weight and bias (any float dtype) are rounded to it as they are loaded."""
     if PER_BATCH:
         rb = tl.program_id(1).to(tl.int64)
         pix = tl.program_id(0) * BM + tl.arange(0, BM)
@@ -39,7 +40,7 @@ def _linear_norm_kernel(x_ptr, o_ptr, res_ptr, w_ptr, b_ptr, lnw_ptr, lnb_ptr, M
                 mask=valid[:, None] & (kk < K)[None, :], other=0.0).to(tl.float32)
     if NORM_IN:
         x = _layer_norm_rows(x, lnw_ptr, lnb_ptr, eps, K, KP)
-    y = _mm(x.to(w_ptr.dtype.element_ty), _weight_t(w_ptr, 0, N, NP, K, KP), PREC) + _vec(b_ptr, 0, N, NP)[None, :]
+    y = _mm(x.to(WDT), _weight_t(w_ptr, 0, N, NP, K, KP).to(WDT), PREC) + _vec_as(b_ptr, 0, N, NP, WDT)[None, :]
     if not NORM_IN:
         y = _layer_norm_rows(y, lnw_ptr, lnb_ptr, eps, N, NP)
     nn_ = tl.arange(0, NP)
@@ -157,20 +158,22 @@ def patch_linear_norm_runner(x, out, cost, patch, weight_shape, weight_dtype, ep
 
 
 def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, bias, ln_weight, ln_bias, eps,
-                        norm_input, residual=None):
+                        norm_input, residual=None, product_dtype=None):
     """Launch :func:`_linear_norm_kernel` over ``M = out rows``; ``x_strides`` / ``out_strides`` are
-    ``(batch, pixel, channel)`` element strides, ``rows_per_batch`` the pixels per batch entry."""
-    run = linear_norm_runner(x, rows_per_batch, x_strides, out_strides, tuple(weight.shape), weight.dtype, eps,
-                             norm_input, residual is not None)
+    ``(batch, pixel, channel)`` element strides, ``rows_per_batch`` the pixels per batch entry;
+    products in ``product_dtype`` (default the weight's dtype)."""
+    run = linear_norm_runner(x, rows_per_batch, x_strides, out_strides, tuple(weight.shape),
+                             product_dtype or weight.dtype, eps, norm_input, residual is not None)
     run(x, out, weight, bias, ln_weight, ln_bias, residual)
     return out
 
 
-def linear_norm_runner(x, rows_per_batch, x_strides, out_strides, weight_shape, weight_dtype, eps, norm_input,
+def linear_norm_runner(x, rows_per_batch, x_strides, out_strides, weight_shape, product_dtype, eps, norm_input,
                        has_residual):
     """:func:`linear_norm_forward` for every call whose ``x`` has this shape and device, with these
-    strides, a weight of this shape and dtype and a residual or not: ``run(x, out, weight, bias,
-    ln_weight, ln_bias, residual)``, the grid and constants computed once."""
+    strides, a weight of this shape (any float dtype), products in ``product_dtype`` and a residual or
+    not: ``run(x, out, weight, bias, ln_weight, ln_bias, residual)``, the grid and constants computed once."""
+    weight_dtype = product_dtype
     n, k = weight_shape
     m = x.numel() // k if k else 0
     if m == 0:
@@ -186,7 +189,7 @@ def linear_norm_runner(x, rows_per_batch, x_strides, out_strides, weight_shape, 
     grid = (-(-rows_per_batch // bm), batches) if per_batch else (-(-m // bm),)
     scalars = (m, rows_per_batch, *x_strides, *out_strides, float(eps))
     consts = dict(K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), HAS_RES=bool(has_residual), PREC=prec,
-                  PER_BATCH=per_batch, num_warps=warps)
+                  WDT=TL_DTYPES[weight_dtype], PER_BATCH=per_batch, num_warps=warps)
 
     def run(x, out, weight, bias, ln_weight, ln_bias, residual):
         launch(_linear_norm_kernel, grid, x, out, residual if has_residual else out, weight, bias, ln_weight, ln_bias,
@@ -222,22 +225,23 @@ def _linear_norm_rows(kp: int, np_: int, patch_head: bool = False) -> int:
 @triton.jit
 def _norm_linear_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w_ptr, M, eps, n_blocks,
                             K: tl.constexpr, KP: tl.constexpr, N: tl.constexpr, NP: tl.constexpr,
-                            BM: tl.constexpr, PREC: tl.constexpr):
+                            BM: tl.constexpr, PREC: tl.constexpr, WDT: tl.constexpr):
     """Backward of ``y = LN(x) Wᵀ + b`` (``NORM_IN`` of :func:`_linear_norm_kernel`, no residual),
     persistent over blocks of BM rows of the contiguous ``[M, K]`` x and ``[M, N]`` dy. Per block:
     LN again, ``dxn = dy·W``, LN's backward into dx. ``dW = dyᵀ·xn``, ``db``, and the LN's gradients
     add up in registers over the program's blocks and go to its row of ``part``
     ``[programs, N·K + N + 2·K]`` fp32, unpadded (dW row-major, then db, d ln_weight, d ln_bias),
-    so that the sum over the programs is the gradients themselves. Products in the weight's dtype."""
+    so that the sum over the programs is the gradients themselves. Products in WDT (the weight, of any
+    float dtype, rounded to it)."""
     pid = tl.program_id(0)
     k = tl.arange(0, KP)
     nn_ = tl.arange(0, NP)
     km = k < K
     nm = nn_ < N
-    wdt = w_ptr.dtype.element_ty
+    wdt: tl.constexpr = WDT
     lnw = tl.load(lnw_ptr + k, mask=km, other=0.0).to(tl.float32)
     lnb = tl.load(lnb_ptr + k, mask=km, other=0.0).to(tl.float32)
-    w = tl.load(w_ptr + nn_[:, None] * K + k[None, :], mask=nm[:, None] & km[None, :], other=0.0)  # [NP, KP]
+    w = tl.load(w_ptr + nn_[:, None] * K + k[None, :], mask=nm[:, None] & km[None, :], other=0.0).to(wdt)  # [NP, KP]
     acc_w = tl.zeros([NP, KP], dtype=tl.float32)
     acc_b = tl.zeros([NP], dtype=tl.float32)
     acc_lnw = tl.zeros([KP], dtype=tl.float32)
@@ -268,10 +272,11 @@ def _norm_linear_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w
     tl.store(base + N * K + N + K + k, acc_lnb, mask=km)
 
 
-def norm_linear_backward(dy, x, ln_weight, ln_bias, eps, weight, programs=0):
+def norm_linear_backward(dy, x, ln_weight, ln_bias, eps, weight, programs=0, product_dtype=None):
     """Gradients of ``y = LN(x) Wᵀ + b`` over rows (contiguous ``[M, K]`` x, ``[M, N]`` dy):
     ``(dx`` in x's dtype, ``sums`` fp32 ``[N·K + N + 2·K]`` = dW row-major, db, d ln_weight,
-    d ln_bias``)``; ``programs``: the persistent grid (0: two per SM on a GPU, 3 interpreted).
+    d ln_bias``)``; ``programs``: the persistent grid (0: two per SM on a GPU, 3 interpreted);
+    ``product_dtype``: as the forward's (default the weight's dtype).
     Deterministic: the programs' partials are summed by one ``torch.sum`` (no atomics)."""
     n, k = weight.shape
     if not bwd_fits(n, k):
@@ -284,9 +289,10 @@ def norm_linear_backward(dy, x, ln_weight, ln_bias, eps, weight, programs=0):
         return dx, torch.zeros(width, dtype=torch.float32, device=x.device)
     bm, n_blocks, n_prog = bwd_grid(m, np_, x.device, programs)
     part = torch.empty((n_prog, width), dtype=torch.float32, device=x.device)
-    prec = FP32_PRECISION if weight.dtype == torch.float32 else "tf32"
+    product_dtype = product_dtype or weight.dtype
+    prec = FP32_PRECISION if product_dtype == torch.float32 else "tf32"
     launch(_norm_linear_bwd_kernel, (n_prog,),
         x, dy, dx, part, ln_weight, ln_bias, weight, m, float(eps), n_blocks,
-        K=k, KP=kp, N=n, NP=np_, BM=bm, PREC=prec, num_warps=4 if kp * np_ <= 1024 else 8,
+        K=k, KP=kp, N=n, NP=np_, BM=bm, PREC=prec, WDT=TL_DTYPES[product_dtype], num_warps=4 if kp * np_ <= 1024 else 8,
     )
     return dx, part.sum(0)
