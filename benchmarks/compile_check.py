@@ -88,8 +88,12 @@ def compile_one(kern, kname: str, consts: dict, ptr: str, num_warps: int, num_st
     from triton.compiler import ASTSource
 
     fn = getattr(kern, kname)
-    params = list(inspect.signature(fn.fn).parameters)
+    signature = inspect.signature(fn.fn).parameters
+    params = list(signature)
     consts = {k: v for k, v in consts.items() if k in params}  # an older kernel file may lack a knob
+    for p, spec in signature.items():  # a constexpr left to its default, as a launch leaves it
+        if p not in consts and spec.default is not inspect.Parameter.empty and "constexpr" in str(spec.annotation):
+            consts[p] = spec.default
     row = dict(kernel=kname, consts=dict(consts), ptr=ptr, num_warps=num_warps, num_stages=num_stages)
     # as a launch specializes them: channel strides of 1 become constexpr 1 (the model's q, k, v, x
     # have channel stride 1), pointers are 16-byte aligned (Triton's tt.divisibility = 16). Without
@@ -308,9 +312,9 @@ def _tl_dtype(dtype: torch.dtype):
 def training_configurations() -> list[tuple]:
     """``(kernel file, kernel, consts, ptr, pointers, warps, options)`` of the transformer ops that train
     fused, at CostFormer-PatchmatchNet's widths (RDACT E = 4 / 8, the RRT's E = 8 / 16 / 32): the MLP
-    block and the LN + qkv projection (``norm_head``), forward and backward, in fp32 and as bf16
-    autocast trains them (fp32 activations and weights, products in bf16: ``WDT``), at the launchers'
-    block sizes."""
+    block, the LN + qkv projection (``norm_head``) and the output projection with its residual
+    (``linear``: LN False), forward and backward, in fp32 and as bf16 autocast trains them (fp32
+    weights, products in bf16: ``WDT``), at the launchers' block sizes."""
     kern = _load(ROOT / "kernels" / "window_attention", "_compile_check_training")
     fp32 = "*fp32"
     out = []
@@ -336,6 +340,16 @@ def training_configurations() -> list[tuple]:
                                                               PREC=prec, WDT=wdt),
                         fp32, {"dy_ptr": "*bf16"} if dtype == torch.bfloat16 else {},
                         4 if bkp * bnp <= 1024 else 8, {}))
+            # the output projection with its residual (no LayerNorm): bf16 attention output in, fp32 out
+            kp = kern._dot_pad(e, dtype)
+            x_ptr = {"x_ptr": "*bf16"} if dtype == torch.bfloat16 else {}
+            out.append((kern, "_linear_norm_kernel", dict(K=e, KP=kp, N=e, NP=kp, BM=kern._linear_norm_rows(kp, kp),
+                                                          NORM_IN=True, HAS_RES=True, PREC=prec, WDT=wdt,
+                                                          PER_BATCH=True, LN=False), fp32, x_ptr, 4, {}))
+            bkp, = kern.bwd_pads(e)
+            out.append((kern, "_norm_linear_bwd_kernel", dict(K=e, KP=bkp, N=e, NP=bkp, BM=32 if bkp <= 64 else 16,
+                                                              PREC=prec, WDT=wdt, LN=False),
+                        fp32, {**x_ptr, "dx_ptr": x_ptr["x_ptr"]} if x_ptr else {}, 4 if bkp * bkp <= 1024 else 8, {}))
     return out
 
 

@@ -175,9 +175,9 @@ def test_unimvsnet_adaptive_cost_kernel_compiles_for_sm90a():
 
 
 def test_trainable_transformer_kernels_compile_for_sm90a():
-    """The fused backwards of the MLP block and the LN + qkv projection compile for sm_90a offline as
-    bf16 autocast trains them: fp32 activations and weights, the products in bf16 (``WDT``), without
-    spilling (the JSON in benchmarks/results has the forwards and fp32 beside them)."""
+    """The fused backwards of the LN + qkv projection and of the output projection (no LayerNorm)
+    compile for sm_90a offline in fp32 and as bf16 autocast trains them (fp32 weights, the products in
+    bf16: ``WDT``), without spilling (the JSON in benchmarks/results has the MLP block and the forwards)."""
     import os
 
     import pytest
@@ -188,8 +188,8 @@ def test_trainable_transformer_kernels_compile_for_sm90a():
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "compile_check.py"), "--training", "--only",
                         "_norm_linear_bwd_kernel"], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "8 configurations for sm_90a: 0 failed to compile, 0 spill" in r.stdout
-    assert r.stdout.count('"WDT": "bf16"') == 4
+    assert "16 configurations for sm_90a: 0 failed to compile, 0 spill" in r.stdout
+    assert r.stdout.count('"WDT": "bf16"') == 8 and r.stdout.count('"LN": false') == 8
 
 
 def test_bench_blocks_cpu_smoke(tmp_path):

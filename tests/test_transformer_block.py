@@ -577,11 +577,11 @@ def test_mlp_block_fused_backward_under_bf16_autocast(interpret_triton):
 
 
 def test_trainable_blocks_take_the_weights_uncast_under_autocast(interpret_triton):
-    """A DASTL's training step under bf16 autocast: the fused MLP block and LN + qkv projections take
-    the fp32 weights themselves (rounded to bf16 in the kernel), so the only parameters cast are the
-    output projections' (``F.linear``'s autocast, weight and bias of DA-MSA2 and DA-MSA1), and their
-    fused backwards' gradients come back fp32 with no cast; the step's gradients are as close to the
-    fp32 step's as the composition's under the same autocast."""
+    """A DASTL's training step under bf16 autocast: the fused MLP block, LN + qkv projections and output
+    projections take the fp32 weights themselves (rounded to bf16 in the kernels), so nothing is cast
+    either way (the composition cast 33 tensors: each weight, its gradient back, the projections'
+    incoming gradients), and the fused backwards' gradients come back fp32; the step's gradients are as
+    close to the fp32 step's as the composition's under the same autocast."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
     from costformer.models.costformer import CostTransformerLayer
@@ -616,8 +616,7 @@ def test_trainable_blocks_take_the_weights_uncast_under_autocast(interpret_trito
     step("triton")  # the signatures and kept calls made once
     with Casts() as casts:
         grads = step("triton")
-    assert sorted(casts.cast) == sorted(f"{a}.proj.{b}" for a in ("depth_attn", "attn") for b in ("weight", "bias"))
-    assert casts.total == 9  # the four parameters, their gradients back, the projection's incoming gradient
+    assert casts.cast == [] and casts.total == 0, (casts.cast, casts.total)
     ref, exact = step("reference"), step("reference", autocast=False)
     errs = {n: (rel(g, e), rel(r, e)) for n, g, r, e in zip(["x", *params], grads, ref, exact)}
     assert all(g.dtype == torch.float32 for g in grads)
@@ -677,10 +676,49 @@ def test_norm_head_fused_backward_matches_reference(interpret_triton, op_calls, 
         assert g.shape == r.shape and g.dtype == r.dtype and rel(g, r) < 2e-6, i
 
 
+@pytest.mark.parametrize("b,m,c,res", [(1, 95, 8, True), (2, 33, 4, False), (1, 70, 32, True)])
+def test_linear_fused_backward_matches_reference(interpret_triton, op_calls, b, m, c, res):
+    """The attention's output projection with its residual, ``[residual +] x Wᵀ + b`` (``norm_head``'s op
+    without its LayerNorm), through the fused kernels both ways: the output and every gradient against
+    the reference, no LayerNorm gradient made, and ``opcheck`` of the op and its backward without one."""
+    from costformer.ops.transformer_block import linear, linear_reference
+
+    torch.manual_seed(28)
+    w, bias = (torch.randn(c, c) / c ** 0.5).requires_grad_(), (0.1 * torch.randn(c)).requires_grad_()
+    x = torch.randn(b, m, c, requires_grad=True)
+    residual = torch.randn(b, m, c, requires_grad=True) if res else None
+    leaves = [x, w, bias] + ([residual] if res else [])
+    dy = torch.randn(b, m, c)
+    with use_backend("triton"):
+        out = linear(x, w, bias, residual)
+        grads = torch.autograd.grad(out, leaves, dy)
+    assert op_calls == [tb_mod._norm_head_op, tb_mod._norm_head_backward_op]
+    ref = linear_reference(x, w, bias, residual)
+    ref_grads = torch.autograd.grad(ref, leaves, dy)
+    assert rel(out, ref) < 2e-6
+    assert all(g.shape == r.shape and rel(g, r) < 2e-6 for g, r in zip(grads, ref_grads))
+    args = (x, None, None, 0.0, w, bias, residual, torch.float32, torch.float32)
+    torch.library.opcheck(torch.ops.costformer.norm_head.default, args)
+    torch.library.opcheck(torch.ops.costformer.norm_head_backward.default,
+                          (dy, x.detach(), None, None, 0.0, w.detach(), torch.float32))
+
+
+def test_linear_reference_gradcheck():
+    """The output projection's reference gradients in float64 (``torch.autograd.gradcheck``)."""
+    from costformer.ops.transformer_block import linear_reference
+
+    torch.manual_seed(29)
+    x, r = (torch.randn(2, 5, 4, dtype=torch.float64, requires_grad=True) for _ in range(2))
+    w = torch.randn(4, 4, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(linear_reference, (x, w, bias, r))
+
+
 def test_attention_block_trains_through_the_fused_norm_and_qkv(interpret_triton, op_calls):
-    """The attention block's training composition takes the fused LN + qkv projection both ways, and
-    its gradients (every parameter's, the bias table's) are the reference backend's; at E = 64 the
-    qkv projection (N = 192) is wider than the fused kernels take and the composition runs."""
+    """The attention block's training composition takes the fused LN + qkv projection and the fused
+    output projection + residual both ways, and its gradients (every parameter's, the bias table's) are
+    the reference backend's; at E = 64 the qkv projection (N = 192) is wider than the fused backward
+    takes and its composition runs."""
     attn_p, _ = block_params(8, 2, (2, 7, 7))
     attn_p = {key: v.requires_grad_() if isinstance(v, torch.Tensor) else v for key, v in attn_p.items()}
     x = torch.randn(1, 4, 9, 10, 8, requires_grad=True)
@@ -691,15 +729,15 @@ def test_attention_block_trains_through_the_fused_norm_and_qkv(interpret_triton,
         with use_backend(backend):
             out = run_attention(attention_block, x, x, attn_p, 2, (2, 7, 7), (1, 3, 3))
             grads[backend] = torch.autograd.grad(out.square().sum(), leaves)
-        if backend == "triton":
-            assert op_calls == [tb_mod._norm_head_op, tb_mod._norm_head_backward_op], op_calls
+        if backend == "triton":  # LN + qkv and the output projection with its residual, each way
+            assert op_calls == [tb_mod._norm_head_op] * 2 + [tb_mod._norm_head_backward_op] * 2, op_calls
     assert all(rel(a, b) < 1e-5 for a, b in zip(*grads.values()))
     op_calls.clear()
     wide, _ = block_params(64, 4, (1, 8, 8))
     xw = torch.randn(1, 1, 8, 8, 64, requires_grad=True)
     with use_backend("triton"):
         run_attention(attention_block, xw, xw, wide, 4, (1, 8, 8), (0, 0, 0))
-    assert tb_mod._norm_head_op not in op_calls
+    assert op_calls == [tb_mod._norm_head_op]  # the output projection only (64 x 64 fits its backward)
 
 
 def test_fused_blocks_reason_says_why():

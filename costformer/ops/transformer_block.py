@@ -77,16 +77,21 @@ MAX_FUSED_HIDDEN = 256
 def attention_block_reference(x, residual, ln_weight, ln_bias, eps, qkv_weight, qkv_bias, proj_weight, proj_bias,
                               bias_table, num_heads, window_size, shift_size=(0, 0, 0), scale=None):
     """``[B, D, H, W, C]`` → ``[B, D, H, W, C]``: ``[residual +] proj(WA(qkv(LN(x))))`` (eqs. 9–13, 17).
-    ``qkv(LN(x))`` is :func:`norm_head` (one kernel each way in training where it can be, else
-    ``F.linear(layer_norm(x))``)."""
+    ``qkv(LN(x))`` is :func:`norm_head` and ``[residual +] proj(·)`` :func:`linear` (one kernel each
+    way in training where they can be, else ``F.linear(layer_norm(x))`` and ``F.linear(·) + residual``)."""
     c = x.shape[-1]
     if qkv_bias is None:
         qkv = F.linear(layer_norm(x, ln_weight, ln_bias, eps), qkv_weight)
     else:
         qkv = norm_head(x.reshape(1, -1, c), ln_weight, ln_bias, eps, qkv_weight, qkv_bias).view(*x.shape[:-1], -1)
     q, k, v = qkv.split(c, dim=-1)
-    out = F.linear(window_attention(q, k, v, bias_table, num_heads, window_size, shift_size, scale), proj_weight, proj_bias)
-    return out if residual is None else residual + out
+    out = window_attention(q, k, v, bias_table, num_heads, window_size, shift_size, scale)
+    if proj_bias is None:
+        out = F.linear(out, proj_weight)
+        return out if residual is None else residual + out
+    res = None if residual is None or residual.shape != x.shape else residual.reshape(1, -1, c)
+    y = linear(out.reshape(1, -1, c), proj_weight, proj_bias, res).reshape(*x.shape[:-1], -1)
+    return y if residual is None or res is not None else residual + y
 
 
 def mlp_block_reference(x, ln_weight, ln_bias, eps, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
@@ -461,6 +466,10 @@ def _(x, weight, bias, ln_weight, ln_bias, eps, out_dtype):
     return x.new_empty((x.shape[0], x.shape[1], weight.shape[0]), dtype=out_dtype)
 
 
+def _float(t: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
+    return None if t is None else t.float()
+
+
 def _like_residual(residual: torch.Tensor, dtype) -> torch.Tensor:
     """An output with the residual's strides where they are dense and do not overlap (RRT's transposed
     tokens), else contiguous: an expanded (stride-0) residual must not give an aliased output."""
@@ -468,11 +477,12 @@ def _like_residual(residual: torch.Tensor, dtype) -> torch.Tensor:
 
 
 @torch.library.custom_op("costformer::norm_head", mutates_args=())
-def _norm_head_op(x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor, eps: float, weight: torch.Tensor,
-                  bias: torch.Tensor, residual: Optional[torch.Tensor], product_dtype: torch.dtype,
+def _norm_head_op(x: torch.Tensor, ln_weight: Optional[torch.Tensor], ln_bias: Optional[torch.Tensor], eps: float,
+                  weight: torch.Tensor, bias: torch.Tensor, residual: Optional[torch.Tensor], product_dtype: torch.dtype,
                   out_dtype: torch.dtype) -> torch.Tensor:
     """Fused ``[residual +] LN(x) Wᵀ + b``: ``[B, P, K]`` → ``[B, P, N]`` (the residual's strides, else
-    contiguous); the product in ``product_dtype`` (the weight and bias, of any float dtype, rounded to it)."""
+    contiguous); the product in ``product_dtype`` (the weight and bias, of any float dtype, rounded to it).
+    ``ln_weight`` and ``ln_bias`` None: no LayerNorm, ``[residual +] x Wᵀ + b`` (:func:`linear`)."""
     run = _norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, residual, product_dtype, out_dtype)
     return run(x, ln_weight, ln_bias, weight, bias, residual)
 
@@ -497,11 +507,11 @@ def _norm_head_runner(x, ln_weight, ln_bias, eps, weight, bias, residual, produc
             out = output(residual, torch.float32)
             res = None if residual is None else (residual.contiguous() if copy_res else residual).float()
             kernels.linear_norm_forward(x.float(), p, x.stride(), out, out.stride(), weight.float(), bias.float(),
-                                        ln_weight.float(), ln_bias.float(), eps, norm_input=True, residual=res)
+                                        _float(ln_weight), _float(ln_bias), eps, norm_input=True, residual=res)
             return out.to(out_dtype)
         return upcast
     launch = kernels.linear_norm_runner(x, p, x.stride(), out_strides, tuple(weight.shape), product_dtype, eps, True,
-                                        residual is not None)
+                                        residual is not None, layer_norm=ln_weight is not None)
 
     def run(x, ln_weight, ln_bias, weight, bias, residual):
         out = output(residual, out_dtype)
@@ -518,17 +528,17 @@ def _(x, ln_weight, ln_bias, eps, weight, bias, residual, product_dtype, out_dty
 
 
 @torch.library.custom_op("costformer::norm_head_backward", mutates_args=())
-def _norm_head_backward_op(dy: torch.Tensor, x: torch.Tensor, ln_weight: torch.Tensor, ln_bias: torch.Tensor,
-                           eps: float, weight: torch.Tensor, product_dtype: torch.dtype
+def _norm_head_backward_op(dy: torch.Tensor, x: torch.Tensor, ln_weight: Optional[torch.Tensor],
+                           ln_bias: Optional[torch.Tensor], eps: float, weight: torch.Tensor, product_dtype: torch.dtype
                            ) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradients of :func:`_norm_head_op` from x and dy alone (LN recomputed): ``(dx`` in x's shape and
-    dtype, ``sums`` fp32 ``[N·K + N + 2·K]``: dW row-major, db, d ln_weight, d ln_bias``)``;
-    deterministic (program partials summed by one reduction)."""
+    dtype, ``sums`` fp32 ``[N·K + N + 2·K]``: dW row-major, db, d ln_weight, d ln_bias (0 without a
+    LayerNorm)``)``; deterministic (program partials summed by one reduction)."""
     kernels = _triton_kernels(x.device.type)
     k = x.shape[-1]
     xr, dyr = x.reshape(-1, k).contiguous(), dy.reshape(-1, weight.shape[0]).contiguous()
     if _interpreted_bf16(kernels, product_dtype, x, dy, weight):
-        dx, sums = kernels.norm_linear_backward(dyr.float(), xr.float(), ln_weight.float(), ln_bias.float(), eps,
+        dx, sums = kernels.norm_linear_backward(dyr.float(), xr.float(), _float(ln_weight), _float(ln_bias), eps,
                                                 weight.float())
         return dx.to(x.dtype).view(x.shape), sums
     dx, sums = kernels.norm_linear_backward(dyr, xr, ln_weight, ln_bias, eps, weight, product_dtype=product_dtype)
@@ -545,7 +555,9 @@ def _norm_head_setup_context(ctx, inputs, output):
     x, ln_weight, ln_bias, eps, weight, bias, residual, product_dtype, _ = inputs
     ctx.save_for_backward(x, ln_weight, ln_bias, weight)
     ctx.eps, ctx.product_dtype = eps, product_dtype
-    ctx.layout = [(t.shape, t.dtype) for t in (weight, bias, ln_weight, ln_bias)]
+    k = (x.shape[-1],)
+    ctx.layout = [(weight.shape, weight.dtype), (bias.shape, bias.dtype)] + [
+        (k, torch.float32) if t is None else (t.shape, t.dtype) for t in (ln_weight, ln_bias)]
     ctx.residual_dtype = None if residual is None else residual.dtype
 
 
@@ -553,6 +565,8 @@ def _norm_head_backward(ctx, dy):
     x, ln_weight, ln_bias, weight = ctx.saved_tensors
     dx, sums = call_op(_norm_head_backward_op, dy, x, ln_weight, ln_bias, ctx.eps, weight, ctx.product_dtype)
     dw, db, dlnw, dlnb = _grads_from_sums(sums, ctx.layout)
+    if ln_weight is None:
+        dlnw = dlnb = None
     dres = None if ctx.residual_dtype is None else dy.to(ctx.residual_dtype)
     return dx, dlnw, dlnb, None, dw, db, dres, None, None
 
@@ -564,11 +578,11 @@ MAX_FUSED_LINEAR = 128  # K and N of the embeddings (RDACT: G·ph·pw = 128 at G
 
 
 def _linear_reason(x, weight, bias, ln_weight, ln_bias, *residual, norm_input: bool,
-                   trainable: bool = False) -> Optional[str]:
-    tensors = (bias, ln_weight, ln_bias, *residual)
+                   trainable: bool = False, layer_norm: bool = True) -> Optional[str]:
+    tensors = (bias, ln_weight, ln_bias, *residual) if layer_norm else (bias, *residual)
     reason = _fused_blocks_reason(x, weight, *tensors, max_channels=MAX_FUSED_LINEAR, trainable=trainable)
     if reason is None and any(t is None for t in tensors):
-        reason = "missing LayerNorm affine parameters or bias"
+        reason = "missing LayerNorm affine parameters or bias" if layer_norm else "no bias"
     if reason is None and x.dim() != 3:
         reason = f"x must be [B, P, K], got {tuple(x.shape)}"
     if reason is None:
@@ -819,12 +833,43 @@ def norm_head(x: torch.Tensor, ln_weight, ln_bias, eps: float, weight, bias, res
 
 def _prepare_norm_head(x, ln_weight, ln_bias, weight, bias, residual, eps):
     """:func:`norm_head`'s decision for these inputs: a call of its tensors."""
+    return _prepare_norm_linear(x, ln_weight, ln_bias, weight, bias, residual, eps, layer_norm=True)
+
+
+def linear_reference(x, weight, bias, residual=None):
+    """``[..., K]`` → ``[residual +] x Wᵀ + b`` ``[..., N]``: the attention's output projection with its
+    residual (eqs. 13, 17)."""
+    y = F.linear(x, weight, bias)
+    return y if residual is None else residual + y
+
+
+def linear(x: torch.Tensor, weight, bias, residual=None, site: Optional[prepared.Site] = None) -> torch.Tensor:
+    """``[B, P, K]`` → ``[residual +] x Wᵀ + b`` ``[B, P, N]``: :func:`norm_head`'s op without its
+    LayerNorm where it can be fused, forward and backward (in training the attention's output projection
+    and residual add are then two kernels and a sum, where the composition ran seven launches under bf16
+    autocast: the matmuls, the bias sum, the add and the casts), else the reference. The decision is
+    kept per input signature (:mod:`~costformer.ops.prepared`), and in ``site``."""
+    return prepared.run("linear", (x, weight, bias, residual), (), _prepare_linear, site)
+
+
+def _prepare_linear(x, weight, bias, residual):
+    """:func:`linear`'s decision for these inputs: a call of its tensors."""
+    call = _prepare_norm_linear(x, None, None, weight, bias, residual, 0.0, layer_norm=False)
+    return lambda x, weight, bias, residual: call(x, None, None, weight, bias, residual)
+
+
+def _prepare_norm_linear(x, ln_weight, ln_bias, weight, bias, residual, eps, layer_norm: bool):
+    """The decision of :func:`norm_head` (``layer_norm``) or :func:`linear` for these inputs: a call of
+    ``(x, ln_weight, ln_bias, weight, bias, residual)`` (the LayerNorm's None for :func:`linear`)."""
     others = () if residual is None else (residual,)
-    reason = _linear_reason(x, weight, bias, ln_weight, ln_bias, *others, norm_input=True, trainable=True)
+    reason = _linear_reason(x, weight, bias, ln_weight, ln_bias, *others, norm_input=True, trainable=True,
+                            layer_norm=layer_norm)
     if (reason is None and _needs_grad(x, weight, bias, ln_weight, ln_bias, *others)
             and not _triton_kernels(x.device.type).bwd_fits(*weight.shape)):
         reason = f"a gradient is needed and N x K = {weight.shape[0]} x {x.shape[-1]} exceeds the fused backward"
     if reason is not None:
+        if not layer_norm:
+            return lambda x, ln_weight, ln_bias, weight, bias, residual: linear_reference(x, weight, bias, residual)
         return lambda x, ln_weight, ln_bias, weight, bias, residual: norm_head_reference(
             x, ln_weight, ln_bias, eps, weight, bias, residual)
     if residual is not None and residual.shape != (x.shape[0], x.shape[1], weight.shape[0]):

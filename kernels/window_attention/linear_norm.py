@@ -17,14 +17,15 @@ from ..launch import launch
 def _linear_norm_kernel(x_ptr, o_ptr, res_ptr, w_ptr, b_ptr, lnw_ptr, lnb_ptr, M, P, sxb, sxp, sxk, sob, sop, son, eps,
                         K: tl.constexpr, KP: tl.constexpr, N: tl.constexpr, NP: tl.constexpr, BM: tl.constexpr,
                         NORM_IN: tl.constexpr, HAS_RES: tl.constexpr, PREC: tl.constexpr, WDT: tl.constexpr,
-                        PER_BATCH: tl.constexpr = False):
+                        PER_BATCH: tl.constexpr = False, LN: tl.constexpr = True):
     """A plug-in's embedding or re-embedding on BM token rows: ``LN(x Wᵀ + b)`` (NORM_IN False) or
     ``[res +] LN(x) Wᵀ + b`` (NORM_IN True). Row ``m`` is (``m // P``, ``m % P``) with strides
     (``sxb``, ``sxp``) and channel stride ``sxk`` (so a ``[B, D, H, W]`` cost read as ``[B·H·W, D]``
     needs no copy); the output (and residual) use (``sob``, ``sop``, ``son``). Flat grid: program
     ``i`` takes rows ``i·BM …``; PER_BATCH: program ``(i, b)`` takes pixels ``i·BM …`` of batch
     entry ``b`` (affine in the program's pixels, so a pixel stride of 1 is seen as contiguous).
-    Products in WDT: the weight and bias (any float dtype) are rounded to it as they are loaded."""
+    Products in WDT: the weight and bias (any float dtype) are rounded to it as they are loaded. LN
+    False: no LayerNorm, ``[res +] x Wᵀ + b`` (the attention's output projection)."""
     if PER_BATCH:
         rb = tl.program_id(1).to(tl.int64)
         pix = tl.program_id(0) * BM + tl.arange(0, BM)
@@ -38,10 +39,10 @@ def _linear_norm_kernel(x_ptr, o_ptr, res_ptr, w_ptr, b_ptr, lnw_ptr, lnb_ptr, M
     kk = tl.arange(0, KP)
     x = tl.load(x_ptr + (rb * sxb + rp * sxp)[:, None] + kk[None, :].to(tl.int64) * sxk,
                 mask=valid[:, None] & (kk < K)[None, :], other=0.0).to(tl.float32)
-    if NORM_IN:
+    if NORM_IN and LN:
         x = _layer_norm_rows(x, lnw_ptr, lnb_ptr, eps, K, KP)
     y = _mm(x.to(WDT), _weight_t(w_ptr, 0, N, NP, K, KP).to(WDT), PREC) + _vec_as(b_ptr, 0, N, NP, WDT)[None, :]
-    if not NORM_IN:
+    if not NORM_IN and LN:
         y = _layer_norm_rows(y, lnw_ptr, lnb_ptr, eps, N, NP)
     nn_ = tl.arange(0, NP)
     ooff = (rb * sob + rp * sop)[:, None] + nn_[None, :].to(tl.int64) * son
@@ -161,18 +162,20 @@ def linear_norm_forward(x, rows_per_batch, x_strides, out, out_strides, weight, 
                         norm_input, residual=None, product_dtype=None):
     """Launch :func:`_linear_norm_kernel` over ``M = out rows``; ``x_strides`` / ``out_strides`` are
     ``(batch, pixel, channel)`` element strides, ``rows_per_batch`` the pixels per batch entry;
-    products in ``product_dtype`` (default the weight's dtype)."""
+    products in ``product_dtype`` (default the weight's dtype); ``ln_weight`` None: no LayerNorm."""
     run = linear_norm_runner(x, rows_per_batch, x_strides, out_strides, tuple(weight.shape),
-                             product_dtype or weight.dtype, eps, norm_input, residual is not None)
+                             product_dtype or weight.dtype, eps, norm_input, residual is not None,
+                             layer_norm=ln_weight is not None)
     run(x, out, weight, bias, ln_weight, ln_bias, residual)
     return out
 
 
 def linear_norm_runner(x, rows_per_batch, x_strides, out_strides, weight_shape, product_dtype, eps, norm_input,
-                       has_residual):
+                       has_residual, layer_norm=True):
     """:func:`linear_norm_forward` for every call whose ``x`` has this shape and device, with these
-    strides, a weight of this shape (any float dtype), products in ``product_dtype`` and a residual or
-    not: ``run(x, out, weight, bias, ln_weight, ln_bias, residual)``, the grid and constants computed once."""
+    strides, a weight of this shape (any float dtype), products in ``product_dtype``, a residual or
+    not and a LayerNorm or not: ``run(x, out, weight, bias, ln_weight, ln_bias, residual)`` (the
+    LayerNorm's parameters None without one), the grid and constants computed once."""
     weight_dtype = product_dtype
     n, k = weight_shape
     m = x.numel() // k if k else 0
@@ -190,8 +193,12 @@ def linear_norm_runner(x, rows_per_batch, x_strides, out_strides, weight_shape, 
     scalars = (m, rows_per_batch, *x_strides, *out_strides, float(eps))
     consts = dict(K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), HAS_RES=bool(has_residual), PREC=prec,
                   WDT=TL_DTYPES[weight_dtype], PER_BATCH=per_batch, num_warps=warps)
+    if not layer_norm:
+        consts["LN"] = False  # (the default True stays out of the launch key)
 
     def run(x, out, weight, bias, ln_weight, ln_bias, residual):
+        if ln_weight is None:  # not read: the pointers of the weight in their place
+            ln_weight = ln_bias = weight
         launch(_linear_norm_kernel, grid, x, out, residual if has_residual else out, weight, bias, ln_weight, ln_bias,
                *scalars, **consts)
     return run
@@ -225,22 +232,23 @@ def _linear_norm_rows(kp: int, np_: int, patch_head: bool = False) -> int:
 @triton.jit
 def _norm_linear_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w_ptr, M, eps, n_blocks,
                             K: tl.constexpr, KP: tl.constexpr, N: tl.constexpr, NP: tl.constexpr,
-                            BM: tl.constexpr, PREC: tl.constexpr, WDT: tl.constexpr):
+                            BM: tl.constexpr, PREC: tl.constexpr, WDT: tl.constexpr, LN: tl.constexpr = True):
     """Backward of ``y = LN(x) Wᵀ + b`` (``NORM_IN`` of :func:`_linear_norm_kernel`, no residual),
     persistent over blocks of BM rows of the contiguous ``[M, K]`` x and ``[M, N]`` dy. Per block:
     LN again, ``dxn = dy·W``, LN's backward into dx. ``dW = dyᵀ·xn``, ``db``, and the LN's gradients
     add up in registers over the program's blocks and go to its row of ``part``
     ``[programs, N·K + N + 2·K]`` fp32, unpadded (dW row-major, then db, d ln_weight, d ln_bias),
     so that the sum over the programs is the gradients themselves. Products in WDT (the weight, of any
-    float dtype, rounded to it)."""
+    float dtype, rounded to it). LN False: ``y = x Wᵀ + b``, no LayerNorm (its gradients stay 0)."""
     pid = tl.program_id(0)
     k = tl.arange(0, KP)
     nn_ = tl.arange(0, NP)
     km = k < K
     nm = nn_ < N
     wdt: tl.constexpr = WDT
-    lnw = tl.load(lnw_ptr + k, mask=km, other=0.0).to(tl.float32)
-    lnb = tl.load(lnb_ptr + k, mask=km, other=0.0).to(tl.float32)
+    if LN:
+        lnw = tl.load(lnw_ptr + k, mask=km, other=0.0).to(tl.float32)
+        lnb = tl.load(lnb_ptr + k, mask=km, other=0.0).to(tl.float32)
     w = tl.load(w_ptr + nn_[:, None] * K + k[None, :], mask=nm[:, None] & km[None, :], other=0.0).to(wdt)  # [NP, KP]
     acc_w = tl.zeros([NP, KP], dtype=tl.float32)
     acc_b = tl.zeros([NP], dtype=tl.float32)
@@ -252,18 +260,24 @@ def _norm_linear_bwd_kernel(x_ptr, dy_ptr, dx_ptr, part_ptr, lnw_ptr, lnb_ptr, w
         r64 = rows.to(tl.int64)
         xm = valid[:, None] & km[None, :]
         x = tl.load(x_ptr + r64[:, None] * K + k[None, :], mask=xm, other=0.0).to(tl.float32)
-        xhat, rstd = _layer_norm_stats(x, eps, K, KP)
-        xn = (xhat * lnw[None, :] + lnb[None, :]).to(wdt)
+        if LN:
+            xhat, rstd = _layer_norm_stats(x, eps, K, KP)
+            xn = (xhat * lnw[None, :] + lnb[None, :]).to(wdt)
+        else:
+            xn = x.to(wdt)
         dy = tl.load(dy_ptr + r64[:, None] * N + nn_[None, :], mask=valid[:, None] & nm[None, :], other=0.0)
         dy = dy.to(tl.float32)
         dyw = dy.to(wdt)
         dxn = _mm(dyw, w, PREC)  # rows past M: dy = 0, so dxn = 0
-        dx = _layer_norm_backward_rows(dxn, lnw, xhat, rstd, K)
+        if LN:
+            dx = _layer_norm_backward_rows(dxn, lnw, xhat, rstd, K)
+            acc_lnw += tl.sum(dxn * xhat, 0)
+            acc_lnb += tl.sum(dxn, 0)
+        else:
+            dx = dxn
         tl.store(dx_ptr + r64[:, None] * K + k[None, :], dx.to(dx_ptr.dtype.element_ty), mask=xm)
         acc_w += _mm(tl.trans(dyw), xn, PREC)
         acc_b += tl.sum(dy, 0)
-        acc_lnw += tl.sum(dxn * xhat, 0)
-        acc_lnb += tl.sum(dxn, 0)
     P: tl.constexpr = N * K + N + 2 * K
     base = part_ptr + pid.to(tl.int64) * P
     tl.store(base + nn_[:, None] * K + k[None, :], acc_w, mask=nm[:, None] & km[None, :])
@@ -276,7 +290,8 @@ def norm_linear_backward(dy, x, ln_weight, ln_bias, eps, weight, programs=0, pro
     """Gradients of ``y = LN(x) Wᵀ + b`` over rows (contiguous ``[M, K]`` x, ``[M, N]`` dy):
     ``(dx`` in x's dtype, ``sums`` fp32 ``[N·K + N + 2·K]`` = dW row-major, db, d ln_weight,
     d ln_bias``)``; ``programs``: the persistent grid (0: two per SM on a GPU, 3 interpreted);
-    ``product_dtype``: as the forward's (default the weight's dtype).
+    ``product_dtype``: as the forward's (default the weight's dtype); ``ln_weight`` None: no LayerNorm
+    (``y = x Wᵀ + b``; the sums' LayerNorm part is 0).
     Deterministic: the programs' partials are summed by one ``torch.sum`` (no atomics)."""
     n, k = weight.shape
     if not bwd_fits(n, k):
@@ -292,7 +307,9 @@ def norm_linear_backward(dy, x, ln_weight, ln_bias, eps, weight, programs=0, pro
     product_dtype = product_dtype or weight.dtype
     prec = FP32_PRECISION if product_dtype == torch.float32 else "tf32"
     launch(_norm_linear_bwd_kernel, (n_prog,),
-        x, dy, dx, part, ln_weight, ln_bias, weight, m, float(eps), n_blocks,
+        x, dy, dx, part, weight if ln_weight is None else ln_weight, weight if ln_bias is None else ln_bias, weight, m,
+        float(eps), n_blocks,
         K=k, KP=kp, N=n, NP=np_, BM=bm, PREC=prec, WDT=TL_DTYPES[product_dtype], num_warps=4 if kp * np_ <= 1024 else 8,
+        **({} if ln_weight is not None else {"LN": False}),
     )
     return dx, part.sum(0)
