@@ -196,6 +196,25 @@ def test_triton_gradient_is_the_reference_gradient():
 
 
 @interp
+def test_triton_gradient_under_autocast_with_bf16_maps():
+    """A training step under bf16 autocast whose maps are bf16 already (the pyramid's earlier convs
+    ran under autocast): the fused op's backward recomputes the reference under autocast too (its
+    weights bf16, its bias fp32, as the forward took them) and gives the reference's gradients."""
+    inner, output = layers(16, 16, 16)
+    coarse = rnd(1, 16, 2, 3, dtype=torch.bfloat16).requires_grad_()
+    lateral = rnd(1, 16, 4, 6, dtype=torch.bfloat16).requires_grad_()
+    g_out = torch.randn(1, 16, 4, 6)
+    params = (coarse, lateral, inner.weight, inner.bias, output.weight)
+    grads = []
+    for backend in ("triton", "reference"):
+        with torch.autocast("cpu", torch.bfloat16):
+            out, _ = pyramid_merge(*params, False, backend=backend)
+        grads.append(torch.autograd.grad(out, params, g_out.to(out.dtype)))
+    for a, b in zip(*grads):
+        assert a.dtype == b.dtype and torch.isfinite(a).all() and rel(a, b) <= 2e-2
+
+
+@interp
 def test_opcheck():
     inner, output = layers(16, 16, 16)
     coarse, lateral = rnd(1, 16, 2, 3).requires_grad_(), rnd(1, 16, 4, 6)

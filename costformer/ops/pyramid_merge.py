@@ -134,7 +134,9 @@ def _setup_context(ctx, inputs, output):
     coarse, lateral, lateral_weight, lateral_bias, out_weight, keep_merged, out_dtype, _ = inputs
     ctx.save_for_backward(coarse, lateral, lateral_weight, lateral_bias, out_weight)
     ctx.keep_merged = keep_merged
-    ctx.autocast = out_dtype if out_dtype != coarse.dtype else None  # the forward ran under autocast
+    # the products' dtype (the weights were cast to it, the bias kept fp32): the recompute mixes them
+    # under autocast, whether or not the maps came in that dtype already (bf16 maps under autocast)
+    ctx.autocast = out_dtype if out_dtype in (torch.bfloat16, torch.float16) else None
 
 
 def _backward(ctx, grad_out, grad_merged):
