@@ -71,6 +71,10 @@
 #                                           # -x -C .carry/ab/old`, carried), taking turns, after the GPU tests of the
 #                                           # fused blocks and launches; each tree its own PYTHONPATH and extension build;
 #                                           # the JSONs come back in one ab_inference_<card>.tar
+#   bash benchmarks/device_run.sh ab-train DIR  # CostFormer-PatchmatchNet's graphed training step (fp32, bf16) of this
+#                                           # checkout against the tree DIR (as ab-inference's), taking turns, after the
+#                                           # GPU tests of the fused transformer ops; PatchmatchNet's step once beside them;
+#                                           # the JSONs come back in one ab_train_<card>.tar
 #   bash benchmarks/device_run.sh profile   # host time against GPU time, launches and top kernels of PatchmatchNet and
 #                                           # CostFormer-PatchmatchNet: inference (1152x864) and training step (640x512,
 #                                           # batch 4), fp32 and bf16, all in one file
@@ -295,6 +299,26 @@ case "$part" in
     done
     tar -cf "$OUT/ab_inference_$card.tar" -C "$OUT" ab && rm -r "$OUT/ab"  # one file: at most 8 come back
     ;;
+  ab-train)
+    other=$(cd "${2:?ab-train needs the other tree}" && pwd)
+    export COSTFORMER_BUILD_DIR=/tmp/ext-this
+    ( step 240 python -m pytest -q -rf --tb=short -m gpu tests/test_transformer_block.py > "$OUT/tests_ab_1.log" 2>&1 ) &
+    ( step 240 python -m pytest -q -rf --tb=short -m gpu tests/test_pyramid_merge.py tests/test_prepared.py \
+      > "$OUT/tests_ab_2.log" 2>&1 ) &
+    wait; cat "$OUT"/tests_ab_?.log > "$OUT/tests_ab.log"; rm "$OUT"/tests_ab_?.log; grep -E "passed|failed|rc=" "$OUT/tests_ab.log"
+    mkdir -p "$OUT/ab"
+    COSTFORMER_BUILD_DIR=/tmp/ext-this step 120 python benchmarks/bench_e2e.py --models "" --official "" --bf16 \
+      --train-models patchmatchnet --train-variants fused+graph,fused+graph/bf16 --train-reps 5 \
+      --out "$OUT/ab/e2e_train_backbone_$SECONDS.json" 2>&1 | grep -E "^  patchmatchnet|===|Error"
+    for tree in other this other this; do
+      if [ $tree = this ]; then root=$PWD; else root=$other; fi
+      COSTFORMER_BUILD_DIR=/tmp/ext-$tree PYTHONPATH="$root" step 100 python "$root/benchmarks/bench_e2e.py" \
+        --models "" --official "" --bf16 --train-models costformer-patchmatchnet \
+        --train-variants fused+graph,fused+graph/bf16 --train-reps 5 --out "$OUT/ab/e2e_train_${tree}_$SECONDS.json" 2>&1 \
+        | grep -E "^  costformer|===|Error"
+    done
+    tar -cf "$OUT/ab_train_$card.tar" -C "$OUT" ab && rm -r "$OUT/ab"  # one file: at most 8 come back
+    ;;
   profile)
     for model in patchmatchnet costformer-patchmatchnet; do
       for mode in "" --train; do
@@ -307,5 +331,5 @@ case "$part" in
       done
     done
     ;;
-  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, bf16-account, bf16-account-cascades, unimvsnet-cost, ab-csrc, ab-inference, profile)"; exit 2 ;;
+  *) echo "unknown part $part (drop-in, drop-in-short, memory, train-piece, experiment, train-step, train-step-graphed, norms, train-cascades, tests, tests-attention, tests-training, e2e, e2e-inference, kernels, bf16-account, bf16-account-cascades, unimvsnet-cost, ab-csrc, ab-inference, ab-train, profile)"; exit 2 ;;
 esac
