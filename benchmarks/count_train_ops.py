@@ -6,7 +6,11 @@ The fused ops run their Triton path (``COSTFORMER_BACKEND=triton``) under Triton
 on a GPU but slowly, so the sizes are tiny (default 40x32, batch 1, 3 views: about 12 minutes on
 2 cores). The counts do not depend on the card; a GPU step also has cuDNN's and cuBLAS's own
 kernels, and CUDA graphs change the launch cost, not the count (``profile_model.py`` on a GPU
-gives both). Gradients are cleared before the counted step, as ``costformer train`` does::
+gives both). The ATen ops a custom op runs inside itself are not seen (a dispatch mode stands
+aside there): the fused backwards that sum their programs' partials (the MLP block, the LN + linear,
+the LayerNorm, the pointwise convs) make one more launch each (``fused_backward_sums`` counts them),
+and the window attention's backward fills and sums its bias-table partials. Gradients are cleared
+before the counted step, as ``costformer train`` does::
 
     python benchmarks/count_train_ops.py --json benchmarks/results/train_ops_cpu.json
 """
@@ -80,6 +84,15 @@ def count_step(name: str, batch: dict, bf16: bool) -> dict:
     return {"aten": mode.ops, "triton": collections.Counter(LAUNCHES)}
 
 
+# the fused backwards that sum their programs' partials with one ``torch.sum`` each, inside their ops
+_PARTIAL_SUM_KERNELS = ("_mlp_block_bwd_kernel", "_norm_linear_bwd_kernel", "pointwise_conv_bwd_kernel",
+                        "backward_kernel")  # (the last: kernels/layer_norm.py's)
+
+
+def _partial_sums(triton: collections.Counter) -> int:
+    return sum(triton.get(k, 0) for k in _PARTIAL_SUM_KERNELS)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", default="40x32", help="WxH (default 40x32)")
@@ -100,6 +113,7 @@ def main(argv=None) -> int:
         row = {"backbone": backbone,
                "aten_ops": {"backbone": sum(base["aten"].values()), "costformer": sum(plug["aten"].values())},
                "triton_launches": {"backbone": sum(base["triton"].values()), "costformer": sum(plug["triton"].values())},
+               "fused_backward_sums": {"backbone": _partial_sums(base["triton"]), "costformer": _partial_sums(plug["triton"])},
                "plug_in_aten_ops_by_name": extra,
                "plug_in_triton_launches_by_kernel": {k: plug["triton"][k] - base["triton"].get(k, 0)
                                                      for k in plug["triton"] if plug["triton"][k] != base["triton"].get(k, 0)}}
