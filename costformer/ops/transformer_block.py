@@ -1,12 +1,14 @@
-"""The sub-layers of CostFormer's transformer layers as single ops (inference; the MLP block and the
-LN + linear ``norm_head`` in training too).
+"""The sub-layers of CostFormer's transformer layers as single ops (inference; the MLP block, the
+LN + linear ``norm_head`` and the output projection ``linear`` in training too).
 
 ``attention_block`` — ``out = [residual +] proj(window_attention(qkv(LN(x))))``: DA-MSA2 (no
 residual, eq. 12's inner term), DA-MSA1 and the RRT's MSA (with the residual, eqs. 13 and 17).
 ``mlp_block`` — ``out = x + fc2(gelu(fc1(LN(x))))`` (eqs. 14 and 17).
 ``embed_norm`` — ``LN(x Wᵀ + b)``: RDACT's patch embedding (eq. 5) and RRT's 1x1 embedding with
 their LayerNorms; ``norm_head`` — ``[residual +] LN(x) Wᵀ + b``: the final LayerNorm with REC / RER
-(eqs. 6, 18), RRT's residual included, written straight into the cost's layout;
+(eqs. 6, 18), RRT's residual included, written straight into the cost's layout; ``linear`` —
+``[residual +] x Wᵀ + b``, ``norm_head``'s op without the LayerNorm: the attention's output projection
+with its residual (eqs. 13, 17) in training;
 ``patch_embed_norm`` / ``patch_norm_head`` — RDACT's two on the ``[B, G, D, H, W]`` volume itself
 (the patches as index arithmetic, the cost added in the kernel) where H and W are multiples of the patch;
 ``transformer_layer`` — a whole layer of those sub-layers (DATL / DASTL, eqs. 12–15; the RRT's, eq. 17).
@@ -27,17 +29,20 @@ the bias and the residual never leave the chip. Decided here:
     (no atomics): the MLP block (``costformer::mlp_block_backward``; LN, fc1 and the GELU again: a
     training step runs three kernels per MLP where the composition ran some fifteen) and
     ``norm_head`` (``costformer::norm_head_backward``; the RRT's head, and in training the attention
-    block's ``qkv(LN(x))``, which its composition computes through it). Both hold the weight's
-    gradient in a program's registers: E <= 32 (the RRT's E = 64 layers train through the composition).
+    block's ``qkv(LN(x))`` and, as ``linear``, its output projection and residual, which its
+    composition computes through them). Both hold the weight's gradient in a program's registers:
+    E <= 32 for the MLP and the qkv projection (the RRT's E = 64 layers train those through the
+    composition), 64 x 64 for the output projection.
     ``COSTFORMER_FUSED_BLOCKS=0`` turns the fused blocks off (benchmarks compare).
   * **Autocast.** Under CUDA/CPU autocast the projections run in the autocast dtype as
     ``F.linear`` would (LayerNorm and softmax in fp32); the result has the dtype the composition
     gives (the residual's promoted with the autocast dtype). The weights' casts are kept between
     calls while the weights are unchanged (:func:`~costformer.ops.weight_cast.weight_as`): a bf16 forward of
     CostFormer-PatchmatchNet cast ~290 small weight tensors, one launch each, at every call. In
-    training the two trainable ops take the fp32 weights themselves and round them to the autocast
+    training the trainable ops take the fp32 weights themselves and round them to the autocast
     dtype in the kernel (``product_dtype``), as the cast would; their gradients are the kernels' fp32
-    sums, where a cast weight's were rounded to bf16 and cast back (three launches a weight).
+    sums, where a cast weight's were rounded to bf16 and cast back (three launches a weight: a
+    DASTL's bf16 step cast 33 tensors, now none).
   * Registered as ``torch.library`` custom ops with fake implementations (``torch.compile``
     and ``opcheck`` accept them); the MLP block's and ``norm_head``'s ops have autograd formulas,
     the others none (forward only, above).
@@ -141,11 +146,10 @@ def _compute_dtype(x: torch.Tensor) -> torch.dtype:
 
 
 def _product_weight(w: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
-    """What a trainable fused op (the MLP block, ``norm_head``) takes of a weight whose products run in
-    ``dt``: where a gradient flows to it, the weight itself, rounded to ``dt`` in the kernel, so that
-    neither the cast nor its backward is a launch and the fp32 sums come back as its gradient (under
-    bf16 autocast a transformer layer's step made 24 such casts); else the kept cast copy
-    (:func:`~costformer.ops.weight_cast.weight_as`)."""
+    """What a trainable fused op (the MLP block, ``norm_head``, ``linear``) takes of a weight whose
+    products run in ``dt``: where a gradient flows to it, the weight itself, rounded to ``dt`` in the
+    kernel, so that neither the cast nor its backward is a launch and the fp32 sums come back as its
+    gradient; else the kept cast copy (:func:`~costformer.ops.weight_cast.weight_as`)."""
     if w.requires_grad and torch.is_grad_enabled():
         return w
     return _weight_as(w, dt)
@@ -846,9 +850,9 @@ def linear_reference(x, weight, bias, residual=None):
 def linear(x: torch.Tensor, weight, bias, residual=None, site: Optional[prepared.Site] = None) -> torch.Tensor:
     """``[B, P, K]`` → ``[residual +] x Wᵀ + b`` ``[B, P, N]``: :func:`norm_head`'s op without its
     LayerNorm where it can be fused, forward and backward (in training the attention's output projection
-    and residual add are then two kernels and a sum, where the composition ran seven launches under bf16
-    autocast: the matmuls, the bias sum, the add and the casts), else the reference. The decision is
-    kept per input signature (:mod:`~costformer.ops.prepared`), and in ``site``."""
+    and residual add are then two kernels and a sum, where the composition ran five launches in fp32 and
+    ten under bf16 autocast: the matmuls, the bias sum, the add and the casts), else the reference. The
+    decision is kept per input signature (:mod:`~costformer.ops.prepared`), and in ``site``."""
     return prepared.run("linear", (x, weight, bias, residual), (), _prepare_linear, site)
 
 

@@ -325,22 +325,21 @@ def mlp_block_runner(x, hid, product_dtype, eps, out_dtype):
     a hidden size ``hid`` and products in ``product_dtype`` (weights of any float dtype): ``run(x,
     ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias) → out``, the launch's grid and
     constants computed once."""
-    weight_dtype = product_dtype
     shape, device = x.shape, x.device
     c = shape[-1]
     m = x.numel() // c if c else 0
     if m == 0:
         return lambda *tensors: torch.empty(shape, dtype=out_dtype, device=device)
-    hidp = _dot_pad(hid, weight_dtype)
+    hidp = _dot_pad(hid, product_dtype)
     # no spills (ptxas -v, sm_90a): 32 rows up to a hidden size of 64, 16 rows above, 8 warps at 256
     bm = 32 if hidp <= 64 else 16
     warps = 8 if hidp >= 256 else 4
     if device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
-    prec = FP32_PRECISION if weight_dtype == torch.float32 else "tf32"
+    prec = FP32_PRECISION if product_dtype == torch.float32 else "tf32"
     grid, scalars = (-(-m // bm),), (m, float(eps))
-    consts = dict(C=c, CP=_dot_pad(c, weight_dtype), HID=hid, HIDP=hidp, BM=bm, PREC=prec,
-                  WDT=TL_DTYPES[weight_dtype], num_warps=warps)
+    consts = dict(C=c, CP=_dot_pad(c, product_dtype), HID=hid, HIDP=hidp, BM=bm, PREC=prec,
+                  WDT=TL_DTYPES[product_dtype], num_warps=warps)
 
     def run(x, ln_weight, ln_bias, fc1_weight, fc1_bias, fc2_weight, fc2_bias):
         out = torch.empty(shape, dtype=out_dtype, device=device)

@@ -176,23 +176,22 @@ def linear_norm_runner(x, rows_per_batch, x_strides, out_strides, weight_shape, 
     strides, a weight of this shape (any float dtype), products in ``product_dtype``, a residual or
     not and a LayerNorm or not: ``run(x, out, weight, bias, ln_weight, ln_bias, residual)`` (the
     LayerNorm's parameters None without one), the grid and constants computed once."""
-    weight_dtype = product_dtype
     n, k = weight_shape
     m = x.numel() // k if k else 0
     if m == 0:
         return lambda *tensors: None
-    kp, np_ = _dot_pad(k, weight_dtype), _dot_pad(n, weight_dtype)
+    kp, np_ = _dot_pad(k, product_dtype), _dot_pad(n, product_dtype)
     bm = _linear_norm_rows(kp, np_)
     warps = 4
     if x.device.type != "cuda":  # the interpreter runs a program at a time: fewer, bigger ones
         bm = 256
-    prec = FP32_PRECISION if weight_dtype == torch.float32 else "tf32"
+    prec = FP32_PRECISION if product_dtype == torch.float32 else "tf32"
     batches = m // rows_per_batch
     per_batch = batches <= LN_GRID_BATCHES  # programs over each batch entry's pixels (measured); else over all rows
     grid = (-(-rows_per_batch // bm), batches) if per_batch else (-(-m // bm),)
     scalars = (m, rows_per_batch, *x_strides, *out_strides, float(eps))
     consts = dict(K=k, KP=kp, N=n, NP=np_, BM=bm, NORM_IN=bool(norm_input), HAS_RES=bool(has_residual), PREC=prec,
-                  WDT=TL_DTYPES[weight_dtype], PER_BATCH=per_batch, num_warps=warps)
+                  WDT=TL_DTYPES[product_dtype], PER_BATCH=per_batch, num_warps=warps)
     if not layer_norm:
         consts["LN"] = False  # (the default True stays out of the launch key)
 
