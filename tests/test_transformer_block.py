@@ -714,6 +714,30 @@ def test_linear_reference_gradcheck():
     assert torch.autograd.gradcheck(linear_reference, (x, w, bias, r))
 
 
+def test_rdact_padded_path_trains_through_a_transposed_weight(interpret_triton):
+    """RDACT on a cost whose H, W are not multiples of the patch trains its head through ``norm_head``
+    with REC's weight as a transposed view: the fused kernels read the weight row-major, so the view
+    must reach them contiguous (it once reached them as it was, and the gradients were wrong by 60 %
+    in the whole-model check); the output and every gradient against the reference backend."""
+    from costformer.models.costformer import RDACT
+
+    torch.manual_seed(30)
+    rdact = RDACT(8, 8, 2)
+    for t in rdact.parameters():
+        t.data.normal_(0, 0.2)
+    cost = torch.randn(1, 8, 4, 10, 14, requires_grad=True)  # 10 x 14: padded to 12 x 16
+    leaves = [cost, *rdact.parameters()]
+    dy = torch.randn(cost.shape)
+    runs = {}
+    for backend in ("triton", "reference"):
+        with use_backend(backend):
+            out = rdact(cost)
+            runs[backend] = (out, torch.autograd.grad(out, leaves, dy))
+    (out, grads), (ref, ref_grads) = runs["triton"], runs["reference"]
+    assert rel(out, ref) < 1e-5
+    assert all(rel(g, r) < 1e-4 for g, r in zip(grads, ref_grads)), [rel(g, r) for g, r in zip(grads, ref_grads)]
+
+
 def test_attention_block_trains_through_the_fused_norm_and_qkv(interpret_triton, op_calls):
     """The attention block's training composition takes the fused LN + qkv projection and the fused
     output projection + residual both ways, and its gradients (every parameter's, the bias table's) are

@@ -147,11 +147,13 @@ def _compute_dtype(x: torch.Tensor) -> torch.dtype:
 
 def _product_weight(w: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
     """What a trainable fused op (the MLP block, ``norm_head``, ``linear``) takes of a weight whose
-    products run in ``dt``: where a gradient flows to it, the weight itself, rounded to ``dt`` in the
-    kernel, so that neither the cast nor its backward is a launch and the fp32 sums come back as its
-    gradient; else the kept cast copy (:func:`~costformer.ops.weight_cast.weight_as`)."""
+    products run in ``dt``, contiguous (the kernels read it row-major): where a gradient flows to it,
+    the weight itself, rounded to ``dt`` in the kernel, so that neither the cast nor its backward is a
+    launch and the fp32 sums come back as its gradient (a strided view, RDACT's transposed REC weight on
+    its padded path, is copied contiguous); else the kept cast copy
+    (:func:`~costformer.ops.weight_cast.weight_as`)."""
     if w.requires_grad and torch.is_grad_enabled():
-        return w
+        return w.contiguous()
     return _weight_as(w, dt)
 
 
