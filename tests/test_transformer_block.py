@@ -717,8 +717,7 @@ def test_linear_reference_gradcheck():
 def test_rdact_padded_path_trains_through_a_transposed_weight(interpret_triton):
     """RDACT on a cost whose H, W are not multiples of the patch trains its head through ``norm_head``
     with REC's weight as a transposed view: the fused kernels read the weight row-major, so the view
-    must reach them contiguous (it once reached them as it was, and the gradients were wrong by 60 %
-    in the whole-model check); the output and every gradient against the reference backend."""
+    must reach them contiguous; the output and every gradient against the reference backend."""
     from costformer.models.costformer import RDACT
 
     torch.manual_seed(30)
