@@ -126,70 +126,48 @@ def test_sweep_table_ranks_variants_against_the_default(tmp_path):
     assert rows[4].split("|")[6].strip() == "–"  # the backward group has no default to compare with
 
 
-def test_compile_check_for_sm90a():
-    """The GPU compiler accepts what the interpreter ran: the MLP block configurations of the
-    paper's shapes compile for sm_90a offline (Triton's front end + its bundled ptxas, no GPU)."""
+def _compile_check(*args: str) -> str:
+    """``benchmarks/compile_check.py ARGS``'s output, which must succeed (skipped where this Triton has no
+    bundled ptxas to compile for sm_90a offline)."""
     import os
 
-    import pytest
     import triton
 
     if not os.path.exists(os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")):
         pytest.skip("this Triton has no bundled ptxas")
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "compile_check.py"), "--only", "_mlp_block_kernel"],
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "compile_check.py"), *args],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "0 failed to compile" in r.stdout
+    return r.stdout
+
+
+def test_compile_check_for_sm90a():
+    """The GPU compiler accepts what the interpreter ran: the MLP block configurations of the
+    paper's shapes compile for sm_90a offline (Triton's front end + its bundled ptxas, no GPU)."""
+    assert "0 failed to compile" in _compile_check("--only", "_mlp_block_kernel")
 
 
 def test_patchmatchnet_kernels_compile_for_sm90a():
     """PatchmatchNet's fused kernels (adaptive aggregation here; the JSON in benchmarks/results has
     all twelve configurations) compile for sm_90a offline, fp32 and bf16, without spilling."""
-    import os
-
-    import pytest
-    import triton
-
-    if not os.path.exists(os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")):
-        pytest.skip("this Triton has no bundled ptxas")
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "compile_check.py"), "--patchmatchnet", "--only",
-                        "adaptive_aggregation_kernel"], capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "2 configurations for sm_90a: 0 failed to compile, 0 spill" in r.stdout
+    out = _compile_check("--patchmatchnet", "--only", "adaptive_aggregation_kernel")
+    assert "2 configurations for sm_90a: 0 failed to compile, 0 spill" in out
 
 
 def test_unimvsnet_adaptive_cost_kernel_compiles_for_sm90a():
     """UniMVSNet's fused adaptive cost compiles for sm_90a offline at its three stages, fp32 and bf16,
     without spilling (the JSON in benchmarks/results has the cascades' variance kernels beside it)."""
-    import os
-
-    import pytest
-    import triton
-
-    if not os.path.exists(os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")):
-        pytest.skip("this Triton has no bundled ptxas")
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "compile_check.py"), "--cascades", "--only",
-                        "view_adaptive_fwd_kernel"], capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "6 configurations for sm_90a: 0 failed to compile, 0 spill" in r.stdout
+    out = _compile_check("--cascades", "--only", "view_adaptive_fwd_kernel")
+    assert "6 configurations for sm_90a: 0 failed to compile, 0 spill" in out
 
 
 def test_trainable_transformer_kernels_compile_for_sm90a():
     """The fused backwards of the LN + qkv projection and of the output projection (no LayerNorm)
     compile for sm_90a offline in fp32 and as bf16 autocast trains them (fp32 weights, the products in
     bf16: ``WDT``), without spilling (the JSON in benchmarks/results has the MLP block and the forwards)."""
-    import os
-
-    import pytest
-    import triton
-
-    if not os.path.exists(os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")):
-        pytest.skip("this Triton has no bundled ptxas")
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "compile_check.py"), "--training", "--only",
-                        "_norm_linear_bwd_kernel"], capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "16 configurations for sm_90a: 0 failed to compile, 0 spill" in r.stdout
-    assert r.stdout.count('"WDT": "bf16"') == 8 and r.stdout.count('"LN": false') == 8
+    out = _compile_check("--training", "--only", "_norm_linear_bwd_kernel")
+    assert "16 configurations for sm_90a: 0 failed to compile, 0 spill" in out
+    assert out.count('"WDT": "bf16"') == 8 and out.count('"LN": false') == 8
 
 
 def test_bench_blocks_cpu_smoke(tmp_path):

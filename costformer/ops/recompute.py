@@ -1,4 +1,4 @@
-"""The backward of a fused forward that keeps no intermediate (``pointwise_net``,
+"""The backward of a fused forward that keeps no intermediate (``pointwise_net``, ``view_adaptive_cost``,
 ``neighbour_correlation``, ``adaptive_aggregation``): the reference's gradient, recomputed from the
 saved inputs. Training through such an op is exact and saves no memory."""
 from __future__ import annotations
